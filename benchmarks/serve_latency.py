@@ -19,7 +19,7 @@ import time
 import numpy as np
 from serve_load import observation, start_server, stop_server
 
-from controlvla_jax.client import PolicyClient, wire
+from controlvla_client import PolicyClient, wire
 
 
 def _timed(fn, *args) -> tuple[object, float]:

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from controlvla_jax.client import PolicyClient
+from controlvla_client import PolicyClient
 
 
 def start_server(serve_args: list[str], timeout_s: float = 600) -> tuple[subprocess.Popen, str]:

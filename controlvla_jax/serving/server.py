@@ -25,7 +25,7 @@ from typing import Any, Callable
 from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from controlvla_jax.client import wire
+from controlvla_client import wire
 from controlvla_jax.serving.policy import ServingPolicy
 from controlvla_jax.serving.validate import ObservationError
 

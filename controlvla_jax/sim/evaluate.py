@@ -106,7 +106,7 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
   """`trials` rollouts of the run's newest policy on held-out layouts of `task`."""
   from tqdm import tqdm
 
-  from controlvla_jax.client import ActionChunkBroker, PolicyClient
+  from controlvla_client import ActionChunkBroker, PolicyClient
   from controlvla_jax.sim.env import MetaWorldEnv
   from controlvla_jax.training import checkpoints
 

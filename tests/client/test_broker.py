@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controlvla_jax.client import ActionChunkBroker
+from controlvla_client import ActionChunkBroker
 
 
 class FakeClient:

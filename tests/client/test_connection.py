@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from controlvla_jax.client import PolicyClient
+from controlvla_client import PolicyClient
 
 
 def test_nothing_listening_raises_connection_error_after_the_retries():

@@ -14,14 +14,15 @@ class Refuse(importlib.abc.MetaPathFinder):
 
 sys.meta_path.insert(0, Refuse())
 import numpy as np
-import controlvla_jax.client as client
-from controlvla_jax.client import broker, connection, wire
+import controlvla_client as client
+from controlvla_client import broker, connection, wire
 assert client.unpack(client.pack({"a": np.arange(3)}))["a"].tolist() == [0, 1, 2]
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "flax", "tensorflow"))
 assert not heavy, heavy
-ours = sorted(m for m in sys.modules if m.startswith("controlvla_jax"))
-assert ours == ["controlvla_jax", "controlvla_jax.client", "controlvla_jax.client.broker",
-                "controlvla_jax.client.connection", "controlvla_jax.client.wire"], ours
+assert not any(m.startswith("controlvla_jax") for m in sys.modules), "the client imported the project"
+ours = sorted(m for m in sys.modules if m.startswith("controlvla_client"))
+assert ours == ["controlvla_client", "controlvla_client.broker", "controlvla_client.connection",
+                "controlvla_client.wire"], ours
 print("ok")
 """
 

@@ -4,7 +4,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from controlvla_jax.client import wire
+from controlvla_client import wire
 
 
 def _map(a: np.ndarray, **override) -> dict:

@@ -6,7 +6,7 @@ import pytest
 from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
-from controlvla_jax.client import wire
+from controlvla_client import wire
 
 MAX_MESSAGE_BYTES = 256 * 1024  # what conftest gives the servers
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from controlvla_jax.client import ActionChunkBroker, PolicyClient
+from controlvla_client import ActionChunkBroker, PolicyClient
 
 
 def _frame(make_obs, i: int) -> dict:

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from controlvla_jax.client import AuthenticationError, PolicyClient, ServerError
+from controlvla_client import AuthenticationError, PolicyClient, ServerError
 
 
 class SlowPolicy:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from controlvla_jax.client import PolicyClient, ServerError, wire
+from controlvla_client import PolicyClient, ServerError, wire
 from controlvla_jax.data import frames
 from controlvla_jax.objects import masks as masks_lib
 from controlvla_jax.objects import tracker as tracker_lib

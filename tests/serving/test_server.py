@@ -5,7 +5,7 @@ import http.client
 
 import numpy as np
 
-from controlvla_jax.client import PolicyClient
+from controlvla_client import PolicyClient
 from controlvla_jax.data import frames
 
 

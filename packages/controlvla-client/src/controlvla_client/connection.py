@@ -12,7 +12,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from controlvla_jax.client import wire
+from controlvla_client import wire
 
 
 class ServerError(RuntimeError):
