@@ -2,6 +2,12 @@
 
 import os
 import pathlib
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")  # TensorFlow must not claim a GPU
@@ -11,8 +17,71 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache")) / "controlvla_jax" / "jax"
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+class CliServer:
+  """`controlvla serve <args> --port 0` in a subprocess, its output read line by line."""
+
+  def __init__(self, *args: str):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
+    self.proc = subprocess.Popen([sys.executable, "-m", "controlvla_jax.cli", "serve", *args,
+                                  "--port", "0"], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True, env=env)
+    self.seen: list[str] = []
+    self._lines: queue.Queue[str | None] = queue.Queue()  # None once the output closes
+    threading.Thread(target=self._forward, daemon=True).start()
+
+  def _forward(self) -> None:
+    for line in self.proc.stdout:
+      self._lines.put(line)
+    self._lines.put(None)
+
+  def _next_line(self) -> str | None:
+    # The timeout only guards against a hang; no test asserts anything about speed with it.
+    line = self._lines.get(timeout=600)
+    if line is not None:
+      self.seen.append(line)
+    return line
+
+  def url(self) -> str:
+    """Waits for the "serving <model> on ws://host:port/" line and returns the address."""
+    while (line := self._next_line()) is not None:
+      if m := re.match(r"serving \S+ on (ws://\S+)", line):
+        return m.group(1)
+    raise AssertionError(f"the server exited before serving:\n{self.output()}")
+
+  def stop(self) -> int:
+    """SIGTERM, then the exit code."""
+    self.proc.send_signal(signal.SIGTERM)
+    return self.proc.wait(timeout=120)
+
+  def output(self) -> str:
+    """Everything the server printed (all of it once the process has exited)."""
+    if self.proc.poll() is not None:
+      while self._next_line() is not None:
+        pass
+      self._lines.put(None)  # so a second call returns at once
+    return "".join(self.seen)
+
+
+@pytest.fixture
+def cli_server():
+  """Starts `CliServer`s; any still running at the end of the test is killed."""
+  started: list[CliServer] = []
+
+  def start(*args: str) -> CliServer:
+    started.append(CliServer(*args))
+    return started[-1]
+  yield start
+  for server in started:
+    if server.proc.poll() is None:
+      server.proc.kill()
+      server.proc.wait()

@@ -6,7 +6,7 @@ import contextlib
 import http.client
 import time
 import urllib.parse
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
@@ -42,12 +42,14 @@ class PolicyClient:
     timeout: seconds allowed for opening the connection and for each reply.
     retries: further connection attempts after a failed one (connection refused, timeout).
     retry_delay: seconds between attempts.
+    sleep: waits `retry_delay` between attempts (a test passes its own to count the waits).
   """
 
   def __init__(self, url: str = "ws://127.0.0.1:8000/", token: str | None = None,
-               timeout: float = 10.0, retries: int = 5, retry_delay: float = 1.0):
+               timeout: float = 10.0, retries: int = 5, retry_delay: float = 1.0, *,
+               sleep: Callable[[float], None] = time.sleep):
     self.url, self.timeout = url, timeout
-    self._token, self._retries, self._retry_delay = token, retries, retry_delay
+    self._token, self._retries, self._retry_delay, self._sleep = token, retries, retry_delay, sleep
     self._ws: ClientConnection | None = None
     self._stack = contextlib.ExitStack()
     self.metadata: dict[str, Any] = {}
@@ -76,7 +78,7 @@ class PolicyClient:
       except (OSError, TimeoutError, InvalidHandshake, ConnectionClosed) as e:
         error = e
       if attempt < self._retries:
-        time.sleep(self._retry_delay)
+        self._sleep(self._retry_delay)
     raise ConnectionError(f"could not connect to {self.url} after {self._retries + 1} attempts: "
                           f"{type(error).__name__}: {error}") from error
 
@@ -154,7 +156,7 @@ class PolicyClient:
     self._stack.close()  # closes the connection, if any
     self._ws = None
 
-  def __enter__(self) -> "PolicyClient":
+  def __enter__(self) -> PolicyClient:
     return self
 
   def __exit__(self, *exc) -> None:
