@@ -16,7 +16,7 @@ def get_config() -> c.ExperimentConfig:
           batch_size=16,
           shuffle_buffer=2000,
       ),
-      optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-4, warmup_steps=50),
+      optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-4, warmup_steps=50, grad_clip=1.0),
       train=c.TrainConfig(steps=300, log_every=10, checkpoint_every=100, keep_checkpoints=2,
                           workdir="runs/tiny_pretrain"),
   )

@@ -1,5 +1,8 @@
 """Tiny few-shot fine-tune on CPU: object branch on top of `tiny`, from a handful of demos with masks.
 
+Trains the object branch only (`finetune.mode=branch`, the cheap gradient-masked mode; the
+paper's recipe is `--set finetune.mode=full`), with gradient clipping at 1 as the CPU studies ran.
+
 Launch:
   controlvla finetune --config tiny_finetune --pretrained runs/tiny_pretrain \
       --set train.workdir=runs/tiny_finetune
@@ -19,8 +22,8 @@ def get_config() -> c.ExperimentConfig:
           batch_size=16,
           shuffle_buffer=2000,
       ),
-      optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-4, warmup_steps=30),
-      finetune=c.FinetuneConfig(mode="object_branch"),
+      optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-4, warmup_steps=30, grad_clip=1.0),
+      finetune=c.FinetuneConfig(mode="branch"),
       train=c.TrainConfig(steps=200, log_every=10, checkpoint_every=100, keep_checkpoints=2,
                           workdir="runs/tiny_finetune"),
   )

@@ -49,19 +49,21 @@ class DataConfig:
 @dataclasses.dataclass(frozen=True)
 class OptimizerConfig:
   lr: float = 1e-4  # peak learning rate of the denoiser and everything not named below
-  vision_lr: float = 3e-5  # peak learning rate of the vision encoder
+  vision_lr: float = 3e-5  # peak learning rate of the vision encoder and the object encoder
   betas: tuple[float, float] = (0.95, 0.999)  # AdamW betas
   weight_decay: float = 1e-6  # AdamW decoupled weight decay
   warmup_steps: int = 2000  # linear warm-up, then cosine decay to 0 at train.steps
-  grad_clip: float = 1.0  # global-norm clipping; 0 disables
+  grad_clip: float = 0.0  # global-norm clipping; 0 disables (the released recipe clips nothing)
   ema_power: float = 0.75  # EMA decay = min(max_decay, 1 - (1 + step) ** -power)
   ema_max_decay: float = 0.9999
 
 
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
-  mode: str = "object_branch"  # "object_branch": branch + `train_patterns` train; "full": all but text
-  train_patterns: tuple[str, ...] = ()  # regexes of extra parameter paths that train in object_branch mode
+  mode: str = "full"  # what trains (training/trainable.py): "full" (the paper's and the released
+  # recipe: everything but the text encoder), or a gradient-masked preset: "branch" (the object
+  # branch only), "branch_denoiser" (all but the ViT)
+  train_patterns: tuple[str, ...] = ()  # regexes of extra parameter paths that train in a masked mode
   use_pretrained: bool = True  # ablation switch: False starts from random init ("w/o pre-train")
   reuse_norm_stats: bool = True  # take norm statistics from the pre-trained checkpoint
 

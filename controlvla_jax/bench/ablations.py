@@ -39,8 +39,9 @@ def stepwise_time_chunk(denoiser_, memory_BxMxD, control_BxCxD, noise_BxAxE):
 
 def concatenated_kv(kv_static, kv_time, batch: int):
   """The first memory + time keys/values: one concatenated set (copied, its gradient split)."""
-  return tuple(jnp.concatenate([s, jnp.broadcast_to(t, (batch,) + t.shape[1:])], axis=1)
-               for s, t in zip(kv_static, kv_time))
+  return attention.Memory.of(attention.KV(*(
+      jnp.concatenate([s, jnp.broadcast_to(t, (batch,) + t.shape[1:])], axis=1)
+      for s, t in zip(kv_static, kv_time, strict=True))))
 
 
 @contextlib.contextmanager

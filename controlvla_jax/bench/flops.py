@@ -38,8 +38,8 @@ def denoiser_step(cfg: PolicyConfig, batch: int, memory: int, control: int = 0,
   per_layer = (4 * dense(rows, d, d) + attention_core(batch, a, a, d)  # self-attention
                + 2 * dense(rows, d, d) + attention_core(batch, a, memory + 1, d)  # cross Q, O
                + dense(rows, d, f) + dense(rows, f, d))  # FFN
-  if control:
-    per_layer += dense(rows, d, d) + attention_core(batch, a, control + 1, d)  # O_z
+  if control:  # the control stream shares Q and the output projection
+    per_layer += attention_core(batch, a, control + 1, d)
   if time_kv:
     per_layer += (2 + 2 * bool(control)) * dense(batch, d, d)  # time token K, V (K_z, V_z)
   return cfg.denoiser.depth * per_layer + dense(rows, e, d) + dense(rows, d, e)

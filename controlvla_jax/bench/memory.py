@@ -24,11 +24,11 @@ def tree_bytes(tree) -> int:
 
 
 def optimizer_state_bytes(model: PolicyConfig) -> dict:
-  """AdamW state of the object-branch policy in `object_branch` vs `full` fine-tuning."""
+  """AdamW state of the object-branch policy in `branch` vs `full` fine-tuning."""
   from controlvla_jax.training import sharding, state as state_lib
 
   out = {}
-  for mode in ("object_branch", "full"):
+  for mode in ("branch", "full"):
     cfg = config_lib.ExperimentConfig(model=model.with_object_branch(),
                                       finetune=config_lib.FinetuneConfig(mode=mode))
     setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
@@ -36,7 +36,7 @@ def optimizer_state_bytes(model: PolicyConfig) -> dict:
     out[mode] = {"opt_state_bytes": tree_bytes(abstract.opt_state),
                  "trainable_bytes": tree_bytes(abstract.trainable),
                  "floor_bytes": 2 * tree_bytes(abstract.trainable)}  # AdamW: mu and nu
-  out["ratio"] = out["full"]["opt_state_bytes"] / out["object_branch"]["opt_state_bytes"]
+  out["ratio"] = out["full"]["opt_state_bytes"] / out["branch"]["opt_state_bytes"]
   out["config"] = model.name
   return out
 

@@ -95,8 +95,8 @@ def memory_rows(r: dict) -> list[Row]:
   rows = []
   if "optimizer" in r:
     o = r["optimizer"]
-    ob, full = o["object_branch"], o["full"]
-    rows.append((f"optimizer state, object_branch vs full ({o['config']} policy)",
+    ob, full = o["branch"], o["full"]
+    rows.append((f"optimizer state, branch vs full ({o['config']} policy)",
                  f"{ob['opt_state_bytes'] / 1e6:.1f} MB vs {full['opt_state_bytes'] / 1e6:.0f} MB",
                  f"{ob['floor_bytes'] / 1e6:.1f} MB vs {full['floor_bytes'] / 1e6:.0f} MB (2 x f32 per trainable)",
                  f"need >= 10x smaller: {o['ratio']:.1f}x",  # the target is the paper policy's

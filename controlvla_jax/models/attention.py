@@ -2,12 +2,15 @@
 
 Names: B batch, T query tokens, S memory tokens, D width, H heads, K head width (D = H * K).
 Keys/values of a memory are computed by `project_kv` so a caller can compute them once and reuse
-them (the DDIM sampler does, once per chunk).
+them (the DDIM sampler does, once per chunk). A memory is a `Memory`: one or more `KV` parts
+attended as one set, so parts that are computed at different times (the step-independent memory
+and the time token) need not be concatenated.
 """
 
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +18,21 @@ from flax import nnx
 
 default_init = nnx.initializers.normal(0.02)  # Diffusion Policy / CLIP convention
 zeros = nnx.initializers.zeros
+
+
+class KV(NamedTuple):
+  """Keys and values of one memory part, each [B, S, H, K]."""
+  key: jax.Array
+  value: jax.Array
+
+
+class Memory(NamedTuple):
+  """The key/value parts of one memory, attended as one set (one softmax over all their keys)."""
+  parts: tuple[KV, ...]
+
+  @classmethod
+  def of(cls, *parts: KV) -> "Memory":
+    return cls(tuple(parts))
 
 
 def dropout(x: jax.Array, rate: float, rng: jax.Array | None) -> jax.Array:
@@ -62,44 +80,40 @@ class HeadProjection(nnx.Module):
     return y + bias.reshape((1,) * (y.ndim - bias.ndim) + bias.shape)
 
 
-def attend(q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, mask_TxS=None, *, rate=0.0, rng=None):
-  """softmax(Q K^T / sqrt(K)) V per head; `mask_TxS` True where attention is allowed."""
-  scale = q_BxTxHxK.shape[-1] ** -0.5
-  logits_BxHxTxS = jnp.einsum("bthk,bshk->bhts", q_BxTxHxK * scale, k_BxSxHxK)
-  if mask_TxS is not None:
-    logits_BxHxTxS = jnp.where(mask_TxS, logits_BxHxTxS, jnp.finfo(logits_BxHxTxS.dtype).min)
-  weights = dropout(jax.nn.softmax(logits_BxHxTxS, axis=-1), rate, rng)
-  return jnp.einsum("bhts,bshk->bthk", weights, v_BxSxHxK)
+def attend(q_BxTxHxK, memory: Memory, *, mask_TxS=None, rate=0.0, rng=None):
+  """softmax(Q [K_1; K_2; ..]^T / sqrt(K)) [V_1; V_2; ..] per head, over the memory's parts.
 
-
-def attend_parts(q_BxTxHxK, parts, *, rate=0.0, rng=None):
-  """softmax(Q [K_1; K_2; ..]^T / sqrt(K)) [V_1; V_2; ..] over key/value sets given apart.
-
-  The same attention as `attend` on the concatenated sets, without the concatenation: the
-  denoiser's memory keys/values and the time token's come apart, and concatenating them cost
-  10% of a 396-token train step (the copy, and the split of its gradient; BENCHMARKS.md).
-  Dropout masks are drawn per part. `parts`: a list of (K [B, S_i, H, K], V [B, S_i, H, K]).
+  One part is the textbook attention (`mask_TxS`, True where attention is allowed, applies to
+  it). Several parts give the same attention as their concatenation, without it: the denoiser's
+  memory keys/values and the time token's come apart, and concatenating them cost 10% of a
+  396-token train step (the copy, and the split of its gradient; BENCHMARKS.md). Dropout masks
+  are drawn per part then.
   """
+  if len(memory.parts) == 1:
+    (k, v), = memory.parts
+    return _attend_one(q_BxTxHxK, k, v, mask_TxS, rate, rng)
+  if mask_TxS is not None:
+    raise ValueError("a mask applies to a one-part memory only")
   q = q_BxTxHxK * q_BxTxHxK.shape[-1] ** -0.5
-  logits = [jnp.einsum("bthk,bshk->bhts", q, k) for k, _ in parts]
+  logits = [jnp.einsum("bthk,bshk->bhts", q, k) for k, _ in memory.parts]
   top = functools.reduce(jnp.maximum, [lg.max(-1, keepdims=True) for lg in logits])
   exps = [jnp.exp(lg - jax.lax.stop_gradient(top)) for lg in logits]
   total = functools.reduce(jnp.add, [e.sum(-1, keepdims=True) for e in exps])
   out = None
-  for i, (e, (_, v)) in enumerate(zip(exps, parts)):
+  for i, (e, (_, v)) in enumerate(zip(exps, memory.parts, strict=True)):
     w = dropout(e / total, rate, None if rng is None else jax.random.fold_in(rng, i))
     y = jnp.einsum("bhts,bshk->bthk", w, v)
     out = y if out is None else out + y
   return out
 
 
-def _attend_any(q, kv, mask_TxS, rate, rng):
-  """`kv` is one (K, V) pair, or a list of pairs attended as one set (no mask then)."""
-  if isinstance(kv, list):
-    if mask_TxS is not None:
-      raise ValueError("attend_parts takes no mask")
-    return attend_parts(q, kv, rate=rate, rng=rng)
-  return attend(q, *kv, mask_TxS, rate=rate, rng=rng)
+def _attend_one(q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, mask_TxS, rate, rng):
+  scale = q_BxTxHxK.shape[-1] ** -0.5
+  logits_BxHxTxS = jnp.einsum("bthk,bshk->bhts", q_BxTxHxK * scale, k_BxSxHxK)
+  if mask_TxS is not None:
+    logits_BxHxTxS = jnp.where(mask_TxS, logits_BxHxTxS, jnp.finfo(logits_BxHxTxS.dtype).min)
+  weights = dropout(jax.nn.softmax(logits_BxHxTxS, axis=-1), rate, rng)
+  return jnp.einsum("bhts,bshk->bthk", weights, v_BxSxHxK)
 
 
 class MultiHeadAttention(nnx.Module):
@@ -114,47 +128,50 @@ class MultiHeadAttention(nnx.Module):
     self.value = HeadProjection(width, num_heads, rngs=rngs)
     self.out = HeadProjection(width, num_heads, rngs=rngs, merge=True)
 
-  def project_kv(self, memory_BxSxD: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return self.key(memory_BxSxD), self.value(memory_BxSxD)
+  def project_kv(self, memory_BxSxD: jax.Array) -> KV:
+    return KV(self.key(memory_BxSxD), self.value(memory_BxSxD))
 
-  def __call__(self, x_BxTxD, kv=None, mask_TxS=None, rng=None):
-    """Attends x to itself (kv None) or to precomputed memory keys/values `kv` (a (K, V) pair,
-    or a list of pairs attended as one set: see `attend_parts`)."""
-    kv = self.project_kv(x_BxTxD) if kv is None else kv
-    return self.out(_attend_any(self.query(x_BxTxD), kv, mask_TxS, self.dropout_rate, rng))
+  def __call__(self, x_BxTxD, *, memory: Memory | None = None, mask_TxS=None, rng=None):
+    """Attends x to itself (memory None) or to the precomputed keys/values of `memory`."""
+    memory = Memory.of(self.project_kv(x_BxTxD)) if memory is None else memory
+    q = self.query(x_BxTxD)
+    return self.out(attend(q, memory, mask_TxS=mask_TxS, rate=self.dropout_rate, rng=rng))
 
 
 class DualCrossAttention(MultiHeadAttention):
-  """softmax(Q K^T) V + softmax(Q K_z^T) V_z, with K_z, V_z = W_z Z + B_z zero at init.
+  """out(softmax(Q K^T) V + softmax(Q K_z^T) V_z), with K_z, V_z = W_z Z + B_z zero at init.
 
-  The control stream has its own output projection, whose bias is zero at init too: with
-  V_z = 0 the control stream is exactly 0 and the layer equals the plain cross-attention bit for
-  bit. Its gradients at that point: V_z's is non-zero (it scales the attention weights), K_z's
-  is zero (it is multiplied by V_z = 0) until V_z has moved.
+  As the released code (`control_scaled_dot_product_attention`, then the one `out_proj`): the
+  two streams are summed before the shared, pre-trained output projection; Q is shared too. The
+  branch adds only K_z and V_z (the released packed projection also computes a Q third that it
+  discards). With W_z = B_z = 0, V_z = 0 makes the control stream exactly 0, so the layer equals
+  the plain cross-attention bit for bit. Its gradients there: V_z's is non-zero (it scales the
+  attention weights), K_z's is zero (it is multiplied by V_z = 0) until V_z has moved.
+  `zero_init=False` is the "w/o zero-init" ablation: normal(0.02) weights, zero biases.
   """
 
   def __init__(self, width: int, num_heads: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.0,
                zero_init: bool = True):
     super().__init__(width, num_heads, rngs=rngs, dropout_rate=dropout_rate)
     control_init = zeros if zero_init else default_init
-    self.key_z = HeadProjection(width, num_heads, rngs=rngs,
-                                kernel_init=control_init, bias_init=zeros if zero_init else default_init)
-    self.value_z = HeadProjection(width, num_heads, rngs=rngs,
-                                  kernel_init=control_init, bias_init=zeros if zero_init else default_init)
-    self.out_z = HeadProjection(width, num_heads, rngs=rngs, merge=True, bias_init=zeros)
+    self.key_z = HeadProjection(width, num_heads, rngs=rngs, kernel_init=control_init, bias_init=zeros)
+    self.value_z = HeadProjection(width, num_heads, rngs=rngs, kernel_init=control_init, bias_init=zeros)
 
-  def project_control_kv(self, control_BxSxD: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return self.key_z(control_BxSxD), self.value_z(control_BxSxD)
+  def project_control_kv(self, control_BxSxD: jax.Array) -> KV:
+    return KV(self.key_z(control_BxSxD), self.value_z(control_BxSxD))
 
-  def __call__(self, x_BxTxD, kv=None, control_kv=None, mask_TxS=None, rng=None):
-    """Cross-attends x to memory `kv` and, when given, to the control memory `control_kv`.
+  def __call__(self, x_BxTxD, *, memory: Memory, control: Memory | None = None, mask_TxS=None,
+               rng=None):
+    """Cross-attends x to `memory` and, when given, to the control memory `control`.
 
     The main stream uses `rng` exactly as the plain attention does (same dropout masks), so a
     policy with the branch at zero init reproduces the pre-trained one even in training mode.
     """
+    if memory is None:
+      raise ValueError("DualCrossAttention is a cross-attention: pass memory=")
     q = self.query(x_BxTxD)
-    y = self.out(_attend_any(q, kv, mask_TxS, self.dropout_rate, rng))
-    if control_kv is None:
-      return y
-    r_ctrl = None if rng is None else jax.random.fold_in(rng, 1)
-    return y + self.out_z(_attend_any(q, control_kv, None, self.dropout_rate, r_ctrl))
+    y = attend(q, memory, mask_TxS=mask_TxS, rate=self.dropout_rate, rng=rng)
+    if control is not None:
+      r_ctrl = None if rng is None else jax.random.fold_in(rng, 1)
+      y = y + attend(q, control, rate=self.dropout_rate, rng=r_ctrl)
+    return self.out(y)

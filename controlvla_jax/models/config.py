@@ -38,15 +38,21 @@ class DenoiserConfig:
   depth: int = 3  # decoder layers
   num_heads: int = 4
   mlp_ratio: int = 4  # FFN hidden = mlp_ratio * width
-  dropout: float = 0.1  # on attention weights, residual branches and embeddings (training only)
-  causal_self_attention: bool = True  # action token i attends to tokens <= i, as Diffusion Policy
+  dropout: float = 0.1  # on attention weights and residual branches (training only)
+  embedding_dropout: float = 0.0  # on the input and memory embeddings: none in the released
+  # ControlVLA denoiser (Diffusion Policy's own had p_drop_emb = 0.1)
+  causal_self_attention: bool = False  # True: action token i attends to tokens <= i (Diffusion
+  # Policy's transformer); the released ControlVLA decoder passes no mask
 
 
 @dataclasses.dataclass(frozen=True)
 class ObjectEncoderConfig:
   num_objects: int = 2  # masks per frame; N in types.Observation
   crop_size: int = 32  # each mask's bounding-box crop is resized to crop_size x crop_size
-  cnn_channels: tuple[int, int] = (16, 64)  # the shape CNN: conv 1->16, conv 16->64, pooling
+  cnn_channels: tuple[int, int] = (16, 64)  # each object's shape CNN: conv 1->16, conv 16->64
+  norm: str = "group"  # the CNN's norm: "group" (GroupNorm, no batch statistics; the released
+  # code has BatchNorm2d) or "none" (imported released weights, BatchNorm folded into the conv)
+  norm_groups: int = 4  # GroupNorm groups (16 and 64 channels: 4 and 16 per group)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,8 +88,9 @@ class PolicyConfig:
 
   @property
   def control_length(self) -> int:
-    """Tokens of the control memory: T_o x N x (position, shape) object tokens, time."""
-    return self.obs_horizon * self.objects.num_objects * 2 + 1
+    """Tokens of the control memory: N x (position, shape) object tokens of the current frame
+    (the released control horizon is 1), then the time token."""
+    return self.objects.num_objects * 2 + 1
 
   @property
   def num_objects(self) -> int:
@@ -106,7 +113,10 @@ class PolicyConfig:
     return policy.ControlVLAPolicy(self, rng)
 
   def inputs_spec(self, batch_size: int = 1) -> types.Observation:
-    """ShapeDtypeStructs of one observation batch (what the server and the pipeline must send)."""
+    """ShapeDtypeStructs of one observation batch (what the server and the pipeline must send).
+
+    Masks keep T_o frames, as the pipeline writes them; the model reads only the last one.
+    """
     s = self.vision.image_size
     masks = None
     if self.object_branch:

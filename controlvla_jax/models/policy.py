@@ -1,8 +1,10 @@
 """The ControlVLA policy: encoders -> memory -> diffusion denoiser, with an optional object branch.
 
 Memory tokens, in order: T_o x (vision tokens of the frame), T_o proprio tokens, the text token,
-then the time token (added per denoising step by the denoiser). Control memory: T_o x N x
-(position, shape) object tokens, then the time token.
+then the time token (added per denoising step by the denoiser). Control memory: N x (position,
+shape) object tokens of the current frame only, then the time token: the released code's control
+observation horizon is 1. An Observation still carries T_o frames of masks (the pipeline and the
+wire format keep their shape; one frame, [B, 1, N, H, W], is accepted too); only the last is read.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from controlvla_jax.models.config import PolicyConfig
 init = attention.default_init
 
 # Parameters that exist only with the object branch: taken from init when a pre-trained
-# checkpoint (which has none of them) is loaded, and trained in `object_branch` fine-tuning.
+# checkpoint (which has none of them) is loaded, and trained by every fine-tuning mode.
 OBJECT_BRANCH_PATTERN = re.compile(
-    r"^object_encoder/|/cross_attn/(key_z|value_z|out_z)/|^denoiser/control_pos$")
+    r"^object_encoder/|/cross_attn/(key_z|value_z)/|^denoiser/control_pos$")
 
 
 class ControlVLAPolicy(nnx.Module):
@@ -52,7 +54,7 @@ class ControlVLAPolicy(nnx.Module):
     if self.cfg.object_branch:
       if obs.object_masks is None:
         raise ValueError("this policy has an object branch: the observation needs object_masks")
-      control = self.object_encoder(obs.object_masks)
+      control = self.object_encoder(obs.object_masks[:, -1])  # the current frame
     return memory, control
 
   def compute_loss(self, batch: types.Batch, rng: jax.Array) -> jax.Array:

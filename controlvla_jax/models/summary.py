@@ -12,9 +12,11 @@ from flax import nnx
 from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.models.config import PolicyConfig
 
+CONTROL_KV = "object branch: control attention K_z, V_z"
+
 # Component name -> regex on parameter paths; the first match wins, so order matters.
 COMPONENTS = (
-    ("object branch: control attention K_z, V_z, out_z", re.compile(r"/cross_attn/(key_z|value_z|out_z)/")),
+    (CONTROL_KV, re.compile(r"/cross_attn/(key_z|value_z)/")),
     ("object branch: control memory positions", re.compile(r"^denoiser/control_pos$")),
     ("object encoder", re.compile(r"^object_encoder/")),
     ("vision encoder", re.compile(r"^vision/")),

@@ -1,7 +1,7 @@
 """AdamW with per-group learning rates, warm-up + cosine decay, global-norm clipping, and EMA.
 
 The optimizer is built over the trainable parameters only, so frozen parameters have no
-optimizer state at all (the point of `object_branch` fine-tuning on one accelerator).
+optimizer state at all (the point of the gradient-masked fine-tuning modes on one accelerator).
 """
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from flax import nnx
 from controlvla_jax.config import OptimizerConfig
 from controlvla_jax.training.trainable import path_str
 
-GROUPS = {"vision": lambda path: path.startswith("vision/")}  # everything else is "default"
+# The vision lr group: the ViT and, as in the released optimizer, the object encoder (its
+# `control_obs_encoder` parameters train at obs_encoder_lr). Everything else is "default".
+GROUPS = {"vision": lambda path: path.startswith(("vision/", "object_encoder/"))}
 
 
 def schedule(peak: float, cfg: OptimizerConfig, total_steps: int) -> optax.Schedule:

@@ -1,15 +1,21 @@
 """The one trainable filter: it selects the gradients, the optimizer state and what the tests check.
 
-Phases:
-  pretrain            every parameter of the policy trains (the text encoder lives outside it).
-  finetune, full      the authors' released recipe: every parameter of the policy trains.
-  finetune, object_branch
-                      only the object branch (object encoder, control K_z/V_z/out_z, control
-                      positions) and the parameters matching `finetune.train_patterns` train.
+Phases and fine-tuning modes (`finetune.mode`):
+  pretrain              every parameter of the policy trains (the text encoder lives outside it).
+  finetune, full        the paper's and the released recipe: every parameter of the policy trains
+                        (the released workspace builds its optimizer over all but the text tower;
+                        its branch-only optimizer is commented out). The default.
+  finetune, branch      gradient-masked: only the object branch (object encoder, control K_z/V_z,
+                        control positions) trains; frozen parameters have no optimizer state.
+  finetune, branch_denoiser
+                        gradient-masked: everything but the ViT (the branch, the denoiser and
+                        the token projections feeding it).
+In the masked modes, parameters matching a regex of `finetune.train_patterns` train too.
 """
 
 from __future__ import annotations
 
+import difflib
 import re
 from typing import Callable
 
@@ -18,7 +24,12 @@ from flax import nnx
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
 
-MODES = ("object_branch", "full")
+# Mode -> what trains besides the object branch (None: everything).
+MODES: dict[str, tuple[str, ...] | None] = {
+    "full": None,
+    "branch": (),
+    "branch_denoiser": (r"^(?!vision/)",),
+}
 
 
 def path_str(path) -> str:
@@ -27,16 +38,20 @@ def path_str(path) -> str:
 
 def predicate(cfg: ExperimentConfig, phase: str) -> Callable[[str], bool]:
   """'a/b/c' parameter path -> trains or not."""
-  if phase == "pretrain" or (phase == "finetune" and cfg.finetune.mode == "full"):
-    return lambda path: True
-  if phase != "finetune":
+  if phase not in ("pretrain", "finetune"):
     raise ValueError(f"unknown phase {phase!r}: pretrain or finetune")
-  if cfg.finetune.mode not in MODES:
-    raise ValueError(f"finetune.mode={cfg.finetune.mode!r}; use one of {MODES}")
-  if not cfg.model.object_branch and not cfg.finetune.train_patterns:
-    raise ValueError("object_branch mode without an object branch or train_patterns trains nothing")
-  extra = [re.compile(p) for p in cfg.finetune.train_patterns]
-  return lambda path: bool(OBJECT_BRANCH_PATTERN.search(path) or any(p.search(path) for p in extra))
+  mode = cfg.finetune.mode
+  if mode not in MODES:
+    renamed = " (object_branch was renamed branch)" if mode == "object_branch" else ""
+    close = difflib.get_close_matches(mode, list(MODES), n=1)
+    hint = f" Did you mean {close[0]}?" if close and not renamed else ""
+    raise ValueError(f"finetune.mode={mode!r}{renamed}; use one of {list(MODES)}.{hint}")
+  if phase == "pretrain" or MODES[mode] is None:
+    return lambda path: True
+  patterns = [re.compile(p) for p in MODES[mode] + tuple(cfg.finetune.train_patterns)]
+  if not cfg.model.object_branch and not patterns:
+    raise ValueError(f"finetune.mode={mode} without an object branch or train_patterns trains nothing")
+  return lambda path: bool(OBJECT_BRANCH_PATTERN.search(path) or any(p.search(path) for p in patterns))
 
 
 def nnx_filter(pred: Callable[[str], bool]):

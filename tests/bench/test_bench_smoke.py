@@ -40,7 +40,7 @@ def test_ddim_chunk_is_memory_once_plus_every_step():
 
 def test_report_judges_the_optimizer_ratio():
   r = {"optimizer": {"config": "paper", "ratio": 9.0,
-                     "object_branch": {"opt_state_bytes": 1e6, "floor_bytes": 1e6},
+                     "branch": {"opt_state_bytes": 1e6, "floor_bytes": 1e6},
                      "full": {"opt_state_bytes": 9e6, "floor_bytes": 9e6}}}
   (row,) = report.memory_rows(r)
   assert row[-1] == "MISSED"

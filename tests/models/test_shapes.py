@@ -17,7 +17,7 @@ def _forward(cfg: mc.PolicyConfig, b: int, key):
   cache = model.denoiser.encode_memory(memory, control)
   x = jnp.zeros((b, cfg.action_horizon, cfg.action_dim))
   return {"vision": model.vision(obs.image), "memory": memory, "control": control,
-          "kv": cache[0][0][0], "eps": model.denoiser(x, jnp.zeros((b,), jnp.int32), cache),
+          "kv": cache.memory[0].key, "eps": model.denoiser(x, jnp.zeros((b,), jnp.int32), cache),
           "actions": model.sample_actions(obs, key)}
 
 
@@ -49,14 +49,15 @@ def test_paper_memory_layout():
   cfg = mc.paper()
   assert cfg.vision.num_tokens == 197
   assert cfg.memory_length == 2 * 197 + 2 + 2  # frames, proprio tokens, text, time
-  assert cfg.with_object_branch().control_length == 2 * 2 * 2 + 1
+  assert cfg.with_object_branch().control_length == 2 * 2 + 1  # current frame's objects, time
 
 
 def test_paper_parameter_counts():
   counts = summary.count_by_component(mc.paper().with_object_branch())
   assert abs(counts["denoiser"] - 28.3e6) / 28.3e6 < 0.10
   assert abs(counts["vision encoder"] - 86e6) / 86e6 < 0.10
-  control = counts["object branch: control attention K_z, V_z, out_z"]
-  assert abs(control - 5.3e6) / 5.3e6 < 0.10
+  # Live K_z, V_z: 3 layers x 2 x (768 x 768 + 768) = 3.54M (the released packed projection
+  # holds a dead Q third more: 5.31M, the paper's "~5M").
+  assert counts[summary.CONTROL_KV] == 3 * 2 * (768 * 768 + 768)
   assert summary.branch_params(mc.paper().with_object_branch()) == sum(
       n for k, n in counts.items() if k.startswith("object"))

@@ -63,9 +63,20 @@ def test_loss_and_actions_equal_pretrained_bitwise(models, batch):
 
 def test_object_tokens_are_nonzero_and_reach_the_branch(models, batch):
   _, expert = models
-  tokens = expert.object_encoder(batch.observation.object_masks)
-  assert tokens.shape == (2, BASE.control_length - 1, BASE.denoiser.width)
+  tokens = expert.object_encoder(batch.observation.object_masks[:, -1])
+  cfg = BASE.with_object_branch()
+  assert tokens.shape == (2, cfg.control_length - 1, BASE.denoiser.width)
   assert float(jnp.abs(tokens).min(axis=-1).max()) > 0
+
+
+def test_branch_adds_no_output_projection(models):
+  """The control stream goes through the pre-trained `out`: the branch adds K_z, V_z only."""
+  pretrained, expert = models
+  pre = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(pretrained, nnx.Param))}
+  exp = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(expert, nnx.Param))}
+  added = {p for p in exp - pre if "/cross_attn/" in p}
+  assert added == {f"denoiser/layers/{i}/cross_attn/{m}/{w}" for i in range(BASE.denoiser.depth)
+                   for m in ("key_z", "value_z") for w in ("kernel", "bias")}
 
 
 def _grads(model, batch, rng):

@@ -72,7 +72,7 @@ def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path):
   assert step == 4 and cfg.object_branch
   pre_params = dict(nnx.to_flat_state(nnx.state(pre_model)))
   fine_params = dict(nnx.to_flat_state(nnx.state(fine_model)))
-  # object_branch mode: everything the pre-trained policy has is carried over unchanged.
+  # branch mode: everything the pre-trained policy has is carried over unchanged.
   assert set(pre_params) < set(fine_params)
   for path, value in pre_params.items():
     assert np.asarray(value[...]).tobytes() == np.asarray(fine_params[path][...]).tobytes(), path

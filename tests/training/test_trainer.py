@@ -9,7 +9,8 @@ from flax import nnx
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.data.normalize import NormStats, Stats
-from controlvla_jax.training import metrics as metrics_lib, state as state_lib, trainable, trainer
+from controlvla_jax.training import metrics as metrics_lib, optimizer as optimizer_lib
+from controlvla_jax.training import state as state_lib, trainable, trainer
 
 DEPTH = 2  # tiny denoiser layers
 
@@ -37,10 +38,13 @@ def fake_batches(cfg):
 
 
 def expected_object_branch_paths():
-  enc = [f"object_encoder/{m}/{p}" for m in ("conv1", "conv2", "shape_proj") for p in ("kernel", "bias")]
-  enc += ["object_encoder/object_embed", "object_encoder/empty_position", "object_encoder/empty_shape"]
+  cnn = [f"object_encoder/shape_cnns/{k}/{m}/{p}" for k in range(2)
+         for m, ps in (("conv1", ("kernel", "bias")), ("norm1", ("scale", "bias")),
+                       ("conv2", ("kernel", "bias")), ("norm2", ("scale", "bias")),
+                       ("fc", ("kernel", "bias"))) for p in ps]
+  enc = cnn + ["object_encoder/object_embed", "object_encoder/empty_embed"]
   ctrl = [f"denoiser/layers/{i}/cross_attn/{m}/{p}" for i in range(DEPTH)
-          for m in ("key_z", "value_z", "out_z") for p in ("kernel", "bias")]
+          for m in ("key_z", "value_z") for p in ("kernel", "bias")]
   return set(enc + ctrl + ["denoiser/control_pos"])
 
 
@@ -48,8 +52,9 @@ def _paths(state):
   return {trainable.path_str(p) for p, _ in nnx.to_flat_state(state)}
 
 
-def test_exact_trainable_paths_in_object_branch_mode(tmp_path):
+def test_exact_trainable_paths_of_each_finetune_mode(tmp_path):
   cfg = tiny_cfg(tmp_path)
+  assert cfg.finetune.mode == "branch"
   model = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
   _, tr, fr = trainable.split(model, trainable.predicate(cfg, "finetune"))
   assert _paths(tr) == expected_object_branch_paths()
@@ -58,10 +63,26 @@ def test_exact_trainable_paths_in_object_branch_mode(tmp_path):
   cfg2 = config_lib.override(cfg, ["finetune.train_patterns=['^denoiser/head/']"])
   _, tr2, _ = trainable.split(model, trainable.predicate(cfg2, "finetune"))
   assert _paths(tr2) == expected_object_branch_paths() | {"denoiser/head/kernel", "denoiser/head/bias"}
-  # Full mode: everything.
-  cfg3 = config_lib.override(cfg, ["finetune.mode=full"])
+  # branch_denoiser: all but the ViT.
+  cfg3 = config_lib.override(cfg, ["finetune.mode=branch_denoiser"])
   _, tr3, fr3 = trainable.split(model, trainable.predicate(cfg3, "finetune"))
-  assert not list(nnx.to_flat_state(fr3)) and len(_paths(tr3)) == len(_paths(tr)) + len(_paths(fr))
+  assert _paths(fr3) == {p for p in _paths(tr) | _paths(fr) if p.startswith("vision/")}
+  # Full mode (the schema's default): everything.
+  cfg4 = config_lib.override(cfg, ["finetune.mode=full"])
+  assert config_lib.FinetuneConfig().mode == "full"
+  _, tr4, fr4 = trainable.split(model, trainable.predicate(cfg4, "finetune"))
+  assert not list(nnx.to_flat_state(fr4)) and len(_paths(tr4)) == len(_paths(tr)) + len(_paths(fr))
+  with pytest.raises(ValueError, match="renamed branch"):
+    trainable.predicate(config_lib.override(cfg, ["finetune.mode=object_branch"]), "finetune")
+
+
+def test_object_encoder_trains_at_the_vision_lr(tmp_path):
+  cfg = tiny_cfg(tmp_path)
+  model = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
+  _, tr, _ = trainable.split(model, trainable.predicate(cfg, "finetune"))
+  groups = {trainable.path_str(p): v for p, v in nnx.to_flat_state(optimizer_lib.labels(tr))}
+  assert {g for p, g in groups.items() if p.startswith("object_encoder/")} == {"vision"}
+  assert groups["denoiser/control_pos"] == "default"
 
 
 @pytest.fixture(scope="module")

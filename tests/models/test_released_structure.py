@@ -1,0 +1,51 @@
+"""Structural facts of the released model: the control memory reads the current frame only, and
+the decoder's self-attention is not causal (unless switched on)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from controlvla_jax.models import config as mc
+
+CFG = mc.tiny().with_object_branch(zero_init=False)  # a live branch, so masks matter
+
+
+def _sample(model, obs):
+  graphdef, state = nnx.split(model)
+  fn = jax.jit(lambda s, o: nnx.merge(graphdef, s).sample_actions(o, jax.random.key(3)))
+  return np.asarray(fn(state, jax.tree.map(jnp.asarray, obs)))
+
+
+def test_only_the_current_frames_masks_reach_the_model():
+  model = CFG.create(jax.random.key(0))
+  obs = CFG.fake_obs(batch_size=2, seed=1)
+  masks = obs.object_masks
+  base = _sample(model, obs)
+  past = masks.copy()
+  past[:, :-1] = 1 - past[:, :-1]  # every past mask changed
+  np.testing.assert_array_equal(_sample(model, obs.replace(object_masks=past)), base)
+  one_frame = masks[:, -1:]  # [B, 1, N, H, W]: what a client may send
+  np.testing.assert_array_equal(_sample(model, obs.replace(object_masks=one_frame)), base)
+  now = masks.copy()
+  now[:, -1] = 1 - now[:, -1]
+  assert np.abs(_sample(model, obs.replace(object_masks=now)) - base).max() > 1e-4
+
+
+def _first_token_grad_wrt_last_action(cfg):
+  model = cfg.create(jax.random.key(0))
+  obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch_size=1, seed=2))
+  memory, control = model.encode_observation(obs)
+  cache = model.denoiser.encode_memory(memory, control)
+  x = jax.random.normal(jax.random.key(1), (1, cfg.action_horizon, cfg.action_dim))
+  eps0 = lambda x: model.denoiser(x, jnp.array([10]), cache)[0, 0].sum()
+  return np.asarray(jax.grad(eps0)(x))[0, -1]
+
+
+def test_self_attention_is_not_causal_in_the_paper_and_tiny_configs():
+  assert not mc.paper().denoiser.causal_self_attention and not CFG.denoiser.causal_self_attention
+  assert np.abs(_first_token_grad_wrt_last_action(CFG)).max() > 0
+  causal = CFG.replace(denoiser=dataclasses.replace(CFG.denoiser, causal_self_attention=True))
+  assert np.abs(_first_token_grad_wrt_last_action(causal)).max() == 0
