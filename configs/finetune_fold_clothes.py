@@ -1,23 +1,18 @@
-"""Few-shot fine-tune of the paper's real-world task: folding clothes (named in the abstract; the
-project page's `short-cloth` clips).
+"""The paper's FoldClothes (deformable, 16 demos): "Fold up the sleeves of the pink clothing on the
+table."
+
+Objects, in mask order: sleeves, pink clothing. Full fine-tuning of the DROID pre-trained paper
+policy with the released budget (801 epochs at batch 64: 60075 steps at ~300 windows a demo).
+Paper success rate: not published per task (the six short tasks' mean: 76.7%).
 
 Launch:
-  controlvla masks \
-      --data-dir data/fold_clothes --dataset fold_clothes_raw \
-      --objects "OBJECT_1,OBJECT_2" --out fold_clothes_demos
+  controlvla masks --data-dir data/fold_clothes --dataset fold_clothes_raw \
+      --objects "sleeves,pink clothing" --out fold_clothes_demos
   controlvla finetune --config finetune_fold_clothes --pretrained runs/pretrain_droid
-
-Known facts: instruction, objects, demo count and success rate: not found (Table 1 could not
-  be reached); give them with --set before a real run (see controlvla_jax/experiments.py).
-Compare to the paper's six-task mean, 76.7%.
 """
 
 from controlvla_jax import experiments
 
 
 def get_config():
-  return experiments.paper_finetune(
-      "fold_clothes",
-      task="",
-      objects=(),
-      num_demos=None)
+  return experiments.paper_finetune("fold_clothes")

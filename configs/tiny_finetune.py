@@ -8,7 +8,6 @@ Launch:
       --set train.workdir=runs/tiny_finetune
 """
 
-import dataclasses
 
 from controlvla_jax import config as c
 from controlvla_jax.models import config as mc

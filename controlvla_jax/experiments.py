@@ -1,41 +1,91 @@
 """Shared builders of named experiments (the files in configs/ call these).
 
-The paper's real-world fine-tuning tasks. What is known of them (arXiv 2506.16211 and the
-authors' released code): six tasks with 10-20 demonstrations each, 76.7% mean success for
-ControlVLA; the project page names their clips door, toy, cup, pour, cloth and scissors. The
-released fine-tuning script (runs/controlvla_pnptoy.sh) trains 801 epochs at an effective batch
-of 64 with lr 1e-4, vision lr 3e-5 and 1000 warm-up steps; an epoch is one pass over every frame.
-Per-task instructions, objects, demo counts and success rates of the paper's Table 1 were not
-found in any stored copy: each task config says which of its facts are known and from where.
+The paper's eight real-world fine-tuning tasks (arXiv 2506.16211, Table 1): instruction, kind and
+demonstration count as the table gives them; the objects are the ones the instruction names, in
+that order (the mask order: object k's masks are mask k of every frame). The released recipe
+(runs/controlvla_pnptoy.sh, kvcontrol_fintune_diffusion_transformer_umi_workspace.yaml): the
+pre-trained policy fine-tuned in full, lr 1e-4 (object encoder and ViT 3e-5), AdamW
+(0.95, 0.999), weight decay 1e-6, cosine with 1000 warm-up steps, no gradient clipping, 801
+epochs at an effective batch of 64 (32 x 2 accumulation), EMA power 0.75.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 from controlvla_jax import config as c
 from controlvla_jax.models import config as mc
 
-PAPER_MEAN_SUCCESS_RATE = 0.767  # the abstract's mean over the six tasks
-WINDOWS_PER_DEMO = 320  # ~21 s at DROID's 15 Hz (an estimate: episode lengths were not published)
-EPOCHS = 800  # the released recipe's ~801 passes over the demos
+PAPER_MEAN_SUCCESS_RATE = 0.767  # ControlVLA over the six short tasks, 20 trials each
+PAPER_LONG_HORIZON_SUCCESS = (0.567, 0.633)  # the two long-horizon tasks' overall rates
+EPOCHS = 801  # the released fine-tuning budget: passes over every window of the demos
+BATCH_SIZE = 64
+# Windows (training samples) per demonstration: one per recorded step, as the released sampler
+# starts a window at every step. The paper gives no episode lengths: ~20 s at 15 Hz is assumed.
+WINDOWS_PER_DEMO = 300
 
 
-def paper_finetune(slug: str, task: str, objects: tuple[str, ...],
-                   num_demos: int | None) -> c.ExperimentConfig:
-  """Object-branch fine-tuning of the DROID pre-trained paper policy on `<slug>_demos`.
+@dataclasses.dataclass(frozen=True)
+class PaperTask:
+  name: str  # the config is finetune_<name>
+  title: str  # the paper's name of the task
+  kind: str  # Table 1's category
+  instruction: str  # Table 1's instruction, verbatim
+  demos: int  # Table 1's demonstrations
+  objects: tuple[str, ...]  # what the instruction names, in mask order
+  success_rate: float | None = None  # ControlVLA's published success rate, where one is published
+  success_note: str = ""  # what the rate measures
 
-  Unknown `task`/`objects` are empty: the run then refuses to start (an object branch needs
-  objects) until they are given, e.g. `--set task="..." object_names='["a","b"]'
-  model.objects.num_objects=2`.
-  """
-  steps = EPOCHS * WINDOWS_PER_DEMO * (num_demos or 20) // 64  # 20 = the abstract's upper bound
+  @property
+  def steps(self) -> int:
+    """The released budget in optimizer steps: 801 epochs x demos x windows / batch 64."""
+    return math.ceil(EPOCHS * self.demos * WINDOWS_PER_DEMO / BATCH_SIZE)
+
+
+PAPER_TASKS = {t.name: t for t in (
+    PaperTask("rearrange_cup", "RearrangeCup", "rigid pick & place",
+              "Rearrange the cup and set it on the light plate.", 14, ("cup", "light plate")),
+    PaperTask("organize_toy", "OrganizeToy", "soft pick & place",
+              "Pick up the green toy and place it in the blue bowl.", 20, ("green toy", "blue bowl"),
+              0.80, "the data-scaling study at 20 demos, 25 trials"),
+    PaperTask("organize_scissors", "OrganizeScissors", "precise pick & place",
+              "Pick up the scissors from the pen holder into the blue basket.", 15,
+              ("scissors", "pen holder", "blue basket")),
+    PaperTask("open_cabinet", "OpenCabinet", "articulated",
+              "Open the cabinet with the black handle.", 11, ("cabinet", "black handle")),
+    PaperTask("fold_clothes", "FoldClothes", "deformable",
+              "Fold up the sleeves of the pink clothing on the table.", 16,
+              ("sleeves", "pink clothing")),
+    PaperTask("pour_cubes", "PourCubes", "pouring",
+              "Pour the blocks from the green cup into the blue box.", 19,
+              ("blocks", "green cup", "blue box")),
+    PaperTask("organize_multi_objs", "OrganizeMultiObjs", "long horizon (3 stages)",
+              "Organize eggplant, strawberry, and carrot into the woven basket.", 25,
+              ("eggplant", "strawberry", "carrot", "woven basket")),
+    PaperTask("replace_obj_in_drawer", "ReplaceObjInDrawer", "long horizon (3 stages)",
+              "Open the drawer, take out the bread, and put the carrot in.", 25,
+              ("drawer", "bread", "carrot")),
+)}
+
+
+def paper_task(config_name: str) -> PaperTask | None:
+  """The paper task behind a config name (finetune_<task>), or None."""
+  return PAPER_TASKS.get(config_name.removeprefix("finetune_"))
+
+
+def paper_finetune(name: str) -> c.ExperimentConfig:
+  """Full fine-tuning (the paper's recipe) of the DROID pre-trained paper policy on the task's
+  demos at data/<name>/<name>_demos, with one mask per named object."""
+  task = PAPER_TASKS[name]
   return c.ExperimentConfig(
-      model=mc.paper(object_branch=True, objects=mc.ObjectEncoderConfig(num_objects=len(objects))),
-      data=c.DataConfig(datasets=(c.DatasetSpec(name=f"{slug}_demos", data_dir=f"data/{slug}"),),
-                        batch_size=64),
-      optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000),
-      finetune=c.FinetuneConfig(mode="object_branch"),
-      train=c.TrainConfig(steps=steps, log_every=50, checkpoint_every=5000, keep_checkpoints=3,
-                          workdir=f"runs/finetune_{slug}"),
-      task=task,
-      object_names=objects,
+      model=mc.paper(object_branch=True, objects=mc.ObjectEncoderConfig(num_objects=len(task.objects))),
+      data=c.DataConfig(datasets=(c.DatasetSpec(name=f"{name}_demos", data_dir=f"data/{name}"),),
+                        batch_size=BATCH_SIZE),
+      optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000, grad_clip=0.0),
+      finetune=c.FinetuneConfig(mode="full"),
+      train=c.TrainConfig(steps=task.steps, log_every=50, checkpoint_every=5000, keep_checkpoints=3,
+                          workdir=f"runs/finetune_{name}"),
+      task=task.instruction,
+      object_names=task.objects,
   )

@@ -1,4 +1,5 @@
-"""`controlvla info --config NAME`: parameter counts by component and the token layout."""
+"""`controlvla info --config NAME`: parameter counts by component, the token layout, and for an
+experiment its task, objects, fine-tuning mode and step budget."""
 
 from __future__ import annotations
 
@@ -12,33 +13,76 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="overrides of an experiment config, e.g. model.denoiser.depth=4")
 
 
-def _policy_config(name: str, overrides):
+def _experiment(name: str, overrides):
+  """-> (experiment config or None, policy config)."""
   from controlvla_jax import config as experiment
   from controlvla_jax.models import config as mc
 
   if name in mc.VARIANTS and not overrides:
-    return mc.VARIANTS[name]()
-  return experiment.get(name, overrides).model
+    return None, mc.VARIANTS[name]()
+  exp = experiment.get(name, overrides)
+  return exp, exp.model
+
+
+def _row(width: int, name: str, n: int) -> str:
+  return f"{name:<{width}}{n:>14,d}  ({n / 1e6:.2f}M)"
+
+
+def _print_branch(cfg, counts: dict[str, int], width: int) -> None:
+  from controlvla_jax.models import summary
+
+  d, depth = cfg.denoiser.width, cfg.denoiser.depth
+  live = counts[summary.CONTROL_KV]
+  packed = depth * 3 * (d * d + d)
+  branch = summary.branch_params(cfg)
+  print(_row(width, "fine-tuning adds (the object branch)", branch))
+  print(f"  of which the live control K_z, V_z: {live:,d} ({live / 1e6:.2f}M) = {depth} layers x 2 x "
+        f"({d} x {d} + {d}); the released packed control projection holds a Q third more, computed "
+        f"and discarded: {packed:,d} ({packed / 1e6:.2f}M), the paper's \"~5M\"")
+
+
+def _print_experiment(name: str, exp) -> None:
+  from controlvla_jax import experiments
+
+  print(f"\nexperiment {name!r}")
+  if exp.task:
+    print(f"  instruction   {exp.task}")
+  if exp.object_names:
+    print(f"  objects       {', '.join(exp.object_names)} (mask order)")
+  task = experiments.paper_task(name)
+  if task is not None:
+    rate = f"{task.success_rate:.1%} ({task.success_note})" if task.success_rate is not None else "not published per task"
+    print(f"  paper task    {task.title}, {task.kind}; {task.demos} demos; success {rate}")
+  print(f"  finetune mode {exp.finetune.mode}")
+  budget = f"{exp.train.steps:,d} steps at batch {exp.data.batch_size}"
+  if task is not None:
+    budget += (f" (the released {experiments.EPOCHS} epochs x {task.demos} demos x "
+               f"~{experiments.WINDOWS_PER_DEMO} windows / {experiments.BATCH_SIZE})")
+  print(f"  step budget   {budget}")
+  print(f"  optimizer     lr {exp.optim.lr:g}, vision + object encoder lr {exp.optim.vision_lr:g}, "
+        f"warm-up {exp.optim.warmup_steps}, grad clip {exp.optim.grad_clip or 'off'}")
 
 
 def run(args: argparse.Namespace) -> int:
   from controlvla_jax.models import summary
 
-  cfg = _policy_config(args.config, args.set)
+  exp, cfg = _experiment(args.config, args.set)
   with_branch = cfg.with_object_branch(cfg.zero_init_control)
   counts = summary.count_by_component(with_branch)
   width = max(len(k) for k in counts) + 2
   print(f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
         f"action_dim={cfg.action_dim} proprio_dim={cfg.proprio_dim} text_dim={cfg.text_dim}")
   print(f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o proprio "
-        f"+ text + time); control tokens {cfg.control_length} "
-        f"(T_o x {cfg.objects.num_objects} objects x 2 + time)\n")
+        f"+ text + time); control tokens {with_branch.control_length} "
+        f"({cfg.objects.num_objects} objects x 2 of the current frame + time)\n")
   print(f"{'component':<{width}}{'parameters':>14}")
   for name, n in counts.items():
-    print(f"{name:<{width}}{n:>14,d}  ({n / 1e6:.2f}M)")
+    print(_row(width, name, n))
   branch = summary.branch_params(with_branch)
   total = sum(counts.values())
-  print(f"{'total with object branch':<{width}}{total:>14,d}  ({total / 1e6:.2f}M)")
-  print(f"{'  of which the object branch':<{width}}{branch:>14,d}  ({branch / 1e6:.2f}M)")
-  print(f"{'pre-training policy':<{width}}{total - branch:>14,d}  ({(total - branch) / 1e6:.2f}M)")
+  print(_row(width, "total with object branch", total))
+  print(_row(width, "pre-training policy", total - branch))
+  _print_branch(with_branch, counts, width)
+  if exp is not None:
+    _print_experiment(args.config, exp)
   return 0

@@ -31,7 +31,7 @@ class Memory(NamedTuple):
   parts: tuple[KV, ...]
 
   @classmethod
-  def of(cls, *parts: KV) -> "Memory":
+  def of(cls, *parts: KV) -> Memory:
     return cls(tuple(parts))
 
 

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import difflib
 import re
-from typing import Callable
+from collections.abc import Callable
 
 from flax import nnx
 
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
+from controlvla_jax.nnx_utils import path_str
 
 # Mode -> what trains besides the object branch (None: everything).
 MODES: dict[str, tuple[str, ...] | None] = {
@@ -30,10 +31,6 @@ MODES: dict[str, tuple[str, ...] | None] = {
     "branch": (),
     "branch_denoiser": (r"^(?!vision/)",),
 }
-
-
-def path_str(path) -> str:
-  return "/".join(str(k) for k in path)
 
 
 def predicate(cfg: ExperimentConfig, phase: str) -> Callable[[str], bool]:

@@ -117,7 +117,7 @@ def test_gradients_and_updates_of_kz_vz(models, batch):
     history.append(params)
 
   moved = lambda a, b, name: [bool(jnp.any(x != y)) for x, y in
-                              zip(_control_leaves(a, name), _control_leaves(b, name))]
+                              zip(_control_leaves(a, name), _control_leaves(b, name), strict=True)]
   assert all(moved(history[0], history[1], "value_z")), "V_z must move at step 1"
   assert not any(moved(history[0], history[1], "key_z")), "K_z must not move at step 1"
   assert all(moved(history[0], history[2], "key_z")), "K_z must move by step 2"

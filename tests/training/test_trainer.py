@@ -9,8 +9,11 @@ from flax import nnx
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.data.normalize import NormStats, Stats
-from controlvla_jax.training import metrics as metrics_lib, optimizer as optimizer_lib
-from controlvla_jax.training import state as state_lib, trainable, trainer
+from controlvla_jax.nnx_utils import flat_state
+from controlvla_jax.training import metrics as metrics_lib
+from controlvla_jax.training import optimizer as optimizer_lib
+from controlvla_jax.training import state as state_lib
+from controlvla_jax.training import trainable, trainer
 
 DEPTH = 2  # tiny denoiser layers
 
@@ -49,7 +52,7 @@ def expected_object_branch_paths():
 
 
 def _paths(state):
-  return {trainable.path_str(p) for p, _ in nnx.to_flat_state(state)}
+  return set(flat_state(state))
 
 
 def test_exact_trainable_paths_of_each_finetune_mode(tmp_path):
@@ -80,7 +83,7 @@ def test_object_encoder_trains_at_the_vision_lr(tmp_path):
   cfg = tiny_cfg(tmp_path)
   model = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
   _, tr, _ = trainable.split(model, trainable.predicate(cfg, "finetune"))
-  groups = {trainable.path_str(p): v for p, v in nnx.to_flat_state(optimizer_lib.labels(tr))}
+  groups = flat_state(optimizer_lib.labels(tr))
   assert {g for p, g in groups.items() if p.startswith("object_encoder/")} == {"vision"}
   assert groups["denoiser/control_pos"] == "default"
 
@@ -100,7 +103,7 @@ def four_steps(tmp_path_factory):
 
 def test_frozen_bitwise_unchanged_and_trainables_moved(four_steps):
   _, init_frozen, final = four_steps
-  for a, b in zip(jax.tree.leaves(init_frozen), jax.tree.leaves(final.frozen)):
+  for a, b in zip(jax.tree.leaves(init_frozen), jax.tree.leaves(final.frozen), strict=True):
     assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
   assert int(final.step) == 4
 
@@ -133,7 +136,7 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path):
   resumed = jax.device_get(trainer.train(cfg, "finetune", batches=batches,
                                          stats=identity_stats(cfg), progress=False))
   assert int(resumed.step) == 4
-  for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
+  for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
     assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
   rows = (tmp_path / "metrics.jsonl").read_text().splitlines()
   assert [int(re.search(r'"step": (\d+)', r).group(1)) for r in rows] == [1, 2, 3, 4]
