@@ -10,7 +10,7 @@ Names: B batch, A action tokens, M memory tokens without time, D width, E action
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +20,7 @@ from flax import nnx
 from controlvla_jax.config import ExperimentConfig, TrainConfig
 from controlvla_jax.models import denoiser as denoiser_lib, policy as policy_lib
 from controlvla_jax.models.config import PolicyConfig
-from controlvla_jax.training import optimizer, sharding, state as state_lib, step as step_lib
-from controlvla_jax.training import trainable
+from controlvla_jax.training import sharding, state as state_lib, step as step_lib
 
 
 class MemoryDenoiser(nnx.Module):
@@ -49,21 +48,6 @@ def experiment(model: PolicyConfig, batch: int) -> ExperimentConfig:
   return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, batch_size=batch))
 
 
-def make_setup(exp: ExperimentConfig, create: Callable[[jax.Array], nnx.Module],
-               predicate: Callable[[str], bool], mesh=None) -> state_lib.Setup:
-  """state.build for any module with `compute_loss` (the policy or the denoiser alone)."""
-  mesh = mesh or sharding.make_mesh(1)
-  abstract = nnx.eval_shape(lambda: create(jax.random.key(0)))
-  graphdef, tr, _ = trainable.split(abstract, predicate)
-  _, params = nnx.split(abstract, nnx.Param)
-  tx = optimizer.make(exp.optim, exp.train.steps, tr)
-  setup = state_lib.Setup(graphdef, tx, predicate, mesh, None,
-                          sharding.param_sharding(params, mesh, exp.train.fsdp_min_size))
-  abstract_state = jax.eval_shape(lambda p: state_lib.from_params(setup, p), params)
-  return dataclasses.replace(
-      setup, state_sharding=sharding.param_sharding(abstract_state, mesh, exp.train.fsdp_min_size))
-
-
 @dataclasses.dataclass
 class TrainTask:
   step_fn: Any  # jitted, donating (state, batch) -> (state, metrics)
@@ -72,11 +56,10 @@ class TrainTask:
   setup: state_lib.Setup
 
 
-def train_task(exp: ExperimentConfig, create, batch_np, predicate=lambda p: True) -> TrainTask:
-  setup = make_setup(exp, create, predicate)
-  params = jax.jit(lambda k: nnx.state(create(k), nnx.Param), out_shardings=setup.params_sharding)(
-      jax.random.key(0))
-  state = state_lib.init_state(setup, params)
+def train_task(exp: ExperimentConfig, create: state_lib.Create, batch_np) -> TrainTask:
+  """The trainer's own setup (`state.build`, pre-training: every parameter trains) of `create`."""
+  setup = state_lib.build(exp, "pretrain", sharding.make_mesh(1), create)
+  state = state_lib.init_state(setup, state_lib.init_params(exp, setup, create))
   batch = jax.device_put(jax.tree.map(jnp.asarray, batch_np), sharding.batch_sharding(setup.mesh))
   return TrainTask(step_lib.jit_train_step(exp, setup), state, batch, setup)
 

@@ -13,7 +13,7 @@ import dataclasses
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from controlvla_jax.training.weights import LAYOUTS, default_weights_dir
+  from controlvla_jax.weights.clip_vision import LAYOUTS, default_weights_dir
 
   parser.add_argument("--input", required=True,
                       help="checkpoint file: .safetensors, .npz, or a PyTorch file where torch is installed")
@@ -44,10 +44,10 @@ def _vision_config(variant: str, overrides: list[str]):
 
 
 def run(args: argparse.Namespace) -> int:
-  from controlvla_jax.training import weights
+  from controlvla_jax.weights import clip_vision
 
   cfg = _vision_config(args.variant, args.set)
-  out, report = weights.convert_vision_file(args.input, args.out, cfg, args.layout)
+  out, report = clip_vision.convert_vision_file(args.input, args.out, cfg, args.layout)
   print(f"{args.input}: {report['layout']} layout -> {out}")
   if report["unused"]:
     print(f"left unused ({len(report['unused'])}: projection heads, other towers): "

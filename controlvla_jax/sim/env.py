@@ -31,7 +31,7 @@ import metaworld  # noqa: E402
 from metaworld import policies  # noqa: E402
 import numpy as np  # noqa: E402
 
-from controlvla_jax.objects import sim as sim_masks  # noqa: E402
+from controlvla_jax.sim import masks as sim_masks  # noqa: E402
 from controlvla_jax.sim import camera as camera_lib  # noqa: E402
 from controlvla_jax.sim import pose  # noqa: E402
 from controlvla_jax.sim import tasks as task_lib  # noqa: E402
@@ -68,11 +68,20 @@ class MetaWorldEnv:
     object_bodies: mask objects (bodies or sites); None takes the task registry's.
     exterior_camera: the third-person camera when `camera` is the wrist camera.
     max_steps: episode length limit; None is Meta-World's (500).
+    render: the observation's images and masks, a subset of RENDERED; an image left out is not
+      rendered (rendering is most of a step's cost) and is absent from the observation.
   """
+
+  RENDERED = ("wrist_image_left", "exterior_image_1_left", "object_masks")
 
   def __init__(self, task: str, camera: str = camera_lib.WRIST_CAMERA, image_size: int = 64,
                seed: int = 0, object_bodies: typing.Sequence[str] | None = None,
-               exterior_camera: str = camera_lib.DEFAULT_EXTERIOR, max_steps: int | None = None):
+               exterior_camera: str = camera_lib.DEFAULT_EXTERIOR, max_steps: int | None = None,
+               render: typing.Sequence[str] = RENDERED):
+    unknown = set(render) - set(self.RENDERED)
+    if unknown:
+      raise ValueError(f"cannot render {sorted(unknown)}; choose from {self.RENDERED}")
+    self.render = tuple(render)
     self.spec = task_lib.get(task)
     self.object_names = tuple(self.spec.objects if object_bodies is None else object_bodies)
     self._env = _make_env(task)
@@ -113,13 +122,17 @@ class MetaWorldEnv:
     hand = self.data.body("hand")
     fingers = self.data.body("rightclaw").xpos - self.data.body("leftclaw").xpos
     obs = {
-        "wrist_image_left": self.cameras.rgb(self.data, camera_lib.WRIST_CAMERA),
-        "exterior_image_1_left": self.cameras.rgb(self.data, self.exterior_camera),
         "cartesian_position": pose.tool_pose(hand.xpos, hand.xmat),
         "gripper_position": np.array([pose.gripper_closedness(np.linalg.norm(fingers))]),
         "joint_position": self.data.qpos[self._qpos].astype(np.float64),
     }
-    obs["object_masks"] = self.masks.track(obs[self.mask_image_key])
+    cameras = {"wrist_image_left": camera_lib.WRIST_CAMERA,
+               "exterior_image_1_left": self.exterior_camera}
+    for key, name in cameras.items():
+      if key in self.render:
+        obs[key] = self.cameras.rgb(self.data, name)
+    if "object_masks" in self.render:
+      obs["object_masks"] = self.masks.track(obs.get(self.mask_image_key))
     return obs
 
   def step(self, action: np.ndarray) -> StepResult:

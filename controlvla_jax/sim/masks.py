@@ -1,4 +1,7 @@
-"""Ground-truth object masks from MuJoCo segmentation rendering.
+"""Ground-truth object masks from MuJoCo segmentation rendering (the simulation's mask provider).
+
+It lives with the simulation (it renders through `sim.camera`) and implements the provider
+interface of `objects.masks`; `objects` never imports `sim`.
 
 An object is named by a body or, where the task's target is only a marker, a site. A named body
 owns its own geoms and those of all its descendant bodies, except descendants that are named
@@ -12,14 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from controlvla_jax.objects import masks  # noqa: E402
+from controlvla_jax.objects import masks as masks_lib  # noqa: E402
 from controlvla_jax.sim import camera as camera_lib  # noqa: E402
 
 
@@ -68,7 +71,7 @@ def masks_from_segmentation(segmentation: np.ndarray, ids: ObjectIds) -> np.ndar
   return (label[None] == np.arange(n, dtype=np.int32)[:, None, None]).astype(np.uint8)
 
 
-class SimMaskProvider(masks.MaskProvider):
+class SimMaskProvider(masks_lib.MaskProvider):
   """MaskProvider that reads the simulator instead of the pixels.
 
   `track(frame)` returns the masks of the simulator's current state as seen by `camera`, so it is

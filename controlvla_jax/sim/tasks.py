@@ -1,6 +1,6 @@
 """Meta-World v3 tasks: language instruction and task objects (for masks) of each.
 
-Objects are MuJoCo body names (a body with its child bodies, see `objects/sim.py`) or, where the
+Objects are MuJoCo body names (a body with its child bodies, see `sim/masks.py`) or, where the
 target is only a marker, site names such as "goal". They were read off each model's body and site
 lists and checked on rendered masks; `tests/sim/test_tasks.py` resolves every one in its model.
 Mask channel i of a task is objects[i].

@@ -1,5 +1,7 @@
 """CLIP's text tower in Flax NNX, loaded from OpenAI/open_clip or Hugging Face files.
 
+The file's names map onto ours by `weights.clip_text.text_rules`.
+
 Token + positional embeddings, pre-LN residual blocks (the ViT's, with a causal mask), ln_final,
 the hidden state at the end-of-text token, then the projection to the joint space (512-d for
 ViT-B/16): what CLIP's `encode_text` returns (not normalized). The causal mask makes the result
@@ -18,8 +20,8 @@ import numpy as np
 from flax import nnx
 
 from controlvla_jax.models.vision import LN_EPS, ResidualBlock, normal
-from controlvla_jax.text.loading import Rule, assemble, convert, read_tensors
-from controlvla_jax.training.weights import block_rules
+from controlvla_jax.weights.clip_text import text_rules
+from controlvla_jax.weights.tensors import assemble, convert, read_tensors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,31 +59,6 @@ class ClipText(nnx.Module):
     eot_B = jnp.argmax(ids_BxT == self.cfg.eot_token_id, axis=-1)
     pooled_BxW = jnp.take_along_axis(x, eot_B[:, None, None], axis=1)[:, 0]
     return pooled_BxW @ self.projection[...]
-
-
-def text_rules(layout: str, cfg: ClipTextConfig):
-  """-> (rules, in_scope, ignored) for the text tower of an "openai" or "hf" file."""
-  w, v, c, e = cfg.width, cfg.vocab_size, cfg.context_length, cfg.embed_dim
-  if layout == "openai":
-    names = ("token_embedding.weight", "positional_embedding", "transformer.resblocks.{}.", "ln_final.")
-    projection = Rule("text_projection", (w, e), ("projection",))  # used as x @ P
-    in_scope = lambda k: not k.startswith("visual.")
-    ignored = {"logit_scale", "input_resolution", "context_length", "vocab_size"}  # JIT-file extras
-  elif layout == "hf":
-    names = ("text_model.embeddings.token_embedding.weight",
-             "text_model.embeddings.position_embedding.weight",
-             "text_model.encoder.layers.{}.", "text_model.final_layer_norm.")
-    projection = Rule("text_projection.weight", (e, w), ("projection",), lambda a: (a.T,))  # a Linear
-    in_scope = lambda k: k.startswith(("text_model.", "text_projection."))
-    ignored = {"text_model.embeddings.position_ids"}
-  else:
-    raise ValueError(f"unknown text layout {layout!r}: expected 'openai' or 'hf'")
-  rules = [Rule(names[0], (v, w), ("token_embedding/embedding",)), Rule(names[1], (c, w), ("pos_embedding",)),
-           projection, Rule(names[3] + "weight", (w,), ("ln_final/scale",)),
-           Rule(names[3] + "bias", (w,), ("ln_final/bias",))]
-  for i in range(cfg.depth):
-    rules += block_rules(layout, names[2].format(i), f"blocks/{i}/", w, cfg.num_heads, 4 * w)
-  return rules, in_scope, ignored.__contains__
 
 
 def infer_config(tensors: dict[str, np.ndarray], eot_token_id: int = 49407) -> tuple[str, ClipTextConfig]:

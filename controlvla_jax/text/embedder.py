@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from controlvla_jax.text import cache_root
+from controlvla_jax.cache import cache_root
 
 KINDS = ("minilm", "clip")
 MAX_BATCH = 64  # texts per encoder call
@@ -97,7 +97,7 @@ class TextEmbedder:
       todo = [t for t in dict.fromkeys(texts) if t not in self._memory and not self._read(t)]
       for i in range(0, len(todo), MAX_BATCH):
         chunk = todo[i:i + MAX_BATCH]
-        for text, row in zip(chunk, self._compute(chunk)):
+        for text, row in zip(chunk, self._compute(chunk), strict=True):
           self._memory[text] = row
           self._write(text, row)
     if not texts:

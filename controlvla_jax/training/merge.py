@@ -12,9 +12,7 @@ import re
 
 from flax import nnx
 
-
-def _flat(state: nnx.State) -> dict[str, object]:
-  return {"/".join(str(k) for k in path): v for path, v in nnx.to_flat_state(state)}
+from controlvla_jax.nnx_utils import flat_state, path_str
 
 
 def merge_pretrained(target: nnx.State, pretrained: nnx.State, new_pattern: re.Pattern | str | None):
@@ -28,7 +26,7 @@ def merge_pretrained(target: nnx.State, pretrained: nnx.State, new_pattern: re.P
     (merged state, list of the paths taken from init).
   """
   pattern = re.compile(new_pattern) if isinstance(new_pattern, str) else new_pattern
-  tgt, src = _flat(target), _flat(pretrained)
+  tgt, src = flat_state(target), flat_state(pretrained)
   problems, from_init = [], []
   for path, leaf in tgt.items():
     is_new = pattern is not None and pattern.search(path) is not None
@@ -46,7 +44,7 @@ def merge_pretrained(target: nnx.State, pretrained: nnx.State, new_pattern: re.P
     raise ValueError("pre-trained state does not fit the target:\n  " + "\n  ".join(problems))
   merged = []
   for path, leaf in nnx.to_flat_state(target):
-    key = "/".join(str(k) for k in path)
+    key = path_str(path)
     merged.append((path, leaf.replace(_value(src[key])) if key in src else leaf))
   return nnx.from_flat_state(merged), from_init
 

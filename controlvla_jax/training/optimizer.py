@@ -12,7 +12,7 @@ import optax
 from flax import nnx
 
 from controlvla_jax.config import OptimizerConfig
-from controlvla_jax.training.trainable import path_str
+from controlvla_jax.nnx_utils import path_str
 
 # The vision lr group: the ViT and, as in the released optimizer, the object encoder (its
 # `control_obs_encoder` parameters train at obs_encoder_lr). Everything else is "default".

@@ -7,7 +7,8 @@ optimizer state and the EMA exist for `trainable` only.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax
@@ -40,10 +41,23 @@ class Setup:
   params_sharding: Any  # NamedShardings of the full parameter state
 
 
-def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh) -> Setup:
-  """Abstract shapes -> sharding rules, without allocating any parameter."""
+Create = Callable[[jax.Array], nnx.Module]  # init key -> a module with `compute_loss(batch, rng)`
+
+
+def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh,
+          create: Create | None = None) -> Setup:
+  """Abstract shapes -> sharding rules, without allocating any parameter.
+
+  Args:
+    cfg: the optimizer, the trainable filter (`phase`, `finetune.mode`) and the FSDP threshold.
+    phase: "pretrain" or "finetune".
+    mesh: where the state lives.
+    create: the module to train; by default the config's policy (`cfg.model.create`). The
+      benchmarks pass the denoiser alone.
+  """
   pred = trainable_lib.predicate(cfg, phase)
-  abstract = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
+  create = create or cfg.model.create
+  abstract = nnx.eval_shape(lambda: create(jax.random.key(0)))
   graphdef, tr, _ = trainable_lib.split(abstract, pred)
   _, params = nnx.split(abstract, nnx.Param)
   tx = optimizer.make(cfg.optim, cfg.train.steps, tr)
@@ -54,11 +68,11 @@ def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh) -> Setup:
       setup, state_sharding=sharding.param_sharding(abstract_state, mesh, min_size))
 
 
-def init_params(cfg: ExperimentConfig, setup: Setup) -> nnx.State:
-  """Fresh parameters, each shard created on its device (jit with out_shardings)."""
-  def create(key):
-    return nnx.state(cfg.model.create(key), nnx.Param)
-  return jax.jit(create, out_shardings=setup.params_sharding)(jax.random.key(cfg.train.seed))
+def init_params(cfg: ExperimentConfig, setup: Setup, create: Create | None = None) -> nnx.State:
+  """Fresh parameters (of `create`, as in `build`), each shard created on its device."""
+  create = create or cfg.model.create
+  params = lambda key: nnx.state(create(key), nnx.Param)
+  return jax.jit(params, out_shardings=setup.params_sharding)(jax.random.key(cfg.train.seed))
 
 
 def from_params(setup: Setup, params: nnx.State) -> TrainState:

@@ -98,7 +98,7 @@ def with_vision_weights(cfg: ExperimentConfig, params):
   if not cfg.model.vision.weights:
     return params
   from flax import nnx
-  from controlvla_jax.training import weights
+  from controlvla_jax.weights import clip_vision as weights
 
   loaded = {trainable.path_str(p): v for p, v in
             nnx.to_flat_state(weights.load_vision_weights(cfg.model.vision.weights, cfg.model.vision))}

@@ -17,11 +17,20 @@ import pathlib
 import numpy as np
 from flax import nnx
 
+from controlvla_jax.cache import cache_root
 from controlvla_jax.models.config import VisionConfig
 from controlvla_jax.models.vision import VisionEncoder
-from controlvla_jax.text import cache_root
-from controlvla_jax.text.loading import (META_KEY, Rule, WeightsMismatchError, apply_to, assemble,
-                                         convert, read_npz, read_tensors, save_npz)
+from controlvla_jax.weights.tensors import (
+  META_KEY,
+  Rule,
+  WeightsMismatchError,
+  apply_to,
+  assemble,
+  convert,
+  read_npz,
+  read_tensors,
+  save_npz,
+)
 
 __all__ = ["LAYOUTS", "VISION_FILE", "WeightsMismatchError", "apply_to", "block_rules",
            "convert_tensors", "convert_vision_file", "default_weights_dir", "detect_layout",

@@ -1,4 +1,4 @@
-"""Pretrained tensors from local files into a checked NNX state; shared by the ViT and text loaders.
+"""Pretrained tensors from local files into a checked NNX state; shared by every conversion here.
 
 Two checks, each raising one `WeightsMismatchError` that lists every problem (never a silent
 partial load): `convert` checks a file's tensors against a layout's rules (source names and
@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterable
 import jax
 import numpy as np
 from flax import nnx
+
+from controlvla_jax.nnx_utils import flat_state, path_str
 
 META_KEY = "__controlvla_meta__"  # the .npz entry holding our format's JSON metadata
 FORMAT = "controlvla_jax.weights/1"
@@ -98,10 +100,6 @@ def convert(tensors: dict[str, np.ndarray], rules: list[Rule], source: str,
   return out
 
 
-def path_str(path: tuple) -> str:
-  return "/".join(str(k) for k in path)
-
-
 def assemble(abstract: nnx.State, flat: dict[str, np.ndarray], source: str) -> nnx.State:
   """{our path: array} -> a State with exactly `abstract`'s paths, shapes and dtypes."""
   wanted = {path_str(p): (p, v) for p, v in nnx.to_flat_state(abstract)}
@@ -124,13 +122,13 @@ def apply_to(module: nnx.Module, state: nnx.State) -> None:
 
   Each value lands on the sharding of the value it replaces, so a module created sharded stays so.
   """
-  flat = {path_str(p): np.asarray(v[...]) for p, v in nnx.to_flat_state(state)}
+  flat = {k: np.asarray(v[...]) for k, v in flat_state(state).items()}
   nnx.update(module, assemble(nnx.state(module), flat, type(module).__name__))
 
 
 def save_npz(path: str | pathlib.Path, state: nnx.State, meta: dict) -> None:
   """Writes `state` in our format: one array per path, plus `meta` (JSON) under META_KEY."""
-  arrays = {path_str(p): np.asarray(v[...]) for p, v in nnx.to_flat_state(state)}
+  arrays = {k: np.asarray(v[...]) for k, v in flat_state(state).items()}
   arrays[META_KEY] = np.array(json.dumps({"format": FORMAT, **meta}))
   pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
   np.savez(path, **arrays)

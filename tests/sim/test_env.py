@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controlvla_jax.sim import camera as camera_lib
-from controlvla_jax.sim import expert
+from controlvla_jax.sim import camera as camera_lib, expert
 
 S = 48  # the conftest env's image size
 
@@ -65,7 +64,7 @@ def test_reset_seed_fixes_the_layout(env):
 @pytest.mark.parametrize("camera", ["gripperPOV", "corner3"])
 def test_masks_sit_where_the_objects_project(env, camera):
   """Upright, unmirrored, and object i is always the same object while things move."""
-  from controlvla_jax.objects import sim as sim_masks
+  from controlvla_jax.sim import masks as sim_masks
 
   provider = sim_masks.SimMaskProvider(env.model, env.data, env.cameras, camera)
   provider.start(None, env.object_names)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from controlvla_jax.objects import sim as sim_masks
+from controlvla_jax.sim import masks as sim_masks
 
 MODEL = """
 <mujoco>

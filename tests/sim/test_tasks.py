@@ -6,8 +6,7 @@ import metaworld
 import numpy as np
 import pytest
 
-from controlvla_jax.objects import sim as sim_masks
-from controlvla_jax.sim import tasks
+from controlvla_jax.sim import masks as sim_masks, tasks
 
 
 def test_registry_covers_metaworld_and_its_ml45_split():

@@ -10,7 +10,7 @@ from tokenizers import models, pre_tokenizers, processors
 
 from controlvla_jax.text import clip_text
 from controlvla_jax.text.embedder import TextEmbedder
-from controlvla_jax.text.loading import WeightsMismatchError
+from controlvla_jax.weights.tensors import WeightsMismatchError
 
 FIXTURE = np.load(pathlib.Path(__file__).parent.parent / "fixtures" / "clip_reference.npz")
 CFG = clip_text.ClipTextConfig(vocab_size=64, width=16, depth=2, num_heads=2, context_length=8,

@@ -10,10 +10,13 @@ from flax import nnx
 from controlvla_jax import config as config_lib
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.nnx_utils import flat_state
-from controlvla_jax.training import metrics as metrics_lib
-from controlvla_jax.training import optimizer as optimizer_lib
-from controlvla_jax.training import state as state_lib
-from controlvla_jax.training import trainable, trainer
+from controlvla_jax.training import (
+  metrics as metrics_lib,
+  optimizer as optimizer_lib,
+  state as state_lib,
+  trainable,
+  trainer,
+)
 
 DEPTH = 2  # tiny denoiser layers
 

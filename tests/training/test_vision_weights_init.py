@@ -2,14 +2,14 @@
 
 import pathlib
 
-import jax
 import numpy as np
-from flax import nnx
 from safetensors.numpy import save_file
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.models.config import VisionConfig
-from controlvla_jax.training import sharding, state as state_lib, trainable, trainer, weights
+from controlvla_jax.nnx_utils import flat_state
+from controlvla_jax.training import sharding, state as state_lib, trainer
+from controlvla_jax.weights import clip_vision
 
 FIXTURE = pathlib.Path(__file__).parent.parent / "fixtures" / "clip_reference.npz"
 VISION = VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=2)
@@ -19,7 +19,7 @@ def test_init_params_take_the_converted_vision_weights(tmp_path):
   ref = np.load(FIXTURE)
   hf = {k[len("vision/"):]: np.ascontiguousarray(ref[k]) for k in ref.files if k.startswith("vision/")}
   save_file(hf, str(tmp_path / "clip.safetensors"))
-  out, _ = weights.convert_vision_file(tmp_path / "clip.safetensors", tmp_path / "converted", VISION, "hf")
+  out, _ = clip_vision.convert_vision_file(tmp_path / "clip.safetensors", tmp_path / "converted", VISION, "hf")
   cfg = config_lib.get("tiny", [f"train.workdir={tmp_path / 'run'}"])
   cfg = config_lib.override(cfg, [f"model.vision.{k}={v}" for k, v in
                                   dict(image_size=16, patch_size=8, width=16, depth=2, num_heads=2,
@@ -27,14 +27,13 @@ def test_init_params_take_the_converted_vision_weights(tmp_path):
   setup = state_lib.build(cfg, "pretrain", sharding.make_mesh(1))
   fresh = state_lib.init_params(cfg, setup)
   params = trainer.with_vision_weights(cfg, fresh)
-  loaded = {trainable.path_str(p): v[...] for p, v in
-            nnx.to_flat_state(weights.load_vision_weights(out, cfg.model.vision))}
-  got = {trainable.path_str(p): v[...] for p, v in nnx.to_flat_state(params)}
+  values = lambda state: {k: v[...] for k, v in flat_state(state).items()}
+  loaded, got = values(clip_vision.load_vision_weights(out, cfg.model.vision)), values(params)
   assert {k[len("vision/"):] for k in got if k.startswith("vision/")} == set(loaded)
   for k, v in loaded.items():
     np.testing.assert_array_equal(np.asarray(got["vision/" + k]), np.asarray(v))
   # Everything outside the vision encoder keeps its init.
-  fresh_flat = {trainable.path_str(p): v[...] for p, v in nnx.to_flat_state(fresh)}
+  fresh_flat = values(fresh)
   np.testing.assert_array_equal(np.asarray(got["denoiser/head/kernel"]),
                                 np.asarray(fresh_flat["denoiser/head/kernel"]))
   assert not np.array_equal(np.asarray(fresh_flat["vision/pos_embedding"]),

@@ -8,17 +8,17 @@ renaming, as open_clip's and timm's own converters do (q, k, v stacked into one 
 import pathlib
 
 import jax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 import numpy as np
 import pytest
 from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from safetensors.numpy import save_file
 
 from controlvla_jax import cli
 from controlvla_jax.models.config import VisionConfig
 from controlvla_jax.models.vision import VisionEncoder
-from controlvla_jax.text.loading import META_KEY, WeightsMismatchError, read_tensors
-from controlvla_jax.training import weights
+from controlvla_jax.weights import clip_vision
+from controlvla_jax.weights.tensors import META_KEY, WeightsMismatchError, read_tensors
 
 FIXTURE = np.load(pathlib.Path(__file__).parent.parent / "fixtures" / "clip_reference.npz")
 CFG = VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=2)
@@ -81,7 +81,7 @@ def write(tmp_path, tensors: dict, suffix: str = ".safetensors") -> pathlib.Path
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
 def test_each_layout_reproduces_the_pytorch_tokens(tmp_path, layout):
   path = write(tmp_path, LAYOUTS[layout](), ".npz" if layout == "timm" else ".safetensors")
-  state = weights.load_vision_weights(path, CFG)
+  state = clip_vision.load_vision_weights(path, CFG)
   tokens = encode(state, FIXTURE["vision_images"])
   np.testing.assert_allclose(np.asarray(tokens), FIXTURE["vision_tokens"], atol=2e-5)
 
@@ -97,7 +97,7 @@ def test_one_error_lists_missing_extra_and_misshaped(tmp_path, layout):
   extra = block + "attn.extra_scale"
   tensors[extra] = np.ones(3, np.float32)
   with pytest.raises(WeightsMismatchError, match="1 missing, 1 extra, 1 mis-shaped") as err:
-    weights.load_vision_weights(write(tmp_path, tensors), CFG, layout=layout.split("_")[0])
+    clip_vision.load_vision_weights(write(tmp_path, tensors), CFG, layout=layout.split("_")[0])
   assert err.value.missing == [dropped] and err.value.extra == [extra]
   assert [k for k, _, _ in err.value.misshaped] == [misshaped]
   for name in (dropped, extra, misshaped):
@@ -106,19 +106,19 @@ def test_one_error_lists_missing_extra_and_misshaped(tmp_path, layout):
 
 def test_deeper_checkpoint_is_an_error_not_a_truncation(tmp_path):
   with pytest.raises(WeightsMismatchError) as err:
-    weights.load_vision_weights(write(tmp_path, openai_tensors()), VisionConfig(
+    clip_vision.load_vision_weights(write(tmp_path, openai_tensors()), VisionConfig(
         image_size=16, patch_size=8, width=16, depth=1, num_heads=2))
   assert len(err.value.extra) == 12 and not err.value.missing
   assert all(k.startswith("visual.transformer.resblocks.1.") for k in err.value.extra)
 
 
 def test_unused_tensors_are_reported_and_layout_detected():
-  _, report = weights.convert_tensors(openai_tensors(), CFG, "auto", "mem")
+  _, report = clip_vision.convert_tensors(openai_tensors(), CFG, "auto", "mem")
   assert report == {"layout": "openai", "unused": ["logit_scale", "token_embedding.weight", "visual.proj"]}
-  _, report = weights.convert_tensors(timm_tensors(), CFG, "auto", "mem")
+  _, report = clip_vision.convert_tensors(timm_tensors(), CFG, "auto", "mem")
   assert report == {"layout": "timm", "unused": ["head.bias", "head.weight"]}
   with pytest.raises(ValueError, match="cannot tell the layout"):
-    weights.convert_tensors({"foo.weight": np.zeros(2)}, CFG, "auto", "mem")
+    clip_vision.convert_tensors({"foo.weight": np.zeros(2)}, CFG, "auto", "mem")
 
 
 def test_convert_weights_command_writes_our_format(tmp_path, capsys):
@@ -127,38 +127,38 @@ def test_convert_weights_command_writes_our_format(tmp_path, capsys):
           "--set", "num_heads=2"]
   assert cli.main(["convert-weights", "--input", str(src), "--out", str(tmp_path / "out"), *sets]) == 0
   assert "openai" in capsys.readouterr().out
-  converted = tmp_path / "out" / weights.VISION_FILE
+  converted = tmp_path / "out" / clip_vision.VISION_FILE
   assert META_KEY in read_tensors(converted)
-  direct = weights.load_vision_weights(src, CFG)
-  converted_state = weights.load_vision_weights(tmp_path / "out", CFG)
-  for (p, a), (q, b) in zip(nnx.to_flat_state(direct), nnx.to_flat_state(converted_state)):
+  direct = clip_vision.load_vision_weights(src, CFG)
+  converted_state = clip_vision.load_vision_weights(tmp_path / "out", CFG)
+  for (p, a), (q, b) in zip(nnx.to_flat_state(direct), nnx.to_flat_state(converted_state), strict=True):
     assert p == q
     np.testing.assert_array_equal(np.asarray(a[...]), np.asarray(b[...]))
   with pytest.raises(ValueError, match="was converted for"):
-    weights.load_vision_weights(converted, VisionConfig(image_size=16, patch_size=8, width=16, depth=2,
+    clip_vision.load_vision_weights(converted, VisionConfig(image_size=16, patch_size=8, width=16, depth=2,
                                                         num_heads=2, quick_gelu=False))
 
 
 def test_our_format_is_checked_against_the_abstract_state(tmp_path):
-  out, _ = weights.convert_vision_file(write(tmp_path, hf_tensors()), tmp_path / "out", CFG)
+  out, _ = clip_vision.convert_vision_file(write(tmp_path, hf_tensors()), tmp_path / "out", CFG)
   arrays = read_tensors(out)
   del arrays["blocks/1/attn/value/bias"]
   arrays["ln_post/scale"] = np.ones(17, np.float32)
   np.savez(tmp_path / "broken.npz", **arrays)
   with pytest.raises(WeightsMismatchError, match="1 missing, 0 extra, 1 mis-shaped") as err:
-    weights.load_vision_weights(tmp_path / "broken.npz", CFG)
+    clip_vision.load_vision_weights(tmp_path / "broken.npz", CFG)
   assert err.value.missing == ["blocks/1/attn/value/bias"]
 
 
 def test_apply_to_writes_in_place_and_checks(tmp_path):
-  state = weights.load_vision_weights(write(tmp_path, hf_tensors()), CFG)
+  state = clip_vision.load_vision_weights(write(tmp_path, hf_tensors()), CFG)
   enc = VisionEncoder(CFG, rngs=nnx.Rngs(3))
-  weights.apply_to(enc, state)
+  clip_vision.apply_to(enc, state)
   np.testing.assert_array_equal(np.asarray(enc.pos_embedding[...]),
                                 FIXTURE["vision/embeddings.position_embedding.weight"])
   other = VisionEncoder(VisionConfig(image_size=16, patch_size=8, width=16, depth=3, num_heads=2), rngs=nnx.Rngs(0))
   with pytest.raises(WeightsMismatchError, match="missing"):
-    weights.apply_to(other, state)
+    clip_vision.apply_to(other, state)
 
 
 def test_pytorch_files(tmp_path):
@@ -171,16 +171,16 @@ def test_pytorch_files(tmp_path):
       read_tensors(path)
     return
   torch.save({"state_dict": {k: torch.from_numpy(a) for k, a in openai_tensors().items()}}, path)
-  tokens = encode(weights.load_vision_weights(path, CFG), FIXTURE["vision_images"])
+  tokens = encode(clip_vision.load_vision_weights(path, CFG), FIXTURE["vision_images"])
   np.testing.assert_allclose(np.asarray(tokens), FIXTURE["vision_tokens"], atol=2e-5)
 
 
 def test_apply_to_keeps_the_modules_shardings(tmp_path):
-  state = weights.load_vision_weights(write(tmp_path, hf_tensors()), CFG)
+  state = clip_vision.load_vision_weights(write(tmp_path, hf_tensors()), CFG)
   enc = VisionEncoder(CFG, rngs=nnx.Rngs(3))
   replicated = NamedSharding(Mesh(np.array(jax.devices()[:1]), ("data",)), PartitionSpec())
   nnx.update(enc, jax.device_put(nnx.state(enc), replicated))
-  weights.apply_to(enc, state)
+  clip_vision.apply_to(enc, state)
   kernel = enc.blocks[1].attn.query.kernel.get_value()
   assert kernel.sharding == replicated
   np.testing.assert_array_equal(np.asarray(kernel), np.asarray(state["blocks"][1]["attn"]["query"]["kernel"][...]))
