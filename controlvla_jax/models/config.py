@@ -96,10 +96,10 @@ class PolicyConfig:
   def num_objects(self) -> int:
     return self.objects.num_objects if self.object_branch else 0
 
-  def replace(self, **kw) -> "PolicyConfig":
+  def replace(self, **kw) -> PolicyConfig:
     return dataclasses.replace(self, **kw)
 
-  def with_object_branch(self, zero_init: bool = True) -> "PolicyConfig":
+  def with_object_branch(self, zero_init: bool = True) -> PolicyConfig:
     return dataclasses.replace(self, object_branch=True, zero_init_control=zero_init)
 
   def create(self, rng: jax.Array):

@@ -1,0 +1,213 @@
+"""Writes tests/fixtures/released_parity.npz: the released ControlVLA PyTorch modules on fixed inputs.
+
+The released code (github ControlVLA/ControlVLA) is imported module by module from an extracted
+tree (its root goes on sys.path; its hydra/zarr stack is never imported): the dual-attention
+decoder layer (model/transformer/kvcontrol_transformer.py with modules.py), the denoiser
+(model/diffusion/transformer_for_action_kvcontrol_diffusion.py) and the object encoder
+(model/vision/oc_obs_encoder.py) at a small width, with seeded weights, the control branch at
+zero and at non-zero weights, in evaluation mode; and diffusers' DDIMScheduler with the released
+settings (one DDIM chunk and the DDPM forward process). Weights (by their released names),
+inputs and outputs go to one small fixture that tests/models/test_released_parity.py reads.
+
+oc_obs_encoder.py imports timm and torchvision at the top and uses only
+`torchvision.transforms.Resize`; both are stubbed here. The stub resizes as torchvision 0.16
+does for tensors (the version the released pins imply: triton 2.1 goes with torch 2.1):
+`F.interpolate(mode="bilinear", align_corners=False, antialias=False)`.
+
+Run it once, in a throwaway venv outside the repository:
+
+  python -m venv /tmp/released_venv
+  /tmp/released_venv/bin/pip install torch==2.13.0 numpy diffusers einops dill
+  git clone https://github.com/ControlVLA/ControlVLA /tmp/ControlVLA   # or any extracted tree
+  /tmp/released_venv/bin/python scripts/make_released_parity.py /tmp/ControlVLA
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import types
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler  # before the torchvision stub, which diffusers would probe
+
+WIDTH, HEADS, LAYERS = 32, 4, 2
+ACTION_DIM, ACTION_HORIZON = 10, 16
+MEMORY_TOKENS = 13  # = our tiny-parity config's memory_length - 1 (2 x (5 + 1) + 1)
+NUM_OBJECTS, MASK_SIDE = 2, 64
+CONTROL_TOKENS = 2 * NUM_OBJECTS
+BATCH = 2
+
+
+def stub_vision_packages() -> None:
+  """timm is imported but unused by the modules used here; torchvision only for Resize."""
+  sys.modules.setdefault("timm", types.ModuleType("timm"))
+
+  class Resize(torch.nn.Module):
+    def __init__(self, size):
+      super().__init__()
+      self.size = list(size)
+
+    def forward(self, img):
+      return F.interpolate(img[None], size=self.size, mode="bilinear", align_corners=False,
+                           antialias=False)[0]
+
+  tv = types.ModuleType("torchvision")
+  tv.transforms = types.ModuleType("torchvision.transforms")
+  tv.transforms.Resize = Resize
+  sys.modules["torchvision"], sys.modules["torchvision.transforms"] = tv, tv.transforms
+
+
+def randomize(module: torch.nn.Module, seed: int, scale: float = 0.2) -> None:
+  """Seeded weights of a visible size everywhere (the released init is 0.02 or randn)."""
+  g = torch.Generator().manual_seed(seed)
+  with torch.no_grad():
+    for name, t in module.state_dict().items():
+      if not t.is_floating_point() or t.numel() == 0:
+        continue
+      r = torch.randn(t.shape, generator=g)
+      if name.endswith("running_var"):
+        t.copy_(0.5 + torch.rand(t.shape, generator=g))
+      elif name.endswith(".weight") and name.split(".")[-2].startswith(("norm", "ln_f", "bn")):
+        t.copy_(1.0 + 0.1 * r)
+      else:
+        t.copy_(scale * r)
+
+
+def zero_control(module: torch.nn.Module) -> None:
+  with torch.no_grad():
+    for name, t in module.state_dict().items():
+      if "control_in_proj" in name:
+        t.zero_()
+
+
+def tensors(prefix: str, state: dict) -> dict:
+  return {f"{prefix}/w/{k}": v.detach().numpy() for k, v in state.items()}
+
+
+def decoder_layer_cases() -> dict:
+  from diffusion_policy.model.transformer.kvcontrol_transformer import KVControlTransformerDecoderLayer
+
+  out = {}
+  g = torch.Generator().manual_seed(1)
+  tgt = torch.randn(BATCH, ACTION_HORIZON, WIDTH, generator=g)
+  memory = torch.randn(BATCH, MEMORY_TOKENS + 1, WIDTH, generator=g)
+  control = torch.randn(BATCH, CONTROL_TOKENS + 1, WIDTH, generator=g)
+  for case, zero in (("layer_zero", True), ("layer_live", False)):
+    layer = KVControlTransformerDecoderLayer(d_model=WIDTH, nhead=HEADS, dim_feedforward=4 * WIDTH,
+                                             dropout=0.1, activation="gelu", batch_first=True,
+                                             norm_first=True)
+    randomize(layer, seed=10)
+    if zero:
+      zero_control(layer)
+    layer.eval()
+    with torch.no_grad():
+      y = layer(tgt, memory, control)
+    out.update(tensors(case, layer.state_dict()))
+    out.update({f"{case}/in/tgt": tgt.numpy(), f"{case}/in/memory": memory.numpy(),
+                f"{case}/in/control": control.numpy(), f"{case}/out": y.numpy()})
+  return out
+
+
+def denoiser_cases() -> dict:
+  from diffusion_policy.model.diffusion.transformer_for_action_kvcontrol_diffusion import (
+      TransformerForActionKVControlDiffusion)
+
+  out = {}
+  g = torch.Generator().manual_seed(2)
+  sample = torch.randn(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g)
+  cond = torch.randn(BATCH, MEMORY_TOKENS, WIDTH, generator=g)
+  control = torch.randn(BATCH, CONTROL_TOKENS, WIDTH, generator=g)
+  timestep = torch.tensor([3, 41])
+  for case, zero in (("denoiser_zero", True), ("denoiser_live", False)):
+    model = TransformerForActionKVControlDiffusion(
+        input_dim=ACTION_DIM, output_dim=ACTION_DIM, action_horizon=ACTION_HORIZON, n_layer=LAYERS,
+        n_head=HEADS, n_emb=WIDTH, max_cond_tokens=MEMORY_TOKENS + 1,
+        max_control_cond_tokens=CONTROL_TOKENS + 1, p_drop_attn=0.1, zeroinit_control=zero)
+    randomize(model, seed=20)
+    if zero:
+      zero_control(model)
+    model.eval()
+    with torch.no_grad():
+      y = model(sample, timestep, cond=cond, control_cond=control)
+    out.update(tensors(case, model.state_dict()))
+    out.update({f"{case}/in/sample": sample.numpy(), f"{case}/in/timestep": timestep.numpy(),
+                f"{case}/in/cond": cond.numpy(), f"{case}/in/control": control.numpy(),
+                f"{case}/out": y.numpy()})
+  return out
+
+
+def fixture_masks() -> np.ndarray:
+  """[3, N, S, S]: boxes larger and smaller than the 32 crop, a blob, one row, one pixel at the
+  edge, an empty mask and a full one."""
+  s = MASK_SIDE
+  m = np.zeros((3, NUM_OBJECTS, s, s), np.float32)
+  m[0, 0, 5:50, 8:60] = 1  # 45 x 52: down-sampled to 32
+  yy, xx = np.mgrid[:s, :s]
+  m[0, 1] = ((yy - 40) ** 2 / 80 + (xx - 20) ** 2 / 30 < 1)  # an ellipse, ~18 x 11
+  m[1, 0, 30, 10:25] = 1  # one row: the box is widened
+  m[1, 1, 63, 0] = 1  # one pixel in the corner
+  m[2, 1] = 1  # full; m[2, 0] stays empty
+  return m
+
+
+def object_encoder_case() -> dict:
+  from diffusion_policy.model.vision.oc_obs_encoder import OCObsEncoder
+
+  key = "camera0_rgb_narrow_objs"
+  meta = {"control_obs": {key: {"shape": [MASK_SIDE, MASK_SIDE], "num_objs": NUM_OBJECTS,
+                                "horizon": 1, "type": "rgb", "positional_embedding": "sine",
+                                "local_feature": "graycnn"}}}
+  encoder = OCObsEncoder(shape_meta=meta, n_emb=WIDTH)
+  randomize(encoder, seed=30, scale=0.5)
+  encoder.eval()  # BatchNorm with its (random) running statistics
+  masks = torch.from_numpy(fixture_masks())
+  with torch.no_grad():
+    y = encoder({key: masks})
+  return {**tensors("objects", encoder.state_dict()), "objects/in/masks": masks.numpy(),
+          "objects/out": y.numpy()}
+
+
+def scheduler_case() -> dict:
+  """diffusers' DDIMScheduler as the released config builds it: the schedule, the 16 timesteps,
+  add_noise, and one whole chunk with a fixed elementwise stand-in for the denoiser."""
+  sched = DDIMScheduler(num_train_timesteps=50, beta_start=0.0001, beta_end=0.02,
+                        beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
+                        steps_offset=0, prediction_type="epsilon")
+  sched.set_timesteps(16)
+  g = torch.Generator().manual_seed(4)
+  x0 = torch.rand(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g) * 2 - 1
+  noise = torch.randn(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g)
+  t_noise = torch.tensor([0, 37])
+  noisy = sched.add_noise(x0, noise, t_noise)
+  x = torch.randn(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g)
+  x_T = x.clone()
+  for t in sched.timesteps:
+    eps = torch.tanh(0.7 * x + 0.01 * float(t))  # the stand-in denoiser (tests use the same)
+    x = sched.step(eps, t, x).prev_sample
+  return {"ddim/alphas_cumprod": sched.alphas_cumprod.numpy(),
+          "ddim/timesteps": sched.timesteps.numpy(), "ddim/in/x0": x0.numpy(),
+          "ddim/in/noise": noise.numpy(), "ddim/in/t_noise": t_noise.numpy(),
+          "ddim/out/noisy": noisy.numpy(), "ddim/in/x_T": x_T.numpy(), "ddim/out/x_0": x.numpy()}
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("released_root", type=pathlib.Path,
+                      help="an extracted tree of the released repository (holds diffusion_policy/)")
+  default_out = pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_parity.npz"
+  parser.add_argument("--out", type=pathlib.Path, default=default_out)
+  args = parser.parse_args()
+  sys.path.insert(0, str(args.released_root.resolve()))
+  stub_vision_packages()
+  torch.manual_seed(0)
+  arrays = {**decoder_layer_cases(), **denoiser_cases(), **object_encoder_case(), **scheduler_case()}
+  np.savez_compressed(args.out, **arrays)
+  print(f"wrote {args.out}: {len(arrays)} arrays, {args.out.stat().st_size / 1e3:.0f} kB")
+
+
+if __name__ == "__main__":
+  main()
