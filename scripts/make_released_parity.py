@@ -89,7 +89,9 @@ def tensors(prefix: str, state: dict) -> dict:
 
 
 def decoder_layer_cases() -> dict:
-  from diffusion_policy.model.transformer.kvcontrol_transformer import KVControlTransformerDecoderLayer
+  from diffusion_policy.model.transformer.kvcontrol_transformer import (
+    KVControlTransformerDecoderLayer,
+  )
 
   out = {}
   g = torch.Generator().manual_seed(1)
@@ -114,7 +116,8 @@ def decoder_layer_cases() -> dict:
 
 def denoiser_cases() -> dict:
   from diffusion_policy.model.diffusion.transformer_for_action_kvcontrol_diffusion import (
-      TransformerForActionKVControlDiffusion)
+    TransformerForActionKVControlDiffusion,
+  )
 
   out = {}
   g = torch.Generator().manual_seed(2)

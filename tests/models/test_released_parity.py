@@ -11,9 +11,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from controlvla_jax.models import config as mc
-from controlvla_jax.models import denoiser as denoiser_lib
-from controlvla_jax.models import diffusion, object_encoder, released
+from controlvla_jax.models import (
+  config as mc,
+  denoiser as denoiser_lib,
+  diffusion,
+  object_encoder,
+  released,
+)
 from controlvla_jax.models.attention import Memory
 
 FIXTURE = pathlib.Path(__file__).resolve().parent.parent / "fixtures" / "released_parity.npz"
