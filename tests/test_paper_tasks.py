@@ -2,8 +2,7 @@
 
 import pytest
 
-from controlvla_jax import config as config_lib
-from controlvla_jax import experiments
+from controlvla_jax import config as config_lib, experiments
 from controlvla_jax.cli import main
 
 NAMES = ("rearrange_cup", "organize_toy", "organize_scissors", "open_cabinet", "fold_clothes",

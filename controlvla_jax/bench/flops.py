@@ -64,9 +64,10 @@ def encoders_forward(cfg: PolicyConfig, batch: int) -> int:
   """Observation encoders of the policy: ViT, vision projection, proprio MLP, text projection."""
   t, d = cfg.obs_horizon, cfg.denoiser.width
   vision_tokens = batch * t * cfg.vision.num_tokens
+  proprio = (sum(dense(batch * t, n, d) for n in cfg.proprio_keys) if cfg.proprio_keys
+             else dense(batch * t, cfg.proprio_dim, d) + dense(batch * t, d, d))
   return (vision_forward(cfg.vision, batch * t) + dense(vision_tokens, cfg.vision.width, d)
-          + dense(batch * t, cfg.proprio_dim, d) + dense(batch * t, d, d)
-          + dense(batch, cfg.text_dim, d))
+          + proprio + dense(batch, cfg.text_dim, d))
 
 
 def denoiser_train(cfg: PolicyConfig, batch: int, memory: int, control: int = 0) -> int:

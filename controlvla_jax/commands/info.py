@@ -8,9 +8,9 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--config", default="paper",
-                      help="a model variant (tiny, paper) or an experiment in configs/")
+                      help="a model size (tiny, paper), an experiment in configs/ or a .py file")
   parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                      help="overrides of an experiment config, e.g. model.denoiser.depth=4")
+                      help="typed overrides, e.g. model.denoiser.depth=4")
 
 
 def _experiment(name: str, overrides):
@@ -18,8 +18,12 @@ def _experiment(name: str, overrides):
   from controlvla_jax import config as experiment
   from controlvla_jax.models import config as mc
 
-  if name in mc.VARIANTS and not overrides:
-    return None, mc.VARIANTS[name]()
+  if name in mc.VARIANTS:  # a model size; its overrides are typed like an experiment's
+    base = experiment.ExperimentConfig(model=mc.VARIANTS[name]())
+    return None, experiment.validate(experiment.override(base, overrides)).model
+  if name not in experiment.available() and not name.endswith(".py") and "/" not in name:
+    raise experiment.UserError(f"unknown config {name!r}",
+                               experiment.unknown_config_hint(name, list(mc.VARIANTS)))
   exp = experiment.get(name, overrides)
   return exp, exp.model
 
@@ -51,7 +55,8 @@ def _print_experiment(name: str, exp) -> None:
     print(f"  objects       {', '.join(exp.object_names)} (mask order)")
   task = experiments.paper_task(name)
   if task is not None:
-    rate = f"{task.success_rate:.1%} ({task.success_note})" if task.success_rate is not None else "not published per task"
+    rate = (f"{task.success_rate:.1%} ({task.success_note})" if task.success_rate is not None
+            else "not published per task")
     print(f"  paper task    {task.title}, {task.kind}; {task.demos} demos; success {rate}")
   print(f"  finetune mode {exp.finetune.mode}")
   budget = f"{exp.train.steps:,d} steps at batch {exp.data.batch_size}"
@@ -72,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
   width = max(len(k) for k in counts) + 2
   print(f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
         f"action_dim={cfg.action_dim} proprio_dim={cfg.proprio_dim} text_dim={cfg.text_dim}")
-  print(f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o proprio "
-        f"+ text + time); control tokens {with_branch.control_length} "
+  print(f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o x "
+        f"{cfg.proprio_tokens} proprio + text + time); control tokens {with_branch.control_length} "
         f"({cfg.objects.num_objects} objects x 2 of the current frame + time)\n")
   print(f"{'component':<{width}}{'parameters':>14}")
   for name, n in counts.items():

@@ -73,6 +73,10 @@ class PolicyConfig:
   action_horizon: int = 16  # T_a
   action_dim: int = 10  # D_a: 10 = xyz + 6-D rotation + gripper (relative); 7 = DROID's raw action
   proprio_dim: int = 10  # D_p: the same representation of the current end-effector pose
+  # Sizes of the proprio vector's parts, in order, each its own linear token per frame (the
+  # released encoder's: e.g. (3, 6, 6, 1) = position, rotation, rotation w.r.t. the episode's
+  # start, gripper); () = one token per frame from the whole vector through an MLP.
+  proprio_keys: tuple[int, ...] = ()
   text_dim: int = 384  # D_t: 384 for MiniLM-L6, 512 for CLIP's text tower
   vision: VisionConfig = VisionConfig()
   denoiser: DenoiserConfig = DenoiserConfig()
@@ -83,8 +87,13 @@ class PolicyConfig:
 
   @property
   def memory_length(self) -> int:
-    """Tokens of the observation memory: T_o x vision tokens, T_o proprio, text, time."""
-    return self.obs_horizon * (self.vision.num_tokens + 1) + 2
+    """Tokens of the observation memory: T_o x vision tokens, T_o x proprio tokens, text, time."""
+    return self.obs_horizon * (self.vision.num_tokens + self.proprio_tokens) + 2
+
+  @property
+  def proprio_tokens(self) -> int:
+    """Proprio tokens per frame: one per proprio key, or one."""
+    return max(len(self.proprio_keys), 1)
 
   @property
   def control_length(self) -> int:
@@ -106,6 +115,8 @@ class PolicyConfig:
     """Builds the policy module with freshly initialized parameters."""
     from controlvla_jax.models import policy  # the module imports this one
 
+    if self.proprio_keys and sum(self.proprio_keys) != self.proprio_dim:
+      raise ValueError(f"proprio_keys {self.proprio_keys} do not add up to proprio_dim {self.proprio_dim}")
     if self.object_branch and self.objects.num_objects < 1:
       raise ValueError("the object branch needs objects.num_objects >= 1: name the task's objects "
                        "(object_names) and set model.objects.num_objects to their count")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +32,7 @@ class Schedule:
   alphas_cumprod: np.ndarray  # float64 [train_steps]
 
   @classmethod
-  def create(cls, cfg: DiffusionConfig) -> "Schedule":
+  def create(cls, cfg: DiffusionConfig) -> Schedule:
     return cls(np.cumprod(1.0 - betas(cfg)))
 
   def add_noise(self, x0, noise, t_B):

@@ -1,6 +1,7 @@
 """The ControlVLA policy: encoders -> memory -> diffusion denoiser, with an optional object branch.
 
-Memory tokens, in order: T_o x (vision tokens of the frame), T_o proprio tokens, the text token,
+Memory tokens, in order: T_o x (vision tokens of the frame), the proprio tokens (one per frame,
+or with `proprio_keys` one per key and frame, key-major, as released), the text token,
 then the time token (added per denoising step by the denoiser). Control memory: N x (position,
 shape) object tokens of the current frame only, then the time token: the released code's control
 observation horizon is 1. An Observation still carries T_o frames of masks (the pipeline and the
@@ -13,6 +14,7 @@ import re
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from controlvla_jax import types
@@ -35,8 +37,12 @@ class ControlVLAPolicy(nnx.Module):
     self.cfg = cfg
     self.vision = vision.VisionEncoder(cfg.vision, rngs=rngs)
     self.vision_proj = nnx.Linear(cfg.vision.width, d, kernel_init=init, rngs=rngs)
-    self.proprio_in = nnx.Linear(cfg.proprio_dim, d, kernel_init=init, rngs=rngs)
-    self.proprio_out = nnx.Linear(d, d, kernel_init=init, rngs=rngs)
+    if cfg.proprio_keys:
+      self.proprio_keys = nnx.List([nnx.Linear(n, d, kernel_init=init, rngs=rngs)
+                                    for n in cfg.proprio_keys])
+    else:
+      self.proprio_in = nnx.Linear(cfg.proprio_dim, d, kernel_init=init, rngs=rngs)
+      self.proprio_out = nnx.Linear(d, d, kernel_init=init, rngs=rngs)
     self.text_proj = nnx.Linear(cfg.text_dim, d, kernel_init=init, rngs=rngs)
     self.denoiser = denoiser.Denoiser(cfg, rngs=rngs)
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
@@ -47,7 +53,7 @@ class ControlVLAPolicy(nnx.Module):
     b, t = obs.image.shape[:2]
     tokens = self.vision_proj(self.vision(obs.image))  # [B, T_o, V, D]
     tokens = tokens.reshape(b, -1, tokens.shape[-1])
-    proprio = self.proprio_out(jax.nn.gelu(self.proprio_in(obs.proprio)))  # [B, T_o, D]
+    proprio = self.encode_proprio(obs.proprio)
     text = self.text_proj(obs.text_embedding)[:, None, :]
     memory = jnp.concatenate([tokens, proprio, text], axis=1)
     control = None
@@ -56,6 +62,15 @@ class ControlVLAPolicy(nnx.Module):
         raise ValueError("this policy has an object branch: the observation needs object_masks")
       control = self.object_encoder(obs.object_masks[:, -1])  # the current frame
     return memory, control
+
+  def encode_proprio(self, proprio_BxTxP: jax.Array) -> jax.Array:
+    """-> [B, T_o, D] (one MLP token per frame), or with proprio_keys [B, K * T_o, D]: a linear
+    token per key and frame, key-major, in the released encoder's order."""
+    if not self.cfg.proprio_keys:
+      return self.proprio_out(jax.nn.gelu(self.proprio_in(proprio_BxTxP)))
+    bounds = np.cumsum((0,) + self.cfg.proprio_keys)
+    return jnp.concatenate([proj(proprio_BxTxP[..., lo:hi]) for proj, lo, hi
+                            in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)], axis=1)
 
   def compute_loss(self, batch: types.Batch, rng: jax.Array) -> jax.Array:
     """DDPM epsilon-prediction loss, averaged over non-padded actions. -> scalar."""

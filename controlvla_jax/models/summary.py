@@ -21,7 +21,7 @@ COMPONENTS = (
     ("object encoder", re.compile(r"^object_encoder/")),
     ("vision encoder", re.compile(r"^vision/")),
     ("vision projection", re.compile(r"^vision_proj/")),
-    ("proprio MLP", re.compile(r"^proprio_")),
+    ("proprio tokens", re.compile(r"^proprio_")),
     ("text projection", re.compile(r"^text_proj/")),
     ("denoiser", re.compile(r"^denoiser/")),
 )

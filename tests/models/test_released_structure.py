@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from controlvla_jax.models import config as mc
@@ -49,3 +50,17 @@ def test_self_attention_is_not_causal_in_the_paper_and_tiny_configs():
   assert np.abs(_first_token_grad_wrt_last_action(CFG)).max() > 0
   causal = CFG.replace(denoiser=dataclasses.replace(CFG.denoiser, causal_self_attention=True))
   assert np.abs(_first_token_grad_wrt_last_action(causal)).max() == 0
+
+
+def test_proprio_keys_give_one_linear_token_per_key_and_frame():
+  cfg = mc.tiny(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+  assert cfg.memory_length == 2 * (cfg.vision.num_tokens + 4) + 2
+  model = cfg.create(jax.random.key(0))
+  obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch_size=2, seed=4))
+  memory, _ = model.encode_observation(obs)
+  assert memory.shape == (2, cfg.memory_length - 1, cfg.denoiser.width)
+  tokens = model.encode_proprio(obs.proprio)  # key-major: [pos t0, pos t1, rot t0, ...]
+  third_key_frame_1 = model.proprio_keys[2](obs.proprio[:, 1, 9:15])
+  np.testing.assert_allclose(np.asarray(tokens[:, 2 * 2 + 1]), np.asarray(third_key_frame_1), rtol=1e-6)
+  with pytest.raises(ValueError, match="add up"):
+    mc.tiny(proprio_dim=10, proprio_keys=(3, 6, 6, 1)).create(jax.random.key(0))

@@ -5,8 +5,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from controlvla_jax.models import config as mc
-from controlvla_jax.models import summary
+from controlvla_jax.models import config as mc, summary
 
 
 def _forward(cfg: mc.PolicyConfig, b: int, key):

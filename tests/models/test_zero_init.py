@@ -7,8 +7,7 @@ import optax
 import pytest
 from flax import nnx
 
-from controlvla_jax.models import config as mc
-from controlvla_jax.models import policy as policy_lib
+from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.training import merge
 
 BASE = mc.tiny()
