@@ -24,6 +24,10 @@ class VisionConfig:
   num_heads: int = 12
   mlp_ratio: int = 4
   quick_gelu: bool = True  # CLIP's x * sigmoid(1.702 x); False gives the exact GELU
+  # Pixels into the ViT: "unit" = x / 255, as the released encoder feeds its timm CLIP ViT (its
+  # image normalizer is the identity; timm models do not normalize); "clip" = CLIP's own
+  # per-channel mean/std preprocessing.
+  pixel_norm: str = "unit"
   weights: str | None = None  # path of converted weights (see `controlvla convert-weights`); None = from scratch
 
   @property

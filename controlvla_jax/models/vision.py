@@ -81,10 +81,16 @@ class VisionEncoder(nnx.Module):
     self.ln_post = nnx.LayerNorm(d, epsilon=LN_EPS, rngs=rngs)
 
   def normalize(self, image_BxHxWx3: jax.Array) -> jax.Array:
-    """[0, 255] pixels -> CLIP-normalized float32 (mean/std per channel)."""
+    """[0, 255] pixels -> float32 in [0, 1] (`pixel_norm="unit"`, as released) or CLIP-normalized
+    (`"clip"`: mean/std per channel)."""
+    x = image_BxHxWx3.astype(jnp.float32) / 255.0
+    if self.cfg.pixel_norm == "unit":
+      return x
+    if self.cfg.pixel_norm != "clip":
+      raise ValueError(f"vision.pixel_norm={self.cfg.pixel_norm!r}; use unit or clip")
     mean = np.asarray(CLIP_MEAN, np.float32).reshape(1, 1, 1, 3)
     std = np.asarray(CLIP_STD, np.float32).reshape(1, 1, 1, 3)
-    return (image_BxHxWx3.astype(jnp.float32) / 255.0 - mean) / std
+    return (x - mean) / std
 
   def __call__(self, image: jax.Array) -> jax.Array:
     """Encodes frames of any leading shape; H = W = cfg.image_size. -> float32 [..., N, D]."""

@@ -142,7 +142,8 @@ def _abstract(cfg: VisionConfig) -> nnx.State:
 
 
 def _architecture(cfg: VisionConfig) -> dict:
-  return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "weights"}
+  """What decides the tensors (not where they come from, nor how pixels are scaled)."""
+  return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("weights", "pixel_norm")}
 
 
 def _resolve(path) -> pathlib.Path:

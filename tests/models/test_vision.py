@@ -1,5 +1,7 @@
 """The CLIP ViT encoder: shapes (tiny allocated, paper abstract), parameter count, input handling."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,10 +40,13 @@ def test_ln_post_normalizes_every_token():
   np.testing.assert_allclose(tokens.std(-1), 1.0, atol=1e-2)
 
 
-def test_normalize_uses_clip_statistics():
-  enc = vision.VisionEncoder(TINY_VISION, rngs=nnx.Rngs(0))
-  pixel = np.array([[[[255, 0, 128]]]], np.uint8)
-  got = np.asarray(enc.normalize(jnp.asarray(pixel)))[0, 0, 0]
+def test_pixel_norm_unit_as_released_or_clip_statistics():
+  pixel = jnp.asarray(np.array([[[[255, 0, 128]]]], np.uint8))
+  assert VisionConfig().pixel_norm == "unit"  # the released encoder feeds x / 255 to its ViT
+  unit = vision.VisionEncoder(TINY_VISION, rngs=nnx.Rngs(0))
+  np.testing.assert_allclose(np.asarray(unit.normalize(pixel))[0, 0, 0], [1.0, 0.0, 128 / 255], rtol=1e-6)
+  clip = vision.VisionEncoder(dataclasses.replace(TINY_VISION, pixel_norm="clip"), rngs=nnx.Rngs(0))
+  got = np.asarray(clip.normalize(pixel))[0, 0, 0]
   want = (np.array([1.0, 0.0, 128 / 255]) - np.array(vision.CLIP_MEAN)) / np.array(vision.CLIP_STD)
   np.testing.assert_allclose(got, want, rtol=1e-6)
 

@@ -21,7 +21,8 @@ from controlvla_jax.weights import clip_vision
 from controlvla_jax.weights.tensors import META_KEY, WeightsMismatchError, read_tensors
 
 FIXTURE = np.load(pathlib.Path(__file__).parent.parent / "fixtures" / "clip_reference.npz")
-CFG = VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=2)
+CFG = VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=2,
+                   pixel_norm="clip")  # the reference is CLIP's own preprocessing
 GRAPHDEF = nnx.graphdef(nnx.eval_shape(lambda: VisionEncoder(CFG, rngs=nnx.Rngs(0))))
 encode = jax.jit(lambda state, images: nnx.merge(GRAPHDEF, state)(images))
 
