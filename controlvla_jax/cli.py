@@ -3,6 +3,10 @@
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`; the
 module is imported only when its subcommand runs, so `controlvla --help` and the light commands
 start without importing JAX or TensorFlow.
+
+A mistake in what the user gave (a `UserError`, a bad value, a missing file) prints one line, the
+message and a hint, and exits 2; `--debug` shows the traceback instead. Library chatter (orbax,
+TensorFlow, absl) stays off unless `--verbose`.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import traceback
 
 # name -> (module, one-line help). Keep in alphabetical order.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -28,27 +33,83 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stats": ("controlvla_jax.commands.stats", "compute a dataset's normalization statistics (JSON)"),
     "study": ("controlvla_jax.commands.study", "the simulation comparison and ablations (RESULTS.md)"),
 }
+GLOBAL_FLAGS = ("--debug", "--verbose")
+# Errors that are about the user's input, not a bug: one line, no traceback.
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
+               PermissionError, ModuleNotFoundError)
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+  """Keeps the docstring layout of descriptions and epilogs, and shows every option's default."""
+
+  def _get_help_string(self, action):
+    text = action.help or ""
+    default = action.default
+    if ("default" in text or default in (None, False, [], "", argparse.SUPPRESS)
+        or not action.option_strings):
+      return text
+    return f"{text} (default: %(default)s)" if text else "default: %(default)s"
 
 
 def _top_level_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
-      prog="controlvla", description="ControlVLA in JAX: pre-train, fine-tune, serve, evaluate.")
+      prog="controlvla", description="ControlVLA in JAX: pre-train, fine-tune, serve, evaluate.",
+      epilog="every command also takes --debug (tracebacks) and --verbose (library logs)")
   sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
   for name, (_, help_text) in sorted(COMMANDS.items()):
     sub.add_parser(name, help=help_text, add_help=False)
   return parser
 
 
+def _is_bug(e: BaseException) -> bool:
+  """One of our own modules failing to import is a broken install, not a user's mistake."""
+  return isinstance(e, ModuleNotFoundError) and (e.name or "").startswith("controlvla")
+
+
+def _one_line(e: BaseException) -> str:
+  if isinstance(e, ModuleNotFoundError):
+    return (f"missing Python package {e.name!r}; install it (see pyproject.toml's extras: "
+            "pip install 'controlvla-jax[sim]' or '[segment]')")
+  text = " ".join(str(getattr(e, "message", e)).split()) or type(e).__name__
+  if not hasattr(e, "hint"):  # not one of ours: the traceback may be wanted
+    return f"{text} (--debug shows where)"
+  return f"{text} (hint: {e.hint})" if e.hint else text
+
+
 def main(argv: list[str] | None = None) -> int:
   argv = list(sys.argv[1:] if argv is None else argv)
+  flags = {a for a in argv if a in GLOBAL_FLAGS}
+  argv = [a for a in argv if a not in GLOBAL_FLAGS]
   if not argv or argv[0] not in COMMANDS:
     _top_level_parser().parse_args(argv)  # prints the command list, or argparse's error
     return 2
+  from controlvla_jax.commands import output
+
+  output.configure("--verbose" in flags)
   module_name, help_text = COMMANDS[argv[0]]
   module = importlib.import_module(module_name)
-  parser = argparse.ArgumentParser(prog=f"controlvla {argv[0]}", description=help_text)
+  parser = argparse.ArgumentParser(prog=f"controlvla {argv[0]}",
+                                   description=(module.__doc__ or help_text).strip(),
+                                   epilog=getattr(module, "EPILOG", None),
+                                   formatter_class=HelpFormatter)
   module.add_arguments(parser)
-  return int(module.run(parser.parse_args(argv[1:])) or 0)
+  parser.add_argument("--debug", action="store_true", help="show the traceback of any error")
+  parser.add_argument("--verbose", action="store_true", help="also the libraries' log lines")
+  parser.set_defaults(debug="--debug" in flags, verbose="--verbose" in flags)
+  args = parser.parse_args(argv[1:])
+  try:
+    return int(module.run(args) or 0)
+  except KeyboardInterrupt:
+    print(f"controlvla {argv[0]}: interrupted", file=sys.stderr)
+    return 130
+  except USER_ERRORS as e:
+    if _is_bug(e):
+      raise
+    if "--debug" in flags:
+      traceback.print_exc()
+    else:
+      print(f"controlvla {argv[0]}: error: {_one_line(e)}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

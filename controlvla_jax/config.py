@@ -1,23 +1,22 @@
 """Experiment configuration schema: frozen dataclasses, one comment per field.
 
-Experiments live in `configs/<name>.py` as a `get_config()` returning an `ExperimentConfig`; they
-are looked up by name (with a "did you mean" on typos) and overridden from the command line with
-dotted keys, e.g. `--set train.steps=200 data.batch_size=8`.
+Experiments live in `configs/<name>.py` as a `get_config()` returning an `ExperimentConfig` (an
+installed wheel carries them as `controlvla_jax/configs/`); they are looked up by name (with a "did
+you mean" on typos) or given as a file path, and overridden from the command line with typed dotted
+keys, e.g. `--set train.steps=200 data.batch_size=8`.
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import difflib
 import importlib.util
 import pathlib
-import types
 import typing
 
+from controlvla_jax import overrides as overrides_lib
+from controlvla_jax.errors import UserError
 from controlvla_jax.models import config as model_config
-
-CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,52 +94,106 @@ def available() -> list[str]:
   return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
 
 
+def _config_dir() -> pathlib.Path:
+  """configs/ of a checkout, or its copy inside the package of an installed wheel."""
+  here = pathlib.Path(__file__).resolve().parent
+  packaged = here / "configs"
+  return packaged if packaged.is_dir() else here.parent / "configs"
+
+
+CONFIG_DIR = _config_dir()
+
+
 def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
-  """Loads `configs/<name>.py:get_config()` and applies `key=value` overrides."""
-  path = CONFIG_DIR / f"{name}.py"
-  if not path.exists():
-    close = difflib.get_close_matches(name, available(), n=3)
-    hint = f" Did you mean {', '.join(close)}?" if close else ""
-    raise ValueError(f"Unknown config {name!r}.{hint} Available: {', '.join(available())}")
-  spec = importlib.util.spec_from_file_location(f"controlvla_configs.{name}", path)
+  """Names of the experiments in configs/."""
+  """Loads an experiment and applies typed `key=value` overrides.
+
+  Args:
+    name: a name in configs/ (`tiny`) or the path of a Python file with a `get_config()`.
+    overrides: dotted `key=value` strings, each checked against its field's type.
+  Raises:
+    UserError naming an unknown config (with a "did you mean"), key, type or value.
+  """
+  path = config_path(name)
+  spec = importlib.util.spec_from_file_location(f"controlvla_configs.{path.stem}", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  return override(module.get_config(), overrides)
+  if not callable(getattr(module, "get_config", None)):
+    raise UserError(f"{path} has no get_config()", "an experiment file defines get_config() "
+                    "returning an ExperimentConfig (see configs/tiny.py)")
+  cfg = module.get_config()
+  if not isinstance(cfg, ExperimentConfig):
+    raise UserError(f"{path}: get_config() returned {type(cfg).__name__}, not ExperimentConfig")
+  return validate(override(cfg, overrides))
+
+
+def config_path(name: str) -> pathlib.Path:
+  """The file of an experiment given by name or by path."""
+  if name.endswith(".py") or "/" in name or "\\" in name:
+    path = pathlib.Path(name).expanduser()
+    if path.is_file():
+      return path
+    stem = path.name.removesuffix(".py")
+    hint = f"the named experiment {stem!r} is `--config {stem}`" if stem in available() else \
+        "give an existing .py file with a get_config(), or a name in configs/"
+    raise UserError(f"config file {name} does not exist", hint)
+  path = CONFIG_DIR / f"{name}.py"
+  if path.exists():
+    return path
+  raise UserError(f"unknown config {name!r}", unknown_config_hint(name))
+
+
+def unknown_config_hint(name: str, sizes: typing.Sequence[str] = ()) -> str:
+  """"did you mean ...?" over the experiments (and the model `sizes` a command takes), or the
+  list of them; a model size given where an experiment is wanted is said so."""
+  names = available()
+  pool = list(dict.fromkeys(names + list(sizes) + list(model_config.VARIANTS)))
+  close = difflib.get_close_matches(name, pool, n=3, cutoff=0.6)
+  close += [n for n in names if name and name in n and n not in close]
+  listing = "experiments: " + ", ".join(names)
+  if sizes:
+    listing = f"model sizes: {', '.join(sizes)}; {listing}"
+  if close and close[0] in model_config.VARIANTS and close[0] not in names + list(sizes):
+    return (f"{close[0]!r} is a model size (for `controlvla info` and `serve --config`), not "
+            f"an experiment; {listing}")
+  if close:
+    return f"did you mean {' or '.join(close[:3])}? {listing}"
+  return listing + "; or give the path of a .py file with a get_config()"
 
 
 def override(cfg, overrides: typing.Sequence[str]):
-  """Applies dotted `a.b.c=value` overrides; values are Python literals or bare strings."""
-  for item in overrides:
-    key, sep, raw = item.partition("=")
-    if not sep:
-      raise ValueError(f"Override {item!r} is not of the form key=value")
-    cfg = _set(cfg, key.strip().split("."), _parse(raw.strip()))
+  """Applies dotted `a.b.c=value` overrides, typed by the schema (see `overrides.py`)."""
+  return overrides_lib.apply(cfg, overrides)
+
+
+POSITIVE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
+            "train.fsdp", "data.batch_size", "data.shuffle_buffer", "model.obs_horizon",
+            "model.action_horizon")
+
+
+def validate(cfg: ExperimentConfig) -> ExperimentConfig:
+  """Value checks the types cannot express; returns `cfg` unchanged."""
+  flat = flatten(cfg)
+  for key in POSITIVE:
+    if key in flat and flat[key] < 1:
+      raise UserError(f"{key} must be at least 1, got {flat[key]}")
+  if not 0 < cfg.data.crop_scale <= 1:
+    raise UserError(f"data.crop_scale must be in (0, 1], got {cfg.data.crop_scale}")
+  for i, d in enumerate(cfg.data.datasets):
+    if d.weight <= 0:
+      raise UserError(f"data.datasets[{i}].weight must be > 0, got {d.weight} ({d.name})")
   return cfg
 
 
-def _parse(raw: str):
-  try:
-    return ast.literal_eval(raw)
-  except (ValueError, SyntaxError):
-    return raw
+def flatten(cfg) -> dict:
+  """{'train.steps': 100000, 'data.datasets': ({'name': ...},), ...} of a config dataclass."""
+  return overrides_lib.flatten(to_dict(cfg))
 
 
-def _set(obj, keys: list[str], value):
-  names = [f.name for f in dataclasses.fields(obj)]
-  if keys[0] not in names:
-    close = difflib.get_close_matches(keys[0], names, n=3)
-    hint = f" Did you mean {', '.join(close)}?" if close else ""
-    raise ValueError(f"{type(obj).__name__} has no field {keys[0]!r}.{hint}")
-  current = getattr(obj, keys[0])
-  if len(keys) > 1:
-    value = _set(current, keys[1:], value)
-  else:
-    value = _coerce(typing.get_type_hints(type(obj))[keys[0]], value)
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-      value = float(value)
-    if current is not None and dataclasses.is_dataclass(current) != dataclasses.is_dataclass(value):
-      raise ValueError(f"Cannot set {keys[0]!r} ({type(current).__name__}) to {value!r}")
-  return dataclasses.replace(obj, **{keys[0]: value})
+def diff(a, b) -> list[tuple[str, object, object]]:
+  """(dotted key, value in a, value in b) of every leaf where two configs differ."""
+  fa, fb = flatten(a), flatten(b)
+  return [(k, fa.get(k), fb.get(k)) for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
 
 
 def to_dict(cfg) -> dict:
@@ -149,24 +202,5 @@ def to_dict(cfg) -> dict:
 
 
 def from_dict(cls, d: dict):
-  """Rebuilds a config dataclass from `to_dict` output, checking every key."""
-  hints = typing.get_type_hints(cls)
-  names = {f.name for f in dataclasses.fields(cls)}
-  unknown = set(d) - names
-  if unknown:
-    raise ValueError(f"{cls.__name__} has no fields {sorted(unknown)}")
-  return cls(**{k: _coerce(hints[k], v) for k, v in d.items()})
-
-
-def _coerce(hint, value):
-  origin, args = typing.get_origin(hint), typing.get_args(hint)
-  if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-    return from_dict(hint, value)
-  if origin is tuple and isinstance(value, (list, tuple)):
-    if len(args) == 2 and args[1] is Ellipsis:
-      return tuple(_coerce(args[0], v) for v in value)
-    return tuple(_coerce(a, v) for a, v in zip(args, value))
-  if origin in (typing.Union, types.UnionType):
-    inner = [a for a in args if a is not type(None)]
-    return None if value is None else _coerce(inner[0], value)
-  return value
+  """Rebuilds a config dataclass from `to_dict` output, checking every key and type."""
+  return overrides_lib.from_dict(cls, d)

@@ -7,11 +7,26 @@
 Masks are made from `--image-key` (default wrist_image_left) and aligned with it. Episodes are
 staged in D/NAME_masks.masks/ as they are done, so an interrupted run resumes where it stopped;
 the end prints the episodes with empty or lost masks (all of it is in report.json there).
+Simulation data needs neither: `controlvla collect` renders ground-truth masks itself.
 """
 
 from __future__ import annotations
 
 import argparse
+import pathlib
+
+from controlvla_jax.errors import UserError
+
+EPILOG = """\
+--provider files reads one file or PNG folder per episode (episode i = the dataset's i-th
+episode of its train split), under --masks-dir M:
+  M/objects.json             optional {"names": ["cube", "bowl"]}: the channels, in order
+  M/episode_000000.npz       uint8 [T, N, H, W] under the key "masks" (non-zero = object)
+  M/episode_000001.npy       the same array as .npy
+  M/episode_000002/*.png     one label image per step (sorted by name): pixel value k > 0 is
+                             object k - 1, 0 the background (palette or grayscale PNGs)
+Masks at another size than the frames are resized to them (nearest neighbour). Without
+objects.json, name the channels with --objects."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,24 +52,24 @@ def _provider(args: argparse.Namespace, names: list[str] | None):
   """-> (episode index -> MaskProvider, the prompt, the channel names, a description)."""
   if args.provider == "grounded_sam2":
     if not (args.detector and args.segmenter and names):
-      raise SystemExit("--provider grounded_sam2 needs --objects, --detector DIR, --segmenter DIR")
+      raise UserError("--provider grounded_sam2 needs --objects, --detector DIR, --segmenter DIR")
     from controlvla_jax.objects import grounded_sam2
 
     provider = grounded_sam2.GroundedSam2Provider.from_dirs(
         args.detector, args.segmenter, box_threshold=args.box_threshold, device=args.device)
     return (lambda i: provider), names, names, f"grounded_sam2 box_threshold={args.box_threshold}"
   if not args.masks_dir:
-    raise SystemExit("--provider files needs --masks-dir")
+    raise UserError("--provider files needs --masks-dir")
   from controlvla_jax.objects import files
 
   stored = files.object_names(args.masks_dir)
   if stored is None and names is None:
-    raise SystemExit(f"name the objects with --objects: {args.masks_dir} has no objects.json")
+    raise UserError(f"name the objects with --objects: {args.masks_dir} has no objects.json")
   prompt = names if stored is not None else None  # without objects.json: channels as stored
   names = names or stored
   channels = files.load_episode(args.masks_dir, 0).shape[1] if stored is None else len(stored)
   if stored is None and channels != len(names):
-    raise SystemExit(f"--objects names {len(names)} objects; the masks in {args.masks_dir} have "
+    raise UserError(f"--objects names {len(names)} objects; the masks in {args.masks_dir} have "
                      f"{channels} channels")
   return (lambda i: files.FileMaskProvider(args.masks_dir, i)), prompt, names, \
       f"files {args.masks_dir}"
@@ -70,8 +85,15 @@ def _note(obj: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+  from controlvla_jax.training import preflight
+
+  preflight.dataset_dir(args.dataset, args.data_dir)  # before any model or TensorFlow loads
+  if args.masks_dir and not pathlib.Path(args.masks_dir).is_dir():
+    raise UserError(f"--masks-dir {args.masks_dir} does not exist")
+  from controlvla_jax.commands import output
   from controlvla_jax.objects import extract
 
+  output.load_tensorflow(getattr(args, "verbose", False))
   names = [s.strip() for s in args.objects.split(",")] if args.objects else None
   make_provider, prompt, names, source = _provider(args, names)
   report = extract.extract_masks(

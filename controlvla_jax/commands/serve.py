@@ -15,8 +15,11 @@ import asyncio
 import ipaddress
 import logging
 import os
+import pathlib
 import signal
 import socket
+
+from controlvla_jax.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="with --config: add the object branch")
   parser.add_argument("--seed", type=int, default=0, help="init seed of --random-init")
   parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback)")
-  parser.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+  parser.add_argument("--port", type=int, default=8000, help="0 picks a free port; checked "
+                      "before the policy compiles")
   parser.add_argument("--token", default=os.environ.get("CONTROLVLA_SERVE_TOKEN"),
                       help="shared token clients must send (default: $CONTROLVLA_SERVE_TOKEN)")
   parser.add_argument("--max-message-mb", type=float, default=32.0, help="largest request served")
@@ -77,14 +81,42 @@ async def _serve_until_signal(server, host: str, name: str) -> None:
   print("server stopped", flush=True)
 
 
-def run(args: argparse.Namespace) -> int:
+def check_port_free(host: str, port: int) -> None:
+  """Raises a UserError when `host:port` cannot be bound (checked before the slow compile)."""
+  if port == 0:
+    return
+  try:
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+  except OSError as e:
+    raise UserError(f"--host {host} does not resolve ({e.strerror})") from None
+  family, _, _, _, address = infos[0]
+  with socket.socket(family, socket.SOCK_STREAM) as s:
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server does
+    try:
+      s.bind(address)
+    except OSError as e:
+      raise UserError(f"cannot listen on {host}:{port}: {e.strerror}",
+                      "stop what holds that port, or pick another --port (0 picks a free one)") from None
+
+
+def check_sources(args: argparse.Namespace) -> None:
   if args.config and not args.random_init:
-    raise SystemExit("--config serves random weights: add --random-init, or pass --checkpoint")
+    raise UserError("--config serves random weights: add --random-init, or pass --checkpoint")
   if args.checkpoint and (args.random_init or args.object_branch):
-    raise SystemExit("--random-init and --object-branch go with --config, not --checkpoint")
-  logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-  for name in ("controlvla_jax", "websockets.server"):  # not orbax's chatter at INFO
-    logging.getLogger(name).setLevel(logging.INFO)
+    raise UserError("--random-init and --object-branch go with --config, not --checkpoint")
+  if args.checkpoint:
+    from controlvla_jax.training import rundir
+
+    rundir.read_config(args.checkpoint, "--checkpoint")  # a run directory, or one line now
+    if not any(p.name.isdigit() for p in (pathlib.Path(args.checkpoint) / "checkpoints").glob("*")):
+      raise UserError(f"{args.checkpoint} holds no checkpoint yet",
+                      "train it first, or wait for its first checkpoint (train.checkpoint_every)")
+
+
+def run(args: argparse.Namespace) -> int:
+  check_sources(args)
+  check_port_free(args.host, args.port)
+  logging.getLogger("websockets.server").setLevel(logging.INFO)
   from controlvla_jax.serving.server import PolicyServer, ServerConfig
 
   from controlvla_jax.objects import tracker

@@ -1,39 +1,62 @@
-"""`controlvla pretrain` and `controlvla finetune`: one module, the phase picked by the command."""
+"""`controlvla pretrain` and `controlvla finetune`: one module, the phase picked by the command.
+
+The config is built and checked first (typed overrides, the datasets of --data-dir/--dataset,
+for a fine-tune the model of --pretrained), then everything else that can fail fast (see
+training/preflight.py); only then is data read and anything compiled.
+"""
 
 from __future__ import annotations
 
 import argparse
-import logging
+
+from controlvla_jax.commands import data_args
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True, help="an experiment in configs/ (e.g. tiny)")
+  parser.add_argument("--config", required=True,
+                      help="an experiment in configs/ (e.g. tiny), or the path of a .py file "
+                      "with a get_config()")
   parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                      help="overrides, e.g. train.steps=200 data.batch_size=8 train.workdir=runs/x")
-  parser.add_argument("--workdir", help="shorthand for --set train.workdir=DIR")
+                      help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
+                      "task='pick up the cube' object_names=\"['cube', 'bowl']\"")
+  parser.add_argument("--workdir", help="the run directory; shorthand for --set train.workdir=DIR")
+  data_args.add_arguments(parser)
   parser.add_argument("--distributed", action="store_true",
                       help="call jax.distributed.initialize() first; on TPU pods and SLURM the "
                       "coordinator is detected, elsewhere give the three flags below")
   parser.add_argument("--coordinator", help="HOST:PORT of process 0 (explicit multi-process)")
-  parser.add_argument("--num-processes", type=int)
-  parser.add_argument("--process-id", type=int)
-  parser.add_argument("--no-progress", action="store_true", help="no progress bar (log files)")
+  parser.add_argument("--num-processes", type=int, help="processes in all (explicit multi-process)")
+  parser.add_argument("--process-id", type=int, help="this process's index (explicit multi-process)")
+  parser.add_argument("--no-progress", action="store_true",
+                      help="no progress bar: a loss line every train.log_every steps (log files)")
+
+
+def resolve_config(args: argparse.Namespace, phase: str, pretrained: str | None = None):
+  """The run's ExperimentConfig, or a UserError before anything slow has started."""
+  from controlvla_jax import config as config_lib
+  from controlvla_jax.training import preflight
+
+  overrides = list(args.set) + ([f"train.workdir={args.workdir}"] if args.workdir else [])
+  cfg = config_lib.validate(data_args.apply(config_lib.get(args.config, overrides), args))
+  if phase == "finetune" and pretrained:
+    cfg = preflight.finetune_model(cfg, pretrained, overrides)
+  return cfg
 
 
 def run_phase(args: argparse.Namespace, phase: str, pretrained: str | None = None) -> int:
-  logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+  cfg = resolve_config(args, phase, pretrained)
   import jax
 
   if args.distributed:
     if jax.default_backend() == "cpu" or jax.config.jax_platforms == "cpu":
       jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  from controlvla_jax import config as config_lib
-  from controlvla_jax.training import trainer
+  from controlvla_jax.commands import output
+  from controlvla_jax.training import preflight, trainer
 
-  overrides = list(args.set) + ([f"train.workdir={args.workdir}"] if args.workdir else [])
-  cfg = config_lib.get(args.config, overrides)
-  state = trainer.train(cfg, phase, pretrained=pretrained, progress=not args.no_progress)
-  if jax.process_index() == 0:
-    print(f"{phase} done: step {int(state.step)}, run directory {cfg.train.workdir}")
+  changed = preflight.check(cfg, phase, pretrained)
+  output.load_tensorflow(args.verbose)
+  state = trainer.train(cfg, phase, pretrained=pretrained, progress=not args.no_progress,
+                        checked=changed)
+  trainer.say(f"{phase} done: step {int(state.step)}, run directory {cfg.train.workdir}")
   return 0

@@ -1,48 +1,40 @@
 """orbax checkpoints of a run: the train state (for resuming) and the policy's EMA parameters (for
-serving and fine-tuning), with the config and the norm statistics beside them as JSON.
+serving and fine-tuning). The JSON files beside them are in `rundir.py`.
 
-Layout of a run directory:
-  config.json        the ExperimentConfig (and the phase) the run was started with
-  norm_stats.json    the normalization statistics the policy expects
-  checkpoints/<step>/{state,policy}/   orbax items
-Every restore is onto an abstract target and checked against it first: a missing, extra or
-mis-shaped tensor is an error that names each one.
+Layout: <run>/checkpoints/<step>/{state,policy}/ (orbax items). Every restore is onto an abstract
+target and checked against it first: a missing, extra or mis-shaped tensor is a
+`CheckpointMismatchError` naming them (the config differs: no fallback). Any other failure is a
+damaged step: the next older one is tried, and in training the damaged step is moved to
+<run>/broken_checkpoints/<step>/ (kept for inspection, with the error in <step>.error.txt) so the
+run can write that step again. A step half-written when a process was killed never counts: orbax
+writes into <step>.orbax-checkpoint-tmp-<time>/ and renames only a finished step.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import pathlib
+import shutil
 
 import jax
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from controlvla_jax import config as config_lib
 from controlvla_jax.data.normalize import NormStats
+from controlvla_jax.errors import UserError
+from controlvla_jax.training import rundir
 
 log = logging.getLogger(__name__)
+read_run_config, write_run_metadata = rundir.read_config, rundir.write_metadata  # kept names
+BROKEN_DIR = "broken_checkpoints"
 
 
-def write_run_metadata(workdir: pathlib.Path, cfg: config_lib.ExperimentConfig, phase: str,
-                       stats: NormStats) -> None:
-  workdir.mkdir(parents=True, exist_ok=True)
-  if jax.process_index() == 0:
-    (workdir / "config.json").write_text(
-        json.dumps({"phase": phase, "config": config_lib.to_dict(cfg)}, indent=1))
-    stats.save(workdir / "norm_stats.json")
+class CheckpointMismatchError(UserError):
+  """A checkpoint whose tensors are not the ones the config builds (not a damaged file)."""
 
 
-def read_run_config(workdir: str | pathlib.Path) -> tuple[config_lib.ExperimentConfig, str]:
-  path = pathlib.Path(workdir) / "config.json"
-  if not path.exists():
-    raise FileNotFoundError(f"{workdir} is not a run directory: it has no config.json")
-  d = json.loads(path.read_text())
-  return config_lib.from_dict(config_lib.ExperimentConfig, d["config"]), d["phase"]
-
-
-def manager(workdir: pathlib.Path, cfg: config_lib.TrainConfig | None = None) -> ocp.CheckpointManager:
+def manager(workdir: pathlib.Path, cfg=None) -> ocp.CheckpointManager:
+  """The run's CheckpointManager; `cfg` (a TrainConfig) sets how many steps are kept."""
   options = ocp.CheckpointManagerOptions(
       max_to_keep=cfg.keep_checkpoints if cfg else None,
       enable_async_checkpointing=True, create=True)
@@ -57,15 +49,18 @@ def save(mngr: ocp.CheckpointManager, step: int, state, policy_params: nnx.State
                                           policy=ocp.args.StandardSave(policy_params)), force=True)
 
 
-def check_against(abstract, metadata) -> None:
-  """Raises one error listing every leaf whose path or shape differs between the two trees."""
+def check_against(abstract, metadata, where: str = "checkpoint") -> None:
+  """Raises one CheckpointMismatchError naming every leaf whose path or shape differs."""
   want, have = _shapes_by_path(abstract), _shapes_by_path(metadata)
-  problems = [f"missing: {k}" for k in want if k not in have]
-  problems += [f"extra: {k}" for k in have if k not in want]
-  problems += [f"mis-shaped: {k}: expected {want[k]}, checkpoint has {have[k]}"
+  problems = [f"missing {k}" for k in want if k not in have]
+  problems += [f"extra {k}" for k in have if k not in want]
+  problems += [f"mis-shaped {k} (expected {want[k]}, has {have[k]})"
                for k in want if k in have and want[k] != have[k]]
   if problems:
-    raise ValueError("checkpoint does not match the expected state:\n  " + "\n  ".join(problems))
+    more = f" and {len(problems) - 6} more" if len(problems) > 6 else ""
+    raise CheckpointMismatchError(
+        f"{where} does not match the expected state: {'; '.join(problems[:6])}{more}",
+        "it was written with another model config or code version")
 
 
 def _shapes_by_path(tree) -> dict[str, tuple]:
@@ -75,25 +70,61 @@ def _shapes_by_path(tree) -> dict[str, tuple]:
           for path, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
-def restore(mngr: ocp.CheckpointManager, item: str, abstract, step: int | None = None):
-  """Restores `item` at `step` (default: the newest that restores), falling back to older ones.
+def restore(mngr: ocp.CheckpointManager, items: dict, step: int | None = None,
+            set_aside: pathlib.Path | None = None):
+  """Restores the `items` ({name: abstract tree}) of `step`, or of the newest step that restores.
 
-  Returns: (step, restored tree) or (None, None) when there is no checkpoint.
+  Args:
+    set_aside: where a damaged step is moved (training); None leaves the files alone (serving,
+      reading a pre-trained run).
+  Returns:
+    (step, {name: restored tree}), or (None, None) when no step restores (or none exists).
   """
   steps = sorted(mngr.all_steps(), reverse=True) if step is None else [step]
   for i, s in enumerate(steps):
     try:
-      check_against(abstract, mngr.item_metadata(s)[item])
-      restored = mngr.restore(s, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(abstract)}))
-      return s, restored[item]
-    except ValueError:
-      raise  # a structural mismatch is the user's config, not a damaged file: no fallback
+      return s, _restore_step(mngr, s, items)
+    except CheckpointMismatchError:
+      raise
     except Exception as e:  # noqa: BLE001 - any damaged-file error: try the previous step
-      if i + 1 == len(steps):
+      if set_aside is None and i + 1 == len(steps):
         raise
-      log.warning("checkpoint at step %d failed to restore (%s); falling back to step %d",
-                  s, e, steps[i + 1])
+      reason = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+      moved = _set_aside(mngr, s, set_aside, reason) if set_aside is not None else None
+      then = f"trying step {steps[i + 1]}" if i + 1 < len(steps) else "no older step left"
+      log.warning("checkpoint at step %d failed to restore (%s)%s; %s", s, reason,
+                  f", moved to {moved}" if moved else "", then)
   return None, None
+
+
+def _restore_step(mngr: ocp.CheckpointManager, step: int, items: dict) -> dict:
+  metadata = mngr.item_metadata(step)
+  for name, abstract in items.items():
+    if metadata.get(name) is None:
+      raise FileNotFoundError(f"step {step} has no readable {name!r} item")
+    check_against(abstract, metadata[name], f"checkpoint {name!r} at step {step}")
+  restored = mngr.restore(step, args=ocp.args.Composite(
+      **{name: ocp.args.StandardRestore(abstract) for name, abstract in items.items()}))
+  return {name: restored[name] for name in items}
+
+
+def _set_aside(mngr: ocp.CheckpointManager, step: int, dest_root: pathlib.Path,
+               reason: str) -> pathlib.Path:
+  """Moves a damaged step out of orbax's sight (process 0; the others wait) and reloads."""
+  src = pathlib.Path(mngr.directory) / str(step)
+  dest, n = dest_root / str(step), 1
+  while dest.exists() or dest.with_name(dest.name + ".error.txt").exists():
+    n += 1
+    dest = dest_root / f"{step}-{n}"
+  if jax.process_index() == 0:
+    dest_root.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(src), str(dest))
+    dest.with_name(dest.name + ".error.txt").write_text(reason + "\n")
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices(f"set aside checkpoint {step}")
+  mngr.reload()
+  return dest
 
 
 def abstract_with_sharding(tree, shardings):
@@ -114,9 +145,10 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
   mngr = manager(workdir)
   try:
-    got, params = restore(mngr, "policy", abstract, step)
+    got, restored = restore(mngr, {"policy": abstract}, step)
   finally:
     mngr.close()
   if got is None:
-    raise FileNotFoundError(f"{workdir} holds no checkpoint yet")
-  return cfg.model, nnx.merge(graphdef, params), stats, got
+    raise UserError(f"{workdir} holds no checkpoint yet", "train it first, or wait for its "
+                    f"first checkpoint (train.checkpoint_every)")
+  return cfg.model, nnx.merge(graphdef, restored["policy"]), stats, got

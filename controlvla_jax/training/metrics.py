@@ -6,9 +6,13 @@ import json
 import math
 import pathlib
 
+import jax
 
-class NonFiniteLossError(RuntimeError):
-  pass
+from controlvla_jax.errors import UserError
+
+
+class NonFiniteLossError(UserError, RuntimeError):
+  """The loss became NaN or inf; the CLI reports it in one line."""
 
 
 class MetricsWriter:
@@ -42,11 +46,29 @@ class MetricsWriter:
       self._tb.flush()
 
 
+def drop_after(path: pathlib.Path, step: int) -> None:
+  """Drops the records after `step` (logged past the checkpoint a resume starts from), so that a
+  resumed run's metrics.jsonl has every step once and the loss plot never zig-zags."""
+  if not path.exists() or jax.process_index() != 0:
+    return
+  lines = path.read_text().splitlines(keepends=True)
+  kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= step]
+  if len(kept) != len(lines):
+    path.write_text("".join(kept))
+
+
+def loss_line(step: int, total: int, scalars: dict[str, float], steps_per_s: float) -> str:
+  """'step 200/300  loss 0.0412  lr 2.9e-04  3.10 steps/s': what the bar shows, for log files."""
+  return (f"step {step}/{total}  loss {scalars['loss']:.4f}  lr {scalars.get('lr', 0.0):.2e}  "
+          f"{steps_per_s:.2f} steps/s")
+
+
 def check_finite(step: int, scalars: dict[str, float]) -> None:
   if not math.isfinite(scalars["loss"]):
     raise NonFiniteLossError(
         f"loss is {scalars['loss']} at step {step}; the run stops here and its last checkpoint "
-        "(before this step) is kept. Lower optim.lr, check the data (`controlvla stats`) or resume.")
+        "(before this step) is kept",
+        "lower optim.lr, check the data (`controlvla stats`), or resume")
 
 
 def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pathlib.Path | None:

@@ -20,20 +20,13 @@ from controlvla_jax import types
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
+from controlvla_jax.errors import UserError
 from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
-from controlvla_jax.training import checkpoints, merge, metrics as metrics_lib, sharding
+from controlvla_jax.training import checkpoints, merge, metrics as metrics_lib, preflight, sharding
 from controlvla_jax.training import state as state_lib, step as step_lib, trainable
 
 log = logging.getLogger(__name__)
 BatchFn = Callable[[int], Iterator[types.Batch]]  # start step -> per-host NumPy batches
-
-
-def check_objects(cfg: ExperimentConfig) -> None:
-  """The object names (when given) are the masks' channels: one per object, in order."""
-  n = cfg.model.objects.num_objects
-  if cfg.model.object_branch and cfg.object_names and len(cfg.object_names) != n:
-    raise ValueError(f"object_names {list(cfg.object_names)} name {len(cfg.object_names)} objects "
-                     f"but model.objects.num_objects={n}")
 
 
 def text_embedder(cfg: ExperimentConfig):
@@ -41,7 +34,8 @@ def text_embedder(cfg: ExperimentConfig):
   return TextEmbedder(kind=cfg.data.text_encoder, cache_dir=cfg.data.text_cache_dir)
 
 
-def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, embed_fn) -> NormStats:
+def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, embed_fn,
+                  progress: bool = True) -> NormStats:
   """The run's norm statistics: a given file, the pre-trained run's, or computed once now."""
   if cfg.data.stats_path:
     return NormStats.load(cfg.data.stats_path)
@@ -51,7 +45,7 @@ def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, emb
   if existing.exists():  # a resumed run keeps the statistics it started with
     return NormStats.load(existing)
   from controlvla_jax.data import stats as stats_lib
-  return stats_lib.compute_stats(cfg, embed_fn)
+  return stats_lib.compute_stats(cfg, embed_fn, progress=progress)
 
 
 def pipeline_batches(cfg: ExperimentConfig, stats: NormStats, embed_fn) -> BatchFn:
@@ -70,23 +64,20 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
   params = state_lib.init_params(cfg, setup)
   if phase != "finetune" or not cfg.finetune.use_pretrained:
     return with_vision_weights(cfg, params)
-  if not pretrained:
-    raise ValueError("fine-tuning needs --pretrained RUN_DIR (or finetune.use_pretrained=False)")
-  pre_cfg, _ = checkpoints.read_run_config(pretrained)
+  pre_cfg, _ = checkpoints.read_run_config(pretrained)  # preflight checked that it fits
   pre_model = pre_cfg.model.replace(object_branch=False)
-  if pre_cfg.model.object_branch:
-    raise ValueError(f"{pretrained} is a fine-tuned run; pre-trained runs have no object branch")
   from flax import nnx
   abstract = nnx.state(nnx.eval_shape(lambda: pre_model.create(jax.random.key(0))), nnx.Param)
   shardings = sharding.param_sharding(abstract, setup.mesh, cfg.train.fsdp_min_size)
   mngr = checkpoints.manager(pathlib.Path(pretrained))
   try:
-    step, pre = checkpoints.restore(mngr, "policy", checkpoints.abstract_with_sharding(abstract, shardings))
+    step, pre = checkpoints.restore(
+        mngr, {"policy": checkpoints.abstract_with_sharding(abstract, shardings)})
   finally:
     mngr.close()
   if step is None:
-    raise FileNotFoundError(f"{pretrained} holds no checkpoint")
-  merged, from_init = merge.merge_pretrained(params, pre, OBJECT_BRANCH_PATTERN)
+    raise UserError(f"--pretrained {pretrained} holds no checkpoint")
+  merged, from_init = merge.merge_pretrained(params, pre["policy"], OBJECT_BRANCH_PATTERN)
   log.info("loaded pre-trained step %d from %s; %d tensors from init (object branch)",
            step, pretrained, len(from_init))
   return merged
@@ -121,31 +112,65 @@ def log_param_counts(setup, state) -> None:
         f"optimizer state {count(state.opt_state):,d} values; mesh {dict(setup.mesh.shape)}")
 
 
+def say(message: str) -> None:
+  """A status line for the person running this (process 0 only)."""
+  if jax.process_index() == 0:
+    print(message, flush=True)
+
+
 def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
-          batches: BatchFn | None = None, stats: NormStats | None = None, progress: bool = True):
-  """Runs (or resumes) a run in cfg.train.workdir. Returns the final TrainState."""
-  check_objects(cfg)
+          batches: BatchFn | None = None, stats: NormStats | None = None, progress: bool = True,
+          checked: list[str] | None = None):
+  """Runs (or resumes) a run in cfg.train.workdir. Returns the final TrainState.
+
+  The fast checks (preflight; `checked` is their result where the caller ran them) come first,
+  then the statistics, then the state; the run directory is written only once the config has
+  been accepted against what it holds.
+  """
+  changed = checked if checked is not None else preflight.check(cfg, phase, pretrained,
+                                                                  data=batches is None)
   workdir = pathlib.Path(cfg.train.workdir)
   embed_fn = None if batches is not None and stats is not None else text_embedder(cfg)
-  stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn)
+  stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn, progress)
   batches = batches or pipeline_batches(cfg, stats, embed_fn)
-  checkpoints.write_run_metadata(workdir, cfg, phase, stats)
   setup = state_lib.build(cfg, phase, sharding.make_mesh(cfg.train.fsdp))
   mngr = checkpoints.manager(workdir, cfg.train)
-  abstract = checkpoints.abstract_with_sharding(
-      jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup))),
-      setup.state_sharding)
-  start, state = checkpoints.restore(mngr, "state", abstract)
-  if state is None:
-    start, state = 0, state_lib.init_state(setup, initial_params(cfg, phase, setup, pretrained))
-  log_param_counts(setup, state)
-  try:
+  try:  # also on interruption: the checkpoints already started are completed
+    start, state = resume(cfg, setup, mngr, workdir, changed)
+    if state is None:
+      start, state = 0, state_lib.init_state(setup, initial_params(cfg, phase, setup, pretrained))
+    checkpoints.write_run_metadata(workdir, cfg, phase, stats, pretrained)
+    metrics_lib.drop_after(workdir / "metrics.jsonl", start)
+    log_param_counts(setup, state)
     state = run_loop(cfg, setup, state, start, batches(start), mngr, workdir, progress)
-  finally:  # also on interruption: the checkpoints already started are completed
+  finally:
     mngr.wait_until_finished()
     mngr.close()
   metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", f"{phase}: {workdir.name}")
   return state
+
+
+def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: list[str]):
+  """(step, TrainState) of the newest checkpoint that restores, or (0, None) for a new run.
+
+  Both items of a step must restore; a damaged step is moved to broken_checkpoints/ (kept) and
+  the one before it is used, so the run can write that step again.
+  """
+  abstract = checkpoints.abstract_with_sharding(
+      jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup))),
+      setup.state_sharding)
+  policy = checkpoints.abstract_with_sharding(
+      jax.eval_shape(state_lib.policy_params, abstract), state_lib.policy_params(setup.state_sharding))
+  had = mngr.all_steps()
+  step, restored = checkpoints.restore(mngr, {"state": abstract, "policy": policy},
+                                       set_aside=workdir / checkpoints.BROKEN_DIR)
+  if restored is None:
+    if had:
+      say(f"no checkpoint of {workdir} restores (kept in {checkpoints.BROKEN_DIR}/): "
+          "starting at step 0")
+    return 0, None
+  say(f"resumed from step {step}" + (f"; changed: {', '.join(changed)}" if changed else ""))
+  return step, restored["state"]
 
 
 def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress):
@@ -158,7 +183,8 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress):
     for step in bar:
       local = next(batch_iter, None)
       if local is None:
-        raise RuntimeError(f"the data ran out at step {step}; check the dataset and the split")
+        raise UserError(f"the data ran out at step {step}",
+                        "check the dataset and its split (data.datasets)")
       state, m = step_fn(state, global_batch(local, setup.mesh))
       done = step + 1
       log_now = done % cfg.train.log_every == 0 or done == cfg.train.steps
@@ -171,6 +197,8 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress):
         t0, last = time.perf_counter(), done
         writer.write(done, {**scalars, "steps_per_s": rate})
         bar.set_postfix(loss=f"{scalars['loss']:.4f}", it_s=f"{rate:.2f}")
+        if not progress:
+          say(metrics_lib.loss_line(done, cfg.train.steps, scalars, rate))
       if save_now:
         checkpoints.save(mngr, done, state, state_lib.policy_params(state))
   finally:

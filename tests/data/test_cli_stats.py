@@ -58,14 +58,15 @@ def test_stats_command_reads_droid(droid_dir, tmp_path):
   # A quick estimate on a slice, written where training looks by default.
   assert cli.main(["stats", "--data-dir", str(droid_dir), "--dataset", "droid", "--split", "train[:1]",
                    "--set", f"train.workdir={tmp_path / 'run'}", "--no-progress"]) == 0
-  assert normalize.NormStats.load(tmp_path / "run" / "norm_stats.json").proprio.count == T - 1
+  assert normalize.NormStats.load(tmp_path / "run" / "norm_stats.json").proprio.count == T
 
 
-def test_stats_command_errors_name_the_problem(droid_dir, tmp_path):
-  with pytest.raises(FileNotFoundError, match="no TFDS dataset 'droid_100'"):
-    cli.main(["stats", "--data-dir", str(droid_dir), "--dataset", "droid_100", "--out", str(tmp_path / "x.json")])
-  with pytest.raises(SystemExit):
-    cli.main(["stats", "--dataset", "droid"])
+def test_stats_command_errors_name_the_problem(droid_dir, tmp_path, capsys):
+  assert cli.main(["stats", "--data-dir", str(droid_dir), "--dataset", "droid_100", "--out",
+                   str(tmp_path / "x.json")]) == 2
+  assert "no dataset 'droid_100'" in capsys.readouterr().err
+  assert cli.main(["stats", "--dataset", "droid"]) == 2
+  assert "--data-dir and --dataset together" in capsys.readouterr().err
 
 
 def test_training_stream_reads_droid_at_the_tiny_size(droid_dir, helpers):

@@ -1,0 +1,156 @@
+"""Faults a run survives: a damaged newest checkpoint, a step half-written when the process was
+killed, a refused resume; each leaves a run directory that every rerun finishes."""
+
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from controlvla_jax import cli, config as config_lib
+from controlvla_jax.data.normalize import NormStats, Stats
+from controlvla_jax.training import trainer
+
+SETS = ["train.steps=4", "train.log_every=1", "train.checkpoint_every=2", "train.keep_checkpoints=3",
+        "data.batch_size=2", "optim.warmup_steps=1"]
+
+
+def tiny_cfg(workdir, *sets):
+  return config_lib.get("tiny", [*SETS, f"train.workdir={workdir}", *sets])
+
+
+def identity_stats(cfg) -> NormStats:
+  s = lambda d: Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1)
+  return NormStats(s(cfg.model.action_dim), s(cfg.model.proprio_dim))
+
+
+def fake_batches(cfg):
+  """Deterministic per step, so a resumed run sees the batches an uninterrupted one does."""
+  def batches(start):
+    step = start
+    while True:
+      yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+      step += 1
+  return batches
+
+
+def run(cfg):
+  return jax.device_get(trainer.train(cfg, "pretrain", batches=fake_batches(cfg),
+                                      stats=identity_stats(cfg), progress=False))
+
+
+def steps(workdir: pathlib.Path) -> list[int]:
+  return sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+
+
+def logged_steps(workdir: pathlib.Path) -> list[int]:
+  return [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def same(a, b) -> bool:
+  leaves = lambda t: [np.asarray(x).tobytes() for x in jax.tree.leaves(t)]
+  return leaves(a) == leaves(b)
+
+
+def tree(root: pathlib.Path) -> dict[str, bytes | None]:
+  """Every path under `root` with its bytes (None for folders)."""
+  return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
+          for p in sorted(root.rglob("*"))}
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+  """An uninterrupted 4-step run with checkpoints at steps 2 and 4."""
+  workdir = tmp_path_factory.mktemp("straight")
+  return workdir, run(tiny_cfg(workdir))
+
+
+def clone(straight, dst: pathlib.Path):
+  shutil.copytree(straight[0], dst)
+  return tiny_cfg(dst)
+
+
+def test_a_damaged_newest_checkpoint_is_set_aside_and_every_rerun_finishes(straight, tmp_path, capsys):
+  cfg, workdir = clone(straight, tmp_path / "run"), tmp_path / "run"
+  victim = max((p for p in (workdir / "checkpoints" / "4" / "state").rglob("*") if p.is_file()),
+               key=lambda p: p.stat().st_size)
+  cut = victim.read_bytes()[: victim.stat().st_size // 2]
+  victim.write_bytes(cut)
+  capsys.readouterr()
+
+  first = run(cfg)
+  assert "resumed from step 2" in capsys.readouterr().out
+  broken = workdir / "broken_checkpoints"
+  assert sorted(p.name for p in broken.iterdir()) == ["4", "4.error.txt"]
+  assert (broken / "4" / victim.relative_to(workdir / "checkpoints" / "4")).read_bytes() == cut
+  assert steps(workdir) == [2, 4] and int(first.step) == 4
+  assert same(first, straight[1])  # resumed from step 2, bit for bit the uninterrupted run
+
+  second = run(cfg)
+  assert "resumed from step 4" in capsys.readouterr().out
+  assert sorted(p.name for p in broken.iterdir()) == ["4", "4.error.txt"]
+  assert same(second, straight[1])
+  assert logged_steps(workdir) == [1, 2, 3, 4]  # no step twice after the resume
+
+
+def test_a_step_half_written_when_killed_is_ignored(straight, tmp_path):
+  """What kill -9 during an async save leaves: orbax's temporary folder, never renamed."""
+  cfg, workdir = clone(straight, tmp_path / "run"), tmp_path / "run"
+  ckpt = workdir / "checkpoints"
+  half = ckpt / "4.orbax-checkpoint-tmp-1797400000000000"
+  (ckpt / "4").rename(half)
+  for p in half.rglob("commit_success.txt"):
+    p.unlink()
+  for _ in range(2):
+    assert same(run(cfg), straight[1])
+    assert steps(workdir) == [2, 4] and not (workdir / "broken_checkpoints").exists()
+
+
+KILLED_WORKER = """
+import os, signal, sys
+sys.path.insert(0, {here!r})
+import test_faults as t
+cfg = t.tiny_cfg({workdir!r}, "train.steps=6")
+batches = t.fake_batches(cfg)
+def killed(start):
+  for i, b in enumerate(batches(start)):
+    if start + i == 4:  # the step-4 save has just been started, asynchronously
+      os.kill(os.getpid(), signal.SIGKILL)
+    yield b
+t.trainer.train(cfg, "pretrain", batches=killed, stats=t.identity_stats(cfg), progress=False)
+"""
+
+
+def test_a_run_killed_during_a_save_resumes_and_finishes(tmp_path):
+  workdir = tmp_path / "run"
+  code = KILLED_WORKER.format(here=str(pathlib.Path(__file__).parent), workdir=str(workdir))
+  env = {**os.environ, "JAX_PLATFORMS": "cpu",
+         "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
+  p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                     timeout=600)
+  assert p.returncode == -9, p.stderr[-3000:]
+  assert 2 in steps(workdir)  # step 4 is there or not, whichever the kill left
+  for _ in range(2):
+    final = run(tiny_cfg(workdir, "train.steps=6"))
+    assert int(final.step) == 6 and steps(workdir)[-1] == 6
+  assert logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
+
+
+def test_a_resume_with_another_model_is_refused_and_touches_nothing(straight, tmp_path, capsys):
+  clone(straight, tmp_path / "run")
+  workdir, data = tmp_path / "run", tmp_path / "data"
+  (data / "pre" / "1.0.1").mkdir(parents=True)  # present: the refusal must not depend on data
+  (data / "pre" / "1.0.1" / "dataset_info.json").write_text("{}")
+  before = tree(workdir)
+  argv = ["pretrain", "--config", "tiny", "--workdir", str(workdir), "--data-dir", str(data),
+          "--dataset", "pre", "--set", "model.denoiser.depth=3", "train.steps=8"]
+  assert cli.main(argv) == 2
+  err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+  assert len(err) == 1 and "model.denoiser.depth is 2 there, 3 here" in err[0], err
+  assert "train.steps" not in err[0]  # only the keys that a resume may not change
+  assert tree(workdir) == before
