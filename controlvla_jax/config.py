@@ -32,6 +32,10 @@ class DataConfig:
   datasets: tuple[DatasetSpec, ...] = ()  # the mixture; every entry in DROID's schema
   image_key: str = "wrist_image_left"  # which observation/<camera> feeds the policy
   action_space: str = "relative_10d"  # "relative_10d" (paper) or "droid_7d" (DROID's own action)
+  # relative_10d's targets: "commanded" = action_dict/cartesian_position (the pose the controller
+  # was sent; docs/action_targets.md measures why), "observed" = the next observed pose.
+  action_target: str = "commanded"
+  normalization: str = "minmax"  # "minmax" (released: pos/gripper to [-1, 1], rotation as is) or "quantile"
   success_only: bool = True  # keep episodes whose file_path says "success", where metadata has it
   batch_size: int = 64  # global batch, split over all processes and devices
   shuffle_buffer: int = 10_000  # windows held for shuffling (per host)

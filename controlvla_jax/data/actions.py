@@ -103,3 +103,31 @@ def relative_to_absolute(current_pose: np.ndarray, rel_Tx10: np.ndarray, *,
   R = Rc @ rot6d_to_matrix(rel[..., 3:9])
   rot = matrix_to_euler_xyz(R) if rotation == "euler" else matrix_to_rot6d(R)
   return np.concatenate([pos, rot, rel[..., 9:10]], -1)
+
+
+def absolute_targets(current_proprio: np.ndarray, chunk_TxD: np.ndarray,
+                     action_space: str) -> np.ndarray:
+  """A chunk as absolute targets in the proprio representation, for the robot to execute as is.
+
+  Every action of a relative_10d chunk is relative to the pose of the observation it was
+  predicted from (the query frame), not to the pose at the time it executes; composing it with a
+  later pose would drift by however far the robot moved since the query. The server therefore
+  composes once, with the query's current pose.
+
+  Args:
+    current_proprio: [D] the query's current pose, unnormalized, as the robot sent it
+      (relative_10d: xyz + rot6d + gripper).
+    chunk_TxD: [T, D] unnormalized actions.
+  Returns:
+    float32 [T, D]: relative_10d -> xyz + rot6d + gripper command, absolute; droid_7d -> as is.
+  """
+  if dims(action_space) == 7:
+    return np.asarray(chunk_TxD, np.float32)
+  return relative_to_absolute(current_proprio, chunk_TxD, rotation="rot6d").astype(np.float32)
+
+
+def target_to_droid(target_10: np.ndarray) -> np.ndarray:
+  """[..., 10] absolute xyz + rot6d + gripper -> [..., 7] xyz + XYZ euler + gripper (DROID's)."""
+  t = np.asarray(target_10, np.float64)
+  euler = matrix_to_euler_xyz(rot6d_to_matrix(t[..., 3:9]))
+  return np.concatenate([t[..., :3], euler, t[..., 9:10]], -1)

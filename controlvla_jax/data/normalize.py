@@ -1,9 +1,15 @@
 """Normalization statistics: computed once (`controlvla stats`), stored as JSON next to the
 checkpoint, and applied by the same NumPy code in the input pipeline and in the policy server.
 
-Actions are mapped to [-1, 1] by their 1st/99th percentiles (the sampler clips to [-1, 1]);
-proprio is standardized by mean/std. Dimensions with (almost) no spread pass through unscaled,
-so a constant coordinate never becomes a division by zero.
+Two schemes (`NormStats.scheme`):
+  "minmax"    the released ControlVLA / UMI normalizer, the default: positions and the gripper
+              mapped from [min, max] to [-1, 1], rotations (the 6-D entries of relative_10d, which
+              already lie in [-1, 1]) passed through, for actions and proprio alike; nothing is
+              clipped, so every training target is reproduced exactly (a clipped target is a
+              motion the policy can never command: docs/action_targets.md measures it).
+  "quantile"  actions from their 1st/99th percentiles to [-1, 1], clipped; proprio standardized.
+Dimensions with (almost) no spread pass through, centred, so a constant coordinate never becomes
+a division by zero.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ class Stats:
   q01: np.ndarray
   q99: np.ndarray
   count: int = 0
+  min: np.ndarray | None = None  # None only in files written before min/max were kept
+  max: np.ndarray | None = None
 
   @classmethod
   def from_samples(cls, x_NxD: np.ndarray) -> "Stats":
@@ -33,18 +41,41 @@ class Stats:
     if not len(x):
       raise ValueError("cannot compute statistics of zero samples")
     q01, q99 = np.percentile(x, [1.0, 99.0], axis=0)
-    return cls(x.mean(0), x.std(0), q01, q99, len(x))
+    return cls(x.mean(0), x.std(0), q01, q99, len(x), x.min(0), x.max(0))
 
   def to_json(self) -> dict:
-    d = {k: np.asarray(getattr(self, k)).tolist() for k in ("mean", "std", "q01", "q99")}
+    keys = ("mean", "std", "q01", "q99") + (("min", "max") if self.min is not None else ())
+    d = {k: np.asarray(getattr(self, k)).tolist() for k in keys}
     return {**d, "count": int(self.count)}
 
   @classmethod
   def from_json(cls, d: dict) -> "Stats":
-    arrays = {k: np.asarray(d[k], np.float64) for k in ("mean", "std", "q01", "q99")}
+    keys = ("mean", "std", "q01", "q99") + (("min", "max") if "min" in d else ())
+    arrays = {k: np.asarray(d[k], np.float64) for k in keys}
     if len({a.shape for a in arrays.values()}) != 1:
       raise ValueError(f"inconsistent statistic shapes: { {k: a.shape for k, a in arrays.items()} }")
     return cls(**arrays, count=int(d.get("count", 0)))
+
+  def bounds(self, scheme: str) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) that map to -1 and 1."""
+    if scheme == "quantile":
+      return self.q01, self.q99
+    if self.min is None:
+      raise ValueError("these statistics have no min/max (written by an older version): "
+                       "recompute them with `controlvla stats`, or use the quantile scheme")
+    return self.min, self.max
+
+
+def _affine(stats: Stats, scheme: str, keep) -> tuple[np.ndarray, np.ndarray]:
+  """(mid, half-span) per dimension; `keep` [D] bool dims pass through (mid 0, half 1)."""
+  lo, hi = stats.bounds(scheme)
+  flat = (hi - lo) <= _EPS
+  mid = np.where(keep, 0.0, (hi + lo) / 2)
+  half = np.where(keep | flat, 1.0, (hi - lo) / 2)
+  return mid, half
+
+
+SCHEMES = ("minmax", "quantile")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,25 +85,38 @@ class NormStats:
   actions: Stats
   proprio: Stats
   action_space: str = "relative_10d"
+  scheme: str = "minmax"  # see the module docstring
+
+  def __post_init__(self):
+    if self.scheme not in SCHEMES:
+      raise ValueError(f"unknown normalization scheme {self.scheme!r}; expected one of {SCHEMES}")
+
+  def _rotation_dims(self, d: int) -> np.ndarray:
+    """relative_10d's 6-D rotation entries (3..8) are left as they are."""
+    keep = np.zeros(d, bool)
+    if self.action_space == "relative_10d" and self.scheme == "minmax":
+      keep[3:9] = True
+    return keep
 
   def normalize_actions(self, a: np.ndarray) -> np.ndarray:
-    lo, hi = self.actions.q01, self.actions.q99
-    span = np.where(hi - lo > _EPS, hi - lo, 2.0)
-    mid = np.where(hi - lo > _EPS, (hi + lo) / 2, 0.0)
-    return np.clip(2.0 * (a - mid) / span, -1.0, 1.0).astype(np.float32)
+    mid, half = _affine(self.actions, self.scheme, self._rotation_dims(len(self.actions.mean)))
+    out = (np.asarray(a, np.float64) - mid) / half
+    return (np.clip(out, -1.0, 1.0) if self.scheme == "quantile" else out).astype(np.float32)
 
   def unnormalize_actions(self, a: np.ndarray) -> np.ndarray:
-    lo, hi = self.actions.q01, self.actions.q99
-    span = np.where(hi - lo > _EPS, hi - lo, 2.0)
-    mid = np.where(hi - lo > _EPS, (hi + lo) / 2, 0.0)
-    return (np.asarray(a, np.float64) * span / 2.0 + mid).astype(np.float32)
+    mid, half = _affine(self.actions, self.scheme, self._rotation_dims(len(self.actions.mean)))
+    return (np.asarray(a, np.float64) * half + mid).astype(np.float32)
 
   def normalize_proprio(self, p: np.ndarray) -> np.ndarray:
-    std = np.where(self.proprio.std > _EPS, self.proprio.std, 1.0)
-    return ((p - self.proprio.mean) / std).astype(np.float32)
+    if self.scheme == "quantile":
+      std = np.where(self.proprio.std > _EPS, self.proprio.std, 1.0)
+      return ((p - self.proprio.mean) / std).astype(np.float32)
+    mid, half = _affine(self.proprio, self.scheme, self._rotation_dims(len(self.proprio.mean)))
+    return ((np.asarray(p, np.float64) - mid) / half).astype(np.float32)
 
   def to_json(self) -> dict:
-    return {"action_space": self.action_space, "actions": self.actions.to_json(),
+    return {"action_space": self.action_space, "scheme": self.scheme,
+            "actions": self.actions.to_json(),
             "proprio": self.proprio.to_json()}
 
   @classmethod
@@ -80,8 +124,9 @@ class NormStats:
     missing = {"actions", "proprio"} - set(d)
     if missing:
       raise ValueError(f"norm statistics lack {sorted(missing)}")
+    # Files written before schemes existed hold quantile-normalized policies.
     return cls(Stats.from_json(d["actions"]), Stats.from_json(d["proprio"]),
-               d.get("action_space", "relative_10d"))
+               d.get("action_space", "relative_10d"), d.get("scheme", "quantile"))
 
   def save(self, path: str | pathlib.Path) -> None:
     path = pathlib.Path(path)

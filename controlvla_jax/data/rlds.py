@@ -3,6 +3,8 @@
 Each episode comes out in one internal layout, time-major, with images still JPEG-encoded (they
 are decoded per window, after shuffling, so the shuffle buffer holds bytes, not pixels):
   image [T] string, pose [T, 6] f64 (cartesian_position), gripper [T, 1] f64, action [T, 7] f64,
+  target [T, 6] f64 (action_dict/cartesian_position, the commanded pose; zeros where the
+  dataset has no action_dict),
   instructions [3] string (the first step's three instructions), file_path string,
   masks [T, N, H, W] uint8 (only when masks are read), end bool (the end-of-epoch marker).
 Only the features the pipeline needs are parsed, so DROID's two exterior cameras cost no decoding.
@@ -93,7 +95,10 @@ def read_episodes(builder, files: list, *, image_key: str, num_objects: int, tra
     ep = features.deserialize_example(serialized, decoders=decoders)
     steps, obs = ep["steps"], ep["steps"]["observation"]
     first = lambda k: tf.concat([steps[k][:1], [""]], 0)[0] if k in steps else tf.constant("")
-    out = {"image": obs[image_key], "pose": obs["cartesian_position"],
+    pose = obs["cartesian_position"]
+    target = steps["action_dict"]["cartesian_position"] if "action_dict" in steps else \
+        tf.zeros_like(pose)
+    out = {"image": obs[image_key], "pose": pose, "target": target,
            "gripper": obs["gripper_position"], "action": steps["action"],
            "instructions": tf.stack([first(k) for k in droid.INSTRUCTION_KEYS]),
            "file_path": ep.get("episode_metadata", {}).get("file_path", tf.constant("")),
@@ -118,6 +123,9 @@ def _subset(features, image_key: str, num_objects: int):
   obs_keys += ["object_masks"] if num_objects else []
   sub = {"observation": tfds.features.FeaturesDict({k: steps["observation"][k] for k in obs_keys}),
          "action": steps["action"], **{k: steps[k] for k in droid.INSTRUCTION_KEYS if k in steps}}
+  if "action_dict" in steps and "cartesian_position" in steps["action_dict"]:
+    sub["action_dict"] = tfds.features.FeaturesDict(
+        {"cartesian_position": steps["action_dict"]["cartesian_position"]})
   out = {"steps": tfds.features.Dataset(sub)}
   meta = features["episode_metadata"] if "episode_metadata" in features else {}
   if "file_path" in meta:

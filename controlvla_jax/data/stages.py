@@ -11,7 +11,7 @@ import numpy as np
 
 from controlvla_jax.data import actions, droid, frames, rlds, summary, windows
 
-_IN = ("image", "pose", "gripper", "action", "instructions", "file_path", "end")
+_IN = ("image", "pose", "target", "gripper", "action", "instructions", "file_path", "end")
 
 
 class EpisodeStage:
@@ -21,8 +21,9 @@ class EpisodeStage:
     self.cfg, self.source, self.summary, self.train = cfg, source, counts, train
     self.rng = np.random.default_rng(seed)  # instruction choice and per-window augmentation seeds
 
-  def __call__(self, image, pose, gripper, action, instructions, file_path, end, *masks) -> list:
-    ep = {"image": image, "pose": pose, "gripper": gripper, "action": action,
+  def __call__(self, image, pose, target, gripper, action, instructions, file_path, end,
+               *masks) -> list:
+    ep = {"image": image, "pose": pose, "target": target, "gripper": gripper, "action": action,
           "file_path": file_path.decode()}
     if masks:  # packed 8 pixels to a byte along W: an eighth of the bytes through the shuffle
       ep["masks"] = np.packbits(masks[0], axis=-1)
@@ -37,7 +38,8 @@ class EpisodeStage:
       ep = {k: v if k == "file_path" else v[:0] for k, v in ep.items()}
     m = self.cfg.model
     w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
-                             action_space=self.cfg.data.action_space)
+                             action_space=self.cfg.data.action_space,
+                             action_target=self.cfg.data.action_target)
     n = len(w["step"])
     if not end:
       self.summary.episode(reason, n)

@@ -20,6 +20,7 @@ class Accumulator:
 
   def __init__(self, dim: int, reservoir: int = 2_000_000, seed: int = 0):
     self.count, self.mean, self.m2 = 0, np.zeros(dim), np.zeros(dim)
+    self.low, self.high = np.full(dim, np.inf), np.full(dim, -np.inf)
     self.cap, self.rng = reservoir, np.random.default_rng(seed)
     self._chunks, self._kept = [np.empty((0, dim))], 0  # filling; one array once full
 
@@ -35,6 +36,7 @@ class Accumulator:
     if not len(x):
       return
     n, mean = len(x), x.mean(0)
+    self.low, self.high = np.minimum(self.low, x.min(0)), np.maximum(self.high, x.max(0))
     delta, total = mean - self.mean, self.count + n
     self.m2 += ((x - mean) ** 2).sum(0) + delta**2 * self.count * n / total
     self.mean += delta * n / total
@@ -54,7 +56,8 @@ class Accumulator:
     if not self.count:
       raise ValueError("cannot compute statistics of zero samples")
     q01, q99 = np.percentile(self.sample, [1.0, 99.0], axis=0)
-    return normalize.Stats(self.mean.copy(), np.sqrt(self.m2 / self.count), q01, q99, self.count)
+    return normalize.Stats(self.mean.copy(), np.sqrt(self.m2 / self.count), q01, q99, self.count,
+                           self.low.copy(), self.high.copy())
 
 
 def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: int = 1,
@@ -85,4 +88,5 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
       bar.update(min(sum(s.episodes_read for s in summaries), bar.total) - bar.n)
       bar.set_postfix(windows=prop.count, refresh=False)
     bar.update(bar.total - bar.n)  # unreadable episodes never arrive; the pass is complete
-  return normalize.NormStats(acts.stats(), prop.stats(), cfg.data.action_space)
+  return normalize.NormStats(acts.stats(), prop.stats(), cfg.data.action_space,
+                             cfg.data.normalization)

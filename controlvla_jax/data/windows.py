@@ -1,14 +1,20 @@
 """Windows of one episode: T_o past frames and T_a future actions around each decision step t.
 
-Index rules (T steps, T_o, T_a; o = 1 for relative_10d, 0 for droid_7d):
-  decision steps      t = 0 .. T-1-o (relative_10d needs the next pose, so its last step has none)
+Index rules (T steps, T_o, T_a; o = 1 for relative_10d with observed targets, else 0):
+  decision steps      t = 0 .. T-1-o
   observation frames  max(t - T_o + 1 + i, 0), i = 0 .. T_o-1 (the first frame repeats at the start)
   action k            source step j = t + k, padded where j > T-1-o and then repeating the last
                       real action, so the loss can mask it (`action_is_pad`)
-relative_10d's action k is the pose of step j + 1 (the NEXT observation's cartesian_position:
-the pose the robot reached, measured by the same sensor as proprio and present in every dataset
-of the schema, where action_dict may be zero-filled) seen from the pose at t, with the commanded
-gripper position action[j, 6]; droid_7d's action k is DROID's raw action[j].
+relative_10d's action k is a target pose seen from the pose at t, with the commanded gripper
+position action[j, 6]. Which target, `action_target`:
+  "commanded"  action_dict/cartesian_position[j], the pose the controller was sent at step j.
+               A position controller lags its target (Meta-World's mocap weld, a real arm's
+               impedance controller), so the pose reached at j + 1 falls short of it; policies
+               that command reached poses undershoot, and the error compounds
+               (docs/action_targets.md measures it).
+  "observed"   cartesian_position[j + 1], the next observed pose (for datasets whose action_dict
+               is zero-filled).
+droid_7d's action k is DROID's raw action[j].
 """
 
 from __future__ import annotations
@@ -18,8 +24,14 @@ import numpy as np
 from controlvla_jax.data import actions
 
 
-def target_offset(action_space: str) -> int:
-  return 1 if actions.dims(action_space) == 10 else 0
+TARGETS = ("commanded", "observed")
+
+
+def target_offset(action_space: str, action_target: str = "commanded") -> int:
+  """1 where the last step has no target (observed next poses), else 0."""
+  if action_target not in TARGETS:
+    raise ValueError(f"unknown action_target {action_target!r}; expected one of {TARGETS}")
+  return 1 if actions.dims(action_space) == 10 and action_target == "observed" else 0
 
 
 def indices(T: int, obs_horizon: int, action_horizon: int, offset: int):
@@ -36,26 +48,40 @@ def indices(T: int, obs_horizon: int, action_horizon: int, offset: int):
   return t, obs_idx, np.minimum(j, last), j > last
 
 
-def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_space: str) -> dict:
+def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_space: str,
+                 action_target: str = "commanded") -> dict:
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
   Args:
-    ep: the internal layout (rlds.py): image [T] bytes, pose [T, 6], gripper [T, 1],
-      action [T, 7], and masks [T, N, H, W] when present.
+    ep: the internal layout (rlds.py): image [T] bytes, pose [T, 6], target [T, 6] (for
+      commanded targets), gripper [T, 1], action [T, 7], and masks [T, N, H, W] when present.
   Returns:
     image [W, T_o] bytes, proprio f32 [W, T_o, D], actions f32 [W, T_a, D],
     action_is_pad bool [W, T_a], step int32 [W], and masks uint8 [W, T_o, N, H, W] when present.
   """
   T = len(ep["pose"])
-  t, obs_idx, act_idx, pad = indices(T, obs_horizon, action_horizon, target_offset(action_space))
+  offset = target_offset(action_space, action_target)
+  t, obs_idx, act_idx, pad = indices(T, obs_horizon, action_horizon, offset)
   proprio = actions.proprio(ep["pose"], ep["gripper"], action_space)
   if actions.dims(action_space) == 7:
     chunk = ep["action"][act_idx]
   else:
-    chunk = actions.relative_10d(ep["pose"][t][:, None], ep["pose"][act_idx + 1],
+    goal = target_poses(ep, action_target)
+    chunk = actions.relative_10d(ep["pose"][t][:, None], goal[act_idx + offset],
                                  ep["action"][act_idx, 6:7])
   out = {"image": ep["image"][obs_idx], "proprio": proprio[obs_idx].astype(np.float32),
          "actions": chunk.astype(np.float32), "action_is_pad": pad, "step": t.astype(np.int32)}
   if "masks" in ep:
     out["masks"] = ep["masks"][obs_idx]
   return out
+
+
+def target_poses(ep: dict, action_target: str) -> np.ndarray:
+  """[T, 6] poses whose step-j entry (observed: j + 1) is action j's target."""
+  if action_target == "observed":
+    return ep["pose"]
+  target = ep.get("target")
+  if target is None or (len(target) and not np.any(target)):
+    raise ValueError("data.action_target='commanded' needs action_dict/cartesian_position, which "
+                     "this episode lacks (or holds only zeros): set data.action_target=observed")
+  return target

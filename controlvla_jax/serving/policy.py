@@ -19,6 +19,7 @@ from flax import nnx
 
 from controlvla_jax import types
 from controlvla_jax.data import frames
+from controlvla_jax.data.actions import SPACES, absolute_targets
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.models.config import PolicyConfig
 from controlvla_jax.serving import validate
@@ -29,8 +30,10 @@ EmbedFn = Callable[[list[str]], np.ndarray]  # N instructions -> float32 [N, D_t
 def identity_norm_stats(cfg: PolicyConfig) -> NormStats:
   """Statistics that leave proprio and actions as they are (for a randomly initialized policy)."""
   def stats(d: int) -> Stats:
-    return Stats(mean=np.zeros(d), std=np.ones(d), q01=-np.ones(d), q99=np.ones(d))
-  return NormStats(actions=stats(cfg.action_dim), proprio=stats(cfg.proprio_dim))
+    return Stats(mean=np.zeros(d), std=np.ones(d), q01=-np.ones(d), q99=np.ones(d),
+                 min=-np.ones(d), max=np.ones(d))
+  space = {d: name for name, d in SPACES.items()}[cfg.action_dim]
+  return NormStats(actions=stats(cfg.action_dim), proprio=stats(cfg.proprio_dim), action_space=space)
 
 
 def hash_embedder(text_dim: int) -> EmbedFn:
@@ -88,19 +91,22 @@ class ServingPolicy:
     return {"obs_horizon": self.cfg.obs_horizon, "action_horizon": self.cfg.action_horizon,
             "action_dim": self.cfg.action_dim, "image_size": [s, s],
             "proprio_dim": self.cfg.proprio_dim, "num_objects": self.cfg.num_objects,
-            "uses_object_branch": self.cfg.object_branch, "model": self.model_name}
+            "uses_object_branch": self.cfg.object_branch, "model": self.model_name,
+            "action_space": self.norm_stats.action_space}
 
   def prepare(self, observation: Any) -> dict[str, Any]:
     """Validates, resizes and normalizes one observation (thread-safe; raises ObservationError)."""
     obs = validate.check_observation(observation, self.cfg)
     proprio = self.norm_stats.normalize_proprio(obs["proprio"])
+    current = np.asarray(obs["proprio"][-1], np.float64)  # the query pose, for `targets`
     if "object_prompt" in obs:  # the frames wait for their masks (`with_masks`)
       return {"raw_image": obs["image"], "proprio": proprio, "instruction": obs["instruction"],
-              "object_prompt": obs["object_prompt"], "episode_start": obs["episode_start"]}
+              "object_prompt": obs["object_prompt"], "episode_start": obs["episode_start"],
+              "current_pose": current}
     image, masks = frames.eval_transform(obs["image"], obs.get("object_masks"),
                                          self.cfg.vision.image_size, self.crop_scale)
     return {"image": image, "proprio": proprio, "object_masks": masks,
-            "instruction": obs["instruction"]}
+            "instruction": obs["instruction"], "current_pose": current}
 
   def with_masks(self, prepared: dict[str, Any], masks: np.ndarray) -> dict[str, Any]:
     """A prompted `prepare` result completed with the tracker's uint8 [T_o, N, H, W] masks."""
@@ -111,7 +117,11 @@ class ServingPolicy:
     image, masks = frames.eval_transform(image, masks, self.cfg.vision.image_size,
                                          self.crop_scale)
     return {"image": image, "proprio": prepared["proprio"], "object_masks": masks,
-            "instruction": prepared["instruction"]}
+            "instruction": prepared["instruction"], "current_pose": prepared["current_pose"]}
+
+  def targets(self, prepared: dict[str, Any], actions: np.ndarray) -> np.ndarray:
+    """`infer`'s chunk as absolute targets composed with the query pose (actions.absolute_targets)."""
+    return absolute_targets(prepared["current_pose"], actions, self.norm_stats.action_space)
 
   def _embed(self, instruction: str) -> np.ndarray:
     if instruction in self._embeddings:

@@ -142,14 +142,14 @@ class PolicyServer:
       prepared = self.policy.with_masks(prepared, masks)
       timing["track_ms"] = (time.perf_counter() - start) * 1e3
     actions, timing["infer_ms"] = self.policy.infer(prepared, seed)
-    return actions, timing
+    return {"actions": actions, "targets": self.policy.targets(prepared, actions)}, timing
 
   async def _answer(self, message: bytes, start: float, state: _Connection) -> bytes:
     prepared, seed = await asyncio.to_thread(self._decode, message)
     loop = asyncio.get_running_loop()
-    actions, timing = await loop.run_in_executor(self._executor, self._infer, prepared, seed, state)
+    reply, timing = await loop.run_in_executor(self._executor, self._infer, prepared, seed, state)
     timing["server_ms"] = (time.perf_counter() - start) * 1e3
-    return wire.pack({"actions": actions, "timing": timing})
+    return wire.pack({**reply, "timing": timing})
 
   async def serve(self, stop: asyncio.Event, on_ready: Callable[[int], None] | None = None) -> None:
     """Listens until `stop` is set, then closes every connection (code 1001) and returns.

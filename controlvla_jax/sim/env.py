@@ -95,7 +95,8 @@ class MetaWorldEnv:
     self.masks = sim_masks.SimMaskProvider(self.model, self.data, self.cameras, camera)
     self.masks.start(None, self.object_names)
     self.action_scale = float(self._env.action_scale)
-    self.max_steps = int(max_steps or self._env.max_path_length)
+    # Meta-World refuses to step past its own max_path_length (500): that caps every limit.
+    self.max_steps = min(int(max_steps or self._env.max_path_length), self._env.max_path_length)
     self._expert = policies.ENV_POLICY_MAP[task]()
     self._qpos = np.array([self.model.joint(j).qposadr[0] for j in ARM_JOINTS])
     self._next_seed, self.episode_seed, self.steps = seed, None, 0

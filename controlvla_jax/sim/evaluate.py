@@ -17,6 +17,9 @@ import numpy as np
 from controlvla_jax.data import actions as actions_lib
 
 EVAL_SEED_OFFSET = 1_000_000  # demo seeds are small; evaluation layouts start here
+# Chunk execution in simulation: the env waits for the policy, so no action is skipped for latency
+# (offset 0); COUNT actions of each chunk run before the next query (docs/action_targets.md).
+OFFSET, COUNT = 0, 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,11 +59,14 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
   return max(0.0, centre - half), min(1.0, centre + half)
 
 
+_BLANK = np.zeros((1, 1, 3), np.uint8)  # the frame of an env that renders no image (replays)
+
+
 def frame_for_policy(obs: dict, image_key: str, action_space: str, instruction: str,
                      with_masks: bool) -> dict:
   """One env observation -> the per-step frame the broker sends (unnormalized proprio)."""
   frame = {
-      "image": obs[image_key],
+      "image": obs[image_key] if image_key in obs else _BLANK,
       "proprio": actions_lib.proprio(obs["cartesian_position"], obs["gripper_position"],
                                      action_space).astype(np.float32),
       "instruction": instruction,
@@ -70,11 +76,12 @@ def frame_for_policy(obs: dict, image_key: str, action_space: str, instruction: 
   return frame
 
 
-def to_target(obs: dict, action: np.ndarray, action_space: str) -> np.ndarray:
-  """A policy action -> the env's DROID-style absolute target [7]."""
+def to_target(action: np.ndarray, action_space: str) -> np.ndarray:
+  """What the broker hands out (an absolute target, see `actions.absolute_targets`) -> the env's
+  DROID-style absolute target [7]: xyz, XYZ euler, gripper."""
   if action_space == "droid_7d":
     return np.asarray(action, np.float64)
-  return actions_lib.relative_to_absolute(obs["cartesian_position"], np.asarray(action)[None])[0]
+  return actions_lib.target_to_droid(action)
 
 
 def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_masks: bool,
@@ -84,9 +91,10 @@ def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_ma
   frames, success, steps = [], False, 0
   for steps in range(1, env.max_steps + 1):
     if video_path is not None:
-      frames.append(np.concatenate([obs["wrist_image_left"], obs["exterior_image_1_left"]], 1))
+      frames.append(np.concatenate([obs[k] for k in ("wrist_image_left", "exterior_image_1_left")
+                                    if k in obs], 1))
     action = broker.act(frame_for_policy(obs, image_key, action_space, env.instruction, with_masks))
-    result = env.step_target(to_target(obs, action, action_space))
+    result = env.step_target(to_target(action, action_space))
     obs = result.obs
     if result.success:
       success = True
@@ -101,7 +109,8 @@ def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_ma
 
 def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV",
              image_size: int | None = None, seed: int = 0, max_steps: int | None = None,
-             video_dir: str | None = None, num_videos: int = 2, offset: int = 3, count: int = 5,
+             video_dir: str | None = None, num_videos: int = 2, offset: int = OFFSET,
+             count: int = COUNT,
              progress: bool = True) -> EvalResult:
   """`trials` rollouts of the run's newest policy on held-out layouts of `task`."""
   from tqdm import tqdm

@@ -59,10 +59,15 @@ def static_episode() -> dict:
                   "lab/success/2024-01-02/static/trajectory.h5", ("", "open the drawer", ""))
 
 
+def commanded_poses(pose: np.ndarray) -> np.ndarray:
+  """A controller's targets: a little ahead of every observed pose (a position controller lags)."""
+  return pose + 0.01 * (1 + np.arange(len(pose), dtype=np.float64))[:, None]
+
+
 def _episode(frames, pose, gripper, action, masks, path, texts) -> dict:
   steps = {"observation": {"wrist_image_left": np.asarray(frames), "cartesian_position": pose,
                            "gripper_position": gripper, "object_masks": masks},
-           "action": action}
+           "action": action, "action_dict": {"cartesian_position": commanded_poses(pose)}}
   steps.update(zip(("language_instruction", "language_instruction_2", "language_instruction_3"), texts))
   return {"steps": steps, "episode_metadata": {"file_path": path}}
 
@@ -128,7 +133,8 @@ def wide_stats(action_space: str) -> normalize.NormStats:
   d = actions.dims(action_space)
   return normalize.NormStats(
       normalize.Stats(np.zeros(d), np.ones(d), np.full(d, -1000.0), np.full(d, 1000.0)),
-      normalize.Stats(np.zeros(d), np.ones(d), np.full(d, -1.0), np.ones(d)), action_space)
+      normalize.Stats(np.zeros(d), np.ones(d), np.full(d, -1.0), np.ones(d)), action_space,
+      scheme="quantile")
 
 
 def fake_embed(calls: list | None = None, dim: int = 8):

@@ -50,7 +50,7 @@ def test_stats_command_reads_droid(droid_dir, tmp_path):
                    "--no-progress"]) == 0
   stats = normalize.NormStats.load(out)
   assert stats.action_space == "relative_10d" and stats.actions.mean.shape == (10,)
-  assert stats.proprio.count == 2 * (T - 1)  # the failure episode is filtered out
+  assert stats.proprio.count == 2 * T  # the failure episode is filtered out; commanded targets: every step
   assert cli.main(["stats", "--data-dir", str(droid_dir), "--dataset", "droid:1.0.1", "--out", str(out),
                    "--action-space", "droid_7d", "--set", "data.success_only=False", "--no-progress"]) == 0
   stats = normalize.NormStats.load(out)

@@ -15,7 +15,7 @@ def test_host_shards_are_disjoint_and_cover_the_data(make_cfg, helpers):
     shards = [set(helpers.windows_by_key(cfg, process_index=i, process_count=count)) for i in range(2)]
     assert all(shards) and not shards[0] & shards[1]
     assert shards[0] | shards[1] == everything
-  assert len(everything) == 6 + 4  # moving: T=7 -> 6 windows; static: T=5 -> 4
+  assert len(everything) == 7 + 5  # one window per step (commanded targets): T = 7 and 5
 
 
 def test_a_host_without_usable_episodes_says_so(make_cfg):

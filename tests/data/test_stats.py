@@ -13,7 +13,7 @@ def _expected(episodes, space, T_a=4):
     o = ep["steps"]["observation"]
     pose, grip, act = o["cartesian_position"], o["gripper_position"], ep["steps"]["action"]
     T = len(pose)
-    last = T - 1 - (space == "relative_10d")
+    last = T - 1  # commanded targets: every step is a decision step
     for t in range(last + 1):
       prop.append(actions.proprio(pose[t], grip[t], space))
       for k in range(T_a):
@@ -23,7 +23,8 @@ def _expected(episodes, space, T_a=4):
         if space == "droid_7d":
           acts.append(act[j])
         else:
-          acts.append(actions.relative_10d(pose[t], pose[j + 1][None], act[j, 6:7][None])[0])
+          goal = ep["steps"]["action_dict"]["cartesian_position"]
+          acts.append(actions.relative_10d(pose[t], goal[j][None], act[j, 6:7][None])[0])
   return np.array(acts), np.array(prop)
 
 
@@ -37,6 +38,8 @@ def test_stats_match_numpy(make_cfg, episodes, space, tmp_path):
     np.testing.assert_allclose(s.std, x.std(0), rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(s.q01, np.percentile(x, 1, axis=0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(s.q99, np.percentile(x, 99, axis=0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.min, x.min(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.max, x.max(0), rtol=1e-5, atol=1e-6)
   assert got.action_space == space
   got.save(tmp_path / "norm_stats.json")
   back = normalize.NormStats.load(tmp_path / "norm_stats.json")

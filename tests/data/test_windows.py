@@ -39,10 +39,30 @@ def test_droid_7d_windows(make_cfg, episodes):
     assert w["action_is_pad"].tolist() == [bool(p) for p in pad]
 
 
-def test_relative_10d_windows(make_cfg, episodes):
+def test_relative_10d_windows_aim_at_the_commanded_poses(make_cfg, episodes):
   ep = episodes["moving"]["steps"]
   pose, act = ep["observation"]["cartesian_position"], ep["action"]
+  goal = ep["action_dict"]["cartesian_position"]
   got = {step: w for (path, step), w in _windows(make_cfg("relative_10d")).items() if path == MOVING}
+  assert sorted(got) == list(range(7))  # a commanded target exists at every step
+  for t in (0, 2, 6):
+    w = got[t]
+    for k in range(4):
+      j = min(t + k, 6)  # source step; its target is the pose commanded there
+      expected = actions.relative_10d(pose[t], goal[j][None], act[j, 6:7][None])[0]
+      np.testing.assert_allclose(w["actions"][k], expected, rtol=1e-5, atol=1e-6)
+    assert w["action_is_pad"].tolist() == [t + k > 6 for k in range(4)]
+  np.testing.assert_allclose(got[0]["actions"][0, :3], _rel_pos(pose[0], goal[0]), atol=1e-6)
+  cur = got[2]["proprio"][-1]
+  np.testing.assert_allclose(cur[:3], pose[2, :3], rtol=1e-6)
+  np.testing.assert_allclose(cur[9], ep["observation"]["gripper_position"][2, 0], rtol=1e-6)
+
+
+def test_relative_10d_windows_with_observed_targets(make_cfg, episodes):
+  ep = episodes["moving"]["steps"]
+  pose, act = ep["observation"]["cartesian_position"], ep["action"]
+  cfg = make_cfg("relative_10d", action_target="observed")
+  got = {step: w for (path, step), w in _windows(cfg).items() if path == MOVING}
   assert sorted(got) == list(range(6))  # the last step has no next pose to aim at
   for t in (0, 2, 5):
     w = got[t]
@@ -51,10 +71,16 @@ def test_relative_10d_windows(make_cfg, episodes):
       expected = actions.relative_10d(pose[t], pose[j + 1][None], act[j, 6:7][None])[0]
       np.testing.assert_allclose(w["actions"][k], expected, rtol=1e-5, atol=1e-6)
     assert w["action_is_pad"].tolist() == [t + k > 5 for k in range(4)]
-  np.testing.assert_allclose(got[0]["actions"][0, :3], _rel_pos(pose[0], pose[1]), atol=1e-6)
-  cur = got[2]["proprio"][-1]
-  np.testing.assert_allclose(cur[:3], pose[2, :3], rtol=1e-6)
-  np.testing.assert_allclose(cur[9], ep["observation"]["gripper_position"][2, 0], rtol=1e-6)
+
+
+def test_commanded_targets_need_the_commanded_pose():
+  ep = {"pose": np.zeros((3, 6)), "gripper": np.zeros((3, 1)), "action": np.zeros((3, 7)),
+        "target": np.zeros((3, 6)), "image": np.zeros(3, object)}
+  with pytest.raises(ValueError, match="action_target=observed"):
+    windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d")
+  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d",
+                           action_target="observed")
+  assert len(w["step"]) == 2
 
 
 def _rel_pos(cur, tgt):

@@ -27,6 +27,6 @@ def test_broker_executes_actions_3_to_7_of_each_chunk_then_requeries(server, mak
     assert broker.num_queries == 3  # at steps 0, 5 and 10
     for k, step in enumerate((0, 5, 10)):
       history = [frames[max(step - 1, 0)], frames[step]]  # the first frame stands in for step -1
-      chunk = client.infer(_stack(history), seed=100 + k)["actions"]
+      chunk = client.infer(_stack(history), seed=100 + k)["targets"]  # composed with the query pose
       for j in range(min(5, 12 - step)):
         np.testing.assert_array_equal(executed[step + j], chunk[3 + j])

@@ -17,9 +17,10 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   exp = config_lib.ExperimentConfig(model=cfg, task="put the cube in the bowl")
   model = exp.model.create(jax.random.key(3))
   stats = serving_policy.identity_norm_stats(exp.model)
-  # Actions mapped to [0, 10], so the reply shows that the run's statistics were applied.
+  # Positions and gripper mapped to [0, 10], so the reply shows that the run's statistics were
+  # applied (rotation entries pass through the released normalizer).
   stats = dataclasses.replace(stats, actions=dataclasses.replace(
-      stats.actions, q01=np.zeros(10), q99=np.full(10, 10.0)))
+      stats.actions, min=np.zeros(10), max=np.full(10, 10.0)))
   checkpoints.write_run_metadata(tmp_path, exp, "pretrain", stats)
   mngr = checkpoints.manager(tmp_path)
   checkpoints.save(mngr, 7, {"step": np.zeros(())}, nnx.state(model))
@@ -35,5 +36,7 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   prepared = policy.prepare({"image": fake.image[0], "proprio": fake.proprio[0],
                              "object_masks": fake.object_masks[0], "instruction": exp.task})
   actions, _ = policy.infer(prepared, seed=0)
-  assert actions.shape == (16, 10) and 0 <= actions.min() and actions.max() <= 10
-  assert actions.max() > 1.5  # unnormalized by the run's statistics, not left in [-1, 1]
+  scaled = actions[:, [0, 1, 2, 9]]
+  assert actions.shape == (16, 10) and 0 <= scaled.min() and scaled.max() <= 10
+  assert scaled.max() > 1.5  # unnormalized by the run's statistics, not left in [-1, 1]
+  assert np.abs(actions[:, 3:9]).max() <= 1.0  # rotations as the model gave them

@@ -19,7 +19,7 @@ class BlockingPolicy:
   """
 
   def __init__(self, inner):
-    self.metadata, self.prepare = inner.metadata, inner.prepare
+    self.metadata, self.prepare, self.targets = inner.metadata, inner.prepare, inner.targets
     self._inner = inner
     self.entered, self.release, self.done = threading.Event(), threading.Event(), threading.Event()
 

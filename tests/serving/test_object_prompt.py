@@ -43,6 +43,7 @@ class Recording:
 
   def __init__(self, inner):
     self.metadata, self.prepare, self.with_masks = inner.metadata, inner.prepare, inner.with_masks
+    self.targets = inner.targets
     self._inner, self.seen = inner, []
 
   def infer(self, prepared, seed):

@@ -6,7 +6,7 @@ import http.client
 import numpy as np
 
 from controlvla_client import PolicyClient
-from controlvla_jax.data import frames
+from controlvla_jax.data import actions as actions_lib, frames
 
 
 def test_metadata_matches_the_config(server, cfg):
@@ -15,7 +15,7 @@ def test_metadata_matches_the_config(server, cfg):
         "obs_horizon": cfg.obs_horizon, "action_horizon": cfg.action_horizon,
         "action_dim": cfg.action_dim, "image_size": [cfg.vision.image_size] * 2,
         "proprio_dim": cfg.proprio_dim, "num_objects": cfg.objects.num_objects,
-        "uses_object_branch": True, "model": "tiny"}
+        "uses_object_branch": True, "model": "tiny", "action_space": "relative_10d"}
 
 
 def test_round_trip_gives_an_unnormalized_float32_chunk(server, cfg, make_obs):
@@ -26,6 +26,16 @@ def test_round_trip_gives_an_unnormalized_float32_chunk(server, cfg, make_obs):
   # Identity statistics: the sampler clips to [-1, 1], so the unnormalized actions stay there.
   assert np.isfinite(actions).all() and np.abs(actions).max() <= 1.0 + 1e-6
   assert 0 < reply["timing"]["infer_ms"] <= reply["timing"]["server_ms"]
+
+
+def test_targets_are_the_actions_composed_with_the_query_pose(server, make_obs):
+  obs = make_obs()
+  obs["proprio"][-1] = [0.4, -0.1, 0.3, 1, 0, 0, 0, 0, -1, 0.5]  # a pose in front, tool down
+  with PolicyClient(server.url) as client:
+    reply = client.infer(obs, seed=1)
+  want = actions_lib.relative_to_absolute(obs["proprio"][-1], reply["actions"], rotation="rot6d")
+  np.testing.assert_allclose(reply["targets"], want, rtol=1e-5, atol=1e-6)
+  assert not np.allclose(reply["targets"], reply["actions"])
 
 
 def test_same_seed_same_actions_other_seed_other_actions(server, make_obs):

@@ -1,11 +1,19 @@
 """Hands a chunk-predicting policy's actions out one control step at a time.
 
-The policy predicts T_a actions per query, the first for the moment of the observation. By the time
-a reply is back the robot has moved on, so the broker skips `offset` actions and executes the next
-`count` (with the defaults, actions[3:8] of a 16-step chunk), then queries again with the latest
-T_o frames. With `ensemble_decay` set it instead averages, for each step, every received chunk
-that covers it, weighting the i-th oldest prediction by exp(-decay * i) (ACT's temporal ensemble);
+The policy predicts T_a actions per query, the first for the moment of the observation. The
+broker executes `count` of them starting at `offset`, then queries again with the latest T_o
+frames. `offset` is the number of control steps that pass between taking the observation and
+the reply arriving: 0 where the robot waits for the policy (a simulation does), about
+latency x control rate on a robot that keeps moving (3 at 10 Hz for ~300 ms, Diffusion Policy's
+real-robot setting); skipping actions the robot never waited for throws away the ones meant for
+now. With `ensemble_decay` set it instead averages, for each step, every received chunk that
+covers it, weighting the i-th oldest prediction by exp(-decay * i) (ACT's temporal ensemble);
 `count=1` then queries at every step as ACT does.
+
+What it hands out: the reply's `targets` where the server sends them (absolute poses: each
+relative action composed by the server with the pose of the query it was predicted from), else
+the raw `actions`. A relative action must never be composed with the pose at execution time:
+the robot has moved since the query, and the chunk would drift by that motion.
 """
 
 from __future__ import annotations
@@ -22,7 +30,9 @@ class ActionChunkBroker:
 
   Args:
     client: a connected `PolicyClient` (anything with `.metadata` and `.infer(obs, seed)`).
-    offset: index in the chunk of the first executed action.
+    offset: index in the chunk of the first executed action: the control steps that pass
+      before a reply arrives (the default, 3 with count 5, is the paper's 10 Hz robot; pass 0 where
+      the robot waits for the policy).
     count: actions executed per chunk before the next query (offset + count <= T_a).
     ensemble_decay: None executes each chunk as it comes; a float >= 0 ensembles overlapping chunks.
     seed: None lets the server draw noise; an int makes query k use seed + k, so a replayed
@@ -72,7 +82,8 @@ class ActionChunkBroker:
     self._frames.append(frame)
     if self.step % self.count == 0:
       seed = None if self.seed is None else self.seed + self.num_queries
-      actions = np.asarray(self._client.infer(self.observation(), seed=seed)["actions"], np.float32)
+      reply = self._client.infer(self.observation(), seed=seed)
+      actions = np.asarray(reply["targets"] if "targets" in reply else reply["actions"], np.float32)
       self._chunks.append((self.step, actions))
       self.num_queries += 1
     action = self._action_at(self.step)
