@@ -7,6 +7,6 @@ import pathlib
 
 
 def cache_root() -> pathlib.Path:
-  """The project's cache folder: $XDG_CACHE_HOME/controlvla_jax (default ~/.cache/controlvla_jax)."""
+  """$XDG_CACHE_HOME/controlvla_jax, by default ~/.cache/controlvla_jax."""
   base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
   return pathlib.Path(base) / "controlvla_jax"

@@ -25,6 +25,20 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+@pytest.fixture(scope="session")
+def fake_batches():
+  """cfg -> the trainer's `batches(start)`: fake batches that depend only on the step, so a
+  resumed run sees the batches an uninterrupted one does."""
+  def make(cfg):
+    def batches(start):
+      step = start
+      while True:
+        yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+        step += 1
+    return batches
+  return make
+
+
 class CliServer:
   """`controlvla serve <args> --port 0` in a subprocess, its output read line by line."""
 

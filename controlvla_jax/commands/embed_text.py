@@ -20,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
 
   embedder = TextEmbedder(args.kind, args.cache_dir, weights=args.weights)
   embeddings = embedder(args.texts)
-  for text, row in zip(args.texts, embeddings):
+  for text, row in zip(args.texts, embeddings, strict=True):
     head = " ".join(f"{x:+.4f}" for x in row[:4])
     print(f"{text!r}: {args.kind}, size {row.shape[0]}, norm {np.linalg.norm(row):.4f}, [{head} ...]")
   print(f"(computed {embedder.num_computed}, cached {len(set(args.texts)) - embedder.num_computed}; "

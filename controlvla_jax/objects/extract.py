@@ -16,13 +16,12 @@ import json
 import os
 import pathlib
 import zipfile
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from controlvla_jax.data import rlds, writer
-from controlvla_jax.objects import files
-from controlvla_jax.objects import masks as masks_lib
+from controlvla_jax.objects import files, masks as masks_lib
 
 
 def stage_dir(out_data_dir: str | pathlib.Path, out: str) -> pathlib.Path:

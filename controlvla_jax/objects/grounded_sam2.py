@@ -87,7 +87,7 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
     self._session, self._n, self._t, self._size = None, 0, 0, (0, 0)
 
   @classmethod
-  def from_dirs(cls, detector_dir: str, segmenter_dir: str, **kwargs) -> "GroundedSam2Provider":
+  def from_dirs(cls, detector_dir: str, segmenter_dir: str, **kwargs) -> GroundedSam2Provider:
     """Loads both models from local `save_pretrained` directories (no download)."""
     for d in (detector_dir, segmenter_dir):
       if not (pathlib.Path(d) / "config.json").exists():
@@ -103,7 +103,7 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
       kwargs.setdefault("image_std", tuple(cfg.get("image_std", IMAGENET_STD)))
     return cls(detector, processor, segmenter, **kwargs)
 
-  def spawn(self) -> "GroundedSam2Provider":
+  def spawn(self) -> GroundedSam2Provider:
     """A provider over the same models and settings, with an episode state of its own."""
     other = copy.copy(self)
     other._session, other._n, other._t, other._size = None, 0, 0, (0, 0)

@@ -10,14 +10,15 @@ Shapes: frames uint8 [H, W, 3]; masks uint8 [N, H, W] with values in {0, 1}; N =
 
 from __future__ import annotations
 
-from typing import Protocol, Sequence, Union, runtime_checkable
+from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 # Object names (["puck", "goal"]), boxes float [N, 4] as pixel (x0, y0, x1, y1), or points
 # float [N, 2] as pixel (x, y). Which kinds a provider accepts is its own choice; it raises on
 # the others.
-Prompt = Union[Sequence[str], np.ndarray]
+Prompt = Sequence[str] | np.ndarray
 
 
 @runtime_checkable

@@ -7,7 +7,7 @@ episode out as raw frames above their overlays, with a legend naming the objects
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -94,7 +94,7 @@ def save_video(frames: np.ndarray, masks: np.ndarray, path: str, fps: int = 10,
   """Writes the overlay of every step (GIF through Pillow; MP4 needs imageio-ffmpeg)."""
   import imageio.v2 as imageio
 
-  images = [draw(f, m, scale) for f, m in zip(frames, masks)]
+  images = [draw(f, m, scale) for f, m in zip(frames, masks, strict=True)]
   if str(path).lower().endswith(".gif"):
     imageio.mimsave(path, images, duration=1000 / fps, loop=0)
   else:

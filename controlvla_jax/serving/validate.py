@@ -25,7 +25,7 @@ def _array(obs: dict, key: str, dtype: type, shape: tuple[int | None, ...]) -> n
   if a.dtype.newbyteorder("=") != np.dtype(dtype):  # either byte order will do
     raise ObservationError(
         f"observation['{key}'] must be {np.dtype(dtype).str} {want}, got {a.dtype.str}")
-  if a.ndim != len(shape) or any(d is not None and n != d for n, d in zip(a.shape, shape)) \
+  if a.ndim != len(shape) or any(d is not None and n != d for n, d in zip(a.shape, shape, strict=True)) \
       or min(a.shape, default=1) < 1:
     raise ObservationError(f"observation['{key}'] must have shape {want}, got {list(a.shape)}")
   return a.astype(dtype, copy=False)

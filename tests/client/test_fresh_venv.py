@@ -26,7 +26,7 @@ with PolicyClient(sys.argv[1]) as client:
   meta = client.metadata
   t, (h, w) = meta["obs_horizon"], meta["image_size"]
   frame = {"image": np.zeros((h, w, 3), np.uint8),
-           "proprio": np.random.default_rng(0).uniform(-1, 1, meta["proprio_dim"]).astype(np.float32),
+           "proprio": np.random.default_rng(0).uniform(-1, 1, meta["proprio_dim"]).astype("<f4"),
            "instruction": "open the drawer"}
   obs = {"image": np.stack([frame["image"]] * t), "proprio": np.stack([frame["proprio"]] * t),
          "instruction": frame["instruction"]}

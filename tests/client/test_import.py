@@ -19,7 +19,7 @@ from controlvla_client import broker, connection, wire
 assert client.unpack(client.pack({"a": np.arange(3)}))["a"].tolist() == [0, 1, 2]
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "flax", "tensorflow"))
 assert not heavy, heavy
-assert not any(m.startswith("controlvla_jax") for m in sys.modules), "the client imported the project"
+assert not any(m.startswith("controlvla_jax") for m in sys.modules), "it imported the project"
 ours = sorted(m for m in sys.modules if m.startswith("controlvla_client"))
 assert ours == ["controlvla_client", "controlvla_client.broker", "controlvla_client.connection",
                 "controlvla_client.wire"], ours

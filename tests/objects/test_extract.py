@@ -7,8 +7,7 @@ import pytest
 
 from controlvla_jax import cli
 from controlvla_jax.data import droid, frames, rlds, writer
-from controlvla_jax.objects import extract
-from controlvla_jax.objects import masks as masks_lib
+from controlvla_jax.objects import extract, masks as masks_lib
 
 H, W = 24, 32
 NAMES = ["white cube", "grey box"]
@@ -79,7 +78,7 @@ def test_masks_come_back_through_the_pipeline_aligned_with_their_frames(data_dir
                                  lambda i: Threshold([]), progress=False)
   source, masked = _read(data_dir, "toy", 0), _read(data_dir, "toy_masks", 2)
   assert [len(ep["pose"]) for ep in masked] == list(LENGTHS)
-  for src, ep in zip(source, masked):
+  for src, ep in zip(source, masked, strict=True):
     assert ep["masks"].shape == (len(ep["pose"]), 2, H, W) and ep["masks"].dtype == np.uint8
     for key in ("pose", "gripper", "action", "instructions", "file_path"):
       np.testing.assert_array_equal(ep[key], src[key])
@@ -122,7 +121,7 @@ def test_the_command_with_mask_files_reuses_a_stage(data_dir, capsys):
   printed = capsys.readouterr().out
   assert "episode 1 (6 steps): 'grey box' lost at step 3, 3 empty steps" in printed
   assert "3 episodes (0 from staged masks), 1 with empty or lost masks" in printed
-  for a, b in zip(_read(data_dir, "toy_masks", 2), _read(data_dir, "again", 2)):
+  for a, b in zip(_read(data_dir, "toy_masks", 2), _read(data_dir, "again", 2), strict=True):
     np.testing.assert_array_equal(a["masks"], b["masks"])
   with pytest.raises(ValueError, match="overwrite the input"):
     extract.extract_masks(str(data_dir), "toy", "toy", NAMES, lambda i: Threshold([]))

@@ -5,8 +5,7 @@ import argparse
 import numpy as np
 import pytest
 
-from controlvla_jax.objects import masks as masks_lib
-from controlvla_jax.objects import tracker as tracker_lib
+from controlvla_jax.objects import masks as masks_lib, tracker as tracker_lib
 
 H, W = 12, 16
 PROMPT = ["cup", "bowl"]

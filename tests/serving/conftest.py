@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from controlvla_jax.models import config as mc
-from controlvla_jax.serving import policy as serving_policy
-from controlvla_jax.serving import server as serving_server
+from controlvla_jax.serving import policy as serving_policy, server as serving_server
 
 MAX_MESSAGE_BYTES = 256 * 1024  # small, so the size limits are cheap to test
 

@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 
 from controlvla_jax.data import rlds
-from controlvla_jax.sim import collect
-from controlvla_jax.sim import staging
-from controlvla_jax.sim import workers
+from controlvla_jax.sim import collect, staging, workers
 
 SETTINGS = collect.Settings(image_size=32)
 TASK = "pick-place-v3"
@@ -41,7 +39,7 @@ def test_dataset_reads_back_aligned_with_the_demos(collected):
   out, manifest = collected
   episodes = read_back(out)
   assert len(episodes) == len(manifest["episodes"]) == 2
-  for ep, meta in zip(episodes, manifest["episodes"]):
+  for ep, meta in zip(episodes, manifest["episodes"], strict=True):
     demo = staging.load(staging.episode_path(out / "pp.staging", TASK, meta["seed"]))
     t = meta["length"]
     assert ep["object_masks"].shape == (t, 2, 32, 32)

@@ -1,27 +1,23 @@
 """Closed-loop evaluation through the real server and client reports exactly what Meta-World's own
 success flag says, trial by trial."""
 
-import sys
-
 import numpy as np
 import pytest
 
 from controlvla_jax import config as config_lib
-from controlvla_jax.sim import env as env_lib
-from controlvla_jax.sim import evaluate
-
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent.parent / "training"))
-from test_trainer import fake_batches, identity_stats  # noqa: E402
+from controlvla_jax.sim import env as env_lib, evaluate
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tmp_path_factory, fake_batches):
+  from controlvla_jax.serving.policy import identity_norm_stats
   from controlvla_jax.training import trainer
 
   workdir = tmp_path_factory.mktemp("run")
   cfg = config_lib.get("tiny", [f"train.workdir={workdir}", "train.steps=1", "data.batch_size=2",
                                 "train.checkpoint_every=1", "optim.warmup_steps=0"])
-  trainer.train(cfg, "pretrain", batches=fake_batches(cfg), stats=identity_stats(cfg), progress=False)
+  trainer.train(cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model),
+                progress=False)
   return workdir
 
 
@@ -51,7 +47,7 @@ def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
   res = evaluate.evaluate(str(run_dir), "reach-v3", trials=2, max_steps=15, progress=False)
   episodes = flags[-2:]  # the constructor's own reset comes first
   assert len(res.trials) == 2
-  for trial, seen in zip(res.trials, episodes):
+  for trial, seen in zip(res.trials, episodes, strict=True):
     assert trial.success == any(seen)
     assert trial.steps == len(seen)
     assert trial.seed >= evaluate.EVAL_SEED_OFFSET  # held out from every demo layout

@@ -4,7 +4,6 @@ and prints one JSON line: losses per step and parameter bytes. Used by test_mult
 import argparse
 import json
 import os
-import sys
 
 
 def main():
@@ -24,9 +23,8 @@ def main():
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(f"127.0.0.1:{args.port}", num_processes=args.processes,
                                process_id=args.process_id)
-  sys.path.insert(0, os.path.dirname(__file__))
-  from test_trainer import identity_stats
   from controlvla_jax import config as config_lib
+  from controlvla_jax.serving.policy import identity_norm_stats
   from controlvla_jax.training import sharding, trainer
 
   cfg = config_lib.get("tiny", [
@@ -40,16 +38,18 @@ def main():
     while True:
       full = cfg.model.fake_batch(cfg.data.batch_size, seed=step)
       lo = jax.process_index() * per_host
-      yield jax.tree.map(lambda x: x[lo:lo + per_host], full)
+      yield jax.tree.map(lambda x, lo=lo: x[lo:lo + per_host], full)
       step += 1
 
-  state = trainer.train(cfg, "pretrain", batches=batches, stats=identity_stats(cfg), progress=False)
+  state = trainer.train(cfg, "pretrain", batches=batches, stats=identity_norm_stats(cfg.model),
+                        progress=False)
   params = state.trainable
   total = sum(x.nbytes for x in jax.tree.leaves(params))
   out = {"devices": jax.device_count(), "processes": jax.process_count(),
          "param_bytes_total": total, "param_bytes_per_device": sharding.per_device_bytes(params)}
   if jax.process_index() == 0:
-    rows = [json.loads(l) for l in open(os.path.join(args.workdir, "metrics.jsonl"))]
+    with open(os.path.join(args.workdir, "metrics.jsonl")) as f:
+      rows = [json.loads(line) for line in f]
     out["losses"] = [r["loss"] for r in rows]
   print("RESULT " + json.dumps(out), flush=True)
   if args.processes > 1:

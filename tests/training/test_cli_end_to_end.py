@@ -1,16 +1,17 @@
 """`controlvla pretrain` then `controlvla finetune` from the CLI, on datasets written by the
 project's writer (DROID schema; the fine-tuning one with object masks), with the real pipeline
-and the real (offline) MiniLM text encoder."""
+and the real (offline) MiniLM text encoder; the fine-tune takes the pre-training's non-default
+model config from --pretrained without repeating it."""
 
 import json
 
-import jax
 import numpy as np
 import pytest
 from flax import nnx
 
 from controlvla_jax import cli
 from controlvla_jax.data import writer
+from controlvla_jax.nnx_utils import path_str
 from controlvla_jax.training import checkpoints
 
 S = 32  # stored frame size; the tiny model resizes to 64
@@ -47,20 +48,30 @@ def data_dir(tmp_path_factory):
 
 
 def _common(workdir, data_dir, name, cache):
-  return ["train.steps=4", "train.log_every=2", "train.checkpoint_every=4", "data.batch_size=4",
-          "data.shuffle_buffer=64", f"train.workdir={workdir}", f"data.text_cache_dir={cache}",
-          f"data.datasets=[{{'name': '{name}', 'data_dir': '{data_dir}'}}]"]
+  return ["--workdir", str(workdir), "--data-dir", str(data_dir), "--dataset", name, "--set",
+          "train.steps=4", "train.log_every=2", "train.checkpoint_every=4", "data.batch_size=4",
+          "data.shuffle_buffer=64", f"data.text_cache_dir={cache}"]
 
 
-def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path):
+# Non-default model keys of the pre-training: the fine-tune must take them from --pretrained.
+PRE_MODEL = ["model.denoiser.depth=1", "model.vision.depth=1", "model.denoiser.num_heads=1"]
+
+
+def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path, capsys):
   pre, fine, cache = tmp_path / "pre", tmp_path / "fine", tmp_path / "text_cache"
-  assert cli.main(["pretrain", "--config", "tiny", "--no-progress", "--set",
-                   *_common(pre, data_dir, "pre", cache)]) == 0
+  assert cli.main(["pretrain", "--config", "tiny", "--no-progress",
+                   *_common(pre, data_dir, "pre", cache), *PRE_MODEL]) == 0
+  assert "step 4/4  loss" in capsys.readouterr().out  # --no-progress prints the loss lines
+  # A model override that changes the pre-trained tensors is refused by its key, before any work.
   assert cli.main(["finetune", "--config", "tiny_finetune", "--pretrained", str(pre),
-                   "--no-progress", "--set", *_common(fine, data_dir, "few", cache)]) == 0
+                   *_common(fine, data_dir, "few", cache), "model.denoiser.depth=2"]) == 2
+  assert "model.denoiser.depth is 1 there, 2 here" in capsys.readouterr().err
+  assert not fine.exists()
+  assert cli.main(["finetune", "--config", "tiny_finetune", "--pretrained", str(pre),
+                   "--no-progress", *_common(fine, data_dir, "few", cache)]) == 0
 
   for run in (pre, fine):
-    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4] and all(np.isfinite(r["loss"]) for r in rows)
     assert (run / "loss.png").exists() and (run / "norm_stats.json").exists()
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
@@ -70,11 +81,12 @@ def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path):
   _, pre_model, _, _ = checkpoints.load_policy(pre)
   cfg, fine_model, _, step = checkpoints.load_policy(fine)
   assert step == 4 and cfg.object_branch
+  assert (cfg.denoiser.depth, cfg.vision.depth, cfg.denoiser.num_heads) == (1, 1, 1)
   pre_params = dict(nnx.to_flat_state(nnx.state(pre_model)))
   fine_params = dict(nnx.to_flat_state(nnx.state(fine_model)))
   # branch mode: everything the pre-trained policy has is carried over unchanged.
   assert set(pre_params) < set(fine_params)
   for path, value in pre_params.items():
     assert np.asarray(value[...]).tobytes() == np.asarray(fine_params[path][...]).tobytes(), path
-  assert any("value_z" in "/".join(map(str, p)) and np.abs(np.asarray(v[...])).max() > 0
+  assert any("value_z" in path_str(p) and np.abs(np.asarray(v[...])).max() > 0
              for p, v in fine_params.items())

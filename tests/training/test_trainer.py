@@ -8,8 +8,8 @@ import pytest
 from flax import nnx
 
 from controlvla_jax import config as config_lib
-from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.nnx_utils import flat_state
+from controlvla_jax.serving.policy import identity_norm_stats
 from controlvla_jax.training import (
   metrics as metrics_lib,
   optimizer as optimizer_lib,
@@ -26,21 +26,6 @@ def tiny_cfg(workdir, **train):
                "train.checkpoint_every=2", "data.batch_size=2", "optim.warmup_steps=1"]
   overrides += [f"train.{k}={v}" for k, v in train.items()]
   return config_lib.get("tiny_finetune", overrides)
-
-
-def identity_stats(cfg) -> NormStats:
-  s = lambda d: Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1)
-  return NormStats(s(cfg.model.action_dim), s(cfg.model.proprio_dim))
-
-
-def fake_batches(cfg):
-  """Deterministic per step, so a resumed run sees the batches an uninterrupted one does."""
-  def batches(start):
-    step = start
-    while True:
-      yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
-      step += 1
-  return batches
 
 
 def expected_object_branch_paths():
@@ -92,23 +77,31 @@ def test_object_encoder_trains_at_the_vision_lr(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def four_steps(tmp_path_factory):
+def four_steps(tmp_path_factory, fake_batches):
   """Uninterrupted 4-step object-branch fine-tune (from random init, as the ablation allows)."""
   cfg = tiny_cfg(tmp_path_factory.mktemp("straight"))
   cfg = config_lib.override(cfg, ["finetune.use_pretrained=False"])
   setup = state_lib.build(cfg, "finetune", trainer.sharding.make_mesh(1))
   init = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
-  init_frozen = jax.device_get(init.frozen)
-  final = trainer.train(cfg, "finetune", batches=fake_batches(cfg), stats=identity_stats(cfg),
-                        progress=False)
-  return cfg, init_frozen, jax.device_get(final)
+  init = jax.device_get(init)
+  final = trainer.train(cfg, "finetune", batches=fake_batches(cfg),
+                        stats=identity_norm_stats(cfg.model), progress=False)
+  return cfg, init, jax.device_get(final)
+
+
+def _bytes(state) -> dict[str, bytes]:
+  return {k: np.asarray(v[...]).tobytes() for k, v in flat_state(state).items()}
 
 
 def test_frozen_bitwise_unchanged_and_trainables_moved(four_steps):
-  _, init_frozen, final = four_steps
-  for a, b in zip(jax.tree.leaves(init_frozen), jax.tree.leaves(final.frozen), strict=True):
-    assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+  _, init, final = four_steps
   assert int(final.step) == 4
+  assert _bytes(final.frozen) == _bytes(init.frozen)
+  before, after = _bytes(init.trainable), _bytes(final.trainable)
+  assert set(before) == set(after)
+  # Every trainable moved but the empty-mask embedding: the fake batches' only empty mask of a
+  # current frame is at step 0, when the zero K_z/V_z pass no gradient to the object tokens.
+  assert sorted(k for k in before if before[k] == after[k]) == ["object_encoder/empty_embed"]
 
 
 def test_optimizer_state_only_for_trainables(four_steps):
@@ -123,7 +116,7 @@ class Interrupt(Exception):
   pass
 
 
-def test_resume_is_bitwise_identical(four_steps, tmp_path):
+def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
   cfg4, _, straight = four_steps
   cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
   batches = fake_batches(cfg)
@@ -135,9 +128,10 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path):
       yield b
 
   with pytest.raises(Interrupt):
-    trainer.train(cfg, "finetune", batches=interrupted, stats=identity_stats(cfg), progress=False)
+    trainer.train(cfg, "finetune", batches=interrupted, stats=identity_norm_stats(cfg.model),
+                  progress=False)
   resumed = jax.device_get(trainer.train(cfg, "finetune", batches=batches,
-                                         stats=identity_stats(cfg), progress=False))
+                                         stats=identity_norm_stats(cfg.model), progress=False))
   assert int(resumed.step) == 4
   for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
     assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
@@ -146,7 +140,8 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path):
   assert (tmp_path / "loss.png").exists()
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(four_steps, tmp_path):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(four_steps, tmp_path,
+                                                                 fake_batches):
   cfg4, _, _ = four_steps
   cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
   good = fake_batches(cfg)
@@ -159,6 +154,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(four_steps, tm
       yield b
 
   with pytest.raises(metrics_lib.NonFiniteLossError, match="step 3"):
-    trainer.train(cfg, "finetune", batches=poisoned, stats=identity_stats(cfg), progress=False)
+    trainer.train(cfg, "finetune", batches=poisoned, stats=identity_norm_stats(cfg.model),
+                  progress=False)
   steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
   assert steps == [2]
