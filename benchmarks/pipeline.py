@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import pathlib
@@ -70,7 +71,7 @@ def measure(cfg, train: bool, batches: int) -> float:
     for _ in range(3):
       next(it)
     start, n = time.perf_counter(), 0
-    for _, b in zip(range(batches), it):
+    for b in itertools.islice(it, batches):
       n += b.actions.shape[0]
     return n / (time.perf_counter() - start)
 

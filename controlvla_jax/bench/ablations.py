@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import statistics
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -90,7 +90,7 @@ def compare_sampling(variant: str, cfg, memory: int, rounds: int = 3, repeats: i
   wall, cpu = {"old": [], "new": []}, {"old": [], "new": []}
   for _ in range(rounds):
     for name, fn in (("old", old), ("new", new)):
-      t = timing.median_ms(lambda: timing.block(fn(state, mem, noise)), repeats, warmup=2)
+      t = timing.median_ms(lambda fn=fn: timing.block(fn(state, mem, noise)), repeats, warmup=2)
       wall[name].append(t["ms"])
       cpu[name].append(t["cpu_ms"])
   med = lambda d: {k: round(statistics.median(v), 2) for k, v in d.items()}

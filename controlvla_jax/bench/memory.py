@@ -32,7 +32,8 @@ def optimizer_state_bytes(model: PolicyConfig) -> dict:
     cfg = config_lib.ExperimentConfig(model=model.with_object_branch(),
                                       finetune=config_lib.FinetuneConfig(mode=mode))
     setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
-    abstract = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
+    abstract = jax.eval_shape(
+        lambda cfg=cfg, setup=setup: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
     out[mode] = {"opt_state_bytes": tree_bytes(abstract.opt_state),
                  "trainable_bytes": tree_bytes(abstract.trainable),
                  "floor_bytes": 2 * tree_bytes(abstract.trainable)}  # AdamW: mu and nu

@@ -7,8 +7,6 @@ the tiny and the paper figures.
 
 from __future__ import annotations
 
-import dataclasses
-import pathlib
 import tempfile
 import time
 

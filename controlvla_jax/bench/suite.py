@@ -6,7 +6,7 @@ import dataclasses
 import platform
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 

@@ -37,7 +37,8 @@ def measure(name: str, make_task, analytic_flops: int, batch: int, repeats: int)
     cpu.append(t["cpu_ms"])
   step_ms, rate = statistics.median(steps), statistics.median(rates)
   achieved = analytic_flops / (step_ms * 1e-3) / 1e9
-  utilization = statistics.median(analytic_flops / (s * 1e-3) / 1e9 / r for s, r in zip(steps, rates))
+  utilization = statistics.median(analytic_flops / (s * 1e-3) / 1e9 / r
+                                  for s, r in zip(steps, rates, strict=True))
   return {"name": name, "batch": batch, "step_ms": step_ms, "step_ms_min": min(steps),
           "step_cpu_ms": statistics.median(cpu), "repeats": repeats,
           "samples_per_s": batch / (step_ms * 1e-3),

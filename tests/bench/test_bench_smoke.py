@@ -1,6 +1,5 @@
 """The quick bench path's FLOP counter against XLA's own counts, on the tiny denoiser."""
 
-import jax
 import pytest
 
 from controlvla_jax.bench import flops, report, tasks

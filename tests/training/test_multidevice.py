@@ -32,7 +32,7 @@ def _launch(workdir, devices, fsdp, processes=1, process_id=0, port=0):
 def _result(proc, timeout=600):
   out, err = proc.communicate(timeout=timeout)
   assert proc.returncode == 0, err[-4000:]
-  line = next(l for l in out.splitlines() if l.startswith("RESULT "))
+  line = next(x for x in out.splitlines() if x.startswith("RESULT "))
   return json.loads(line[len("RESULT "):])
 
 
