@@ -197,6 +197,139 @@ def scheduler_case() -> dict:
           "ddim/out/noisy": noisy.numpy(), "ddim/in/x_T": x_T.numpy(), "ddim/out/x_0": x.numpy()}
 
 
+IMAGE, PATCH = 32, 16  # the whole-policy case: a 32 px frame, 5 ViT tokens
+LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_rot_axis_angle": 6,
+           "robot0_eef_rot_axis_angle_wrt_start": 6, "robot0_gripper_width": 1}
+TEXT_DIM = 24
+
+
+class TinyTimmClipViT(torch.nn.Module):
+  """What `timm.create_model("vit_base_patch16_clip_224.openai", global_pool="", num_classes=0)`
+  builds, at a small size and with timm's parameter names: bias-free patch conv, class token,
+  position embedding, norm_pre, pre-LN blocks (fused qkv, QuickGELU MLP), final norm; every
+  token out."""
+
+  def __init__(self, width=WIDTH, depth=1, heads=2):
+    super().__init__()
+    nn = torch.nn
+    self.heads = heads
+    self.patch_embed = nn.Module()
+    self.patch_embed.proj = nn.Conv2d(3, width, PATCH, PATCH, bias=False)
+    self.cls_token = nn.Parameter(torch.zeros(1, 1, width))
+    self.pos_embed = nn.Parameter(torch.zeros(1, 1 + (IMAGE // PATCH) ** 2, width))
+    self.norm_pre = nn.LayerNorm(width)
+    self.blocks = nn.Sequential(*[self._block(width) for _ in range(depth)])
+    self.norm = nn.LayerNorm(width)
+
+  @staticmethod
+  def _block(width):
+    nn = torch.nn
+    b = nn.Module()
+    b.norm1, b.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+    b.attn = nn.Module()
+    b.attn.qkv, b.attn.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+    b.mlp = nn.Module()
+    b.mlp.fc1, b.mlp.fc2 = nn.Linear(width, 4 * width), nn.Linear(4 * width, width)
+    return b
+
+  def forward(self, x):
+    x = self.patch_embed.proj(x).flatten(2).transpose(1, 2)
+    x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], 1) + self.pos_embed
+    x = self.norm_pre(x)
+    for b in self.blocks:
+      n, d = x.shape[1], x.shape[2]
+      q, k, v = b.attn.qkv(b.norm1(x)).reshape(x.shape[0], n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+      a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(x.shape[0], n, d)
+      x = x + b.attn.proj(a)
+      h = b.mlp.fc1(b.norm2(x))
+      x = x + b.mlp.fc2(h * torch.sigmoid(1.702 * h))
+    return self.norm(x)
+
+
+class StandInTextEncoder(torch.nn.Module):
+  """The released TransformerTextEncoder's interface (frozen CLIP features -> out_projection)
+  with a fixed stand-in feature: CLIP's text tower is not part of what is compared here."""
+
+  def __init__(self, feature):
+    super().__init__()
+    self.feature = feature  # [TEXT_DIM], not a parameter (as CLIP's cached default text)
+    self.out_projection = torch.nn.Linear(TEXT_DIM, WIDTH)
+
+  def forward(self, text):
+    return self.out_projection(self.feature)[None].repeat(len(text), 1)
+
+
+def _normalizer(g):
+  from diffusion_policy.common import normalize_util as nu
+  from diffusion_policy.model.common.normalizer import LinearNormalizer
+
+  rand = lambda *shape: (torch.randn(*shape, generator=g) * 2).numpy()
+  stat = lambda d: nu.array_to_stats(rand(50, d) + rand(d))
+  norm = LinearNormalizer()
+  norm["action"] = nu.concatenate_normalizer([nu.get_range_normalizer_from_stat(stat(3)),
+                                               nu.get_identity_normalizer_from_stat(stat(6)),
+                                               nu.get_range_normalizer_from_stat(stat(1))])
+  for key, d in LOW_DIM.items():
+    make = nu.get_identity_normalizer_from_stat if "rot" in key else nu.get_range_normalizer_from_stat
+    norm[key] = make(stat(d))
+  norm["camera0_rgb_narrow"] = nu.get_image_identity_normalizer()
+  norm["camera0_rgb_narrow_objs"] = nu.get_image_identity_normalizer()
+  return norm
+
+
+def policy_case() -> dict:
+  """The released DiffusionTransformerTimmKVControlPolicy end to end (predict_action: the
+  normalizer, the observation, text and object encoders, the memory layout and 16 DDIM steps),
+  with the ViT from timm and CLIP's text features stood in for."""
+  sys.modules["timm"].create_model = lambda **kw: TinyTimmClipViT()
+  tr = types.ModuleType("transformers")
+  tr.CLIPTokenizer = tr.CLIPModel = None
+  sys.modules.setdefault("transformers", tr)
+  from diffusion_policy.model.vision.oc_obs_encoder import OCObsEncoder
+  from diffusion_policy.model.vision.transformer_obs_encoder import TransformerObsEncoder
+  from diffusion_policy.policy.diffusion_transformer_timm_kvcontrol_policy import (
+    DiffusionTransformerTimmKVControlPolicy,
+  )
+
+  obs_meta = {"camera0_rgb_narrow": {"shape": [3, IMAGE, IMAGE], "horizon": 2, "type": "rgb"}}
+  obs_meta.update({k: {"shape": [d], "horizon": 2, "type": "low_dim"} for k, d in LOW_DIM.items()})
+  meta = {"obs": obs_meta, "action": {"shape": [ACTION_DIM], "horizon": ACTION_HORIZON},
+          "control_obs": {"camera0_rgb_narrow_objs": {
+              "shape": [IMAGE, IMAGE], "num_objs": NUM_OBJECTS, "horizon": 1, "type": "rgb",
+              "positional_embedding": "sine", "local_feature": "graycnn"}}}
+  g = torch.Generator().manual_seed(5)
+  sched = DDIMScheduler(num_train_timesteps=50, beta_start=0.0001, beta_end=0.02,
+                        beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
+                        steps_offset=0, prediction_type="epsilon")
+  policy = DiffusionTransformerTimmKVControlPolicy(
+      shape_meta=meta, noise_scheduler=sched,
+      obs_encoder=TransformerObsEncoder(shape_meta=meta, model_name="vit_base_patch16_clip_224.openai",
+                                        n_emb=WIDTH, pretrained=False, transforms=None),
+      control_obs_encoder=OCObsEncoder(shape_meta=meta, n_emb=WIDTH),
+      text_encoder=StandInTextEncoder(torch.randn(TEXT_DIM, generator=g)),
+      num_inference_steps=16, n_layer=LAYERS, n_head=HEADS, n_emb=WIDTH, zeroinit_control=False)
+  randomize(policy, seed=50)
+  policy.set_normalizer(_normalizer(g))
+  policy.eval()
+  pixels = torch.randint(0, 256, (BATCH, 2, IMAGE, IMAGE, 3), generator=g, dtype=torch.uint8)
+  low = {k: torch.randn(BATCH, 2, d, generator=g) for k, d in LOW_DIM.items()}
+  masks = np.zeros((BATCH, NUM_OBJECTS, IMAGE, IMAGE), np.float32)
+  masks[0, 0, 3:20, 5:30], masks[0, 1, 10:12, 4:9], masks[1, 0, 20:31, 0:15] = 1, 1, 1
+  obs = {"camera0_rgb_narrow": pixels.permute(0, 1, 4, 2, 3).float() / 255.0, **low}
+  torch.manual_seed(123)
+  noise = torch.randn(BATCH, ACTION_HORIZON, ACTION_DIM)
+  torch.manual_seed(123)  # predict_action's first draw is its initial noise
+  with torch.no_grad():
+    action = policy.predict_action(obs, text=["the task"] * BATCH,
+                                   control_obs_dict={"camera0_rgb_narrow_objs": torch.from_numpy(masks)})
+  out = tensors("policy", policy.state_dict())
+  out.update({"policy/in/pixels": pixels.numpy(), "policy/in/masks": masks,
+              "policy/in/text_feature": policy.text_encoder.feature.numpy(),
+              "policy/in/noise": noise.numpy(), "policy/out/action": action["action"].numpy()})
+  out.update({f"policy/in/{k}": v.numpy() for k, v in low.items()})
+  return out
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("released_root", type=pathlib.Path,
@@ -207,7 +340,8 @@ def main() -> None:
   sys.path.insert(0, str(args.released_root.resolve()))
   stub_vision_packages()
   torch.manual_seed(0)
-  arrays = {**decoder_layer_cases(), **denoiser_cases(), **object_encoder_case(), **scheduler_case()}
+  arrays = {**decoder_layer_cases(), **denoiser_cases(), **object_encoder_case(), **scheduler_case(),
+            **policy_case()}
   np.savez_compressed(args.out, **arrays)
   print(f"wrote {args.out}: {len(arrays)} arrays, {args.out.stat().st_size / 1e3:.0f} kB")
 
