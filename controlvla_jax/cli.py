@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "embed-text": ("controlvla_jax.commands.embed_text", "embed an instruction with the frozen text encoder"),
     "eval": ("controlvla_jax.commands.eval", "closed-loop Meta-World evaluation through the policy server"),
     "finetune": ("controlvla_jax.commands.finetune", "few-shot fine-tune a pre-trained policy with the object branch"),
+    "import-released": ("controlvla_jax.commands.import_released", "a run from the authors' released checkpoint"),
     "info": ("controlvla_jax.commands.info", "print a config's parameter counts and shapes"),
     "masks": ("controlvla_jax.commands.masks", "add object masks to a dataset (GroundingDINO+SAM2 or mask files)"),
     "overlay": ("controlvla_jax.commands.overlay", "draw a dataset episode's object masks over its frames"),

@@ -8,6 +8,10 @@ decoder layer (model/transformer/kvcontrol_transformer.py with modules.py), the 
 zero and at non-zero weights, in evaluation mode; and diffusers' DDIMScheduler with the released
 settings (one DDIM chunk and the DDPM forward process). Weights (by their released names),
 inputs and outputs go to one small fixture that tests/models/test_released_parity.py reads.
+The whole released policy (DiffusionTransformerTimmKVControlPolicy, with a small timm-named ViT
+and a stand-in for CLIP's text features) runs `predict_action`, and is saved the way the
+released workspace saves it (tests/fixtures/released_checkpoint.ckpt), for
+tests/weights/test_released_policy.py and `controlvla import-released`.
 
 oc_obs_encoder.py imports timm and torchvision at the top and uses only
 `torchvision.transforms.Resize`; both are stubbed here. The stub resizes as torchvision 0.16
@@ -17,7 +21,8 @@ does for tensors (the version the released pins imply: triton 2.1 goes with torc
 Run it once, in a throwaway venv outside the repository:
 
   python -m venv /tmp/released_venv
-  /tmp/released_venv/bin/pip install torch==2.13.0 numpy diffusers einops dill
+  /tmp/released_venv/bin/pip install torch==2.13.0 numpy diffusers einops dill hydra-core \
+      omegaconf "zarr<3" loguru
   git clone https://github.com/ControlVLA/ControlVLA /tmp/ControlVLA   # or any extracted tree
   /tmp/released_venv/bin/python scripts/make_released_parity.py /tmp/ControlVLA
 """
@@ -201,6 +206,7 @@ IMAGE, PATCH = 32, 16  # the whole-policy case: a 32 px frame, 5 ViT tokens
 LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_rot_axis_angle": 6,
            "robot0_eef_rot_axis_angle_wrt_start": 6, "robot0_gripper_width": 1}
 TEXT_DIM = 24
+CHECKPOINT = pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_checkpoint.ckpt"
 
 
 class TinyTimmClipViT(torch.nn.Module):
@@ -322,12 +328,32 @@ def policy_case() -> dict:
   with torch.no_grad():
     action = policy.predict_action(obs, text=["the task"] * BATCH,
                                    control_obs_dict={"camera0_rgb_narrow_objs": torch.from_numpy(masks)})
-  out = tensors("policy", policy.state_dict())
-  out.update({"policy/in/pixels": pixels.numpy(), "policy/in/masks": masks,
+  save_like_the_workspace(policy, CHECKPOINT)
+  out = {"policy/in/pixels": pixels.numpy(), "policy/in/masks": masks,
               "policy/in/text_feature": policy.text_encoder.feature.numpy(),
-              "policy/in/noise": noise.numpy(), "policy/out/action": action["action"].numpy()})
+              "policy/in/noise": noise.numpy(), "policy/out/action": action["action"].numpy()}
   out.update({f"policy/in/{k}": v.numpy() for k, v in low.items()})
   return out
+
+
+def save_like_the_workspace(policy, path: pathlib.Path) -> None:
+  """The released BaseWorkspace.save_checkpoint (torch.save with dill: cfg, state_dicts,
+  pickles), without EMA (use_ema=False) to keep the fixture small."""
+  import tempfile
+
+  from diffusion_policy.workspace.base_workspace import BaseWorkspace
+  from omegaconf import OmegaConf
+
+  class Workspace(BaseWorkspace):
+    include_keys = ("global_step", "epoch")
+
+  cfg = OmegaConf.create({"name": "kvcontrol_finetune_umi_diffusion_transformer_timm",
+                          "policy": {"n_layer": LAYERS, "n_head": HEADS, "n_emb": WIDTH},
+                          "task": {"dataset": {"language_condition": "the task"}}})
+  with tempfile.TemporaryDirectory() as tmp:
+    ws = Workspace(cfg, output_dir=tmp)
+    ws.model, ws.ema_model, ws.global_step, ws.epoch = policy, None, 801, 3
+    ws.save_checkpoint(path=path, use_thread=False)
 
 
 def main() -> None:
