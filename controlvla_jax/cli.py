@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("controlvla_jax.commands.serve", "serve a policy to robot clients over WebSocket"),
     "stats": ("controlvla_jax.commands.stats", "compute a dataset's normalization statistics (JSON)"),
     "study": ("controlvla_jax.commands.study", "the simulation comparison and ablations (RESULTS.md)"),
+    "sweep": ("controlvla_jax.commands.sweep", "one-factor arms of a from-scratch policy on one task, evaluated"),
 }
 GLOBAL_FLAGS = ("--debug", "--verbose")
 # Errors that are about the user's input, not a bug: one line, no traceback.

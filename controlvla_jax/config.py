@@ -94,10 +94,6 @@ class ExperimentConfig:
   object_names: tuple[str, ...] = ()  # task objects whose masks feed the object branch, in order
 
 
-def available() -> list[str]:
-  return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
-
-
 def _config_dir() -> pathlib.Path:
   """configs/ of a checkout, or its copy inside the package of an installed wheel."""
   here = pathlib.Path(__file__).resolve().parent
@@ -108,8 +104,12 @@ def _config_dir() -> pathlib.Path:
 CONFIG_DIR = _config_dir()
 
 
-def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
+def available() -> list[str]:
   """Names of the experiments in configs/."""
+  return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
+
+
+def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
   """Loads an experiment and applies typed `key=value` overrides.
 
   Args:
@@ -118,6 +118,15 @@ def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
   Raises:
     UserError naming an unknown config (with a "did you mean"), key, type or value.
   """
+  cfg = load(name)
+  if not isinstance(cfg, ExperimentConfig):
+    raise UserError(f"{config_path(name)}: get_config() returned {type(cfg).__name__}, not "
+                    "ExperimentConfig")
+  return validate(override(cfg, overrides))
+
+
+def load(name: str):
+  """What `get_config()` of a config file returns (an ExperimentConfig, a study, a sweep)."""
   path = config_path(name)
   spec = importlib.util.spec_from_file_location(f"controlvla_configs.{path.stem}", path)
   module = importlib.util.module_from_spec(spec)
@@ -125,10 +134,7 @@ def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
   if not callable(getattr(module, "get_config", None)):
     raise UserError(f"{path} has no get_config()", "an experiment file defines get_config() "
                     "returning an ExperimentConfig (see configs/tiny.py)")
-  cfg = module.get_config()
-  if not isinstance(cfg, ExperimentConfig):
-    raise UserError(f"{path}: get_config() returned {type(cfg).__name__}, not ExperimentConfig")
-  return validate(override(cfg, overrides))
+  return module.get_config()
 
 
 def config_path(name: str) -> pathlib.Path:

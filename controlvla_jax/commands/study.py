@@ -19,6 +19,6 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax import config as config_lib
   from controlvla_jax.sim import study
 
-  path = study.run(config_lib.get(args.config, args.set))
+  path = study.run(config_lib.override(config_lib.load(args.config), args.set))
   print(f"\nwrote {path}")
   return 0

@@ -29,10 +29,15 @@ class VisionConfig:
   # per-channel mean/std preprocessing.
   pixel_norm: str = "unit"
   weights: str | None = None  # path of converted weights (see `controlvla convert-weights`); None = from scratch
+  kind: str = "vit"  # "vit" (CLIP's layout, the paper's) or "conv" (models/conv_vision.py, for small images)
+  conv_channels: tuple[int, ...] = (32, 64, 128)  # conv: one stride-2 stage per entry
 
   @property
   def num_tokens(self) -> int:
-    """Tokens per frame: one class token + (image_size / patch_size)^2 patches (197 for B/16)."""
+    """Tokens per frame: ViT: one class token + (image_size / patch_size)^2 patches (197 for
+    B/16); conv: one per cell of the (image_size / 2^stages)^2 grid."""
+    if self.kind == "conv":
+      return (self.image_size // 2 ** len(self.conv_channels)) ** 2
     return 1 + (self.image_size // self.patch_size) ** 2
 
 

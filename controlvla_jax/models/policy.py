@@ -35,7 +35,7 @@ class ControlVLAPolicy(nnx.Module):
     rngs = nnx.Rngs(params=rng)
     d = cfg.denoiser.width
     self.cfg = cfg
-    self.vision = vision.VisionEncoder(cfg.vision, rngs=rngs)
+    self.vision = vision.build(cfg.vision, rngs=rngs)
     self.vision_proj = nnx.Linear(cfg.vision.width, d, kernel_init=init, rngs=rngs)
     if cfg.proprio_keys:
       self.proprio_keys = nnx.List([nnx.Linear(n, d, kernel_init=init, rngs=rngs)

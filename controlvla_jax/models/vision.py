@@ -109,3 +109,13 @@ class VisionEncoder(nnx.Module):
       x_BxNxD = block(x_BxNxD)
     x_BxNxD = self.ln_post(x_BxNxD)
     return x_BxNxD.reshape(lead + x_BxNxD.shape[1:])
+
+
+def build(cfg: VisionConfig, *, rngs: nnx.Rngs) -> nnx.Module:
+  """The image encoder `cfg.kind` names: the CLIP ViT, or the small conv encoder."""
+  if cfg.kind == "vit":
+    return VisionEncoder(cfg, rngs=rngs)
+  if cfg.kind == "conv":
+    from controlvla_jax.models.conv_vision import ConvEncoder
+    return ConvEncoder(cfg, rngs=rngs)
+  raise ValueError(f"vision.kind={cfg.kind!r}; use vit or conv")

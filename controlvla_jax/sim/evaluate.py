@@ -107,12 +107,21 @@ def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_ma
   return TrialResult(seed, success, steps, str(video_path) if video_path else None)
 
 
+def layout_seed(seed: int, trial: int, base: int = EVAL_SEED_OFFSET) -> int:
+  """The layout of a trial: disjoint per (base, seed) and from the demos' small seeds."""
+  return base + seed * 10_000 + trial
+
+
 def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV",
              image_size: int | None = None, seed: int = 0, max_steps: int | None = None,
              video_dir: str | None = None, num_videos: int = 2, offset: int = OFFSET,
-             count: int = COUNT,
+             count: int = COUNT, layout_base: int = EVAL_SEED_OFFSET,
              progress: bool = True) -> EvalResult:
-  """`trials` rollouts of the run's newest policy on held-out layouts of `task`."""
+  """`trials` rollouts of the run's newest policy on held-out layouts of `task`.
+
+  Only what the policy reads is rendered (its camera; masks for an object branch; the other
+  camera for videos), since rendering is most of a trial's cost.
+  """
   from tqdm import tqdm
 
   from controlvla_client import ActionChunkBroker, PolicyClient
@@ -121,8 +130,10 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
 
   run_cfg, _ = checkpoints.read_run_config(run_dir)
   size = image_size or run_cfg.model.vision.image_size
+  policy_render = (run_cfg.data.image_key,) + (("object_masks",) if run_cfg.model.object_branch else ())
+  video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
   with _served(run_dir) as url, MetaWorldEnv(task, camera=camera, image_size=size,
-                                             max_steps=max_steps) as env:
+                                             max_steps=max_steps, render=video_render) as env:
     if env.mask_image_key != run_cfg.data.image_key:
       raise ValueError(f"the run was trained on {run_cfg.data.image_key!r} but camera {camera!r} "
                        f"fills {env.mask_image_key!r}: pass the run's camera")
@@ -132,7 +143,8 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
     results = []
     for i in tqdm(range(trials), desc=f"eval {task}", disable=not progress):
       video = pathlib.Path(video_dir) / f"{task}_trial{i:03d}.gif" if video_dir and i < num_videos else None
-      results.append(run_trial(env, broker, EVAL_SEED_OFFSET + seed * 10_000 + i,
+      env.render = video_render if video else policy_render
+      results.append(run_trial(env, broker, layout_seed(seed, i, layout_base),
                                run_cfg.data.image_key, run_cfg.data.action_space, with_masks, video))
     client.close()
   return EvalResult(task, camera, tuple(results))

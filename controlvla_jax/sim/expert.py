@@ -53,6 +53,7 @@ def run_expert(env: env_lib.MetaWorldEnv, seed: int, extra_steps: int = 5) -> De
       left -= 1
     if (success and left < 0) or result.truncated:
       break
-  observation = {k: np.stack([f[k] for f in frames]) for k in OBSERVATION_KEYS}
+  # An env that renders nothing (env.render) records the low-dimensional keys only.
+  observation = {k: np.stack([f[k] for f in frames]) for k in OBSERVATION_KEYS if k in obs}
   return Demo(env.spec.name, seed, success, observation, np.stack(actions), np.stack(deltas),
               np.asarray(rewards, np.float32))

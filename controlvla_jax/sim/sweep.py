@@ -1,0 +1,155 @@
+"""One-factor sweeps of a from-scratch policy on one task: train each arm, evaluate it closed loop.
+
+A sweep answers "what makes the policy learn this task?": every arm is the base experiment with
+one thing changed (a typed function of the config, never an override string), trained from
+scratch on the same few demos and evaluated on the same validation layouts (disjoint from the
+demos' and from the study's test layouts). Each (arm, seed) is one line of `results.jsonl`,
+written when it finishes, so a stopped sweep resumes at the next cell; training runs resume from
+their checkpoints. `report` turns the lines into a markdown table with intervals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+from typing import Callable
+
+from controlvla_jax import config as config_lib
+from controlvla_jax.config import ExperimentConfig
+
+VALIDATION_LAYOUTS = 2_000_000  # validation trials' layout seeds start here (tests: 1,000,000)
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+  name: str
+  what: str  # the one thing this arm changes, for the table
+  change: Callable[[ExperimentConfig], ExperimentConfig] = lambda cfg: cfg
+  count: int | None = None  # actions executed per chunk (None: evaluate.COUNT)
+  trained_as: str | None = None  # evaluate another arm's runs (an execution-only change)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+  out_dir: str  # everything the sweep writes
+  base: str  # the experiment every arm starts from (configs/<base>.py)
+  task: str  # Meta-World task
+  arms: tuple[Arm, ...]
+  camera: str = "gripperPOV"
+  image_size: int = 64
+  demos: int = 10  # training demos (layout seeds 0 .. demos-1)
+  seeds: tuple[int, ...] = (0,)  # training seeds per arm
+  trials: int = 20  # validation rollouts per (arm, seed)
+  steps: int = 3000  # optimizer steps per run
+  batch_size: int = 32
+  max_steps: int = 300  # rollout cap (at least 2.5x the longest demo)
+
+
+def dataset_name(sweep: SweepConfig) -> str:
+  return f"{sweep.task.replace('-v3', '').replace('-', '_')}_{sweep.camera}_{sweep.image_size}"
+
+
+def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
+  """The base experiment on the sweep's data, seed and budget, then the arm's change."""
+  from controlvla_jax.sim import study
+
+  cfg = config_lib.get(sweep.base)
+  data = pathlib.Path(sweep.out_dir) / "data"
+  spec = config_lib.DatasetSpec(dataset_name(sweep), str(data), split=f"train[:{sweep.demos}]")
+  cfg = dataclasses.replace(
+      cfg,
+      model=cfg.model.replace(vision=dataclasses.replace(cfg.model.vision,
+                                                         image_size=sweep.image_size)),
+      data=dataclasses.replace(cfg.data, datasets=(spec,), batch_size=sweep.batch_size,
+                               image_key=study.image_key(sweep.camera), seed=seed),
+      train=dataclasses.replace(cfg.train, steps=sweep.steps, seed=seed,
+                                workdir=str(pathlib.Path(sweep.out_dir) / "runs" /
+                                            f"{arm.trained_as or arm.name}_s{seed}"),
+                                checkpoint_every=sweep.steps))
+  if arm.trained_as:
+    arm = next(a for a in sweep.arms if a.name == arm.trained_as)
+  return arm.change(cfg)
+
+
+def collect(sweep: SweepConfig) -> None:
+  from controlvla_jax.sim import collect as collect_lib
+
+  data = pathlib.Path(sweep.out_dir) / "data"
+  if not (data / f"{dataset_name(sweep)}.collection.json").exists():
+    settings = collect_lib.Settings(camera=sweep.camera, image_size=sweep.image_size)
+    collect_lib.collect((sweep.task,), sweep.demos, 0, str(data), dataset_name(sweep), settings)
+
+
+def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
+  """Trains (or resumes) one arm's run and evaluates it; returns its results line."""
+  from controlvla_jax.sim import evaluate
+  from controlvla_jax.training import trainer
+
+  cfg = arm_config(sweep, arm, seed)
+  start = time.time()
+  trainer.train(cfg, "pretrain")
+  train_s = time.time() - start
+  start = time.time()
+  res = evaluate.evaluate(cfg.train.workdir, sweep.task, sweep.trials, camera=sweep.camera,
+                          seed=seed, max_steps=sweep.max_steps, layout_base=VALIDATION_LAYOUTS,
+                          count=arm.count or evaluate.COUNT, progress=False)
+  eval_s = time.time() - start
+  return {"sweep": pathlib.Path(sweep.out_dir).name, "task": sweep.task, "camera": sweep.camera,
+          "demos": sweep.demos, "arm": arm.name, "what": arm.what, "seed": seed,
+          "successes": res.successes, "trials": len(res.trials), "steps": cfg.train.steps,
+          "train_s": round(train_s, 1), "eval_s_per_trial": round(eval_s / len(res.trials), 2),
+          "load": round(os.getloadavg()[0], 2), "mode": "scratch",
+          "trial_steps": [t.steps for t in res.trials]}
+
+
+def run(sweep: SweepConfig) -> pathlib.Path:
+  """Runs (or resumes) every (arm, seed) cell; returns the path of the markdown table."""
+  from controlvla_jax.data import rlds
+
+  rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
+  out = pathlib.Path(sweep.out_dir)
+  out.mkdir(parents=True, exist_ok=True)
+  results = out / "results.jsonl"
+  done = {(r["arm"], r["seed"]) for r in read(results)}
+  collect(sweep)
+  for arm in sweep.arms:
+    for seed in sweep.seeds:
+      if (arm.name, seed) in done:
+        continue
+      row = run_cell(sweep, arm, seed)
+      with results.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+      print(f"{arm.name} seed {seed}: {row['successes']}/{row['trials']} "
+            f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, load {row['load']})")
+  path = out / "table.md"
+  path.write_text(report(sweep, read(results)))
+  return path
+
+
+def read(path: pathlib.Path) -> list[dict]:
+  if not path.exists():
+    return []
+  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def report(sweep: SweepConfig, rows: list[dict]) -> str:
+  from controlvla_jax.sim.evaluate import wilson_interval
+
+  lines = [f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
+           f"{sweep.steps} steps at batch {sweep.batch_size}, validation layouts",
+           "", "| arm | what changes | seeds | success | 95% interval | train s | s/trial | load |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for arm in sweep.arms:
+    mine = [r for r in rows if r["arm"] == arm.name]
+    if not mine:
+      continue
+    k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
+    lo, hi = wilson_interval(k, n)
+    per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
+    mean = lambda key: sum(r[key] for r in mine) / len(mine)  # noqa: E731
+    lines.append(f"| {arm.name} | {arm.what} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
+                 f"| {mean('train_s'):.0f} | {mean('eval_s_per_trial'):.1f} | {mean('load'):.1f} |")
+  return "\n".join(lines) + "\n"
