@@ -1,6 +1,6 @@
 """The released ControlVLA policy end to end against ours: its state dict (every tensor mapped,
 the config read from the shapes) and its `predict_action` on fixed observations and noise, from
-tests/fixtures/released_parity.npz (scripts/make_released_parity.py)."""
+tests/fixtures/released_checkpoint.ckpt and released_parity.npz (scripts/make_released_parity.py)."""
 
 import pathlib
 
@@ -23,8 +23,11 @@ def fx():
 
 
 @pytest.fixture(scope="module")
-def state(fx):
-  return {k[len("policy/w/"):]: v for k, v in fx.items() if k.startswith("policy/w/")}
+def state():
+  """The released policy's state dict, from the checkpoint its workspace saved."""
+  pytest.importorskip("torch")
+  from controlvla_jax.commands import import_released
+  return import_released.read_checkpoint(FIXTURE.parent / "released_checkpoint.ckpt").state
 
 
 def test_config_from_the_shapes(state):
