@@ -9,7 +9,7 @@ import argparse
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--config", default="paper",
                       help="a model size (tiny, paper), an experiment in configs/ or a .py file")
-  parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+  parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                       help="typed overrides, e.g. model.denoiser.depth=4")
 
 

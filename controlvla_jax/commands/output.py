@@ -27,12 +27,16 @@ def configure(verbose: bool) -> None:
 
 
 def load_tensorflow(verbose: bool) -> None:
-  """Imports TensorFlow (GPUs hidden, as the pipeline wants it) without its C++ start-up lines."""
+  """Imports TensorFlow (GPUs hidden, as the pipeline wants it) without its C++ start-up lines,
+  and turns TFDS's progress bars off."""
   from controlvla_jax.data import rlds
 
   if verbose or "tensorflow" in sys.modules:
     rlds.import_tf()
     return
+  import tensorflow_datasets as tfds
+
+  tfds.disable_progress_bar()  # TFDS's "Generating splits", "Shuffling" bars while writing
   sys.stderr.flush()
   saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
   os.dup2(null, 2)

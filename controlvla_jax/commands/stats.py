@@ -21,7 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   data_args.add_arguments(parser)
   parser.add_argument("--config", help="an experiment in configs/ or a .py file (default: the "
                       "schema's defaults)")
-  parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+  parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                      help="typed config overrides")
   parser.add_argument("--action-space", choices=("relative_10d", "droid_7d"),
                       help="override data.action_space (and the model's action/proprio dims)")
   parser.add_argument("--out", help="JSON path (default: data.stats_path, else "

@@ -16,7 +16,7 @@ def add_common(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--config", required=True,
                       help="an experiment in configs/ (e.g. tiny), or the path of a .py file "
                       "with a get_config()")
-  parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+  parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                       help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
                       "task='pick up the cube' object_names=\"['cube', 'bowl']\"")
   parser.add_argument("--workdir", help="the run directory; shorthand for --set train.workdir=DIR")

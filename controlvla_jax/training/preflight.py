@@ -29,8 +29,6 @@ def check(cfg: ExperimentConfig, phase: str, pretrained: str | None, *, data: bo
   check_objects(cfg)
   check_modes(cfg, phase)
   check_devices(cfg)
-  if data:
-    check_datasets(cfg)
   if cfg.data.stats_path and not pathlib.Path(cfg.data.stats_path).is_file():
     raise UserError(f"data.stats_path {cfg.data.stats_path} does not exist",
                     "write it with `controlvla stats`, or leave data.stats_path unset")
@@ -38,6 +36,8 @@ def check(cfg: ExperimentConfig, phase: str, pretrained: str | None, *, data: bo
     check_pretrained(pretrained, cfg)
   else:
     check_vision_weights(cfg)
+  if data:
+    check_datasets(cfg)
   return rundir.check_resume(pathlib.Path(cfg.train.workdir), cfg, phase)
 
 
