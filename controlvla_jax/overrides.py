@@ -180,8 +180,13 @@ def type_name(hint) -> str:
 
 def _example(hint, current=None) -> str:
   """A literal of the type `hint` for hints: the current value where it says something."""
-  if current not in (None, (), "") and not dataclasses.is_dataclass(current):
-    return repr(list(current) if isinstance(current, tuple) else current)
+  if current not in (None, (), ""):
+    text = repr(list(current) if isinstance(current, tuple) else current)
+    try:
+      ast.literal_eval(text)  # dataclasses have no literal: their example is a dict
+      return text
+    except (ValueError, SyntaxError):
+      pass
   origin, args = typing.get_origin(hint), typing.get_args(hint)
   if origin in (typing.Union, types.UnionType):
     return _example(next(a for a in args if a is not NoneType))

@@ -51,10 +51,21 @@ def drop_after(path: pathlib.Path, step: int) -> None:
   resumed run's metrics.jsonl has every step once and the loss plot never zig-zags."""
   if not path.exists() or jax.process_index() != 0:
     return
-  lines = path.read_text().splitlines(keepends=True)
-  kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= step]
-  if len(kept) != len(lines):
-    path.write_text("".join(kept))
+  rows = read_rows(path)
+  kept = [r for r in rows if r["step"] <= step]
+  if len(kept) != len(path.read_text().splitlines()):
+    path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+
+
+def read_rows(path: pathlib.Path) -> list[dict]:
+  """The records of metrics.jsonl; a line cut short by a killed process is skipped."""
+  rows = []
+  for line in path.read_text().splitlines():
+    try:
+      rows.append(json.loads(line))
+    except json.JSONDecodeError:
+      continue
+  return [r for r in rows if isinstance(r, dict) and "step" in r]
 
 
 def loss_line(step: int, total: int, scalars: dict[str, float], steps_per_s: float) -> str:
@@ -79,7 +90,7 @@ def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pa
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+  rows = read_rows(jsonl)
   if not rows:
     return None
   steps = [r["step"] for r in rows]

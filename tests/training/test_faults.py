@@ -5,6 +5,7 @@ import json
 import os
 import pathlib
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -13,8 +14,8 @@ import numpy as np
 import pytest
 
 from controlvla_jax import cli, config as config_lib
-from controlvla_jax.data.normalize import NormStats, Stats
-from controlvla_jax.training import trainer
+from controlvla_jax.serving.policy import identity_norm_stats
+from controlvla_jax.training import metrics as metrics_lib, trainer
 
 SETS = ["train.steps=4", "train.log_every=1", "train.checkpoint_every=2", "train.keep_checkpoints=3",
         "data.batch_size=2", "optim.warmup_steps=1"]
@@ -24,24 +25,22 @@ def tiny_cfg(workdir, *sets):
   return config_lib.get("tiny", [*SETS, f"train.workdir={workdir}", *sets])
 
 
-def identity_stats(cfg) -> NormStats:
-  s = lambda d: Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1)
-  return NormStats(s(cfg.model.action_dim), s(cfg.model.proprio_dim))
-
-
-def fake_batches(cfg):
-  """Deterministic per step, so a resumed run sees the batches an uninterrupted one does."""
+def batches_of(cfg, kill_at: int | None = None):
+  """Fake batches that depend only on the step (a resumed run sees what an uninterrupted one
+  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch."""
   def batches(start):
     step = start
     while True:
+      if step == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
       yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
       step += 1
   return batches
 
 
-def run(cfg):
-  return jax.device_get(trainer.train(cfg, "pretrain", batches=fake_batches(cfg),
-                                      stats=identity_stats(cfg), progress=False))
+def run(cfg, kill_at: int | None = None):
+  return jax.device_get(trainer.train(cfg, "pretrain", batches=batches_of(cfg, kill_at),
+                                      stats=identity_norm_stats(cfg.model), progress=False))
 
 
 def steps(workdir: pathlib.Path) -> list[int]:
@@ -111,18 +110,13 @@ def test_a_step_half_written_when_killed_is_ignored(straight, tmp_path):
     assert steps(workdir) == [2, 4] and not (workdir / "broken_checkpoints").exists()
 
 
+# A separate process: it trains, and kills itself right after the step-4 save has been started
+# (orbax saves asynchronously), whatever that save had written by then.
 KILLED_WORKER = """
-import os, signal, sys
+import sys
 sys.path.insert(0, {here!r})
-import test_faults as t
-cfg = t.tiny_cfg({workdir!r}, "train.steps=6")
-batches = t.fake_batches(cfg)
-def killed(start):
-  for i, b in enumerate(batches(start)):
-    if start + i == 4:  # the step-4 save has just been started, asynchronously
-      os.kill(os.getpid(), signal.SIGKILL)
-    yield b
-t.trainer.train(cfg, "pretrain", batches=killed, stats=t.identity_stats(cfg), progress=False)
+import test_faults
+test_faults.run(test_faults.tiny_cfg({workdir!r}, "train.steps=6"), kill_at=4)
 """
 
 
@@ -154,3 +148,12 @@ def test_a_resume_with_another_model_is_refused_and_touches_nothing(straight, tm
   assert len(err) == 1 and "model.denoiser.depth is 2 there, 3 here" in err[0], err
   assert "train.steps" not in err[0]  # only the keys that a resume may not change
   assert tree(workdir) == before
+
+
+def test_a_metrics_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
+  path = tmp_path / "metrics.jsonl"
+  path.write_text('{"step": 1, "loss": 1.0}\n{"step": 2, "loss": 0.9}\n{"step": 3, "lo')
+  metrics_lib.drop_after(path, 2)
+  assert path.read_text() == '{"step": 1, "loss": 1.0}\n{"step": 2, "loss": 0.9}\n'
+  metrics_lib.drop_after(path, 2)  # nothing to drop: the file is left as it is
+  assert [r["step"] for r in metrics_lib.read_rows(path)] == [1, 2]
