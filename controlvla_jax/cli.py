@@ -46,11 +46,15 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
   def _get_help_string(self, action):
     text = action.help or ""
-    default = action.default
-    if ("default" in text or default in (None, False, [], "", argparse.SUPPRESS)
-        or not action.option_strings):
+    if "default" in text or not _shows_default(action):
       return text
     return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
+def _shows_default(action: argparse.Action) -> bool:
+  d = action.default
+  return bool(action.option_strings) and not (d is None or d is False or d is argparse.SUPPRESS
+                                              or d == [] or d == "")
 
 
 def _top_level_parser() -> argparse.ArgumentParser:
@@ -95,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
                                    epilog=getattr(module, "EPILOG", None),
                                    formatter_class=HelpFormatter)
   module.add_arguments(parser)
+  for action in parser._actions:  # argparse prints no help line at all for help=None
+    if action.help is None and _shows_default(action):
+      action.help = "default: %(default)s"
   parser.add_argument("--debug", action="store_true", help="show the traceback of any error")
   parser.add_argument("--verbose", action="store_true", help="also the libraries' log lines")
   parser.set_defaults(debug="--debug" in flags, verbose="--verbose" in flags)

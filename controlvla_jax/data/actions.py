@@ -131,3 +131,54 @@ def target_to_droid(target_10: np.ndarray) -> np.ndarray:
   t = np.asarray(target_10, np.float64)
   euler = matrix_to_euler_xyz(rot6d_to_matrix(t[..., 3:9]))
   return np.concatenate([t[..., :3], euler, t[..., 9:10]], -1)
+
+
+# Proprio representations (`data.proprio`): what the model reads per frame, from absolute poses.
+#   "absolute"  [xyz (3), rot6d (6), gripper (1)] of the frame's pose: `proprio`.
+#   "relative"  the released encoder's keys, in its (sorted) order: the frame's pose seen from the
+#               current frame, xyz (3) + rot6d (6); its rotation seen from the episode's first
+#               pose, rot6d (6); the gripper (1). The current frame's own pose is then the
+#               identity, so the model reads motion, not where the robot stands.
+PROPRIO = {"absolute": (10,), "relative": (3, 6, 6, 1)}
+
+
+def proprio_keys(representation: str, action_space: str) -> tuple[int, ...]:
+  """Sizes of the proprio vector's parts (the model's `proprio_keys` for "relative")."""
+  if representation not in PROPRIO:
+    raise ValueError(f"unknown proprio representation {representation!r}; expected one of "
+                     f"{sorted(PROPRIO)}")
+  if representation == "absolute":
+    return (dims(action_space),)
+  if dims(action_space) != 10:
+    raise ValueError("the relative proprio goes with the relative_10d action space")
+  return PROPRIO[representation]
+
+
+def relative_proprio(frames_Tx10: np.ndarray, start_10: np.ndarray) -> np.ndarray:
+  """The released proprio of T_o frames (the last one current) from absolute 10-D poses.
+
+  Args:
+    frames_Tx10: [..., T_o, 10] absolute xyz + rot6d + gripper, oldest first.
+    start_10: [..., 10] the episode's first pose (same representation).
+  Returns:
+    float64 [..., T_o, 16]: xyz and rot6d relative to the last frame, rot6d relative to the
+    start, gripper.
+  """
+  f = np.asarray(frames_Tx10, np.float64)
+  R = rot6d_to_matrix(f[..., 3:9])  # [..., T, 3, 3]
+  Rc, pc = R[..., -1:, :, :], f[..., -1:, :3]
+  Rc_T = np.swapaxes(Rc, -1, -2)
+  pos = np.einsum("...ij,...j->...i", Rc_T, f[..., :3] - pc)
+  rot = matrix_to_rot6d(Rc_T @ R)
+  Rs = rot6d_to_matrix(np.asarray(start_10, np.float64)[..., None, 3:9])
+  wrt_start = matrix_to_rot6d(np.swapaxes(Rs, -1, -2) @ R)
+  return np.concatenate([pos, rot, wrt_start, f[..., 9:10]], -1)
+
+
+def model_proprio(frames_TxD: np.ndarray, start_D: np.ndarray | None, representation: str) -> np.ndarray:
+  """The model's proprio from the absolute frames a robot (or the dataset) gives. [..., T_o, D']"""
+  if representation == "absolute":
+    return np.asarray(frames_TxD)
+  if start_D is None:
+    raise ValueError("the relative proprio needs the episode's first pose")
+  return relative_proprio(frames_TxD, start_D)

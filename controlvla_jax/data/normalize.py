@@ -92,10 +92,11 @@ class NormStats:
       raise ValueError(f"unknown normalization scheme {self.scheme!r}; expected one of {SCHEMES}")
 
   def _rotation_dims(self, d: int) -> np.ndarray:
-    """relative_10d's 6-D rotation entries (3..8) are left as they are."""
+    """The 6-D rotation entries are left as they are: 3..8 of relative_10d's actions and
+    absolute proprio, 3..14 of the 16-D relative proprio (two rotations, data/actions.PROPRIO)."""
     keep = np.zeros(d, bool)
     if self.action_space == "relative_10d" and self.scheme == "minmax":
-      keep[3:9] = True
+      keep[3:15 if d == 16 else 9] = True
     return keep
 
   def normalize_actions(self, a: np.ndarray) -> np.ndarray:

@@ -54,16 +54,21 @@ def check_config(cfg, stats=None) -> None:
   """One clear error where the model's dimensions disagree with the action space or the stats."""
   space, m = cfg.data.action_space, cfg.model
   d = actions.dims(space)
-  if (m.action_dim, m.proprio_dim) != (d, d):
-    raise ValueError(f"data.action_space={space!r} gives action_dim = proprio_dim = {d}, but the "
-                     f"model has action_dim={m.action_dim}, proprio_dim={m.proprio_dim}")
+  keys = actions.proprio_keys(cfg.data.proprio, space)
+  if (m.action_dim, m.proprio_dim) != (d, sum(keys)):
+    raise ValueError(f"data.action_space={space!r} and data.proprio={cfg.data.proprio!r} give "
+                     f"action_dim={d}, proprio_dim={sum(keys)}, but the model has "
+                     f"action_dim={m.action_dim}, proprio_dim={m.proprio_dim}")
+  if cfg.data.proprio == "relative" and m.proprio_keys != keys:
+    raise ValueError(f"data.proprio='relative' is {len(keys)} keys {keys}: set "
+                     f"model.proprio_keys={keys}")
   if not cfg.data.datasets:
     raise ValueError("data.datasets is empty: name at least one DatasetSpec(name, data_dir)")
   if stats is not None:
     shapes = (stats.actions.mean.shape, stats.proprio.mean.shape)
-    if stats.action_space != space or shapes != ((d,), (d,)):
+    if stats.action_space != space or shapes != ((d,), (sum(keys),)):
       raise ValueError(f"norm statistics are for {stats.action_space!r} with shapes {shapes}; "
-                       f"the config needs {space!r} with ({d},): recompute them with "
+                       f"the config needs {space!r} with ({d},), ({sum(keys)},): recompute them with "
                        "`controlvla stats`")
 
 

@@ -39,7 +39,8 @@ class EpisodeStage:
     m = self.cfg.model
     w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
                              action_space=self.cfg.data.action_space,
-                             action_target=self.cfg.data.action_target)
+                             action_target=self.cfg.data.action_target,
+                             proprio=self.cfg.data.proprio, frame_stride=self.cfg.data.frame_stride)
     n = len(w["step"])
     if not end:
       self.summary.episode(reason, n)
@@ -53,7 +54,8 @@ class EpisodeStage:
     """The tf.data map: episode dict -> dict of window tensors with a leading [W] axis."""
     tf = rlds.import_tf()
     m, d = self.cfg.model, actions.dims(self.cfg.data.action_space)
-    spec = {"image": ([m.obs_horizon], tf.string), "proprio": ([m.obs_horizon, d], tf.float32),
+    dp = sum(actions.proprio_keys(self.cfg.data.proprio, self.cfg.data.action_space))
+    spec = {"image": ([m.obs_horizon], tf.string), "proprio": ([m.obs_horizon, dp], tf.float32),
             "actions": ([m.action_horizon, d], tf.float32),
             "action_is_pad": ([m.action_horizon], tf.bool), "instruction": ([], tf.string),
             "seed": ([], tf.int64), "file_path": ([], tf.string), "step": ([], tf.int32)}

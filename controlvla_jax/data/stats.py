@@ -79,7 +79,8 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
   keep = ("proprio", "actions", "action_is_pad")
   ds = ds.map(lambda w: {k: w[k] for k in keep}).batch(1024)
   dim = cfg.model.action_dim
-  acts, prop = Accumulator(dim, seed=cfg.data.seed), Accumulator(dim, seed=cfg.data.seed + 1)
+  acts = Accumulator(dim, seed=cfg.data.seed)
+  prop = Accumulator(cfg.model.proprio_dim, seed=cfg.data.seed + 1)
   with tqdm(total=sum(s.expected for s in summaries), unit="episode", disable=not progress,
             desc="norm stats") as bar:
     for x in ds.as_numpy_iterator():

@@ -1,9 +1,10 @@
 """Windows of one episode: T_o past frames and T_a future actions around each decision step t.
 
-Index rules (T steps, T_o, T_a; o = 1 for relative_10d with observed targets, else 0):
-  decision steps      t = 0 .. T-1-o
-  observation frames  max(t - T_o + 1 + i, 0), i = 0 .. T_o-1 (the first frame repeats at the start)
-  action k            source step j = t + k, padded where j > T-1-o and then repeating the last
+Index rules (T steps, T_o, T_a, stride s; o = 1 for relative_10d with observed targets, else 0):
+  decision steps      t = 0 .. T-1-o (every step, at any stride)
+  observation frames  max(t - s (T_o - 1 - i), 0), i = 0 .. T_o-1 (the first frame repeats at the
+                      start)
+  action k            source step j = t + s k, padded where j > T-1-o and then repeating the last
                       real action, so the loss can mask it (`action_is_pad`)
 relative_10d's action k is a target pose seen from the pose at t, with the commanded gripper
 position action[j, 6]. Which target, `action_target`:
@@ -34,42 +35,51 @@ def target_offset(action_space: str, action_target: str = "commanded") -> int:
   return 1 if actions.dims(action_space) == 10 and action_target == "observed" else 0
 
 
-def indices(T: int, obs_horizon: int, action_horizon: int, offset: int):
-  """Index arrays of an episode's windows.
+def indices(T: int, obs_horizon: int, action_horizon: int, offset: int, stride: int = 1):
+  """Index arrays of an episode's windows, frames and actions `stride` steps apart.
 
   Returns:
     t [W] decision steps, obs_idx [W, T_o], act_idx [W, T_a], act_pad bool [W, T_a];
     W = max(T - offset, 0).
   """
+  if stride < 1:
+    raise ValueError(f"frame_stride must be >= 1, got {stride}")
   t = np.arange(max(T - offset, 0))
-  obs_idx = np.maximum(t[:, None] - obs_horizon + 1 + np.arange(obs_horizon), 0)
-  j = t[:, None] + np.arange(action_horizon)
+  obs_idx = np.maximum(t[:, None] - stride * (obs_horizon - 1 - np.arange(obs_horizon)), 0)
+  j = t[:, None] + stride * np.arange(action_horizon)
   last = T - 1 - offset
   return t, obs_idx, np.minimum(j, last), j > last
 
 
 def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_space: str,
-                 action_target: str = "commanded") -> dict:
+                 action_target: str = "commanded", proprio: str = "absolute",
+                 frame_stride: int = 1) -> dict:
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
   Args:
     ep: the internal layout (rlds.py): image [T] bytes, pose [T, 6], target [T, 6] (for
       commanded targets), gripper [T, 1], action [T, 7], and masks [T, N, H, W] when present.
+    proprio: "absolute" or "relative" (actions.PROPRIO; the episode's first pose is the start).
+    frame_stride: steps between consecutive frames and between consecutive actions (the
+      released code sub-samples DROID's 15 Hz by 2, so a 16-action chunk spans ~2 s).
   Returns:
     image [W, T_o] bytes, proprio f32 [W, T_o, D], actions f32 [W, T_a, D],
     action_is_pad bool [W, T_a], step int32 [W], and masks uint8 [W, T_o, N, H, W] when present.
   """
   T = len(ep["pose"])
   offset = target_offset(action_space, action_target)
-  t, obs_idx, act_idx, pad = indices(T, obs_horizon, action_horizon, offset)
-  proprio = actions.proprio(ep["pose"], ep["gripper"], action_space)
+  t, obs_idx, act_idx, pad = indices(T, obs_horizon, action_horizon, offset, frame_stride)
+  absolute = actions.proprio(ep["pose"], ep["gripper"], action_space)
+  start = absolute[0] if T else None
+  frames = actions.model_proprio(absolute[obs_idx], start, proprio) if T else \
+      np.zeros((0, obs_horizon, sum(actions.proprio_keys(proprio, action_space))))
   if actions.dims(action_space) == 7:
     chunk = ep["action"][act_idx]
   else:
     goal = target_poses(ep, action_target)
     chunk = actions.relative_10d(ep["pose"][t][:, None], goal[act_idx + offset],
                                  ep["action"][act_idx, 6:7])
-  out = {"image": ep["image"][obs_idx], "proprio": proprio[obs_idx].astype(np.float32),
+  out = {"image": ep["image"][obs_idx], "proprio": frames.astype(np.float32),
          "actions": chunk.astype(np.float32), "action_is_pad": pad, "step": t.astype(np.int32)}
   if "masks" in ep:
     out["masks"] = ep["masks"][obs_idx]

@@ -19,7 +19,7 @@ from flax import nnx
 
 from controlvla_jax import types
 from controlvla_jax.data import frames
-from controlvla_jax.data.actions import SPACES, absolute_targets
+from controlvla_jax.data.actions import SPACES, absolute_targets, model_proprio
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.models.config import PolicyConfig
 from controlvla_jax.serving import validate
@@ -69,11 +69,18 @@ class ServingPolicy:
       (resize to the model's size, then that centred crop), so serving crops as training did.
     cache_size: instructions whose embedding is kept (least recently used ones are dropped).
     model_name: the metadata's "model"; the config's name by default.
+    proprio: the training data's proprio representation (data/actions.PROPRIO). Robots always
+      send absolute poses; for "relative" they also send `proprio_start`, the episode's first pose,
+      and the server computes the model's proprio from both as the pipeline does.
+    frame_stride: the training data's `frame_stride`: the robot sends frames that far apart, and
+      each action of a reply covers that many control steps (the metadata tells the client).
   """
 
   def __init__(self, cfg: PolicyConfig, model: nnx.Module, norm_stats: NormStats,
                embed_fn: EmbedFn, *, crop_scale: float, cache_size: int = 1024,
-               model_name: str | None = None):
+               model_name: str | None = None, proprio: str = "absolute", frame_stride: int = 1):
+    self.proprio, self.frame_stride = proprio, int(frame_stride)
+    self.pose_dim = SPACES[norm_stats.action_space]  # what the robot sends per frame
     for name, stats, dim in (("actions", norm_stats.actions, cfg.action_dim),
                              ("proprio", norm_stats.proprio, cfg.proprio_dim)):
       if np.shape(stats.mean) != (dim,):
@@ -90,14 +97,17 @@ class ServingPolicy:
     s = self.cfg.vision.image_size
     return {"obs_horizon": self.cfg.obs_horizon, "action_horizon": self.cfg.action_horizon,
             "action_dim": self.cfg.action_dim, "image_size": [s, s],
-            "proprio_dim": self.cfg.proprio_dim, "num_objects": self.cfg.num_objects,
+            "proprio_dim": self.pose_dim, "proprio": self.proprio,
+            "frame_stride": self.frame_stride, "num_objects": self.cfg.num_objects,
             "uses_object_branch": self.cfg.object_branch, "model": self.model_name,
             "action_space": self.norm_stats.action_space}
 
   def prepare(self, observation: Any) -> dict[str, Any]:
     """Validates, resizes and normalizes one observation (thread-safe; raises ObservationError)."""
-    obs = validate.check_observation(observation, self.cfg)
-    proprio = self.norm_stats.normalize_proprio(obs["proprio"])
+    obs = validate.check_observation(observation, self.cfg, self.pose_dim,
+                                     needs_start=self.proprio == "relative")
+    proprio = self.norm_stats.normalize_proprio(
+        model_proprio(obs["proprio"], obs.get("proprio_start"), self.proprio))
     current = np.asarray(obs["proprio"][-1], np.float64)  # the query pose, for `targets`
     if "object_prompt" in obs:  # the frames wait for their masks (`with_masks`)
       return {"raw_image": obs["image"], "proprio": proprio, "instruction": obs["instruction"],
@@ -157,7 +167,12 @@ class ServingPolicy:
     """Compiles the sampler on a fake observation (embedding `instruction`); returns seconds."""
     start = time.perf_counter()
     fake = self.cfg.fake_obs()
-    obs = {"image": fake.image[0], "proprio": fake.proprio[0], "instruction": instruction}
+    pose = np.zeros((self.cfg.obs_horizon, self.pose_dim), np.float32)
+    if self.pose_dim == 10:
+      pose[:, [3, 7]] = 1.0  # the identity rotation's 6-D form
+    obs = {"image": fake.image[0], "proprio": pose, "instruction": instruction}
+    if self.proprio == "relative":
+      obs["proprio_start"] = pose[0]
     if fake.object_masks is not None:
       obs["object_masks"] = fake.object_masks[0]
     self.infer(self.prepare(obs), seed=0)
@@ -177,5 +192,6 @@ def from_run(run_dir: str) -> tuple[ServingPolicy, str]:
   run, _ = checkpoints.read_run_config(run_dir)
   embedder = TextEmbedder(run.data.text_encoder, run.data.text_cache_dir)
   policy = ServingPolicy(cfg, model, norm_stats, embedder, crop_scale=run.data.crop_scale,
-                         model_name=f"{cfg.name}@{step}")
+                         model_name=f"{cfg.name}@{step}", proprio=run.data.proprio,
+                         frame_stride=run.data.frame_stride)
   return policy, run.task

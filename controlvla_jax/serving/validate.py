@@ -31,17 +31,21 @@ def _array(obs: dict, key: str, dtype: type, shape: tuple[int | None, ...]) -> n
   return a.astype(dtype, copy=False)
 
 
-def check_observation(obs: Any, cfg: PolicyConfig) -> dict[str, Any]:
+def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
+                      needs_start: bool = False) -> dict[str, Any]:
   """Returns the observation's fields if they fit `cfg`; raises ObservationError otherwise.
 
   Expects {"image": uint8 [T_o, H, W, 3], "proprio": float32 [T_o, D_p], "instruction": str,
   "object_masks": uint8 [T_o, N, H, W] with values in {0, 1}, only with an object branch}. With
   an object branch, "object_prompt" (N object names) and optionally "episode_start" (bool) may
-  come instead of "object_masks": the server's tracker then makes the masks.
+  come instead of "object_masks": the server's tracker then makes the masks. `pose_dim` is D_p
+  (the config's proprio_dim by default); with `needs_start`, "proprio_start" float32 [D_p] (the
+  episode's first pose) is required too.
   """
+  pose_dim = cfg.proprio_dim if pose_dim is None else pose_dim
   if not isinstance(obs, dict):
     raise ObservationError(f"'observation' must be a map, got {type(obs).__name__}")
-  required, optional = {"image", "proprio", "instruction"}, set()
+  required, optional = {"image", "proprio", "instruction"} | ({"proprio_start"} if needs_start else set()), set()
   prompted = cfg.object_branch and "object_prompt" in obs and "object_masks" not in obs
   if prompted:
     required.add("object_prompt")
@@ -61,14 +65,21 @@ def check_observation(obs: Any, cfg: PolicyConfig) -> dict[str, Any]:
                            f"unexpected {extra}{hint}")
   t = cfg.obs_horizon
   image = _array(obs, "image", np.uint8, (t, None, None, 3))
-  proprio = _array(obs, "proprio", np.float32, (t, cfg.proprio_dim))
+  proprio = _array(obs, "proprio", np.float32, (t, pose_dim))
   if not np.isfinite(proprio).all():
     raise ObservationError("observation['proprio'] holds NaN or infinite values")
+  start = None
+  if needs_start:
+    start = _array(obs, "proprio_start", np.float32, (pose_dim,))
+    if not np.isfinite(start).all():
+      raise ObservationError("observation['proprio_start'] holds NaN or infinite values")
   instruction = obs["instruction"]
   if not isinstance(instruction, str) or len(instruction) > MAX_INSTRUCTION_CHARS:
     raise ObservationError(f"observation['instruction'] must be a str of at most "
                            f"{MAX_INSTRUCTION_CHARS} characters")
   out = {"image": image, "proprio": proprio, "instruction": instruction}
+  if start is not None:
+    out["proprio_start"] = start
   if cfg.object_branch and not prompted:
     h, w = image.shape[1:3]
     masks = _array(obs, "object_masks", np.uint8, (t, cfg.objects.num_objects, h, w))

@@ -86,3 +86,25 @@ def test_run_keeps_the_control_rate_and_counts_overruns():
   assert len(applied) == 10 and overruns == 2  # the two query steps
   np.testing.assert_allclose(sleeps, [0.1] * 8)
   np.testing.assert_allclose(now[0], 2 * 0.25 + 8 * 0.1)
+
+
+class StrideClient(FakeClient):
+  """A policy trained on frames 2 steps apart with the released (relative) proprio."""
+
+  metadata = {"obs_horizon": 2, "action_horizon": 16, "frame_stride": 2, "proprio": "relative"}
+
+
+def test_stride_2_sends_frames_2_apart_and_interpolates_between_actions():
+  client = StrideClient()
+  broker = ActionChunkBroker(client, offset=0, count=4)
+  executed = [broker.act(_frame(i))[0] for i in range(10)]
+  # Each chunk action covers 2 control steps; between two actions the target is interpolated.
+  assert executed == [0, 0.5, 1, 1.5, 2, 2.5, 3, 3.5, 100, 100.5]
+  assert len(client.sent) == 2  # a query every count * stride = 8 steps
+  assert client.sent[1]["image"][:, 0, 0, 0].tolist() == [6, 8]  # steps 6 and 8, 2 apart
+  assert client.sent[0]["image"][:, 0, 0, 0].tolist() == [0, 0]  # the first frame stands in
+  for sent in client.sent:  # the episode's first pose, for the relative proprio
+    assert sent["proprio_start"].tolist() == [0, 0, 0]
+  broker.reset()
+  broker.act(_frame(5))
+  assert client.sent[-1]["proprio_start"].tolist() == [5, 5, 5]

@@ -112,7 +112,7 @@ def test_batches_are_normalized_and_frames_follow_the_window(make_cfg, helpers, 
 def test_model_dims_must_match_the_action_space(make_cfg, helpers):
   cfg = make_cfg("droid_7d")
   cfg = cfg.__class__(**{**cfg.__dict__, "model": cfg.model.replace(action_dim=10)})
-  with pytest.raises(ValueError, match="action_dim = proprio_dim = 7"):
+  with pytest.raises(ValueError, match="give action_dim=7, proprio_dim=7"):
     pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(), process_index=0,
                           process_count=1)
   with pytest.raises(ValueError, match="recompute them"):
@@ -123,3 +123,40 @@ def test_model_dims_must_match_the_action_space(make_cfg, helpers):
 def _windows(cfg):
   ds, _ = pipeline.window_dataset(cfg, train=False)
   return {(w["file_path"].decode(), int(w["step"])): w for w in ds.as_numpy_iterator()}
+
+
+def test_windows_with_stride_2_pick_every_other_frame_and_action(episodes):
+  ep = _internal(episodes["moving"])
+  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="droid_7d",
+                           frame_stride=2)
+  assert w["step"].tolist() == list(range(7))  # every step is still a decision step
+  t = 3
+  np.testing.assert_array_equal(w["image"][t], ep["image"][[1, 3]])  # frames t - 2 and t
+  np.testing.assert_allclose(w["actions"][t], ep["action"][[3, 5, 6, 6]], rtol=1e-6)  # t, t+2, ..
+  assert w["action_is_pad"][t].tolist() == [False, False, True, True]  # t+4, t+6 lie past the end
+  np.testing.assert_array_equal(w["image"][0], ep["image"][[0, 0]])  # the first frame repeats
+
+
+def test_relative_proprio_is_the_identity_for_the_current_frame(episodes):
+  ep = _internal(episodes["moving"])
+  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d",
+                           proprio="relative")
+  p = w["proprio"]
+  assert p.shape == (7, 2, 16)
+  identity6 = np.array([1, 0, 0, 0, 1, 0], np.float32)
+  np.testing.assert_allclose(p[:, -1, :3], 0, atol=1e-6)  # the current pose seen from itself
+  np.testing.assert_allclose(p[:, -1, 3:9], np.broadcast_to(identity6, (7, 6)), atol=1e-6)
+  np.testing.assert_allclose(p[0, :, 9:15], np.broadcast_to(identity6, (2, 6)), atol=1e-6)  # start
+  np.testing.assert_allclose(p[:, -1, 15], ep["gripper"][:, 0], rtol=1e-6)
+  # The past frame's pose seen from the current one: T_c^-1 T_(t-1).
+  t = 4
+  rel = actions.relative_10d(ep["pose"][t], ep["pose"][t - 1][None], ep["gripper"][t - 1][None])[0]
+  np.testing.assert_allclose(p[t, 0, :9], rel[:9], rtol=1e-5, atol=1e-6)
+
+
+def _internal(ep):
+  """A writer-layout episode (conftest) as the pipeline's internal layout (rlds.py)."""
+  steps, obs = ep["steps"], ep["steps"]["observation"]
+  return {"image": np.arange(len(obs["cartesian_position"])), "pose": obs["cartesian_position"],
+          "target": steps["action_dict"]["cartesian_position"], "gripper": obs["gripper_position"],
+          "action": steps["action"]}

@@ -14,7 +14,8 @@ def test_metadata_matches_the_config(server, cfg):
     assert client.metadata == {
         "obs_horizon": cfg.obs_horizon, "action_horizon": cfg.action_horizon,
         "action_dim": cfg.action_dim, "image_size": [cfg.vision.image_size] * 2,
-        "proprio_dim": cfg.proprio_dim, "num_objects": cfg.objects.num_objects,
+        "proprio_dim": cfg.proprio_dim, "proprio": "absolute", "frame_stride": 1,
+        "num_objects": cfg.objects.num_objects,
         "uses_object_branch": True, "model": "tiny", "action_space": "relative_10d"}
 
 

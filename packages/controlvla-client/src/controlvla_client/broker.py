@@ -44,6 +44,9 @@ class ActionChunkBroker:
     self._client = client
     self.obs_horizon = int(client.metadata["obs_horizon"])
     self.action_horizon = int(client.metadata["action_horizon"])
+    # Frames (and actions) of the training data were `stride` control steps apart.
+    self.stride = int(client.metadata.get("frame_stride", 1))
+    self.needs_start = client.metadata.get("proprio") == "relative"
     if offset < 0 or count < 1 or offset + count > self.action_horizon:
       raise ValueError(f"need 0 <= offset and 1 <= count with offset + count <= "
                        f"{self.action_horizon}; got offset={offset}, count={count}")
@@ -54,17 +57,25 @@ class ActionChunkBroker:
 
   def reset(self) -> None:
     """Forgets the history and the chunks: call it at the start of every episode."""
-    self._frames: collections.deque[dict] = collections.deque(maxlen=self.obs_horizon)
+    self._frames: collections.deque[dict] = collections.deque(
+        maxlen=(self.obs_horizon - 1) * self.stride + 1)
     self._chunks: list[tuple[int, np.ndarray]] = []  # (step of the query, actions [T_a, D_a])
+    self._start: np.ndarray | None = None  # the episode's first proprio (relative proprio)
     self.step = 0
     self.num_queries = 0
 
   def observation(self) -> dict[str, Any]:
-    """The last T_o frames stacked oldest first; at an episode's start the first frame repeats."""
-    frames = [self._frames[0]] * (self.obs_horizon - len(self._frames)) + list(self._frames)
+    """T_o frames `stride` steps apart, the newest last, stacked oldest first; at an episode's
+    start the first frame stands in for the ones before it. With a relative-proprio policy,
+    `proprio_start` is the episode's first proprio."""
+    history = list(self._frames)
+    frames = [history[max(len(history) - 1 - self.stride * k, 0)]
+              for k in reversed(range(self.obs_horizon))]
     obs = {"image": np.stack([f["image"] for f in frames]),
            "proprio": np.stack([f["proprio"] for f in frames]),
            "instruction": frames[-1]["instruction"]}
+    if self.needs_start:
+      obs["proprio_start"] = self._start
     if "object_masks" in frames[-1]:
       obs["object_masks"] = np.stack([f["object_masks"] for f in frames])
     return obs
@@ -80,7 +91,9 @@ class ActionChunkBroker:
       float32 [D_a], unnormalized.
     """
     self._frames.append(frame)
-    if self.step % self.count == 0:
+    if self._start is None:
+      self._start = np.asarray(frame["proprio"], np.float32)
+    if self.step % (self.count * self.stride) == 0:
       seed = None if self.seed is None else self.seed + self.num_queries
       reply = self._client.infer(self.observation(), seed=seed)
       actions = np.asarray(reply["targets"] if "targets" in reply else reply["actions"], np.float32)
@@ -89,16 +102,25 @@ class ActionChunkBroker:
     action = self._action_at(self.step)
     self.step += 1
     # Keep only the chunks that still cover a future step.
-    self._chunks = [(s, a) for s, a in self._chunks if self.offset + self.step - s < len(a)]
+    self._chunks = [(s, a) for s, a in self._chunks
+                    if self.offset + (self.step - s) / self.stride <= len(a) - 1]
     return action
 
   def _action_at(self, t: int) -> np.ndarray:
     if self.ensemble_decay is None:
       s, actions = self._chunks[-1]
-      return actions[self.offset + t - s]
-    preds = np.stack([a[self.offset + t - s] for s, a in self._chunks])  # oldest first
+      return self._lookup(actions, t - s)
+    preds = np.stack([self._lookup(a, t - s) for s, a in self._chunks])  # oldest first
     w = np.exp(-self.ensemble_decay * np.arange(len(preds)))
     return (np.tensordot(w, preds, 1) / w.sum()).astype(np.float32)
+
+  def _lookup(self, actions: np.ndarray, dt: int) -> np.ndarray:
+    """The action `dt` control steps after the chunk's query: between two of the chunk's actions
+    (stride > 1) it is linearly interpolated, as targets that far apart are on a robot."""
+    u = self.offset + dt / self.stride
+    i = min(int(u), len(actions) - 1)
+    j, frac = min(i + 1, len(actions) - 1), u - int(u)
+    return actions[i] if frac == 0 else ((1 - frac) * actions[i] + frac * actions[j]).astype(np.float32)
 
   def run(self, get_frame: Callable[[], dict], apply_action: Callable[[np.ndarray], None],
           num_steps: int, control_hz: float, clock: Callable[[], float] = time.monotonic,
