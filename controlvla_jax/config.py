@@ -36,6 +36,9 @@ class DataConfig:
   # was sent; docs/action_targets.md measures why), "observed" = the next observed pose.
   action_target: str = "commanded"
   normalization: str = "minmax"  # "minmax" (released: pos/gripper to [-1, 1], rotation as is) or "quantile"
+  proprio: str = "absolute"  # "absolute" pose, or "relative": the released keys (data/actions.py PROPRIO)
+  frame_stride: int = 1  # steps between frames and between actions (2 on DROID as released)
+  repeat_frame_prob: float = 0.0  # before the first grasp, history frames -> the current one (released: 0.5)
   success_only: bool = True  # keep episodes whose file_path says "success", where metadata has it
   batch_size: int = 64  # global batch, split over all processes and devices
   shuffle_buffer: int = 10_000  # windows held for shuffling (per host)

@@ -36,11 +36,16 @@ class EpisodeStage:
       reason = droid.episode_problem(ep, self.cfg.data.success_only)
     if reason:
       ep = {k: v if k == "file_path" else v[:0] for k, v in ep.items()}
-    m = self.cfg.model
+    m, d = self.cfg.model, self.cfg.data
+    repeat = None
+    if self.train and d.repeat_frame_prob > 0:
+      n_windows = max(len(ep["pose"]) - windows.target_offset(d.action_space, d.action_target), 0)
+      repeat = windows.repeat_draws(ep, n_windows, d.repeat_frame_prob, self.rng)
     w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
                              action_space=self.cfg.data.action_space,
                              action_target=self.cfg.data.action_target,
-                             proprio=self.cfg.data.proprio, frame_stride=self.cfg.data.frame_stride)
+                             proprio=self.cfg.data.proprio, frame_stride=self.cfg.data.frame_stride,
+                             repeat=repeat)
     n = len(w["step"])
     if not end:
       self.summary.episode(reason, n)

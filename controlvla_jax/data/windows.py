@@ -53,7 +53,7 @@ def indices(T: int, obs_horizon: int, action_horizon: int, offset: int, stride: 
 
 def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_space: str,
                  action_target: str = "commanded", proprio: str = "absolute",
-                 frame_stride: int = 1) -> dict:
+                 frame_stride: int = 1, repeat: np.ndarray | None = None) -> dict:
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
   Args:
@@ -62,6 +62,8 @@ def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_spac
     proprio: "absolute" or "relative" (actions.PROPRIO; the episode's first pose is the start).
     frame_stride: steps between consecutive frames and between consecutive actions (the
       released code sub-samples DROID's 15 Hz by 2, so a 16-action chunk spans ~2 s).
+    repeat: bool [W] or None: windows whose history frames are all replaced by the current frame
+      (image, proprio and each object's own mask alike; see `repeat_draws`).
   Returns:
     image [W, T_o] bytes, proprio f32 [W, T_o, D], actions f32 [W, T_a, D],
     action_is_pad bool [W, T_a], step int32 [W], and masks uint8 [W, T_o, N, H, W] when present.
@@ -69,6 +71,8 @@ def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_spac
   T = len(ep["pose"])
   offset = target_offset(action_space, action_target)
   t, obs_idx, act_idx, pad = indices(T, obs_horizon, action_horizon, offset, frame_stride)
+  if repeat is not None and len(t):
+    obs_idx = np.where(np.asarray(repeat)[:, None], t[:, None], obs_idx)
   absolute = actions.proprio(ep["pose"], ep["gripper"], action_space)
   start = absolute[0] if T else None
   frames = actions.model_proprio(absolute[obs_idx], start, proprio) if T else \
@@ -95,3 +99,14 @@ def target_poses(ep: dict, action_target: str) -> np.ndarray:
     raise ValueError("data.action_target='commanded' needs action_dict/cartesian_position, which "
                      "this episode lacks (or holds only zeros): set data.action_target=observed")
   return target
+
+
+def repeat_draws(ep: dict, num_windows: int, prob: float, rng: np.random.Generator) -> np.ndarray:
+  """Repeat-frame augmentation (released, p = 0.5): before the first grasp (the first step whose
+  gripper command, action[:, 6], exceeds 0.5), each window repeats its current frame with
+  probability `prob`, so the policy does not lean on a history that a static start lacks.
+  -> bool [num_windows]."""
+  closing = np.flatnonzero(np.asarray(ep["action"])[:, 6] > 0.5)
+  first_grasp = closing[0] if len(closing) else len(ep["action"])
+  draws = rng.random(num_windows) < prob
+  return draws & (np.arange(num_windows) < first_grasp)

@@ -160,3 +160,25 @@ def _internal(ep):
   return {"image": np.arange(len(obs["cartesian_position"])), "pose": obs["cartesian_position"],
           "target": steps["action_dict"]["cartesian_position"], "gripper": obs["gripper_position"],
           "action": steps["action"]}
+
+
+def test_repeat_frame_keeps_each_objects_own_mask_and_stops_at_the_first_grasp(episodes):
+  ep = _internal(episodes["moving"])
+  T = len(ep["pose"])
+  masks = np.zeros((T, 2, 4, 4), np.uint8)
+  masks[:, 0, 0, :] = 1  # object 0: the top row; object 1: a pixel that moves with t
+  for t in range(T):
+    masks[t, 1, 3, t % 4] = 1
+  ep["masks"] = masks
+  ep["action"] = ep["action"].copy()
+  ep["action"][:, 6] = [0, 0, 0, 0.9, 0.9, 0, 0]  # the first grasp at step 3
+  repeat = windows.repeat_draws(ep, T, 1.0, np.random.default_rng(0))
+  assert repeat.tolist() == [True, True, True, False, False, False, False]
+  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="droid_7d",
+                           repeat=repeat)
+  for t in range(T):
+    want = [t, t] if repeat[t] else [max(t - 1, 0), t]
+    np.testing.assert_array_equal(w["image"][t], ep["image"][want])
+    np.testing.assert_array_equal(w["masks"][t], masks[want])  # object k keeps object k's mask
+  assert not np.array_equal(w["masks"][2][:, 0], w["masks"][2][:, 1])  # (the released bug copies the last object's)
+  assert windows.repeat_draws(ep, T, 0.0, np.random.default_rng(0)).sum() == 0
