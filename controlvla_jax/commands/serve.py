@@ -117,9 +117,8 @@ def run(args: argparse.Namespace) -> int:
   check_sources(args)
   check_port_free(args.host, args.port)
   logging.getLogger("websockets.server").setLevel(logging.INFO)
-  from controlvla_jax.serving.server import PolicyServer, ServerConfig
-
   from controlvla_jax.objects import tracker
+  from controlvla_jax.serving.server import PolicyServer, ServerConfig
   make_tracker = tracker.from_args(args)  # None without --segmenter-provider; fails fast on bad flags
   policy, task = _load(args)
   print(f"compiled and warmed up in {policy.warmup(task):.1f} s", flush=True)

@@ -150,5 +150,5 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
     mngr.close()
   if got is None:
     raise UserError(f"{workdir} holds no checkpoint yet", "train it first, or wait for its "
-                    f"first checkpoint (train.checkpoint_every)")
+                    "first checkpoint (train.checkpoint_every)")
   return cfg.model, nnx.merge(graphdef, restored["policy"]), stats, got

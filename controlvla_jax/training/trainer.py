@@ -10,7 +10,7 @@ import itertools
 import logging
 import pathlib
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import jax
 import numpy as np
@@ -22,8 +22,16 @@ from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
 from controlvla_jax.errors import UserError
 from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
-from controlvla_jax.training import checkpoints, merge, metrics as metrics_lib, preflight, sharding
-from controlvla_jax.training import state as state_lib, step as step_lib, trainable
+from controlvla_jax.training import (
+  checkpoints,
+  merge,
+  metrics as metrics_lib,
+  preflight,
+  sharding,
+  state as state_lib,
+  step as step_lib,
+  trainable,
+)
 
 log = logging.getLogger(__name__)
 BatchFn = Callable[[int], Iterator[types.Batch]]  # start step -> per-host NumPy batches
@@ -89,6 +97,7 @@ def with_vision_weights(cfg: ExperimentConfig, params):
   if not cfg.model.vision.weights:
     return params
   from flax import nnx
+
   from controlvla_jax.weights import clip_vision as weights
 
   loaded = {trainable.path_str(p): v for p, v in

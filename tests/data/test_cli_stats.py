@@ -70,9 +70,10 @@ def test_stats_command_errors_name_the_problem(droid_dir, tmp_path, capsys):
 
 
 def test_training_stream_reads_droid_at_the_tiny_size(droid_dir, helpers):
+  import argparse
+
   from controlvla_jax import config
   from controlvla_jax.commands import stats as stats_cmd
-  import argparse
 
   parser = argparse.ArgumentParser()
   stats_cmd.add_arguments(parser)
