@@ -54,6 +54,10 @@ ARMS = (
     Arm("conv_observed", "conv encoder, observed next poses as targets (the old ones)",
         _then(CONV, _data(action_target="observed"))),
     Arm("conv_noaug", "conv encoder, no augmentation", _then(CONV, _data(augment=False))),
+    Arm("conv_relative", "conv encoder, the released proprio (relative to the current frame)",
+        _then(CONV, _data(proprio="relative"),
+              lambda cfg: dataclasses.replace(cfg, model=cfg.model.replace(
+                  proprio_dim=16, proprio_keys=(3, 6, 6, 1))))),
 )
 
 
