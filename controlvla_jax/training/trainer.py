@@ -171,8 +171,14 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
   policy = checkpoints.abstract_with_sharding(
       jax.eval_shape(state_lib.policy_params, abstract), state_lib.policy_params(setup.state_sharding))
   had = mngr.all_steps()
-  step, restored = checkpoints.restore(mngr, {"state": abstract, "policy": policy},
-                                       set_aside=workdir / checkpoints.BROKEN_DIR)
+  try:
+    step, restored = checkpoints.restore(mngr, {"state": abstract, "policy": policy},
+                                         set_aside=workdir / checkpoints.BROKEN_DIR)
+  except checkpoints.CheckpointMismatchError as e:
+    if not changed:
+      raise
+    raise UserError(e.message, f"this resume changes {'; '.join(changed)}: resume without "
+                    "those overrides, or give another --workdir") from None
   if restored is None:
     if had:
       say(f"no checkpoint of {workdir} restores (kept in {checkpoints.BROKEN_DIR}/): "

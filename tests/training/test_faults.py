@@ -157,3 +157,20 @@ def test_a_metrics_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
   assert path.read_text() == '{"step": 1, "loss": 1.0}\n{"step": 2, "loss": 0.9}\n'
   metrics_lib.drop_after(path, 2)  # nothing to drop: the file is left as it is
   assert [r["step"] for r in metrics_lib.read_rows(path)] == [1, 2]
+
+
+def test_a_resume_whose_state_no_longer_fits_names_the_changed_keys(tmp_path):
+  """finetune.mode decides which tensors have optimizer state: a resume that changes it cannot
+  restore the run's checkpoints, and says which of its changes is why (nothing is written)."""
+  sets = ["train.steps=2", "train.checkpoint_every=2", "data.batch_size=2",
+          f"train.workdir={tmp_path}", "finetune.use_pretrained=False"]
+  branch = config_lib.get("tiny_finetune", [*sets, "finetune.mode=branch"])
+  trainer.train(branch, "finetune", batches=batches_of(branch),
+                stats=identity_norm_stats(branch.model), progress=False)
+  before = tree(tmp_path)
+  full = config_lib.override(branch, ["finetune.mode=full"])
+  with pytest.raises(config_lib.UserError) as e:
+    trainer.train(full, "finetune", batches=batches_of(full), stats=identity_norm_stats(full.model),
+                  progress=False)
+  assert "does not match" in e.value.message and "finetune.mode: 'branch' -> 'full'" in e.value.hint
+  assert tree(tmp_path) == before
