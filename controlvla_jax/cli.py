@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 import traceback
 
@@ -37,6 +38,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("controlvla_jax.commands.sweep", "one-factor arms of a from-scratch policy on one task, evaluated"),
 }
 GLOBAL_FLAGS = ("--debug", "--verbose")
+# TensorFlow re-raises an error of a tf.data function as its own type, the Python one in the text.
+WRAPPED = re.compile(r"^\s*(?:ValueError|FileNotFoundError|UserError): (.+)$", re.M)
 # Errors that are about the user's input, not a bug: one line, no traceback.
 USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
                PermissionError, ModuleNotFoundError)
@@ -112,14 +115,26 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print(f"controlvla {argv[0]}: interrupted", file=sys.stderr)
     return 130
-  except USER_ERRORS as e:
-    if _is_bug(e):
+  except Exception as e:
+    line = _user_error_line(e)
+    if line is None:
       raise
     if "--debug" in flags:
       traceback.print_exc()
     else:
-      print(f"controlvla {argv[0]}: error: {_one_line(e)}", file=sys.stderr)
+      print(f"controlvla {argv[0]}: error: {line}", file=sys.stderr)
     return 2
+
+
+def _user_error_line(e: Exception) -> str | None:
+  """The one line for a user's mistake, or None for a bug (which keeps its traceback)."""
+  if isinstance(e, USER_ERRORS) and not _is_bug(e):
+    return _one_line(e)
+  if type(e).__module__.startswith("tensorflow"):  # raised inside a tf.data function
+    found = WRAPPED.findall(str(e))
+    if found:
+      return f"{' '.join(found[-1].split())} (in the input pipeline; --debug shows where)"
+  return None
 
 
 if __name__ == "__main__":

@@ -101,3 +101,18 @@ def test_help_shows_defaults(capsys):
     cli.main(["masks", "--help"])
   out = capsys.readouterr().out
   assert "episode_000000.npz" in out and "objects.json" in out  # the files provider's layout
+
+
+def test_a_data_error_inside_tf_data_is_one_line():
+  tf = pytest.importorskip("tensorflow")
+  raised = ValueError("episode 3 lacks action_dict/cartesian_position: set data.action_target=observed")
+
+  def bad(x):
+    raise raised
+
+  ds = tf.data.Dataset.range(1).map(lambda x: tf.py_function(bad, [x], tf.int64))
+  with pytest.raises(Exception) as e:
+    next(iter(ds))
+  line = cli._user_error_line(e.value)
+  assert line == f"{raised} (in the input pipeline; --debug shows where)"
+  assert cli._user_error_line(RuntimeError("a bug")) is None  # keeps its traceback

@@ -32,8 +32,10 @@ def _episodes(n, num_objects, seed, instruction):
       masks[:, 0, 4:12, 6:14] = 1
       masks[: T // 2, 1, 20:28, 16:30] = 1  # the second object disappears half way
       obs["object_masks"] = masks
-    yield {"steps": {"observation": obs,
-                     "action": np.concatenate([pose, (t > T / 2).astype(np.float64)], 1),
+    target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
+    grip = (t > T / 2).astype(np.float64)
+    yield {"steps": {"observation": obs, "action": np.concatenate([target, grip], 1),
+                     "action_dict": {"cartesian_position": target, "gripper_position": grip},
                      "language_instruction": instruction},
            "episode_metadata": {"file_path": f"sim/success/ep{i}/trajectory.h5"}}
 
