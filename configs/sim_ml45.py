@@ -25,7 +25,6 @@ def get_config() -> StudyConfig:
       scaling_demos=(10, 20, 50),
       pretrain_steps=20_000,
       finetune_steps=3000,
-      scratch_steps=3000,
       batch_size=32,
       eval_max_steps=300,
   )

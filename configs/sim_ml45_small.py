@@ -30,7 +30,6 @@ def get_config() -> StudyConfig:
       scaling_demos=(10, 20, 50),
       pretrain_steps=3000,
       finetune_steps=500,
-      scratch_steps=500,
       batch_size=32,
       eval_max_steps=120,
   )

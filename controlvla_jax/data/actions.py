@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 SPACES = {"relative_10d": 10, "droid_7d": 7}  # action space -> action dim (= proprio dim)
+_EPS = 1e-9
 
 
 def dims(action_space: str) -> int:
@@ -53,11 +54,21 @@ def matrix_to_rot6d(R_Nx3x3: np.ndarray) -> np.ndarray:
 
 
 def rot6d_to_matrix(r6_Nx6: np.ndarray) -> np.ndarray:
-  """[..., 6] -> [..., 3, 3] by Gram-Schmidt, so a predicted (not orthonormal) 6-D is valid."""
+  """[..., 6] -> [..., 3, 3] by Gram-Schmidt, so a predicted (not orthonormal) 6-D is valid.
+
+  A degenerate input (a zero column, or two parallel ones: e.g. an all-zero pose from a client
+  that sends placeholders) is completed with the identity's columns instead of dividing by zero.
+  """
   r6 = np.asarray(r6_Nx6, np.float64)
   a, b = r6[..., :3], r6[..., 3:]
+  e1, e2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+  a = np.where(np.linalg.norm(a, axis=-1, keepdims=True) < _EPS, e1, a)
   x = a / np.linalg.norm(a, axis=-1, keepdims=True)
   b = b - np.sum(x * b, -1, keepdims=True) * x
+  fallback = e2 - np.sum(x * e2, -1, keepdims=True) * x
+  fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < _EPS,
+                      np.cross(x, e2 + np.array([0.0, 0.0, 1.0])), fallback)
+  b = np.where(np.linalg.norm(b, axis=-1, keepdims=True) < _EPS, fallback, b)
   y = b / np.linalg.norm(b, axis=-1, keepdims=True)
   return np.stack([x, y, np.cross(x, y)], -1)
 

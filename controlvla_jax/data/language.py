@@ -8,7 +8,7 @@ instruction cost one encoder call each.
 from __future__ import annotations
 
 import threading
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -33,7 +33,7 @@ class TextEmbeddings:
         if vectors.shape != (len(missing), self._dim):
           raise ValueError(f"embed_fn returned shape {vectors.shape} for {len(missing)} strings; "
                            f"expected ({len(missing)}, {self._dim}) (model.text_dim)")
-        self._cache.update(zip(missing, vectors))
+        self._cache.update(zip(missing, vectors, strict=True))
       if not texts:
         return np.zeros((0, self._dim), np.float32)
       return np.stack([self._cache[t] for t in texts])

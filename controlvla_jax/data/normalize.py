@@ -36,7 +36,7 @@ class Stats:
   max: np.ndarray | None = None
 
   @classmethod
-  def from_samples(cls, x_NxD: np.ndarray) -> "Stats":
+  def from_samples(cls, x_NxD: np.ndarray) -> Stats:
     x = np.asarray(x_NxD, np.float64).reshape(-1, np.shape(x_NxD)[-1])
     if not len(x):
       raise ValueError("cannot compute statistics of zero samples")
@@ -49,7 +49,7 @@ class Stats:
     return {**d, "count": int(self.count)}
 
   @classmethod
-  def from_json(cls, d: dict) -> "Stats":
+  def from_json(cls, d: dict) -> Stats:
     keys = ("mean", "std", "q01", "q99") + (("min", "max") if "min" in d else ())
     arrays = {k: np.asarray(d[k], np.float64) for k in keys}
     if len({a.shape for a in arrays.values()}) != 1:
@@ -121,7 +121,7 @@ class NormStats:
             "proprio": self.proprio.to_json()}
 
   @classmethod
-  def from_json(cls, d: dict) -> "NormStats":
+  def from_json(cls, d: dict) -> NormStats:
     missing = {"actions", "proprio"} - set(d)
     if missing:
       raise ValueError(f"norm statistics lack {sorted(missing)}")
@@ -137,7 +137,7 @@ class NormStats:
     tmp.replace(path)  # atomic: a reader never sees half a file
 
   @classmethod
-  def load(cls, path: str | pathlib.Path) -> "NormStats":
+  def load(cls, path: str | pathlib.Path) -> NormStats:
     path = pathlib.Path(path)
     if not path.exists():
       raise FileNotFoundError(f"no norm statistics at {path}; run `controlvla stats` first")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import atexit
 import weakref
-from typing import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -22,13 +22,13 @@ from controlvla_jax.data import actions, droid, language, rlds, stages, summary
 
 # Open batch iterators, closed at exit: TF workers blocked on the GIL of an exiting interpreter
 # would otherwise hang it.
-_OPEN: "weakref.WeakSet[Batches]" = weakref.WeakSet()
+_OPEN: weakref.WeakSet[Batches] = weakref.WeakSet()
 atexit.register(lambda: [b.close() for b in list(_OPEN)])
 
 
 def make_dataset(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray], *,
                  train: bool = True, process_index: int | None = None,
-                 process_count: int | None = None) -> "Batches":
+                 process_count: int | None = None) -> Batches:
   """Per-host batches of `cfg.data.batch_size // process_count` windows (see types.Batch).
 
   Args:
@@ -139,7 +139,7 @@ class Batches(Iterator[types.Batch]):
     self._it = None  # the TF iterator stops its workers when it is freed
     _OPEN.discard(self)
 
-  def __enter__(self) -> "Batches":
+  def __enter__(self) -> Batches:
     return self
 
   def __exit__(self, *exc) -> None:

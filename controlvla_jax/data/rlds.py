@@ -23,9 +23,9 @@ def import_tf():
 
   try:
     tf.config.set_visible_devices([], "GPU")
-  except RuntimeError:  # TF was initialized earlier; then it must not have kept a GPU either
+  except RuntimeError as e:  # TF was initialized earlier; then it must not have kept a GPU either
     if tf.config.get_visible_devices("GPU"):
-      raise RuntimeError("TensorFlow was initialized with a visible GPU before the input pipeline")
+      raise RuntimeError("TensorFlow was initialized with a visible GPU before the input pipeline") from e
   return tf
 
 
@@ -81,7 +81,7 @@ def read_episodes(builder, files: list, *, image_key: str, num_objects: int, tra
   features = _subset(builder.info.features, image_key, num_objects)
   mask_feature = features["steps"].feature["observation"]["object_masks"] if num_objects else None
   names, skips, takes = zip(*[
-      (f.filename, f.skip, f.take if f.take >= 0 else f.examples_in_shard - f.skip) for f in files])
+      (f.filename, f.skip, f.take if f.take >= 0 else f.examples_in_shard - f.skip) for f in files], strict=True)
   ds = tf.data.Dataset.from_tensor_slices(
       (list(names), tf.constant(skips, tf.int64), tf.constant(takes, tf.int64)))
   if train:

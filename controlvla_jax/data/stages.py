@@ -70,7 +70,7 @@ class EpisodeStage:
       spec["mask_width"] = ([], tf.int32)
       inputs.append(ep["masks"])
     outs = tf.numpy_function(self, inputs, [dtype for _, dtype in spec.values()])
-    out = {k: tf.ensure_shape(x, [None, *shape]) for (k, (shape, _)), x in zip(spec.items(), outs)}
+    out = {k: tf.ensure_shape(x, [None, *shape]) for (k, (shape, _)), x in zip(spec.items(), outs, strict=True)}
     out["source"] = tf.fill(tf.shape(out["step"]), self.source)
     return out
 

@@ -24,7 +24,6 @@ import numpy as np
 
 from controlvla_jax.data import actions
 
-
 TARGETS = ("commanded", "observed")
 
 

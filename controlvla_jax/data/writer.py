@@ -13,7 +13,7 @@ from __future__ import annotations
 import pathlib
 import shutil
 import tempfile
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

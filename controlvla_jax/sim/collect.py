@@ -17,15 +17,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-from controlvla_jax.sim import camera as camera_lib
-from controlvla_jax.sim import expert
-from controlvla_jax.sim import staging
-from controlvla_jax.sim import tasks as task_lib
-from controlvla_jax.sim import workers as workers_lib
+from controlvla_jax.sim import (
+  camera as camera_lib,
+  expert,
+  staging,
+  tasks as task_lib,
+  workers as workers_lib,
+)
 
 
 @dataclasses.dataclass(frozen=True)

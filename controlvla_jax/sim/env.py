@@ -28,13 +28,15 @@ import warnings
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
 
 import metaworld  # noqa: E402
-from metaworld import policies  # noqa: E402
 import numpy as np  # noqa: E402
+from metaworld import policies  # noqa: E402
 
-from controlvla_jax.sim import masks as sim_masks  # noqa: E402
-from controlvla_jax.sim import camera as camera_lib  # noqa: E402
-from controlvla_jax.sim import pose  # noqa: E402
-from controlvla_jax.sim import tasks as task_lib  # noqa: E402
+from controlvla_jax.sim import (
+  camera as camera_lib,  # noqa: E402
+  masks as sim_masks,  # noqa: E402
+  pose,  # noqa: E402
+  tasks as task_lib,  # noqa: E402
+)
 
 ARM_JOINTS = tuple(f"right_j{i}" for i in range(7))
 

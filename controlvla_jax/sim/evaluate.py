@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -89,7 +89,8 @@ def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_ma
   obs = env.reset(seed)
   broker.reset()
   frames, success, steps = [], False, 0
-  for steps in range(1, env.max_steps + 1):
+  while steps < env.max_steps:
+    steps += 1
     if video_path is not None:
       frames.append(np.concatenate([obs[k] for k in ("wrist_image_left", "exterior_image_1_left")
                                     if k in obs], 1))

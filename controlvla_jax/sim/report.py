@@ -10,12 +10,13 @@ import pathlib
 from controlvla_jax.sim.evaluate import EvalResult, wilson_interval
 
 LABELS = {
-    "controlvla": "ControlVLA (object_branch)",
-    "controlvla_full": "ControlVLA (full)",
+    "controlvla": "ControlVLA (`full` mode)",
+    "no_object_branch": "w/o object-centric (`full`)",
+    "no_zero_init": "w/o zero init (`full`)",
+    "branch_no_pretrain": "w/o pre-training (`full`)",
     "dp_scratch": "Diffusion Policy, scratch",
-    "no_object_branch": "w/o object branch",
-    "no_zero_init": "w/o zero init",
-    "branch_no_pretrain": "w/o pre-training",
+    "branch_only": "ControlVLA, gradient-masked `branch` preset (branch only trains)",
+    "dp_scratch_matched": "Diffusion Policy, scratch, pre-training's steps + B (compute-matched)",
 }
 
 
@@ -72,10 +73,11 @@ def write(study, results: pathlib.Path, out: pathlib.Path, wall_s: float) -> pat
   md = [f"# Meta-World few-shot study ({study.camera} camera, {study.image_size} px)", "",
         f"Pre-training: {len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos, "
         f"{study.pretrain_steps} steps ({study.pretrain_config}). Fine-tuning: "
-        f"{study.finetune_steps} steps ({study.scratch_steps} for from-scratch variants), "
+        f"{study.finetune_steps} steps for every arm (B), "
         f"batch {study.batch_size}, seeds {list(study.seeds)}. Evaluation: {study.trials} "
         f"trials per seed on held-out layouts, at most {study.eval_max_steps} steps, through the "
-        f"policy server and the chunk broker (actions 3..7 of each chunk). Success rates are "
+        f"policy server and the chunk broker (actions 0..7 of each chunk: the simulation waits "
+        f"for the policy). Success rates are "
         f"pooled over seeds with 95% Wilson intervals. Wall time {wall_s / 60:.1f} min.", "",
         table(study, rows), "", f"![success rates]({bars.name})"]
   if curve:

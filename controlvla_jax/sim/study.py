@@ -15,14 +15,26 @@ import time
 
 from controlvla_jax import config as config_lib
 
-# Variant -> fine-tuning overrides. "pretrained" variants start from the pre-training run.
-VARIANTS: dict[str, dict] = {
-    "controlvla": dict(pretrained=True, branch=True, mode="object_branch"),
-    "controlvla_full": dict(pretrained=True, branch=True, mode="full"),
-    "dp_scratch": dict(pretrained=False, branch=False, mode="full"),
-    "no_object_branch": dict(pretrained=True, branch=False, mode="full"),
-    "no_zero_init": dict(pretrained=True, branch=True, mode="object_branch", zero_init=False),
-    "branch_no_pretrain": dict(pretrained=False, branch=True, mode="full"),
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+  """One arm: where its parameters start, whether it has the object branch, what trains."""
+
+  pretrained: bool  # start from the pre-training run (False: from scratch)
+  branch: bool  # the object branch (object tokens + control attention)
+  mode: str = "full"  # finetune.mode (training/trainable.py); "full" is the paper's recipe
+  zero_init: bool = True  # the control K/V start at zero
+  extra_steps: bool = False  # add the pre-training's steps to the budget (compute-matched)
+
+
+VARIANTS: dict[str, Variant] = {
+    "controlvla": Variant(pretrained=True, branch=True),
+    "no_object_branch": Variant(pretrained=True, branch=False),  # "w/o object-centric"
+    "no_zero_init": Variant(pretrained=True, branch=True, zero_init=False),
+    "branch_no_pretrain": Variant(pretrained=False, branch=True),  # "w/o pre-training"
+    "dp_scratch": Variant(pretrained=False, branch=False),  # Diffusion Policy from scratch
+    "branch_only": Variant(pretrained=True, branch=True, mode="branch"),  # gradient-masked preset
+    "dp_scratch_matched": Variant(pretrained=False, branch=False, extra_steps=True),
 }
 
 
@@ -44,8 +56,7 @@ class StudyConfig:
   camera: str = "gripperPOV"  # the policy camera (wrist); e.g. "corner2" for third-person
   image_size: int = 64  # frames and masks, pixels
   pretrain_steps: int = 2000
-  finetune_steps: int = 1000
-  scratch_steps: int = 1000  # from-scratch variants: at least finetune_steps, so none is starved
+  finetune_steps: int = 1000  # B: every arm's budget (the compute-matched arm adds pretrain_steps)
   batch_size: int = 32
   eval_max_steps: int = 200  # rollout length limit
   workers: int = 2  # collection processes
@@ -76,14 +87,26 @@ def pretrain(study: StudyConfig):
   from controlvla_jax.training import trainer
 
   run = pathlib.Path(study.out_dir) / "runs" / "pretrain"
-  cfg = config_lib.get(study.pretrain_config, [
-      f"train.workdir={run}", f"train.steps={study.pretrain_steps}",
-      f"data.batch_size={study.batch_size}", f"data.image_key={image_key(study.camera)}",
-      f"model.vision.image_size={study.image_size}",
-      f"data.datasets=[{{'name': 'pretrain', 'data_dir': '{pathlib.Path(study.out_dir) / 'data'}'}}]"])
+  cfg = _on_data(config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run,
+                 study.pretrain_steps)
   if not _finished(run, cfg.train.steps):
     trainer.train(cfg, "pretrain")
   return run
+
+
+def _on_data(cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path,
+             steps: int):
+  """`cfg` on one of the study's datasets, camera, image size, seed, budget and run directory."""
+  data_dir = str(pathlib.Path(study.out_dir) / "data")
+  vision = dataclasses.replace(cfg.model.vision, image_size=study.image_size)
+  return dataclasses.replace(
+      cfg, model=cfg.model.replace(vision=vision),
+      data=dataclasses.replace(cfg.data, datasets=(config_lib.DatasetSpec(dataset, data_dir,
+                                                                         split=split),),
+                               batch_size=study.batch_size, image_key=image_key(study.camera),
+                               seed=seed),
+      train=dataclasses.replace(cfg.train, workdir=str(run), steps=steps, seed=seed,
+                                checkpoint_every=min(cfg.train.checkpoint_every, steps)))
 
 
 def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, seed: int):
@@ -91,21 +114,17 @@ def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, see
 
   v = VARIANTS[variant]
   run = pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
-  data_dir = pathlib.Path(study.out_dir) / "data"
-  steps = study.finetune_steps if v["pretrained"] else study.scratch_steps
+  steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
   spec = task_lib.get(task)
-  overrides = [
-      f"train.workdir={run}", f"train.steps={steps}", f"train.seed={seed}", f"data.seed={seed}",
-      f"data.batch_size={study.batch_size}", f"data.image_key={image_key(study.camera)}",
-      f"data.datasets=[{{'name': 'fewshot_{_slug(task)}', 'data_dir': '{data_dir}', "
-      f"'split': 'train[:{demos}]'}}]",
-      f"model.vision.image_size={study.image_size}", f"model.object_branch={v['branch']}",
-      f"model.zero_init_control={v.get('zero_init', True)}",
-      f"model.objects.num_objects={len(spec.objects)}",
-      f"finetune.mode={v['mode']}", f"finetune.use_pretrained={v['pretrained']}",
-      f"task={spec.instruction!r}", f"object_names={list(spec.objects)!r}",
-  ]
-  return config_lib.get(study.finetune_config, overrides), run
+  cfg = _on_data(config_lib.get(study.finetune_config), study, f"fewshot_{_slug(task)}",
+                 f"train[:{demos}]", seed, run, steps)
+  objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
+  cfg = dataclasses.replace(
+      cfg, model=cfg.model.replace(object_branch=v.branch, zero_init_control=v.zero_init,
+                                   objects=objects),
+      finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
+      task=spec.instruction, object_names=tuple(spec.objects))
+  return config_lib.validate(cfg), run
 
 
 def finetune(study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int, variant: str,
@@ -116,7 +135,7 @@ def finetune(study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int
   if not _finished(run, cfg.train.steps):
     # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
     # that scale); from-scratch variants compute the few-shot data's own.
-    trainer.train(cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant]["pretrained"] else None)
+    trainer.train(cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant].pretrained else None)
   return run
 
 

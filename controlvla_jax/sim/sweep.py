@@ -15,7 +15,7 @@ import json
 import os
 import pathlib
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.config import ExperimentConfig
@@ -149,7 +149,8 @@ def report(sweep: SweepConfig, rows: list[dict]) -> str:
     k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
     lo, hi = wilson_interval(k, n)
     per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
-    mean = lambda key: sum(r[key] for r in mine) / len(mine)  # noqa: E731
+    train_s, per_trial, load = (sum(r[key] for r in mine) / len(mine)
+                                for key in ("train_s", "eval_s_per_trial", "load"))
     lines.append(f"| {arm.name} | {arm.what} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
-                 f"| {mean('train_s'):.0f} | {mean('eval_s_per_trial'):.1f} | {mean('load'):.1f} |")
+                 f"| {train_s:.0f} | {per_trial:.1f} | {load:.1f} |")
   return "\n".join(lines) + "\n"

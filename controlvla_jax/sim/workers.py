@@ -13,7 +13,7 @@ import multiprocessing as mp
 import pathlib
 import queue as queue_lib
 import traceback
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import tqdm
 
@@ -23,9 +23,7 @@ Item = tuple[str, int]  # (task, layout seed)
 def collect_items(items: Sequence[Item], settings: dict, stage: pathlib.Path,
                   report: Callable[[tuple], None]) -> None:
   """Records and stages each (task, seed) in order, reusing one environment per run of a task."""
-  from controlvla_jax.sim import env as env_lib
-  from controlvla_jax.sim import expert
-  from controlvla_jax.sim import staging
+  from controlvla_jax.sim import env as env_lib, expert, staging
 
   for task, group in itertools.groupby(items, key=lambda item: item[0]):
     with env_lib.MetaWorldEnv(task, camera=settings["camera"], image_size=settings["image_size"],
@@ -100,4 +98,4 @@ def _next_report(queue, procs) -> tuple:
       if dead:  # killed without reporting (out of memory, a signal)
         raise RuntimeError(f"collection worker exited with code {dead[0].exitcode}") from None
       if all(p.exitcode is not None for p in procs):
-        raise RuntimeError("collection workers exited with episodes left unreported")
+        raise RuntimeError("collection workers exited with episodes left unreported") from None

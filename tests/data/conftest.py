@@ -68,7 +68,8 @@ def _episode(frames, pose, gripper, action, masks, path, texts) -> dict:
   steps = {"observation": {"wrist_image_left": np.asarray(frames), "cartesian_position": pose,
                            "gripper_position": gripper, "object_masks": masks},
            "action": action, "action_dict": {"cartesian_position": commanded_poses(pose)}}
-  steps.update(zip(("language_instruction", "language_instruction_2", "language_instruction_3"), texts))
+  steps.update(zip(("language_instruction", "language_instruction_2", "language_instruction_3"), texts,
+                   strict=True))
   return {"steps": steps, "episode_metadata": {"file_path": path}}
 
 

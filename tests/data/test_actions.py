@@ -1,6 +1,7 @@
 """The 10-D relative action and the rotation math, against direct 4x4 transform algebra."""
 
 import numpy as np
+import pytest
 
 from controlvla_jax.data import actions
 
@@ -88,3 +89,12 @@ def test_proprio_layouts():
   p10 = actions.proprio(p, g, "relative_10d")
   R = actions.euler_xyz_to_matrix(p[:, 3:])
   np.testing.assert_allclose(p10, np.concatenate([p[:, :3], R[:, :, 0], R[:, :, 1], g], 1))
+
+
+def test_degenerate_6d_rotations_become_valid_rotations():
+  for r6 in (np.zeros(6), np.array([0, 1, 0, 0, 2, 0.0]), np.array([0, 0, 3, 0, 0, 0.0])):
+    R = actions.rot6d_to_matrix(r6)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+  targets = actions.absolute_targets(np.zeros(10), np.full((3, 10), 0.1), "relative_10d")
+  assert np.isfinite(targets).all()  # a placeholder all-zero pose gives finite targets

@@ -93,7 +93,8 @@ def test_undecodable_frames_lose_their_windows_only(fixture_dir, tmp_path, helpe
 
 
 def test_missing_dataset_names_what_was_expected(fixture_dir):
-  with pytest.raises(FileNotFoundError, match=r"no TFDS dataset 'droid'.*expected .*droid/<version>/dataset_info.json; it holds \['fixture'\]"):
+  want = r"no TFDS dataset 'droid'.*expected .*droid/<version>/dataset_info.json; it holds \['fixture'\]"
+  with pytest.raises(FileNotFoundError, match=want):
     rlds.open_builder("droid", str(fixture_dir))
   with pytest.raises(FileNotFoundError, match="version 9.9.9"):
     rlds.open_builder("fixture:9.9.9", str(fixture_dir))

@@ -11,8 +11,7 @@ from websockets.sync.client import connect
 
 from controlvla_client import PolicyClient, ServerError, wire
 from controlvla_jax.data import frames
-from controlvla_jax.objects import masks as masks_lib
-from controlvla_jax.objects import tracker as tracker_lib
+from controlvla_jax.objects import masks as masks_lib, tracker as tracker_lib
 from controlvla_jax.serving import server as serving_server
 
 PROMPT = ["red cube", "blue bowl"]
