@@ -30,14 +30,14 @@ class VisionConfig:
   pixel_norm: str = "unit"
   weights: str | None = None  # path of converted weights (see `controlvla convert-weights`); None = from scratch
   kind: str = "vit"  # "vit" (CLIP's layout, the paper's) or "conv" (models/conv_vision.py, for small images)
-  conv_channels: tuple[int, ...] = (32, 64, 128)  # conv: one stride-2 stage per entry
+  conv_channels: tuple[int, ...] = (32, 64)  # conv: patchify to the first, a stride-2 stage per further one
 
   @property
   def num_tokens(self) -> int:
     """Tokens per frame: ViT: one class token + (image_size / patch_size)^2 patches (197 for
-    B/16); conv: one per cell of the (image_size / 2^stages)^2 grid."""
+    B/16); conv: one per cell of the grid after the patchify and the stride-2 stages."""
     if self.kind == "conv":
-      return (self.image_size // 2 ** len(self.conv_channels)) ** 2
+      return (self.image_size // (self.patch_size * 2 ** (len(self.conv_channels) - 1))) ** 2
     return 1 + (self.image_size // self.patch_size) ** 2
 
 

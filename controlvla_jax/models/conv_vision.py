@@ -2,11 +2,13 @@
 
 At 64 px a ViT with 16 px patches sees a 4 x 4 grid: a gripper, a block and a bin edge share one
 patch, and the block is a fraction of it (docs/sim_policy.md measures what that costs). This
-encoder keeps a finer grid for the denoiser to attend to: `len(channels)` stride-2 stages
-(conv 3x3 -> GroupNorm -> GELU, then a stride-1 conv 3x3 -> GroupNorm -> GELU, the second with a
-residual), so a 64 px frame becomes an 8 x 8 grid of tokens with three stages; a linear map to
-`width` and a learned positional embedding per grid cell. GroupNorm, not BatchNorm, as Diffusion
-Policy's ResNets use it: no batch statistics, so training and sampling see the same function.
+encoder keeps a finer grid for the denoiser to attend to: a `patch_size` patchify (a reshape and a
+linear map: XLA:CPU runs strided convolutions on 3-channel full-resolution images many times
+slower than a matmul), then one stage per further entry of `conv_channels` (a stride-2 conv 3x3
+-> GroupNorm -> GELU, and a residual conv 3x3 -> GroupNorm -> GELU); with the defaults a 64 px
+frame becomes an 8 x 8 grid of tokens. A linear map to `width`, a learned positional embedding
+per grid cell, a LayerNorm. GroupNorm, not BatchNorm, as Diffusion Policy's ResNets use it: no
+batch statistics, so training and sampling see the same function.
 
 Names: B frames, H = W = image size, G grid side, C channels, D width.
 """
@@ -29,10 +31,11 @@ def _groups(channels: int) -> int:
 class ConvStage(nnx.Module):
   """[B, H, W, C_in] -> [B, H/2, W/2, C_out]: a strided conv, then a residual conv."""
 
-  def __init__(self, c_in: int, c_out: int, *, rngs: nnx.Rngs):
-    self.down = nnx.Conv(c_in, c_out, kernel_size=(3, 3), strides=(2, 2), padding="SAME", rngs=rngs)
+  def __init__(self, c_in: int, c_out: int, *, rngs: nnx.Rngs, dtype=jnp.float32):
+    self.down = nnx.Conv(c_in, c_out, kernel_size=(3, 3), strides=(2, 2), padding="SAME",
+                         dtype=dtype, rngs=rngs)
     self.norm1 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
-    self.conv = nnx.Conv(c_out, c_out, kernel_size=(3, 3), padding="SAME", rngs=rngs)
+    self.conv = nnx.Conv(c_out, c_out, kernel_size=(3, 3), padding="SAME", dtype=dtype, rngs=rngs)
     self.norm2 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
@@ -43,27 +46,31 @@ class ConvStage(nnx.Module):
 class ConvEncoder(nnx.Module):
   """uint8 images [..., H, W, 3] -> float32 tokens [..., G*G, D], one per grid cell."""
 
-  def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs):
-    grid = cfg.image_size // 2 ** len(cfg.conv_channels)
-    if grid * 2 ** len(cfg.conv_channels) != cfg.image_size:
-      raise ValueError(f"image_size {cfg.image_size} is not divisible by 2^{len(cfg.conv_channels)}")
+  def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs, dtype=jnp.float32):
+    p, channels = cfg.patch_size, cfg.conv_channels
+    grid = cfg.image_size // (p * 2 ** (len(channels) - 1))
+    if grid * p * 2 ** (len(channels) - 1) != cfg.image_size:
+      raise ValueError(f"image_size {cfg.image_size} is not divisible by patch_size {p} x "
+                       f"2^{len(channels) - 1}")
     self.cfg = cfg
-    widths = (3, *cfg.conv_channels)
-    self.stages = nnx.List([ConvStage(a, b, rngs=rngs) for a, b in zip(widths, widths[1:],
-                                                                        strict=False)])
-    self.proj = nnx.Linear(widths[-1], cfg.width, kernel_init=normal, rngs=rngs)
+    self.patchify = nnx.Linear(p * p * 3, channels[0], kernel_init=normal, dtype=dtype, rngs=rngs)
+    self.stages = nnx.List([ConvStage(a, b, rngs=rngs, dtype=dtype)
+                            for a, b in zip(channels[:-1], channels[1:], strict=True)])
+    self.proj = nnx.Linear(channels[-1], cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
     self.pos_embedding = nnx.Param(normal(rngs.params(), (grid * grid, cfg.width), jnp.float32))
     self.norm = nnx.LayerNorm(cfg.width, rngs=rngs)
 
   def __call__(self, image: jax.Array) -> jax.Array:
-    s = self.cfg.image_size
+    s, p = self.cfg.image_size, self.cfg.patch_size
     if image.shape[-3:] != (s, s, 3):
       raise ValueError(f"expected images [..., {s}, {s}, 3], got {image.shape}")
-    lead = image.shape[:-3]
-    x_BxHxWxC = image.reshape((-1, s, s, 3)).astype(jnp.float32) / 127.5 - 1.0
+    lead, g = image.shape[:-3], s // p
+    x = image.reshape((-1, g, p, g, p, 3)).astype(jnp.float32) / 127.5 - 1.0
+    x_BxGxGxC = jax.nn.gelu(self.patchify(
+        jnp.einsum("bgphqc->bghpqc", x).reshape((-1, g, g, p * p * 3))))
     for stage in self.stages:
-      x_BxHxWxC = stage(x_BxHxWxC)
-    b = x_BxHxWxC.shape[0]
-    tokens_BxNxD = self.proj(x_BxHxWxC.reshape(b, -1, x_BxHxWxC.shape[-1])) + self.pos_embedding[...]
-    tokens_BxNxD = self.norm(tokens_BxNxD)
+      x_BxGxGxC = stage(x_BxGxGxC)
+    b = x_BxGxGxC.shape[0]
+    tokens_BxNxD = self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...]
+    tokens_BxNxD = self.norm(tokens_BxNxD.astype(jnp.float32))  # norm statistics in f32
     return tokens_BxNxD.reshape(lead + tokens_BxNxD.shape[1:])
