@@ -93,6 +93,14 @@ class PolicyConfig:
   diffusion: DiffusionConfig = DiffusionConfig()
   object_branch: bool = False  # add the object encoder and the control K/V in every cross-attention
   zero_init_control: bool = True  # ablation switch: False initializes K_z / V_z randomly
+  # Matmuls and attention in "float32" or "bfloat16"; parameters, optimizer state, softmax,
+  # norms and the loss stay float32 either way (models/attention.py). Serving may pick another.
+  compute_dtype: str = "float32"
+  # Attention kernel: "auto" (einsum on CPU, cuDNN flash attention on a GPU in bf16, else XLA),
+  # "einsum" (hand-written), "xla" / "cudnn" (jax.nn.dot_product_attention); dropout on the
+  # attention weights (the denoiser in training) always runs on einsum.
+  attention: str = "auto"
+  remat: str = "none"  # per ViT block and decoder layer: "none", "full" or "dots" (models/remat.py)
 
   @property
   def memory_length(self) -> int:
@@ -114,6 +122,13 @@ class PolicyConfig:
   def num_objects(self) -> int:
     return self.objects.num_objects if self.object_branch else 0
 
+  @property
+  def compute(self):
+    """The matmul dtype and attention kernel every module is built with (attention.Compute)."""
+    from controlvla_jax.models.attention import Compute
+
+    return Compute(self.compute_dtype, self.attention)
+
   def replace(self, **kw) -> PolicyConfig:
     return dataclasses.replace(self, **kw)
 
@@ -126,6 +141,10 @@ class PolicyConfig:
 
     if self.proprio_keys and sum(self.proprio_keys) != self.proprio_dim:
       raise ValueError(f"proprio_keys {self.proprio_keys} do not add up to proprio_dim {self.proprio_dim}")
+    from controlvla_jax.models import remat
+
+    _ = self.compute  # validates compute_dtype and attention
+    remat.check(self.remat)
     if self.object_branch and self.objects.num_objects < 1:
       raise ValueError("the object branch needs objects.num_objects >= 1: name the task's objects "
                        "(object_names) and set model.objects.num_objects to their count")

@@ -10,6 +10,11 @@ pre-LN (LayerNorm eps 1e-5), exact GELU, no dropout on the embeddings (`embeddin
 switches it on, as Diffusion Policy had it), self-attention not causal unless
 `causal_self_attention`.
 
+Precision: matmuls and attention in `cfg.compute_dtype`, the residual stream, LayerNorms and
+the predicted noise in float32 (so the loss and the DDIM update are float32). Randomness: one
+key per sample (models/keys.py), so a batch split into micro-batches draws the same numbers.
+Each layer can be rematerialized (`cfg.remat`, models/remat.py).
+
 Names: B batch, A action tokens (T_a), M memory tokens without time, C control tokens without
 time, D width, E action dim.
 """
@@ -23,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from controlvla_jax.models import attention, diffusion
+from controlvla_jax.models import attention, diffusion, keys, remat
 from controlvla_jax.models.attention import KV, Memory
 from controlvla_jax.models.config import PolicyConfig
 
@@ -31,8 +36,7 @@ init = attention.default_init
 LAYER_NORM_EPS = 1e-5  # torch.nn.LayerNorm's, which the released decoder uses
 
 
-def _fold(rng, i):
-  return None if rng is None else jax.random.fold_in(rng, i)
+_fold = keys.fold
 
 
 class Cache(NamedTuple):
@@ -55,19 +59,20 @@ class DecoderLayer(nnx.Module):
 
   def __init__(self, cfg: PolicyConfig, *, rngs: nnx.Rngs):
     d, h, p = cfg.denoiser.width, cfg.denoiser.num_heads, cfg.denoiser.dropout
+    c, dt = cfg.compute, cfg.compute.jnp_dtype
     self.rate = p
     norm = lambda: nnx.LayerNorm(d, epsilon=LAYER_NORM_EPS, rngs=rngs)
     self.norm1 = norm()
-    self.self_attn = attention.MultiHeadAttention(d, h, rngs=rngs, dropout_rate=p)
+    self.self_attn = attention.MultiHeadAttention(d, h, rngs=rngs, dropout_rate=p, compute=c)
     self.norm2 = norm()
     if cfg.object_branch:
       self.cross_attn = attention.DualCrossAttention(
-          d, h, rngs=rngs, dropout_rate=p, zero_init=cfg.zero_init_control)
+          d, h, rngs=rngs, dropout_rate=p, zero_init=cfg.zero_init_control, compute=c)
     else:
-      self.cross_attn = attention.MultiHeadAttention(d, h, rngs=rngs, dropout_rate=p)
+      self.cross_attn = attention.MultiHeadAttention(d, h, rngs=rngs, dropout_rate=p, compute=c)
     self.norm3 = norm()
-    self.fc1 = nnx.Linear(d, cfg.denoiser.mlp_ratio * d, kernel_init=init, rngs=rngs)
-    self.fc2 = nnx.Linear(cfg.denoiser.mlp_ratio * d, d, kernel_init=init, rngs=rngs)
+    self.fc1 = nnx.Linear(d, cfg.denoiser.mlp_ratio * d, kernel_init=init, dtype=dt, rngs=rngs)
+    self.fc2 = nnx.Linear(cfg.denoiser.mlp_ratio * d, d, kernel_init=init, dtype=dt, rngs=rngs)
 
   def __call__(self, x_BxAxD, *, memory: Memory, control: Memory | None = None,
                self_mask_AxA=None, rng=None):
@@ -86,14 +91,14 @@ class DecoderLayer(nnx.Module):
 class Denoiser(nnx.Module):
 
   def __init__(self, cfg: PolicyConfig, *, rngs: nnx.Rngs):
-    d = cfg.denoiser.width
+    d, dt = cfg.denoiser.width, cfg.compute.jnp_dtype
     self.cfg = cfg
-    self.action_in = nnx.Linear(cfg.action_dim, d, kernel_init=init, rngs=rngs)
+    self.action_in = nnx.Linear(cfg.action_dim, d, kernel_init=init, dtype=dt, rngs=rngs)
     self.action_pos = nnx.Param(init(rngs.params(), (cfg.action_horizon, d)))
     self.memory_pos = nnx.Param(init(rngs.params(), (cfg.memory_length, d)))
     self.layers = nnx.List([DecoderLayer(cfg, rngs=rngs) for _ in range(cfg.denoiser.depth)])
     self.norm_out = nnx.LayerNorm(d, epsilon=LAYER_NORM_EPS, rngs=rngs)
-    self.head = nnx.Linear(d, cfg.action_dim, kernel_init=init, rngs=rngs)
+    self.head = nnx.Linear(d, cfg.action_dim, kernel_init=init, dtype=dt, rngs=rngs)
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
       # std 1: the released `control_cond_pos_emb` keeps its torch.randn init (its _init_weights
       # re-draws only pos_emb and cond_pos_emb at 0.02).
@@ -129,7 +134,7 @@ class Denoiser(nnx.Module):
                            for layer in self.layers))
 
   def __call__(self, x_BxAxE, t_B, cache: Cache, *, rng=None, time_kv: Cache | None = None):
-    """Predicts the noise in x_t given the cached memory keys/values. -> [B, A, E].
+    """Predicts the noise in x_t given the cached memory keys/values. -> float32 [B, A, E].
 
     `time_kv` is this step's `time_kv` (leaves [B or 1, 1, H, K]), when the caller has it.
     """
@@ -140,8 +145,9 @@ class Denoiser(nnx.Module):
     for i, layer in enumerate(self.layers):
       memory = _kv_parts(cache.memory[i], time.memory[i], b)
       control = None if cache.control is None else _kv_parts(cache.control[i], time.control[i], b)
-      x = layer(x, memory=memory, control=control, self_mask_AxA=self_mask, rng=_fold(rng, i + 1))
-    return self.head(self.norm_out(x))
+      x = remat.call(layer, self.cfg.remat, x, memory=memory, control=control,
+                     self_mask_AxA=self_mask, rng=_fold(rng, i + 1))
+    return self.head(self.norm_out(x)).astype(jnp.float32)
 
   def loss(self, x0_BxAxE, is_pad_BxA, memory_BxMxD, control_BxCxD=None, rng=None):
     """DDPM epsilon-prediction loss given the memory tokens, averaged over non-padded actions.
@@ -150,18 +156,21 @@ class Denoiser(nnx.Module):
       x0_BxAxE: clean (normalized) actions.
       is_pad_BxA: True where an action is padding (left out of the mean).
       memory_BxMxD, control_BxCxD: memory tokens without the time token (control may be None).
-      rng: noise, timesteps and dropout.
+      rng: noise, timesteps and dropout: one key per sample [B] (models/keys.py), or one key,
+        which stands for keys.per_sample(rng, B).
     Returns:
-      The scalar loss.
+      The scalar loss (float32).
     """
-    r_noise, r_perturb, r_t, r_drop = jax.random.split(rng, 4)
     b = x0_BxAxE.shape[0]
-    noise = jax.random.normal(r_noise, x0_BxAxE.shape, x0_BxAxE.dtype)
-    perturbed = noise + self.cfg.diffusion.input_perturbation * jax.random.normal(r_perturb, x0_BxAxE.shape)
-    t = jax.random.randint(r_t, (b,), 0, self.cfg.diffusion.train_steps)
+    keys_B = rng if keys.is_per_sample(rng) else keys.per_sample(rng, b)
+    r_noise, r_perturb, r_t, r_drop = keys.split(keys_B, 4)
+    x0_BxAxE = x0_BxAxE.astype(jnp.float32)
+    noise = keys.normal(r_noise, x0_BxAxE.shape)
+    perturbed = noise + self.cfg.diffusion.input_perturbation * keys.normal(r_perturb, x0_BxAxE.shape)
+    t = keys.randint(r_t, b, 0, self.cfg.diffusion.train_steps)
     x_t = diffusion.Schedule.create(self.cfg.diffusion).add_noise(x0_BxAxE, perturbed, t)
-    cache = self.encode_memory(memory_BxMxD, control_BxCxD, rng=jax.random.fold_in(r_drop, 0))
-    eps = self(x_t, t, cache, rng=jax.random.fold_in(r_drop, 1))
+    cache = self.encode_memory(memory_BxMxD, control_BxCxD, rng=_fold(r_drop, 0))
+    eps = self(x_t, t, cache, rng=_fold(r_drop, 1))
     valid = (~is_pad_BxA)[..., None].astype(jnp.float32)
     err = jnp.square(eps - noise) * valid
     return err.sum() / jnp.maximum(valid.sum() * x0_BxAxE.shape[-1], 1.0)

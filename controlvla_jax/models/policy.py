@@ -33,17 +33,17 @@ class ControlVLAPolicy(nnx.Module):
 
   def __init__(self, cfg: PolicyConfig, rng: jax.Array):
     rngs = nnx.Rngs(params=rng)
-    d = cfg.denoiser.width
+    d, dt = cfg.denoiser.width, cfg.compute.jnp_dtype
     self.cfg = cfg
-    self.vision = vision.build(cfg.vision, rngs=rngs)
-    self.vision_proj = nnx.Linear(cfg.vision.width, d, kernel_init=init, rngs=rngs)
+    self.vision = vision.build(cfg.vision, rngs=rngs, compute=cfg.compute, remat_policy=cfg.remat)
+    linear = lambda n_in, n_out: nnx.Linear(n_in, n_out, kernel_init=init, dtype=dt, rngs=rngs)
+    self.vision_proj = linear(cfg.vision.width, d)
     if cfg.proprio_keys:
-      self.proprio_keys = nnx.List([nnx.Linear(n, d, kernel_init=init, rngs=rngs)
-                                    for n in cfg.proprio_keys])
+      self.proprio_keys = nnx.List([linear(n, d) for n in cfg.proprio_keys])
     else:
-      self.proprio_in = nnx.Linear(cfg.proprio_dim, d, kernel_init=init, rngs=rngs)
-      self.proprio_out = nnx.Linear(d, d, kernel_init=init, rngs=rngs)
-    self.text_proj = nnx.Linear(cfg.text_dim, d, kernel_init=init, rngs=rngs)
+      self.proprio_in = linear(cfg.proprio_dim, d)
+      self.proprio_out = linear(d, d)
+    self.text_proj = linear(cfg.text_dim, d)
     self.denoiser = denoiser.Denoiser(cfg, rngs=rngs)
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
       self.object_encoder = object_encoder.ObjectEncoder(cfg.objects, d, rngs=rngs)

@@ -5,6 +5,8 @@ controlvla_jax/training/weights.py): a bias-free conv patch embedding, a class t
 positional embedding, ln_pre, pre-LN residual blocks with quick_gelu MLPs, and ln_post, which is
 applied to all tokens (open_clip's choice; OpenAI's CLIP and Hugging Face apply it to the class
 token only, since they pool). CLIP's final `proj` to the joint embedding space is not part of it.
+Matmuls (patch embedding, attention, MLP) run in the compute dtype (attention.Compute); the
+residual stream and the LayerNorms stay float32; each block can be rematerialized (models/remat.py).
 
 Names: B frames, G patches per side, N tokens (1 + G^2), D width, M MLP width.
 """
@@ -16,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from controlvla_jax.models.attention import MultiHeadAttention
+from controlvla_jax.models import remat
+from controlvla_jax.models.attention import FLOAT32, Compute, MultiHeadAttention
 from controlvla_jax.models.config import VisionConfig
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -35,10 +38,10 @@ def quick_gelu(x: jax.Array) -> jax.Array:
 class MLP(nnx.Module):
   """D -> M -> D with CLIP's quick_gelu (or the exact GELU)."""
 
-  def __init__(self, width: int, hidden: int, quick: bool, *, rngs: nnx.Rngs):
+  def __init__(self, width: int, hidden: int, quick: bool, *, rngs: nnx.Rngs, dtype=jnp.float32):
     self.quick = quick
-    self.fc1 = nnx.Linear(width, hidden, kernel_init=normal, bias_init=zeros, rngs=rngs)
-    self.fc2 = nnx.Linear(hidden, width, kernel_init=normal, bias_init=zeros, rngs=rngs)
+    self.fc1 = nnx.Linear(width, hidden, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs)
+    self.fc2 = nnx.Linear(hidden, width, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     h = self.fc1(x)
@@ -52,11 +55,12 @@ class ResidualBlock(nnx.Module):
   Shared with CLIP's text tower (controlvla_jax/text/clip_text.py), which passes a causal mask.
   """
 
-  def __init__(self, width: int, num_heads: int, mlp_width: int, quick: bool, *, rngs: nnx.Rngs):
+  def __init__(self, width: int, num_heads: int, mlp_width: int, quick: bool, *, rngs: nnx.Rngs,
+               compute: Compute = FLOAT32):
     self.ln_1 = nnx.LayerNorm(width, epsilon=LN_EPS, rngs=rngs)
-    self.attn = MultiHeadAttention(width, num_heads, rngs=rngs)
+    self.attn = MultiHeadAttention(width, num_heads, rngs=rngs, compute=compute)
     self.ln_2 = nnx.LayerNorm(width, epsilon=LN_EPS, rngs=rngs)
-    self.mlp = MLP(width, mlp_width, quick, rngs=rngs)
+    self.mlp = MLP(width, mlp_width, quick, rngs=rngs, dtype=compute.jnp_dtype)
 
   def __call__(self, x_BxNxD: jax.Array, mask_NxN: jax.Array | None = None) -> jax.Array:
     x_BxNxD = x_BxNxD + self.attn(self.ln_1(x_BxNxD), mask_TxS=mask_NxN)
@@ -66,18 +70,20 @@ class ResidualBlock(nnx.Module):
 class VisionEncoder(nnx.Module):
   """uint8 images [..., H, W, 3] -> float32 tokens [..., N, D] (class token first)."""
 
-  def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs):
+  def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs, compute: Compute = FLOAT32,
+               remat_policy: str = "none"):
     if cfg.image_size % cfg.patch_size:
       raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch_size {cfg.patch_size}")
     p, d = cfg.patch_size, cfg.width
-    self.cfg = cfg
+    self.cfg, self.remat_policy = cfg, remat_policy
     self.patch_embed = nnx.Conv(3, d, kernel_size=(p, p), strides=(p, p), padding="VALID",
-                                use_bias=False, kernel_init=normal, rngs=rngs)  # kernel [P, P, 3, D]
+                                use_bias=False, kernel_init=normal, dtype=compute.jnp_dtype,
+                                rngs=rngs)  # kernel [P, P, 3, D]
     self.class_embedding = nnx.Param(normal(rngs.params(), (d,), jnp.float32))
     self.pos_embedding = nnx.Param(normal(rngs.params(), (cfg.num_tokens, d), jnp.float32))
     self.ln_pre = nnx.LayerNorm(d, epsilon=LN_EPS, rngs=rngs)
-    self.blocks = nnx.List([ResidualBlock(d, cfg.num_heads, cfg.mlp_ratio * d, cfg.quick_gelu, rngs=rngs)
-                        for _ in range(cfg.depth)])
+    self.blocks = nnx.List([ResidualBlock(d, cfg.num_heads, cfg.mlp_ratio * d, cfg.quick_gelu,
+                                          rngs=rngs, compute=compute) for _ in range(cfg.depth)])
     self.ln_post = nnx.LayerNorm(d, epsilon=LN_EPS, rngs=rngs)
 
   def normalize(self, image_BxHxWx3: jax.Array) -> jax.Array:
@@ -103,19 +109,21 @@ class VisionEncoder(nnx.Module):
     b, d = patches_BxGxGxD.shape[0], self.cfg.width
     patches_BxGGxD = patches_BxGxGxD.reshape(b, -1, d)
     cls_Bx1xD = jnp.broadcast_to(self.class_embedding[...].reshape(1, 1, d), (b, 1, d))
+    patches_BxGGxD = patches_BxGGxD.astype(jnp.float32)  # the residual stream stays float32
     x_BxNxD = jnp.concatenate([cls_Bx1xD, patches_BxGGxD], axis=1) + self.pos_embedding[...][None]
     x_BxNxD = self.ln_pre(x_BxNxD)
     for block in self.blocks:
-      x_BxNxD = block(x_BxNxD)
+      x_BxNxD = remat.call(block, self.remat_policy, x_BxNxD)
     x_BxNxD = self.ln_post(x_BxNxD)
     return x_BxNxD.reshape(lead + x_BxNxD.shape[1:])
 
 
-def build(cfg: VisionConfig, *, rngs: nnx.Rngs) -> nnx.Module:
+def build(cfg: VisionConfig, *, rngs: nnx.Rngs, compute: Compute = FLOAT32,
+          remat_policy: str = "none") -> nnx.Module:
   """The image encoder `cfg.kind` names: the CLIP ViT, or the small conv encoder."""
   if cfg.kind == "vit":
-    return VisionEncoder(cfg, rngs=rngs)
+    return VisionEncoder(cfg, rngs=rngs, compute=compute, remat_policy=remat_policy)
   if cfg.kind == "conv":
     from controlvla_jax.models.conv_vision import ConvEncoder
-    return ConvEncoder(cfg, rngs=rngs)
+    return ConvEncoder(cfg, rngs=rngs, dtype=compute.jnp_dtype)
   raise ValueError(f"vision.kind={cfg.kind!r}; use vit or conv")
