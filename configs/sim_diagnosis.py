@@ -37,27 +37,29 @@ def _then(*fns):
   return apply
 
 
-CONV = _vision(kind="conv", width=64)
+CONV = _vision(kind="conv", patch_size=4, width=64)
+WIDE = _then(_vision(kind="conv", patch_size=4, width=128),
+             _denoiser(width=128, depth=3, num_heads=4))
 
+# In the order they run: the likeliest fixes first (a sweep that is stopped has those).
 ARMS = (
     Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
-    Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py)", CONV),
-    Arm("vit_p8", "ViT with 8 px patches (8 x 8 grid)", _vision(patch_size=8)),
-    Arm("conv_wide", "conv encoder + denoiser 128 wide, 4 layers",
-        _then(CONV, _vision(kind="conv", width=128), _denoiser(width=128, depth=4, num_heads=4))),
-    Arm("conv_count4", "conv encoder, 4 actions per chunk executed (not 8)", count=4,
-        trained_as="conv"),
-    Arm("conv_count16", "conv encoder, the whole chunk executed (16)", count=16, trained_as="conv"),
-    Arm("conv_lr1e-4", "conv encoder, lr 1e-4 (not 3e-4)", _then(CONV, _optim(lr=1e-4, vision_lr=1e-4))),
-    Arm("conv_quantile", "conv encoder, quantile normalization with clipping (the old one)",
-        _then(CONV, _data(normalization="quantile"))),
-    Arm("conv_observed", "conv encoder, observed next poses as targets (the old ones)",
-        _then(CONV, _data(action_target="observed"))),
-    Arm("conv_noaug", "conv encoder, no augmentation", _then(CONV, _data(augment=False))),
-    Arm("conv_relative", "conv encoder, the released proprio (relative to the current frame)",
-        _then(CONV, _data(proprio="relative"),
+    Arm("conv_wide", "conv encoder (8 x 8 grid) + denoiser 128 wide, 3 layers", WIDE),
+    Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
+    Arm("conv_wide_count4", "conv_wide, 4 actions per chunk executed (not 8)", count=4,
+        trained_as="conv_wide"),
+    Arm("conv_wide_count16", "conv_wide, the whole chunk executed (16)", count=16,
+        trained_as="conv_wide"),
+    Arm("conv_wide_relative", "conv_wide, the released proprio (relative to the current frame)",
+        _then(WIDE, _data(proprio="relative"),
               lambda cfg: dataclasses.replace(cfg, model=cfg.model.replace(
                   proprio_dim=16, proprio_keys=(3, 6, 6, 1))))),
+    Arm("conv_wide_observed", "conv_wide, observed next poses as targets (the old ones)",
+        _then(WIDE, _data(action_target="observed"))),
+    Arm("conv_wide_quantile", "conv_wide, quantile normalization with clipping (the old one)",
+        _then(WIDE, _data(normalization="quantile"))),
+    Arm("conv_wide_lr1e-4", "conv_wide, lr 1e-4 (not 3e-4)", _then(WIDE, _optim(lr=1e-4, vision_lr=1e-4))),
+    Arm("vit_p8", "ViT with 8 px patches (8 x 8 grid)", _vision(patch_size=8)),
 )
 
 
