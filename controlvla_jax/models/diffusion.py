@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,14 +48,39 @@ def ddim_timesteps(cfg: DiffusionConfig) -> np.ndarray:
   return (np.arange(cfg.inference_steps) * ratio)[::-1].astype(np.int32)
 
 
-def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg: DiffusionConfig):
+class Prefix(NamedTuple):
+  """Actions a sampled chunk must continue (real-time chunking), in normalized units.
+
+  actions: [B, T_a, D_a], the prefix at the chunk's first positions (anything beyond it).
+  weights: [B, T_a] in [0, 1]: with `hard`, the positions > 0 are kept exactly; otherwise each
+    position's guidance weight (0 where the chunk is free).
+  """
+  actions: jax.Array
+  weights: jax.Array
+
+
+# Real-time chunking's cap on the guidance weight (Black et al. 2025 use 5).
+GUIDANCE_MAX = 5.0
+
+
+def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg: DiffusionConfig,
+                prefix: Prefix | None = None, hard: bool = False,
+                guidance_max: float = GUIDANCE_MAX):
   """Deterministic DDIM (eta = 0) from `noise` [B, T_a, D_a] to x_0.
 
   Args:
     eps_fn: (x_t [B, T_a, D_a], t [] int32) -> predicted noise of the same shape.
     noise: the initial sample x_T.
+    prefix: None samples freely (the code path is then exactly the unconditioned one). With
+      `hard`, inpainting: before every step the prefix positions of x_t are replaced by the prefix
+      noised to that step with the initial noise, so x_0 holds the prefix exactly there. Without
+      it, real-time chunking's guidance (pseudo-inverse guidance on the predicted x_0): the
+      noise prediction is corrected by the VJP of the weighted error weights * (prefix - x0_hat)
+      through x0_hat(x_t), scaled by min(guidance_max * a_t, 1) / sqrt(1 - a_t), i.e. x0_hat moves
+      toward the prefix by at most `guidance_max` times its error.
   Returns:
-    x_0 [B, T_a, D_a], clipped to [-clip_sample, clip_sample] when clip_sample > 0.
+    x_0 [B, T_a, D_a], clipped to [-clip_sample, clip_sample] when clip_sample > 0 (a hard prefix
+    is kept as given).
   """
   acp = np.cumprod(1.0 - betas(cfg))
   ts = ddim_timesteps(cfg)
@@ -62,14 +88,32 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg:
   a_t = acp[ts].astype(np.float32)
   a_prev = np.where(ts - ratio >= 0, acp[np.maximum(ts - ratio, 0)], 1.0).astype(np.float32)
 
+  def predict(x, t, at):
+    eps = eps_fn(x, t)
+    return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
+
+  def guided(x, t, at):
+    x0, vjp, eps = jax.vjp(lambda x: predict(x, t, at), x, has_aux=True)
+    (grad,) = vjp(prefix.weights[..., None] * (prefix.actions - x0))
+    eps = eps - jnp.sqrt(at) * jnp.minimum(guidance_max, jax.lax.rsqrt(at * (1.0 - at))) * grad
+    return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
+
+  def keep(x, a):  # the prefix noised to a (the same noise all along, as DDIM's trajectory)
+    noised = jnp.sqrt(a) * prefix.actions + jnp.sqrt(1.0 - a) * noise
+    return jnp.where(prefix.weights[..., None] > 0, noised, x)
+
   def step(x, inputs):
     t, at, ap = inputs
-    eps = eps_fn(x, t)
-    x0 = (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at)
+    soft = prefix is not None and not hard
+    x0, eps = guided(x, t, at) if soft else predict(x, t, at)
     if cfg.clip_sample > 0:
       # As diffusers' default (use_clipped_model_output=False): the direction term keeps eps.
       x0 = jnp.clip(x0, -cfg.clip_sample, cfg.clip_sample)
-    return jnp.sqrt(ap) * x0 + jnp.sqrt(1.0 - ap) * eps, None
+      if soft:  # but a guided eps may push x0 far out: keep the two consistent
+        eps = (x - jnp.sqrt(at) * x0) / jnp.sqrt(1.0 - at)
+    x = jnp.sqrt(ap) * x0 + jnp.sqrt(1.0 - ap) * eps
+    return (keep(x, ap) if hard and prefix is not None else x), None
 
-  x0, _ = jax.lax.scan(step, noise, (jnp.asarray(ts), jnp.asarray(a_t), jnp.asarray(a_prev)))
+  x_T = keep(noise, a_t[0]) if hard and prefix is not None else noise
+  x0, _ = jax.lax.scan(step, x_T, (jnp.asarray(ts), jnp.asarray(a_t), jnp.asarray(a_prev)))
   return x0

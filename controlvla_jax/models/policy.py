@@ -77,15 +77,20 @@ class ControlVLAPolicy(nnx.Module):
     memory, control = self.encode_observation(batch.observation)
     return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
 
-  def sample_actions(self, obs: types.Observation, rng: jax.Array) -> jax.Array:
-    """DDIM sampling of one action chunk: -> normalized actions [B, T_a, D_a]."""
+  def sample_actions(self, obs: types.Observation, rng: jax.Array,
+                     prefix: diffusion.Prefix | None = None, hard: bool = False) -> jax.Array:
+    """DDIM sampling of one action chunk: -> normalized actions [B, T_a, D_a].
+
+    `prefix` (normalized) conditions the chunk on the actions it must continue, kept exactly
+    with `hard`, else by real-time chunking's guidance (diffusion.ddim_sample)."""
     memory, control = self.encode_observation(obs)
     b = obs.image.shape[0]
     noise = jax.random.normal(rng, (b, self.cfg.action_horizon, self.cfg.action_dim), jnp.float32)
-    return sample_chunk(self.denoiser, memory, control, noise)
+    return sample_chunk(self.denoiser, memory, control, noise, prefix, hard)
 
 
-def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, noise_BxAxE):
+def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, noise_BxAxE,
+                 prefix: diffusion.Prefix | None = None, hard: bool = False):
     """DDIM from `noise` given the memory tokens: their keys/values, and the time token's for
     every step, are computed once for the chunk. -> x_0 [B, A, E]."""
     cfg = denoiser_.cfg
@@ -98,7 +103,7 @@ def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, nois
       this_step = jax.tree.map(lambda kv: kv[jnp.argmax(steps == t)][None], time_kv)  # [1, 1, H, K]
       return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
 
-    return diffusion.ddim_sample(eps_fn, noise_BxAxE, cfg.diffusion)
+    return diffusion.ddim_sample(eps_fn, noise_BxAxE, cfg.diffusion, prefix, hard)
 
 
 def param_paths(state: nnx.State) -> list[str]:
