@@ -10,6 +10,7 @@ TPU pod / SLURM: launch/tpu_pod.sh pretrain_droid, sbatch launch/slurm.sbatch pr
 """
 
 from controlvla_jax import config as c
+from controlvla_jax.experiments import RELEASED_DATA
 from controlvla_jax.models import config as mc
 
 
@@ -19,8 +20,8 @@ def get_config() -> c.ExperimentConfig:
       data=c.DataConfig(
           datasets=(c.DatasetSpec(name="droid", data_dir="data/droid"),),
           image_key="wrist_image_left",
-          action_space="relative_10d",
           success_only=True,
+          **RELEASED_DATA,
           batch_size=256,
           shuffle_buffer=100_000,
       ),

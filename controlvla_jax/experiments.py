@@ -74,6 +74,12 @@ def paper_task(config_name: str) -> PaperTask | None:
   return PAPER_TASKS.get(config_name.removeprefix("finetune_"))
 
 
+# The released data recipe: commanded targets, the min-max normalizer without clipping, the
+# relative proprio keys, DROID sub-sampled by 2, and repeat-frame augmentation before the grasp.
+RELEASED_DATA = dict(action_space="relative_10d", action_target="commanded", normalization="minmax",
+                     proprio="relative", frame_stride=2, repeat_frame_prob=0.5)
+
+
 def paper_finetune(name: str) -> c.ExperimentConfig:
   """Full fine-tuning (the paper's recipe) of the DROID pre-trained paper policy on the task's
   demos at data/<name>/<name>_demos, with one mask per named object."""
@@ -81,7 +87,7 @@ def paper_finetune(name: str) -> c.ExperimentConfig:
   return c.ExperimentConfig(
       model=mc.paper(object_branch=True, objects=mc.ObjectEncoderConfig(num_objects=len(task.objects))),
       data=c.DataConfig(datasets=(c.DatasetSpec(name=f"{name}_demos", data_dir=f"data/{name}"),),
-                        batch_size=BATCH_SIZE),
+                        batch_size=BATCH_SIZE, **RELEASED_DATA),
       optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000, grad_clip=0.0),
       finetune=c.FinetuneConfig(mode="full"),
       train=c.TrainConfig(steps=task.steps, log_every=50, checkpoint_every=5000, keep_checkpoints=3,

@@ -214,8 +214,10 @@ def tiny(**kw) -> PolicyConfig:
 
 
 def paper(**kw) -> PolicyConfig:
-  """The paper's policy: CLIP ViT-B/16, a 768-wide 3-layer denoiser with 4 heads (~28M)."""
-  return dataclasses.replace(PolicyConfig(name="paper"), **kw)
+  """The paper's policy: CLIP ViT-B/16, a 768-wide 3-layer denoiser with 4 heads (~28M), and the
+  released proprio encoding (one linear token per key: data.proprio="relative")."""
+  base = PolicyConfig(name="paper", proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+  return dataclasses.replace(base, **kw)
 
 
 VARIANTS = {"tiny": tiny, "paper": paper}

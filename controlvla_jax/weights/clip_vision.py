@@ -142,8 +142,10 @@ def _abstract(cfg: VisionConfig) -> nnx.State:
 
 
 def _architecture(cfg: VisionConfig) -> dict:
-  """What decides the tensors (not where they come from, nor how pixels are scaled)."""
-  return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("weights", "pixel_norm")}
+  """What decides the ViT's tensors (not where they come from, how pixels are scaled, nor the
+  conv encoder's fields, which a ViT does not have)."""
+  skip = ("weights", "pixel_norm", "kind", "conv_channels")
+  return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
 
 
 def _resolve(path) -> pathlib.Path:

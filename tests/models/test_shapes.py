@@ -47,7 +47,7 @@ def test_component_shapes(variant, branch):
 def test_paper_memory_layout():
   cfg = mc.paper()
   assert cfg.vision.num_tokens == 197
-  assert cfg.memory_length == 2 * 197 + 2 + 2  # frames, proprio tokens, text, time
+  assert cfg.memory_length == 2 * 197 + 2 * 4 + 2  # frames, 4 proprio keys per frame, text, time
   assert cfg.with_object_branch().control_length == 2 * 2 + 1  # current frame's objects, time
 
 
