@@ -41,8 +41,8 @@ VARIANTS: dict[str, Variant] = {
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
   out_dir: str = "runs/study"  # everything the study makes
-  pretrain_config: str = "tiny"  # experiment of the pre-training run
-  finetune_config: str = "tiny_finetune"  # experiment every fine-tuning run starts from
+  pretrain_config: str = "sim"  # experiment of the pre-training run
+  finetune_config: str = "sim_finetune"  # experiment every fine-tuning run starts from
   pretrain_tasks: tuple[str, ...] = ()  # the pre-training corpus' tasks
   pretrain_episodes: int = 20  # demos per pre-training task
   eval_tasks: tuple[str, ...] = ()  # held-out tasks: few-shot demos, fine-tuning, evaluation

@@ -46,6 +46,8 @@ class SweepConfig:
   steps: int = 3000  # optimizer steps per run
   batch_size: int = 32
   max_steps: int = 300  # rollout cap (at least 2.5x the longest demo)
+  layouts: str = "validation"  # "validation" (diagnosis, pilots) or "test" (held-out results)
+  data_dir: str | None = None  # where the demos are (collected there if missing); None: out_dir/data
 
 
 def dataset_name(sweep: SweepConfig) -> str:
@@ -57,7 +59,7 @@ def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
   from controlvla_jax.sim import study
 
   cfg = config_lib.get(sweep.base)
-  data = pathlib.Path(sweep.out_dir) / "data"
+  data = _data_dir(sweep)
   spec = config_lib.DatasetSpec(dataset_name(sweep), str(data), split=f"train[:{sweep.demos}]")
   cfg = dataclasses.replace(
       cfg,
@@ -74,10 +76,23 @@ def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
   return arm.change(cfg)
 
 
+def _data_dir(sweep: SweepConfig) -> pathlib.Path:
+  return pathlib.Path(sweep.data_dir or pathlib.Path(sweep.out_dir) / "data")
+
+
+def layout_base(sweep: SweepConfig) -> int:
+  from controlvla_jax.sim import evaluate
+
+  bases = {"validation": VALIDATION_LAYOUTS, "test": evaluate.EVAL_SEED_OFFSET}
+  if sweep.layouts not in bases:
+    raise ValueError(f"layouts={sweep.layouts!r}; use one of {sorted(bases)}")
+  return bases[sweep.layouts]
+
+
 def collect(sweep: SweepConfig) -> None:
   from controlvla_jax.sim import collect as collect_lib
 
-  data = pathlib.Path(sweep.out_dir) / "data"
+  data = _data_dir(sweep)
   if not (data / f"{dataset_name(sweep)}.collection.json").exists():
     settings = collect_lib.Settings(camera=sweep.camera, image_size=sweep.image_size)
     collect_lib.collect((sweep.task,), sweep.demos, 0, str(data), dataset_name(sweep), settings)
@@ -94,14 +109,14 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
   train_s = time.time() - start
   start = time.time()
   res = evaluate.evaluate(cfg.train.workdir, sweep.task, sweep.trials, camera=sweep.camera,
-                          seed=seed, max_steps=sweep.max_steps, layout_base=VALIDATION_LAYOUTS,
+                          seed=seed, max_steps=sweep.max_steps, layout_base=layout_base(sweep),
                           count=arm.count or evaluate.COUNT, progress=False)
   eval_s = time.time() - start
   return {"sweep": pathlib.Path(sweep.out_dir).name, "task": sweep.task, "camera": sweep.camera,
           "demos": sweep.demos, "arm": arm.name, "what": arm.what, "seed": seed,
           "successes": res.successes, "trials": len(res.trials), "steps": cfg.train.steps,
           "train_s": round(train_s, 1), "eval_s_per_trial": round(eval_s / len(res.trials), 2),
-          "load": round(os.getloadavg()[0], 2), "mode": "scratch",
+          "load": round(os.getloadavg()[0], 2), "mode": "scratch", "layouts": sweep.layouts,
           "trial_steps": [t.steps for t in res.trials]}
 
 
@@ -139,7 +154,8 @@ def report(sweep: SweepConfig, rows: list[dict]) -> str:
   from controlvla_jax.sim.evaluate import wilson_interval
 
   lines = [f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
-           f"{sweep.steps} steps at batch {sweep.batch_size}, validation layouts",
+           f"{sweep.steps} steps at batch {sweep.batch_size}, {sweep.trials} {sweep.layouts} "
+           f"layouts per seed, EMA weights",
            "", "| arm | what changes | seeds | success | 95% interval | train s | s/trial | load |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
   for arm in sweep.arms:

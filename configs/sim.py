@@ -1,0 +1,18 @@
+"""Pre-training of the simulation policy (`mc.sim()`: conv encoder, 128-wide denoiser) on a
+DROID-schema dataset of Meta-World demos: `tiny`'s recipe with the policy that learns
+(docs/sim_policy.md). The demo and the study pre-train with it.
+
+Launch (after `controlvla collect ... --name metaworld_pretrain --out-dir runs/demo/data`):
+  controlvla pretrain --config sim --set train.workdir=runs/sim_pretrain
+"""
+
+import dataclasses
+
+from controlvla_jax import config as c
+from controlvla_jax.models import config as mc
+
+
+def get_config() -> c.ExperimentConfig:
+  base = c.get("tiny")
+  return dataclasses.replace(base, model=mc.sim(),
+                             train=dataclasses.replace(base.train, workdir="runs/sim_pretrain"))
