@@ -19,8 +19,10 @@ from controlvla_jax import config as config_lib
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.errors import UserError
 
-# Keys a resume may not change: they decide which tensors the run's checkpoints hold.
+# Keys a resume may not change: they decide which tensors the run's checkpoints hold. The model's
+# name is a label (the metadata's "model"), not an architecture: renaming a variant keeps its runs.
 FIXED = ("model.",)
+LABELS = ("model.name",)
 
 
 def read_config(workdir: str | pathlib.Path, flag: str = "run directory"):
@@ -64,7 +66,8 @@ def check_resume(workdir: pathlib.Path, cfg: config_lib.ExperimentConfig, phase:
     raise UserError(f"{workdir} holds a {old_phase} run; this is {phase}",
                     "give another --workdir")
   changed = config_lib.diff(old, cfg)
-  fixed = [f"{k} is {a!r} there, {b!r} here" for k, a, b in changed if k.startswith(FIXED)]
+  fixed = [f"{k} is {a!r} there, {b!r} here" for k, a, b in changed
+           if k.startswith(FIXED) and k not in LABELS]
   if fixed:
     raise UserError(f"{workdir} was started with another model config: " + "; ".join(fixed),
                     "resume with the run's own model config, or give another --workdir")
