@@ -11,7 +11,8 @@ from controlvla_jax.sim import study as study_lib
 @pytest.mark.slow
 def test_study_runs_every_stage_and_resumes(tmp_path):
   cfg = study_lib.StudyConfig(
-      out_dir=str(tmp_path / "study"), pretrain_tasks=("reach-v3",), pretrain_episodes=2,
+      out_dir=str(tmp_path / "study"), pretrain_config="tiny", finetune_config="tiny_finetune",
+      pretrain_tasks=("reach-v3",), pretrain_episodes=2,
       eval_tasks=("button-press-topdown-v3",), demos=(2,), variants=("controlvla", "dp_scratch"),
       seeds=(0,), trials=1, pretrain_steps=4, finetune_steps=4, batch_size=4, eval_max_steps=6,
       image_size=32, num_videos=0)
