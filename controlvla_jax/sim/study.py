@@ -89,7 +89,7 @@ def pretrain(study: StudyConfig):
   run = pathlib.Path(study.out_dir) / "runs" / "pretrain"
   cfg = _on_data(config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run,
                  study.pretrain_steps)
-  if not _finished(run, cfg.train.steps):
+  if not finished(run, cfg.train.steps):
     trainer.train(cfg, "pretrain")
   return run
 
@@ -132,7 +132,7 @@ def finetune(study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int
   from controlvla_jax.training import trainer
 
   cfg, run = finetune_config(study, task, demos, variant, seed)
-  if not _finished(run, cfg.train.steps):
+  if not finished(run, cfg.train.steps):
     # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
     # that scale); from-scratch variants compute the few-shot data's own.
     trainer.train(cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant].pretrained else None)
@@ -186,7 +186,7 @@ def _slug(task: str) -> str:
   return task.replace("-v3", "").replace("-", "_")
 
 
-def _finished(run: pathlib.Path, steps: int) -> bool:
+def finished(run: pathlib.Path, steps: int) -> bool:
   """A run is done when its newest checkpoint is at its last step."""
   ckpts = run / "checkpoints"
   return ckpts.exists() and any(p.name == str(steps) for p in ckpts.iterdir())

@@ -103,10 +103,13 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
   from controlvla_jax.sim import evaluate
   from controlvla_jax.training import trainer
 
+  from controlvla_jax.sim import study
+
   cfg = arm_config(sweep, arm, seed)
   start = time.time()
-  trainer.train(cfg, "pretrain")
-  train_s = time.time() - start
+  if not study.finished(pathlib.Path(cfg.train.workdir), cfg.train.steps):
+    trainer.train(cfg, "pretrain")
+  train_s = _train_seconds(cfg.train.workdir, time.time() - start)
   start = time.time()
   res = evaluate.evaluate(cfg.train.workdir, sweep.task, sweep.trials, camera=sweep.camera,
                           seed=seed, max_steps=sweep.max_steps, layout_base=layout_base(sweep),
@@ -118,6 +121,15 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
           "train_s": round(train_s, 1), "eval_s_per_trial": round(eval_s / len(res.trials), 2),
           "load": round(os.getloadavg()[0], 2), "mode": "scratch", "layouts": sweep.layouts,
           "trial_steps": [t.steps for t in res.trials]}
+
+
+def _train_seconds(workdir: str, measured: float) -> float:
+  """Training wall time: from the run's own log when it was trained earlier (or elsewhere)."""
+  path = pathlib.Path(workdir) / "train_seconds.txt"
+  if measured > 5.0 or not path.exists():
+    path.write_text(f"{measured:.1f}\n")
+    return measured
+  return float(path.read_text())
 
 
 def run(sweep: SweepConfig) -> pathlib.Path:
