@@ -100,10 +100,8 @@ def collect(sweep: SweepConfig) -> None:
 
 def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
   """Trains (or resumes) one arm's run and evaluates it; returns its results line."""
-  from controlvla_jax.sim import evaluate
+  from controlvla_jax.sim import evaluate, study
   from controlvla_jax.training import trainer
-
-  from controlvla_jax.sim import study
 
   cfg = arm_config(sweep, arm, seed)
   start = time.time()
