@@ -40,8 +40,12 @@ class DataConfig:
   frame_stride: int = 1  # steps between frames and between actions (2 on DROID as released)
   repeat_frame_prob: float = 0.0  # before the first grasp, history frames -> the current one (released: 0.5)
   success_only: bool = True  # keep episodes whose file_path says "success", where metadata has it
+  filter_idle: bool = False  # trim each episode's motionless start and end (DROID/openpi recipe)
+  idle_threshold: float = 1e-3  # a step moves when a pose coordinate or the gripper changes more
   batch_size: int = 64  # global batch, split over all processes and devices
-  shuffle_buffer: int = 10_000  # windows held for shuffling (per host)
+  # windows per shuffle pool (per host): whole episodes are read until a pool holds this many
+  # windows, which are then handed out in a seeded order (data/stages.py `pooled`)
+  shuffle_buffer: int = 10_000
   augment: bool = True  # random crop / rotation / colour jitter at training time
   crop_scale: float = 0.95  # random crop side as a fraction of the frame
   rotation_deg: float = 5.0  # random rotation range, +- degrees
@@ -50,6 +54,14 @@ class DataConfig:
   text_encoder: str = "minilm"  # frozen text encoder for instruction embeddings: "minilm" or "clip"
   text_cache_dir: str | None = None  # where embeddings are cached; None = the user's cache dir
   seed: int = 0  # shuffling and augmentation seed (folded with the process index)
+  # True: the same config and seed give the same batches bit for bit, and a resume continues the
+  # exact stream; False lets parallel stages hand results out as they finish (a little faster)
+  deterministic: bool = True
+  workers: int = 0  # threads decoding frames per host (and files read at once by stats); 0 = cores
+  # Few-shot sets held in memory (data/memory.py): episodes decoded once, windows gathered by
+  # index and augmented in JAX on the accelerator; False streams through tf.data (DROID scale).
+  in_memory: bool = False
+  in_memory_device_bytes: int = 8 * 2**30  # frames up to this size live on the accelerator, else on the host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +96,7 @@ class TrainConfig:
   seed: int = 0  # parameter init and diffusion noise
   fsdp: int = 1  # size of the mesh's fsdp axis; the data axis takes the remaining devices
   fsdp_min_size: int = 2**16  # tensors with fewer elements stay replicated under FSDP
+  grad_accum: int = 1  # micro-batches per step: data.batch_size / grad_accum samples at a time
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,8 +193,8 @@ def override(cfg, overrides: typing.Sequence[str]):
 
 
 POSITIVE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
-            "train.fsdp", "data.batch_size", "data.shuffle_buffer", "model.obs_horizon",
-            "model.action_horizon")
+            "train.fsdp", "train.grad_accum", "data.batch_size", "data.shuffle_buffer",
+            "model.obs_horizon", "model.action_horizon")
 
 
 def validate(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -190,6 +203,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
   for key in POSITIVE:
     if key in flat and flat[key] < 1:
       raise UserError(f"{key} must be at least 1, got {flat[key]}")
+  if cfg.data.batch_size % cfg.train.grad_accum:
+    raise UserError(f"data.batch_size {cfg.data.batch_size} is not divisible by train.grad_accum "
+                    f"{cfg.train.grad_accum}")
   if not 0 < cfg.data.crop_scale <= 1:
     raise UserError(f"data.crop_scale must be in (0, 1], got {cfg.data.crop_scale}")
   for i, d in enumerate(cfg.data.datasets):

@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--object-branch", action="store_true",
                       help="with --config: add the object branch")
   parser.add_argument("--seed", type=int, default=0, help="init seed of --random-init")
+  parser.add_argument("--compute-dtype", choices=["float32", "bfloat16"], default=None,
+                      help="serve in this compute dtype (default: the one the policy trained in; "
+                           "the metadata says which)")
   parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback)")
   parser.add_argument("--port", type=int, default=8000, help="0 picks a free port; checked "
                       "before the policy compiles")
@@ -53,14 +56,15 @@ def _load(args: argparse.Namespace):
   from controlvla_jax.serving import policy
 
   if args.checkpoint:
-    return policy.from_run(args.checkpoint)
+    return policy.from_run(args.checkpoint, args.compute_dtype)
   cfg = VARIANTS[args.config]()
   if args.object_branch:
     cfg = cfg.with_object_branch()
   model = cfg.create(jax.random.key(args.seed))
   return policy.ServingPolicy(cfg, model, policy.identity_norm_stats(cfg),
                               policy.hash_embedder(cfg.text_dim),
-                              crop_scale=DataConfig().crop_scale), ""
+                              crop_scale=DataConfig().crop_scale,
+                              compute_dtype=args.compute_dtype), ""
 
 
 def _is_loopback(host: str) -> bool:

@@ -109,3 +109,11 @@ def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, nois
 def param_paths(state: nnx.State) -> list[str]:
   """'a/b/c' path of every array leaf of an nnx.State, in tree order."""
   return ["/".join(str(k) for k in path) for path, _ in nnx.to_flat_state(state)]
+
+
+def with_compute_dtype(model: ControlVLAPolicy, compute_dtype: str) -> ControlVLAPolicy:
+  """The same parameters in a policy that computes in `compute_dtype` (serving may pick another
+  dtype than training: only the static graph changes, not a parameter)."""
+  cfg = model.cfg.replace(compute_dtype=compute_dtype)
+  graphdef = nnx.graphdef(nnx.eval_shape(lambda: cfg.create(jax.random.key(0))))
+  return nnx.merge(graphdef, nnx.state(model))

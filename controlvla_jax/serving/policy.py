@@ -1,29 +1,28 @@
 """The serving policy: a raw NumPy observation in, an unnormalized action chunk out.
 
-`prepare` (validation, the data pipeline's evaluation transform of the frames, proprio
-normalization) is NumPy/OpenCV and safe to call from any thread; `infer` (text embedding with its
-cache, the jitted sampler) must stay on one thread.
+`prepare` (validation, the data pipeline's evaluation transform of the frames, proprio and
+action-prefix normalization) is NumPy/OpenCV and safe to call from any thread; `infer` and
+`infer_many` (text embedding with its cache, the jitted sampler) must stay on one thread.
+`infer_many` serves several prepared requests with one jitted call per prefix mode over a padded
+batch (serving/sampler.py).
 """
 
 from __future__ import annotations
 
 import collections
-import functools
 import hashlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
-import jax
 import numpy as np
 from flax import nnx
 
-from controlvla_jax import types
 from controlvla_jax.data import frames
 from controlvla_jax.data.actions import SPACES, absolute_targets, model_proprio
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.models.config import PolicyConfig
-from controlvla_jax.serving import validate
+from controlvla_jax.serving import prefix as prefix_lib, sampler, validate
 
 EmbedFn = Callable[[list[str]], np.ndarray]  # N instructions -> float32 [N, D_t]
 
@@ -53,13 +52,8 @@ def hash_embedder(text_dim: int) -> EmbedFn:
   return embed
 
 
-def _sample(graphdef: nnx.GraphDef, state: nnx.State, obs: types.Observation,
-            seed: jax.Array) -> jax.Array:
-  return nnx.merge(graphdef, state).sample_actions(obs, jax.random.key(seed))
-
-
 class ServingPolicy:
-  """Wraps a policy module for batch-1 inference on raw observations.
+  """Wraps a policy module for inference on raw observations, one or a batch at a time.
 
   Args:
     cfg: the policy's config (shapes, horizons, image size).
@@ -75,11 +69,20 @@ class ServingPolicy:
       and the server computes the model's proprio from both as the pipeline does.
     frame_stride: the training data's `frame_stride`: the robot sends frames that far apart, and
       each action of a reply covers that many control steps (the metadata tells the client).
+    batch_sizes: the batch sizes compiled at warm-up; `infer_many` pads a group to the next one.
+    compute_dtype: serve in this compute dtype ("float32" or "bfloat16") instead of the one the
+      policy trained in (same parameters; the metadata says which is served).
   """
 
   def __init__(self, cfg: PolicyConfig, model: nnx.Module, norm_stats: NormStats,
                embed_fn: EmbedFn, *, crop_scale: float, cache_size: int = 1024,
-               model_name: str | None = None, proprio: str = "absolute", frame_stride: int = 1):
+               model_name: str | None = None, proprio: str = "absolute", frame_stride: int = 1,
+               compute_dtype: str | None = None, batch_sizes: Sequence[int] = (1,)):
+    if compute_dtype and compute_dtype != cfg.compute_dtype:
+      from controlvla_jax.models.policy import with_compute_dtype
+
+      model = with_compute_dtype(model, compute_dtype)
+      cfg = model.cfg
     self.proprio, self.frame_stride = proprio, int(frame_stride)
     self.pose_dim = SPACES[norm_stats.action_space]  # what the robot sends per frame
     for name, stats, dim in (("actions", norm_stats.actions, cfg.action_dim),
@@ -89,8 +92,13 @@ class ServingPolicy:
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
-    graphdef, self._state = nnx.split(model)
-    self._sample = jax.jit(functools.partial(_sample, graphdef))
+    self._sampler = sampler.BatchSampler(model, batch_sizes)
+    self.batch_sizes = self._sampler.batch_sizes
+
+  @property
+  def state(self) -> nnx.State:
+    """The served model's state (parameters and all)."""
+    return self._sampler.state
 
   @property
   def metadata(self) -> dict[str, Any]:
@@ -101,23 +109,34 @@ class ServingPolicy:
             "proprio_dim": self.pose_dim, "proprio": self.proprio,
             "frame_stride": self.frame_stride, "num_objects": self.cfg.num_objects,
             "uses_object_branch": self.cfg.object_branch, "model": self.model_name,
-            "action_space": self.norm_stats.action_space}
+            "action_space": self.norm_stats.action_space, "compute_dtype": self.cfg.compute_dtype}
 
-  def prepare(self, observation: Any) -> dict[str, Any]:
-    """Validates, resizes and normalizes one observation (thread-safe; raises ObservationError)."""
+  def prepare(self, observation: Any,
+              prefix: prefix_lib.PrefixRequest | None = None) -> dict[str, Any]:
+    """Validates, resizes and normalizes one observation and its action prefix, if any
+    (thread-safe; raises ObservationError)."""
     obs = validate.check_observation(observation, self.cfg, self.pose_dim,
                                      needs_start=self.proprio == "relative")
     proprio = self.norm_stats.normalize_proprio(
         model_proprio(obs["proprio"], obs.get("proprio_start"), self.proprio))
-    current = np.asarray(obs["proprio"][-1], np.float64)  # the query pose, for `targets`
+    out = {"proprio": proprio, "instruction": obs["instruction"],
+           "current_pose": np.asarray(obs["proprio"][-1], np.float64),  # the query pose
+           **self._prefix(prefix)}
     if "object_prompt" in obs:  # the frames wait for their masks (`with_masks`)
-      return {"raw_image": obs["image"], "proprio": proprio, "instruction": obs["instruction"],
-              "object_prompt": obs["object_prompt"], "episode_start": obs["episode_start"],
-              "current_pose": current}
+      return {**out, "raw_image": obs["image"], "object_prompt": obs["object_prompt"],
+              "episode_start": obs["episode_start"]}
     image, masks = frames.eval_transform(obs["image"], obs.get("object_masks"),
                                          self.cfg.vision.image_size, self.crop_scale)
-    return {"image": image, "proprio": proprio, "object_masks": masks,
-            "instruction": obs["instruction"], "current_pose": current}
+    return {**out, "image": image, "object_masks": masks}
+
+  def _prefix(self, spec: prefix_lib.PrefixRequest | None) -> dict[str, Any]:
+    """The sampler's prefix inputs: normalized, padded to T_a, weighted (serving/prefix.py)."""
+    if spec is None:
+      return {"prefix_mode": None}
+    horizon = self.cfg.action_horizon
+    return {"prefix_mode": spec.mode,
+            "prefix": prefix_lib.padded(self.norm_stats.normalize_actions(spec.actions), horizon),
+            "prefix_weights": prefix_lib.weights(spec, horizon)}
 
   def with_masks(self, prepared: dict[str, Any], masks: np.ndarray) -> dict[str, Any]:
     """A prompted `prepare` result completed with the tracker's uint8 [T_o, N, H, W] masks."""
@@ -127,8 +146,9 @@ class ServingPolicy:
       raise RuntimeError(f"the tracker gave masks of shape {np.shape(masks)}, expected {want}")
     image, masks = frames.eval_transform(image, masks, self.cfg.vision.image_size,
                                          self.crop_scale)
-    return {"image": image, "proprio": prepared["proprio"], "object_masks": masks,
-            "instruction": prepared["instruction"], "current_pose": prepared["current_pose"]}
+    kept = {k: v for k, v in prepared.items()
+            if k not in ("raw_image", "object_prompt", "episode_start")}
+    return {**kept, "image": image, "object_masks": masks}
 
   def targets(self, prepared: dict[str, Any], actions: np.ndarray) -> np.ndarray:
     """`infer`'s chunk as absolute targets composed with the query pose (actions.absolute_targets)."""
@@ -152,20 +172,35 @@ class ServingPolicy:
     Returns:
       actions float32 [T_a, D_a] (unnormalized), and the jitted call's wall time in ms.
     """
-    masks = prepared["object_masks"]
-    obs = types.Observation(
-        image=prepared["image"][None], proprio=prepared["proprio"][None],
-        text_embedding=self._embed(prepared["instruction"]),
-        object_masks=None if masks is None else masks[None])
-    start = time.perf_counter()
-    actions = np.asarray(self._sample(self._state, obs, np.uint32(seed)))
-    infer_ms = (time.perf_counter() - start) * 1e3
-    if not np.isfinite(actions).all():
-      raise RuntimeError("the policy produced non-finite actions")
-    return self.norm_stats.unnormalize_actions(actions[0]), infer_ms
+    actions, infer_ms, _ = self.infer_many([prepared], [seed])[0]
+    return actions, infer_ms
+
+  def infer_many(self, prepared: Sequence[dict[str, Any]],
+                 seeds: Sequence[int]) -> list[tuple[np.ndarray, float, int]]:
+    """Samples a chunk for each `prepare`d observation: one jitted call per prefix mode (and per
+    largest batch size), padded to a compiled batch size (call from one thread only).
+
+    Returns:
+      per request, in order: actions float32 [T_a, D_a] (unnormalized), the wall time in ms of
+      the call that served it, and how many requests that call served.
+    """
+    out: list[Any] = [None] * len(prepared)
+    largest = self.batch_sizes[-1]
+    for mode in sampler.MODES:
+      group = [i for i, p in enumerate(prepared) if p["prefix_mode"] == mode]
+      for part in (group[lo:lo + largest] for lo in range(0, len(group), largest)):
+        rows = [{**prepared[i], "text_embedding": self._embed(prepared[i]["instruction"])[0]}
+                for i in part]
+        actions, infer_ms = self._sampler(rows, [seeds[i] for i in part], mode)
+        if not np.isfinite(actions).all():
+          raise RuntimeError("the policy produced non-finite actions")
+        for i, a in zip(part, actions, strict=True):
+          out[i] = (self.norm_stats.unnormalize_actions(a), infer_ms, len(part))
+    return out
 
   def warmup(self, instruction: str = "") -> float:
-    """Compiles the sampler on a fake observation (embedding `instruction`); returns seconds."""
+    """Compiles the sampler, for every batch size and prefix mode, on a fake observation
+    (embedding `instruction`); returns seconds."""
     start = time.perf_counter()
     fake = self.cfg.fake_obs()
     pose = np.zeros((self.cfg.obs_horizon, self.pose_dim), np.float32)
@@ -176,12 +211,19 @@ class ServingPolicy:
       obs["proprio_start"] = pose[0]
     if fake.object_masks is not None:
       obs["object_masks"] = fake.object_masks[0]
-    self.infer(self.prepare(obs), seed=0)
+    horizon, dim = self.cfg.action_horizon, self.cfg.action_dim
+    prefix = self.norm_stats.unnormalize_actions(np.zeros((horizon // 2, dim), np.float32))
+    for mode in sampler.MODES:
+      spec = None if mode is None else prefix_lib.PrefixRequest(prefix, mode, len(prefix))
+      prepared = self.prepare(obs, spec)
+      for size in self.batch_sizes:
+        self.infer_many([prepared] * size, [0] * size)
     return time.perf_counter() - start
 
 
-def from_run(run_dir: str) -> tuple[ServingPolicy, str]:
-  """The newest policy of a training run, with its statistics, text encoder and crop.
+def from_run(run_dir: str, compute_dtype: str | None = None) -> tuple[ServingPolicy, str]:
+  """The newest policy of a training run, with its statistics, text encoder and crop (served in
+  `compute_dtype`, or in the one it trained in).
 
   Returns:
     (the ServingPolicy, not yet warmed up; the run's task instruction, to warm up with).
@@ -194,5 +236,5 @@ def from_run(run_dir: str) -> tuple[ServingPolicy, str]:
   embedder = TextEmbedder(run.data.text_encoder, run.data.text_cache_dir)
   policy = ServingPolicy(cfg, model, norm_stats, embedder, crop_scale=run.data.crop_scale,
                          model_name=f"{cfg.name}@{step}", proprio=run.data.proprio,
-                         frame_stride=run.data.frame_stride)
+                         frame_stride=run.data.frame_stride, compute_dtype=compute_dtype)
   return policy, run.task

@@ -1,4 +1,9 @@
-"""The pure train step and its jit with explicit shardings and donation."""
+"""The pure train step and its jit with explicit shardings and donation.
+
+Randomness: the step's key is fold_in(seed, step), and each sample of the global batch draws
+from its own key (models/keys.py), so a resumed run repeats the steps an uninterrupted one takes,
+and `train.grad_accum` micro-batches give the gradient of the whole batch.
+"""
 
 from __future__ import annotations
 
@@ -11,23 +16,19 @@ from flax import nnx
 
 from controlvla_jax import types
 from controlvla_jax.config import ExperimentConfig
+from controlvla_jax.models import keys
 from controlvla_jax.training import optimizer, sharding
 from controlvla_jax.training.state import Setup, TrainState
 
 
 def train_step(cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: types.Batch):
-  """One optimizer step. The step's randomness is fold_in(seed, step), so a resumed run
-  repeats exactly the steps an uninterrupted one takes.
+  """One optimizer step over the whole batch, in `cfg.train.grad_accum` micro-batches.
 
   Returns:
     (new state, metrics dict of scalars: loss, grad_norm, param_norm, lr).
   """
   rng = jax.random.fold_in(jax.random.key(cfg.train.seed), state.step)
-
-  def loss_fn(trainable):
-    return nnx.merge(setup.graphdef, trainable, state.frozen).compute_loss(batch, rng)
-
-  loss, grads = jax.value_and_grad(loss_fn)(state.trainable)
+  loss, grads = loss_and_grads(setup, state, batch, rng, cfg.train.grad_accum)
   updates, opt_state = setup.tx.update(grads, state.opt_state, state.trainable)
   trainable = optax.apply_updates(state.trainable, updates)
   ema = optimizer.ema_update(state.ema, trainable, optimizer.ema_decay(state.step, cfg.optim))
@@ -36,6 +37,46 @@ def train_step(cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: ty
              "param_norm": optax.tree.norm(trainable), "lr": jnp.asarray(lr, jnp.float32)}
   new_state = TrainState(state.step + 1, trainable, state.frozen, opt_state, ema)
   return new_state, metrics
+
+
+def loss_and_grads(setup: Setup, state: TrainState, batch, rng: jax.Array, accum: int = 1):
+  """The batch's loss and its gradient w.r.t. the trainable parameters, `accum` micro-batches
+  at a time (a scan: one micro-batch's activations live at once).
+
+  Micro-batch i holds samples i, i + accum, i + 2 accum, ... (strided, so each stays split over
+  every device of the batch axis), with the same per-sample keys they have in the whole batch.
+  The loss is a mean over non-padded actions, so micro-batch i is weighted by its share of them:
+  the sum is the whole batch's loss and gradient, up to float summation order.
+  """
+  b = _pad_mask(batch).shape[0]
+  keys_B = keys.per_sample(rng, b)
+
+  def loss_fn(trainable, batch, keys_B):
+    return nnx.merge(setup.graphdef, trainable, state.frozen).compute_loss(batch, keys_B)
+
+  grad_fn = jax.value_and_grad(loss_fn)
+  if accum == 1:
+    return grad_fn(state.trainable, batch, keys_B)
+  if b % accum:
+    raise ValueError(f"a batch of {b} does not split into {accum} micro-batches")
+  micro = jax.tree.map(lambda x: jnp.swapaxes(x.reshape(b // accum, accum, *x.shape[1:]), 0, 1),
+                       (batch, keys_B))
+  valid = (~_pad_mask(micro[0])).sum(axis=(1, 2)).astype(jnp.float32)  # [accum]
+  weights = valid / jnp.maximum(valid.sum(), 1.0)
+
+  def add(total, xs):
+    (mb, mk), w = xs
+    loss, grads = grad_fn(state.trainable, mb, mk)
+    return jax.tree.map(lambda t, x: t + w * x, total, (loss, grads)), None
+
+  zeros = (jnp.zeros((), jnp.float32), jax.tree.map(jnp.zeros_like, state.trainable))
+  (loss, grads), _ = jax.lax.scan(add, zeros, (micro, weights))
+  return loss, grads
+
+
+def _pad_mask(batch) -> jax.Array:
+  """action_is_pad [..., B, T_a] of a types.Batch or of a dict batch (the benchmarks' denoiser)."""
+  return batch["action_is_pad"] if isinstance(batch, dict) else batch.action_is_pad
 
 
 def jit_train_step(cfg: ExperimentConfig, setup: Setup):
