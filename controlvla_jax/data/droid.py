@@ -114,7 +114,7 @@ def episode_problem(ep: dict, success_only: bool) -> str | None:
     return "empty"
   if T == 1:
     return "one_step"  # no motion to learn, and relative_10d has no next pose
-  if len(ep["image"]) != T or len(ep["action"]) != T or len(ep.get("masks", ep["pose"])) != T:
+  if len(ep.get("image", ep["pose"])) != T or len(ep["action"]) != T or len(ep.get("masks", ep["pose"])) != T:
     return "inconsistent_lengths"
   if success_only and is_success(ep["file_path"]) is False:
     return "not_success"

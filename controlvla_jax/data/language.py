@@ -1,4 +1,8 @@
-"""Instruction embeddings, computed once per distinct instruction and kept for the whole run.
+"""Instructions: which of an episode's three each window gets, and their embeddings.
+
+DROID gives up to three phrasings per episode (`language_instruction`, `_2`, `_3`; the first may
+be empty): in training every window draws one of the non-empty ones, so an episode teaches all
+its phrasings; evaluation takes the first non-empty one.
 
 The text encoder is frozen, so an instruction's embedding never changes: each batch embeds only
 the strings it has not seen before (in one call), and DROID's tens of thousands of windows per
@@ -11,6 +15,15 @@ import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
+
+def pick_instructions(instructions, count: int, rng: np.random.Generator | None) -> np.ndarray:
+  """object [count] of str: per window a random non-empty instruction (`rng`), else the first;
+  "" where an episode has none."""
+  texts = [t.decode() if isinstance(t, bytes) else str(t) for t in instructions]
+  texts = [t for t in texts if t.strip()] or [""]
+  choice = rng.integers(len(texts), size=count) if rng is not None else np.zeros(count, int)
+  return np.asarray(texts, object)[choice] if count else np.zeros(0, object)
 
 
 class TextEmbeddings:

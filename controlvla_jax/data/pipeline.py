@@ -1,26 +1,43 @@
 """The input pipeline: RLDS episodes -> windows -> frames -> normalized per-host batches.
 
-  read this host's episodes (rlds.py) -> check, filter and window each one (stages.EpisodeStage,
-  windows.py) -> mix datasets by weight -> shuffle encoded windows -> decode/resize/augment
-  (stages.FrameStage, frames.py; parallel) -> batch -> normalize + embed text (NumPy)
+  read this host's episodes (rlds.EpisodeReader: seeded file order, passes closed with their
+  summary) -> check, trim and window each one (stages.EpisodeStage) -> shuffle pools
+  (stages.pooled) -> mix datasets by weight (randomness.mixture_sources) -> decode/resize/augment
+  (stages.FrameStage, worker threads, in order) -> batch (this module) -> normalize + embed text
 
-TensorFlow only reads and moves bytes, on the host (rlds.import_tf); the numerics are NumPy
-functions that the server and the statistics share. Training streams repeat forever; each pass
-over a dataset ends with a bad-data summary line (summary.py).
+Every stage passes dicts of named fields. Every random choice is keyed by its place in the
+stream (randomness.py), and the parallel stages keep their order, so a config and seed give the
+same batches bit for bit; `Batches.position()` after any batch continues the stream exactly
+(position.py). TensorFlow only reads and parses records; the numerics are NumPy functions that
+the server and the statistics share.
 """
 
 from __future__ import annotations
 
 import atexit
+import os
+import queue
+import threading
 import weakref
 from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
 from controlvla_jax import config, types
-from controlvla_jax.data import actions, droid, language, rlds, stages, summary
+from controlvla_jax.data import (
+  actions,
+  droid,
+  language,
+  parallel,
+  position as position_lib,
+  randomness,
+  rlds,
+  stages,
+  summary,
+)
 
-# Open batch iterators, closed at exit: TF workers blocked on the GIL of an exiting interpreter
+PREFETCH = 2  # finished batches held ahead of the trainer
+# Open batch iterators, closed at exit: workers blocked on the GIL of an exiting interpreter
 # would otherwise hang it.
 _OPEN: weakref.WeakSet[Batches] = weakref.WeakSet()
 atexit.register(lambda: [b.close() for b in list(_OPEN)])
@@ -28,26 +45,28 @@ atexit.register(lambda: [b.close() for b in list(_OPEN)])
 
 def make_dataset(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray], *,
                  train: bool = True, process_index: int | None = None,
-                 process_count: int | None = None) -> Batches:
+                 process_count: int | None = None, position: dict | None = None) -> Batches:
   """Per-host batches of `cfg.data.batch_size // process_count` windows (see types.Batch).
 
   Args:
     cfg: ExperimentConfig; reads cfg.data and the shapes in cfg.model.
     stats: NormStats in cfg.data.action_space.
     embed_fn: instructions -> float32 [N, cfg.model.text_dim]; called once per distinct one.
-    train: shuffle, augment (if cfg.data.augment) and repeat forever; False: one deterministic
-      pass without augmentation (eval, statistics).
+    train: shuffle, augment (if cfg.data.augment) and repeat forever; False: one pass in file
+      order without augmentation (evaluation).
     process_index, process_count: this host's shard; default jax.process_index() / _count().
+    position: where to continue a training stream (`Batches.position()` of an earlier run);
+      also settable with `Batches.restore` before the first batch.
   """
   pi, pc = _process(process_index, process_count)
   check_config(cfg, stats)
   if cfg.data.batch_size % pc:
     raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {pc} processes")
-  ds, summaries = window_dataset(cfg, train=train, process_index=pi, process_count=pc)
-  frame_stage = stages.FrameStage(cfg, train and cfg.data.augment, summaries)
-  ds = frame_stage.apply(ds, deterministic=not train)
-  ds = ds.batch(cfg.data.batch_size // pc, drop_remainder=train).prefetch(2)
-  return Batches(ds, stats, language.TextEmbeddings(embed_fn, cfg.model.text_dim), summaries)
+  host = Host(cfg, train, pi, pc)
+  batches = Batches(host, stats, language.TextEmbeddings(embed_fn, cfg.model.text_dim))
+  if position is not None:
+    batches.restore(position)
+  return batches
 
 
 def check_config(cfg, stats=None) -> None:
@@ -72,34 +91,97 @@ def check_config(cfg, stats=None) -> None:
                        "`controlvla stats`")
 
 
-def window_dataset(cfg, *, train: bool, process_index: int = 0, process_count: int = 1):
-  """tf.data of this host's windows, images still encoded, unnormalized; mixed and shuffled.
+class Host:
+  """This host's datasets, opened and checked once; `windows(position)` streams them."""
 
-  Each element: image [T_o] string (JPEG), proprio f32 [T_o, D], actions f32 [T_a, D],
-  action_is_pad bool [T_a], instruction string, seed int64, file_path string, step int32,
-  source int32 (the dataset's index); with the object branch also masks uint8
-  [T_o, N, H, ceil(W/8)] (np.packbits along W) and mask_width int32 (= W).
-  Returns (dataset, one Summary per dataset).
+  def __init__(self, cfg, train: bool, process_index: int, process_count: int):
+    self.cfg, self.train, self.pi, self.pc = cfg, train, process_index, process_count
+    self.specs = [_as_spec(s) for s in cfg.data.datasets]
+    self.ids = position_lib.source_ids(self.specs)
+    fields = rlds.Fields(cfg.data.image_key, cfg.model.num_objects)
+    self.readers, self.stages, self.summaries = [], [], []
+    for source, spec in enumerate(self.specs):
+      builder = rlds.open_builder(spec.name, spec.data_dir)
+      droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key,
+                         cfg.model.num_objects)
+      files, n = rlds.host_files(builder, spec.split, process_index, process_count)
+      counts = summary.Summary(spec.name, n, f" (process {process_index}/{process_count})")
+      key = (cfg.data.seed, process_index, source)
+      self.readers.append(rlds.EpisodeReader(builder, files, fields, counts, key=key, shuffle=train,
+                                             repeat=train, deterministic=cfg.data.deterministic))
+      self.stages.append(stages.EpisodeStage(cfg, counts, key, train))
+      self.summaries.append(counts)
+    self.frames = stages.FrameStage(cfg, train and cfg.data.augment, self.summaries,
+                                    (cfg.data.seed, process_index))
+
+  def start(self) -> dict:
+    return position_lib.start(self.ids, self.pi, self.pc)
+
+  def source(self, i: int, at: dict) -> Iterator[dict]:
+    """Windows of dataset i from a source position ({epoch, slot, record, offset})."""
+    reader, stage = self.readers[i], self.stages[i]
+    loc = rlds.Location(at["epoch"], at["slot"], at["record"])
+    episodes = ((loc, stage(loc, ep)) for loc, ep in reader.episodes(loc))
+    key = (self.cfg.data.seed, self.pi, i) if self.train else None
+    pool = self.cfg.data.shuffle_buffer if self.train else 1
+    return stages.pooled(episodes, source=i, pool_windows=pool, key=key, skip=at["offset"])
+
+  def windows(self, position: dict) -> Iterator[dict]:
+    """The host's stream of windows, each with its `index`, from `position`."""
+    streams = [self.source(i, position["sources"][k]) for i, k in enumerate(self.ids)]
+    index = position["index"]
+    if not self.train:
+      for stream in streams:
+        for w in stream:
+          yield {**w, "index": index}
+          index += 1
+      return
+    weights = np.array([s.weight for s in self.specs])
+    while True:
+      for s in randomness.mixture_sources(self.cfg.data.seed, self.pi, weights, index, 256):
+        yield {**next(streams[s]), "index": index}
+        index += 1
+
+  def batches(self, position: dict) -> Iterator[tuple[dict, dict | None]]:
+    """(raw batch: fields [B, ...], the position after it) from `position`."""
+    d = self.cfg.data
+    workers = d.workers or os.cpu_count() or 1
+    local = d.batch_size // self.pc
+    position = position_lib.resume(position, self.ids, self.pi, self.pc)
+    decoded = parallel.parallel_map(self.frames, self.windows(position), workers=workers,
+                                    depth=max(2 * local, 4 * workers), ordered=d.deterministic)
+    rows = []
+    for window, frames in decoded:
+      if self.train:
+        position_lib.advance(position, self.ids, window)
+      if frames is not None:
+        rows.append({**frames, **{k: window[k] for k in BATCH_FIELDS}})
+      if len(rows) == local:
+        yield _stack(rows), (_copy(position) if self.train else None)
+        rows = []
+    if rows and not self.train:
+      yield _stack(rows), None
+
+
+BATCH_FIELDS = ("proprio", "actions", "action_is_pad", "instruction")
+
+
+def _stack(rows: list[dict]) -> dict:
+  return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+
+
+def _copy(position: dict) -> dict:
+  return {**position, "sources": {k: dict(v) for k, v in position["sources"].items()}}
+
+
+def window_stream(cfg, *, train: bool, process_index: int = 0, process_count: int = 1):
+  """(this host's windows before the frame stage, one Summary per dataset): for inspection.
+
+  Each window: the EpisodeStage fields of one window (images still encoded), its place
+  (source, pool, offset, pool_size, next) and its `index` in the host's stream.
   """
-  tf = rlds.import_tf()
-  streams, summaries = [], []
-  specs = [_as_spec(s) for s in cfg.data.datasets]
-  for source, spec in enumerate(specs):
-    builder = rlds.open_builder(spec.name, spec.data_dir)
-    droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key,
-                       cfg.model.num_objects)
-    files, n = rlds.host_files(builder, spec.split, process_index, process_count)
-    seed = _seed(cfg.data.seed, process_index, source)
-    eps = rlds.read_episodes(builder, files, image_key=cfg.data.image_key,
-                             num_objects=cfg.model.num_objects, train=train, seed=seed)
-    counts = summary.Summary(spec.name, n, f" (process {process_index}/{process_count})")
-    stage = stages.EpisodeStage(cfg, source, counts, train, seed)
-    streams.append((eps.repeat() if train else eps).map(stage.tf_map).unbatch())
-    summaries.append(counts)
-  ds = rlds.mix(streams, [s.weight for s in specs], train=train, seed=cfg.data.seed)
-  if train:
-    ds = ds.shuffle(cfg.data.shuffle_buffer, seed=_seed(cfg.data.seed, process_index, -1))
-  return ds.prefetch(tf.data.AUTOTUNE), summaries
+  host = Host(cfg, train, process_index, process_count)
+  return host.windows(host.start()), host.summaries
 
 
 def _as_spec(spec) -> config.DatasetSpec:
@@ -118,25 +200,40 @@ def _process(index, count) -> tuple[int, int]:
   return index, count
 
 
-def _seed(seed: int, process_index: int, source: int) -> int:
-  """Independent streams per (config seed, host, dataset): hosts never repeat each other."""
-  return int(np.random.SeedSequence([seed, process_index, source + 1]).generate_state(1)[0])
-
-
 class Batches(Iterator[types.Batch]):
-  """NumPy per-host batches; `summaries` holds each dataset's bad-data counts.
+  """NumPy per-host batches, made ahead by one background thread.
 
-  Close it (or use it as a context manager) when done with a training stream: its TF workers
-  run NumPy stages and must stop before the interpreter exits (open ones are closed at exit).
+  `position()` is where the stream stands after the last batch handed out (None in
+  evaluation); `restore(position)` before the first batch continues a saved one. `summaries`
+  holds each dataset's bad-data counts, `frames` the frame stage (windows_decoded). Close it (or
+  use it as a context manager) when done: its threads run NumPy stages and must stop before the
+  interpreter exits (open ones are closed at exit).
   """
 
-  def __init__(self, ds, stats, texts: language.TextEmbeddings, summaries: list):
-    self._it, self._stats, self._texts = ds.as_numpy_iterator(), stats, texts
-    self.summaries = summaries
+  def __init__(self, host: Host, stats, texts: language.TextEmbeddings):
+    self.host, self._stats, self._texts = host, stats, texts
+    self.summaries, self.frames = host.summaries, host.frames
+    self._position = host.start() if host.train else None
+    self._queue: queue.Queue = queue.Queue(PREFETCH)
+    self._stop, self._thread, self._closed = threading.Event(), None, False
     _OPEN.add(self)
 
+  def position(self) -> dict | None:
+    return None if self._position is None else _copy(self._position)
+
+  def restore(self, position: dict) -> None:
+    if self._thread is not None:
+      raise RuntimeError("restore() must come before the first batch")
+    self._position = position_lib.resume(position, self.host.ids, self.host.pi, self.host.pc)
+
   def close(self) -> None:
-    self._it = None  # the TF iterator stops its workers when it is freed
+    self._closed = True
+    self._stop.set()
+    while self._thread is not None and self._thread.is_alive():
+      try:  # unblock the producer, then let it close its stages
+        self._queue.get(timeout=0.05)
+      except queue.Empty:
+        pass
     _OPEN.discard(self)
 
   def __enter__(self) -> Batches:
@@ -145,12 +242,37 @@ class Batches(Iterator[types.Batch]):
   def __exit__(self, *exc) -> None:
     self.close()
 
+  def _produce(self, start: dict | None) -> None:
+    source = self.host.batches(start or self.host.start())
+    try:
+      for item in source:
+        while not self._stop.is_set():
+          try:
+            self._queue.put(item, timeout=0.1)
+            break
+          except queue.Full:
+            pass
+        if self._stop.is_set():
+          return
+      self._queue.put(StopIteration())
+    except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
+      self._queue.put(e)
+    finally:
+      source.close()
+
   def __next__(self) -> types.Batch:
-    if self._it is None:
+    if self._closed:
       raise StopIteration
-    x = next(self._it)
+    if self._thread is None:
+      self._thread = threading.Thread(target=self._produce, args=(self._position,), daemon=True,
+                                      name="input-pipeline")
+      self._thread.start()
+    item = self._queue.get()
+    if isinstance(item, BaseException):
+      self._closed = True
+      raise item
+    x, self._position = item
     obs = types.Observation(
         image=x["image"], proprio=self._stats.normalize_proprio(x["proprio"]),
-        text_embedding=self._texts([s.decode() for s in x["instruction"]]),
-        object_masks=x.get("masks"))
+        text_embedding=self._texts(list(x["instruction"])), object_masks=x.get("masks"))
     return types.Batch(obs, self._stats.normalize_actions(x["actions"]), x["action_is_pad"])

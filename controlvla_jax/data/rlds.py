@@ -1,20 +1,34 @@
-"""Reads RLDS datasets in DROID's schema (TFDS, tfrecord) into tf.data streams of whole episodes.
+"""Reads RLDS datasets in DROID's schema (TFDS, tfrecord) into streams of whole episodes.
 
-Each episode comes out in one internal layout, time-major, with images still JPEG-encoded (they
-are decoded per window, after shuffling, so the shuffle buffer holds bytes, not pixels):
-  image [T] string, pose [T, 6] f64 (cartesian_position), gripper [T, 1] f64, action [T, 7] f64,
-  target [T, 6] f64 (action_dict/cartesian_position, the commanded pose; zeros where the
-  dataset has no action_dict),
-  instructions [3] string (the first step's three instructions), file_path string,
-  masks [T, N, H, W] uint8 (only when masks are read), end bool (the end-of-epoch marker).
-Only the features the pipeline needs are parsed, so DROID's two exterior cameras cost no decoding.
+Each episode comes out in one internal layout, time-major, NumPy, images still JPEG-encoded:
+  image [T] bytes (only when a camera is read), pose [T, 6] f64 (cartesian_position),
+  gripper [T, 1] f64, action [T, 7] f64, target [T, 6] f64 (action_dict/cartesian_position, the
+  commanded pose; zeros where the dataset has no action_dict), instructions [3] bytes (the first
+  step's three instructions), file_path bytes, masks [T, N, H, W] uint8 in {0, 1} (only when masks
+  are read).
+Only the features asked for are parsed: the statistics read no camera at all, training one.
+
+Positions. An episode's `Location` is (epoch, slot, record): the epoch, the place of its file in
+that epoch's (seeded) file order, and its index among the readable records of that file's range.
+`EpisodeReader.episodes(start)` starts reading at any location, skipping whole files unread, and
+closes each pass over the host's files with its bad-data summary line (summary.py).
+
+data_dir may be a local folder or a `gs://bucket/...` URI: paths are joined as strings and listed
+through tf.io.gfile, TFDS opens the builder and TFRecordDataset reads the shards through TF's GCS
+file system (credentials from the environment, as for any TF job).
 """
 
 from __future__ import annotations
 
-from etils import epath
+import dataclasses
+from collections.abc import Iterator
+from typing import NamedTuple
 
-from controlvla_jax.data import droid
+import numpy as np
+
+from controlvla_jax.data import droid, randomness, summary
+
+READ_BUFFER = 8 << 20  # bytes of read-ahead per open shard (large reads suit GCS too)
 
 
 def import_tf():
@@ -29,27 +43,32 @@ def import_tf():
   return tf
 
 
+def join(base: str, *parts: str) -> str:
+  """`base/part/...` as a string: URIs such as gs://bucket/dir keep their `//`."""
+  return "/".join([str(base).rstrip("/"), *parts])
+
+
 def open_builder(name: str, data_dir: str):
   """The TFDS builder of `<data_dir>/<name>/<version>/` (newest version, or `name:version`).
 
   Raises:
     FileNotFoundError naming the directory that was expected, and what is there instead.
   """
-  import_tf()
+  tf = import_tf()
   import tensorflow_datasets as tfds
 
   name, _, version = name.partition(":")
-  base = epath.Path(data_dir)
-  root = base / name
-  found = [p.name for p in root.iterdir() if (p / "dataset_info.json").exists()
-           and tfds.core.Version.is_valid(p.name)] if root.exists() else []
-  found = [v for v in found if v == version] if version else found
+  gfile = tf.io.gfile
+  root = join(data_dir, name)
+  found = [v.rstrip("/") for v in gfile.listdir(root)] if gfile.isdir(root) else []
+  found = [v for v in found if tfds.core.Version.is_valid(v)
+           and gfile.exists(join(root, v, "dataset_info.json")) and (not version or v == version)]
   if not found:
-    there = f"it holds {sorted(p.name for p in base.iterdir())}" if base.exists() else \
-        "that directory does not exist"
+    there = (f"it holds {sorted(p.rstrip('/') for p in gfile.listdir(data_dir))}"
+             if gfile.isdir(data_dir) else "that directory does not exist")
     raise FileNotFoundError(f"no TFDS dataset {name!r} (version {version or 'any'}) in {data_dir}: "
                             f"expected {root}/<version>/dataset_info.json; {there}")
-  return tfds.builder_from_directory(str(root / max(found, key=tfds.core.Version)))
+  return tfds.builder_from_directory(join(root, max(found, key=tfds.core.Version)))
 
 
 def host_files(builder, split: str, process_index: int, process_count: int) -> tuple[list, int]:
@@ -67,60 +86,96 @@ def host_files(builder, split: str, process_index: int, process_count: int) -> t
   return list(sub.file_instructions), int(sub.num_examples)
 
 
-def read_episodes(builder, files: list, *, image_key: str, num_objects: int, train: bool,
-                  seed: int):
-  """tf.data of this host's episodes in the internal layout, one epoch + an end marker.
+@dataclasses.dataclass(frozen=True)
+class Fields:
+  """What to parse: one camera (None: no image at all) and N object masks (0: none)."""
 
-  Unreadable records (corrupt or truncated tfrecords, undecodable protos) are dropped here; a
-  corrupt record ends its file, since tfrecords cannot resynchronize. The caller counts what is
-  missing against the split's episode count.
+  camera: str | None = "wrist_image_left"
+  num_objects: int = 0
+
+
+class Location(NamedTuple):
+  epoch: int
+  slot: int  # the file's place in the epoch's file order
+  record: int  # the episode's index among the readable records of that file's range
+
+
+START = Location(0, 0, 0)
+
+
+class Entry(NamedTuple):
+  """One file range to read: where it stands in the stream, and how many readable records of
+  it were read before (a resume)."""
+
+  epoch: int
+  slot: int
+  file: object  # a TFDS file instruction (filename, skip, take, examples_in_shard)
+  first_record: int = 0
+
+
+def episode_dataset(builder, entries: list[Entry], fields: Fields, *, deterministic: bool = True):
+  """tf.data of (epoch, slot, record, episode) over the `entries`, in their order.
+
+  Unreadable records (corrupt or truncated tfrecords, undecodable protos) are dropped; a corrupt
+  record ends its file, since tfrecords cannot resynchronize.
   """
+  tf = import_tf()
+  take = lambda f: f.take if f.take >= 0 else f.examples_in_shard - f.skip
+  columns = ([e.epoch for e in entries], [e.slot for e in entries],
+             [e.file.filename for e in entries], [e.file.skip for e in entries],
+             [take(e.file) for e in entries], [e.first_record for e in entries])
+
+  def read(epoch, slot, name, skip, count, first):
+    records = tf.data.TFRecordDataset(name, buffer_size=READ_BUFFER).skip(skip).take(count)
+    records = records.ignore_errors().skip(first)
+    numbers = tf.data.Dataset.range(first, tf.int64.max)
+    return tf.data.Dataset.zip((numbers, records)).map(lambda r, x: (epoch, slot, r, x))
+
+  ds = tf.data.Dataset.from_tensor_slices(tuple(tf.constant(c, tf.string if i == 2 else tf.int64)
+                                                for i, c in enumerate(columns)))
+  parse = _parser(builder.info.features, fields)
+  ds = ds.flat_map(read).map(lambda e, k, r, x: (e, k, r, parse(x)), deterministic=deterministic,
+                             num_parallel_calls=tf.data.AUTOTUNE)
+  return ds.ignore_errors().prefetch(2)
+
+
+def _parser(features, fields: Fields):
+  """serialized episode -> the internal layout (tf tensors)."""
   tf = import_tf()
   import tensorflow_datasets as tfds
 
-  features = _subset(builder.info.features, image_key, num_objects)
-  mask_feature = features["steps"].feature["observation"]["object_masks"] if num_objects else None
-  names, skips, takes = zip(*[
-      (f.filename, f.skip, f.take if f.take >= 0 else f.examples_in_shard - f.skip) for f in files], strict=True)
-  ds = tf.data.Dataset.from_tensor_slices(
-      (list(names), tf.constant(skips, tf.int64), tf.constant(takes, tf.int64)))
-  if train:
-    ds = ds.shuffle(len(names), seed=seed, reshuffle_each_iteration=True)
-  read = lambda f, s, t: tf.data.TFRecordDataset(f).skip(s).take(t).ignore_errors()
-  ds = ds.interleave(read, cycle_length=min(len(names), 8), num_parallel_calls=tf.data.AUTOTUNE,
-                     deterministic=not train)
+  subset = _subset(features, fields)
+  mask_feature = subset["steps"].feature["observation"]["object_masks"] if fields.num_objects else None
   decoders = {"steps": tfds.decode.SkipDecoding()}  # stacked [T, ...] tensors, images as bytes
 
   def parse(serialized):
-    ep = features.deserialize_example(serialized, decoders=decoders)
+    ep = subset.deserialize_example(serialized, decoders=decoders)
     steps, obs = ep["steps"], ep["steps"]["observation"]
     first = lambda k: tf.concat([steps[k][:1], [""]], 0)[0] if k in steps else tf.constant("")
     pose = obs["cartesian_position"]
-    target = steps["action_dict"]["cartesian_position"] if "action_dict" in steps else \
-        tf.zeros_like(pose)
-    out = {"image": obs[image_key], "pose": pose, "target": target,
-           "gripper": obs["gripper_position"], "action": steps["action"],
+    out = {"pose": pose, "gripper": obs["gripper_position"], "action": steps["action"],
+           "target": steps["action_dict"]["cartesian_position"] if "action_dict" in steps else
+           tf.zeros_like(pose),
            "instructions": tf.stack([first(k) for k in droid.INSTRUCTION_KEYS]),
-           "file_path": ep.get("episode_metadata", {}).get("file_path", tf.constant("")),
-           "end": tf.constant(False)}
-    if num_objects:
+           "file_path": ep.get("episode_metadata", {}).get("file_path", tf.constant(""))}
+    if fields.camera:
+      out["image"] = obs[fields.camera]
+    if fields.num_objects:
       masks = obs["object_masks"]  # bytes per step where the feature is stored zlib/bytes-encoded
       if masks.dtype == tf.string:
         masks = mask_feature.decode_batch_example(masks)
       out["masks"] = tf.cast(tf.not_equal(masks, 0), tf.uint8)  # any dtype, any "on" value -> 1
     return out
-
-  ds = ds.map(parse, num_parallel_calls=tf.data.AUTOTUNE, deterministic=not train).ignore_errors()
-  return ds.concatenate(tf.data.Dataset.from_tensors(_end_marker(ds.element_spec)))
+  return parse
 
 
-def _subset(features, image_key: str, num_objects: int):
-  """The part of the dataset's FeaturesDict the pipeline reads (parsing skips the rest)."""
+def _subset(features, fields: Fields):
+  """The part of the dataset's FeaturesDict to parse (parsing skips the rest of each record)."""
   import tensorflow_datasets as tfds
 
   steps = features["steps"].feature
-  obs_keys = [image_key, "cartesian_position", "gripper_position"]
-  obs_keys += ["object_masks"] if num_objects else []
+  obs_keys = ["cartesian_position", "gripper_position"] + ([fields.camera] if fields.camera else [])
+  obs_keys += ["object_masks"] if fields.num_objects else []
   sub = {"observation": tfds.features.FeaturesDict({k: steps["observation"][k] for k in obs_keys}),
          "action": steps["action"], **{k: steps[k] for k in droid.INSTRUCTION_KEYS if k in steps}}
   if "action_dict" in steps and "cartesian_position" in steps["action_dict"]:
@@ -133,25 +188,69 @@ def _subset(features, image_key: str, num_objects: int):
   return tfds.features.FeaturesDict(out)
 
 
-def _end_marker(spec):
-  """An empty episode flagged `end`: lets the consumer close the epoch's bad-data summary."""
-  tf = import_tf()
-  empty = lambda s: tf.zeros([d or 0 for d in s.shape], s.dtype) if s.dtype != tf.string else \
-      tf.fill([d or 0 for d in s.shape], "")
-  marker = {k: empty(s) for k, s in spec.items()}
-  marker["end"] = tf.constant(True)
-  return marker
+def read_episodes(builder, files: list, fields: Fields) -> Iterator[dict]:
+  """One pass over `files` in their order: episode dicts in the internal layout (NumPy)."""
+  entries = [Entry(0, k, f) for k, f in enumerate(files)]
+  for *_, ep in episode_dataset(builder, entries, fields).as_numpy_iterator():
+    yield ep
 
 
-def mix(datasets: list, weights: list[float], *, train: bool, seed: int):
-  """Weighted sampling of (infinite) training streams; plain concatenation for one eval pass."""
-  tf = import_tf()
-  if len(datasets) == 1:
-    return datasets[0]
-  if not train:
-    out = datasets[0]
-    for ds in datasets[1:]:
-      out = out.concatenate(ds)
+class EpisodeReader:
+  """One dataset's episodes on one host, pass after pass, from any Location.
+
+  Passes are read several at a time through one tf.data iterator (a few-shot dataset is read
+  hundreds of times), and each is closed with its summary line once its last episode is out.
+
+  Args:
+    builder, files: the dataset and this host's file instructions (host_files).
+    fields: what to parse.
+    counts: the dataset's Summary.
+    key: (seed, host, source) of the seeded file order (randomness.SHARDS).
+    shuffle: a seeded file order per epoch (training); else the files' own order.
+    repeat: pass after pass forever (training); else one pass.
+  """
+
+  def __init__(self, builder, files: list, fields: Fields, counts: summary.Summary, *,
+               key: tuple[int, int, int], shuffle: bool, repeat: bool, deterministic: bool = True):
+    self.builder, self.files, self.fields, self.counts = builder, files, fields, counts
+    self.key, self.shuffle, self.repeat, self.deterministic = key, shuffle, repeat, deterministic
+    self.epochs_per_read = max(1, -(-512 // len(files))) if repeat else 1
+
+  def order(self, epoch: int) -> np.ndarray:
+    """slot -> index into `files` for one epoch."""
+    if not self.shuffle:
+      return np.arange(len(self.files))
+    seed, host, source = self.key
+    return randomness.generator(seed, randomness.SHARDS, host, source, epoch).permutation(len(self.files))
+
+  def episodes(self, start: Location = START) -> Iterator[tuple[Location, dict]]:
+    first, open_epoch = start, start.epoch
+    while True:
+      epochs = range(first.epoch, first.epoch + self.epochs_per_read)
+      ds = episode_dataset(self.builder, self._entries(epochs, first), self.fields,
+                           deterministic=self.deterministic)
+      for e, k, r, ep in ds.as_numpy_iterator():
+        for closed in range(open_epoch, int(e)):
+          self._close(closed, start)
+        open_epoch = int(e)
+        yield Location(int(e), int(k), int(r)), ep
+      for closed in range(open_epoch, epochs[-1] + 1):  # passes with nothing left to read, too
+        self._close(closed, start)
+      if not self.repeat:
+        return
+      first, open_epoch = Location(epochs[-1] + 1, 0, 0), epochs[-1] + 1
+
+  def _entries(self, epochs: range, first: Location) -> list[Entry]:
+    out = []
+    for epoch in epochs:
+      order = self.order(epoch)
+      begin = first.slot if epoch == first.epoch else 0
+      out += [Entry(epoch, k, self.files[order[k]], first.record if (epoch, k) == first[:2] else 0)
+              for k in range(begin, len(order))]
     return out
-  total = float(sum(weights))
-  return tf.data.Dataset.sample_from_datasets(datasets, [w / total for w in weights], seed=seed)
+
+  def _close(self, epoch: int, start: Location) -> None:
+    partial = epoch == start.epoch and start[1:] != (0, 0)  # a resume entered it half way
+    line = self.counts.end_pass(epoch, partial=partial)
+    if not partial and not self.counts.pass_windows:  # else a training stream spins forever
+      raise ValueError(f"no usable windows: {line}")

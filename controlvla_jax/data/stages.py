@@ -1,127 +1,124 @@
-"""The two NumPy stages inside the tf.data graph: one call per episode, one call per window.
+"""The pipeline's NumPy stages; each takes and gives dicts of named fields.
 
-`EpisodeStage` checks, filters and windows a whole episode (calls are sequential, so its random
-draws are reproducible); `FrameStage` decodes and augments one window's frames in parallel
-workers (OpenCV releases the GIL). Both count what they skip in the dataset's Summary.
+  EpisodeStage  episode (rlds.py's layout) at a Location -> its windows, fields [W, ...]:
+                image [W, T_o] bytes, proprio f32 [W, T_o, D], actions f32 [W, T_a, D],
+                action_is_pad bool [W, T_a], step int32 [W], instruction [W] str,
+                file_path [W] str, and with masks: masks uint8 [W, T_o, N, H, ceil(W_m / 8)]
+                (packing.pack_masks) and mask_width int32 [W]
+  pooled        windows of consecutive episodes -> one window at a time in a seeded order
+                (a shuffle pool), each with its place: source, pool (the Location of the pool's
+                first episode), offset, pool_size, next (the Location after the pool)
+  FrameStage    one window -> {"image": uint8 [T_o, S, S, 3], "masks": uint8 [T_o, N, S, S]},
+                or None when a frame does not decode (counted; the window is dropped)
+Randomness comes from randomness.generator, keyed by where the choice is made.
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Iterator
+
 import numpy as np
 
-from controlvla_jax.data import actions, droid, frames, rlds, summary, windows
-
-_IN = ("image", "pose", "target", "gripper", "action", "instructions", "file_path", "end")
+from controlvla_jax.data import (
+  episodes,
+  frames,
+  language,
+  packing,
+  randomness,
+  rlds,
+  summary,
+  windows,
+)
 
 
 class EpisodeStage:
-  """One dataset's episodes (rlds.py's layout) -> their windows (see pipeline.window_dataset)."""
+  """Checks, trims, filters and windows one dataset's episodes."""
 
-  def __init__(self, cfg, source: int, counts: summary.Summary, train: bool, seed: int):
-    self.cfg, self.source, self.summary, self.train = cfg, source, counts, train
-    self.rng = np.random.default_rng(seed)  # instruction choice and per-window augmentation seeds
+  def __init__(self, cfg, counts: summary.Summary, key: tuple[int, int, int], train: bool):
+    self.cfg, self.counts, self.key, self.train = cfg, counts, key, train
 
-  def __call__(self, image, pose, target, gripper, action, instructions, file_path, end,
-               *masks) -> list:
-    ep = {"image": image, "pose": pose, "target": target, "gripper": gripper, "action": action,
-          "file_path": file_path.decode()}
-    if masks:  # packed 8 pixels to a byte along W: an eighth of the bytes through the shuffle
-      ep["masks"] = np.packbits(masks[0], axis=-1)
-    if end:
-      line = self.summary.end_pass()
-      if self.summary.totals["windows"] == 0:  # else a training stream would spin forever
-        raise ValueError(f"no usable windows: {line}")
-      reason = "end"
-    else:
-      reason = droid.episode_problem(ep, self.cfg.data.success_only)
+  def __call__(self, loc: rlds.Location, ep: dict) -> dict:
+    d, m = self.cfg.data, self.cfg.model
+    ep = {**ep, "file_path": ep["file_path"].decode()}
+    ep, reason, idle = episodes.check(ep, success_only=d.success_only, filter_idle=d.filter_idle,
+                                      threshold=d.idle_threshold)
     if reason:
-      ep = {k: v if k == "file_path" else v[:0] for k, v in ep.items()}
-    m, d = self.cfg.model, self.cfg.data
+      ep = {k: v if k in ("file_path", "instructions") else v[:0] for k, v in ep.items()}
+    seed, host, source = self.key
+    rng = randomness.generator(seed, randomness.EPISODE, host, source, *loc) if self.train else None
     repeat = None
-    if self.train and d.repeat_frame_prob > 0:
+    if rng is not None and d.repeat_frame_prob > 0:
       n_windows = max(len(ep["pose"]) - windows.target_offset(d.action_space, d.action_target), 0)
-      repeat = windows.repeat_draws(ep, n_windows, d.repeat_frame_prob, self.rng)
-    w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
-                             action_space=self.cfg.data.action_space,
-                             action_target=self.cfg.data.action_target,
-                             proprio=self.cfg.data.proprio, frame_stride=self.cfg.data.frame_stride,
-                             repeat=repeat)
-    n = len(w["step"])
-    if not end:
-      self.summary.episode(reason, n)
-    text = droid.pick_instruction(instructions, self.rng if self.train else None).encode()
-    seeds = self.rng.integers(0, 2**63 - 1, size=n) if self.train else np.zeros(n, np.int64)
-    out = [w["image"], w["proprio"], w["actions"], w["action_is_pad"], np.full(n, text, object),
-           seeds.astype(np.int64), np.full(n, file_path, object), w["step"]]
-    return out + ([w["masks"], np.full(n, masks[0].shape[-1], np.int32)] if masks else [])
-
-  def tf_map(self, ep: dict) -> dict:
-    """The tf.data map: episode dict -> dict of window tensors with a leading [W] axis."""
-    tf = rlds.import_tf()
-    m, d = self.cfg.model, actions.dims(self.cfg.data.action_space)
-    dp = sum(actions.proprio_keys(self.cfg.data.proprio, self.cfg.data.action_space))
-    spec = {"image": ([m.obs_horizon], tf.string), "proprio": ([m.obs_horizon, dp], tf.float32),
-            "actions": ([m.action_horizon, d], tf.float32),
-            "action_is_pad": ([m.action_horizon], tf.bool), "instruction": ([], tf.string),
-            "seed": ([], tf.int64), "file_path": ([], tf.string), "step": ([], tf.int32)}
-    inputs = [ep[k] for k in _IN]
+      repeat = windows.repeat_draws(ep, n_windows, d.repeat_frame_prob, rng)
+    width = None
     if "masks" in ep:
-      spec["masks"] = ([m.obs_horizon, m.objects.num_objects, None, None], tf.uint8)
-      spec["mask_width"] = ([], tf.int32)
-      inputs.append(ep["masks"])
-    outs = tf.numpy_function(self, inputs, [dtype for _, dtype in spec.values()])
-    out = {k: tf.ensure_shape(x, [None, *shape]) for (k, (shape, _)), x in zip(spec.items(), outs, strict=True)}
-    out["source"] = tf.fill(tf.shape(out["step"]), self.source)
-    return out
+      packed = packing.pack_masks(ep["masks"])
+      ep["masks"], width = packed["bits"], packed["width"]
+    w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
+                             action_space=d.action_space, action_target=d.action_target,
+                             proprio=d.proprio, frame_stride=d.frame_stride, repeat=repeat)
+    n = len(w["step"])
+    self.counts.episode(reason, n, idle)
+    w["instruction"] = language.pick_instructions(ep["instructions"], n, rng)
+    w["file_path"] = np.full(n, ep["file_path"], object)
+    if width is not None:
+      w["mask_width"] = np.full(n, width, np.int32)
+    return w
+
+
+def pooled(stream: Iterator[tuple[rlds.Location, dict]], *, source: int, pool_windows: int,
+           key: tuple[int, int, int] | None, skip: int = 0) -> Iterator[dict]:
+  """One window at a time from pools of whole episodes (EpisodeStage outputs, in stream order).
+
+  A pool takes episodes until it holds `pool_windows` windows or its epoch ends, then hands its
+  windows out in the order seeded by (key, the pool's first Location), or in stream order with
+  key=None. The first `skip` windows of the first pool are skipped (a resume).
+  """
+  stream = iter(stream)
+  ahead = next(stream, None)
+  while ahead is not None:
+    start, members, n = ahead[0], [], 0
+    while ahead is not None and (not members or (n < pool_windows and ahead[0].epoch == start.epoch)):
+      members.append(ahead[1])
+      n += len(ahead[1]["step"])
+      ahead = next(stream, None)
+    after = ahead[0] if ahead is not None else None
+    if not n:
+      skip = 0
+      continue
+    pool = {k: np.concatenate([w[k] for w in members]) for k in members[0]}
+    order = np.arange(n) if key is None else \
+        randomness.generator(key[0], randomness.POOL, key[1], key[2], *start).permutation(n)
+    for offset in range(skip, n):
+      window = {k: v[order[offset]] for k, v in pool.items()}
+      yield {**window, "source": source, "pool": start, "offset": offset, "pool_size": n,
+             "next": after}
+    skip = 0
 
 
 class FrameStage:
-  """One window's JPEG frames (and packed masks) -> uint8 [T_o, S, S, 3] (and [T_o, N, S, S])."""
+  """Decodes, resizes and augments one window's frames (thread-safe; OpenCV releases the GIL)."""
 
-  def __init__(self, cfg, augment: bool, summaries: list[summary.Summary]):
-    self.cfg, self.augment, self.summaries = cfg, augment, summaries
+  def __init__(self, cfg, augment: bool, summaries: list[summary.Summary], key: tuple[int, int]):
+    self.cfg, self.augment, self.summaries, self.key = cfg, augment, summaries, key
     self.size = cfg.model.vision.image_size
+    self._lock, self.windows_decoded = threading.Lock(), 0
 
-  def __call__(self, jpegs, seed, source, *packed) -> list:
+  def __call__(self, w: dict) -> dict | None:
     d, size = self.cfg.data, self.size
-    masks = np.unpackbits(packed[0], axis=-1, count=int(packed[1])) if packed else None
+    masks = packing.unpack_masks(w["masks"], w["mask_width"]) if "masks" in w else None
     if self.augment:  # one draw per window: every frame and mask gets the same view
-      p = frames.sample_params(np.random.default_rng(seed), d.crop_scale, d.rotation_deg,
-                               d.color_jitter)
+      seed, host = self.key
+      rng = randomness.generator(seed, randomness.FRAMES, host, w["index"])
+      p = frames.sample_params(rng, d.crop_scale, d.rotation_deg, d.color_jitter)
     else:
       p = frames.eval_params(d.crop_scale)
+    with self._lock:
+      self.windows_decoded += 1
     try:
-      image, masks = frames.transform([frames.decode(j, size) for j in jpegs], masks, size, p)
-      ok = True
+      image, masks = frames.transform([frames.decode(j, size) for j in w["image"]], masks, size, p)
     except ValueError:  # a corrupt frame loses its window, never the run; counted
-      self.summaries[source].bad_frames()
-      image = np.zeros((len(jpegs), size, size, 3), np.uint8)
-      masks = None if masks is None else np.zeros((*masks.shape[:2], size, size), np.uint8)
-      ok = False
-    return [image, np.bool_(ok)] + ([] if masks is None else [masks])
-
-  def tf_map(self, w: dict) -> dict:
-    tf = rlds.import_tf()
-    m, size = self.cfg.model, self.size
-    inputs = [w["image"], w["seed"], w["source"]]
-    if "masks" in w:
-      inputs += [w["masks"], w["mask_width"]]
-    outs = tf.numpy_function(self, inputs, [tf.uint8, tf.bool] + [tf.uint8] * ("masks" in w))
-    out = {"image": tf.ensure_shape(outs[0], [m.obs_horizon, size, size, 3]), "ok": outs[1],
-           **{k: w[k] for k in ("proprio", "actions", "action_is_pad", "instruction")}}
-    if "masks" in w:
-      out["masks"] = tf.ensure_shape(outs[2], [m.obs_horizon, m.objects.num_objects, size, size])
-    return out
-
-  def apply(self, ds, deterministic: bool):
-    """Maps the stage over `ds` in parallel and drops the windows whose frames did not decode."""
-    tf = rlds.import_tf()
-
-    def decoded(w):
-      return w["ok"]
-
-    def without_flag(w):
-      return {k: v for k, v in w.items() if k != "ok"}
-
-    ds = ds.map(self.tf_map, num_parallel_calls=tf.data.AUTOTUNE, deterministic=deterministic)
-    return ds.filter(decoded).map(without_flag)
+      self.summaries[w["source"]].bad_frames()
+      return None
+    return {"image": image} if masks is None else {"image": image, "masks": masks}

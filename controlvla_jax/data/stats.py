@@ -1,18 +1,28 @@
-"""Normalization statistics over the pipeline's own standardized stream (`controlvla stats`).
+"""Normalization statistics of a dataset mixture (`controlvla stats`), from its low-dim features.
 
 Actions are taken exactly as the model is trained on them (every non-padded action of every
-window, in cfg.data.action_space) and proprio as the model sees the current frame (the last of
-each window's T_o frames, so each decision step counts once). No image is decoded. Mean and std
-are exact over any amount of data; the 1st/99th percentiles are exact up to `reservoir` rows and
-come from a uniform reservoir sample beyond that (DROID has ~27M steps x 16 actions).
+window, in cfg.data.action_space, after the same episode checks and idle trimming) and proprio as
+the model sees the current frame (the last of each window's T_o frames, so each decision step
+counts once). Only poses, grippers, actions and metadata are parsed: no camera feature is read
+from a record, let alone decoded. Files are read in parallel (one task per file, merged in file
+order, so the result does not depend on the thread schedule). Mean and std are exact over any
+amount of data; the 1st/99th percentiles are exact up to `reservoir` rows and come from a
+uniform sample beyond that (DROID has ~27M steps x 16 actions).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+
 import numpy as np
 from tqdm.auto import tqdm
 
-from controlvla_jax.data import normalize, pipeline
+from controlvla_jax.data import droid, normalize, parallel, pipeline, rlds, stages, summary
+
+LOW_DIM = rlds.Fields(camera=None, num_objects=0)
+DEGENERATE = 1e-6  # a dimension whose range is this small is passed through, not normalized
 
 
 class Accumulator:
@@ -35,21 +45,39 @@ class Accumulator:
     x = np.asarray(x_NxD, np.float64)
     if not len(x):
       return
-    n, mean = len(x), x.mean(0)
-    self.low, self.high = np.minimum(self.low, x.min(0)), np.maximum(self.high, x.max(0))
-    delta, total = mean - self.mean, self.count + n
-    self.m2 += ((x - mean) ** 2).sum(0) + delta**2 * self.count * n / total
-    self.mean += delta * n / total
+    self._moments(len(x), x.mean(0), ((x - x.mean(0)) ** 2).sum(0), x.min(0), x.max(0))
     room = self.cap - self._kept
     if room > 0:
       self._chunks.append(x[:room])
       self._kept += len(x[:room])
-    if n > room:  # algorithm R: overall row i (0-based) takes a random slot with prob cap/(i+1)
+    if len(x) > room:  # algorithm R: overall row i (0-based) takes a random slot with prob cap/(i+1)
       rows = x[max(room, 0):]
-      first = self.count + max(room, 0)
+      first = self.count - len(x) + max(room, 0)
       slots = self.rng.integers(0, first + np.arange(1, len(rows) + 1))
       keep = slots < self.cap
       self.sample[slots[keep]] = rows[keep]
+
+  def merge(self, other: Accumulator) -> None:
+    """Adds another accumulator's rows: exact moments; the reservoirs drawn without replacement
+    in proportion to the rows behind them (a uniform sample of the union)."""
+    if not other.count:
+      return
+    n_self, ours, theirs = self.count, self.sample, other.sample
+    self._moments(other.count, other.mean, other.m2, other.low, other.high)
+    if len(ours) + len(theirs) <= self.cap:
+      self._chunks, self._kept = [np.concatenate([ours, theirs])], len(ours) + len(theirs)
+      return
+    k = self.cap
+    from_ours = self.rng.hypergeometric(n_self, other.count, k)
+    pick = lambda s, m: s[self.rng.choice(len(s), size=m, replace=False)]
+    self._chunks = [np.concatenate([pick(ours, from_ours), pick(theirs, k - from_ours)])]
+    self._kept = k
+
+  def _moments(self, n: int, mean: np.ndarray, m2: np.ndarray, low, high) -> None:
+    delta, total = mean - self.mean, self.count + n
+    self.m2 += m2 + delta**2 * self.count * n / total
+    self.mean += delta * n / total
+    self.low, self.high = np.minimum(self.low, low), np.maximum(self.high, high)
     self.count = total
 
   def stats(self) -> normalize.Stats:
@@ -61,8 +89,8 @@ class Accumulator:
 
 
 def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: int = 1,
-                  progress: bool = True) -> normalize.NormStats:
-  """NormStats of cfg.data's mixture (one deterministic pass, no augmentation).
+                  progress: bool = True, workers: int | None = None) -> normalize.NormStats:
+  """NormStats of cfg.data's mixture (every dataset read once, in full).
 
   For a quick estimate on part of a dataset, slice its split (DatasetSpec.split="train[:1000]").
 
@@ -71,23 +99,67 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
     embed_fn: accepted so call sites can pass the pipeline's arguments; statistics use no text.
     process_index, process_count: statistics of one host's share (default: all the data).
     progress: show a tqdm bar over episodes.
+    workers: files read at once (default: cfg.data.workers, else one per CPU core).
   """
   del embed_fn
   pipeline.check_config(cfg)
-  ds, summaries = pipeline.window_dataset(cfg, train=False, process_index=process_index,
-                                          process_count=process_count)
-  keep = ("proprio", "actions", "action_is_pad")
-  ds = ds.map(lambda w: {k: w[k] for k in keep}).batch(1024)
-  dim = cfg.model.action_dim
-  acts = Accumulator(dim, seed=cfg.data.seed)
-  prop = Accumulator(cfg.model.proprio_dim, seed=cfg.data.seed + 1)
+  tasks, summaries = _tasks(cfg, process_index, process_count)
+  seed, dims = cfg.data.seed, (cfg.model.action_dim, cfg.model.proprio_dim)
+  acts, prop = (Accumulator(d, seed=seed + i) for i, d in enumerate(dims))
+  workers = workers or cfg.data.workers or os.cpu_count() or 1
   with tqdm(total=sum(s.expected for s in summaries), unit="episode", disable=not progress,
             desc="norm stats") as bar:
-    for x in ds.as_numpy_iterator():
-      acts.add(x["actions"][~x["action_is_pad"]])
-      prop.add(x["proprio"][:, -1])
-      bar.update(min(sum(s.episodes_read for s in summaries), bar.total) - bar.n)
-      bar.set_postfix(windows=prop.count, refresh=False)
-    bar.update(bar.total - bar.n)  # unreadable episodes never arrive; the pass is complete
+    for (_, _, _, n), (a, p) in parallel.parallel_map(_part(cfg, dims), tasks, workers=workers,
+                                                      depth=workers):
+      acts.merge(a)
+      prop.merge(p)
+      bar.update(min(n, bar.total - bar.n))
+  for counts in summaries:
+    counts.end_pass(0)
   return normalize.NormStats(acts.stats(), prop.stats(), cfg.data.action_space,
                              cfg.data.normalization)
+
+
+def _tasks(cfg, process_index: int, process_count: int):
+  """One (builder, file instruction, Summary, episodes) per file of every dataset; Summaries."""
+  tasks, summaries = [], []
+  for spec in (pipeline._as_spec(s) for s in cfg.data.datasets):
+    builder = rlds.open_builder(spec.name, spec.data_dir)
+    droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key, 0)
+    files, n = rlds.host_files(builder, spec.split, process_index, process_count)
+    counts = summary.Summary(spec.name, n)
+    summaries.append(counts)
+    tasks += [(builder, f, counts, f.take if f.take >= 0 else f.examples_in_shard - f.skip)
+              for f in files]
+  return tasks, summaries
+
+
+def _part(cfg, dims: tuple[int, int]):
+  """task -> (action, proprio) Accumulators of one file's episodes."""
+  def part(task):
+    builder, file, counts, _ = task
+    stage = stages.EpisodeStage(cfg, counts, (cfg.data.seed, 0, 0), train=False)
+    key = int.from_bytes(hashlib.sha256(file.filename.encode()).digest()[:8], "little")
+    acts, prop = (Accumulator(d, seed=key + i) for i, d in enumerate(dims))
+    for *_, ep in rlds.episode_dataset(builder, [rlds.Entry(0, 0, file)], LOW_DIM).as_numpy_iterator():
+      w = stage(rlds.Location(0, 0, 0), ep)
+      acts.add(w["actions"][~w["action_is_pad"]])
+      prop.add(w["proprio"][:, -1])
+    return acts, prop
+  return part
+
+
+def degenerate_dims(stats: normalize.NormStats, eps: float = DEGENERATE) -> list[str]:
+  """"actions[5]: min = max = 0.0"-style lines for every dimension with (almost) no range."""
+  out = []
+  for name, s in (("actions", stats.actions), ("proprio", stats.proprio)):
+    lo, hi = s.bounds("minmax") if s.min is not None else (s.q01, s.q99)
+    for i in np.flatnonzero(np.asarray(hi) - np.asarray(lo) <= eps):
+      out.append(f"{name}[{i}]: range {hi[i] - lo[i]:.3g} (min {lo[i]:.6g}, max {hi[i]:.6g})")
+  return out
+
+
+def fingerprint(stats: normalize.NormStats) -> str:
+  """A short hash of the statistics' JSON: the checkpoint keeps it, the server checks it."""
+  text = json.dumps(stats.to_json(), sort_keys=True)
+  return hashlib.sha256(text.encode()).hexdigest()[:16]

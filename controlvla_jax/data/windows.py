@@ -56,16 +56,17 @@ def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_spac
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
   Args:
-    ep: the internal layout (rlds.py): image [T] bytes, pose [T, 6], target [T, 6] (for
-      commanded targets), gripper [T, 1], action [T, 7], and masks [T, N, H, W] when present.
+    ep: the internal layout (rlds.py): pose [T, 6], target [T, 6] (for commanded targets),
+      gripper [T, 1], action [T, 7], and when present image [T] bytes and masks [T, ...] (any
+      per-step layout, e.g. packing.pack_masks).
     proprio: "absolute" or "relative" (actions.PROPRIO; the episode's first pose is the start).
     frame_stride: steps between consecutive frames and between consecutive actions (the
       released code sub-samples DROID's 15 Hz by 2, so a 16-action chunk spans ~2 s).
     repeat: bool [W] or None: windows whose history frames are all replaced by the current frame
       (image, proprio and each object's own mask alike; see `repeat_draws`).
   Returns:
-    image [W, T_o] bytes, proprio f32 [W, T_o, D], actions f32 [W, T_a, D],
-    action_is_pad bool [W, T_a], step int32 [W], and masks uint8 [W, T_o, N, H, W] when present.
+    proprio f32 [W, T_o, D], actions f32 [W, T_a, D], action_is_pad bool [W, T_a], step int32
+    [W], and image [W, T_o] bytes and masks [W, T_o, ...] where the episode has them.
   """
   T = len(ep["pose"])
   offset = target_offset(action_space, action_target)
@@ -82,10 +83,11 @@ def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_spac
     goal = target_poses(ep, action_target)
     chunk = actions.relative_10d(ep["pose"][t][:, None], goal[act_idx + offset],
                                  ep["action"][act_idx, 6:7])
-  out = {"image": ep["image"][obs_idx], "proprio": frames.astype(np.float32),
-         "actions": chunk.astype(np.float32), "action_is_pad": pad, "step": t.astype(np.int32)}
-  if "masks" in ep:
-    out["masks"] = ep["masks"][obs_idx]
+  out = {"proprio": frames.astype(np.float32), "actions": chunk.astype(np.float32),
+         "action_is_pad": pad, "step": t.astype(np.int32)}
+  for key in ("image", "masks"):  # absent when not read (the statistics read no image)
+    if key in ep:
+      out[key] = ep[key][obs_idx]
   return out
 
 

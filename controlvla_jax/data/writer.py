@@ -22,7 +22,8 @@ from controlvla_jax.data import droid
 
 def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version: str = "1.0.1",
                   image_shape=(180, 320, 3), num_objects: int = 0, mask_shape=None,
-                  description: str = "", overwrite: bool = False) -> pathlib.Path:
+                  description: str = "", overwrite: bool = False,
+                  num_shards: int | None = None) -> pathlib.Path:
   """Writes `episodes` as the TFDS dataset `<data_dir>/<name>/<version>/` (split "train").
 
   Args:
@@ -36,6 +37,7 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version
     mask_shape: (H, W) of the masks; defaults to the image's.
     description: stored in dataset_info.json.
     overwrite: replace an existing dataset at that version instead of raising.
+    num_shards: tfrecord files to write (None: TFDS picks by size; DROID has 2048).
 
   Returns:
     The dataset's version directory.
@@ -77,7 +79,8 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version
   _Builder.name = name
   builder = _Builder(data_dir=str(data_dir))
   with tempfile.TemporaryDirectory() as downloads:  # keeps TFDS's download folder out of data_dir
-    builder.download_and_prepare(download_dir=downloads)
+    builder.download_and_prepare(download_dir=downloads, download_config=tfds.download.DownloadConfig(
+        num_shards=num_shards))
   return pathlib.Path(builder.data_dir)
 
 

@@ -1,7 +1,11 @@
 """orbax checkpoints of a run: the train state (for resuming) and the policy's EMA parameters (for
 serving and fine-tuning). The JSON files beside them are in `rundir.py`.
 
-Layout: <run>/checkpoints/<step>/{state,policy}/ (orbax items). Every restore is onto an abstract
+Layout: <run>/checkpoints/<step>/{state,policy,data}/ (orbax items). `data` is JSON:
+{"stats_hash": the fingerprint of the norm statistics the step was trained with (data/stats.py),
+"pipeline": {"process_count": P, "hosts": [each process's input-pipeline position]} or null where
+the batches came from the caller}; the server refuses a norm_stats.json whose hash differs, and a
+resume continues every host's data stream where it stood. Every restore is onto an abstract
 target and checked against it first: a missing, extra or mis-shaped tensor is a
 `CheckpointMismatchError` naming them (the config differs: no fallback). Any other failure is a
 damaged step: the next older one is tried, and in training the damaged step is moved to
@@ -12,11 +16,13 @@ writes into <step>.orbax-checkpoint-tmp-<time>/ and renames only a finished step
 
 from __future__ import annotations
 
+import json
 import logging
 import pathlib
 import shutil
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
@@ -39,14 +45,43 @@ def manager(workdir: pathlib.Path, cfg=None) -> ocp.CheckpointManager:
       max_to_keep=cfg.keep_checkpoints if cfg else None,
       enable_async_checkpointing=True, create=True)
   handlers = {name: ocp.StandardCheckpointHandler() for name in ("state", "policy")}
+  handlers["data"] = ocp.JsonCheckpointHandler()
   return ocp.CheckpointManager(pathlib.Path(workdir).resolve() / "checkpoints", options=options,
                                item_handlers=handlers)
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state, policy_params: nnx.State) -> None:
-  """Asynchronous save; `mngr.wait_until_finished()` before the process exits."""
-  mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                          policy=ocp.args.StandardSave(policy_params)), force=True)
+def save(mngr: ocp.CheckpointManager, step: int, state, policy_params: nnx.State,
+         data: dict | None = None) -> None:
+  """Asynchronous save; `mngr.wait_until_finished()` before the process exits.
+
+  Args:
+    data: the `data` item (JSON; the same on every process, see `gather_json`).
+  """
+  items = {"state": ocp.args.StandardSave(state), "policy": ocp.args.StandardSave(policy_params)}
+  if data is not None:
+    items["data"] = ocp.args.JsonSave(data)
+  mngr.save(step, args=ocp.args.Composite(**items), force=True)
+
+
+def restore_data(mngr: ocp.CheckpointManager, step: int) -> dict | None:
+  """The `data` item of a step, or None where the step has none (written before it existed)."""
+  if not (pathlib.Path(mngr.directory) / str(step) / "data").exists():
+    return None
+  return mngr.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore()))["data"]
+
+
+def gather_json(obj) -> list:
+  """Every process's `obj` (JSON-able), in process order; one process: [obj]."""
+  if jax.process_count() == 1:
+    return [obj]
+  from jax.experimental import multihost_utils
+
+  raw = np.frombuffer(json.dumps(obj).encode(), np.uint8)
+  lengths = np.asarray(multihost_utils.process_allgather(np.array([len(raw)], np.int32))).reshape(-1)
+  padded = np.zeros(int(lengths.max()), np.uint8)
+  padded[:len(raw)] = raw
+  rows = np.asarray(multihost_utils.process_allgather(padded))
+  return [json.loads(bytes(row[:n])) for row, n in zip(rows, lengths, strict=True)]
 
 
 def check_against(abstract, metadata, where: str = "checkpoint") -> None:
@@ -146,9 +181,23 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   mngr = manager(workdir)
   try:
     got, restored = restore(mngr, {"policy": abstract}, step)
+    data = restore_data(mngr, got) if got is not None else None
   finally:
     mngr.close()
   if got is None:
     raise UserError(f"{workdir} holds no checkpoint yet", "train it first, or wait for its "
                     "first checkpoint (train.checkpoint_every)")
+  check_stats(data, stats, f"the norm statistics in {workdir / 'norm_stats.json'}", got,
+              "put back the run's own norm_stats.json, or serve the run they belong to")
   return cfg.model, nnx.merge(graphdef, restored["policy"]), stats, got
+
+
+def check_stats(data: dict | None, stats: NormStats, what: str, step: int, hint: str) -> None:
+  """Refuses statistics whose hash differs from the one checkpoint `step` was trained with
+  (`data` is its data item; nothing to check where it has none)."""
+  from controlvla_jax.data.stats import fingerprint
+
+  want, have = (data or {}).get("stats_hash"), fingerprint(stats)
+  if want is not None and want != have:
+    raise UserError(f"{what} (hash {have}) are not the ones the checkpoint at step {step} was "
+                    f"trained with (hash {want}): proprio and actions would be scaled wrongly", hint)

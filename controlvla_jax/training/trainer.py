@@ -6,7 +6,6 @@ which of them train (the trainable filter) and where the norm statistics come fr
 
 from __future__ import annotations
 
-import itertools
 import logging
 import pathlib
 import time
@@ -18,6 +17,7 @@ from tqdm import tqdm
 
 from controlvla_jax import types
 from controlvla_jax.config import ExperimentConfig
+from controlvla_jax.data import stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
 from controlvla_jax.errors import UserError
@@ -34,7 +34,9 @@ from controlvla_jax.training import (
 )
 
 log = logging.getLogger(__name__)
-BatchFn = Callable[[int], Iterator[types.Batch]]  # start step -> per-host NumPy batches
+# start step -> per-host NumPy batches. An iterator that also has position() and restore()
+# (data/pipeline.Batches) is put where the checkpoint left it instead, never replayed.
+BatchFn = Callable[[int], Iterator[types.Batch]]
 
 
 def text_embedder(cfg: ExperimentConfig):
@@ -52,19 +54,47 @@ def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, emb
   existing = pathlib.Path(cfg.train.workdir) / "norm_stats.json"
   if existing.exists():  # a resumed run keeps the statistics it started with
     return NormStats.load(existing)
-  from controlvla_jax.data import stats as stats_lib
   return stats_lib.compute_stats(cfg, embed_fn, progress=progress)
 
 
 def pipeline_batches(cfg: ExperimentConfig, stats: NormStats, embed_fn) -> BatchFn:
-  """The RLDS pipeline, fast-forwarded to `start` on resume (its order is seeded)."""
+  """The RLDS pipeline; on resume `restore_position` continues it from the checkpoint."""
   from controlvla_jax.data import pipeline
 
   def batches(start: int):
-    it = pipeline.make_dataset(cfg, stats, embed_fn, train=True,
-                               process_index=jax.process_index(), process_count=jax.process_count())
-    return itertools.islice(it, start, None)
+    del start  # a resumed stream is positioned by restore(), in O(1)
+    return pipeline.make_dataset(cfg, stats, embed_fn, train=True,
+                                 process_index=jax.process_index(), process_count=jax.process_count())
   return batches
+
+
+def resumable(batch_iter) -> bool:
+  return hasattr(batch_iter, "position") and hasattr(batch_iter, "restore")
+
+
+def restore_position(batch_iter, data: dict | None, start: int) -> None:
+  """Puts a resumed run's data stream where the checkpoint at `start` left this process's."""
+  if not start or not resumable(batch_iter):
+    return
+  saved = (data or {}).get("pipeline")
+  if saved is None:
+    say(f"the checkpoint at step {start} holds no input-pipeline position (an older version, or "
+        "batches given by the caller): the data stream starts from its beginning")
+    return
+  hosts, me = saved["hosts"], jax.process_index()
+  batch_iter.restore(hosts[me] if me < len(hosts) else hosts[0])  # a count change is refused
+
+
+def data_item(stats_hash: str, batch_iter) -> dict:
+  """A checkpoint's `data` item: the statistics' hash and every process's data position.
+
+  Every process calls it at the same step (the positions are gathered).
+  """
+  pipeline = None
+  if resumable(batch_iter):
+    hosts = checkpoints.gather_json(batch_iter.position())
+    pipeline = {"process_count": len(hosts), "hosts": hosts}
+  return {"stats_hash": stats_hash, "pipeline": pipeline}
 
 
 def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | None):
@@ -145,13 +175,18 @@ def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
   setup = state_lib.build(cfg, phase, sharding.make_mesh(cfg.train.fsdp))
   mngr = checkpoints.manager(workdir, cfg.train)
   try:  # also on interruption: the checkpoints already started are completed
-    start, state = resume(cfg, setup, mngr, workdir, changed)
+    start, state, data = resume(cfg, setup, mngr, workdir, changed)
     if state is None:
       start, state = 0, state_lib.init_state(setup, initial_params(cfg, phase, setup, pretrained))
+    checkpoints.check_stats(data, stats, "this run's statistics", start,
+                            "resume without --stats / data.stats_path, or give another --workdir")
     checkpoints.write_run_metadata(workdir, cfg, phase, stats, pretrained)
     metrics_lib.drop_after(workdir / "metrics.jsonl", start)
     log_param_counts(setup, state)
-    state = run_loop(cfg, setup, state, start, batches(start), mngr, workdir, progress)
+    batch_iter = batches(start)
+    restore_position(batch_iter, data, start)
+    state = run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress,
+                     stats_lib.fingerprint(stats))
   finally:
     mngr.wait_until_finished()
     mngr.close()
@@ -160,7 +195,8 @@ def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
 
 
 def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: list[str]):
-  """(step, TrainState) of the newest checkpoint that restores, or (0, None) for a new run.
+  """(step, TrainState, data item) of the newest checkpoint that restores, or (0, None, None)
+  for a new run (the data item: checkpoints.py; None in checkpoints written before it).
 
   Both items of a step must restore; a damaged step is moved to broken_checkpoints/ (kept) and
   the one before it is used, so the run can write that step again.
@@ -183,12 +219,12 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
     if had:
       say(f"no checkpoint of {workdir} restores (kept in {checkpoints.BROKEN_DIR}/): "
           "starting at step 0")
-    return 0, None
+    return 0, None, None
   say(f"resumed from step {step}" + (f"; changed: {', '.join(changed)}" if changed else ""))
-  return step, restored["state"]
+  return step, restored["state"], checkpoints.restore_data(mngr, step)
 
 
-def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress):
+def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None):
   step_fn = step_lib.jit_train_step(cfg, setup)
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
   bar = tqdm(range(start, cfg.train.steps), initial=start, total=cfg.train.steps,
@@ -215,7 +251,8 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress):
         if not progress:
           say(metrics_lib.loss_line(done, cfg.train.steps, scalars, rate))
       if save_now:
-        checkpoints.save(mngr, done, state, state_lib.policy_params(state))
+        checkpoints.save(mngr, done, state, state_lib.policy_params(state),
+                         data_item(stats_hash, batch_iter))
   finally:
     writer.close()
     bar.close()

@@ -155,5 +155,5 @@ def windows_by_key(cfg, **kw) -> dict:
   """{(file_path, step): window} of one eval pass (images still encoded)."""
   from controlvla_jax.data import pipeline
 
-  ds, _ = pipeline.window_dataset(cfg, train=False, **kw)
-  return {(w["file_path"].decode(), int(w["step"])): w for w in ds.as_numpy_iterator()}
+  windows, _ = pipeline.window_stream(cfg, train=False, **kw)
+  return {(w["file_path"], int(w["step"])): w for w in windows}

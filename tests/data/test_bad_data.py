@@ -10,8 +10,8 @@ from controlvla_jax.data import droid, pipeline, rlds, writer
 
 
 def _one_pass(cfg):
-  ds, summaries = pipeline.window_dataset(cfg, train=False)
-  keys = [(w["file_path"].decode(), int(w["step"])) for w in ds.as_numpy_iterator()]
+  windows, summaries = pipeline.window_stream(cfg, train=False)
+  keys = [(w["file_path"], int(w["step"])) for w in windows]
   return keys, summaries[0]
 
 
@@ -107,7 +107,7 @@ def test_wrong_schema_names_every_missing_feature(make_cfg):
   cfg = make_cfg("droid_7d")
   cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, image_key="wrist_image_right"))
   with pytest.raises(ValueError, match=r"steps/observation/wrist_image_right \(missing\)"):
-    pipeline.window_dataset(cfg, train=False)
+    pipeline.window_stream(cfg, train=False)
   import tensorflow_datasets as tfds
   features = tfds.features.FeaturesDict({"steps": tfds.features.Dataset({
       "observation": {"wrist_image_left": tfds.features.Image(shape=(8, 8, 3)),

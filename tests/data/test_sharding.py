@@ -5,6 +5,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from controlvla_jax.data import pipeline
 
 
@@ -19,13 +21,11 @@ def test_host_shards_are_disjoint_and_cover_the_data(make_cfg, helpers):
 
 
 def test_a_host_without_usable_episodes_says_so(make_cfg):
-  ds, _ = pipeline.window_dataset(make_cfg("droid_7d"), train=False, process_index=2, process_count=3)
-  try:
-    list(ds.as_numpy_iterator())
-  except Exception as e:  # raised inside the TF pipeline, re-raised by its iterator
-    assert "no usable windows" in str(e) and "non_finite 1" in str(e) and "not_success 1" in str(e)
-  else:
-    raise AssertionError("a pass with no usable windows must raise")
+  windows, _ = pipeline.window_stream(make_cfg("droid_7d"), train=False, process_index=2,
+                                      process_count=3)
+  with pytest.raises(ValueError, match="no usable windows") as e:
+    list(windows)
+  assert "non_finite 1" in str(e.value) and "not_success 1" in str(e.value)
 
 
 def test_per_host_batch_size(make_cfg, helpers):

@@ -121,8 +121,8 @@ def test_model_dims_must_match_the_action_space(make_cfg, helpers):
 
 
 def _windows(cfg):
-  ds, _ = pipeline.window_dataset(cfg, train=False)
-  return {(w["file_path"].decode(), int(w["step"])): w for w in ds.as_numpy_iterator()}
+  windows, _ = pipeline.window_stream(cfg, train=False)
+  return {(w["file_path"], int(w["step"])): w for w in windows}
 
 
 def test_windows_with_stride_2_pick_every_other_frame_and_action(episodes):

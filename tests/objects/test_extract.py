@@ -60,13 +60,11 @@ def data_dir(tmp_path):
 
 
 def _read(data_dir, name: str, num_objects: int) -> list[dict]:
-  """Episodes through the pipeline's own reader (rlds.read_episodes), end marker dropped."""
+  """Episodes through the pipeline's own reader (rlds.read_episodes)."""
   builder = rlds.open_builder(name, str(data_dir))
   droid.check_schema(builder.info.features, builder.data_dir, "wrist_image_left", num_objects)
   files, _ = rlds.host_files(builder, "train", 0, 1)
-  ds = rlds.read_episodes(builder, files, image_key="wrist_image_left", num_objects=num_objects,
-                          train=False, seed=0)
-  return [ep for ep in ds.as_numpy_iterator() if not ep["end"]]
+  return list(rlds.read_episodes(builder, files, rlds.Fields("wrist_image_left", num_objects)))
 
 
 def _iou(a, b) -> float:
