@@ -2,7 +2,9 @@
 
 The event loop only moves bytes. Decoding and preprocessing run in the default thread pool and the
 policy in one dedicated thread, so a slow request never stalls the other connections' I/O. Every
-bad request gets an {"error": ...} reply and the connection keeps serving.
+bad request gets an {"error": ...} reply and the connection keeps serving. Requests queued
+together (from any connections) are served by one batched policy call (serving/batching.py), up
+to the policy's largest compiled batch size.
 
 Requests that carry `object_prompt` instead of masks (a server given `make_tracker`) get their
 masks from a tracker of their connection's own (objects/tracker.py), created on the connection's
@@ -12,7 +14,6 @@ first such request and run in the policy thread, as the policy is.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import dataclasses
 import hmac
 import http
@@ -27,6 +28,8 @@ from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from controlvla_client import wire
+from controlvla_jax.serving import prefix as prefix_lib
+from controlvla_jax.serving.batching import Batcher
 from controlvla_jax.serving.policy import ServingPolicy
 from controlvla_jax.serving.validate import ObservationError
 
@@ -71,7 +74,7 @@ class PolicyServer:
   def __init__(self, policy: ServingPolicy, config: ServerConfig = ServerConfig(),
                make_tracker: Callable[[], Any] | None = None):
     self.policy, self.config, self._make_tracker = policy, config, make_tracker
-    self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="policy")
+    self.batcher: Batcher | None = None  # the policy thread, started by `serve`
     self._metadata = wire.pack(policy.metadata)
     self._seeds = secrets.SystemRandom()
 
@@ -116,39 +119,56 @@ class PolicyServer:
   def _decode(self, message: bytes) -> tuple[dict[str, Any], int]:
     request = wire.unpack(message)
     if not isinstance(request, dict) or "observation" not in request \
-        or not set(request) <= {"observation", "seed"}:
+        or not set(request) <= {"observation", "seed", *prefix_lib.KEYS}:
       keys = sorted(map(str, request)) if isinstance(request, dict) else type(request).__name__
-      raise RequestError(f"a request is a map of 'observation' and an optional 'seed'; got {keys}")
+      raise RequestError(f"a request is a map of 'observation' and the optional 'seed', "
+                         f"{', '.join(map(repr, prefix_lib.KEYS))}; got {keys}")
     seed = request.get("seed")
     if seed is None:
       seed = self._seeds.randrange(2**32)
     elif not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
       raise RequestError(f"'seed' must be an int in [0, 2**32), got {seed!r}")
-    prepared = self.policy.prepare(request["observation"])
+    meta = self.policy.metadata
+    prefix = prefix_lib.parse(request, meta["action_horizon"], meta["action_dim"])
+    prepared = self.policy.prepare(request["observation"], prefix)
     if "object_prompt" in prepared and self._make_tracker is None:
       raise ObservationError("this server has no segmenter for 'object_prompt': send "
                              "'object_masks', or start it with --segmenter-provider grounded_sam2 "
                              "--detector DIR --segmenter DIR")
     return prepared, seed
 
-  def _infer(self, prepared: dict[str, Any], seed: int, state: _Connection):
-    """The policy thread's work: masks from the connection's tracker if prompted, then actions."""
-    timing = {}
-    if "object_prompt" in prepared:
-      start = time.perf_counter()
-      if state.tracker is None:
-        state.tracker = self._make_tracker()
-      masks = state.tracker.update(prepared["raw_image"], prepared["object_prompt"],
-                                   prepared["episode_start"])
-      prepared = self.policy.with_masks(prepared, masks)
-      timing["track_ms"] = (time.perf_counter() - start) * 1e3
-    actions, timing["infer_ms"] = self.policy.infer(prepared, seed)
-    return {"actions": actions, "targets": self.policy.targets(prepared, actions)}, timing
+  def _track(self, prepared: dict[str, Any], state: _Connection, timing: dict) -> dict[str, Any]:
+    """A prompted request's masks from its connection's tracker (in the policy thread)."""
+    start = time.perf_counter()
+    if state.tracker is None:
+      state.tracker = self._make_tracker()
+    masks = state.tracker.update(prepared["raw_image"], prepared["object_prompt"],
+                                 prepared["episode_start"])
+    timing["track_ms"] = (time.perf_counter() - start) * 1e3
+    return self.policy.with_masks(prepared, masks)
+
+  def _serve_batch(self, jobs: list[tuple[dict[str, Any], int, _Connection]]) -> list[Any]:
+    """The policy thread's work for requests queued together: masks from each prompted
+    request's tracker, then one batched policy call. -> (reply, timing) or an exception per job."""
+    results: list[Any] = [None] * len(jobs)
+    ready, timings = [], [{} for _ in jobs]
+    for i, (prepared, _, state) in enumerate(jobs):
+      try:
+        ready.append((i, self._track(prepared, state, timings[i])
+                      if "object_prompt" in prepared else prepared))
+      except Exception as e:  # this request fails; the others are served
+        results[i] = e
+    served = self.policy.infer_many([p for _, p in ready], [jobs[i][1] for i, _ in ready]) \
+        if ready else []
+    for (i, prepared), (actions, infer_ms, batch) in zip(ready, served, strict=True):
+      timings[i].update(infer_ms=infer_ms, batch=batch)
+      reply = {"actions": actions, "targets": self.policy.targets(prepared, actions)}
+      results[i] = (reply, timings[i])
+    return results
 
   async def _answer(self, message: bytes, start: float, state: _Connection) -> bytes:
     prepared, seed = await asyncio.to_thread(self._decode, message)
-    loop = asyncio.get_running_loop()
-    reply, timing = await loop.run_in_executor(self._executor, self._infer, prepared, seed, state)
+    reply, timing = await asyncio.wrap_future(self.batcher.submit((prepared, seed, state)))
     timing["server_ms"] = (time.perf_counter() - start) * 1e3
     return wire.pack({**reply, "timing": timing})
 
@@ -158,19 +178,23 @@ class PolicyServer:
     Messages over twice `max_message_bytes` are not read at all: the transport closes the
     connection with code 1009, so no client can make the server buffer unbounded data.
     """
-    async with serve(self._handle, self.config.host, self.config.port,
-                     process_request=self._process_request, compression=None,
-                     max_size=2 * self.config.max_message_bytes) as server:
-      if on_ready is not None:
-        on_ready(server.sockets[0].getsockname()[1])
-      await stop.wait()
-    self._executor.shutdown(wait=True)
+    self.batcher = Batcher(self._serve_batch, max(getattr(self.policy, "batch_sizes", (1,))))
+    try:
+      async with serve(self._handle, self.config.host, self.config.port,
+                       process_request=self._process_request, compression=None,
+                       max_size=2 * self.config.max_message_bytes) as server:
+        if on_ready is not None:
+          on_ready(server.sockets[0].getsockname()[1])
+        await stop.wait()
+    finally:
+      self.batcher.close()
 
 
 class ServerThread:
   """Runs a `PolicyServer` on its own event loop in a background thread (tests, notebooks)."""
 
   def __init__(self, server: PolicyServer):
+    self.server = server
     self._ready = threading.Event()
     self._error: BaseException | None = None
     self._thread = threading.Thread(target=asyncio.run, args=(self._main(server),), daemon=True)

@@ -15,14 +15,26 @@ class Refuse(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Refuse())
 import numpy as np
 import controlvla_client as client
-from controlvla_client import broker, connection, wire
+from controlvla_client import broker, connection, realtime, wire
 assert client.unpack(client.pack({"a": np.arange(3)}))["a"].tolist() == [0, 1, 2]
+frame = {"image": np.zeros((4, 4, 3), np.uint8), "proprio": np.zeros(10, np.float32),
+         "instruction": "x"}
+
+class Instant:
+  metadata = {"obs_horizon": 2, "action_horizon": 16}
+
+  def infer(self, observation, seed=None, **prefix):
+    return {"actions": np.zeros((16, 10), np.float32)}
+
+with client.AsyncChunkBroker(Instant(), execution="rtc") as rtc:
+  assert [rtc.act(frame).shape for _ in range(3)] == [(10,)] * 3  # runs on the request thread
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "flax", "tensorflow"))
 assert not heavy, heavy
 assert not any(m.startswith("controlvla_jax") for m in sys.modules), "it imported the project"
 ours = sorted(m for m in sys.modules if m.startswith("controlvla_client"))
 assert ours == ["controlvla_client", "controlvla_client.broker", "controlvla_client.connection",
-                "controlvla_client.wire"], ours
+                "controlvla_client.history", "controlvla_client.poses",
+                "controlvla_client.realtime", "controlvla_client.wire"], ours
 print("ok")
 """
 

@@ -68,3 +68,12 @@ def make_observation(cfg, seed: int = 0, size: tuple[int, int] | None = None) ->
     masks[:, 1, h // 2:, w // 2:] = 1
     obs["object_masks"] = masks
   return obs
+
+
+@pytest.fixture(scope="session")
+def batched_policy(cfg):
+  """The session policy's weights served with batch sizes 1, 2 and 4 (compiled when first used)."""
+  return serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)),
+                                      serving_policy.identity_norm_stats(cfg),
+                                      serving_policy.hash_embedder(cfg.text_dim), crop_scale=0.95,
+                                      batch_sizes=(1, 2, 4))

@@ -30,7 +30,7 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   policy, task = serving_policy.from_run(str(tmp_path))
   assert task == exp.task and policy.metadata["model"] == "tiny@7"
   saved = jax.tree.leaves(nnx.state(model))  # load_policy builds from key(0): these must win
-  for a, b in zip(jax.tree.leaves(policy._state), saved, strict=True):
+  for a, b in zip(jax.tree.leaves(policy.state), saved, strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   fake = exp.model.fake_obs()
   prepared = policy.prepare({"image": fake.image[0], "proprio": fake.proprio[0],

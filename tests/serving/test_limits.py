@@ -12,7 +12,7 @@ from controlvla_client import AuthenticationError, PolicyClient, ServerError
 
 
 class BlockingPolicy:
-  """The session's policy, but `infer` for the instruction "slow" waits until `release` is set.
+  """The session's policy, but a batch with the instruction "slow" waits until `release` is set.
 
   `entered` is set once such a request is in the policy thread and `done` once it has returned, so
   a test knows when the thread is busy or free without sleeping.
@@ -23,13 +23,13 @@ class BlockingPolicy:
     self._inner = inner
     self.entered, self.release, self.done = threading.Event(), threading.Event(), threading.Event()
 
-  def infer(self, prepared, seed):
-    if prepared["instruction"] != "slow":
-      return self._inner.infer(prepared, seed)
+  def infer_many(self, prepared, seeds):
+    if all(p["instruction"] != "slow" for p in prepared):
+      return self._inner.infer_many(prepared, seeds)
     self.entered.set()
     assert self.release.wait(timeout=600), "the test never released the policy"
     try:
-      return self._inner.infer(prepared, seed)
+      return self._inner.infer_many(prepared, seeds)
     finally:
       self.done.set()
 

@@ -37,7 +37,7 @@ def expected_masks(frame: np.ndarray) -> np.ndarray:
 
 
 class Recording:
-  """The session's policy, keeping what reaches `infer` (the zero-initialized object branch of a
+  """The session's policy, keeping what reaches `infer_many` (the zero-initialized object branch of a
   fresh policy ignores masks, so actions alone would not show which masks were used)."""
 
   def __init__(self, inner):
@@ -45,9 +45,9 @@ class Recording:
     self.targets = inner.targets
     self._inner, self.seen = inner, []
 
-  def infer(self, prepared, seed):
-    self.seen.append(prepared)
-    return self._inner.infer(prepared, seed)
+  def infer_many(self, prepared, seeds):
+    self.seen.extend(prepared)
+    return self._inner.infer_many(prepared, seeds)
 
 
 def served_masks(cfg, image: np.ndarray, masks: np.ndarray) -> np.ndarray:
@@ -124,7 +124,7 @@ def test_one_tracker_per_connection_in_the_policy_thread(tracking_server, log, m
     one.infer(prompted(slide(a, b), episode_start=True))
   assert len(tracking_server.made) == before + 2
   assert [entry[0] for entry in log] == ["start", "track"] * 2 + ["track", "start", "track"]
-  assert {entry[-1] for entry in log} == {"policy_0"}  # the policy thread, not the event loop
+  assert {entry[-1] for entry in log} == {"policy"}  # the policy thread, not the event loop
   assert log[0][1] == tuple(PROMPT)
 
 

@@ -16,7 +16,8 @@ def test_metadata_matches_the_config(server, cfg):
         "action_dim": cfg.action_dim, "image_size": [cfg.vision.image_size] * 2,
         "proprio_dim": cfg.proprio_dim, "proprio": "absolute", "frame_stride": 1,
         "num_objects": cfg.objects.num_objects,
-        "uses_object_branch": True, "model": "tiny", "action_space": "relative_10d"}
+        "uses_object_branch": True, "model": "tiny", "action_space": "relative_10d",
+        "compute_dtype": "float32"}
 
 
 def test_round_trip_gives_an_unnormalized_float32_chunk(server, cfg, make_obs):

@@ -8,7 +8,8 @@ there is one implementation of the protocol.
 
 from controlvla_client.broker import ActionChunkBroker
 from controlvla_client.connection import AuthenticationError, PolicyClient, ServerError
+from controlvla_client.realtime import AsyncChunkBroker
 from controlvla_client.wire import WireError, pack, unpack
 
-__all__ = ["ActionChunkBroker", "AuthenticationError", "PolicyClient", "ServerError", "WireError",
-           "pack", "unpack"]
+__all__ = ["ActionChunkBroker", "AsyncChunkBroker", "AuthenticationError", "PolicyClient",
+           "ServerError", "WireError", "pack", "unpack"]

@@ -14,15 +14,19 @@ What it hands out: the reply's `targets` where the server sends them (absolute p
 relative action composed by the server with the pose of the query it was predicted from), else
 the raw `actions`. A relative action must never be composed with the pose at execution time:
 the robot has moved since the query, and the chunk would drift by that motion.
+
+This broker waits for every reply (`act` blocks while a query runs); `realtime.AsyncChunkBroker`
+overlaps the queries with execution instead.
 """
 
 from __future__ import annotations
 
-import collections
 import time
 from typing import Any, Callable
 
 import numpy as np
+
+from controlvla_client.history import FrameHistory
 
 
 class ActionChunkBroker:
@@ -46,7 +50,8 @@ class ActionChunkBroker:
     self.action_horizon = int(client.metadata["action_horizon"])
     # Frames (and actions) of the training data were `stride` control steps apart.
     self.stride = int(client.metadata.get("frame_stride", 1))
-    self.needs_start = client.metadata.get("proprio") == "relative"
+    self._history = FrameHistory(self.obs_horizon, self.stride,
+                                 needs_start=client.metadata.get("proprio") == "relative")
     if offset < 0 or count < 1 or offset + count > self.action_horizon:
       raise ValueError(f"need 0 <= offset and 1 <= count with offset + count <= "
                        f"{self.action_horizon}; got offset={offset}, count={count}")
@@ -57,42 +62,27 @@ class ActionChunkBroker:
 
   def reset(self) -> None:
     """Forgets the history and the chunks: call it at the start of every episode."""
-    self._frames: collections.deque[dict] = collections.deque(
-        maxlen=(self.obs_horizon - 1) * self.stride + 1)
+    self._history.reset()
     self._chunks: list[tuple[int, np.ndarray]] = []  # (step of the query, actions [T_a, D_a])
-    self._start: np.ndarray | None = None  # the episode's first proprio (relative proprio)
     self.step = 0
     self.num_queries = 0
 
   def observation(self) -> dict[str, Any]:
-    """T_o frames `stride` steps apart, the newest last, stacked oldest first; at an episode's
-    start the first frame stands in for the ones before it. With a relative-proprio policy,
-    `proprio_start` is the episode's first proprio."""
-    history = list(self._frames)
-    frames = [history[max(len(history) - 1 - self.stride * k, 0)]
-              for k in reversed(range(self.obs_horizon))]
-    obs = {"image": np.stack([f["image"] for f in frames]),
-           "proprio": np.stack([f["proprio"] for f in frames]),
-           "instruction": frames[-1]["instruction"]}
-    if self.needs_start:
-      obs["proprio_start"] = self._start
-    if "object_masks" in frames[-1]:
-      obs["object_masks"] = np.stack([f["object_masks"] for f in frames])
-    return obs
+    """The next request's observation (history.FrameHistory.observation)."""
+    return self._history.observation(first=self.num_queries == 0)
 
   def act(self, frame: dict[str, Any]) -> np.ndarray:
     """Takes this step's frame and returns this step's action.
 
     Args:
       frame: {"image": uint8 [H, W, 3], "proprio": float32 [D_p], "instruction": str, and
-        "object_masks": uint8 [N, H, W] when the policy has an object branch}.
+        "object_masks": uint8 [N, H, W] (or "object_prompt": N names) when the policy has an
+        object branch}.
 
     Returns:
       float32 [D_a], unnormalized.
     """
-    self._frames.append(frame)
-    if self._start is None:
-      self._start = np.asarray(frame["proprio"], np.float32)
+    self._history.append(frame)
     if self.step % (self.count * self.stride) == 0:
       seed = None if self.seed is None else self.seed + self.num_queries
       reply = self._client.infer(self.observation(), seed=seed)
@@ -115,30 +105,41 @@ class ActionChunkBroker:
     return (np.tensordot(w, preds, 1) / w.sum()).astype(np.float32)
 
   def _lookup(self, actions: np.ndarray, dt: int) -> np.ndarray:
-    """The action `dt` control steps after the chunk's query: between two of the chunk's actions
-    (stride > 1) it is linearly interpolated, as targets that far apart are on a robot."""
-    u = self.offset + dt / self.stride
-    i = min(int(u), len(actions) - 1)
-    j, frac = min(i + 1, len(actions) - 1), u - int(u)
-    return actions[i] if frac == 0 else ((1 - frac) * actions[i] + frac * actions[j]).astype(np.float32)
+    return chunk_at(actions, self.offset + dt / self.stride)
 
   def run(self, get_frame: Callable[[], dict], apply_action: Callable[[np.ndarray], None],
           num_steps: int, control_hz: float, clock: Callable[[], float] = time.monotonic,
           sleep: Callable[[float], None] = time.sleep) -> int:
-    """Runs `num_steps` control steps at `control_hz`; returns how many overran their period.
+    """Runs `num_steps` control steps at `control_hz` (`control_loop`); returns the overruns."""
+    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
 
-    A step that overruns (a query slower than the period, say) starts the next one at once and
-    shifts the schedule rather than rushing to catch up.
-    """
-    period, overruns = 1.0 / control_hz, 0
-    deadline = clock()
-    for _ in range(num_steps):
-      apply_action(self.act(get_frame()))
-      deadline += period
-      delay = deadline - clock()
-      if delay > 0:
-        sleep(delay)
-      else:
-        overruns += 1
-        deadline = clock()
-    return overruns
+
+def chunk_at(actions: np.ndarray, u: float) -> np.ndarray:
+  """The chunk's action at (fractional) position u, clamped to its last: between two of its
+  actions (stride > 1) linearly interpolated, as targets that far apart are on a robot."""
+  i = min(int(u), len(actions) - 1)
+  j, frac = min(i + 1, len(actions) - 1), u - int(u)
+  return actions[i] if frac == 0 else ((1 - frac) * actions[i] + frac * actions[j]).astype(np.float32)
+
+
+def control_loop(act: Callable[[dict], np.ndarray], get_frame: Callable[[], dict],
+                 apply_action: Callable[[np.ndarray], None], num_steps: int, control_hz: float,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> int:
+  """Runs `num_steps` control steps at `control_hz`; returns how many overran their period.
+
+  A step that overruns (a query slower than the period, say) starts the next one at once and
+  shifts the schedule rather than rushing to catch up.
+  """
+  period, overruns = 1.0 / control_hz, 0
+  deadline = clock()
+  for _ in range(num_steps):
+    apply_action(act(get_frame()))
+    deadline += period
+    delay = deadline - clock()
+    if delay > 0:
+      sleep(delay)
+    else:
+      overruns += 1
+      deadline = clock()
+  return overruns

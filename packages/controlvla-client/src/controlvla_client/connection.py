@@ -101,7 +101,9 @@ class PolicyClient:
       self.close()  # a late reply would be taken for the next request's: start afresh
       raise TimeoutError(f"no reply from {self.url} within {self.timeout} s") from None
 
-  def infer(self, observation: dict[str, Any], seed: int | None = None) -> dict[str, Any]:
+  def infer(self, observation: dict[str, Any], seed: int | None = None, *,
+            action_prefix: np.ndarray | None = None, prefix_mode: str | None = None,
+            prefix_frozen: int | None = None) -> dict[str, Any]:
     """Sends one observation and returns the reply.
 
     Args:
@@ -109,9 +111,16 @@ class PolicyClient:
         "instruction": str, and "object_masks": uint8 [T_o, N, H, W] when
         metadata["uses_object_branch"]}.
       seed: same seed and inputs give the same actions; None lets the server draw one.
+      action_prefix: float32 [d, D_a], 0 < d < T_a: the actions the robot will execute for the
+        times of the reply's actions[0:d], in the reply's units (relative to this request's
+        latest pose); the reply continues them (docs/wire_format.md).
+      prefix_mode: "soft" (the server's default: guidance) or "hard" (kept exactly).
+      prefix_frozen: soft mode: how many of the prefix actions the robot will surely execute
+        (weight 1; the rest decays); the server's default is all d.
 
     Returns:
-      {"actions": float32 [T_a, D_a] (unnormalized), "timing": {"infer_ms", "server_ms"}}.
+      {"actions": float32 [T_a, D_a] (unnormalized), "targets": float32 [T_a, D_a] (absolute),
+       "timing": {"infer_ms", "server_ms", "batch"}}.
 
     Raises:
       ServerError: the server refused the request; the connection stays usable.
@@ -121,6 +130,12 @@ class PolicyClient:
     request: dict[str, Any] = {"observation": observation}
     if seed is not None:
       request["seed"] = int(seed)
+    if action_prefix is not None:
+      request["action_prefix"] = np.asarray(action_prefix, np.float32)
+    if prefix_mode is not None:
+      request["prefix_mode"] = prefix_mode
+    if prefix_frozen is not None:
+      request["prefix_frozen"] = int(prefix_frozen)
     payload = wire.pack(request)
     try:
       reply = self._round_trip(payload)

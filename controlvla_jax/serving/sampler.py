@@ -1,0 +1,85 @@
+"""The jitted sampler of the serving policy, over padded batches of a few fixed sizes.
+
+Each request has its own seed: row b's noise is normal(key(seed_b), [T_a, D_a]), which is the
+same draw a batch of one makes with that seed, so a request gets the same noise alone or batched.
+A group of n requests runs at the smallest compiled batch size >= n (more than the largest runs
+in several calls); the padding rows repeat the first request and are dropped. Prefix modes are
+static: a call serves requests of one mode (None, "hard" or "soft"), each a compiled function.
+
+Batched and single calls agree to float rounding (about 1e-6 in normalized units on CPU), not
+bit for bit: XLA's matmul kernels block differently per batch size.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from controlvla_jax import types
+from controlvla_jax.models import diffusion, policy as policy_lib
+
+MODES = (None, "hard", "soft")
+
+
+def _sample(graphdef: nnx.GraphDef, state: nnx.State, obs: types.Observation, seeds_B: jax.Array,
+            prefix: diffusion.Prefix | None, *, hard: bool) -> jax.Array:
+  model = nnx.merge(graphdef, state)
+  memory, control = model.encode_observation(obs)
+  shape = (model.cfg.action_horizon, model.cfg.action_dim)
+  noise = jax.vmap(lambda s: jax.random.normal(jax.random.key(s), shape, jnp.float32))(seeds_B)
+  return policy_lib.sample_chunk(model.denoiser, memory, control, noise, prefix, hard)
+
+
+class BatchSampler:
+  """Normalized action chunks for rows of model inputs, one jitted call per compiled batch size.
+
+  Args:
+    model: the `ControlVLAPolicy`; its state is split off once and jitted over.
+    batch_sizes: the compiled batch sizes (1 is always among them).
+  """
+
+  def __init__(self, model: nnx.Module, batch_sizes: Sequence[int] = (1,)):
+    if any(int(b) < 1 for b in batch_sizes):
+      raise ValueError(f"batch sizes must be >= 1, got {list(batch_sizes)}")
+    self.batch_sizes = tuple(sorted({1, *map(int, batch_sizes)}))
+    graphdef, self.state = nnx.split(model)
+    self._jit = jax.jit(functools.partial(_sample, graphdef), static_argnames="hard")
+
+  def bucket(self, n: int) -> int:
+    """The compiled batch size a group of n (<= the largest) runs at."""
+    return next(b for b in self.batch_sizes if b >= n)
+
+  def __call__(self, rows: Sequence[dict], seeds: Sequence[int],
+               mode: str | None) -> tuple[np.ndarray, float]:
+    """Samples one chunk per row.
+
+    Args:
+      rows: {"image" uint8 [T_o, H, W, 3] (the model's size), "proprio" float32 [T_o, D_p]
+        (normalized), "text_embedding" float32 [D_t], "object_masks" uint8 [T_o, N, H, W] or
+        None, and with a mode "prefix" float32 [T_a, D_a] (normalized) and "prefix_weights"
+        float32 [T_a]}; at most the largest batch size.
+      seeds: one int in [0, 2**32) per row.
+      mode: None, "hard" or "soft", for all rows.
+
+    Returns:
+      normalized actions float32 [len(rows), T_a, D_a], and the jitted call's wall time in ms.
+    """
+    n = len(rows)
+    if not 0 < n <= self.batch_sizes[-1] or len(seeds) != n or mode not in MODES:
+      raise ValueError(f"{n} rows, {len(seeds)} seeds, mode {mode!r}")
+    order = list(range(n)) + [0] * (self.bucket(n) - n)  # pad with the first row
+    stack = lambda key: np.stack([rows[i][key] for i in order])
+    masks = None if rows[0]["object_masks"] is None else stack("object_masks")
+    obs = types.Observation(image=stack("image"), proprio=stack("proprio"),
+                            text_embedding=stack("text_embedding"), object_masks=masks)
+    prefix = None if mode is None else diffusion.Prefix(stack("prefix"), stack("prefix_weights"))
+    seeds_B = np.asarray([seeds[i] for i in order], np.uint32)
+    start = time.perf_counter()
+    actions = np.asarray(self._jit(self.state, obs, seeds_B, prefix, hard=mode == "hard"))
+    return actions[:n], (time.perf_counter() - start) * 1e3
