@@ -43,8 +43,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="shared token clients must send (default: $CONTROLVLA_SERVE_TOKEN)")
   parser.add_argument("--max-message-mb", type=float, default=32.0, help="largest request served")
   parser.add_argument("--request-timeout", type=float, default=30.0, help="seconds per request")
+  parser.add_argument("--batch-sizes", type=_batch_sizes, default="1", metavar="N,N,...",
+                      help="batch sizes compiled at warm-up: requests queued together (from any "
+                           "robots) share one call, padded to the next size; e.g. 1,2,4,8 for "
+                           "several robots")
   from controlvla_jax.objects import tracker
   tracker.add_arguments(parser)  # --segmenter-provider, --detector, --segmenter, --box-threshold
+
+
+def _batch_sizes(text: str) -> tuple[int, ...]:
+  try:
+    sizes = tuple(int(n) for n in text.split(","))
+  except ValueError:
+    sizes = ()
+  if not sizes or min(sizes) < 1:
+    raise argparse.ArgumentTypeError(f"expected positive ints separated by commas, got {text!r}")
+  return sizes
 
 
 def _load(args: argparse.Namespace):
@@ -56,7 +70,7 @@ def _load(args: argparse.Namespace):
   from controlvla_jax.serving import policy
 
   if args.checkpoint:
-    return policy.from_run(args.checkpoint, args.compute_dtype)
+    return policy.from_run(args.checkpoint, args.compute_dtype, args.batch_sizes)
   cfg = VARIANTS[args.config]()
   if args.object_branch:
     cfg = cfg.with_object_branch()
@@ -64,7 +78,8 @@ def _load(args: argparse.Namespace):
   return policy.ServingPolicy(cfg, model, policy.identity_norm_stats(cfg),
                               policy.hash_embedder(cfg.text_dim),
                               crop_scale=DataConfig().crop_scale,
-                              compute_dtype=args.compute_dtype), ""
+                              compute_dtype=args.compute_dtype,
+                              batch_sizes=args.batch_sizes), ""
 
 
 def _is_loopback(host: str) -> bool:

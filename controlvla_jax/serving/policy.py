@@ -221,9 +221,10 @@ class ServingPolicy:
     return time.perf_counter() - start
 
 
-def from_run(run_dir: str, compute_dtype: str | None = None) -> tuple[ServingPolicy, str]:
+def from_run(run_dir: str, compute_dtype: str | None = None,
+             batch_sizes: Sequence[int] = (1,)) -> tuple[ServingPolicy, str]:
   """The newest policy of a training run, with its statistics, text encoder and crop (served in
-  `compute_dtype`, or in the one it trained in).
+  `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`).
 
   Returns:
     (the ServingPolicy, not yet warmed up; the run's task instruction, to warm up with).
@@ -236,5 +237,6 @@ def from_run(run_dir: str, compute_dtype: str | None = None) -> tuple[ServingPol
   embedder = TextEmbedder(run.data.text_encoder, run.data.text_cache_dir)
   policy = ServingPolicy(cfg, model, norm_stats, embedder, crop_scale=run.data.crop_scale,
                          model_name=f"{cfg.name}@{step}", proprio=run.data.proprio,
-                         frame_stride=run.data.frame_stride, compute_dtype=compute_dtype)
+                         frame_stride=run.data.frame_stride, compute_dtype=compute_dtype,
+                         batch_sizes=batch_sizes)
   return policy, run.task

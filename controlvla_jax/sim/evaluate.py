@@ -7,10 +7,11 @@ exactly as a robot would. Initial states are held out from the demos by seed.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import pathlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -117,11 +118,14 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
              image_size: int | None = None, seed: int = 0, max_steps: int | None = None,
              video_dir: str | None = None, num_videos: int = 2, offset: int = OFFSET,
              count: int = COUNT, layout_base: int = EVAL_SEED_OFFSET,
-             progress: bool = True) -> EvalResult:
+             progress: bool = True, make_broker: Callable | None = None,
+             url: str | None = None) -> EvalResult:
   """`trials` rollouts of the run's newest policy on held-out layouts of `task`.
 
   Only what the policy reads is rendered (its camera; masks for an object branch; the other
-  camera for videos), since rendering is most of a trial's cost.
+  camera for videos), since rendering is most of a trial's cost. `make_broker(client)` builds
+  the broker (default: ActionChunkBroker(offset, count); sim/delayed.py injects a delay); `url`
+  is a server of the run's policy already running (default: one is started for this call).
   """
   from tqdm import tqdm
 
@@ -133,14 +137,16 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
   size = image_size or run_cfg.model.vision.image_size
   policy_render = (run_cfg.data.image_key,) + (("object_masks",) if run_cfg.model.object_branch else ())
   video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
-  with _served(run_dir) as url, MetaWorldEnv(task, camera=camera, image_size=size,
+  served = contextlib.nullcontext(url) if url else _served(run_dir)
+  with served as url, MetaWorldEnv(task, camera=camera, image_size=size,
                                              max_steps=max_steps, render=video_render) as env:
     if env.mask_image_key != run_cfg.data.image_key:
       raise ValueError(f"the run was trained on {run_cfg.data.image_key!r} but camera {camera!r} "
                        f"fills {env.mask_image_key!r}: pass the run's camera")
     client = PolicyClient(url, timeout=120.0)
     with_masks = bool(client.metadata["uses_object_branch"])
-    broker = ActionChunkBroker(client, offset=offset, count=count)
+    broker = make_broker(client) if make_broker else ActionChunkBroker(client, offset=offset,
+                                                                       count=count)
     results = []
     for i in tqdm(range(trials), desc=f"eval {task}", disable=not progress):
       video = pathlib.Path(video_dir) / f"{task}_trial{i:03d}.gif" if video_dir and i < num_videos else None
