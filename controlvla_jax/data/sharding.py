@@ -28,6 +28,8 @@ def global_batch(batch: types.Batch, mesh: Mesh, spec: PartitionSpec = BATCH_SPE
   local = len(sharding.addressable_devices)
 
   def to_global(x):
+    if isinstance(x, jax.Array) and x.sharding.is_equivalent_to(sharding, x.ndim):  # global already
+      return x
     if x.shape[0] % local:
       raise ValueError(f"a local batch of {x.shape[0]} does not split over this process' "
                        f"{local} devices of the mesh")

@@ -58,7 +58,12 @@ def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, emb
 
 
 def pipeline_batches(cfg: ExperimentConfig, stats: NormStats, embed_fn) -> BatchFn:
-  """The RLDS pipeline; on resume `restore_position` continues it from the checkpoint."""
+  """The RLDS pipeline; on resume `restore_position` continues it from the checkpoint.
+  With data.in_memory, the few-shot set held in memory instead (data/memory.py: every batch a
+  function of its step, so it starts at `start`)."""
+  if cfg.data.in_memory:
+    from controlvla_jax.data import memory
+    return memory.batches(cfg, stats, embed_fn)
   from controlvla_jax.data import pipeline
 
   def batches(start: int):
