@@ -5,7 +5,10 @@ config's datasets) once, and store them as JSON for training and serving.
   controlvla stats --data-dir data --dataset my_demos --out runs/my_pretrain/norm_stats.json
   controlvla stats --config tiny --out runs/tiny/norm_stats.json     # a config's own datasets
 
-Training looks for <train.workdir>/norm_stats.json and computes it there when it is missing.
+Only poses, grippers and actions are read (no camera), one file per worker thread. The file
+is what training takes: `controlvla pretrain --stats FILE` (or data.stats_path); without it,
+training looks for <train.workdir>/norm_stats.json and computes it there when it is missing.
+Dimensions with (almost) no range are listed: they pass through normalization unscaled.
 """
 
 from __future__ import annotations
@@ -58,6 +61,9 @@ def run(args: argparse.Namespace) -> int:
                      or pathlib.Path(cfg.train.workdir) / "norm_stats.json")
   stats = stats_lib.compute_stats(cfg, progress=not args.no_progress)
   stats.save(out)
+  for line in stats_lib.degenerate_dims(stats):
+    print(f"degenerate dimension (no range; passed through unscaled): {line}")
   print(f"norm statistics of {stats.actions.count} actions and {stats.proprio.count} steps "
-        f"({cfg.data.action_space}) written to {out}")
+        f"({cfg.data.action_space}, hash {stats_lib.fingerprint(stats)}) written to {out}; "
+        f"train with `controlvla pretrain --stats {out} ...`")
   return 0

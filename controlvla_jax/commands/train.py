@@ -20,6 +20,9 @@ def add_common(parser: argparse.ArgumentParser) -> None:
                       help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
                       "task='pick up the cube' object_names=\"['cube', 'bowl']\"")
   parser.add_argument("--workdir", help="the run directory; shorthand for --set train.workdir=DIR")
+  parser.add_argument("--stats", metavar="FILE_OR_RUN",
+                      help="norm statistics: the JSON `controlvla stats` wrote, or a run directory "
+                      "(its norm_stats.json); shorthand for --set data.stats_path=FILE")
   data_args.add_arguments(parser)
   parser.add_argument("--distributed", action="store_true",
                       help="call jax.distributed.initialize() first; on TPU pods and SLURM the "
@@ -37,10 +40,20 @@ def resolve_config(args: argparse.Namespace, phase: str, pretrained: str | None 
   from controlvla_jax.training import preflight
 
   overrides = list(args.set) + ([f"train.workdir={args.workdir}"] if args.workdir else [])
+  if args.stats:
+    overrides.append(f"data.stats_path={stats_file(args.stats)}")
   cfg = config_lib.validate(data_args.apply(config_lib.get(args.config, overrides), args))
   if phase == "finetune" and pretrained:
     cfg = preflight.finetune_model(cfg, pretrained, overrides)
   return cfg
+
+
+def stats_file(given: str) -> str:
+  """--stats FILE, or RUN_DIR/norm_stats.json for a directory."""
+  import pathlib
+
+  path = pathlib.Path(given)
+  return str(path / "norm_stats.json") if path.is_dir() else given
 
 
 def run_phase(args: argparse.Namespace, phase: str, pretrained: str | None = None) -> int:

@@ -45,7 +45,8 @@ atexit.register(lambda: [b.close() for b in list(_OPEN)])
 
 def make_dataset(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray], *,
                  train: bool = True, process_index: int | None = None,
-                 process_count: int | None = None, position: dict | None = None) -> Batches:
+                 process_count: int | None = None, position: dict | None = None,
+                 prefetch: int = PREFETCH) -> Batches:
   """Per-host batches of `cfg.data.batch_size // process_count` windows (see types.Batch).
 
   Args:
@@ -57,13 +58,15 @@ def make_dataset(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray], *,
     process_index, process_count: this host's shard; default jax.process_index() / _count().
     position: where to continue a training stream (`Batches.position()` of an earlier run);
       also settable with `Batches.restore` before the first batch.
+    prefetch: batches made ahead by a background thread; 0 makes each one when it is asked
+      for (in the caller's thread: what it reads is then exactly what the batches need).
   """
   pi, pc = _process(process_index, process_count)
   check_config(cfg, stats)
   if cfg.data.batch_size % pc:
     raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {pc} processes")
   host = Host(cfg, train, pi, pc)
-  batches = Batches(host, stats, language.TextEmbeddings(embed_fn, cfg.model.text_dim))
+  batches = Batches(host, stats, language.TextEmbeddings(embed_fn, cfg.model.text_dim), prefetch)
   if position is not None:
     batches.restore(position)
   return batches
@@ -113,6 +116,7 @@ class Host:
       self.summaries.append(counts)
     self.frames = stages.FrameStage(cfg, train and cfg.data.augment, self.summaries,
                                     (cfg.data.seed, process_index))
+    self.windows_to_frames = 0  # windows handed to the frame stage (each is decoded)
 
   def start(self) -> dict:
     return position_lib.start(self.ids, self.pi, self.pc)
@@ -148,7 +152,7 @@ class Host:
     workers = d.workers or os.cpu_count() or 1
     local = d.batch_size // self.pc
     position = position_lib.resume(position, self.ids, self.pi, self.pc)
-    decoded = parallel.parallel_map(self.frames, self.windows(position), workers=workers,
+    decoded = parallel.parallel_map(self.frames, self._counted(self.windows(position)), workers=workers,
                                     depth=max(2 * local, 4 * workers), ordered=d.deterministic)
     rows = []
     for window, frames in decoded:
@@ -161,6 +165,12 @@ class Host:
         rows = []
     if rows and not self.train:
       yield _stack(rows), None
+
+
+  def _counted(self, windows: Iterator[dict]) -> Iterator[dict]:
+    for w in windows:
+      self.windows_to_frames += 1
+      yield w
 
 
 BATCH_FIELDS = ("proprio", "actions", "action_is_pad", "instruction")
@@ -210,25 +220,28 @@ class Batches(Iterator[types.Batch]):
   interpreter exits (open ones are closed at exit).
   """
 
-  def __init__(self, host: Host, stats, texts: language.TextEmbeddings):
-    self.host, self._stats, self._texts = host, stats, texts
+  def __init__(self, host: Host, stats, texts: language.TextEmbeddings, prefetch: int = PREFETCH):
+    self.host, self._stats, self._texts, self._prefetch = host, stats, texts, prefetch
     self.summaries, self.frames = host.summaries, host.frames
     self._position = host.start() if host.train else None
-    self._queue: queue.Queue = queue.Queue(PREFETCH)
+    self._queue: queue.Queue = queue.Queue(max(prefetch, 1))
     self._stop, self._thread, self._closed = threading.Event(), None, False
+    self._inline = None  # the batch generator itself when prefetch=0
     _OPEN.add(self)
 
   def position(self) -> dict | None:
     return None if self._position is None else _copy(self._position)
 
   def restore(self, position: dict) -> None:
-    if self._thread is not None:
+    if self._thread is not None or self._inline is not None:
       raise RuntimeError("restore() must come before the first batch")
     self._position = position_lib.resume(position, self.host.ids, self.host.pi, self.host.pc)
 
   def close(self) -> None:
     self._closed = True
     self._stop.set()
+    if self._inline is not None:
+      self._inline.close()
     while self._thread is not None and self._thread.is_alive():
       try:  # unblock the producer, then let it close its stages
         self._queue.get(timeout=0.05)
@@ -241,6 +254,21 @@ class Batches(Iterator[types.Batch]):
 
   def __exit__(self, *exc) -> None:
     self.close()
+
+  def _next_raw(self) -> tuple[dict, dict | None]:
+    if not self._prefetch:
+      if self._inline is None:
+        self._inline = self.host.batches(self._position or self.host.start())
+      return next(self._inline)
+    if self._thread is None:
+      self._thread = threading.Thread(target=self._produce, args=(self._position,), daemon=True,
+                                      name="input-pipeline")
+      self._thread.start()
+    item = self._queue.get()
+    if isinstance(item, BaseException):
+      self._closed = True
+      raise item
+    return item
 
   def _produce(self, start: dict | None) -> None:
     source = self.host.batches(start or self.host.start())
@@ -263,16 +291,8 @@ class Batches(Iterator[types.Batch]):
   def __next__(self) -> types.Batch:
     if self._closed:
       raise StopIteration
-    if self._thread is None:
-      self._thread = threading.Thread(target=self._produce, args=(self._position,), daemon=True,
-                                      name="input-pipeline")
-      self._thread.start()
-    item = self._queue.get()
-    if isinstance(item, BaseException):
-      self._closed = True
-      raise item
-    x, self._position = item
+    x, self._position = self._next_raw()
     obs = types.Observation(
         image=x["image"], proprio=self._stats.normalize_proprio(x["proprio"]),
-        text_embedding=self._texts(list(x["instruction"])), object_masks=x.get("masks"))
+        text_embedding=self._texts([str(t) for t in x["instruction"]]), object_masks=x.get("masks"))
     return types.Batch(obs, self._stats.normalize_actions(x["actions"]), x["action_is_pad"])

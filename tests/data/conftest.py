@@ -1,10 +1,14 @@
-"""A tiny DROID-schema dataset written by the project's writer, and configs that read it.
+"""Tiny DROID-schema datasets written by the project's writer, and configs that read them.
 
-Episodes (24x32 frames, 2 object masks, in this order, so each half has a usable one):
+`fixture` (24x32 frames, 2 object masks, one file; in this order, so each half has a usable one):
   0 "moving":  T=7, poses/actions/gripper hand-made, frame t a flat grey of 10 + 30 t
   1 one step, 2 empty (both skipped)
   3 "static":  T=5, one textured frame repeated (a still scene), a rectangle per mask
   4 NaN in an action, 5 a DROID failure path (both skipped)
+`droidlike` (DROID's full schema at 24x32, 14 episodes in 3 files, 2 object masks): T = 8..12,
+  each camera a flat grey of its own (wrist 40 + 10 t, exterior 1: 120, exterior 2: 200), three
+  instructions (the first empty in every third episode), even episodes with 2 idle steps at the
+  start and 1 at the end, episode 13 a failure.
 """
 
 from __future__ import annotations
@@ -95,6 +99,44 @@ def fixture_dir(tmp_path_factory):
   return root
 
 
+DROIDLIKE_EPISODES = 14
+
+
+def droidlike_episode(i: int) -> dict:
+  r = np.random.default_rng(100 + i)
+  T = 8 + i % 5
+  t = np.arange(T, dtype=np.float64)[:, None]
+  head, tail = (2, 1) if i % 2 == 0 else (0, 0)  # idle steps
+  moving = np.clip(t - head, 0, T - 1 - tail - head)
+  pose = np.concatenate([0.3 + 0.02 * moving, 0.01 * i + 0.01 * moving, 0.2 + 0 * t,
+                         np.pi + 0 * t, 0.05 * moving, 0.1 * moving], 1)
+  grip = np.clip(moving / T, 0, 1)
+  cam = lambda v: np.broadcast_to(np.asarray(v, np.uint8)[..., None, None, None], (T, H, W, 3)).copy()
+  masks = np.zeros((T, N, H, W), np.uint8)
+  masks[:, 0, 2:10, 3 + i % 4:12] = 1
+  masks[: T // 2, 1, 14:20, 20:28] = 1
+  target = pose + 0.01 + r.normal(0, 1e-3, pose.shape) * (moving > 0)
+  steps = {"observation": {"wrist_image_left": cam(40 + 10 * t[:, 0]), "exterior_image_1_left": cam(120 + 0 * t[:, 0]),
+                           "exterior_image_2_left": cam(200 + 0 * t[:, 0]), "cartesian_position": pose,
+                           "gripper_position": grip, "object_masks": masks},
+           "action": np.concatenate([target, grip], 1),
+           "action_dict": {"cartesian_position": target, "gripper_position": grip},
+           "language_instruction": "" if i % 3 == 0 else f"put block {i} in the bowl",
+           "language_instruction_2": f"block {i} into the bowl",
+           "language_instruction_3": f"move block {i}"}
+  kind = "failure" if i == DROIDLIKE_EPISODES - 1 else "success"
+  return {"steps": steps, "episode_metadata": {"file_path": f"/droid_raw/1.0.1/LAB/{kind}/{i}/trajectory.h5"}}
+
+
+@pytest.fixture(scope="session")
+def droidlike_dir(tmp_path_factory):
+  """data_dir holding `droidlike/1.0.1` (3 tfrecord files)."""
+  root = tmp_path_factory.mktemp("droidlike")
+  writer.write_dataset((droidlike_episode(i) for i in range(DROIDLIKE_EPISODES)), str(root),
+                       "droidlike", image_shape=(H, W, 3), num_objects=N, num_shards=3)
+  return root
+
+
 @pytest.fixture
 def episodes() -> dict:
   """The two usable episodes as written (NumPy, DROID layout)."""
@@ -113,18 +155,20 @@ def helpers():
   import types
   return types.SimpleNamespace(wide_stats=wide_stats, fake_embed=fake_embed, windows_by_key=windows_by_key,
                                build_cfg=build_cfg, static_frame=static_frame, static_masks=static_masks,
+                               droidlike_episode=droidlike_episode, DROIDLIKE_EPISODES=DROIDLIKE_EPISODES,
                                bad_episodes=bad_episodes, moving_episode=moving_episode,
                                H=H, W=W, N=N, SIZE=SIZE, T_O=T_O, T_A=T_A)
 
 
-def build_cfg(data_dir, action_space="droid_7d", object_branch=False, **data) -> config.ExperimentConfig:
+def build_cfg(data_dir, action_space="droid_7d", object_branch=False, name="fixture",
+              **data) -> config.ExperimentConfig:
   d = actions.dims(action_space)
   model = mc.tiny(obs_horizon=T_O, action_horizon=T_A, action_dim=d, proprio_dim=d,
                   object_branch=object_branch, text_dim=8,
                   vision=dataclasses.replace(mc.TINY_VISION, image_size=SIZE),
                   objects=mc.ObjectEncoderConfig(num_objects=N))
   data = {"batch_size": 4, "shuffle_buffer": 32, **data}
-  specs = (config.DatasetSpec("fixture", str(data_dir)),)
+  specs = (config.DatasetSpec(name, str(data_dir)),)
   return config.ExperimentConfig(model=model, data=config.DataConfig(
       datasets=specs, action_space=action_space, **data))
 
