@@ -29,6 +29,10 @@ def _optim(**kw):
   return lambda cfg: dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, **kw))
 
 
+def _train(**kw):
+  return lambda cfg: dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
+
+
 def _then(*fns):
   def apply(cfg):
     for fn in fns:
@@ -45,6 +49,8 @@ WIDE = _then(_vision(kind="conv", patch_size=4, width=128),
 ARMS = (
     Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
     Arm("conv_wide", "conv encoder (8 x 8 grid) + denoiser 128 wide, 3 layers", WIDE),
+    Arm("conv_wide_budget", "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
+        _then(WIDE, _train(steps=7500)), curve=(1500, 3000, 4500, 6000)),
     Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
     Arm("conv_wide_count4", "conv_wide, 4 actions per chunk executed (not 8)", count=4,
         trained_as="conv_wide"),

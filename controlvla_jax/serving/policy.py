@@ -221,10 +221,10 @@ class ServingPolicy:
     return time.perf_counter() - start
 
 
-def from_run(run_dir: str, compute_dtype: str | None = None,
-             batch_sizes: Sequence[int] = (1,)) -> tuple[ServingPolicy, str]:
-  """The newest policy of a training run, with its statistics, text encoder and crop (served in
-  `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`).
+def from_run(run_dir: str, compute_dtype: str | None = None, batch_sizes: Sequence[int] = (1,),
+             step: int | None = None) -> tuple[ServingPolicy, str]:
+  """The newest (or `step`'s) policy of a training run, with its statistics, text encoder and
+  crop (served in `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`).
 
   Returns:
     (the ServingPolicy, not yet warmed up; the run's task instruction, to warm up with).
@@ -232,7 +232,7 @@ def from_run(run_dir: str, compute_dtype: str | None = None,
   from controlvla_jax.text.embedder import TextEmbedder
   from controlvla_jax.training import checkpoints
 
-  cfg, model, norm_stats, step = checkpoints.load_policy(run_dir)
+  cfg, model, norm_stats, step = checkpoints.load_policy(run_dir, step)
   run, _ = checkpoints.read_run_config(run_dir)
   embedder = TextEmbedder(run.data.text_encoder, run.data.text_cache_dir)
   policy = ServingPolicy(cfg, model, norm_stats, embedder, crop_scale=run.data.crop_scale,

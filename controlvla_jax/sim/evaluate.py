@@ -119,8 +119,9 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
              video_dir: str | None = None, num_videos: int = 2, offset: int = OFFSET,
              count: int = COUNT, layout_base: int = EVAL_SEED_OFFSET,
              progress: bool = True, make_broker: Callable | None = None,
-             url: str | None = None) -> EvalResult:
-  """`trials` rollouts of the run's newest policy on held-out layouts of `task`.
+             url: str | None = None, step: int | None = None) -> EvalResult:
+  """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
+  of `task`.
 
   Only what the policy reads is rendered (its camera; masks for an object branch; the other
   camera for videos), since rendering is most of a trial's cost. `make_broker(client)` builds
@@ -137,7 +138,7 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
   size = image_size or run_cfg.model.vision.image_size
   policy_render = (run_cfg.data.image_key,) + (("object_masks",) if run_cfg.model.object_branch else ())
   video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
-  served = contextlib.nullcontext(url) if url else _served(run_dir)
+  served = contextlib.nullcontext(url) if url else _served(run_dir, step)
   with served as url, MetaWorldEnv(task, camera=camera, image_size=size,
                                              max_steps=max_steps, render=video_render) as env:
     if env.mask_image_key != run_cfg.data.image_key:
@@ -160,13 +161,13 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
 class _served:
   """Context manager: the run's policy served on a free loopback port; yields its URL."""
 
-  def __init__(self, run_dir: str):
-    self.run_dir = run_dir
+  def __init__(self, run_dir: str, step: int | None = None):
+    self.run_dir, self.step = run_dir, step
 
   def __enter__(self) -> str:
     from controlvla_jax.serving import policy as serving_policy, server as server_lib
 
-    policy, task = serving_policy.from_run(self.run_dir)
+    policy, task = serving_policy.from_run(self.run_dir, step=self.step)
     policy.warmup(task)
     config = server_lib.ServerConfig(host="127.0.0.1", port=0)
     self.thread = server_lib.ServerThread(server_lib.PolicyServer(policy, config))

@@ -30,6 +30,7 @@ class Arm:
   change: Callable[[ExperimentConfig], ExperimentConfig] = lambda cfg: cfg
   count: int | None = None  # actions executed per chunk (None: evaluate.COUNT)
   trained_as: str | None = None  # evaluate another arm's runs (an execution-only change)
+  curve: tuple[int, ...] = ()  # also evaluate the checkpoints of these steps (a budget curve)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +71,8 @@ def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
       train=dataclasses.replace(cfg.train, steps=sweep.steps, seed=seed,
                                 workdir=str(pathlib.Path(sweep.out_dir) / "runs" /
                                             f"{arm.trained_as or arm.name}_s{seed}"),
-                                checkpoint_every=sweep.steps))
+                                checkpoint_every=min(arm.curve or (sweep.steps,)),
+                                keep_checkpoints=len(arm.curve) + 1))
   if arm.trained_as:
     arm = next(a for a in sweep.arms if a.name == arm.trained_as)
   return arm.change(cfg)
@@ -98,9 +100,10 @@ def collect(sweep: SweepConfig) -> None:
     collect_lib.collect((sweep.task,), sweep.demos, 0, str(data), dataset_name(sweep), settings)
 
 
-def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
-  """Trains (or resumes) one arm's run and evaluates it; returns its results line."""
-  from controlvla_jax.sim import evaluate, study
+def run_cell(sweep: SweepConfig, arm: Arm, seed: int, done: set) -> list[dict]:
+  """Trains (or resumes) one arm's run and evaluates it (at each step of its curve, and at the
+  end); returns the results lines not in `done`."""
+  from controlvla_jax.sim import study
   from controlvla_jax.training import trainer
 
   cfg = arm_config(sweep, arm, seed)
@@ -108,14 +111,23 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int) -> dict:
   if not study.finished(pathlib.Path(cfg.train.workdir), cfg.train.steps):
     trainer.train(cfg, "pretrain")
   train_s = _train_seconds(cfg.train.workdir, time.time() - start)
+  steps = sorted({*arm.curve, cfg.train.steps})
+  return [evaluate_cell(sweep, arm, seed, cfg, step, train_s * step / cfg.train.steps)
+          for step in steps if (arm.name, seed, step) not in done]
+
+
+def evaluate_cell(sweep: SweepConfig, arm: Arm, seed: int, cfg, step: int, train_s: float) -> dict:
+  """One results line: checkpoint `step` of the arm's run on the sweep's layouts."""
+  from controlvla_jax.sim import evaluate
+
   start = time.time()
   res = evaluate.evaluate(cfg.train.workdir, sweep.task, sweep.trials, camera=sweep.camera,
                           seed=seed, max_steps=sweep.max_steps, layout_base=layout_base(sweep),
-                          count=arm.count or evaluate.COUNT, progress=False)
+                          count=arm.count or evaluate.COUNT, progress=False, step=step)
   eval_s = time.time() - start
   return {"sweep": pathlib.Path(sweep.out_dir).name, "task": sweep.task, "camera": sweep.camera,
           "demos": sweep.demos, "arm": arm.name, "what": arm.what, "seed": seed,
-          "successes": res.successes, "trials": len(res.trials), "steps": cfg.train.steps,
+          "successes": res.successes, "trials": len(res.trials), "steps": step,
           "train_s": round(train_s, 1), "eval_s_per_trial": round(eval_s / len(res.trials), 2),
           "load": round(os.getloadavg()[0], 2), "mode": "scratch", "layouts": sweep.layouts,
           "trial_steps": [t.steps for t in res.trials]}
@@ -138,17 +150,18 @@ def run(sweep: SweepConfig) -> pathlib.Path:
   out = pathlib.Path(sweep.out_dir)
   out.mkdir(parents=True, exist_ok=True)
   results = out / "results.jsonl"
-  done = {(r["arm"], r["seed"]) for r in read(results)}
+  done = {(r["arm"], r["seed"], r["steps"]) for r in read(results)}
   collect(sweep)
   for arm in sweep.arms:
     for seed in sweep.seeds:
-      if (arm.name, seed) in done:
+      if {(arm.name, seed, s) for s in {*arm.curve, _steps(sweep, arm)}} <= done:
         continue
-      row = run_cell(sweep, arm, seed)
-      with results.open("a") as f:
-        f.write(json.dumps(row) + "\n")
-      print(f"{arm.name} seed {seed}: {row['successes']}/{row['trials']} "
-            f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, load {row['load']})")
+      for row in run_cell(sweep, arm, seed, done):
+        with results.open("a") as f:
+          f.write(json.dumps(row) + "\n")
+        print(f"{arm.name} seed {seed} step {row['steps']}: {row['successes']}/{row['trials']} "
+              f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, "
+              f"load {row['load']})", flush=True)
   path = out / "table.md"
   path.write_text(report(sweep, read(results)))
   return path
@@ -160,23 +173,29 @@ def read(path: pathlib.Path) -> list[dict]:
   return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def _steps(sweep: SweepConfig, arm: Arm) -> int:
+  return arm_config(sweep, arm, 0).train.steps
+
+
 def report(sweep: SweepConfig, rows: list[dict]) -> str:
+  """The results lines as a table: one row per arm and evaluated step, seeds pooled."""
+  lines = [f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
+           f"batch {sweep.batch_size}, {sweep.trials} {sweep.layouts} layouts per seed, EMA weights",
+           "", "| arm | what changes | steps | seeds | success | 95% interval | train s | s/trial "
+           "| load |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for arm in sweep.arms:
+    for step in sorted({r["steps"] for r in rows if r["arm"] == arm.name}):
+      lines.append(_row(arm, step, [r for r in rows if r["arm"] == arm.name and r["steps"] == step]))
+  return "\n".join(lines) + "\n"
+
+
+def _row(arm: Arm, step: int, mine: list[dict]) -> str:
   from controlvla_jax.sim.evaluate import wilson_interval
 
-  lines = [f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
-           f"{sweep.steps} steps at batch {sweep.batch_size}, {sweep.trials} {sweep.layouts} "
-           f"layouts per seed, EMA weights",
-           "", "| arm | what changes | seeds | success | 95% interval | train s | s/trial | load |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-  for arm in sweep.arms:
-    mine = [r for r in rows if r["arm"] == arm.name]
-    if not mine:
-      continue
-    k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
-    lo, hi = wilson_interval(k, n)
-    per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
-    train_s, per_trial, load = (sum(r[key] for r in mine) / len(mine)
-                                for key in ("train_s", "eval_s_per_trial", "load"))
-    lines.append(f"| {arm.name} | {arm.what} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
-                 f"| {train_s:.0f} | {per_trial:.1f} | {load:.1f} |")
-  return "\n".join(lines) + "\n"
+  k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
+  lo, hi = wilson_interval(k, n)
+  per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
+  train_s, per_trial, load = (sum(r[key] for r in mine) / len(mine)
+                              for key in ("train_s", "eval_s_per_trial", "load"))
+  return (f"| {arm.name} | {arm.what} | {step} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
+          f"| {train_s:.0f} | {per_trial:.1f} | {load:.1f} |")
