@@ -3,9 +3,11 @@
   python benchmarks/serve_load.py                          # 8 clients x 200 requests, tiny policy
   python benchmarks/serve_load.py --serve-args "--config tiny --random-init --object-branch"
   python benchmarks/serve_load.py --url ws://robot-gpu:8000/ --token "$CONTROLVLA_SERVE_TOKEN"
+  python benchmarks/serve_load.py --serve-args "--config tiny --random-init --batch-sizes 1,2,4,8"
 
 Without --url it starts `controlvla serve` in a subprocess on a free port and stops it with
-SIGTERM. Prints p50/p99 round-trip latency and throughput; exits 1 if any request failed.
+SIGTERM. Prints p50/p99 round-trip latency, throughput and the mean number of requests per policy
+call (the reply's timing.batch); exits 1 if any request failed.
 """
 
 from __future__ import annotations
@@ -62,9 +64,9 @@ def observation(metadata: dict, seed: int) -> dict:
 
 
 def client_run(url: str, token: str | None, requests: int,
-               seed: int) -> tuple[list[float], list[str]]:
-  """One client's round-trip latencies (ms) and error messages."""
-  latencies, errors = [], []
+               seed: int) -> tuple[list[float], list[str], list[int]]:
+  """One client's round-trip latencies (ms), error messages and the batch of each reply."""
+  latencies, errors, batches = [], [], []
   with PolicyClient(url, token=token, timeout=60) as client:
     obs = observation(client.metadata, seed)
     expected_shape = (client.metadata["action_horizon"], client.metadata["action_dim"])
@@ -74,10 +76,11 @@ def client_run(url: str, token: str | None, requests: int,
         reply = client.infer(obs, seed=seed * requests + i)
         if reply["actions"].shape != expected_shape:
           errors.append(f"wrong action shape {reply['actions'].shape}")
+        batches.append(int(reply["timing"].get("batch", 1)))
       except Exception as e:  # count every failure, whatever its kind
         errors.append(f"{type(e).__name__}: {e}")
       latencies.append((time.perf_counter() - start) * 1e3)
-  return latencies, errors
+  return latencies, errors, batches
 
 
 def main() -> int:
@@ -100,10 +103,11 @@ def main() -> int:
       print(f"server exit code after SIGTERM: {stop_server(proc)}")
   latencies = np.concatenate([r[0] for r in results])
   errors = [e for r in results for e in r[1]]
+  batches = [b for r in results for b in r[2]]
   p50, p99 = np.percentile(latencies, [50, 99])
   print(f"{args.clients} clients x {args.requests} requests: {len(errors)} errors, "
         f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {latencies.max():.1f} ms, "
-        f"{len(latencies) / wall:.0f} requests/s")
+        f"{len(latencies) / wall:.0f} requests/s, {np.mean(batches):.2f} requests per policy call")
   for e in sorted(set(errors))[:10]:
     print("  error:", e)
   return 1 if errors else 0

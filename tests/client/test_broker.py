@@ -108,3 +108,15 @@ def test_stride_2_sends_frames_2_apart_and_interpolates_between_actions():
   broker.reset()
   broker.act(_frame(5))
   assert client.sent[-1]["proprio_start"].tolist() == [5, 5, 5]
+
+
+def test_object_prompts_are_forwarded_with_episode_start_on_each_episodes_first_request():
+  client = FakeClient()
+  broker = ActionChunkBroker(client, offset=0, count=4)
+  prompt = ["red cube", "blue bowl"]
+  for i in range(5):
+    broker.act({**_frame(i), "object_prompt": prompt})
+  broker.reset()
+  broker.act({**_frame(0), "object_prompt": prompt})
+  assert [s["object_prompt"] for s in client.sent] == [prompt] * 3
+  assert [s["episode_start"] for s in client.sent] == [True, False, True]
