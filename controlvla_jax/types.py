@@ -14,11 +14,15 @@ sharded with `jax.device_put`, and built from NumPy arrays without copies.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Union
 
 import flax.struct
+import jax
+import numpy as np
+from jaxtyping import Bool, Float, UInt8, jaxtyped
 
-Array = Any  # jax.Array or np.ndarray: the pipeline builds NumPy, the model receives jax.Array.
+# jax.Array or np.ndarray: the pipeline builds NumPy, the model receives jax.Array.
+Array = Union[np.ndarray, jax.Array]
 
 
 @flax.struct.dataclass
@@ -34,10 +38,10 @@ class Observation:
       object branch. An all-zero mask means "object not visible" and is encoded as empty.
   """
 
-  image: Array
-  proprio: Array
-  text_embedding: Array
-  object_masks: Array | None = None
+  image: UInt8[Array, "B T_o H W 3"]
+  proprio: Float[Array, "B T_o D_p"]
+  text_embedding: Float[Array, "B D_t"]
+  object_masks: UInt8[Array, "B T_o N H W"] | None = None
 
   @property
   def batch_size(self) -> int:
@@ -56,5 +60,27 @@ class Batch:
   """
 
   observation: Observation
-  actions: Array
-  action_is_pad: Array
+  actions: Float[Array, "B T_a D_a"]
+  action_is_pad: Bool[Array, "B T_a"]
+
+
+def check(x: Observation | Batch) -> Observation | Batch:
+  """Raises a TypeCheckError where `x`'s fields disagree with the shapes above (dtype, rank, or a
+  letter of two fields with different sizes: B, T_o, H, W, ...); returns `x`. Runs on concrete
+  arrays (the tests run it on the pipeline's and the model's batches); the annotations above are
+  what it checks. Needs beartype (the `test` extra)."""
+  from beartype import beartype
+
+  obs, batch = (x.observation, x) if isinstance(x, Batch) else (x, None)
+  jaxtyped(typechecker=beartype)(_fields)(
+      obs.image, obs.proprio, obs.text_embedding, obs.object_masks,
+      None if batch is None else batch.actions, None if batch is None else batch.action_is_pad)
+  return x
+
+
+def _fields(image: UInt8[Array, "B T_o H W 3"], proprio: Float[Array, "B T_o D_p"],
+            text_embedding: Float[Array, "B D_t"],
+            object_masks: UInt8[Array, "B T_o N H W"] | None,
+            actions: Float[Array, "B T_a D_a"] | None,
+            action_is_pad: Bool[Array, "B T_a"] | None) -> None:
+  del image, proprio, text_embedding, object_masks, actions, action_is_pad

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from controlvla_jax import types
 from controlvla_jax.data import actions, pipeline, windows
 
 MOVING = "lab/success/2024-01-01/moving/trajectory.h5"
@@ -97,6 +98,7 @@ def test_batches_are_normalized_and_frames_follow_the_window(make_cfg, helpers, 
   with pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(),
                              train=False, process_index=0, process_count=1) as it:
     b = next(it)  # eval order: the moving episode's 7 windows first
+  types.check(b)  # the shape annotations of controlvla_jax/types.py hold for the pipeline's batches
   obs = b.observation
   assert obs.image.shape == (7, 2, 16, 16, 3) and obs.image.dtype == np.uint8
   assert obs.proprio.shape == (7, 2, 7) and obs.proprio.dtype == np.float32
