@@ -14,7 +14,6 @@ sharded with `jax.device_put`, and built from NumPy arrays without copies.
 
 from __future__ import annotations
 
-from typing import Union
 
 import flax.struct
 import jax
@@ -22,7 +21,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8, jaxtyped
 
 # jax.Array or np.ndarray: the pipeline builds NumPy, the model receives jax.Array.
-Array = Union[np.ndarray, jax.Array]
+Array = np.ndarray | jax.Array
 
 
 @flax.struct.dataclass
