@@ -14,7 +14,6 @@ sharded with `jax.device_put`, and built from NumPy arrays without copies.
 
 from __future__ import annotations
 
-
 import flax.struct
 import jax
 import numpy as np
