@@ -79,6 +79,7 @@ def straight(tmp_path_factory, droidlike_dir):
   return stats, _losses(workdir)
 
 
+@pytest.mark.slow
 def test_fresh_runs_agree_and_a_resume_continues_the_stream(straight, droidlike_dir, tmp_path):
   stats, want = straight
   assert sorted(want) == list(range(1, STEPS + 1))
