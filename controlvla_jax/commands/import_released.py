@@ -154,15 +154,18 @@ def run(args: argparse.Namespace) -> int:
   import jax
   from flax import nnx
 
-  from controlvla_jax import config as config_lib
+  from controlvla_jax import config as config_lib, experiments
   from controlvla_jax.training import checkpoints, rundir
 
   ckpt = read_checkpoint(args.checkpoint, args.state)
   cfg, model, mapping = convert(ckpt, args.num_heads, args.vision_heads)
   task = args.task if args.task is not None else (
       ((ckpt.cfg.get("task") or {}).get("dataset") or {}).get("language_condition") or "")
+  # The released low-dim keys are the relative proprio's (data/actions.PROPRIO): the run then
+  # reads (and its server computes) proprio the released way, from absolute poses.
+  released = experiments.RELEASED_DATA if cfg.proprio_keys == (3, 6, 6, 1) else {}
   exp = config_lib.ExperimentConfig(
-      model=cfg, data=config_lib.DataConfig(text_encoder="clip"), task=str(task),
+      model=cfg, data=config_lib.DataConfig(text_encoder="clip", **released), task=str(task),
       train=config_lib.TrainConfig(steps=ckpt.step, workdir=str(args.out)))
   phase = "finetune" if cfg.object_branch else "pretrain"
   out = pathlib.Path(args.out)
