@@ -29,8 +29,9 @@ def _timed(fn, *args) -> tuple[object, float]:
 
 
 def measure(config: str, requests: int, camera: tuple[int, int] | None,
-            object_branch: bool) -> dict:
-  serve_args = ["--config", config, "--random-init"] + ["--object-branch"] * object_branch
+            object_branch: bool, serve_args: tuple[str, ...] = ()) -> dict:
+  serve_args = ["--config", config, "--random-init"] + ["--object-branch"] * object_branch + \
+      list(serve_args)
   proc, url = start_server(serve_args)
   try:
     with PolicyClient(url, timeout=300) as client:

@@ -82,6 +82,22 @@ def policy_train(cfg: PolicyConfig, batch: int) -> int:
   return TRAIN_FACTOR * encoders_forward(cfg, batch) + denoiser_train(cfg, batch, m)
 
 
+def policy_train_mode(cfg: PolicyConfig, batch: int, mode: str = "full") -> int:
+  """A fine-tuning step's matmul FLOPs in `mode` (training/trainable.py): full is policy_train;
+  with the ViT frozen (branch_denoiser, branch) it runs forward only (nothing needs its
+  gradient); in branch mode the frozen denoiser still runs backward for its input gradients
+  (the branch's K_z/V_z sit inside it) but skips its weight gradients, about 2/3 of its 3x."""
+  if mode == "full":
+    return policy_train(cfg, batch)
+  m = cfg.memory_length - 1
+  vision = vision_forward(cfg.vision, batch * cfg.obs_horizon)
+  rest = encoders_forward(cfg, batch) - vision
+  denoiser = denoiser_train(cfg, batch, m)
+  if mode == "branch":  # the token projections are frozen too: forward only
+    return vision + rest + denoiser * 2 // 3
+  return vision + TRAIN_FACTOR * rest + denoiser
+
+
 def ddim_chunk(cfg: PolicyConfig, batch: int, memory: int, *, encoders: bool = False) -> int:
   """One sampled chunk: memory keys/values and the time token's for every step once, then
   `inference_steps` denoiser calls."""

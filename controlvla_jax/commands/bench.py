@@ -3,6 +3,7 @@
   controlvla bench                      # the whole table (~10-15 minutes on 2 cores)
   controlvla bench --quick              # tiny figures only: a smoke run
   controlvla bench --reference-python ~/torch-venv/bin/python   # also time the PyTorch reference
+  controlvla bench --device --json benchmarks/bench_gpu.json     # the accelerator figures
 
 It is a script, not a test: timings depend on the machine and its load (printed with the table).
 """
@@ -21,6 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--reference-python", default=None,
                       help="a Python with torch: time the PyTorch reference in this run "
                            "(default: the reference numbers quoted in BENCHMARKS.md)")
+  parser.add_argument("--device", action="store_true",
+                      help="the accelerator figures (bench/device.py): bf16 training MFU, peak "
+                           "memory, batch-1 chunk and server latency")
+  parser.add_argument("--budget-s", type=float, default=500.0,
+                      help="with --device: figures that would start later are skipped")
+  parser.add_argument("--device-size", default="paper", choices=["tiny", "paper"],
+                      help="with --device: the model (tiny: a smoke run on any backend)")
+  parser.add_argument("--device-batch", type=int, default=64, help="with --device: batch size")
   parser.add_argument("--json", default="benchmarks/bench_cpu.json",
                       help="where to write the results (default: benchmarks/bench_cpu.json)")
 
@@ -31,6 +40,14 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax.bench import report, suite
 
   log = lambda msg: print(msg, file=sys.stderr, flush=True)
+  if args.device:
+    from controlvla_jax.bench import device
+
+    results = device.run(args.budget_s, log=log, size=args.device_size, batch=args.device_batch)
+    report.write_json(results, args.json)
+    print(device.table(results))
+    print(f"results in {args.json}")
+    return 0
   opts = suite.Options(quick=args.quick, repeats=args.repeats, only=tuple(args.only),
                        reference_python=args.reference_python, log=log)
   results = suite.run(opts)
