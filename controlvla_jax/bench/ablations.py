@@ -33,7 +33,7 @@ def stepwise_time_chunk(denoiser_, memory_BxMxD, control_BxCxD, noise_BxAxE):
   """The first sampler: the time token's keys/values projected again at every step."""
   cache = denoiser_.encode_memory(memory_BxMxD, control_BxCxD)
   b = noise_BxAxE.shape[0]
-  eps_fn = lambda x, t: denoiser_(x, jnp.full((b,), t), cache)
+  eps_fn = lambda x, t, i: denoiser_(x, jnp.full((b,), t), cache)
   return diffusion.ddim_sample(eps_fn, noise_BxAxE, denoiser_.cfg.diffusion)
 
 

@@ -63,13 +63,16 @@ class Prefix(NamedTuple):
 GUIDANCE_MAX = 5.0
 
 
-def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg: DiffusionConfig,
+def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], noise,
+                cfg: DiffusionConfig,
                 prefix: Prefix | None = None, hard: bool = False,
                 guidance_max: float = GUIDANCE_MAX):
   """Deterministic DDIM (eta = 0) from `noise` [B, T_a, D_a] to x_0.
 
   Args:
-    eps_fn: (x_t [B, T_a, D_a], t [] int32) -> predicted noise of the same shape.
+    eps_fn: (x_t [B, T_a, D_a], t [] int32, i [] int32) -> predicted noise of the same shape;
+      i is the step's index in `ddim_timesteps` (the scan carries it, so a caller indexes its
+      per-step tables, e.g. the time token's keys/values, without searching for t).
     noise: the initial sample x_T.
     prefix: None samples freely (the code path is then exactly the unconditioned one). With
       `hard`, inpainting: before every step the prefix positions of x_t are replaced by the prefix
@@ -88,12 +91,12 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg:
   a_t = acp[ts].astype(np.float32)
   a_prev = np.where(ts - ratio >= 0, acp[np.maximum(ts - ratio, 0)], 1.0).astype(np.float32)
 
-  def predict(x, t, at):
-    eps = eps_fn(x, t)
+  def predict(x, t, i, at):
+    eps = eps_fn(x, t, i)
     return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
 
-  def guided(x, t, at):
-    x0, vjp, eps = jax.vjp(lambda x: predict(x, t, at), x, has_aux=True)
+  def guided(x, t, i, at):
+    x0, vjp, eps = jax.vjp(lambda x: predict(x, t, i, at), x, has_aux=True)
     (grad,) = vjp(prefix.weights[..., None] * (prefix.actions - x0))
     eps = eps - jnp.sqrt(at) * jnp.minimum(guidance_max, jax.lax.rsqrt(at * (1.0 - at))) * grad
     return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
@@ -103,9 +106,9 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg:
     return jnp.where(prefix.weights[..., None] > 0, noised, x)
 
   def step(x, inputs):
-    t, at, ap = inputs
+    i, t, at, ap = inputs
     soft = prefix is not None and not hard
-    x0, eps = guided(x, t, at) if soft else predict(x, t, at)
+    x0, eps = guided(x, t, i, at) if soft else predict(x, t, i, at)
     if cfg.clip_sample > 0:
       # As diffusers' default (use_clipped_model_output=False): the direction term keeps eps.
       x0 = jnp.clip(x0, -cfg.clip_sample, cfg.clip_sample)
@@ -115,5 +118,6 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array], jax.Array], noise, cfg:
     return (keep(x, ap) if hard and prefix is not None else x), None
 
   x_T = keep(noise, a_t[0]) if hard and prefix is not None else noise
-  x0, _ = jax.lax.scan(step, x_T, (jnp.asarray(ts), jnp.asarray(a_t), jnp.asarray(a_prev)))
+  index = jnp.arange(len(ts), dtype=jnp.int32)
+  x0, _ = jax.lax.scan(step, x_T, (index, jnp.asarray(ts), jnp.asarray(a_t), jnp.asarray(a_prev)))
   return x0

@@ -99,8 +99,8 @@ def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, nois
     steps = jnp.asarray(diffusion.ddim_timesteps(cfg.diffusion))
     time_kv = denoiser_.time_kv(steps)  # leaves [S, 1, H, K]
 
-    def eps_fn(x, t):
-      this_step = jax.tree.map(lambda kv: kv[jnp.argmax(steps == t)][None], time_kv)  # [1, 1, H, K]
+    def eps_fn(x, t, i):
+      this_step = jax.tree.map(lambda kv: kv[i][None], time_kv)  # step i's: [1, 1, H, K]
       return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
 
     return diffusion.ddim_sample(eps_fn, noise_BxAxE, cfg.diffusion, prefix, hard)

@@ -31,10 +31,10 @@ def test_ddim_with_oracle_noise_recovers_x0():
   acp = jnp.asarray(diffusion.Schedule.create(CFG).alphas_cumprod, jnp.float32)
   t0 = diffusion.ddim_timesteps(CFG)[0]
   x_T = jnp.sqrt(acp[t0]) * x0 + jnp.sqrt(1 - acp[t0]) * eps
-  out = jax.jit(lambda n: diffusion.ddim_sample(lambda x, t: eps, n, CFG))(x_T)
+  out = jax.jit(lambda n: diffusion.ddim_sample(lambda x, t, i: eps, n, CFG))(x_T)
   np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=2e-4)
 
 
 def test_clip_sample_bounds_the_output():
-  out = diffusion.ddim_sample(lambda x, t: -3.0 * x, 5.0 * jnp.ones((1, 4, 2)), CFG)
+  out = diffusion.ddim_sample(lambda x, t, i: -3.0 * x, 5.0 * jnp.ones((1, 4, 2)), CFG)
   assert float(jnp.abs(out).max()) <= CFG.clip_sample + 1e-6

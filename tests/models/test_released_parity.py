@@ -125,6 +125,6 @@ def test_ddim_schedule_and_update(fx):
   noisy = sched.add_noise(jnp.asarray(fx["ddim/in/x0"]), jnp.asarray(fx["ddim/in/noise"]),
                           jnp.asarray(fx["ddim/in/t_noise"]))
   assert_close(noisy, fx["ddim/out/noisy"])
-  eps_fn = lambda x, t: jnp.tanh(0.7 * x + 0.01 * t.astype(jnp.float32))
+  eps_fn = lambda x, t, i: jnp.tanh(0.7 * x + 0.01 * t.astype(jnp.float32))
   x0 = jax.jit(lambda x: diffusion.ddim_sample(eps_fn, x, cfg))(jnp.asarray(fx["ddim/in/x_T"]))
   assert_close(x0, fx["ddim/out/x_0"])
