@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from controlvla_jax import types
+from controlvla_jax import nnx_utils, types
 from controlvla_jax.models import attention, denoiser, diffusion, object_encoder, vision
 from controlvla_jax.models.config import PolicyConfig
 
@@ -108,7 +108,7 @@ def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, nois
 
 def param_paths(state: nnx.State) -> list[str]:
   """'a/b/c' path of every array leaf of an nnx.State, in tree order."""
-  return ["/".join(str(k) for k in path) for path, _ in nnx.to_flat_state(state)]
+  return list(nnx_utils.flat_state(state))
 
 
 def with_compute_dtype(model: ControlVLAPolicy, compute_dtype: str) -> ControlVLAPolicy:

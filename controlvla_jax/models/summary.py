@@ -9,6 +9,7 @@ import jax
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.models.config import PolicyConfig
 
@@ -35,8 +36,7 @@ def abstract_state(cfg: PolicyConfig) -> nnx.State:
 
 def count_by_component(cfg: PolicyConfig) -> dict[str, int]:
   counts: dict[str, int] = collections.OrderedDict((name, 0) for name, _ in COMPONENTS)
-  for path, leaf in nnx.to_flat_state(abstract_state(cfg)):
-    key = "/".join(str(k) for k in path)
+  for key, leaf in nnx_utils.flat_state(abstract_state(cfg)).items():
     name = next((n for n, rx in COMPONENTS if rx.search(key)), None)
     if name is None:
       raise ValueError(f"parameter {key} belongs to no component; extend COMPONENTS")
@@ -46,5 +46,5 @@ def count_by_component(cfg: PolicyConfig) -> dict[str, int]:
 
 def branch_params(cfg: PolicyConfig) -> int:
   """Parameters that the object branch adds (everything matching OBJECT_BRANCH_PATTERN)."""
-  return sum(int(np.prod(v.shape)) for p, v in nnx.to_flat_state(abstract_state(cfg))
-             if policy_lib.OBJECT_BRANCH_PATTERN.search("/".join(str(k) for k in p)))
+  return sum(int(np.prod(v.shape)) for p, v in nnx_utils.flat_state(abstract_state(cfg)).items()
+             if policy_lib.OBJECT_BRANCH_PATTERN.search(p))
