@@ -1,13 +1,14 @@
-"""Input-pipeline throughput (samples/s) at the tiny (64) and the paper (224) image size.
+"""Input-pipeline throughput (samples/s per host) at the tiny (64) and the paper (224) image size.
 
   .venv/bin/python benchmarks/pipeline.py --out benchmarks/pipeline.json
-  .venv/bin/python benchmarks/pipeline.py --sizes 64 --batches 10   # a quick look
+  .venv/bin/python benchmarks/pipeline.py --sizes 224 --batches 10   # a quick look
 
 Writes a DROID-shaped dataset into a temporary directory (three 180x320 cameras per step, JPEG
 sizes like a real scene's, the writer's full schema), then times `pipeline.make_dataset` after a
 warm-up: training mode (shuffle, crop/rotation/colour jitter) and eval mode (centre crop only),
-with and without object masks. Prints a table and writes the numbers as JSON. The machine is
-shared: the load average before each run is recorded next to it.
+with and without object masks; training with data.deterministic on (the default) and off, to
+price determinism. Prints a table and writes the numbers as JSON, with the CPU model (lscpu), the
+cores this process may use and the load average before each run (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import itertools
 import json
 import os
 import pathlib
+import subprocess
 import tempfile
 import time
 
@@ -48,15 +50,33 @@ def scene(r: np.random.Generator, steps: int, index: int, num_objects: int) -> d
           "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
 
 
-def experiment(data_dir: str, size: int, batch: int, objects: bool):
+def experiment(data_dir: str, size: int, batch: int, objects: bool, deterministic: bool | None):
   from controlvla_jax import config
   from controlvla_jax.models import config as mc
 
   model = mc.tiny(object_branch=objects, text_dim=8,
                   vision=dataclasses.replace(mc.TINY_VISION, image_size=size))
+  switch = {} if deterministic is None else {"deterministic": deterministic}
   data = config.DataConfig(datasets=(config.DatasetSpec("bench", data_dir),), batch_size=batch,
-                           shuffle_buffer=2000)
+                           shuffle_buffer=2000, **switch)
   return config.ExperimentConfig(model=model, data=data)
+
+
+def has_switch() -> bool:
+  """Whether this version of the pipeline has data.deterministic."""
+  import dataclasses as dc
+
+  from controlvla_jax import config
+  return "deterministic" in {f.name for f in dc.fields(config.DataConfig)}
+
+
+def machine() -> dict:
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    model = next(x.split(":", 1)[1].strip() for x in out.splitlines() if x.startswith("Model name"))
+  except (OSError, subprocess.CalledProcessError, StopIteration):
+    model = "unknown"
+  return {"cpu": model, "cores": len(os.sched_getaffinity(0)), "cpus": os.cpu_count()}
 
 
 def measure(cfg, train: bool, batches: int) -> float:
@@ -95,14 +115,18 @@ def main() -> None:
     writer.write_dataset((scene(r, args.steps, i, 2) for i in range(args.episodes)), tmp, "bench",
                          image_shape=CAMERA, num_objects=2)
     write_s = time.perf_counter() - start
+    switches = (True, False) if has_switch() else (None,)
+    modes = [(f"train{'' if d is None else ' det' if d else ' fast'}", True, False, d)
+             for d in switches]
+    modes += [("train+masks", True, True, switches[0]), ("eval", False, False, switches[0])]
     for size in args.sizes:
-      for mode, train, objects in (("train", True, False), ("train+masks", True, True), ("eval", False, False)):
+      for mode, train, objects, det in modes:
         load = os.getloadavg()[0]
-        rate = measure(experiment(tmp, size, args.batch, objects), train, args.batches)
+        rate = measure(experiment(tmp, size, args.batch, objects, det), train, args.batches)
         rows.append({"image_size": size, "mode": mode, "samples_per_s": round(rate, 1),
                      "batch": args.batch, "load_avg_1min_before": round(load, 2)})
         print(f"{size:>5}  {mode:<12} {rate:8.1f} samples/s   (load {load:.2f})", flush=True)
-  result = {"cpus": os.cpu_count(), "camera": "x".join(map(str, CAMERA[:2])),
+  result = {**machine(), "camera": "x".join(map(str, CAMERA[:2])),
             "dataset": {"episodes": args.episodes, "steps": args.steps, "write_s": round(write_s, 1)},
             "rows": rows}
   print("\n| image size | mode | samples/s |\n| --- | --- | --- |")

@@ -21,6 +21,7 @@ def get_config() -> c.ExperimentConfig:
           datasets=(c.DatasetSpec(name="droid", data_dir="data/droid"),),
           image_key="wrist_image_left",
           success_only=True,
+          filter_idle=True,  # the still steps at the start and end of each teleoperated episode
           **RELEASED_DATA,
           batch_size=256,
           shuffle_buffer=100_000,
