@@ -113,11 +113,15 @@ class Entry(NamedTuple):
   first_record: int = 0
 
 
-def episode_dataset(builder, entries: list[Entry], fields: Fields, *, deterministic: bool = True):
+def episode_dataset(builder, entries: list[Entry], fields: Fields, *, deterministic: bool = True,
+                    parse=None, files_at_once: int = 1, readers: int = 1):
   """tf.data of (epoch, slot, record, episode) over the `entries`, in their order.
 
   Unreadable records (corrupt or truncated tfrecords, undecodable protos) are dropped; a corrupt
-  record ends its file, since tfrecords cannot resynchronize.
+  record ends its file, since tfrecords cannot resynchronize. `parse` (a `parser`) is traced
+  once and shared by every dataset that is given it; without it, each builds its own.
+  files_at_once > 1 opens that many entries at once and takes their records in turn (a fixed
+  order), `readers` of them read in parallel.
   """
   tf = import_tf()
   take = lambda f: f.take if f.take >= 0 else f.examples_in_shard - f.skip
@@ -133,18 +137,20 @@ def episode_dataset(builder, entries: list[Entry], fields: Fields, *, determinis
 
   ds = tf.data.Dataset.from_tensor_slices(tuple(tf.constant(c, tf.string if i == 2 else tf.int64)
                                                 for i, c in enumerate(columns)))
-  parse = _parser(builder.info.features, fields)
-  ds = ds.flat_map(read).map(lambda e, k, r, x: (e, k, r, parse(x)), deterministic=deterministic,
+  parse = parse or parser(builder, fields)
+  ds = ds.flat_map(read) if files_at_once == 1 else ds.interleave(
+      read, cycle_length=files_at_once, num_parallel_calls=readers, deterministic=True)
+  ds = ds.map(lambda e, k, r, x: (e, k, r, parse(x)), deterministic=deterministic,
                              num_parallel_calls=tf.data.AUTOTUNE)
   return ds.ignore_errors().prefetch(2)
 
 
-def _parser(features, fields: Fields):
-  """serialized episode -> the internal layout (tf tensors)."""
+def parser(builder, fields: Fields):
+  """A tf.function: serialized episode -> the internal layout (tf tensors)."""
   tf = import_tf()
   import tensorflow_datasets as tfds
 
-  subset = _subset(features, fields)
+  subset = _subset(builder.info.features, fields)
   mask_feature = subset["steps"].feature["observation"]["object_masks"] if fields.num_objects else None
   decoders = {"steps": tfds.decode.SkipDecoding()}  # stacked [T, ...] tensors, images as bytes
 
@@ -166,7 +172,7 @@ def _parser(features, fields: Fields):
         masks = mask_feature.decode_batch_example(masks)
       out["masks"] = tf.cast(tf.not_equal(masks, 0), tf.uint8)  # any dtype, any "on" value -> 1
     return out
-  return parse
+  return tf.function(parse, input_signature=[tf.TensorSpec([], tf.string)])
 
 
 def _subset(features, fields: Fields):
@@ -215,6 +221,7 @@ class EpisodeReader:
     self.builder, self.files, self.fields, self.counts = builder, files, fields, counts
     self.key, self.shuffle, self.repeat, self.deterministic = key, shuffle, repeat, deterministic
     self.epochs_per_read = max(1, -(-512 // len(files))) if repeat else 1
+    self.parse = parser(builder, fields)
 
   def order(self, epoch: int) -> np.ndarray:
     """slot -> index into `files` for one epoch."""
@@ -228,7 +235,7 @@ class EpisodeReader:
     while True:
       epochs = range(first.epoch, first.epoch + self.epochs_per_read)
       ds = episode_dataset(self.builder, self._entries(epochs, first), self.fields,
-                           deterministic=self.deterministic)
+                           deterministic=self.deterministic, parse=self.parse)
       for e, k, r, ep in ds.as_numpy_iterator():
         for closed in range(open_epoch, int(e)):
           self._close(closed, start)

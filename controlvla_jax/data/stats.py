@@ -4,8 +4,9 @@ Actions are taken exactly as the model is trained on them (every non-padded acti
 window, in cfg.data.action_space, after the same episode checks and idle trimming) and proprio as
 the model sees the current frame (the last of each window's T_o frames, so each decision step
 counts once). Only poses, grippers, actions and metadata are parsed: no camera feature is read
-from a record, let alone decoded. Files are read in parallel (one task per file, merged in file
-order, so the result does not depend on the thread schedule). Mean and std are exact over any
+from a record, let alone decoded. Files are read in parallel (`workers` of TensorFlow's threads
+over up to WAVE open files), and each file's rows are merged in file order, so the result depends neither on the thread
+schedule nor on the number of workers. Mean and std are exact over any
 amount of data; the 1st/99th percentiles are exact up to `reservoir` rows and come from a
 uniform sample beyond that (DROID has ~27M steps x 16 actions).
 """
@@ -19,9 +20,10 @@ import os
 import numpy as np
 from tqdm.auto import tqdm
 
-from controlvla_jax.data import droid, normalize, parallel, pipeline, rlds, stages, summary
+from controlvla_jax.data import droid, normalize, pipeline, rlds, stages, summary
 
 LOW_DIM = rlds.Fields(camera=None, num_objects=0)
+WAVE = 32  # files opened at once (one tf.data iterator per wave)
 DEGENERATE = 1e-6  # a dimension whose range is this small is passed through, not normalized
 
 
@@ -99,54 +101,58 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
     embed_fn: accepted so call sites can pass the pipeline's arguments; statistics use no text.
     process_index, process_count: statistics of one host's share (default: all the data).
     progress: show a tqdm bar over episodes.
-    workers: files read at once (default: cfg.data.workers, else one per CPU core).
+    workers: files read in parallel (default: cfg.data.workers, else one per CPU core).
   """
   del embed_fn
   pipeline.check_config(cfg)
-  tasks, summaries = _tasks(cfg, process_index, process_count)
-  seed, dims = cfg.data.seed, (cfg.model.action_dim, cfg.model.proprio_dim)
-  acts, prop = (Accumulator(d, seed=seed + i) for i, d in enumerate(dims))
+  datasets = [_open(cfg, spec, process_index, process_count)
+              for spec in map(pipeline._as_spec, cfg.data.datasets)]
+  dims = (cfg.model.action_dim, cfg.model.proprio_dim)
+  total = [Accumulator(d, seed=cfg.data.seed + i) for i, d in enumerate(dims)]
   workers = workers or cfg.data.workers or os.cpu_count() or 1
-  with tqdm(total=sum(s.expected for s in summaries), unit="episode", disable=not progress,
-            desc="norm stats") as bar:
-    for (_, _, _, n), (a, p) in parallel.parallel_map(_part(cfg, dims), tasks, workers=workers,
-                                                      depth=workers):
-      acts.merge(a)
-      prop.merge(p)
-      bar.update(min(n, bar.total - bar.n))
-  for counts in summaries:
-    counts.end_pass(0)
-  return normalize.NormStats(acts.stats(), prop.stats(), cfg.data.action_space,
+  with tqdm(total=sum(counts.expected for *_, counts in datasets), unit="episode",
+            disable=not progress, desc="norm stats") as bar:
+    for builder, files, counts in datasets:
+      stage = stages.EpisodeStage(cfg, counts, (cfg.data.seed, 0, 0), train=False)
+      parse = rlds.parser(builder, LOW_DIM)
+      for start in range(0, len(files), WAVE):
+        for part in _wave(builder, parse, stage, files[start:start + WAVE], start, workers, dims,
+                          bar):
+          for acc, more in zip(total, part, strict=True):
+            acc.merge(more)
+      counts.end_pass(0)
+  return normalize.NormStats(total[0].stats(), total[1].stats(), cfg.data.action_space,
                              cfg.data.normalization)
 
 
-def _tasks(cfg, process_index: int, process_count: int):
-  """One (builder, file instruction, Summary, episodes) per file of every dataset; Summaries."""
-  tasks, summaries = [], []
-  for spec in (pipeline._as_spec(s) for s in cfg.data.datasets):
-    builder = rlds.open_builder(spec.name, spec.data_dir)
-    droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key, 0)
-    files, n = rlds.host_files(builder, spec.split, process_index, process_count)
-    counts = summary.Summary(spec.name, n)
-    summaries.append(counts)
-    tasks += [(builder, f, counts, f.take if f.take >= 0 else f.examples_in_shard - f.skip)
-              for f in files]
-  return tasks, summaries
+def _open(cfg, spec, process_index: int, process_count: int):
+  """(builder, this host's file instructions, Summary) of one dataset."""
+  builder = rlds.open_builder(spec.name, spec.data_dir)
+  droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key, 0)
+  files, n = rlds.host_files(builder, spec.split, process_index, process_count)
+  return builder, files, summary.Summary(spec.name, n)
 
 
-def _part(cfg, dims: tuple[int, int]):
-  """task -> (action, proprio) Accumulators of one file's episodes."""
-  def part(task):
-    builder, file, counts, _ = task
-    stage = stages.EpisodeStage(cfg, counts, (cfg.data.seed, 0, 0), train=False)
-    key = int.from_bytes(hashlib.sha256(file.filename.encode()).digest()[:8], "little")
-    acts, prop = (Accumulator(d, seed=key + i) for i, d in enumerate(dims))
-    for *_, ep in rlds.episode_dataset(builder, [rlds.Entry(0, 0, file)], LOW_DIM).as_numpy_iterator():
-      w = stage(rlds.Location(0, 0, 0), ep)
-      acts.add(w["actions"][~w["action_is_pad"]])
-      prop.add(w["proprio"][:, -1])
-    return acts, prop
-  return part
+def _wave(builder, parse, stage, wave: list, start: int, workers: int, dims, bar) -> list:
+  """[(action, proprio) Accumulators] of the files of a wave (the first one is file `start`),
+  opened at once and read by `workers` threads, in file order: each file's rows in record
+  order, seeded by its name, so neither the waves nor the thread schedule change the result."""
+  parts = {k: [Accumulator(d, seed=_seed(f.filename) + i) for i, d in enumerate(dims)]
+           for k, f in enumerate(wave, start)}
+  entries = [rlds.Entry(0, k, f) for k, f in enumerate(wave, start)]
+  records = rlds.episode_dataset(builder, entries, LOW_DIM, parse=parse, files_at_once=len(wave),
+                                 readers=workers)
+  for _, k, _, ep in records.as_numpy_iterator():
+    w = stage(rlds.Location(0, 0, 0), ep)
+    acts, prop = parts[int(k)]
+    acts.add(w["actions"][~w["action_is_pad"]])
+    prop.add(w["proprio"][:, -1])
+    bar.update(min(1, bar.total - bar.n))
+  return [parts[k] for k in sorted(parts)]
+
+
+def _seed(name: str) -> int:
+  return int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")
 
 
 def degenerate_dims(stats: normalize.NormStats, eps: float = DEGENERATE) -> list[str]:
