@@ -64,8 +64,8 @@ def observation(metadata: dict, seed: int) -> dict:
 
 
 def client_run(url: str, token: str | None, requests: int,
-               seed: int) -> tuple[list[float], list[str], list[int]]:
-  """One client's round-trip latencies (ms), error messages and the batch of each reply."""
+               seed: int) -> tuple[list[float], list[str], list[tuple[int, float]]]:
+  """One client's round-trip latencies (ms), error messages and (batch, infer_ms) per reply."""
   latencies, errors, batches = [], [], []
   with PolicyClient(url, token=token, timeout=60) as client:
     obs = observation(client.metadata, seed)
@@ -76,7 +76,7 @@ def client_run(url: str, token: str | None, requests: int,
         reply = client.infer(obs, seed=seed * requests + i)
         if reply["actions"].shape != expected_shape:
           errors.append(f"wrong action shape {reply['actions'].shape}")
-        batches.append(int(reply["timing"].get("batch", 1)))
+        batches.append((int(reply["timing"].get("batch", 1)), reply["timing"]["infer_ms"]))
       except Exception as e:  # count every failure, whatever its kind
         errors.append(f"{type(e).__name__}: {e}")
       latencies.append((time.perf_counter() - start) * 1e3)
@@ -103,11 +103,14 @@ def main() -> int:
       print(f"server exit code after SIGTERM: {stop_server(proc)}")
   latencies = np.concatenate([r[0] for r in results])
   errors = [e for r in results for e in r[1]]
-  batches = [b for r in results for b in r[2]]
+  batches = np.array([b for r in results for b in r[2]]).reshape(-1, 2)
   p50, p99 = np.percentile(latencies, [50, 99])
   print(f"{args.clients} clients x {args.requests} requests: {len(errors)} errors, "
         f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {latencies.max():.1f} ms, "
-        f"{len(latencies) / wall:.0f} requests/s, {np.mean(batches):.2f} requests per policy call")
+        f"{len(latencies) / wall:.0f} requests/s, {batches[:, 0].mean():.2f} requests per policy call")
+  for size in np.unique(batches[:, 0]).astype(int):
+    ms = batches[batches[:, 0] == size, 1]
+    print(f"  replies from calls serving {size}: {len(ms)}, median infer_ms {np.median(ms):.1f}")
   for e in sorted(set(errors))[:10]:
     print("  error:", e)
   return 1 if errors else 0
