@@ -1,12 +1,17 @@
-"""Memory of a training step, without running it: XLA's buffer assignment of the compiled step.
+"""Memory of a training step without running it: what it holds, counted from the program.
 
-The train step of the paper policy with its object branch is lowered on abstract inputs (nothing
-is allocated) and compiled for the local backend; `compiled.memory_analysis()` gives the bytes
-of its arguments (state and batch), outputs, donated aliases and temporaries (activations kept
-for the backward pass, gradients, workspace). Peak = arguments + outputs - aliases + temporaries:
-what the device must hold at once. On CPU this is XLA:CPU's assignment, which fuses less than
-the GPU compiler and keeps bf16 operands next to f32 converts, so it is an upper bound there;
-benchmarks/device.sh repeats the table on the accelerator.
+Two measures of the paper policy's fine-tuning step (object branch; nothing is allocated):
+  estimate  the train state (parameters, AdamW mu/nu and the EMA, from jax.eval_shape), the batch,
+            the gradients (and the accumulator with grad_accum), the activations the backward pass
+            keeps (jax's saved_residuals of the loss at the micro-batch size: the outputs of
+            operations, not the parameters or the batch, which are counted already), and, with
+            remat, one layer's activations recomputed at a time. This follows the program JAX
+            hands to XLA, so it holds on any backend.
+  compiled  XLA's buffer assignment of the compiled step on this backend (arguments + outputs -
+            donated aliases + temporaries). On XLA:CPU it tracks the estimate without remat, but
+            its scheduler does not exploit rematerialization (a remat'd MLP stack compiled for CPU
+            holds more temporaries, not fewer, measured here): the remat rows rest on the estimate,
+            and benchmarks/device.sh compiles the same steps for the GPU.
 
   python -m controlvla_jax.bench.memory_table --json benchmarks/memory_table.json
 """
@@ -22,9 +27,10 @@ import sys
 import time
 
 import jax
+from flax import nnx
 
 from controlvla_jax import config as config_lib
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, keys
 from controlvla_jax.training import sharding, state as state_lib, step as step_lib
 
 MODES = ("full", "branch_denoiser", "branch")
@@ -60,6 +66,51 @@ def compiled_step(cfg):
   return step_lib.jit_train_step(cfg, setup).lower(state, batch).compile(), state
 
 
+def _bytes(tree) -> int:
+  return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
+
+
+def residual_bytes(cfg, setup, state, micro: int) -> int:
+  """Bytes of the activations the backward pass of one micro-batch keeps (operation outputs;
+  the trainable parameters, frozen parameters and batch they also keep are counted elsewhere)."""
+  from jax._src.ad_checkpoint import saved_residuals  # jax.ad_checkpoint prints it only
+
+  batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cfg.model.fake_batch(micro))
+  found = []
+
+  def outer(frozen, trainable, batch):
+    k = keys.per_sample(jax.random.key(0), micro)
+    loss = lambda tr: nnx.merge(setup.graphdef, tr, frozen).compute_loss(batch, k)
+    found.extend(saved_residuals(loss, trainable))
+    return 0
+
+  jax.eval_shape(outer, state.frozen, state.trainable, batch)
+  return sum(a.size * a.dtype.itemsize for a, why in found if why.startswith("output of"))
+
+
+def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dict:
+  """The program's own count (module docstring), per part."""
+  cfg = experiment(v, batch, model)
+  setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
+  state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
+  micro = batch // v.accum
+  residuals = residual_bytes(cfg, setup, state, micro)
+  workspace = 0
+  if v.remat != "none":  # one layer recomputed at a time: the no-remat activations per layer
+    plain = experiment(dataclasses.replace(v, remat="none"), batch, model)
+    full = residual_bytes(plain, state_lib.build(plain, "finetune", sharding.make_mesh(1)), state,
+                          micro)
+    layers = plain.model.denoiser.depth + (plain.model.vision.depth if v.mode == "full" else 0)
+    workspace = full // layers
+  grads = _bytes(state.trainable) * (2 if v.accum > 1 else 1)
+  batch_bytes = _bytes(cfg.model.fake_batch(batch))
+  parts = {"state_bytes": _bytes(state), "trainable_bytes": _bytes(state.trainable),
+           "optimizer_bytes": _bytes(state.opt_state), "batch_bytes": batch_bytes,
+           "gradient_bytes": grads, "residual_bytes": residuals, "workspace_bytes": workspace}
+  return {**dataclasses.asdict(v), "batch": batch, **parts,
+          "estimate_bytes": parts["state_bytes"] + batch_bytes + grads + residuals + workspace}
+
+
 def measure(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dict:
   start = time.perf_counter()
   compiled, state = compiled_step(experiment(v, batch, model))
@@ -87,14 +138,18 @@ def fits(peak_bytes: float) -> str:
   return f"> {CARDS_GB[-1]} GB"
 
 
-def table(rows: list[dict]) -> str:
-  lines = ["| mode | compute | remat | accum | state | temporaries | peak | fits |",
-           "|---|---|---|---|---|---|---|---|"]
+def table(rows: list[dict], compiled: dict | None = None) -> str:
+  """Markdown: one row per variant; `compiled` maps Variant names to XLA's peak bytes."""
+  compiled = compiled or {}
+  lines = ["| mode | compute | remat | accum | state | activations kept | estimate | XLA:CPU compiled "
+           "| fits |", "|---|---|---|---|---|---|---|---|---|"]
   gb = lambda x: f"{x / 1e9:.1f} GB"
   for r in rows:
+    name = Variant(r["mode"], r["dtype"], r["remat"], r["accum"]).name
+    xla = gb(compiled[name]) if name in compiled else "-"
     lines.append(f"| {r['mode']} | {r['dtype']} | {r['remat']} | {r['accum']} | "
-                 f"{gb(r['state_bytes'])} | {gb(r['temp_bytes'])} | {gb(r['peak_bytes'])} | "
-                 f"{fits(r['peak_bytes'])} |")
+                 f"{gb(r['state_bytes'])} | {gb(r['residual_bytes'])} | "
+                 f"{gb(r['estimate_bytes'])} | {xla} | {fits(r['estimate_bytes'])} |")
   return "\n".join(lines)
 
 
@@ -106,16 +161,26 @@ def main(argv=None) -> int:
   parser.add_argument("--remats", nargs="+", default=["none", "full"])
   parser.add_argument("--accums", nargs="+", type=int, default=[1, 4])
   parser.add_argument("--modes", nargs="+", default=list(MODES))
+  parser.add_argument("--compile", nargs="*", default=["full,float32,none,1", "full,bfloat16,none,1",
+                                                       "branch,float32,none,1"],
+                      help="variants (mode,dtype,remat,accum) also compiled for XLA's own count")
   args = parser.parse_args(argv)
-  rows = []
+  rows, compiled = [], []
+  save = lambda: pathlib.Path(args.json).write_text(json.dumps(
+      {"batch": args.batch, "rows": rows, "compiled": compiled}, indent=1) + "\n")
   for v in variants(args.dtypes, args.remats, args.accums):
-    if v.mode not in args.modes:
-      continue
-    rows.append(measure(v, args.batch))
-    print(f"{v.name}: peak {rows[-1]['peak_bytes'] / 1e9:.2f} GB "
-          f"(compile {rows[-1]['compile_s']:.0f} s)", file=sys.stderr, flush=True)
-    pathlib.Path(args.json).write_text(json.dumps({"batch": args.batch, "rows": rows}, indent=1))
-  print(table(rows))
+    if v.mode in args.modes:
+      rows.append(estimate(v, args.batch))
+      print(f"{v.name}: estimate {rows[-1]['estimate_bytes'] / 1e9:.2f} GB", file=sys.stderr, flush=True)
+      save()
+  for spec in args.compile:
+    mode, dtype, remat, accum = spec.split(",")
+    compiled.append(measure(Variant(mode, dtype, remat, int(accum)), args.batch))
+    print(f"{spec}: compiled {compiled[-1]['peak_bytes'] / 1e9:.2f} GB "
+          f"(compile {compiled[-1]['compile_s']:.0f} s)", file=sys.stderr, flush=True)
+    save()
+  names = {Variant(c["mode"], c["dtype"], c["remat"], c["accum"]).name: c["peak_bytes"] for c in compiled}
+  print(table(rows, names))
   return 0
 
 

@@ -37,7 +37,21 @@ def machine() -> dict:
     pass
   import os
   return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
-          "backend": jax.default_backend(), "devices": len(jax.devices())}
+          "backend": jax.default_backend(), "devices": len(jax.devices()), **lscpu()}
+
+
+def lscpu() -> dict:
+  """`lscpu`'s model name and the flags that decide bf16 speed (avx512_bf16, amx_bf16)."""
+  import subprocess
+
+  try:
+    text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+  except (OSError, subprocess.SubprocessError):
+    return {}
+  fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+  flags = fields.get("Flags", "").split()
+  return {"lscpu_model": fields.get("Model name", "").strip(),
+          "lscpu_flags": [f for f in ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]}
 
 
 def _wants(opts: Options, group: str) -> bool:

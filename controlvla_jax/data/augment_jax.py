@@ -124,7 +124,12 @@ def colour(x_BxTxSxSx3: jax.Array, p: Params) -> jax.Array:
   """The colour jitter of warped frames (uint8 levels as float32) -> uint8."""
   gain, blend = colour_map(p)
   grey_BxT = x_BxTxSxSx3.mean((2, 3)) @ _GREY
-  y = jnp.einsum("btijc,bdc->btijd", x_BxTxSxSx3, gain)
+  # a 3x3 map per window as three multiply-adds per pixel: one elementwise pass, where a
+  # batched [S*S, 3] x [3, 3] matmul was 3x slower on XLA:CPU
+  g = gain[:, None, None, None]  # [B, 1, 1, 1, 3, 3]
+  x = x_BxTxSxSx3
+  y = jnp.stack([x[..., 0] * g[..., d, 0] + x[..., 1] * g[..., d, 1] + x[..., 2] * g[..., d, 2]
+                 for d in range(3)], -1)
   y = y + (blend[:, None] * grey_BxT)[:, :, None, None, None]
   return jnp.clip(jnp.round(y), 0, 255).astype(jnp.uint8)
 
