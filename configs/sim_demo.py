@@ -1,4 +1,4 @@
-"""The README's main job: the whole path at toy scale on CPU, in about 15 minutes.
+"""The README's main job: the whole path at toy scale on CPU, in about half an hour.
 
 Collects scripted demos of three Meta-World tasks (pre-training) and of one held-out task (10
 few-shot demos with ground-truth masks), pre-trains the simulation policy, fine-tunes ControlVLA (in
