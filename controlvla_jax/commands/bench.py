@@ -24,30 +24,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "(default: the reference numbers quoted in BENCHMARKS.md)")
   parser.add_argument("--device", action="store_true",
                       help="the accelerator figures (bench/device.py): bf16 training MFU, peak "
-                           "memory, batch-1 chunk and server latency")
+                           "memory, batch-1 chunk and server latency; the default where JAX "
+                           "finds an accelerator")
   parser.add_argument("--budget-s", type=float, default=500.0,
                       help="with --device: figures that would start later are skipped")
   parser.add_argument("--device-size", default="paper", choices=["tiny", "paper"],
                       help="with --device: the model (tiny: a smoke run on any backend)")
   parser.add_argument("--device-batch", type=int, default=64, help="with --device: batch size")
-  parser.add_argument("--json", default="benchmarks/bench_cpu.json",
-                      help="where to write the results (default: benchmarks/bench_cpu.json)")
+  parser.add_argument("--json", default=None,
+                      help="where to write the results (default: benchmarks/bench_cpu.json, or "
+                           "benchmarks/bench_gpu.json for the accelerator figures)")
 
 
 def run(args: argparse.Namespace) -> int:
   import sys
 
+  import jax
+
   from controlvla_jax.bench import report, suite
 
   log = lambda msg: print(msg, file=sys.stderr, flush=True)
-  if args.device:
+  if args.device or jax.default_backend() != "cpu":
     from controlvla_jax.bench import device
 
+    path = args.json or "benchmarks/bench_gpu.json"
     results = device.run(args.budget_s, log=log, size=args.device_size, batch=args.device_batch)
-    report.write_json(results, args.json)
+    report.write_json(results, path)
     print(device.table(results))
-    print(f"results in {args.json}")
+    print(f"results in {path}")
     return 0
+  args.json = args.json or "benchmarks/bench_cpu.json"
   opts = suite.Options(quick=args.quick, repeats=args.repeats, only=tuple(args.only),
                        reference_python=args.reference_python, log=log)
   results = suite.run(opts)
