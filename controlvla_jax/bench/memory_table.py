@@ -4,9 +4,10 @@ Two measures of the paper policy's fine-tuning step (object branch; nothing is a
   estimate  the train state (parameters, AdamW mu/nu and the EMA, from jax.eval_shape), the batch,
             the gradients (and the accumulator with grad_accum), the activations the backward pass
             keeps (jax's saved_residuals of the loss at the micro-batch size: the outputs of
-            operations, not the parameters or the batch, which are counted already), and, with
-            remat, one layer's activations recomputed at a time. This follows the program JAX
-            hands to XLA, so it holds on any backend.
+            operations, not the parameters or the batch, which are counted already), and one
+            layer's activations as the transient of running a layer (a frozen ViT's forward, a
+            remat'd layer's recomputation). This follows the program JAX hands to XLA, so it
+            holds on any backend.
   compiled  XLA's buffer assignment of the compiled step on this backend (arguments + outputs -
             donated aliases + temporaries). On XLA:CPU it tracks the estimate without remat, but
             its scheduler does not exploit rematerialization (a remat'd MLP stack compiled for CPU
@@ -88,20 +89,27 @@ def residual_bytes(cfg, setup, state, micro: int) -> int:
   return sum(a.size * a.dtype.itemsize for a, why in found if why.startswith("output of"))
 
 
-def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dict:
-  """The program's own count (module docstring), per part."""
+def layer_bytes(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> int:
+  """One layer's activations at `batch` (v's dtype): what the backward keeps of the whole policy
+  trained in full without remat, per ViT block and decoder layer. The transient of running one
+  layer: a frozen ViT's forward, a remat'd layer's recomputation, a layer's gradient buffers."""
+  plain = experiment(Variant("full", v.dtype), batch, model)
+  setup = state_lib.build(plain, "finetune", sharding.make_mesh(1))
+  state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(plain, setup)))
+  return residual_bytes(plain, setup, state, batch) // (plain.model.denoiser.depth
+                                                        + plain.model.vision.depth)
+
+
+def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None,
+             workspace: int | None = None) -> dict:
+  """The program's own count (module docstring), per part; `workspace` is layer_bytes at the
+  micro-batch (computed when not given)."""
   cfg = experiment(v, batch, model)
   setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
   state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
   micro = batch // v.accum
   residuals = residual_bytes(cfg, setup, state, micro)
-  workspace = 0
-  if v.remat != "none":  # one layer recomputed at a time: the no-remat activations per layer
-    plain = experiment(dataclasses.replace(v, remat="none"), batch, model)
-    full = residual_bytes(plain, state_lib.build(plain, "finetune", sharding.make_mesh(1)), state,
-                          micro)
-    layers = plain.model.denoiser.depth + (plain.model.vision.depth if v.mode == "full" else 0)
-    workspace = full // layers
+  workspace = layer_bytes(v, micro, model) if workspace is None else workspace
   grads = _bytes(state.trainable) * (2 if v.accum > 1 else 1)
   batch_bytes = _bytes(cfg.model.fake_batch(batch))
   parts = {"state_bytes": _bytes(state), "trainable_bytes": _bytes(state.trainable),
@@ -165,12 +173,15 @@ def main(argv=None) -> int:
                                                        "branch,float32,none,1"],
                       help="variants (mode,dtype,remat,accum) also compiled for XLA's own count")
   args = parser.parse_args(argv)
-  rows, compiled = [], []
+  rows, compiled, layers = [], [], {}
   save = lambda: pathlib.Path(args.json).write_text(json.dumps(
       {"batch": args.batch, "rows": rows, "compiled": compiled}, indent=1) + "\n")
   for v in variants(args.dtypes, args.remats, args.accums):
     if v.mode in args.modes:
-      rows.append(estimate(v, args.batch))
+      key = (v.dtype, args.batch // v.accum)
+      if key not in layers:
+        layers[key] = layer_bytes(v, key[1])
+      rows.append(estimate(v, args.batch, workspace=layers[key]))
       print(f"{v.name}: estimate {rows[-1]['estimate_bytes'] / 1e9:.2f} GB", file=sys.stderr, flush=True)
       save()
   for spec in args.compile:

@@ -21,7 +21,8 @@ def test_memory_estimate_parts_and_levers():
   assert base["estimate_bytes"] == sum(base[k] for k in parts)
   assert base["gradient_bytes"] == base["trainable_bytes"]
   remat = mt.estimate(mt.Variant("full", "float32", remat="full"), 16, small)
-  assert remat["residual_bytes"] < 0.8 * base["residual_bytes"] and remat["workspace_bytes"] > 0
+  assert remat["residual_bytes"] < 0.8 * base["residual_bytes"]
+  assert remat["workspace_bytes"] == base["workspace_bytes"] > 0  # one layer, at the same batch
   accum = mt.estimate(mt.Variant("full", "float32", accum=4), 16, small)
   assert accum["residual_bytes"] < 0.5 * base["residual_bytes"]
   assert accum["gradient_bytes"] == 2 * base["trainable_bytes"]  # the accumulator
