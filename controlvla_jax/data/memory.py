@@ -192,17 +192,17 @@ class Feeder:
   """
 
   def __init__(self, cfg, store: Store, mesh: jax.sharding.Mesh):
-    from controlvla_jax.training import sharding
+    from controlvla_jax import mesh as mesh_lib
 
     self.cfg, self.store = cfg, store
     self.batch = cfg.data.batch_size
-    self.replicated = sharding.replicated(mesh)
+    self.replicated = mesh_lib.replicated(mesh)
     self.on_device = store.frame_bytes <= cfg.data.in_memory_device_bytes
     place = lambda x: None if x is None else jax.device_put(x, self.replicated)
     self.tables = (place(store.frames), place(store.mask_bits)) if self.on_device else None
     self._orders: dict[int, np.ndarray] = {}
     self._assemble = jax.jit(functools.partial(_assemble, _augment_options(cfg), store.mask_width),
-                             out_shardings=sharding.batch_sharding(mesh))
+                             out_shardings=mesh_lib.batch_sharding(mesh))
 
   def order(self, epoch: int) -> np.ndarray:
     """The windows of one epoch, in its seeded order."""
@@ -287,11 +287,11 @@ def _assemble(opts: _AugmentOptions, mask_width, frames_FxSxSx3, bits, ids_BxT, 
 
 def batches(cfg, stats, embed_fn) -> Callable[[int], Iterator[types.Batch]]:
   """The trainer's data source for `data.in_memory`: start step -> global batches."""
-  from controlvla_jax.training import sharding
+  from controlvla_jax import mesh as mesh_lib
 
   def make(start: int) -> Iterator[types.Batch]:
     store = load(cfg, stats, embed_fn)
-    feeder = Feeder(cfg, store, sharding.make_mesh(cfg.train.fsdp))
+    feeder = Feeder(cfg, store, mesh_lib.make_mesh(cfg.train.fsdp))
     if jax.process_index() == 0:
       print(f"in memory: {store.counts.get('used', 0)} episodes ({dict(store.counts)}), "
             f"{store.num_windows} windows, {store.frame_bytes / 2**20:.0f} MB of frames on the "

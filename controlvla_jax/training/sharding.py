@@ -10,19 +10,10 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-DATA, FSDP = "data", "fsdp"
-BATCH_AXES = (DATA, FSDP)  # the batch is split over every device
-
-
-def make_mesh(fsdp: int = 1, devices=None) -> Mesh:
-  """A (data, fsdp) mesh over all devices (of every process); fsdp must divide the count."""
-  devices = jax.devices() if devices is None else devices
-  if len(devices) % fsdp:
-    raise ValueError(f"fsdp={fsdp} does not divide the {len(devices)} devices")
-  shape = (len(devices) // fsdp, fsdp)
-  return jax.make_mesh(shape, (DATA, FSDP), axis_types=(AxisType.Auto,) * 2, devices=devices)
+# The mesh itself lives one level down, so the input pipeline can lay batches out on it too.
+from controlvla_jax.mesh import BATCH_AXES, DATA, FSDP, batch_sharding, make_mesh, replicated  # noqa: F401
 
 
 def leaf_spec(shape: tuple[int, ...], fsdp_size: int, min_size: int) -> P:
@@ -43,14 +34,6 @@ def param_sharding(abstract_tree, mesh: Mesh, min_size: int = 2**16):
   fsdp_size = mesh.shape[FSDP]
   return jax.tree.map(
       lambda x: NamedSharding(mesh, leaf_spec(tuple(x.shape), fsdp_size, min_size)), abstract_tree)
-
-
-def batch_sharding(mesh: Mesh) -> NamedSharding:
-  return NamedSharding(mesh, P(BATCH_AXES))
-
-
-def replicated(mesh: Mesh) -> NamedSharding:
-  return NamedSharding(mesh, P())
 
 
 def per_device_bytes(tree) -> int:
