@@ -45,7 +45,9 @@ def scene(r: np.random.Generator, steps: int, index: int, num_objects: int) -> d
          "cartesian_position": pose, "gripper_position": grip}
   if num_objects:
     obs["object_masks"] = masks
-  return {"steps": {"observation": obs, "action": np.concatenate([pose, grip], 1),
+  target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
+  return {"steps": {"observation": obs, "action": np.concatenate([target, grip], 1),
+                    "action_dict": {"cartesian_position": target, "gripper_position": grip},
                     "language_instruction": f"put object {index % 4} in the bin"},
           "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
 

@@ -6,7 +6,9 @@
 The dataset has DROID's full schema: three 180x320 JPEG cameras per step (textured frames, JPEG
 sizes like a real scene's), poses, actions and action_dict, in `--shards` tfrecord files; it is
 written once and reused, so runs before and after a change read the same bytes. Prints one JSON
-line: the wall time of each repeat, the CPU model, the core count and the load average.
+line: the wall and CPU (all threads) seconds of each repeat in this process (the first one also
+starts TensorFlow and may find the files out of the page cache), the CPU model, the core count
+and the load average.
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def main() -> None:
   parser.add_argument("--episodes", type=int, default=200)
   parser.add_argument("--steps", type=int, default=60)
   parser.add_argument("--shards", type=int, default=8)
-  parser.add_argument("--repeats", type=int, default=2)
+  parser.add_argument("--repeats", type=int, default=3)
   args = parser.parse_args()
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
   written = ensure_dataset(args.data_dir, args.episodes, args.steps, args.shards)
@@ -81,13 +83,15 @@ def main() -> None:
 
   cfg = config.ExperimentConfig(data=config.DataConfig(
       datasets=(config.DatasetSpec(NAME, args.data_dir),), action_space="relative_10d"))
-  walls, loads = [], []
+  walls, cpus, loads = [], [], []
   for _ in range(args.repeats):
     loads.append(os.getloadavg()[0])
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     got = stats.compute_stats(cfg, progress=False)
     walls.append(time.perf_counter() - start)
-  print(json.dumps({"stats_s": [round(w, 2) for w in walls], "episodes": args.episodes,
+    cpus.append(time.process_time() - cpu)
+  print(json.dumps({"stats_s": [round(w, 2) for w in walls],
+                    "cpu_s": [round(c, 2) for c in cpus], "episodes": args.episodes,
                     "steps": args.steps, "shards": args.shards, "actions": got.actions.count,
                     "write_s": round(written, 1), "cpu": cpu_model(), "cores": os.cpu_count(),
                     "load_avg_1min_before": [round(x, 2) for x in loads]}))

@@ -28,9 +28,11 @@ def episode(r: np.random.Generator, steps: int, index: int) -> dict:
     img = base + shift + r.normal(0, 6, CAMERA)
     frames.append(np.clip(img, 0, 255).astype(np.uint8))
   pose = np.cumsum(r.normal(0, 0.01, (steps, 6)), 0)
+  target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
   steps_d = {"observation": {"wrist_image_left": np.stack(frames), "cartesian_position": pose,
                              "gripper_position": r.uniform(0, 1, (steps, 1))},
-             "action": np.concatenate([pose, r.uniform(0, 1, (steps, 1))], 1),
+             "action": np.concatenate([target, r.uniform(0, 1, (steps, 1))], 1),
+             "action_dict": {"cartesian_position": target},
              "language_instruction": "put the marker in the cup"}
   return {"steps": steps_d, "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
 
@@ -55,14 +57,14 @@ def samples_per_s(model: PolicyConfig, data_dir: str, batch: int, batches: int) 
   from controlvla_jax.serving.policy import hash_embedder, identity_norm_stats
 
   cfg = experiment(model, data_dir, batch)
-  ds = pipeline.make_dataset(cfg, identity_norm_stats(cfg.model), hash_embedder(model.text_dim),
-                             train=True, process_index=0, process_count=1)
-  for _ in range(2):
-    next(ds)
-  start = time.perf_counter()
-  for _ in range(batches):
-    b = next(ds)
-  wall = time.perf_counter() - start
+  with pipeline.make_dataset(cfg, identity_norm_stats(cfg.model), hash_embedder(model.text_dim),
+                             train=True, process_index=0, process_count=1) as ds:
+    for _ in range(2):
+      next(ds)
+    start = time.perf_counter()
+    for _ in range(batches):
+      b = next(ds)
+    wall = time.perf_counter() - start
   assert b.observation.image.shape[0] == batch
   return {"samples_per_s": batches * batch / wall, "batch": batch, "batches": batches,
           "image_size": model.vision.image_size, "camera": "x".join(map(str, CAMERA[:2]))}

@@ -65,7 +65,7 @@ class Summary:
       skipped = {k: v for k, v in sorted(c.items()) if v and k not in quiet}
       self.totals.update({k: v for k, v in c.items() if k != "windows_bad_frames"})
       detail = ", ".join(f"{k} {v}" for k, v in skipped.items())
-      of = f"{c['episodes_read']} read (resumed mid-pass)" if partial else str(self.expected)
+      of = f"{c['episodes_read']} read since the resume" if partial else str(self.expected)
       line = (f"data {self.name}{self.process} pass {self.epoch}: "
               f"{c['episodes_used']}/{of} episodes used, {c['windows']} windows; "
               f"skipped {sum(skipped.values())} episodes" + (f" ({detail})" if skipped else "")

@@ -90,6 +90,13 @@ def restore_position(batch_iter, data: dict | None, start: int) -> None:
   batch_iter.restore(hosts[me] if me < len(hosts) else hosts[0])  # a count change is refused
 
 
+def close_batches(batch_iter) -> None:
+  """Stops a batch source's threads (the pipeline's prefetch and frame workers), if it has any."""
+  close = getattr(batch_iter, "close", None)
+  if close is not None:
+    close()
+
+
 def data_item(stats_hash: str, batch_iter) -> dict:
   """A checkpoint's `data` item: the statistics' hash and every process's data position.
 
@@ -178,7 +185,7 @@ def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
   stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn, progress)
   batches = batches or pipeline_batches(cfg, stats, embed_fn)
   setup = state_lib.build(cfg, phase, sharding.make_mesh(cfg.train.fsdp))
-  mngr = checkpoints.manager(workdir, cfg.train)
+  mngr, batch_iter = checkpoints.manager(workdir, cfg.train), None
   try:  # also on interruption: the checkpoints already started are completed
     start, state, data = resume(cfg, setup, mngr, workdir, changed)
     if state is None:
@@ -195,6 +202,7 @@ def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
   finally:
     mngr.wait_until_finished()
     mngr.close()
+    close_batches(batch_iter)
   metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", f"{phase}: {workdir.name}")
   return state
 
