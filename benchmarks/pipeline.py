@@ -81,21 +81,23 @@ def machine() -> dict:
   return {"cpu": model, "cores": len(os.sched_getaffinity(0)), "cpus": os.cpu_count()}
 
 
-def measure(cfg, train: bool, batches: int) -> float:
-  """samples/s over up to `batches` batches after 3 warm-up batches (eval stops at its pass's end)."""
+def measure(cfg, train: bool, batches: int) -> tuple[float, float]:
+  """(samples/s, CPU ms per sample over all threads) over up to `batches` batches after 3
+  warm-up batches (eval stops at its pass's end)."""
   from controlvla_jax.data import normalize, pipeline
 
   d = cfg.model.action_dim
-  unit = normalize.Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d))
+  unit = normalize.Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1, -np.ones(d),
+                         np.ones(d))
   embed = lambda texts: np.stack([np.full(8, len(t), np.float32) for t in texts])
   with pipeline.make_dataset(cfg, normalize.NormStats(unit, unit), embed, train=train,
                              process_index=0, process_count=1) as it:
     for _ in range(3):
       next(it)
-    start, n = time.perf_counter(), 0
+    start, cpu, n = time.perf_counter(), time.process_time(), 0
     for b in itertools.islice(it, batches):
       n += b.actions.shape[0]
-    return n / (time.perf_counter() - start)
+    return n / (time.perf_counter() - start), 1e3 * (time.process_time() - cpu) / n
 
 
 def main() -> None:
@@ -124,16 +126,19 @@ def main() -> None:
     for size in args.sizes:
       for mode, train, objects, det in modes:
         load = os.getloadavg()[0]
-        rate = measure(experiment(tmp, size, args.batch, objects, det), train, args.batches)
+        rate, cpu_ms = measure(experiment(tmp, size, args.batch, objects, det), train, args.batches)
         rows.append({"image_size": size, "mode": mode, "samples_per_s": round(rate, 1),
-                     "batch": args.batch, "load_avg_1min_before": round(load, 2)})
-        print(f"{size:>5}  {mode:<12} {rate:8.1f} samples/s   (load {load:.2f})", flush=True)
+                     "cpu_ms_per_sample": round(cpu_ms, 2), "batch": args.batch,
+                     "load_avg_1min_before": round(load, 2)})
+        print(f"{size:>5}  {mode:<12} {rate:8.1f} samples/s  {cpu_ms:5.2f} CPU ms/sample  "
+              f"(load {load:.2f})", flush=True)
   result = {**machine(), "camera": "x".join(map(str, CAMERA[:2])),
             "dataset": {"episodes": args.episodes, "steps": args.steps, "write_s": round(write_s, 1)},
             "rows": rows}
-  print("\n| image size | mode | samples/s |\n| --- | --- | --- |")
+  print("\n| image size | mode | samples/s | CPU ms/sample |\n| --- | --- | --- | --- |")
   for row in rows:
-    print(f"| {row['image_size']} | {row['mode']} | {row['samples_per_s']} |")
+    print(f"| {row['image_size']} | {row['mode']} | {row['samples_per_s']} | "
+          f"{row['cpu_ms_per_sample']} |")
   pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
   pathlib.Path(args.out).write_text(json.dumps(result, indent=1))
 

@@ -13,8 +13,6 @@ still moves the position, so a resume draws exactly what an uninterrupted run dr
 
 from __future__ import annotations
 
-import copy
-
 from controlvla_jax.errors import UserError
 
 FORMAT = 1
@@ -69,5 +67,10 @@ def resume(saved: dict, ids: list[str], process_index: int, process_count: int) 
   out["index"] = int(saved["index"])
   for i in ids:
     if i in saved["sources"]:
-      out["sources"][i] = copy.deepcopy(saved["sources"][i])
+      out["sources"][i] = dict(saved["sources"][i])
   return out
+
+
+def copy(position: dict) -> dict:
+  """A copy that later `advance`s of the original leave alone."""
+  return {**position, "sources": {k: dict(v) for k, v in position["sources"].items()}}

@@ -20,7 +20,7 @@ import os
 import numpy as np
 from tqdm.auto import tqdm
 
-from controlvla_jax.data import droid, normalize, pipeline, rlds, stages, summary
+from controlvla_jax.data import droid, host, normalize, pipeline, rlds, stages, summary
 
 LOW_DIM = rlds.Fields(camera=None, num_objects=0)
 WAVE = 32  # files opened at once (one tf.data iterator per wave)
@@ -106,7 +106,7 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
   del embed_fn
   pipeline.check_config(cfg)
   datasets = [_open(cfg, spec, process_index, process_count)
-              for spec in map(pipeline._as_spec, cfg.data.datasets)]
+              for spec in map(host.as_spec, cfg.data.datasets)]
   dims = (cfg.model.action_dim, cfg.model.proprio_dim)
   total = [Accumulator(d, seed=cfg.data.seed + i) for i, d in enumerate(dims)]
   workers = workers or cfg.data.workers or os.cpu_count() or 1

@@ -35,7 +35,7 @@ from controlvla_jax.training import (
 
 log = logging.getLogger(__name__)
 # start step -> per-host NumPy batches. An iterator that also has position() and restore()
-# (data/pipeline.Batches) is put where the checkpoint left it instead, never replayed.
+# (data/batches.Batches) is put where the checkpoint left it instead, never replayed.
 BatchFn = Callable[[int], Iterator[types.Batch]]
 
 
