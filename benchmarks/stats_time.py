@@ -2,10 +2,13 @@
 
   .venv/bin/python benchmarks/stats_time.py --data-dir DIR            # writes DIR/bench_stats once
   .venv/bin/python benchmarks/stats_time.py --data-dir DIR --episodes 200 --steps 60 --shards 8
+  .venv/bin/python benchmarks/stats_time.py --data-dir DIR2 --steps 300 --camera 45 80
 
 The dataset has DROID's full schema: three 180x320 JPEG cameras per step (textured frames, JPEG
-sizes like a real scene's), poses, actions and action_dict, in `--shards` tfrecord files; it is
-written once and reused, so runs before and after a change read the same bytes. Prints one JSON
+sizes like a real scene's; `--camera H W` makes them smaller, so that DROID-length episodes of
+300 steps are quick to write), poses, actions and action_dict, in `--shards` tfrecord files; it
+is written once and reused, so runs before and after a change read the same bytes (a different
+shape needs another `--data-dir`). Prints one JSON
 line: the wall and CPU (all threads) seconds of each repeat in this process (the first one also
 starts TensorFlow and may find the files out of the page cache), the CPU model, the core count
 and the load average.
@@ -26,12 +29,12 @@ CAMERA = (180, 320, 3)
 NAME = "bench_stats"
 
 
-def episode(r: np.random.Generator, steps: int, index: int) -> dict:
-  y, x = np.mgrid[0:CAMERA[0], 0:CAMERA[1]].astype(np.float32)
+def episode(r: np.random.Generator, steps: int, index: int, camera=CAMERA) -> dict:
+  y, x = np.mgrid[0:camera[0], 0:camera[1]].astype(np.float32)
   texture = 60 * np.sin(x / 9 + index) * np.cos(y / 13)
   frames = []
   for t in range(steps):
-    shift = np.roll(texture, 3 * t, axis=1) + r.normal(0, 8, CAMERA[:2])
+    shift = np.roll(texture, 3 * t, axis=1) + r.normal(0, 8, camera[:2])
     frames.append(np.clip(np.stack([128 + shift, 100 + 0.5 * shift, 90 - shift], -1), 0, 255))
   cams = np.stack(frames).astype(np.uint8)
   pose = np.cumsum(r.normal(0, 0.01, (steps, 6)), 0)
@@ -46,7 +49,7 @@ def episode(r: np.random.Generator, steps: int, index: int) -> dict:
           "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
 
 
-def ensure_dataset(data_dir: str, episodes: int, steps: int, shards: int) -> float:
+def ensure_dataset(data_dir: str, episodes: int, steps: int, shards: int, camera=CAMERA) -> float:
   """Writes the dataset unless it is there; returns the seconds writing took (0 when reused)."""
   if (pathlib.Path(data_dir) / NAME).exists():
     return 0.0
@@ -54,8 +57,8 @@ def ensure_dataset(data_dir: str, episodes: int, steps: int, shards: int) -> flo
 
   r = np.random.default_rng(0)
   start = time.perf_counter()
-  writer.write_dataset((episode(r, steps, i) for i in range(episodes)), data_dir, NAME,
-                       image_shape=CAMERA, num_shards=shards)
+  writer.write_dataset((episode(r, steps, i, camera) for i in range(episodes)), data_dir, NAME,
+                       image_shape=camera, num_shards=shards)
   return time.perf_counter() - start
 
 
@@ -75,9 +78,11 @@ def main() -> None:
   parser.add_argument("--steps", type=int, default=60)
   parser.add_argument("--shards", type=int, default=8)
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--camera", type=int, nargs=2, default=CAMERA[:2], metavar=("H", "W"))
   args = parser.parse_args()
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-  written = ensure_dataset(args.data_dir, args.episodes, args.steps, args.shards)
+  camera = (*args.camera, 3)
+  written = ensure_dataset(args.data_dir, args.episodes, args.steps, args.shards, camera)
   from controlvla_jax import config
   from controlvla_jax.data import stats
 
@@ -92,7 +97,8 @@ def main() -> None:
     cpus.append(time.process_time() - cpu)
   print(json.dumps({"stats_s": [round(w, 2) for w in walls],
                     "cpu_s": [round(c, 2) for c in cpus], "episodes": args.episodes,
-                    "steps": args.steps, "shards": args.shards, "actions": got.actions.count,
+                    "steps": args.steps, "shards": args.shards, "camera": list(camera[:2]),
+                    "actions": got.actions.count,
                     "write_s": round(written, 1), "cpu": cpu_model(), "cores": os.cpu_count(),
                     "load_avg_1min_before": [round(x, 2) for x in loads]}))
 
