@@ -1,7 +1,7 @@
 """The client as a robot computer installs it: a fresh venv with NumPy 1.x and no JAX, then
 `pip install packages/controlvla-client`, then a round trip against
 `controlvla serve --config tiny --random-init` (about 15 s; needs PyPI, or a local mirror, for
-numpy, msgpack and websockets)."""
+numpy, msgpack and websockets). scripts/client_fresh_venv.sh is the same check outside pytest."""
 
 import json
 import os
@@ -16,32 +16,8 @@ pytestmark = pytest.mark.slow
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
-_ROUND_TRIP = r"""
-import importlib.util, json, sys
-import numpy as np
-import controlvla_client
-from controlvla_client import ActionChunkBroker, PolicyClient
-
-with PolicyClient(sys.argv[1]) as client:
-  meta = client.metadata
-  t, (h, w) = meta["obs_horizon"], meta["image_size"]
-  frame = {"image": np.zeros((h, w, 3), np.uint8),
-           "proprio": np.random.default_rng(0).uniform(-1, 1, meta["proprio_dim"]).astype("<f4"),
-           "instruction": "open the drawer"}
-  obs = {"image": np.stack([frame["image"]] * t), "proprio": np.stack([frame["proprio"]] * t),
-         "instruction": frame["instruction"]}
-  reply = client.infer(obs, seed=0)
-  actions = reply["actions"]
-  broker = ActionChunkBroker(client, seed=0)  # its first query repeats this one
-  steps = [broker.act(frame) for _ in range(6)]
-  handed_out = reply.get("targets", actions)[broker.offset]
-  print(json.dumps({
-      "numpy": np.__version__, "client_file": controlvla_client.__file__,
-      "found": [m for m in ("jax", "tensorflow", "controlvla_jax") if importlib.util.find_spec(m)],
-      "actions": [list(actions.shape), actions.dtype.str], "health": client.health(),
-      "queries": broker.num_queries, "same_first_chunk": bool((steps[0] == handed_out).all()),
-      "meta": meta}))
-"""
+# What the robot computer runs; scripts/client_fresh_venv.sh runs it too.
+ROUND_TRIP = ROOT / "scripts" / "client_round_trip.py"
 
 
 def _fresh_client_venv(path: pathlib.Path) -> pathlib.Path:
@@ -62,7 +38,7 @@ def test_round_trip_from_a_fresh_numpy1_venv_without_jax(tmp_path, cli_server):
   server = cli_server("--config", "tiny", "--random-init")  # compiles while the venv is built
   python = _fresh_client_venv(tmp_path)
   env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-  out = subprocess.run([str(python), "-c", _ROUND_TRIP, server.url()], cwd=tmp_path, env=env,
+  out = subprocess.run([str(python), str(ROUND_TRIP), server.url()], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr
   assert server.stop() == 0, server.output()
