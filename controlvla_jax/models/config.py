@@ -74,6 +74,25 @@ class DiffusionConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class FlowConfig:
+  """The flow-matching head (pi0's): x_t = t * noise + (1 - t) * actions, velocity target
+  noise - actions, Euler sampling from t = 1 (noise) to 0 (actions); models/flow.py."""
+
+  # Training times t = time_min + (1 - time_min) * Beta(time_beta_a, time_beta_b): pi0's
+  # Beta(1.5, 1) scaled to (0.001, 1], which weights the noisier times.
+  time_beta_a: float = 1.5
+  time_beta_b: float = 1.0
+  time_min: float = 0.001
+  euler_steps: int = 10  # Euler steps of one chunk at inference (pi0's 10)
+  # The denoiser's sinusoidal time embedding (Diffusion Policy's, made for integer steps) reads
+  # t * time_scale, so t in [0, 1] spans its frequencies as DDPM's steps do (SD3's 1000).
+  time_scale: float = 1000.0
+
+
+HEADS = ("diffusion", "flow")
+
+
+@dataclasses.dataclass(frozen=True)
 class PolicyConfig:
   """The whole policy. `object_branch=False` is the pre-training (expert-less) model."""
 
@@ -90,7 +109,11 @@ class PolicyConfig:
   vision: VisionConfig = VisionConfig()
   denoiser: DenoiserConfig = DenoiserConfig()
   objects: ObjectEncoderConfig = ObjectEncoderConfig()
-  diffusion: DiffusionConfig = DiffusionConfig()
+  # The action head around the shared denoiser: "diffusion" (DDPM training, DDIM sampling, the
+  # paper's) or "flow" (flow matching with Euler sampling, the paper's ControlVLA@pi0).
+  head: str = "diffusion"
+  diffusion: DiffusionConfig = DiffusionConfig()  # read with head "diffusion"
+  flow: FlowConfig = FlowConfig()  # read with head "flow"
   object_branch: bool = False  # add the object encoder and the control K/V in every cross-attention
   zero_init_control: bool = True  # ablation switch: False initializes K_z / V_z randomly
   # Matmuls and attention in "float32" or "bfloat16"; parameters, optimizer state, softmax,
@@ -101,6 +124,12 @@ class PolicyConfig:
   # attention weights (the denoiser in training) always runs on einsum.
   attention: str = "auto"
   remat: str = "none"  # per ViT block and decoder layer: "none", "full" or "dots" (models/remat.py)
+
+  def __post_init__(self):
+    if self.head not in HEADS:
+      from controlvla_jax.errors import UserError
+
+      raise UserError(f"unknown model.head {self.head!r}", f"one of {', '.join(HEADS)}")
 
   @property
   def memory_length(self) -> int:

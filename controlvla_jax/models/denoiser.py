@@ -1,4 +1,5 @@
-"""The noise-prediction transformer decoder (the released ControlVLA denoiser, with its branch).
+"""The denoising transformer decoder (the released ControlVLA denoiser, with its branch), and
+the action head around it (`Head`: DDPM/DDIM noise prediction, or flow matching's velocity).
 
 The decoder runs over the T_a noisy action tokens and cross-attends to the memory
 [obs tokens, text token, time token]; with the object branch, every cross-attention also attends
@@ -9,6 +10,11 @@ step (`__call__`). Layer for layer as the released `TransformerForActionKVContro
 pre-LN (LayerNorm eps 1e-5), exact GELU, no dropout on the embeddings (`embedding_dropout`
 switches it on, as Diffusion Policy had it), self-attention not causal unless
 `causal_self_attention`.
+
+The head (`cfg.head`) decides only what the decoder's output means, how a training input is
+made and how a chunk is sampled; the decoder, both memories, the dual attention and the time
+token are the same for both (the time token embeds the head's time: a DDPM step, or flow
+matching's t in [0, 1] times `flow.time_scale`).
 
 Precision: matmuls and attention in `cfg.compute_dtype`, the residual stream, LayerNorms and
 the predicted noise in float32 (so the loss and the DDIM update are float32). Randomness: one
@@ -21,14 +27,17 @@ time, D width, E action dim.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
-from controlvla_jax.models import attention, diffusion, keys, remat
+from controlvla_jax.models import attention, diffusion, flow, keys, remat
 from controlvla_jax.models.attention import KV, Memory
 from controlvla_jax.models.config import PolicyConfig
 
@@ -52,6 +61,27 @@ def time_embedding(t_B: jax.Array, dim: int) -> jax.Array:
   freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * jnp.float32(-math.log(10000.0) / (half - 1)))
   angles = t_B.astype(jnp.float32)[:, None] * freqs[None, :]
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+class Head(NamedTuple):
+  """The action head of `cfg.head`: the one place the loss and the sampler read it from."""
+  # (x0 [B, A, E], r_noise, r_perturb, r_t: [B] keys) -> (x_t, t [B], the denoiser's target)
+  training_example: Callable
+  # (fn(x_t, t, i) -> the denoiser's output, noise, prefix=, hard=) -> x_0: the chunk sampler
+  sample: Callable
+  step_times: np.ndarray  # [S]: t of each sampling step, in the order the sampler runs them
+  time_scale: float | None  # the time embedding reads t * time_scale (None: t as it is)
+
+
+def head(cfg: PolicyConfig) -> Head:
+  """diffusion: DDPM epsilon targets, DDIM steps; flow: velocity targets, Euler steps."""
+  if cfg.head == "flow":
+    return Head(functools.partial(flow.training_example, cfg.flow),
+                functools.partial(flow.euler_sample, cfg=cfg.flow),
+                flow.euler_times(cfg.flow)[:-1], cfg.flow.time_scale)
+  return Head(functools.partial(diffusion.training_example, cfg.diffusion),
+              functools.partial(diffusion.ddim_sample, cfg=cfg.diffusion),
+              diffusion.ddim_timesteps(cfg.diffusion), None)
 
 
 class DecoderLayer(nnx.Module):
@@ -119,13 +149,16 @@ class Denoiser(nnx.Module):
     return Cache(kv, tuple(layer.cross_attn.project_control_kv(control) for layer in self.layers))
 
   def time_kv(self, t_S: jax.Array) -> Cache:
-    """Per-layer keys/values of the time token at the diffusion steps t_S [S].
+    """Per-layer keys/values of the time token at the head's times t_S [S] (DDPM steps, or flow
+    matching's t).
 
     Returns:
       A Cache of [S, 1, H, K] leaves (control None without the object branch). A sampler
       computes them for all its steps once per chunk, so that a denoising step reads no K/V
       weight (an eighth of the decoder's weights).
     """
+    scale = head(self.cfg).time_scale
+    t_S = t_S if scale is None else t_S.astype(jnp.float32) * scale
     time = time_embedding(t_S, self.cfg.denoiser.width)[:, None, :]
     kv = tuple(layer.cross_attn.project_kv(time + self.memory_pos[None, -1:]) for layer in self.layers)
     if not self.cfg.object_branch:
@@ -134,7 +167,8 @@ class Denoiser(nnx.Module):
                            for layer in self.layers))
 
   def __call__(self, x_BxAxE, t_B, cache: Cache, *, rng=None, time_kv: Cache | None = None):
-    """Predicts the noise in x_t given the cached memory keys/values. -> float32 [B, A, E].
+    """Predicts the noise in x_t (diffusion) or its velocity (flow) at the head's times t_B [B],
+    given the cached memory keys/values. -> float32 [B, A, E].
 
     `time_kv` is this step's `time_kv` (leaves [B or 1, 1, H, K]), when the caller has it.
     """
@@ -150,7 +184,8 @@ class Denoiser(nnx.Module):
     return self.head(self.norm_out(x)).astype(jnp.float32)
 
   def loss(self, x0_BxAxE, is_pad_BxA, memory_BxMxD, control_BxCxD=None, rng=None):
-    """DDPM epsilon-prediction loss given the memory tokens, averaged over non-padded actions.
+    """The head's loss given the memory tokens (DDPM's epsilon or flow matching's velocity
+    regression), averaged over non-padded actions.
 
     Args:
       x0_BxAxE: clean (normalized) actions.
@@ -165,14 +200,11 @@ class Denoiser(nnx.Module):
     keys_B = rng if keys.is_per_sample(rng) else keys.per_sample(rng, b)
     r_noise, r_perturb, r_t, r_drop = keys.split(keys_B, 4)
     x0_BxAxE = x0_BxAxE.astype(jnp.float32)
-    noise = keys.normal(r_noise, x0_BxAxE.shape)
-    perturbed = noise + self.cfg.diffusion.input_perturbation * keys.normal(r_perturb, x0_BxAxE.shape)
-    t = keys.randint(r_t, b, 0, self.cfg.diffusion.train_steps)
-    x_t = diffusion.Schedule.create(self.cfg.diffusion).add_noise(x0_BxAxE, perturbed, t)
+    x_t, t, target = head(self.cfg).training_example(x0_BxAxE, r_noise, r_perturb, r_t)
     cache = self.encode_memory(memory_BxMxD, control_BxCxD, rng=_fold(r_drop, 0))
-    eps = self(x_t, t, cache, rng=_fold(r_drop, 1))
+    prediction = self(x_t, t, cache, rng=_fold(r_drop, 1))
     valid = (~is_pad_BxA)[..., None].astype(jnp.float32)
-    err = jnp.square(eps - noise) * valid
+    err = jnp.square(prediction - target) * valid
     return err.sum() / jnp.maximum(valid.sum() * x0_BxAxE.shape[-1], 1.0)
 
 

@@ -1,4 +1,6 @@
-"""DDPM training and DDIM sampling with epsilon prediction (the schedule math of `diffusers`).
+"""DDPM training and DDIM sampling with epsilon prediction (the schedule math of `diffusers`),
+and the prefix conditioning both heads share (`Prefix`, `inpaint`, `pull_toward`; the flow
+head's sampler is models/flow.py).
 
 Only arrays live here; the sampler takes the denoiser as a function so it can be scanned.
 """
@@ -14,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from controlvla_jax.models import keys
 from controlvla_jax.models.config import DiffusionConfig
 
 
@@ -42,6 +45,19 @@ class Schedule:
     return jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * noise
 
 
+def training_example(cfg: DiffusionConfig, x0_BxAxE, r_noise, r_perturb, r_t):
+  """A DDPM training input from clean actions, with per-sample keys [B] (models/keys.py).
+
+  Returns:
+    (x_t [B, A, E]: x0 noised to the step t, t [B] int32 in [0, train_steps), the target: the
+    noise [B, A, E] itself; x_t holds it plus `input_perturbation` times a second draw).
+  """
+  noise = keys.normal(r_noise, x0_BxAxE.shape)
+  perturbed = noise + cfg.input_perturbation * keys.normal(r_perturb, x0_BxAxE.shape)
+  t = keys.randint(r_t, x0_BxAxE.shape[0], 0, cfg.train_steps)
+  return Schedule.create(cfg).add_noise(x0_BxAxE, perturbed, t), t, noise
+
+
 def ddim_timesteps(cfg: DiffusionConfig) -> np.ndarray:
   """int32 [inference_steps], decreasing ("leading" spacing, as diffusers' DDIMScheduler)."""
   ratio = cfg.train_steps // cfg.inference_steps
@@ -61,6 +77,25 @@ class Prefix(NamedTuple):
 
 # Real-time chunking's cap on the guidance weight (Black et al. 2025 use 5).
 GUIDANCE_MAX = 5.0
+
+
+def inpaint(prefix: Prefix, x_BxAxE, noised_BxAxE):
+  """x with the prefix positions (weight > 0) replaced by the prefix noised to x's time."""
+  return jnp.where(prefix.weights[..., None] > 0, noised_BxAxE, x_BxAxE)
+
+
+def pull_toward(prefix: Prefix, x0_fn: Callable, x_BxAxE):
+  """Real-time chunking's guidance direction, before its weight.
+
+  Args:
+    x0_fn: x_t -> (the predicted clean chunk x0_hat, aux), differentiable in x_t.
+  Returns:
+    (x0_hat, the VJP of weights * (prefix - x0_hat) through x0_fn at x_t: the direction of x_t
+    that moves x0_hat toward the prefix, aux).
+  """
+  x0, vjp, aux = jax.vjp(x0_fn, x_BxAxE, has_aux=True)
+  (grad,) = vjp(prefix.weights[..., None] * (prefix.actions - x0))
+  return x0, grad, aux
 
 
 def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], noise,
@@ -96,14 +131,12 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], 
     return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
 
   def guided(x, t, i, at):
-    x0, vjp, eps = jax.vjp(lambda x: predict(x, t, i, at), x, has_aux=True)
-    (grad,) = vjp(prefix.weights[..., None] * (prefix.actions - x0))
+    _, grad, eps = pull_toward(prefix, lambda x: predict(x, t, i, at), x)
     eps = eps - jnp.sqrt(at) * jnp.minimum(guidance_max, jax.lax.rsqrt(at * (1.0 - at))) * grad
     return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
 
   def keep(x, a):  # the prefix noised to a (the same noise all along, as DDIM's trajectory)
-    noised = jnp.sqrt(a) * prefix.actions + jnp.sqrt(1.0 - a) * noise
-    return jnp.where(prefix.weights[..., None] > 0, noised, x)
+    return inpaint(prefix, x, jnp.sqrt(a) * prefix.actions + jnp.sqrt(1.0 - a) * noise)
 
   def step(x, inputs):
     i, t, at, ap = inputs

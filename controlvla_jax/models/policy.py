@@ -1,4 +1,5 @@
-"""The ControlVLA policy: encoders -> memory -> diffusion denoiser, with an optional object branch.
+"""The ControlVLA policy: encoders -> memory -> denoiser with its action head (DDPM/DDIM or flow
+matching, `cfg.head`), with an optional object branch.
 
 Memory tokens, in order: T_o x (vision tokens of the frame), the proprio tokens (one per frame,
 or with `proprio_keys` one per key and frame, key-major, as released), the text token,
@@ -73,16 +74,17 @@ class ControlVLAPolicy(nnx.Module):
                             in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)], axis=1)
 
   def compute_loss(self, batch: types.Batch, rng: jax.Array) -> jax.Array:
-    """DDPM epsilon-prediction loss, averaged over non-padded actions. -> scalar."""
+    """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions. -> scalar."""
     memory, control = self.encode_observation(batch.observation)
     return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
 
   def sample_actions(self, obs: types.Observation, rng: jax.Array,
                      prefix: diffusion.Prefix | None = None, hard: bool = False) -> jax.Array:
-    """DDIM sampling of one action chunk: -> normalized actions [B, T_a, D_a].
+    """One action chunk by the head's sampler (DDIM or Euler): -> normalized actions [B, T_a, D_a].
 
     `prefix` (normalized) conditions the chunk on the actions it must continue, kept exactly
-    with `hard`, else by real-time chunking's guidance (diffusion.ddim_sample)."""
+    with `hard`, else by real-time chunking's guidance (diffusion.ddim_sample,
+    flow.euler_sample)."""
     memory, control = self.encode_observation(obs)
     b = obs.image.shape[0]
     noise = jax.random.normal(rng, (b, self.cfg.action_horizon, self.cfg.action_dim), jnp.float32)
@@ -91,19 +93,19 @@ class ControlVLAPolicy(nnx.Module):
 
 def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, noise_BxAxE,
                  prefix: diffusion.Prefix | None = None, hard: bool = False):
-    """DDIM from `noise` given the memory tokens: their keys/values, and the time token's for
-    every step, are computed once for the chunk. -> x_0 [B, A, E]."""
-    cfg = denoiser_.cfg
+    """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
+    keys/values, and the time token's for every step, are computed once for the chunk.
+    -> x_0 [B, A, E]."""
+    head = denoiser.head(denoiser_.cfg)
     b = noise_BxAxE.shape[0]
     cache = denoiser_.encode_memory(memory_BxMxD, control_BxCxD)
-    steps = jnp.asarray(diffusion.ddim_timesteps(cfg.diffusion))
-    time_kv = denoiser_.time_kv(steps)  # leaves [S, 1, H, K]
+    time_kv = denoiser_.time_kv(jnp.asarray(head.step_times))  # leaves [S, 1, H, K]
 
-    def eps_fn(x, t, i):
+    def predict(x, t, i):
       this_step = jax.tree.map(lambda kv: kv[i][None], time_kv)  # step i's: [1, 1, H, K]
       return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
 
-    return diffusion.ddim_sample(eps_fn, noise_BxAxE, cfg.diffusion, prefix, hard)
+    return head.sample(predict, noise_BxAxE, prefix=prefix, hard=hard)
 
 
 def param_paths(state: nnx.State) -> list[str]:
