@@ -30,17 +30,17 @@ DTYPES = ("float32", "bfloat16")
 KERNELS = ("einsum", "xla")
 
 
-def _policy_train(dtype, kernel, batch):
-  cfg = mc.paper(compute_dtype=dtype, attention=kernel).with_object_branch()
-  task = tasks.policy_train_task(cfg, batch)
-  task.step_fn = task.step_fn.lower(task.state, task.batch).compile()
-  holder = [task.state]
-
-  def call():
-    holder[0], m = task.step_fn(holder[0], task.batch)
-    timing.block(m)
+def _compiled_steps(task) -> timing.TrainSteps:
+  """The task's train step compiled ahead of time, called once (a warm-up)."""
+  call = timing.TrainSteps(task.step_fn.lower(task.state, task.batch).compile(), task.state,
+                           task.batch)
   call()
   return call
+
+
+def _policy_train(dtype, kernel, batch):
+  cfg = mc.paper(compute_dtype=dtype, attention=kernel).with_object_branch()
+  return _compiled_steps(tasks.policy_train_task(cfg, batch))
 
 
 def _policy_chunk(dtype, kernel, _batch):
@@ -52,15 +52,7 @@ def _policy_chunk(dtype, kernel, _batch):
 
 
 def _denoiser_train(dtype, _kernel, batch):
-  task = tasks.denoiser_train_task(mc.paper(compute_dtype=dtype), batch, 2)
-  task.step_fn = task.step_fn.lower(task.state, task.batch).compile()
-  holder = [task.state]
-
-  def call():
-    holder[0], m = task.step_fn(holder[0], task.batch)
-    timing.block(m)
-  call()
-  return call
+  return _compiled_steps(tasks.denoiser_train_task(mc.paper(compute_dtype=dtype), batch, 2))
 
 
 def _denoiser_chunk(dtype, kernel, _batch):

@@ -58,12 +58,8 @@ def thunk_times(fn, calls: int, names: dict) -> tuple[collections.Counter, colle
 def train(memory: int, batch: int, calls: int = 3):
   task = tasks.denoiser_train_task(mc.paper(), batch, memory)
   names = op_names(task.step_fn.lower(task.state, task.batch).compile().as_text())
-  holder = [timing.time_train_steps(task.step_fn, task.state, task.batch, 1)[1]]
-
-  def one():
-    holder[0], m = task.step_fn(holder[0], task.batch)
-    timing.block(m)
-  return thunk_times(one, calls, names)
+  _, state = timing.time_train_steps(task.step_fn, task.state, task.batch, 1)
+  return thunk_times(timing.TrainSteps(task.step_fn, state, task.batch), calls, names)
 
 
 def sample(memory: int, calls: int = 20):

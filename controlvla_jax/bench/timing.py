@@ -41,15 +41,23 @@ def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str,
           "cpu_ms": statistics.median(cpu)}
 
 
-def time_train_steps(step_fn, state, batch, repeats: int, warmup: int = 1) -> tuple[dict, Any]:
-  """Times a donating train step, threading the state through. -> (timing, final state)."""
-  holder = [state]
+class TrainSteps:
+  """Calling it runs one train step on the state the previous call returned, and blocks on the
+  metrics: a donating step consumes its input state, so each call must take the last output.
+  `.state` is the latest state."""
 
-  def one():
-    holder[0], metrics = step_fn(holder[0], batch)
+  def __init__(self, step_fn, state, batch):
+    self.step_fn, self.state, self.batch = step_fn, state, batch
+
+  def __call__(self) -> None:
+    self.state, metrics = self.step_fn(self.state, self.batch)
     block(metrics)
 
-  return median_ms(one, repeats, warmup), holder[0]
+
+def time_train_steps(step_fn, state, batch, repeats: int, warmup: int = 1) -> tuple[dict, Any]:
+  """Times a donating train step, threading the state through. -> (timing, final state)."""
+  steps = TrainSteps(step_fn, state, batch)
+  return median_ms(steps, repeats, warmup), steps.state
 
 
 def matmul_rate(n: int = 2048, dtype=jnp.float32, repeats: int = 20) -> dict[str, float]:

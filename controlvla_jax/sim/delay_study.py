@@ -89,17 +89,14 @@ def table(rows: list[dict]) -> str:
 
 def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
   """Success rate (with 95% intervals) and seam jump against the delay, one line per mode."""
-  from controlvla_jax.sim.plots import _plt
+  from controlvla_jax.sim import plots
 
-  plt = _plt()
-  fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+  fig, (ax1, ax2) = plots.pyplot().subplots(1, 2, figsize=(9, 3.5))
   by = cells(rows)
   for execution in dict.fromkeys(e for e, _ in by):
     keys = [k for k in by if k[0] == execution]
     d = np.array([k[1] for k in keys])
-    p = np.array([by[k]["k"] / by[k]["n"] for k in keys])
-    ci = np.array([evaluate.wilson_interval(by[k]["k"], by[k]["n"]) for k in keys])
-    ax1.errorbar(d, p, yerr=[p - ci[:, 0], ci[:, 1] - p], marker="o", capsize=3, label=execution)
+    plots.success_curve(ax1, d, [(by[k]["k"], by[k]["n"]) for k in keys], execution)
     seam = [np.nan if by[k]["seam_mm"] is None else by[k]["seam_mm"] for k in keys]
     ax2.plot(d, seam, marker="o", label=execution)
   ax1.set(xlabel="delay (control steps)", ylabel="success rate", ylim=(0, 1))
@@ -107,10 +104,7 @@ def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
   for ax in (ax1, ax2):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
-  return path
+  return plots.save(fig, path)
 
 
 def main(argv=None) -> int:
