@@ -4,11 +4,14 @@ A prefix is what the robot will execute (and, in soft mode, may go on to execute
 of the reply's first actions: float32 [P, D_a] in the reply's own units (unnormalized `actions`,
 relative to the request's query pose), 0 < P < T_a. Modes:
 
-  hard  inpainting: the reply's actions[0:P] equal the prefix (models/diffusion.py).
-  soft  real-time chunking's guidance (Black et al. 2025). The first `prefix_frozen` positions
-        (default all P) get weight 1; the rest of the prefix, the overlap with the previous chunk
-        that the robot will not necessarily execute, gets RTC's decaying weights
-        c (e^c - 1) / (e - 1) with c = (P - i) / (P - f + 1); positions from P on are free.
+  hard  inpainting: the reply's actions[0:P] equal the prefix (models/diffusion.py for the
+        diffusion head, models/flow.py for the flow head).
+  soft  real-time chunking's guidance (Black et al. 2025: defined there for flow matching, the
+        flow head's; pseudo-inverse guidance on DDIM's x0 for the diffusion head). The first
+        `prefix_frozen` positions (default all P) get weight 1; the rest of the prefix, the
+        overlap with the previous chunk that the robot will not necessarily execute, gets RTC's
+        decaying weights c (e^c - 1) / (e - 1) with c = (P - i) / (P - f + 1); positions from P
+        on are free.
 
 NumPy only: the server checks a request here before anything reaches the policy thread.
 """
