@@ -48,7 +48,7 @@ _GLOBAL = textwrap.dedent("""
   local = types.Batch(obs, r.normal(size=(8, 4, 7)).astype(np.float32), np.zeros((8, 4), bool))
   g = sharding.global_batch(local, mesh)
   assert g.observation.object_masks is None
-  for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(local)):
+  for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(local), strict=True):
     assert isinstance(a, jax.Array) and a.shape == b.shape
     assert a.sharding.spec == P(("data", "fsdp")) and len(a.addressable_shards) == 8
     assert {s.data.shape[0] for s in a.addressable_shards} == {1}
