@@ -28,6 +28,17 @@ def _experiment(name: str, overrides):
   return exp, exp.model
 
 
+def _head(cfg) -> str:
+  if cfg.head == "flow":
+    f = cfg.flow
+    return (f"flow (velocity of x_t = t noise + (1 - t) actions; t ~ {f.time_min:g} + "
+            f"{1 - f.time_min:g} Beta({f.time_beta_a:g}, {f.time_beta_b:g}); "
+            f"{f.euler_steps} Euler steps)")
+  d = cfg.diffusion
+  return (f"diffusion (DDPM epsilon, {d.train_steps} steps {d.beta_schedule}; "
+          f"{d.inference_steps} DDIM steps)")
+
+
 def _row(width: int, name: str, n: int) -> str:
   return f"{name:<{width}}{n:>14,d}  ({n / 1e6:.2f}M)"
 
@@ -77,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
   width = max(len(k) for k in counts) + 2
   print(f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
         f"action_dim={cfg.action_dim} proprio_dim={cfg.proprio_dim} text_dim={cfg.text_dim}")
+  print(f"action head {_head(cfg)}")
   print(f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o x "
         f"{cfg.proprio_tokens} proprio + text + time); control tokens {with_branch.control_length} "
         f"({cfg.objects.num_objects} objects x 2 of the current frame + time)\n")

@@ -1,7 +1,7 @@
 """`controlvla serve`: compile a policy, then answer robot clients over WebSocket.
 
   controlvla serve --checkpoint runs/pick_cube [--host 127.0.0.1] [--port 8000]
-  controlvla serve --config tiny --random-init [--object-branch]   # try it without a checkpoint
+  controlvla serve --config tiny --random-init [--object-branch] [--head flow]   # no checkpoint
 
 The port opens only after the policy is compiled and warmed up, so a 200 from GET /healthz means
 ready. SIGTERM or Ctrl-C closes every connection and exits 0. Set CONTROLVLA_SERVE_TOKEN (or pass
@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="random weights, identity normalization, a hash text embedding")
   parser.add_argument("--object-branch", action="store_true",
                       help="with --config: add the object branch")
+  parser.add_argument("--head", choices=["diffusion", "flow"], default=None,
+                      help="with --config: the action head (model.head; default: the config's)")
   parser.add_argument("--seed", type=int, default=0, help="init seed of --random-init")
   parser.add_argument("--compute-dtype", choices=["float32", "bfloat16"], default=None,
                       help="serve in this compute dtype (default: the one the policy trained in; "
@@ -72,6 +74,8 @@ def _load(args: argparse.Namespace):
   if args.checkpoint:
     return policy.from_run(args.checkpoint, args.compute_dtype, args.batch_sizes)
   cfg = VARIANTS[args.config]()
+  if args.head:
+    cfg = cfg.replace(head=args.head)
   if args.object_branch:
     cfg = cfg.with_object_branch()
   model = cfg.create(jax.random.key(args.seed))

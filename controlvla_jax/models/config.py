@@ -88,6 +88,13 @@ class FlowConfig:
   # t * time_scale, so t in [0, 1] spans its frequencies as DDPM's steps do (SD3's 1000).
   time_scale: float = 1000.0
 
+  def __post_init__(self):
+    if self.euler_steps < 1 or not 0.0 <= self.time_min < 1.0 or min(self.time_beta_a,
+                                                                    self.time_beta_b) <= 0:
+      from controlvla_jax.errors import UserError
+
+      raise UserError(f"bad model.flow {self}", "euler_steps >= 1, 0 <= time_min < 1, Beta a, b > 0")
+
 
 HEADS = ("diffusion", "flow")
 

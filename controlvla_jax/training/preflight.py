@@ -145,7 +145,8 @@ def check_fits(pre_model, model, pretrained: str) -> None:
     return
   shapes = lambda m: jax.tree.map(lambda x: (x.shape, x.dtype), nnx.state(
       nnx.eval_shape(lambda: m.create(jax.random.key(0))), nnx.Param))
-  if shapes(pre_model) != shapes(base):
+  # Another head fits every tensor but reads the denoiser's output as another quantity.
+  if shapes(pre_model) != shapes(base) or pre_model.head != base.head:
     keys = "; ".join(f"model.{k} is {a!r} there, {b!r} here" for k, a, b in changed)
     raise UserError(f"the fine-tune's model does not fit the pre-trained run {pretrained}: {keys}",
                     "fine-tuning takes the model from --pretrained: drop these model overrides")
