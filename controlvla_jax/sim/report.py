@@ -17,6 +17,8 @@ LABELS = {
     "dp_scratch": "Diffusion Policy, scratch",
     "branch_only": "ControlVLA, gradient-masked `branch` preset (branch only trains)",
     "dp_scratch_matched": "Diffusion Policy, scratch, pre-training's steps + B (compute-matched)",
+    "controlvla_flow": "ControlVLA, flow-matching head (`full`; the paper's ControlVLA@pi0)",
+    "flow_no_object_branch": "flow-matching head w/o object-centric (`full`)",
 }
 
 

@@ -2,7 +2,8 @@
 demos of held-out tasks, evaluate closed loop, and report.
 
 Every stage writes its outputs under `out_dir` and is skipped when they already exist, so a study
-that was stopped resumes where it was: datasets, the pre-training run, each fine-tuning run
+that was stopped resumes where it was: datasets, the pre-training run (one per action head the
+arms use: `runs/pretrain`, and `runs/pretrain_flow` for the flow arms), each fine-tuning run
 (`runs/<task>_<demos>_<variant>_s<seed>`) and each evaluation (a line of `results.jsonl`).
 """
 
@@ -25,6 +26,7 @@ class Variant:
   mode: str = "full"  # finetune.mode (training/trainable.py); "full" is the paper's recipe
   zero_init: bool = True  # the control K/V start at zero
   extra_steps: bool = False  # add the pre-training's steps to the budget (compute-matched)
+  head: str = "diffusion"  # model.head; a pre-trained flow arm starts from a flow pre-training
 
 
 VARIANTS: dict[str, Variant] = {
@@ -35,7 +37,13 @@ VARIANTS: dict[str, Variant] = {
     "dp_scratch": Variant(pretrained=False, branch=False),  # Diffusion Policy from scratch
     "branch_only": Variant(pretrained=True, branch=True, mode="branch"),  # gradient-masked preset
     "dp_scratch_matched": Variant(pretrained=False, branch=False, extra_steps=True),
+    # The paper's ControlVLA@pi0: the same branch on a flow-matching head, and that head alone.
+    "controlvla_flow": Variant(pretrained=True, branch=True, head="flow"),
+    "flow_no_object_branch": Variant(pretrained=True, branch=False, head="flow"),
 }
+# The arms a study runs unless it names its own: the flow arms need a second pre-training, so
+# a study takes them by naming them (variants=(..., "controlvla_flow", "flow_no_object_branch")).
+DEFAULT_VARIANTS = tuple(k for k, v in VARIANTS.items() if v.head == "diffusion")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +55,7 @@ class StudyConfig:
   pretrain_episodes: int = 20  # demos per pre-training task
   eval_tasks: tuple[str, ...] = ()  # held-out tasks: few-shot demos, fine-tuning, evaluation
   demos: tuple[int, ...] = (10, 20)  # few-shot set sizes (nested: the 10 are the first of the 20)
-  variants: tuple[str, ...] = tuple(VARIANTS)
+  variants: tuple[str, ...] = DEFAULT_VARIANTS
   seeds: tuple[int, ...] = (0, 1)  # training seeds per cell
   trials: int = 50  # evaluation rollouts per cell, on held-out layouts
   scaling_task: str = ""  # the data-scaling curve's task ("" = none)
@@ -83,15 +91,21 @@ def collect_data(study: StudyConfig) -> None:
                       workers=study.workers)
 
 
-def pretrain(study: StudyConfig):
+def pretrain(study: StudyConfig, head: str = "diffusion"):
   from controlvla_jax.training import trainer
 
-  run = pathlib.Path(study.out_dir) / "runs" / "pretrain"
+  run = pretrain_dir(study, head)
   cfg = _on_data(config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run,
                  study.pretrain_steps)
+  cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
   if not finished(run, cfg.train.steps):
     trainer.train(cfg, "pretrain")
   return run
+
+
+def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
+  """runs/pretrain (the diffusion head's, where it always was), runs/pretrain_<head> else."""
+  return pathlib.Path(study.out_dir) / "runs" / ("pretrain" if head == "diffusion" else f"pretrain_{head}")
 
 
 def _on_data(cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path,
@@ -121,7 +135,7 @@ def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, see
   objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
   cfg = dataclasses.replace(
       cfg, model=cfg.model.replace(object_branch=v.branch, zero_init_control=v.zero_init,
-                                   objects=objects),
+                                   objects=objects, head=v.head),
       finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
       task=spec.instruction, object_names=tuple(spec.objects))
   return config_lib.validate(cfg), run
@@ -162,13 +176,14 @@ def run(study: StudyConfig) -> pathlib.Path:
   (out / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
   t0 = time.time()
   collect_data(study)
-  pre = pretrain(study)
+  heads = dict.fromkeys(["diffusion", *(VARIANTS[v].head for _, _, v, _ in cells(study))])
+  pre = {head: pretrain(study, head) for head in heads}
   results = out / "results.jsonl"
   done = {tuple(r["cell"]) for r in report.read(results)}
   for task, demos, variant, seed in cells(study):
     if (task, demos, variant, seed) in done:
       continue
-    run_dir = finetune(study, pre, task, demos, variant, seed)
+    run_dir = finetune(study, pre[VARIANTS[variant].head], task, demos, variant, seed)
     videos = out / "videos" / f"{_slug(task)}_{demos}_{variant}" if seed == study.seeds[0] else None
     res = evaluate.evaluate(str(run_dir), task, study.trials, camera=study.camera, seed=seed,
                             max_steps=study.eval_max_steps, video_dir=videos and str(videos),
