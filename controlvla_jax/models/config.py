@@ -71,6 +71,10 @@ class DiffusionConfig:
   beta_schedule: str = "squaredcos_cap_v2"  # also "linear"
   clip_sample: float = 1.0  # predicted x0 clipped to [-c, c] while sampling; 0 disables
   input_perturbation: float = 0.1  # extra noise on the training noise (Ning et al. 2023)
+  # What the denoiser predicts (diffusers' prediction_type): "epsilon" = the noise (the released
+  # recipe), "sample" = the clean chunk x_0. With the time step reaching the decoder only as one
+  # memory token, a small denoiser fits x_0 far better than the noise (docs/sim_policy.md).
+  prediction: str = "epsilon"
 
 
 @dataclasses.dataclass(frozen=True)

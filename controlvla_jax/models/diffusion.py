@@ -50,12 +50,23 @@ def training_example(cfg: DiffusionConfig, x0_BxAxE, r_noise, r_perturb, r_t):
 
   Returns:
     (x_t [B, A, E]: x0 noised to the step t, t [B] int32 in [0, train_steps), the target: the
-    noise [B, A, E] itself; x_t holds it plus `input_perturbation` times a second draw).
+    noise [B, A, E] itself (x_t holds it plus `input_perturbation` times a second draw), or x0
+    with `prediction="sample"`).
   """
   noise = keys.normal(r_noise, x0_BxAxE.shape)
   perturbed = noise + cfg.input_perturbation * keys.normal(r_perturb, x0_BxAxE.shape)
   t = keys.randint(r_t, x0_BxAxE.shape[0], 0, cfg.train_steps)
-  return Schedule.create(cfg).add_noise(x0_BxAxE, perturbed, t), t, noise
+  target = x0_BxAxE if check_prediction(cfg) == "sample" else noise
+  return Schedule.create(cfg).add_noise(x0_BxAxE, perturbed, t), t, target
+
+
+PREDICTIONS = ("epsilon", "sample")
+
+
+def check_prediction(cfg: DiffusionConfig) -> str:
+  if cfg.prediction not in PREDICTIONS:
+    raise ValueError(f"diffusion.prediction={cfg.prediction!r}; use one of {PREDICTIONS}")
+  return cfg.prediction
 
 
 def ddim_timesteps(cfg: DiffusionConfig) -> np.ndarray:
@@ -105,7 +116,8 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], 
   """Deterministic DDIM (eta = 0) from `noise` [B, T_a, D_a] to x_0.
 
   Args:
-    eps_fn: (x_t [B, T_a, D_a], t [] int32, i [] int32) -> predicted noise of the same shape;
+    eps_fn: (x_t [B, T_a, D_a], t [] int32, i [] int32) -> predicted noise of the same shape
+      (the predicted x_0 with `cfg.prediction="sample"`);
       i is the step's index in `ddim_timesteps` (the scan carries it, so a caller indexes its
       per-step tables, e.g. the time token's keys/values, without searching for t).
     noise: the initial sample x_T.
@@ -126,9 +138,13 @@ def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], 
   a_t = acp[ts].astype(np.float32)
   a_prev = np.where(ts - ratio >= 0, acp[np.maximum(ts - ratio, 0)], 1.0).astype(np.float32)
 
-  def predict(x, t, i, at):
-    eps = eps_fn(x, t, i)
-    return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
+  sample = check_prediction(cfg) == "sample"
+
+  def predict(x, t, i, at):  # -> (x0_hat, eps_hat), whichever of the two the denoiser gives
+    out = eps_fn(x, t, i)
+    if sample:
+      return out, (x - jnp.sqrt(at) * out) / jnp.sqrt(1.0 - at)
+    return (x - jnp.sqrt(1.0 - at) * out) / jnp.sqrt(at), out
 
   def guided(x, t, i, at):
     _, grad, eps = pull_toward(prefix, lambda x: predict(x, t, i, at), x)

@@ -1,6 +1,9 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from controlvla_jax.models import diffusion
 from controlvla_jax.models.config import DiffusionConfig
@@ -38,3 +41,31 @@ def test_ddim_with_oracle_noise_recovers_x0():
 def test_clip_sample_bounds_the_output():
   out = diffusion.ddim_sample(lambda x, t, i: -3.0 * x, 5.0 * jnp.ones((1, 4, 2)), CFG)
   assert float(jnp.abs(out).max()) <= CFG.clip_sample + 1e-6
+
+
+SAMPLE = dataclasses.replace(CFG, prediction="sample")
+
+
+def test_sample_prediction_with_oracle_x0_lands_on_it():
+  # A denoiser that predicts the clean chunk itself: every DDIM step re-noises toward it, and the
+  # last step (a_prev = 1) returns it, from any starting noise.
+  rng = np.random.default_rng(1)
+  x0 = jnp.asarray(rng.uniform(-0.9, 0.9, (2, 16, 10)), jnp.float32)
+  noise = jnp.asarray(rng.standard_normal((2, 16, 10)), jnp.float32)
+  out = jax.jit(lambda n: diffusion.ddim_sample(lambda x, t, i: x0, n, SAMPLE))(noise)
+  np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-5)
+  # The same oracle read as a noise prediction goes elsewhere: the switch is what changed.
+  other = diffusion.ddim_sample(lambda x, t, i: x0, noise, CFG)
+  assert float(jnp.abs(other - x0).max()) > 0.1
+
+
+def test_training_target_follows_the_prediction():
+  x0 = jnp.full((3, 16, 10), 0.5, jnp.float32)
+  k = jax.random.split(jax.random.key(0), 3)
+  x_eps, t_eps, target_eps = diffusion.training_example(CFG, x0, k, k, k)
+  x_s, t_s, target_s = diffusion.training_example(SAMPLE, x0, k, k, k)
+  np.testing.assert_array_equal(np.asarray(x_eps), np.asarray(x_s))  # the same noised input
+  np.testing.assert_array_equal(np.asarray(target_s), np.asarray(x0))
+  assert float(jnp.abs(target_eps - x0).max()) > 0.5
+  with pytest.raises(ValueError, match="prediction"):
+    diffusion.training_example(dataclasses.replace(CFG, prediction="v"), x0, k, k, k)
