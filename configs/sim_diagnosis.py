@@ -33,6 +33,11 @@ def _train(**kw):
   return lambda cfg: dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
 
 
+def _diffusion(**kw):
+  return lambda cfg: dataclasses.replace(
+      cfg, model=cfg.model.replace(diffusion=dataclasses.replace(cfg.model.diffusion, **kw)))
+
+
 def _then(*fns):
   def apply(cfg):
     for fn in fns:
@@ -49,6 +54,8 @@ WIDE = _then(_vision(kind="conv", patch_size=4, width=128),
 ARMS = (
     Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
     Arm("conv_wide", "conv encoder (8 x 8 grid) + denoiser 128 wide, 3 layers", WIDE),
+    Arm("conv_wide_sample", "conv_wide, the denoiser predicts x_0 (diffusion.prediction=sample)",
+        _then(WIDE, _diffusion(prediction="sample"))),
     Arm("conv_wide_budget", "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
         _then(WIDE, _train(steps=7500)), curve=(1500, 3000, 4500, 6000)),
     Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
