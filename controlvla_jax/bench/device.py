@@ -200,10 +200,12 @@ def table(results: dict) -> str:
            f"jax {dev.get('jax')}", "",
            "| figure | step / latency | samples/s | MFU | peak memory (in use / compiled) |",
            "|---|---|---|---|---|"]
+  size = f"{results.get('size', 'paper')} policy"  # the names in TRAINS say "paper policy"
   for f in figs:
     if "error" in f or "skipped" in f:
       why = f.get("skipped") or "failed: " + (f["error"].strip().splitlines() or ["?"])[-1][:120]
-      lines.append(f"| {f['kind']} {f.get('name', f['arg'])} | {why} | | | |")
+      name = str(f.get("name", f["arg"])).replace("paper policy", size)
+      lines.append(f"| {f['kind']} {name} | {why} | | | |")
     elif f["kind"] == "train":
       mfu = "-" if f["mfu"] is None else f"{f['mfu']:.0%}"
       name = f["name"].replace("paper policy", f"{f['size']} policy")
