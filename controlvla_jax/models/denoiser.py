@@ -1,5 +1,5 @@
 """The denoising transformer decoder (the released ControlVLA denoiser, with its branch), and
-the action head around it (`Head`: DDPM/DDIM noise prediction, or flow matching's velocity).
+the action head around it (`ActionHead`: DDPM/DDIM noise prediction or flow matching's velocity).
 
 The decoder runs over the T_a noisy action tokens and cross-attends to the memory
 [obs tokens, text token, time token]; with the object branch, every cross-attention also attends
@@ -63,7 +63,7 @@ def time_embedding(t_B: jax.Array, dim: int) -> jax.Array:
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
-class Head(NamedTuple):
+class ActionHead(NamedTuple):
   """The action head of `cfg.head`: the one place the loss and the sampler read it from."""
   # (x0 [B, A, E], r_noise, r_perturb, r_t: [B] keys) -> (x_t, t [B], the denoiser's target)
   training_example: Callable
@@ -73,13 +73,13 @@ class Head(NamedTuple):
   time_scale: float | None  # the time embedding reads t * time_scale (None: t as it is)
 
 
-def head(cfg: PolicyConfig) -> Head:
+def action_head(cfg: PolicyConfig) -> ActionHead:
   """diffusion: DDPM epsilon targets, DDIM steps; flow: velocity targets, Euler steps."""
   if cfg.head == "flow":
-    return Head(functools.partial(flow.training_example, cfg.flow),
+    return ActionHead(functools.partial(flow.training_example, cfg.flow),
                 functools.partial(flow.euler_sample, cfg=cfg.flow),
                 flow.euler_times(cfg.flow)[:-1], cfg.flow.time_scale)
-  return Head(functools.partial(diffusion.training_example, cfg.diffusion),
+  return ActionHead(functools.partial(diffusion.training_example, cfg.diffusion),
               functools.partial(diffusion.ddim_sample, cfg=cfg.diffusion),
               diffusion.ddim_timesteps(cfg.diffusion), None)
 
@@ -157,7 +157,7 @@ class Denoiser(nnx.Module):
       computes them for all its steps once per chunk, so that a denoising step reads no K/V
       weight (an eighth of the decoder's weights).
     """
-    scale = head(self.cfg).time_scale
+    scale = action_head(self.cfg).time_scale
     t_S = t_S if scale is None else t_S.astype(jnp.float32) * scale
     time = time_embedding(t_S, self.cfg.denoiser.width)[:, None, :]
     kv = tuple(layer.cross_attn.project_kv(time + self.memory_pos[None, -1:]) for layer in self.layers)
@@ -200,7 +200,7 @@ class Denoiser(nnx.Module):
     keys_B = rng if keys.is_per_sample(rng) else keys.per_sample(rng, b)
     r_noise, r_perturb, r_t, r_drop = keys.split(keys_B, 4)
     x0_BxAxE = x0_BxAxE.astype(jnp.float32)
-    x_t, t, target = head(self.cfg).training_example(x0_BxAxE, r_noise, r_perturb, r_t)
+    x_t, t, target = action_head(self.cfg).training_example(x0_BxAxE, r_noise, r_perturb, r_t)
     cache = self.encode_memory(memory_BxMxD, control_BxCxD, rng=_fold(r_drop, 0))
     prediction = self(x_t, t, cache, rng=_fold(r_drop, 1))
     valid = (~is_pad_BxA)[..., None].astype(jnp.float32)

@@ -74,7 +74,8 @@ class ControlVLAPolicy(nnx.Module):
                             in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)], axis=1)
 
   def compute_loss(self, batch: types.Batch, rng: jax.Array) -> jax.Array:
-    """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions. -> scalar."""
+    """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions.
+    -> scalar."""
     memory, control = self.encode_observation(batch.observation)
     return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
 
@@ -96,7 +97,7 @@ def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, nois
     """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
     keys/values, and the time token's for every step, are computed once for the chunk.
     -> x_0 [B, A, E]."""
-    head = denoiser.head(denoiser_.cfg)
+    head = denoiser.action_head(denoiser_.cfg)
     b = noise_BxAxE.shape[0]
     cache = denoiser_.encode_memory(memory_BxMxD, control_BxCxD)
     time_kv = denoiser_.time_kv(jnp.asarray(head.step_times))  # leaves [S, 1, H, K]

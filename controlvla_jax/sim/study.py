@@ -105,7 +105,8 @@ def pretrain(study: StudyConfig, head: str = "diffusion"):
 
 def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
   """runs/pretrain (the diffusion head's, where it always was), runs/pretrain_<head> else."""
-  return pathlib.Path(study.out_dir) / "runs" / ("pretrain" if head == "diffusion" else f"pretrain_{head}")
+  name = "pretrain" if head == "diffusion" else f"pretrain_{head}"
+  return pathlib.Path(study.out_dir) / "runs" / name
 
 
 def _on_data(cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path,

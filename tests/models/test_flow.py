@@ -111,8 +111,9 @@ def batch():
 
 
 def test_the_flow_head_is_a_config_switch():
-  assert denoiser.head(BASE).step_times.tolist() == pytest.approx(np.linspace(1, 0.1, 10).tolist())
-  assert denoiser.head(mc.tiny()).step_times.tolist() == list(range(45, -1, -3))
+  flow_times = denoiser.action_head(BASE).step_times
+  np.testing.assert_allclose(flow_times, np.linspace(1, 0.1, 10), rtol=1e-6)
+  assert denoiser.action_head(mc.tiny()).step_times.tolist() == list(range(45, -1, -3))
   with pytest.raises(UserError, match="model.head"):
     mc.tiny(head="ddpm")
 
