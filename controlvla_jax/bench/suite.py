@@ -24,7 +24,8 @@ class Options:
   quick: bool = False  # tiny figures only: a smoke run of a minute or so
   repeats: int = 5  # timed repeats of each training step (the median is reported)
   reference_python: str | None = None  # a Python with torch: time the reference in this run
-  only: tuple[str, ...] = ()  # figure groups to run (train, sampling, pipeline, serving, memory)
+  only: tuple[str, ...] = ()  # figure groups to run (train, sampling, pipeline, serving, memory;
+  # heads, the flow-vs-DDIM chunk latency, only when named)
   log: Callable[[str], None] = print
 
 
@@ -122,6 +123,12 @@ def run(opts: Options) -> dict:
     from controlvla_jax.bench import serving
     log("server round trip ...")
     results["serving"] = serving.run(["tiny", "paper"], 30)
+  if "heads" in opts.only:
+    from controlvla_jax.bench import heads
+    log("flow-10 vs DDIM-16 chunk latency ...")
+    base = (mc.tiny() if opts.quick else mc.paper()).with_object_branch()
+    results["heads"], results["heads_load_per_round"] = heads.measure(base, 3, opts.repeats, log)
+    log(heads.table(results["heads"]))
   if _wants(opts, "memory"):
     log("optimizer state and FSDP bytes ...")
     results["optimizer"] = memory.optimizer_state_bytes(mc.tiny() if opts.quick else mc.paper())

@@ -17,8 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--quick", action="store_true", help="tiny figures only (about a minute)")
   parser.add_argument("--repeats", type=int, default=5, help="timed train steps per figure")
   parser.add_argument("--only", nargs="*", default=[],
-                      choices=["train", "sampling", "pipeline", "serving", "memory"],
-                      help="run these figure groups only")
+                      choices=["train", "sampling", "pipeline", "serving", "memory", "heads"],
+                      help="run these figure groups only (heads: flow-10 vs DDIM-16 chunk "
+                           "latency, run only when named)")
   parser.add_argument("--reference-python", default=None,
                       help="a Python with torch: time the PyTorch reference in this run "
                            "(default: the reference numbers quoted in BENCHMARKS.md)")
