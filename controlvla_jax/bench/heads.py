@@ -75,7 +75,8 @@ def measure(base, rounds: int, repeats: int, log=print) -> tuple[list[dict], lis
     steps = len(denoiser_lib.action_head(base.replace(head=head)).step_times)
     rows.append({"row": row, "head": head, "steps": steps,
                  "ms": statistics.median(s["ms"]), "min_ms": min(s["ms"]), "max_ms": max(s["ms"]),
-                 "cpu_ms": statistics.median(s["cpu_ms"]), "round_ms": s["ms"]})
+                 "cpu_ms": statistics.median(s["cpu_ms"]), "round_ms": s["ms"],
+                 "round_cpu_ms": s["cpu_ms"]})
   return rows, loads
 
 
