@@ -20,6 +20,8 @@ from collections.abc import Mapping as MappingType
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
+
 BN_EPS = 1e-5  # torch.nn.BatchNorm2d's
 MASK_KEY = "camera0_rgb_narrow_objs"  # the released control observation's key
 
@@ -161,7 +163,7 @@ def object_encoder(m: Mapping, src: str, dst: str, cfg, width: int) -> None:
 def load_into(module: nnx.Module, params: dict[str, np.ndarray]) -> None:
   """Writes `params` into `module`'s Params; every Param exactly once, shapes checked."""
   state = nnx.state(module, nnx.Param)
-  flat = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(state)}
+  flat = nnx_utils.flat_state(state)
   missing, extra = sorted(set(flat) - set(params)), sorted(set(params) - set(flat))
   if missing or extra:
     raise ValueError(f"mapped weights do not fit the module: missing {missing}; unexpected {extra}")
