@@ -19,9 +19,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from controlvla_jax.models.attention import default_init
 from controlvla_jax.models.config import VisionConfig
 
-normal = nnx.initializers.normal(0.02)
+normal = default_init  # normal(0.02), defined once in attention.py
 
 
 def _groups(channels: int) -> int:

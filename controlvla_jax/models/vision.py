@@ -19,14 +19,14 @@ import numpy as np
 from flax import nnx
 
 from controlvla_jax.models import remat
-from controlvla_jax.models.attention import FLOAT32, Compute, MultiHeadAttention
+from controlvla_jax.models.attention import FLOAT32, Compute, MultiHeadAttention, default_init
 from controlvla_jax.models.config import VisionConfig
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 LN_EPS = 1e-5  # CLIP's LayerNorm epsilon (PyTorch's default)
 
-normal = nnx.initializers.normal(0.02)
+normal = default_init  # CLIP's normal(0.02), defined once in attention.py
 zeros = nnx.initializers.zeros
 
 

@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from controlvla_jax.models.attention import MultiHeadAttention
+from controlvla_jax.models.attention import MultiHeadAttention, default_init
 from controlvla_jax.weights.minilm import bert_rules
 from controlvla_jax.weights.tensors import assemble, convert, read_tensors
 
-normal = nnx.initializers.normal(0.02)  # BERT's init; every value is overwritten by the load
+normal = default_init  # BERT's normal(0.02) too; every value is overwritten by the load
 
 
 @dataclasses.dataclass(frozen=True)
