@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.bench import timing
 from controlvla_jax.models import denoiser as denoiser_lib, diffusion, policy as policy_lib
 
@@ -44,7 +45,7 @@ def arms(base) -> dict[tuple[str, str], tuple]:
   state = nnx.state(model)
   for head in HEADS:
     cfg = base.replace(head=head)
-    graphdef = nnx.graphdef(nnx.eval_shape(lambda cfg=cfg: cfg.create(jax.random.key(0))))
+    graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
     chunk = jax.jit(lambda s, m, c, n, p, g=graphdef: policy_lib.sample_chunk(
         nnx.merge(g, s).denoiser, m, c, n, p))
     out[("chunk", head)] = (chunk, (state, memory, control, noise, None))

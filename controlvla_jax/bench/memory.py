@@ -32,8 +32,7 @@ def optimizer_state_bytes(model: PolicyConfig) -> dict:
     cfg = config_lib.ExperimentConfig(model=model.with_object_branch(),
                                       finetune=config_lib.FinetuneConfig(mode=mode))
     setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
-    abstract = jax.eval_shape(
-        lambda cfg=cfg, setup=setup: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
+    abstract = state_lib.abstract_state(cfg, setup)
     out[mode] = {"opt_state_bytes": tree_bytes(abstract.opt_state),
                  "trainable_bytes": tree_bytes(abstract.trainable),
                  "floor_bytes": 2 * tree_bytes(abstract.trainable)}  # AdamW: mu and nu
@@ -47,11 +46,12 @@ def _fsdp_worker(variant: str) -> dict:
   sharded on a (1, 8) FSDP mesh and on an (8, 1) data-parallel (replicated) one."""
   from flax import nnx
 
+  from controlvla_jax import nnx_utils
   from controlvla_jax.models import config as mc
   from controlvla_jax.training import sharding
 
   model = mc.VARIANTS[variant]()
-  abstract = nnx.state(nnx.eval_shape(lambda: model.create(jax.random.key(0))), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(model.create), nnx.Param)
   out = {}
   for name, fsdp in (("fsdp", len(jax.devices())), ("replicated", 1)):
     mesh = sharding.make_mesh(fsdp)

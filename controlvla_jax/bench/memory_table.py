@@ -61,7 +61,7 @@ def experiment(v: Variant, batch: int, model: mc.PolicyConfig | None = None):
 def compiled_step(cfg):
   """The jitted train step compiled on abstract state and batch (no parameter is allocated)."""
   setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
-  state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
+  state = state_lib.abstract_state(cfg, setup)
   batch = cfg.model.fake_batch(cfg.data.batch_size)
   batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), batch)
   return step_lib.jit_train_step(cfg, setup).lower(state, batch).compile(), state
@@ -95,7 +95,7 @@ def layer_bytes(v: Variant, batch: int, model: mc.PolicyConfig | None = None) ->
   layer: a frozen ViT's forward, a remat'd layer's recomputation, a layer's gradient buffers."""
   plain = experiment(Variant("full", v.dtype), batch, model)
   setup = state_lib.build(plain, "finetune", sharding.make_mesh(1))
-  state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(plain, setup)))
+  state = state_lib.abstract_state(plain, setup)
   return residual_bytes(plain, setup, state, batch) // (plain.model.denoiser.depth
                                                         + plain.model.vision.depth)
 
@@ -106,7 +106,7 @@ def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None,
   micro-batch (computed when not given)."""
   cfg = experiment(v, batch, model)
   setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
-  state = jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup)))
+  state = state_lib.abstract_state(cfg, setup)
   micro = batch // v.accum
   residuals = residual_bytes(cfg, setup, state, micro)
   workspace = layer_bytes(v, micro, model) if workspace is None else workspace

@@ -7,10 +7,10 @@ At batch 1 the second one binds: a step is 16 action tokens, too few to reuse a 
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.bench import flops, tasks, timing
 from controlvla_jax.models.config import PolicyConfig
 
@@ -20,7 +20,7 @@ def step_weight_bytes(cfg: PolicyConfig) -> int:
   tables and the cross-attention K/V projections (the chunk computes every K/V once)."""
   from controlvla_jax.models import denoiser
 
-  abstract = nnx.eval_shape(lambda: denoiser.Denoiser(cfg, rngs=nnx.Rngs(params=jax.random.key(0))))
+  abstract = nnx_utils.abstract(lambda key: denoiser.Denoiser(cfg, rngs=nnx.Rngs(params=key)))
   total = 0
   for path, v in nnx.to_flat_state(nnx.state(abstract, nnx.Param)):
     names = [str(k) for k in path]

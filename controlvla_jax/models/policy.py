@@ -118,5 +118,5 @@ def with_compute_dtype(model: ControlVLAPolicy, compute_dtype: str) -> ControlVL
   """The same parameters in a policy that computes in `compute_dtype` (serving may pick another
   dtype than training: only the static graph changes, not a parameter)."""
   cfg = model.cfg.replace(compute_dtype=compute_dtype)
-  graphdef = nnx.graphdef(nnx.eval_shape(lambda: cfg.create(jax.random.key(0))))
+  graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
   return nnx.merge(graphdef, nnx.state(model))

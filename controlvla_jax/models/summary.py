@@ -5,7 +5,6 @@ from __future__ import annotations
 import collections
 import re
 
-import jax
 import numpy as np
 from flax import nnx
 
@@ -30,8 +29,7 @@ COMPONENTS = (
 
 def abstract_state(cfg: PolicyConfig) -> nnx.State:
   """The policy's parameters as ShapeDtypeStructs: nothing is allocated."""
-  model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
-  return nnx.state(model, nnx.Param)
+  return nnx.state(nnx_utils.abstract(cfg.create), nnx.Param)
 
 
 def count_by_component(cfg: PolicyConfig) -> dict[str, int]:

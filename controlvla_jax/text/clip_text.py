@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.models.vision import LN_EPS, ResidualBlock, normal
 from controlvla_jax.weights.clip_text import text_rules
 from controlvla_jax.weights.tensors import assemble, convert, read_tensors
@@ -89,5 +90,5 @@ def load(path, cfg: ClipTextConfig | None = None, eot_token_id: int = 49407,
   cfg = cfg or (dataclasses.replace(inferred, num_heads=num_heads) if num_heads else inferred)
   rules, in_scope, ignored = text_rules(layout, cfg)
   flat = convert(tensors, rules, f"{path} ({layout} layout)", in_scope, ignored)
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: ClipText(cfg, rngs=nnx.Rngs(0))))
+  graphdef, abstract = nnx.split(nnx_utils.abstract(lambda key: ClipText(cfg, rngs=nnx.Rngs(key))))
   return nnx.merge(graphdef, assemble(abstract, flat, str(path)))

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.models.attention import MultiHeadAttention, default_init
 from controlvla_jax.weights.minilm import bert_rules
 from controlvla_jax.weights.tensors import assemble, convert, read_tensors
@@ -104,5 +105,5 @@ def load(model_dir: pathlib.Path) -> MiniLM:
   path = model_dir / "model.safetensors"
   ignored = {"embeddings.position_ids", "pooler.dense.weight", "pooler.dense.bias"}  # unused by the pipeline
   flat = convert(read_tensors(path), bert_rules(cfg), str(path), ignored=ignored.__contains__)
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: MiniLM(cfg, rngs=nnx.Rngs(0))))
+  graphdef, abstract = nnx.split(nnx_utils.abstract(lambda key: MiniLM(cfg, rngs=nnx.Rngs(key))))
   return nnx.merge(graphdef, assemble(abstract, flat, str(path)))

@@ -26,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.errors import UserError
 from controlvla_jax.training import rundir
@@ -175,7 +176,7 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   workdir = pathlib.Path(workdir)
   cfg, _ = read_run_config(workdir)
   stats = NormStats.load(workdir / "norm_stats.json")
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0))))
+  graphdef, abstract = nnx.split(nnx_utils.abstract(cfg.model.create))
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
   mngr = manager(workdir)

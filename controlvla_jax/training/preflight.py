@@ -139,12 +139,14 @@ def check_fits(pre_model, model, pretrained: str) -> None:
   import jax
   from flax import nnx
 
+  from controlvla_jax import nnx_utils
+
   base = model.replace(**{k: getattr(pre_model, k) for k in BRANCH_KEYS})
   changed = config_lib.diff(pre_model, base)
   if not changed:
     return
-  shapes = lambda m: jax.tree.map(lambda x: (x.shape, x.dtype), nnx.state(
-      nnx.eval_shape(lambda: m.create(jax.random.key(0))), nnx.Param))
+  shapes = lambda m: jax.tree.map(lambda x: (x.shape, x.dtype),
+                                  nnx.state(nnx_utils.abstract(m.create), nnx.Param))
   # Another head fits every tensor but reads the denoiser's output as another quantity.
   if shapes(pre_model) != shapes(base) or pre_model.head != base.head:
     keys = "; ".join(f"model.{k} is {a!r} there, {b!r} here" for k, a, b in changed)

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.training import optimizer, sharding, trainable as trainable_lib
 
@@ -57,7 +58,7 @@ def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh,
   """
   pred = trainable_lib.predicate(cfg, phase)
   create = create or cfg.model.create
-  abstract = nnx.eval_shape(lambda: create(jax.random.key(0)))
+  abstract = nnx_utils.abstract(create)
   graphdef, tr, _ = trainable_lib.split(abstract, pred)
   _, params = nnx.split(abstract, nnx.Param)
   tx = optimizer.make(cfg.optim, cfg.train.steps, tr)
@@ -83,6 +84,12 @@ def from_params(setup: Setup, params: nnx.State) -> TrainState:
 
 def init_state(setup: Setup, params: nnx.State) -> TrainState:
   return jax.jit(lambda p: from_params(setup, p), out_shardings=setup.state_sharding)(params)
+
+
+def abstract_state(cfg: ExperimentConfig, setup: Setup, create: Create | None = None) -> TrainState:
+  """The TrainState `init_state` starts from `init_params(cfg, setup, create)`, as
+  jax.ShapeDtypeStructs: what restores and compiled-ahead steps are checked against."""
+  return jax.eval_shape(lambda: init_state(setup, init_params(cfg, setup, create)))
 
 
 def policy_params(state: TrainState, use_ema: bool = True) -> nnx.State:

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from controlvla_jax import types
+from controlvla_jax import nnx_utils, types
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.data import stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
@@ -117,7 +117,7 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
   pre_cfg, _ = checkpoints.read_run_config(pretrained)  # preflight checked that it fits
   pre_model = pre_cfg.model.replace(object_branch=False)
   from flax import nnx
-  abstract = nnx.state(nnx.eval_shape(lambda: pre_model.create(jax.random.key(0))), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(pre_model.create), nnx.Param)
   shardings = sharding.param_sharding(abstract, setup.mesh, cfg.train.fsdp_min_size)
   mngr = checkpoints.manager(pathlib.Path(pretrained))
   try:
@@ -214,9 +214,8 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
   Both items of a step must restore; a damaged step is moved to broken_checkpoints/ (kept) and
   the one before it is used, so the run can write that step again.
   """
-  abstract = checkpoints.abstract_with_sharding(
-      jax.eval_shape(lambda: state_lib.init_state(setup, state_lib.init_params(cfg, setup))),
-      setup.state_sharding)
+  abstract = checkpoints.abstract_with_sharding(state_lib.abstract_state(cfg, setup),
+                                                setup.state_sharding)
   policy = checkpoints.abstract_with_sharding(
       jax.eval_shape(state_lib.policy_params, abstract), state_lib.policy_params(setup.state_sharding))
   had = mngr.all_steps()

@@ -17,6 +17,7 @@ import pathlib
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.cache import cache_root
 from controlvla_jax.models.config import VisionConfig
 from controlvla_jax.models.vision import VisionEncoder
@@ -138,7 +139,7 @@ def detect_layout(tensors: dict) -> str:
 
 
 def _abstract(cfg: VisionConfig) -> nnx.State:
-  return nnx.state(nnx.eval_shape(lambda: VisionEncoder(cfg, rngs=nnx.Rngs(0))))
+  return nnx.state(nnx_utils.abstract(lambda key: VisionEncoder(cfg, rngs=nnx.Rngs(key))))
 
 
 def _architecture(cfg: VisionConfig) -> dict:
