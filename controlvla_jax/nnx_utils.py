@@ -7,6 +7,8 @@ checkpoint checks all match against.
 
 from __future__ import annotations
 
+import functools
+import inspect
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
@@ -14,6 +16,7 @@ import jax
 from flax import nnx
 
 M = TypeVar("M", bound=nnx.Module)
+R = TypeVar("R")
 
 
 def path_str(path: Iterable[Any]) -> str:
@@ -33,3 +36,39 @@ def abstract(create: Callable[[jax.Array], M]) -> M:
   and the abstract state). The key's value cannot matter: only shapes and dtypes come out.
   """
   return nnx.eval_shape(lambda: create(jax.random.key(0)))
+
+
+def pure(graphdef: nnx.GraphDef, fn: Callable[..., R]) -> Callable[..., R]:
+  """`fn(module, *args, **kwargs)` as a function of the module's state:
+  `(state, *args, **kwargs) -> fn(nnx.merge(graphdef, state), *args, **kwargs)`.
+
+  What a JAX transform (jax.jit, jax.checkpoint) takes in place of a module: the state is an
+  argument, traced, sharded or donated like any other, and the graphdef a constant. Changes `fn`
+  makes to the merged module are dropped with it.
+  """
+  def run(state: nnx.State, *args, **kwargs) -> R:
+    return fn(nnx.merge(graphdef, state), *args, **kwargs)
+  return run
+
+
+def module_jit(method: Callable[..., R], **jit_kwargs) -> Callable[..., R]:
+  """A bound method of an nnx.Module, jitted over the module's state as it is now (openpi's
+  `module_jit`); called like the method.
+
+  The module is split once, here, and its state passed to a plain jax.jit on every call (nnx.jit
+  would walk the module graph each time). That state holds the module's own Variables: a value
+  written into one (`w[...] = x`) is seen by the next call, a Variable or sub-module put in the
+  place of one is not. `jit_kwargs` go to jax.jit; give static arguments by name
+  (static_argnames): argument 0 of the jitted function is the state. The jax.jit function itself
+  is the wrapper's `jitted` (to lower it, or to count its compiled shapes).
+  """
+  if not (inspect.ismethod(method) and isinstance(method.__self__, nnx.Module)):
+    raise TypeError(f"module_jit takes a bound method of an nnx.Module, got {method!r}")
+  graphdef, state = nnx.split(method.__self__)
+  jitted = jax.jit(pure(graphdef, method.__func__), **jit_kwargs)
+
+  @functools.wraps(method)
+  def call(*args, **kwargs) -> R:
+    return jitted(state, *args, **kwargs)
+  call.jitted = jitted
+  return call

@@ -46,11 +46,11 @@ def arms(base) -> dict[tuple[str, str], tuple]:
   for head in HEADS:
     cfg = base.replace(head=head)
     graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
-    chunk = jax.jit(lambda s, m, c, n, p, g=graphdef: policy_lib.sample_chunk(
-        nnx.merge(g, s).denoiser, m, c, n, p))
+    chunk = jax.jit(nnx_utils.pure(graphdef, lambda policy, m, c, n, p: policy_lib.sample_chunk(
+        policy.denoiser, m, c, n, p)))
     out[("chunk", head)] = (chunk, (state, memory, control, noise, None))
     out[("chunk, soft prefix", head)] = (chunk, (state, memory, control, noise, _prefix(cfg)))
-    whole = jax.jit(lambda s, o, r, g=graphdef: nnx.merge(g, s).sample_actions(o, r))
+    whole = jax.jit(nnx_utils.pure(graphdef, policy_lib.ControlVLAPolicy.sample_actions))
     out[("policy", head)] = (whole, (state, obs, jax.random.key(2)))
   # interleaved, so the two heads of a figure are timed back to back in every round
   return {(row, head): out[(row, head)] for row in dict.fromkeys(r for r, _ in out) for head in HEADS}

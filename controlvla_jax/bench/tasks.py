@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.config import ExperimentConfig, TrainConfig
 from controlvla_jax.models import denoiser as denoiser_lib, policy as policy_lib
 from controlvla_jax.models.config import PolicyConfig
@@ -82,28 +83,30 @@ def denoiser_sampler(cfg: PolicyConfig, memory: int, batch: int = 1):
     args: (state, memory [B, M, D], noise [B, A, E], cache, time_kv of one step).
   """
   model = denoiser_lib.Denoiser(cfg, rngs=nnx.Rngs(params=jax.random.key(0)))
+  # The state is an argument of each function (nnx_utils.pure, not module_jit): the callers
+  # run several compiled samplers on one state (bench/ablations.py) and lower them with it.
   graphdef, state = nnx.split(model)
   mem = jnp.asarray(memory_batch(cfg, batch, memory)["memory"])
   noise = jax.random.normal(jax.random.key(1), (batch, cfg.action_horizon, cfg.action_dim))
 
-  def chunk(state, mem, noise):
-    return policy_lib.sample_chunk(nnx.merge(graphdef, state), mem, None, noise)
+  def chunk(m, mem, noise):
+    return policy_lib.sample_chunk(m, mem, None, noise)
 
-  def step(state, cache, time_kv, x):
-    return nnx.merge(graphdef, state)(x, jnp.full((batch,), 20), cache, time_kv=time_kv)
+  def step(m, cache, time_kv, x):
+    return m(x, jnp.full((batch,), 20), cache, time_kv=time_kv)
 
-  def prepare(state, mem):
-    m = nnx.merge(graphdef, state)
+  def prepare(m, mem):
     kv = m.time_kv(jnp.array([20]))  # leaves [1, 1, H, K]: one step's
     return m.encode_memory(mem), kv
 
-  cache, time_kv = jax.jit(prepare)(state, mem)
-  return jax.jit(chunk), jax.jit(step), (state, mem, noise, cache, time_kv)
+  jit = lambda fn: jax.jit(nnx_utils.pure(graphdef, fn))
+  cache, time_kv = jit(prepare)(state, mem)
+  return jit(chunk), jit(step), (state, mem, noise, cache, time_kv)
 
 
 def policy_sampler(cfg: PolicyConfig, batch: int = 1):
   """-> (jitted sample_actions(state, obs, rng), (state, obs, rng)) of the whole policy."""
   graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
   obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch))
-  fn = jax.jit(lambda s, o, r: nnx.merge(graphdef, s).sample_actions(o, r))
+  fn = jax.jit(nnx_utils.pure(graphdef, policy_lib.ControlVLAPolicy.sample_actions))
   return fn, (state, obs, jax.random.key(2))

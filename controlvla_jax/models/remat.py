@@ -14,6 +14,8 @@ from __future__ import annotations
 import jax
 from flax import nnx
 
+from controlvla_jax import nnx_utils
+
 POLICIES = {
     "none": None,
     "full": jax.checkpoint_policies.nothing_saveable,
@@ -31,9 +33,8 @@ def call(module: nnx.Module, policy: str, *args, **kwargs):
   check(policy)
   if policy == "none":
     return module(*args, **kwargs)
+  # The parameters enter as an argument of the rematerialized function, not as constants it
+  # closes over: the same split as a jit over state (nnx_utils), under jax.checkpoint.
   graphdef, state = nnx.split(module)
-
-  def run(state, args, kwargs):
-    return nnx.merge(graphdef, state)(*args, **kwargs)
-
-  return jax.checkpoint(run, policy=POLICIES[policy])(state, args, kwargs)
+  run = nnx_utils.pure(graphdef, type(module).__call__)
+  return jax.checkpoint(run, policy=POLICIES[policy])(state, *args, **kwargs)

@@ -12,7 +12,6 @@ bit for bit: XLA's matmul kernels block differently per batch size.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Sequence
 
@@ -21,15 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from controlvla_jax import types
+from controlvla_jax import nnx_utils, types
 from controlvla_jax.models import diffusion, policy as policy_lib
 
 MODES = (None, "hard", "soft")
 
 
-def _sample(graphdef: nnx.GraphDef, state: nnx.State, obs: types.Observation, seeds_B: jax.Array,
+def _sample(model: policy_lib.ControlVLAPolicy, obs: types.Observation, seeds_B: jax.Array,
             prefix: diffusion.Prefix | None, *, hard: bool) -> jax.Array:
-  model = nnx.merge(graphdef, state)
   memory, control = model.encode_observation(obs)
   shape = (model.cfg.action_horizon, model.cfg.action_dim)
   noise = jax.vmap(lambda s: jax.random.normal(jax.random.key(s), shape, jnp.float32))(seeds_B)
@@ -48,8 +46,10 @@ class BatchSampler:
     if any(int(b) < 1 for b in batch_sizes):
       raise ValueError(f"batch sizes must be >= 1, got {list(batch_sizes)}")
     self.batch_sizes = tuple(sorted({1, *map(int, batch_sizes)}))
+    # nnx_utils.pure, not module_jit: `_sample` is no method of the policy, and the state stays
+    # an argument of each call, the one the server's policy reports as its parameters.
     graphdef, self.state = nnx.split(model)
-    self._jit = jax.jit(functools.partial(_sample, graphdef), static_argnames="hard")
+    self._jit = jax.jit(nnx_utils.pure(graphdef, _sample), static_argnames="hard")
 
   def bucket(self, n: int) -> int:
     """The compiled batch size a group of n (<= the largest) runs at."""

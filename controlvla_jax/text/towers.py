@@ -10,6 +10,7 @@ import numpy as np
 import tokenizers
 from flax import nnx
 
+from controlvla_jax import nnx_utils
 from controlvla_jax.text import clip_text, minilm
 
 EOT = "<|endoftext|>"  # CLIP's end-of-text token, whose hidden state is the text's embedding
@@ -20,13 +21,12 @@ class Tower:
 
   def __init__(self, module: nnx.Module, tokenizer: tokenizers.Tokenizer, max_length: int):
     self.module, self.tokenizer, self.max_length = module, tokenizer, max_length
-    graphdef, self._state = nnx.split(module)
-    self._apply = jax.jit(lambda state, ids, mask: nnx.merge(graphdef, state)(ids, mask))
+    self._apply = nnx_utils.module_jit(module.__call__)
 
   def __call__(self, ids: np.ndarray, mask: np.ndarray) -> jax.Array:
     if ids.shape[1] > self.max_length:
       raise ValueError(f"{ids.shape[1]} tokens: this encoder takes at most {self.max_length}")
-    return self._apply(self._state, ids, mask)
+    return self._apply(ids, mask)
 
 
 def tokenizer(path: pathlib.Path, max_length: int) -> tokenizers.Tokenizer:
