@@ -58,6 +58,8 @@ ARMS = (
         _then(WIDE, _diffusion(prediction="sample"))),
     Arm("conv_wide_sample_noaug", "conv_wide_sample without augmentation, held in memory",
         _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True))),
+    Arm("conv_wide_sample_noaug_count4", "conv_wide_sample_noaug, 4 actions per chunk executed",
+        count=4, trained_as="conv_wide_sample_noaug"),
     Arm("conv_wide_budget", "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
         _then(WIDE, _train(steps=7500)), curve=(1500, 3000, 4500, 6000)),
     Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
