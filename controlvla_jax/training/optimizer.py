@@ -6,6 +6,8 @@ optimizer state at all (the point of the gradient-masked fine-tuning modes on on
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -17,6 +19,11 @@ from controlvla_jax.nnx_utils import path_str
 # The vision lr group: the ViT and, as in the released optimizer, the object encoder (its
 # `control_obs_encoder` parameters train at obs_encoder_lr). Everything else is "default".
 GROUPS = {"vision": lambda path: path.startswith(("vision/", "object_encoder/"))}
+
+
+class Optimizer(NamedTuple):
+  tx: optax.GradientTransformation
+  schedules: dict[str, optax.Schedule]  # group -> lr by step; the trainer logs "default"'s
 
 
 def schedule(peak: float, cfg: OptimizerConfig, total_steps: int) -> optax.Schedule:
@@ -32,14 +39,16 @@ def labels(trainable: nnx.State) -> nnx.State:
   return nnx.map_state(label, trainable)
 
 
-def make(cfg: OptimizerConfig, total_steps: int, trainable: nnx.State) -> optax.GradientTransformation:
-  def adamw(peak):
-    return optax.adamw(schedule(peak, cfg, total_steps), b1=cfg.betas[0], b2=cfg.betas[1],
-                       weight_decay=cfg.weight_decay)
-  groups = optax.multi_transform({"default": adamw(cfg.lr), "vision": adamw(cfg.vision_lr)},
-                                 labels(trainable))
+def make(cfg: OptimizerConfig, total_steps: int, trainable: nnx.State) -> Optimizer:
+  """The transformation over `trainable` and the schedules it was built with (built once: the
+  train step reads the logged learning rate from the same functions)."""
+  schedules = {"default": schedule(cfg.lr, cfg, total_steps),
+               "vision": schedule(cfg.vision_lr, cfg, total_steps)}
+  adamw = lambda lr: optax.adamw(lr, b1=cfg.betas[0], b2=cfg.betas[1],
+                                 weight_decay=cfg.weight_decay)
+  groups = optax.multi_transform({g: adamw(lr) for g, lr in schedules.items()}, labels(trainable))
   clip = clip_by_global_norm(cfg.grad_clip) if cfg.grad_clip > 0 else optax.identity()
-  return optax.chain(clip, groups)
+  return Optimizer(optax.chain(clip, groups), schedules)
 
 
 def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:

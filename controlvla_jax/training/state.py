@@ -36,6 +36,7 @@ class Setup:
 
   graphdef: nnx.GraphDef  # the policy's structure (merge with trainable + frozen)
   tx: optax.GradientTransformation
+  lr: optax.Schedule  # the default group's learning rate by step, the one tx uses (logged)
   predicate: Callable[[str], bool]  # the trainable filter on 'a/b/c' paths
   mesh: jax.sharding.Mesh
   state_sharding: Any  # NamedShardings of TrainState
@@ -61,9 +62,10 @@ def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh,
   abstract = nnx_utils.abstract(create)
   graphdef, tr, _ = trainable_lib.split(abstract, pred)
   _, params = nnx.split(abstract, nnx.Param)
-  tx = optimizer.make(cfg.optim, cfg.train.steps, tr)
+  opt = optimizer.make(cfg.optim, cfg.train.steps, tr)
   min_size = cfg.train.fsdp_min_size
-  setup = Setup(graphdef, tx, pred, mesh, None, sharding.param_sharding(params, mesh, min_size))
+  setup = Setup(graphdef, opt.tx, opt.schedules["default"], pred, mesh, None,
+                sharding.param_sharding(params, mesh, min_size))
   abstract_state = jax.eval_shape(lambda p: from_params(setup, p), params)
   return dataclasses.replace(
       setup, state_sharding=sharding.param_sharding(abstract_state, mesh, min_size))

@@ -32,9 +32,9 @@ def train_step(cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: ty
   updates, opt_state = setup.tx.update(grads, state.opt_state, state.trainable)
   trainable = optax.apply_updates(state.trainable, updates)
   ema = optimizer.ema_update(state.ema, trainable, optimizer.ema_decay(state.step, cfg.optim))
-  lr = optimizer.schedule(cfg.optim.lr, cfg.optim, cfg.train.steps)(state.step)
   metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
-             "param_norm": optax.tree.norm(trainable), "lr": jnp.asarray(lr, jnp.float32)}
+             "param_norm": optax.tree.norm(trainable),
+             "lr": jnp.asarray(setup.lr(state.step), jnp.float32)}
   new_state = TrainState(state.step + 1, trainable, state.frozen, opt_state, ema)
   return new_state, metrics
 
