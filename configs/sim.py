@@ -8,11 +8,12 @@ Launch (after `controlvla collect ... --name metaworld_pretrain --out-dir runs/d
 
 import dataclasses
 
-from controlvla_jax import config as c
+from controlvla_jax import config as c, experiments
 from controlvla_jax.models import config as mc
 
 
 def get_config() -> c.ExperimentConfig:
   base = c.get("tiny")
-  return dataclasses.replace(base, model=mc.sim(),
+  return dataclasses.replace(base, model=mc.sim(), data=experiments.sim_data(base.data),
                              train=dataclasses.replace(base.train, workdir="runs/sim_pretrain"))
+

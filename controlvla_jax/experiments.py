@@ -26,6 +26,14 @@ BATCH_SIZE = 64
 WINDOWS_PER_DEMO = 300
 
 
+def sim_data(data: c.DataConfig) -> c.DataConfig:
+  """The simulation policy's input (configs/sim.py, sim_finetune.py): no augmentation (at 64 px
+  from the wrist camera, with 10 demos and a 10-minute budget, the released crop, rotation and
+  colour jitter cost it most of its success: docs/sim_policy.md), the demos held in memory
+  (data/memory.py)."""
+  return dataclasses.replace(data, augment=False, in_memory=True)
+
+
 @dataclasses.dataclass(frozen=True)
 class PaperTask:
   name: str  # the config is finetune_<name>

@@ -267,9 +267,11 @@ SIM_DENOISER = DenoiserConfig(width=128, depth=3, num_heads=4)
 
 def sim(**kw) -> PolicyConfig:
   """The simulation policy (the demo's and the study's): a small conv encoder that keeps an 8 x 8
-  token grid of a 64 px frame, and a 128-wide 3-layer denoiser (~1M parameters). Where it departs
-  from the paper's (ViT-B/16 at 224 px, 768 wide) and why: docs/sim_policy.md."""
-  base = PolicyConfig(name="sim", vision=SIM_VISION, denoiser=SIM_DENOISER)
+  token grid of a 64 px frame, and a 128-wide 3-layer denoiser (~1M parameters) that predicts the
+  clean chunk (diffusion.prediction="sample"). Where it departs from the paper's (ViT-B/16 at
+  224 px, 768 wide, epsilon prediction) and why: docs/sim_policy.md."""
+  base = PolicyConfig(name="sim", vision=SIM_VISION, denoiser=SIM_DENOISER,
+                      diffusion=DiffusionConfig(prediction="sample"))
   return dataclasses.replace(base, **kw)
 
 
