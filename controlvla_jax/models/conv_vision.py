@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jaxtyping import Float32, UInt8
 
 from controlvla_jax.models.attention import default_init
 from controlvla_jax.models.config import VisionConfig
@@ -61,7 +62,7 @@ class ConvEncoder(nnx.Module):
     self.pos_embedding = nnx.Param(normal(rngs.params(), (grid * grid, cfg.width), jnp.float32))
     self.norm = nnx.LayerNorm(cfg.width, rngs=rngs)
 
-  def __call__(self, image: jax.Array) -> jax.Array:
+  def __call__(self, image: UInt8[jax.Array, "*lead H W 3"]) -> Float32[jax.Array, "*lead N D"]:
     s, p = self.cfg.image_size, self.cfg.patch_size
     if image.shape[-3:] != (s, s, 3):
       raise ValueError(f"expected images [..., {s}, {s}, 3], got {image.shape}")
@@ -72,6 +73,6 @@ class ConvEncoder(nnx.Module):
     for stage in self.stages:
       x_BxGxGxC = stage(x_BxGxGxC)
     b = x_BxGxGxC.shape[0]
-    tokens_BxNxD = self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...]
+    tokens_BxNxD = self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...][None]
     tokens_BxNxD = self.norm(tokens_BxNxD.astype(jnp.float32))  # norm statistics in f32
     return tokens_BxNxD.reshape(lead + tokens_BxNxD.shape[1:])

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jaxtyping import Bool, Float, Float32, Key, Real
 
 from controlvla_jax.models import attention, diffusion, flow, keys, remat
 from controlvla_jax.models.attention import KV, Memory
@@ -166,7 +167,9 @@ class Denoiser(nnx.Module):
     return Cache(kv, tuple(layer.cross_attn.project_control_kv(time + self.control_pos[None, -1:])
                            for layer in self.layers))
 
-  def __call__(self, x_BxAxE, t_B, cache: Cache, *, rng=None, time_kv: Cache | None = None):
+  def __call__(self, x_BxAxE: Float[jax.Array, "B A E"], t_B: Real[jax.Array, " B"],
+               cache: Cache, *, rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None,
+               time_kv: Cache | None = None) -> Float32[jax.Array, "B A E"]:
     """Predicts the noise in x_t (diffusion) or its velocity (flow) at the head's times t_B [B],
     given the cached memory keys/values. -> float32 [B, A, E].
 
@@ -183,7 +186,10 @@ class Denoiser(nnx.Module):
                      self_mask_AxA=self_mask, rng=_fold(rng, i + 1))
     return self.head(self.norm_out(x)).astype(jnp.float32)
 
-  def loss(self, x0_BxAxE, is_pad_BxA, memory_BxMxD, control_BxCxD=None, rng=None):
+  def loss(self, x0_BxAxE: Float[jax.Array, "B A E"], is_pad_BxA: Bool[jax.Array, "B A"],
+           memory_BxMxD: Float[jax.Array, "B M D"],
+           control_BxCxD: Float[jax.Array, "B C D"] | None = None,
+           rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None) -> Float32[jax.Array, ""]:
     """The head's loss given the memory tokens (DDPM's epsilon or flow matching's velocity
     regression), averaged over non-padded actions.
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jaxtyping import Float, Float32, Key
 
 from controlvla_jax import nnx_utils, types
 from controlvla_jax.models import attention, denoiser, diffusion, object_encoder, vision
@@ -49,7 +50,8 @@ class ControlVLAPolicy(nnx.Module):
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
       self.object_encoder = object_encoder.ObjectEncoder(cfg.objects, d, rngs=rngs)
 
-  def encode_observation(self, obs: types.Observation):
+  def encode_observation(self, obs: types.Observation
+                         ) -> tuple[Float[jax.Array, "B M D"], Float[jax.Array, "B C D"] | None]:
     """-> memory [B, M, D] without the time token, control [B, C, D] (or None)."""
     b, t = obs.image.shape[:2]
     tokens = self.vision_proj(self.vision(obs.image))  # [B, T_o, V, D]
@@ -73,14 +75,16 @@ class ControlVLAPolicy(nnx.Module):
     return jnp.concatenate([proj(proprio_BxTxP[..., lo:hi]) for proj, lo, hi
                             in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)], axis=1)
 
-  def compute_loss(self, batch: types.Batch, rng: jax.Array) -> jax.Array:
+  def compute_loss(self, batch: types.Batch, rng: Key[jax.Array, ""] | Key[jax.Array, " B"]
+                   ) -> Float32[jax.Array, ""]:
     """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions.
     -> scalar."""
     memory, control = self.encode_observation(batch.observation)
     return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
 
-  def sample_actions(self, obs: types.Observation, rng: jax.Array,
-                     prefix: diffusion.Prefix | None = None, hard: bool = False) -> jax.Array:
+  def sample_actions(self, obs: types.Observation, rng: Key[jax.Array, ""],
+                     prefix: diffusion.Prefix | None = None,
+                     hard: bool = False) -> Float32[jax.Array, "B T_a D_a"]:
     """One action chunk by the head's sampler (DDIM or Euler): -> normalized actions [B, T_a, D_a].
 
     `prefix` (normalized) conditions the chunk on the actions it must continue, kept exactly
@@ -92,21 +96,23 @@ class ControlVLAPolicy(nnx.Module):
     return sample_chunk(self.denoiser, memory, control, noise, prefix, hard)
 
 
-def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD, control_BxCxD, noise_BxAxE,
-                 prefix: diffusion.Prefix | None = None, hard: bool = False):
-    """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
-    keys/values, and the time token's for every step, are computed once for the chunk.
-    -> x_0 [B, A, E]."""
-    head = denoiser.action_head(denoiser_.cfg)
-    b = noise_BxAxE.shape[0]
-    cache = denoiser_.encode_memory(memory_BxMxD, control_BxCxD)
-    time_kv = denoiser_.time_kv(jnp.asarray(head.step_times))  # leaves [S, 1, H, K]
+def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD: Float[jax.Array, "B M D"],
+                 control_BxCxD: Float[jax.Array, "B C D"] | None,
+                 noise_BxAxE: Float[jax.Array, "B A E"], prefix: diffusion.Prefix | None = None,
+                 hard: bool = False) -> Float32[jax.Array, "B A E"]:
+  """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
+  keys/values, and the time token's for every step, are computed once for the chunk.
+  -> x_0 [B, A, E]."""
+  head = denoiser.action_head(denoiser_.cfg)
+  b = noise_BxAxE.shape[0]
+  cache = denoiser_.encode_memory(memory_BxMxD, control_BxCxD)
+  time_kv = denoiser_.time_kv(jnp.asarray(head.step_times))  # leaves [S, 1, H, K]
 
-    def predict(x, t, i):
-      this_step = jax.tree.map(lambda kv: kv[i][None], time_kv)  # step i's: [1, 1, H, K]
-      return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
+  def predict(x, t, i):
+    this_step = jax.tree.map(lambda kv: kv[i][None], time_kv)  # step i's: [1, 1, H, K]
+    return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
 
-    return head.sample(predict, noise_BxAxE, prefix=prefix, hard=hard)
+  return head.sample(predict, noise_BxAxE, prefix=prefix, hard=hard)
 
 
 def param_paths(state: nnx.State) -> list[str]:

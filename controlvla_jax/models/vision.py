@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jaxtyping import Float32, UInt8
 
 from controlvla_jax.models import remat
 from controlvla_jax.models.attention import FLOAT32, Compute, MultiHeadAttention, default_init
@@ -98,7 +99,7 @@ class VisionEncoder(nnx.Module):
     std = np.asarray(CLIP_STD, np.float32).reshape(1, 1, 1, 3)
     return (x - mean) / std
 
-  def __call__(self, image: jax.Array) -> jax.Array:
+  def __call__(self, image: UInt8[jax.Array, "*lead H W 3"]) -> Float32[jax.Array, "*lead N D"]:
     """Encodes frames of any leading shape; H = W = cfg.image_size. -> float32 [..., N, D]."""
     s = self.cfg.image_size
     if image.shape[-3:] != (s, s, 3):
