@@ -45,6 +45,7 @@ def arms(base) -> dict[tuple[str, str], tuple]:
   state = nnx.state(model)
   for head in HEADS:
     cfg = base.replace(head=head)
+    # nnx_utils.pure, not module_jit: the one state runs under each head's graphdef
     graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
     chunk = jax.jit(nnx_utils.pure(graphdef, lambda policy, m, c, n, p: policy_lib.sample_chunk(
         policy.denoiser, m, c, n, p)))
