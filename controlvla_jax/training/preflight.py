@@ -147,8 +147,10 @@ def check_fits(pre_model, model, pretrained: str) -> None:
     return
   shapes = lambda m: jax.tree.map(lambda x: (x.shape, x.dtype),
                                   nnx.state(nnx_utils.abstract(m.create), nnx.Param))
-  # Another head fits every tensor but reads the denoiser's output as another quantity.
-  if shapes(pre_model) != shapes(base) or pre_model.head != base.head:
+  # Another head, or another diffusion target, fits every tensor but reads the denoiser's output
+  # as another quantity.
+  meaning = lambda m: (m.head, m.diffusion.prediction)
+  if shapes(pre_model) != shapes(base) or meaning(pre_model) != meaning(base):
     keys = "; ".join(f"model.{k} is {a!r} there, {b!r} here" for k, a, b in changed)
     raise UserError(f"the fine-tune's model does not fit the pre-trained run {pretrained}: {keys}",
                     "fine-tuning takes the model from --pretrained: drop these model overrides")

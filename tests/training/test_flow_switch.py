@@ -2,6 +2,8 @@
 fine-tune that names another head than its pre-trained run's is refused (same tensors, other
 meaning)."""
 
+import dataclasses
+
 import pytest
 
 from controlvla_jax import config as config_lib
@@ -23,6 +25,14 @@ def test_a_fine_tune_keeps_its_pretrained_head():
   preflight.check_fits(flow, flow.with_object_branch(), "pre")  # the branch is what it adds
   with pytest.raises(UserError, match="model.head is 'flow' there, 'diffusion' here"):
     preflight.check_fits(flow, mc.tiny().with_object_branch(), "pre")
+
+
+def test_a_fine_tune_keeps_its_pretrained_diffusion_target():
+  sample = mc.sim()  # predicts x_0
+  preflight.check_fits(sample, sample.with_object_branch(), "pre")
+  epsilon = sample.replace(diffusion=dataclasses.replace(sample.diffusion, prediction="epsilon"))
+  with pytest.raises(UserError, match="prediction"):
+    preflight.check_fits(sample, epsilon.with_object_branch(), "pre")
 
 
 def test_bad_flow_settings_are_refused():
