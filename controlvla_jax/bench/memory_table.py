@@ -31,6 +31,7 @@ import jax
 from flax import nnx
 
 from controlvla_jax import config as config_lib
+from controlvla_jax.bench import timing
 from controlvla_jax.models import config as mc, keys
 from controlvla_jax.training import sharding, state as state_lib, step as step_lib
 
@@ -130,7 +131,7 @@ def measure(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dic
           "alias_bytes": m.alias_size_in_bytes, "temp_bytes": m.temp_size_in_bytes,
           "peak_bytes": peak, "state_bytes": nbytes(state),
           "trainable_bytes": nbytes(state.trainable), "optimizer_bytes": nbytes(state.opt_state),
-          "compile_s": time.perf_counter() - start}
+          "compile_s": time.perf_counter() - start, "load": timing.load_average()}
 
 
 def variants(dtypes=("float32", "bfloat16"), remats=("none", "full"), accums=(1, 4)) -> list[Variant]:
@@ -173,9 +174,12 @@ def main(argv=None) -> int:
                                                        "branch,float32,none,1"],
                       help="variants (mode,dtype,remat,accum) also compiled for XLA's own count")
   args = parser.parse_args(argv)
+  from controlvla_jax.bench import suite  # imports every figure's module
+
   rows, compiled, layers = [], [], {}
+  machine = {**suite.machine(), "load_start": timing.load_average()}
   save = lambda: pathlib.Path(args.json).write_text(json.dumps(
-      {"batch": args.batch, "rows": rows, "compiled": compiled}, indent=1) + "\n")
+      {"machine": machine, "batch": args.batch, "rows": rows, "compiled": compiled}, indent=1) + "\n")
   for v in variants(args.dtypes, args.remats, args.accums):
     if v.mode in args.modes:
       key = (v.dtype, args.batch // v.accum)
@@ -190,6 +194,8 @@ def main(argv=None) -> int:
     print(f"{spec}: compiled {compiled[-1]['peak_bytes'] / 1e9:.2f} GB "
           f"(compile {compiled[-1]['compile_s']:.0f} s)", file=sys.stderr, flush=True)
     save()
+  machine["load_end"] = timing.load_average()
+  save()
   names = {Variant(c["mode"], c["dtype"], c["remat"], c["accum"]).name: c["peak_bytes"] for c in compiled}
   print(table(rows, names))
   return 0
