@@ -7,5 +7,7 @@ to packages that are listed, and `packages.find` does not list a mapped one.
 
 from setuptools import find_packages, setup
 
-setup(packages=find_packages(include=["controlvla_jax*"]) + ["controlvla_jax.configs"],
-      package_dir={"controlvla_jax.configs": "configs"})
+setup(
+  packages=find_packages(include=["controlvla_jax*"]) + ["controlvla_jax.configs"],
+  package_dir={"controlvla_jax.configs": "configs"},
+)

@@ -42,7 +42,9 @@ def ours(dtype: str, memory: int, batch: int):
 
   def step(repeats):
     t = timing.median_ms(lambda: timing.block(chunk(state, mem, noise)), max(2, repeats // 4))
-    return {k: (v / steps if k in ("ms", "cpu_ms", "min_ms", "max_ms") else v) for k, v in t.items()}
+    return {
+      k: (v / steps if k in ("ms", "cpu_ms", "min_ms", "max_ms") else v) for k, v in t.items()
+    }
 
   return train, step
 
@@ -51,8 +53,13 @@ class Peer:
   def __init__(self, python: str, root: str, memory: int):
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}  # see controlvla_jax/bench/reference.py
     script = pathlib.Path(__file__).with_name("peer_torch.py")
-    self.proc = subprocess.Popen([python, str(script), "--root", root, "--memory", str(memory)],
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    self.proc = subprocess.Popen(
+      [python, str(script), "--root", root, "--memory", str(memory)],
+      stdin=subprocess.PIPE,
+      stdout=subprocess.PIPE,
+      text=True,
+      env=env,
+    )
     self.info = json.loads(self.proc.stdout.readline())
 
   def __call__(self, **req) -> dict:
@@ -79,8 +86,9 @@ def run(args) -> dict:
         row = {"memory_tokens": memory, "dtype": dtype, "round": r, "load": timing.load_average()}
         if memory <= args.train_max_memory:
           row["ours_train"] = train(args.train_repeats)
-          row["peer_train"] = peer(what="train", repeats=args.train_repeats, batch=args.batch,
-                                   dtype=dtype)
+          row["peer_train"] = peer(
+            what="train", repeats=args.train_repeats, batch=args.batch, dtype=dtype
+          )
         row["ours_step"] = step(args.step_repeats)
         row["peer_step"] = peer(what="step", repeats=args.step_repeats, dtype=dtype)
         out["rounds"].append(row)
@@ -93,28 +101,40 @@ def run(args) -> dict:
 def line(row) -> str:
   s = f"{row['memory_tokens']}-token memory, {row['dtype']}, round {row['round']} (load {row['load']:.1f}): "
   if "ours_train" in row:
-    s += (f"train {row['ours_train']['ms']:.0f} vs {row['peer_train']['ms']:.0f} ms "
-          f"(speed {row['peer_train']['ms'] / row['ours_train']['ms']:.2f}x); ")
-  return s + (f"batch-1 step {row['ours_step']['ms']:.1f} vs {row['peer_step']['ms']:.1f} ms "
-              f"({row['ours_step']['ms'] / row['peer_step']['ms']:.2f}x the peer's time)")
+    s += (
+      f"train {row['ours_train']['ms']:.0f} vs {row['peer_train']['ms']:.0f} ms "
+      f"(speed {row['peer_train']['ms'] / row['ours_train']['ms']:.2f}x); "
+    )
+  return s + (
+    f"batch-1 step {row['ours_step']['ms']:.1f} vs {row['peer_step']['ms']:.1f} ms "
+    f"({row['ours_step']['ms'] / row['peer_step']['ms']:.2f}x the peer's time)"
+  )
 
 
 def summary(out) -> str:
-  lines = ["| memory | compute | figure | ours (median) | peer (median) | pair ratios | median ratio |",
-           "|---|---|---|---|---|---|---|"]
+  lines = [
+    "| memory | compute | figure | ours (median) | peer (median) | pair ratios | median ratio |",
+    "|---|---|---|---|---|---|---|",
+  ]
   groups = {}
   for row in out["rounds"]:
     groups.setdefault((row["memory_tokens"], row["dtype"]), []).append(row)
   for (memory, dtype), rows in groups.items():
-    for kind, label, ratio in (("train", "train step, batch 64: our speed / peer's", lambda o, p: p / o),
-                               ("step", "batch-1 step: our time / peer's", lambda o, p: o / p)):
-      pairs = [(r[f"ours_{kind}"]["ms"], r[f"peer_{kind}"]["ms"]) for r in rows if f"ours_{kind}" in r]
+    for kind, label, ratio in (
+      ("train", "train step, batch 64: our speed / peer's", lambda o, p: p / o),
+      ("step", "batch-1 step: our time / peer's", lambda o, p: o / p),
+    ):
+      pairs = [
+        (r[f"ours_{kind}"]["ms"], r[f"peer_{kind}"]["ms"]) for r in rows if f"ours_{kind}" in r
+      ]
       if not pairs:
         continue
       ratios = [ratio(o, p) for o, p in pairs]
-      lines.append(f"| {memory} | {dtype} | {label} | {statistics.median(o for o, _ in pairs):.1f} ms | "
-                   f"{statistics.median(p for _, p in pairs):.1f} ms | "
-                   f"{', '.join(f'{x:.2f}' for x in ratios)} | {statistics.median(ratios):.2f}x |")
+      lines.append(
+        f"| {memory} | {dtype} | {label} | {statistics.median(o for o, _ in pairs):.1f} ms | "
+        f"{statistics.median(p for _, p in pairs):.1f} ms | "
+        f"{', '.join(f'{x:.2f}' for x in ratios)} | {statistics.median(ratios):.2f}x |"
+      )
   return "\n".join(lines)
 
 
@@ -128,8 +148,12 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=64)
   parser.add_argument("--train-repeats", type=int, default=3)
   parser.add_argument("--step-repeats", type=int, default=20)
-  parser.add_argument("--train-max-memory", type=int, default=3,
-                      help="train pairs only up to this memory (a 396-token step takes ~10 s)")
+  parser.add_argument(
+    "--train-max-memory",
+    type=int,
+    default=3,
+    help="train pairs only up to this memory (a 396-token step takes ~10 s)",
+  )
   parser.add_argument("--json", default="benchmarks/cpu_peer.json")
   args = parser.parse_args()
   jax.config.update("jax_platforms", "cpu")

@@ -30,15 +30,26 @@ def main() -> int:
   args = parser.parse_args()
   base = mc.VARIANTS[args.config]().with_object_branch()
   machine = {**suite.machine(), "load_start": os.getloadavg()}
-  print(f"{args.config} with the object branch; {machine['backend']} ({machine['cores']} CPUs: "
-        f"{machine['cpu']}); load average {_loads(machine['load_start'])}", flush=True)
+  print(
+    f"{args.config} with the object branch; {machine['backend']} ({machine['cores']} CPUs: "
+    f"{machine['cpu']}); load average {_loads(machine['load_start'])}",
+    flush=True,
+  )
   rows, loads = heads.measure(base, args.rounds, args.repeats, log=lambda m: print(m, flush=True))
-  machine.update(load_end=os.getloadavg(), load_per_round=loads,
-                 matmul_gflops=timing.matmul_rate()["gflops"])
+  machine.update(
+    load_end=os.getloadavg(), load_per_round=loads, matmul_gflops=timing.matmul_rate()["gflops"]
+  )
   print(heads.table(rows))
   print(f"load average at the end {_loads(machine['load_end'])}")
-  result = {"config": args.config, "object_branch": True, "batch": 1, "rounds": args.rounds,
-            "repeats": args.repeats, "machine": machine, "rows": rows}
+  result = {
+    "config": args.config,
+    "object_branch": True,
+    "batch": 1,
+    "rounds": args.rounds,
+    "repeats": args.repeats,
+    "machine": machine,
+    "rows": rows,
+  }
   with open(args.json, "w") as f:
     json.dump(result, f, indent=1)
   print(f"results in {args.json}")

@@ -28,10 +28,22 @@ def build(root: str, cond_tokens: int):
   sys.path.insert(0, root)
   from diffusion_policy.model.diffusion.transformer_for_diffusion import TransformerForDiffusion
 
-  return TransformerForDiffusion(input_dim=10, output_dim=10, horizon=16, n_obs_steps=cond_tokens,
-                                 cond_dim=768, n_layer=3, n_head=4, n_emb=768, p_drop_emb=0.0,
-                                 p_drop_attn=0.1, causal_attn=True, time_as_cond=True,
-                                 obs_as_cond=True, n_cond_layers=0)
+  return TransformerForDiffusion(
+    input_dim=10,
+    output_dim=10,
+    horizon=16,
+    n_obs_steps=cond_tokens,
+    cond_dim=768,
+    n_layer=3,
+    n_head=4,
+    n_emb=768,
+    p_drop_emb=0.0,
+    p_drop_attn=0.1,
+    causal_attn=True,
+    time_as_cond=True,
+    obs_as_cond=True,
+    n_cond_layers=0,
+  )
 
 
 def timed(fn, repeats: int, warmup: int) -> dict:
@@ -81,8 +93,17 @@ def main() -> int:
   torch.manual_seed(0)
   model = build(args.root, args.memory - 1)
   opt = torch.optim.AdamW(model.get_optim_groups(weight_decay=1e-3), lr=1e-4, betas=(0.95, 0.999))
-  print(json.dumps({"ready": True, "torch": torch.__version__, "threads": torch.get_num_threads(),
-                    "params": sum(p.numel() for p in model.parameters())}), flush=True)
+  print(
+    json.dumps(
+      {
+        "ready": True,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "params": sum(p.numel() for p in model.parameters()),
+      }
+    ),
+    flush=True,
+  )
   for line in sys.stdin:
     req = json.loads(line)
     autocast = req.get("dtype") == "bfloat16"

@@ -30,37 +30,56 @@ CAMERA = (180, 320, 3)
 
 def scene(r: np.random.Generator, steps: int, index: int, num_objects: int) -> dict:
   """A textured scene panning across the frame, an arm pose drifting, masks of two boxes."""
-  y, x = np.mgrid[0:CAMERA[0], 0:CAMERA[1]].astype(np.float32)
+  y, x = np.mgrid[0 : CAMERA[0], 0 : CAMERA[1]].astype(np.float32)
   texture = 60 * np.sin(x / 9 + index) * np.cos(y / 13) + r.normal(0, 8, CAMERA[:2])
   frames, masks = [], np.zeros((steps, num_objects, *CAMERA[:2]), np.uint8)
   for t in range(steps):
     shift = np.roll(texture, 3 * t, axis=1)
-    frames.append(np.clip(np.stack([128 + shift, 100 + 0.5 * shift, 90 - shift], -1), 0, 255).astype(np.uint8))
+    frames.append(
+      np.clip(np.stack([128 + shift, 100 + 0.5 * shift, 90 - shift], -1), 0, 255).astype(np.uint8)
+    )
     for k in range(num_objects):
-      masks[t, k, 40 + 30 * k:80 + 30 * k, (5 * t + 60 * k) % 250:(5 * t + 60 * k) % 250 + 50] = 1
+      masks[
+        t, k, 40 + 30 * k : 80 + 30 * k, (5 * t + 60 * k) % 250 : (5 * t + 60 * k) % 250 + 50
+      ] = 1
   cams = np.stack(frames)
   pose = np.cumsum(r.normal(0, 0.01, (steps, 6)), 0)
   grip = r.uniform(0, 1, (steps, 1))
-  obs = {"wrist_image_left": cams, "exterior_image_1_left": cams[:, ::-1], "exterior_image_2_left": cams[:, :, ::-1],
-         "cartesian_position": pose, "gripper_position": grip}
+  obs = {
+    "wrist_image_left": cams,
+    "exterior_image_1_left": cams[:, ::-1],
+    "exterior_image_2_left": cams[:, :, ::-1],
+    "cartesian_position": pose,
+    "gripper_position": grip,
+  }
   if num_objects:
     obs["object_masks"] = masks
   target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
-  return {"steps": {"observation": obs, "action": np.concatenate([target, grip], 1),
-                    "action_dict": {"cartesian_position": target, "gripper_position": grip},
-                    "language_instruction": f"put object {index % 4} in the bin"},
-          "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
+  return {
+    "steps": {
+      "observation": obs,
+      "action": np.concatenate([target, grip], 1),
+      "action_dict": {"cartesian_position": target, "gripper_position": grip},
+      "language_instruction": f"put object {index % 4} in the bin",
+    },
+    "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"},
+  }
 
 
 def experiment(data_dir: str, size: int, batch: int, objects: bool, deterministic: bool | None):
   from controlvla_jax import config
   from controlvla_jax.models import config as mc
 
-  model = mc.tiny(object_branch=objects, text_dim=8,
-                  vision=dataclasses.replace(mc.TINY_VISION, image_size=size))
+  model = mc.tiny(
+    object_branch=objects, text_dim=8, vision=dataclasses.replace(mc.TINY_VISION, image_size=size)
+  )
   switch = {} if deterministic is None else {"deterministic": deterministic}
-  data = config.DataConfig(datasets=(config.DatasetSpec("bench", data_dir),), batch_size=batch,
-                           shuffle_buffer=2000, **switch)
+  data = config.DataConfig(
+    datasets=(config.DatasetSpec("bench", data_dir),),
+    batch_size=batch,
+    shuffle_buffer=2000,
+    **switch,
+  )
   return config.ExperimentConfig(model=model, data=data)
 
 
@@ -69,6 +88,7 @@ def has_switch() -> bool:
   import dataclasses as dc
 
   from controlvla_jax import config
+
   return "deterministic" in {f.name for f in dc.fields(config.DataConfig)}
 
 
@@ -87,11 +107,13 @@ def measure(cfg, train: bool, batches: int) -> tuple[float, float]:
   from controlvla_jax.data import normalize, pipeline
 
   d = cfg.model.action_dim
-  unit = normalize.Stats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1, -np.ones(d),
-                         np.ones(d))
+  unit = normalize.Stats(
+    np.zeros(d), np.ones(d), -np.ones(d), np.ones(d), 1, -np.ones(d), np.ones(d)
+  )
   embed = lambda texts: np.stack([np.full(8, len(t), np.float32) for t in texts])
-  with pipeline.make_dataset(cfg, normalize.NormStats(unit, unit), embed, train=train,
-                             process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg, normalize.NormStats(unit, unit), embed, train=train, process_index=0, process_count=1
+  ) as it:
     for _ in range(3):
       next(it)
     start, cpu, n = time.perf_counter(), time.process_time(), 0
@@ -116,29 +138,50 @@ def main() -> None:
   with tempfile.TemporaryDirectory() as tmp:
     r = np.random.default_rng(0)
     start = time.perf_counter()
-    writer.write_dataset((scene(r, args.steps, i, 2) for i in range(args.episodes)), tmp, "bench",
-                         image_shape=CAMERA, num_objects=2)
+    writer.write_dataset(
+      (scene(r, args.steps, i, 2) for i in range(args.episodes)),
+      tmp,
+      "bench",
+      image_shape=CAMERA,
+      num_objects=2,
+    )
     write_s = time.perf_counter() - start
     switches = (True, False) if has_switch() else (None,)
-    modes = [(f"train{'' if d is None else ' det' if d else ' fast'}", True, False, d)
-             for d in switches]
+    modes = [
+      (f"train{'' if d is None else ' det' if d else ' fast'}", True, False, d) for d in switches
+    ]
     modes += [("train+masks", True, True, switches[0]), ("eval", False, False, switches[0])]
     for size in args.sizes:
       for mode, train, objects, det in modes:
         load = os.getloadavg()[0]
         rate, cpu_ms = measure(experiment(tmp, size, args.batch, objects, det), train, args.batches)
-        rows.append({"image_size": size, "mode": mode, "samples_per_s": round(rate, 1),
-                     "cpu_ms_per_sample": round(cpu_ms, 2), "batch": args.batch,
-                     "load_avg_1min_before": round(load, 2)})
-        print(f"{size:>5}  {mode:<12} {rate:8.1f} samples/s  {cpu_ms:5.2f} CPU ms/sample  "
-              f"(load {load:.2f})", flush=True)
-  result = {**machine(), "camera": "x".join(map(str, CAMERA[:2])),
-            "dataset": {"episodes": args.episodes, "steps": args.steps, "write_s": round(write_s, 1)},
-            "rows": rows}
+        rows.append(
+          {
+            "image_size": size,
+            "mode": mode,
+            "samples_per_s": round(rate, 1),
+            "cpu_ms_per_sample": round(cpu_ms, 2),
+            "batch": args.batch,
+            "load_avg_1min_before": round(load, 2),
+          }
+        )
+        print(
+          f"{size:>5}  {mode:<12} {rate:8.1f} samples/s  {cpu_ms:5.2f} CPU ms/sample  "
+          f"(load {load:.2f})",
+          flush=True,
+        )
+  result = {
+    **machine(),
+    "camera": "x".join(map(str, CAMERA[:2])),
+    "dataset": {"episodes": args.episodes, "steps": args.steps, "write_s": round(write_s, 1)},
+    "rows": rows,
+  }
   print("\n| image size | mode | samples/s | CPU ms/sample |\n| --- | --- | --- | --- |")
   for row in rows:
-    print(f"| {row['image_size']} | {row['mode']} | {row['samples_per_s']} | "
-          f"{row['cpu_ms_per_sample']} |")
+    print(
+      f"| {row['image_size']} | {row['mode']} | {row['samples_per_s']} | "
+      f"{row['cpu_ms_per_sample']} |"
+    )
   pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
   pathlib.Path(args.out).write_text(json.dumps(result, indent=1))
 

@@ -49,9 +49,12 @@ class ReferenceDenoiser(nn.Module):
     self.time_emb = SinusoidalTime(width)
     self.cond_obs_emb = nn.Linear(width, width)
     self.cond_pos_emb = nn.Parameter(torch.zeros(1, obs_tokens + 1, width))
-    self.cond_mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.Mish(), nn.Linear(4 * width, width))
-    layer = nn.TransformerDecoderLayer(width, heads, 4 * width, dropout=0.1, activation="gelu",
-                                       batch_first=True, norm_first=True)
+    self.cond_mlp = nn.Sequential(
+      nn.Linear(width, 4 * width), nn.Mish(), nn.Linear(4 * width, width)
+    )
+    layer = nn.TransformerDecoderLayer(
+      width, heads, 4 * width, dropout=0.1, activation="gelu", batch_first=True, norm_first=True
+    )
     self.decoder = nn.TransformerDecoder(layer, layers)
     self.drop = nn.Dropout(0.1)
     self.ln_f = nn.LayerNorm(width)
@@ -108,22 +111,34 @@ def denoise_step_ms(model, obs_tokens: int, repeats: int) -> float:
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--memory", type=int, nargs="+", default=[3, 396],
-                      help="condition tokens including time (3: 2 obs + time; 396: ControlVLA's)")
+  parser.add_argument(
+    "--memory",
+    type=int,
+    nargs="+",
+    default=[3, 396],
+    help="condition tokens including time (3: 2 obs + time; 396: ControlVLA's)",
+  )
   parser.add_argument("--batch", type=int, default=64)
   parser.add_argument("--repeats", type=int, default=5)
   parser.add_argument("--json", help="also write the result here")
   args = parser.parse_args()
   torch.manual_seed(0)
-  out = {"torch": torch.__version__, "threads": torch.get_num_threads(),
-         "matmul_gflops_before": matmul_gflops(), "memory": {}}
+  out = {
+    "torch": torch.__version__,
+    "threads": torch.get_num_threads(),
+    "matmul_gflops_before": matmul_gflops(),
+    "memory": {},
+  }
   for m in args.memory:
     model = ReferenceDenoiser(obs_tokens=m - 1)
     big = m > 100  # a 396-token step takes seconds: fewer repeats
     out["memory"][str(m)] = {
-        "train_ms": train_ms(model, args.batch, m - 1, max(2, args.repeats // 2) if big else args.repeats),
-        "denoise_step_ms": denoise_step_ms(model, m - 1, 20),
-        "params": sum(p.numel() for p in model.parameters())}
+      "train_ms": train_ms(
+        model, args.batch, m - 1, max(2, args.repeats // 2) if big else args.repeats
+      ),
+      "denoise_step_ms": denoise_step_ms(model, m - 1, 20),
+      "params": sum(p.numel() for p in model.parameters()),
+    }
   out["matmul_gflops_after"] = matmul_gflops()
   text = json.dumps(out, indent=1)
   print(text)

@@ -28,10 +28,16 @@ def _timed(fn, *args) -> tuple[object, float]:
   return out, (time.perf_counter() - start) * 1e3
 
 
-def measure(config: str, requests: int, camera: tuple[int, int] | None,
-            object_branch: bool, serve_args: tuple[str, ...] = ()) -> dict:
-  serve_args = ["--config", config, "--random-init"] + ["--object-branch"] * object_branch + \
-      list(serve_args)
+def measure(
+  config: str,
+  requests: int,
+  camera: tuple[int, int] | None,
+  object_branch: bool,
+  serve_args: tuple[str, ...] = (),
+) -> dict:
+  serve_args = (
+    ["--config", config, "--random-init"] + ["--object-branch"] * object_branch + list(serve_args)
+  )
   proc, url = start_server(serve_args)
   try:
     with PolicyClient(url, timeout=300) as client:
@@ -49,14 +55,28 @@ def measure(config: str, requests: int, camera: tuple[int, int] | None,
         _, unpack_req = _timed(wire.unpack, payload)
         reply_bytes, pack_rep = _timed(wire.pack, reply)
         _, unpack_rep = _timed(wire.unpack, reply_bytes)
-        rows.append((round_trip, reply["timing"]["infer_ms"], reply["timing"]["server_ms"],
-                     pack_req + unpack_req + pack_rep + unpack_rep, len(payload)))
+        rows.append(
+          (
+            round_trip,
+            reply["timing"]["infer_ms"],
+            reply["timing"]["server_ms"],
+            pack_req + unpack_req + pack_rep + unpack_rep,
+            len(payload),
+          )
+        )
   finally:
     stop_server(proc)
   rt, infer, server, ser, size = np.median(np.array(rows), axis=0)
-  return {"config": config + ("+objects" if object_branch else ""), "round_trip": rt,
-          "infer": infer, "server": server, "serialization": ser, "share": ser / rt,
-          "request_kb": size / 1024, "image": "x".join(map(str, meta["image_size"]))}
+  return {
+    "config": config + ("+objects" if object_branch else ""),
+    "round_trip": rt,
+    "infer": infer,
+    "server": server,
+    "serialization": ser,
+    "share": ser / rt,
+    "request_kb": size / 1024,
+    "image": "x".join(map(str, meta["image_size"])),
+  }
 
 
 def main() -> int:
@@ -68,12 +88,16 @@ def main() -> int:
   args = parser.parse_args()
   camera = tuple(int(v) for v in args.camera.split("x")) if args.camera else None
   results = [measure(c, args.requests, camera, args.object_branch) for c in args.configs]
-  print(f"{'config':<14}{'image':>9}{'request':>10}{'round trip':>13}{'infer':>12}{'server':>12}"
-        f"{'serialize':>12}{'share':>8}")
+  print(
+    f"{'config':<14}{'image':>9}{'request':>10}{'round trip':>13}{'infer':>12}{'server':>12}"
+    f"{'serialize':>12}{'share':>8}"
+  )
   for r in results:
-    print(f"{r['config']:<14}{r['image']:>9}{r['request_kb']:>8.0f}KB{r['round_trip']:>11.2f}ms"
-          f"{r['infer']:>10.2f}ms{r['server']:>10.2f}ms{r['serialization']:>10.3f}ms"
-          f"{r['share']:>8.2%}")
+    print(
+      f"{r['config']:<14}{r['image']:>9}{r['request_kb']:>8.0f}KB{r['round_trip']:>11.2f}ms"
+      f"{r['infer']:>10.2f}ms{r['server']:>10.2f}ms{r['serialization']:>10.3f}ms"
+      f"{r['share']:>8.2%}"
+    )
   return 0
 
 

@@ -32,9 +32,13 @@ from controlvla_client import PolicyClient
 def start_server(serve_args: list[str], timeout_s: float = 600) -> tuple[subprocess.Popen, str]:
   """Runs `controlvla serve ... --port 0` and returns it with its URL once the port is open."""
   env = {"JAX_PLATFORMS": "cpu", **os.environ}
-  proc = subprocess.Popen([sys.executable, "-m", "controlvla_jax.cli", "serve", *serve_args,
-                           "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          text=True, env=env)
+  proc = subprocess.Popen(
+    [sys.executable, "-m", "controlvla_jax.cli", "serve", *serve_args, "--port", "0"],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    env=env,
+  )
   lines: queue.Queue = queue.Queue()
   # Drain the server's output all along, so its pipe never fills up.
   drain = lambda: [*map(lines.put, proc.stdout), lines.put(None)]
@@ -55,16 +59,19 @@ def observation(metadata: dict, seed: int) -> dict:
   """A random observation of the shapes the server announced."""
   r = np.random.default_rng(seed)
   t, (h, w) = metadata["obs_horizon"], metadata["image_size"]
-  obs = {"image": r.integers(0, 256, (t, h, w, 3), dtype=np.uint8),
-         "proprio": r.standard_normal((t, metadata["proprio_dim"])).astype(np.float32),
-         "instruction": "put the marker in the cup"}
+  obs = {
+    "image": r.integers(0, 256, (t, h, w, 3), dtype=np.uint8),
+    "proprio": r.standard_normal((t, metadata["proprio_dim"])).astype(np.float32),
+    "instruction": "put the marker in the cup",
+  }
   if metadata["uses_object_branch"]:
     obs["object_masks"] = (r.random((t, metadata["num_objects"], h, w)) < 0.2).astype(np.uint8)
   return obs
 
 
-def client_run(url: str, token: str | None, requests: int,
-               seed: int) -> tuple[list[float], list[str], list[tuple[int, float]]]:
+def client_run(
+  url: str, token: str | None, requests: int, seed: int
+) -> tuple[list[float], list[str], list[tuple[int, float]]]:
   """One client's round-trip latencies (ms), error messages and (batch, infer_ms) per reply."""
   latencies, errors, batches = [], [], []
   with PolicyClient(url, token=token, timeout=60) as client:
@@ -95,8 +102,9 @@ def main() -> int:
   try:
     start = time.perf_counter()
     with concurrent.futures.ThreadPoolExecutor(args.clients) as pool:
-      results = list(pool.map(lambda i: client_run(url, args.token, args.requests, i),
-                              range(args.clients)))
+      results = list(
+        pool.map(lambda i: client_run(url, args.token, args.requests, i), range(args.clients))
+      )
     wall = time.perf_counter() - start
   finally:
     if proc is not None:
@@ -105,9 +113,11 @@ def main() -> int:
   errors = [e for r in results for e in r[1]]
   batches = np.array([b for r in results for b in r[2]]).reshape(-1, 2)
   p50, p99 = np.percentile(latencies, [50, 99])
-  print(f"{args.clients} clients x {args.requests} requests: {len(errors)} errors, "
-        f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {latencies.max():.1f} ms, "
-        f"{len(latencies) / wall:.0f} requests/s, {batches[:, 0].mean():.2f} requests per policy call")
+  print(
+    f"{args.clients} clients x {args.requests} requests: {len(errors)} errors, "
+    f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {latencies.max():.1f} ms, "
+    f"{len(latencies) / wall:.0f} requests/s, {batches[:, 0].mean():.2f} requests per policy call"
+  )
   for size in np.unique(batches[:, 0]).astype(int):
     ms = batches[batches[:, 0] == size, 1]
     print(f"  replies from calls serving {size}: {len(ms)}, median infer_ms {np.median(ms):.1f}")

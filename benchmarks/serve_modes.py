@@ -30,16 +30,23 @@ def observation(cfg) -> dict:
 
 def measure(name: str, sizes: tuple[int, ...], repeats: int) -> list[dict]:
   cfg = VARIANTS[name]()
-  policy = serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)),
-                                        serving_policy.identity_norm_stats(cfg),
-                                        serving_policy.hash_embedder(cfg.text_dim),
-                                        crop_scale=0.95, batch_sizes=sizes)
+  policy = serving_policy.ServingPolicy(
+    cfg,
+    cfg.create(jax.random.key(0)),
+    serving_policy.identity_norm_stats(cfg),
+    serving_policy.hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+    batch_sizes=sizes,
+  )
   half = cfg.action_horizon // 2
   prefix = 0.1 * np.ones((half, cfg.action_dim), np.float32)
   rows = []
   for mode in sampler.MODES:
-    spec = None if mode is None else prefix_lib.PrefixRequest(prefix, mode,
-                                                              half if mode == "hard" else half // 2)
+    spec = (
+      None
+      if mode is None
+      else prefix_lib.PrefixRequest(prefix, mode, half if mode == "hard" else half // 2)
+    )
     prepared = policy.prepare(observation(cfg), spec)
     for size in sizes:
       policy.infer_many([prepared] * size, list(range(size)))  # compiles
@@ -49,10 +56,20 @@ def measure(name: str, sizes: tuple[int, ...], repeats: int) -> list[dict]:
         policy.infer_many([prepared] * size, [r] * size)
         times.append((time.perf_counter() - start) * 1e3)
       ms = float(np.median(times))
-      rows.append({"config": name, "mode": mode or "none", "batch": size, "call_ms": ms,
-                   "per_request_ms": ms / size})
-      print(f"{name:6s} {mode or 'none':5s} batch {size}: {ms:8.1f} ms per call, "
-            f"{ms / size:7.1f} ms per request", flush=True)
+      rows.append(
+        {
+          "config": name,
+          "mode": mode or "none",
+          "batch": size,
+          "call_ms": ms,
+          "per_request_ms": ms / size,
+        }
+      )
+      print(
+        f"{name:6s} {mode or 'none':5s} batch {size}: {ms:8.1f} ms per call, "
+        f"{ms / size:7.1f} ms per request",
+        flush=True,
+      )
   return rows
 
 
@@ -62,7 +79,9 @@ def main() -> int:
   parser.add_argument("--batch-sizes", default="1,2,4,8")
   parser.add_argument("--repeats", type=int, default=20)
   args = parser.parse_args()
-  print(f"load average {os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs, {jax.devices()[0].platform}")
+  print(
+    f"load average {os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs, {jax.devices()[0].platform}"
+  )
   sizes = tuple(int(n) for n in args.batch_sizes.split(","))
   for name in args.configs.split(","):
     measure(name, sizes, args.repeats)

@@ -30,7 +30,7 @@ NAME = "bench_stats"
 
 
 def episode(r: np.random.Generator, steps: int, index: int, camera=CAMERA) -> dict:
-  y, x = np.mgrid[0:camera[0], 0:camera[1]].astype(np.float32)
+  y, x = np.mgrid[0 : camera[0], 0 : camera[1]].astype(np.float32)
   texture = 60 * np.sin(x / 9 + index) * np.cos(y / 13)
   frames = []
   for t in range(steps):
@@ -39,14 +39,24 @@ def episode(r: np.random.Generator, steps: int, index: int, camera=CAMERA) -> di
   cams = np.stack(frames).astype(np.uint8)
   pose = np.cumsum(r.normal(0, 0.01, (steps, 6)), 0)
   grip = r.uniform(0, 1, (steps, 1))
-  obs = {"wrist_image_left": cams, "exterior_image_1_left": cams[:, ::-1],
-         "exterior_image_2_left": cams[:, :, ::-1], "cartesian_position": pose,
-         "gripper_position": grip, "joint_position": r.normal(size=(steps, 7))}
+  obs = {
+    "wrist_image_left": cams,
+    "exterior_image_1_left": cams[:, ::-1],
+    "exterior_image_2_left": cams[:, :, ::-1],
+    "cartesian_position": pose,
+    "gripper_position": grip,
+    "joint_position": r.normal(size=(steps, 7)),
+  }
   target = pose + r.normal(0, 0.002, pose.shape)
-  return {"steps": {"observation": obs, "action": np.concatenate([target, grip], 1),
-                    "action_dict": {"cartesian_position": target, "gripper_position": grip},
-                    "language_instruction": f"put object {index % 4} in the bin"},
-          "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
+  return {
+    "steps": {
+      "observation": obs,
+      "action": np.concatenate([target, grip], 1),
+      "action_dict": {"cartesian_position": target, "gripper_position": grip},
+      "language_instruction": f"put object {index % 4} in the bin",
+    },
+    "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"},
+  }
 
 
 def ensure_dataset(data_dir: str, episodes: int, steps: int, shards: int, camera=CAMERA) -> float:
@@ -57,8 +67,13 @@ def ensure_dataset(data_dir: str, episodes: int, steps: int, shards: int, camera
 
   r = np.random.default_rng(0)
   start = time.perf_counter()
-  writer.write_dataset((episode(r, steps, i, camera) for i in range(episodes)), data_dir, NAME,
-                       image_shape=camera, num_shards=shards)
+  writer.write_dataset(
+    (episode(r, steps, i, camera) for i in range(episodes)),
+    data_dir,
+    NAME,
+    image_shape=camera,
+    num_shards=shards,
+  )
   return time.perf_counter() - start
 
 
@@ -67,8 +82,10 @@ def cpu_model() -> str:
     out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
   except (OSError, subprocess.CalledProcessError):
     return "unknown"
-  return next((line.split(":", 1)[1].strip() for line in out.splitlines()
-               if line.startswith("Model name")), "unknown")
+  return next(
+    (line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
+    "unknown",
+  )
 
 
 def main() -> None:
@@ -86,8 +103,11 @@ def main() -> None:
   from controlvla_jax import config
   from controlvla_jax.data import stats
 
-  cfg = config.ExperimentConfig(data=config.DataConfig(
-      datasets=(config.DatasetSpec(NAME, args.data_dir),), action_space="relative_10d"))
+  cfg = config.ExperimentConfig(
+    data=config.DataConfig(
+      datasets=(config.DatasetSpec(NAME, args.data_dir),), action_space="relative_10d"
+    )
+  )
   walls, cpus, loads = [], [], []
   for _ in range(args.repeats):
     loads.append(os.getloadavg()[0])
@@ -95,12 +115,23 @@ def main() -> None:
     got = stats.compute_stats(cfg, progress=False)
     walls.append(time.perf_counter() - start)
     cpus.append(time.process_time() - cpu)
-  print(json.dumps({"stats_s": [round(w, 2) for w in walls],
-                    "cpu_s": [round(c, 2) for c in cpus], "episodes": args.episodes,
-                    "steps": args.steps, "shards": args.shards, "camera": list(camera[:2]),
-                    "actions": got.actions.count,
-                    "write_s": round(written, 1), "cpu": cpu_model(), "cores": os.cpu_count(),
-                    "load_avg_1min_before": [round(x, 2) for x in loads]}))
+  print(
+    json.dumps(
+      {
+        "stats_s": [round(w, 2) for w in walls],
+        "cpu_s": [round(c, 2) for c in cpus],
+        "episodes": args.episodes,
+        "steps": args.steps,
+        "shards": args.shards,
+        "camera": list(camera[:2]),
+        "actions": got.actions.count,
+        "write_s": round(written, 1),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "load_avg_1min_before": [round(x, 2) for x in loads],
+      }
+    )
+  )
 
 
 if __name__ == "__main__":

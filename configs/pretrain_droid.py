@@ -16,18 +16,24 @@ from controlvla_jax.models import config as mc
 
 def get_config() -> c.ExperimentConfig:
   return c.ExperimentConfig(
-      model=mc.paper(vision=mc.VisionConfig(weights="weights/clip_vit_b16")),
-      data=c.DataConfig(
-          datasets=(c.DatasetSpec(name="droid", data_dir="data/droid"),),
-          image_key="wrist_image_left",
-          success_only=True,
-          filter_idle=True,  # the still steps at the start and end of each teleoperated episode
-          **RELEASED_DATA,
-          batch_size=256,
-          shuffle_buffer=100_000,
-      ),
-      # The released pre-training config uses 3e-4 for the denoiser.
-      optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-5, warmup_steps=2000),
-      train=c.TrainConfig(steps=200_000, log_every=100, checkpoint_every=5000,
-                          keep_checkpoints=3, workdir="runs/pretrain_droid", fsdp=8),
+    model=mc.paper(vision=mc.VisionConfig(weights="weights/clip_vit_b16")),
+    data=c.DataConfig(
+      datasets=(c.DatasetSpec(name="droid", data_dir="data/droid"),),
+      image_key="wrist_image_left",
+      success_only=True,
+      filter_idle=True,  # the still steps at the start and end of each teleoperated episode
+      **RELEASED_DATA,
+      batch_size=256,
+      shuffle_buffer=100_000,
+    ),
+    # The released pre-training config uses 3e-4 for the denoiser.
+    optim=c.OptimizerConfig(lr=3e-4, vision_lr=3e-5, warmup_steps=2000),
+    train=c.TrainConfig(
+      steps=200_000,
+      log_every=100,
+      checkpoint_every=5000,
+      keep_checkpoints=3,
+      workdir="runs/pretrain_droid",
+      fsdp=8,
+    ),
   )

@@ -14,6 +14,9 @@ from controlvla_jax.models import config as mc
 
 def get_config() -> c.ExperimentConfig:
   base = c.get("tiny")
-  return dataclasses.replace(base, model=mc.sim(), data=experiments.sim_data(base.data),
-                             train=dataclasses.replace(base.train, workdir="runs/sim_pretrain"))
-
+  return dataclasses.replace(
+    base,
+    model=mc.sim(),
+    data=experiments.sim_data(base.data),
+    train=dataclasses.replace(base.train, workdir="runs/sim_pretrain"),
+  )

@@ -13,12 +13,14 @@ from controlvla_jax.sim.sweep import Arm, SweepConfig
 
 def _vision(**kw):
   return lambda cfg: dataclasses.replace(
-      cfg, model=cfg.model.replace(vision=dataclasses.replace(cfg.model.vision, **kw)))
+    cfg, model=cfg.model.replace(vision=dataclasses.replace(cfg.model.vision, **kw))
+  )
 
 
 def _denoiser(**kw):
   return lambda cfg: dataclasses.replace(
-      cfg, model=cfg.model.replace(denoiser=dataclasses.replace(cfg.model.denoiser, **kw)))
+    cfg, model=cfg.model.replace(denoiser=dataclasses.replace(cfg.model.denoiser, **kw))
+  )
 
 
 def _data(**kw):
@@ -35,7 +37,8 @@ def _train(**kw):
 
 def _diffusion(**kw):
   return lambda cfg: dataclasses.replace(
-      cfg, model=cfg.model.replace(diffusion=dataclasses.replace(cfg.model.diffusion, **kw)))
+    cfg, model=cfg.model.replace(diffusion=dataclasses.replace(cfg.model.diffusion, **kw))
+  )
 
 
 def _then(*fns):
@@ -43,43 +46,94 @@ def _then(*fns):
     for fn in fns:
       cfg = fn(cfg)
     return cfg
+
   return apply
 
 
 CONV = _vision(kind="conv", patch_size=4, width=64)
-WIDE = _then(_vision(kind="conv", patch_size=4, width=128),
-             _denoiser(width=128, depth=3, num_heads=4))
+WIDE = _then(
+  _vision(kind="conv", patch_size=4, width=128), _denoiser(width=128, depth=3, num_heads=4)
+)
 
 # In the order they run: the likeliest fixes first (a sweep that is stopped has those).
 ARMS = (
-    Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
-    Arm("conv_wide", "conv encoder (8 x 8 grid) + denoiser 128 wide, 3 layers", WIDE),
-    Arm("conv_wide_sample", "conv_wide, the denoiser predicts x_0 (diffusion.prediction=sample)",
-        _then(WIDE, _diffusion(prediction="sample"))),
-    Arm("conv_wide_sample_noaug", "conv_wide_sample without augmentation, held in memory",
-        _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True))),
-    Arm("conv_wide_sample_noaug_count4", "conv_wide_sample_noaug, 4 actions per chunk executed",
-        count=4, trained_as="conv_wide_sample_noaug"),
-    Arm("conv_wide_budget", "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
-        _then(WIDE, _train(steps=7500)), curve=(1500, 3000, 4500, 6000)),
-    Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
-    Arm("conv_wide_count4", "conv_wide, 4 actions per chunk executed (not 8)", count=4,
-        trained_as="conv_wide"),
-    Arm("conv_wide_count16", "conv_wide, the whole chunk executed (16)", count=16,
-        trained_as="conv_wide"),
-    Arm("conv_wide_relative", "conv_wide, the released proprio (relative to the current frame)",
-        _then(WIDE, _data(proprio="relative"),
-              lambda cfg: dataclasses.replace(cfg, model=cfg.model.replace(
-                  proprio_dim=16, proprio_keys=(3, 6, 6, 1))))),
-    Arm("conv_wide_observed", "conv_wide, observed next poses as targets (the old ones)",
-        _then(WIDE, _data(action_target="observed"))),
-    Arm("conv_wide_quantile", "conv_wide, quantile normalization with clipping (the old one)",
-        _then(WIDE, _data(normalization="quantile"))),
-    Arm("conv_wide_lr1e-4", "conv_wide, lr 1e-4 (not 3e-4)", _then(WIDE, _optim(lr=1e-4, vision_lr=1e-4))),
-    Arm("vit_p8", "ViT with 8 px patches (8 x 8 grid)", _vision(patch_size=8)),
+  Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
+  Arm("conv_wide", "conv encoder (8 x 8 grid) + denoiser 128 wide, 3 layers", WIDE),
+  Arm(
+    "conv_wide_sample",
+    "conv_wide, the denoiser predicts x_0 (diffusion.prediction=sample)",
+    _then(WIDE, _diffusion(prediction="sample")),
+  ),
+  Arm(
+    "conv_wide_sample_noaug",
+    "conv_wide_sample without augmentation, held in memory",
+    _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True)),
+  ),
+  Arm(
+    "conv_wide_sample_noaug_count4",
+    "conv_wide_sample_noaug, 4 actions per chunk executed",
+    count=4,
+    trained_as="conv_wide_sample_noaug",
+  ),
+  Arm(
+    "conv_wide_budget",
+    "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
+    _then(WIDE, _train(steps=7500)),
+    curve=(1500, 3000, 4500, 6000),
+  ),
+  Arm("conv", "conv encoder: 8 x 8 grid of tokens (models/conv_vision.py), 64 wide", CONV),
+  Arm(
+    "conv_wide_count4",
+    "conv_wide, 4 actions per chunk executed (not 8)",
+    count=4,
+    trained_as="conv_wide",
+  ),
+  Arm(
+    "conv_wide_count16",
+    "conv_wide, the whole chunk executed (16)",
+    count=16,
+    trained_as="conv_wide",
+  ),
+  Arm(
+    "conv_wide_relative",
+    "conv_wide, the released proprio (relative to the current frame)",
+    _then(
+      WIDE,
+      _data(proprio="relative"),
+      lambda cfg: dataclasses.replace(
+        cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+      ),
+    ),
+  ),
+  Arm(
+    "conv_wide_observed",
+    "conv_wide, observed next poses as targets (the old ones)",
+    _then(WIDE, _data(action_target="observed")),
+  ),
+  Arm(
+    "conv_wide_quantile",
+    "conv_wide, quantile normalization with clipping (the old one)",
+    _then(WIDE, _data(normalization="quantile")),
+  ),
+  Arm(
+    "conv_wide_lr1e-4",
+    "conv_wide, lr 1e-4 (not 3e-4)",
+    _then(WIDE, _optim(lr=1e-4, vision_lr=1e-4)),
+  ),
+  Arm("vit_p8", "ViT with 8 px patches (8 x 8 grid)", _vision(patch_size=8)),
 )
 
 
 def get_config() -> SweepConfig:
-  return SweepConfig(out_dir="runs/sim_diagnosis", base="tiny", task="bin-picking-v3", arms=ARMS,
-                     demos=10, seeds=(0,), trials=20, steps=3000, batch_size=32, max_steps=350)
+  return SweepConfig(
+    out_dir="runs/sim_diagnosis",
+    base="tiny",
+    task="bin-picking-v3",
+    arms=ARMS,
+    demos=10,
+    seeds=(0,),
+    trials=20,
+    steps=3000,
+    batch_size=32,
+    max_steps=350,
+  )

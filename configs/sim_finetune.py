@@ -15,6 +15,9 @@ from controlvla_jax.models import config as mc
 def get_config() -> c.ExperimentConfig:
   base = c.get("tiny_finetune")
   return dataclasses.replace(
-      base, model=mc.sim(object_branch=True), data=experiments.sim_data(base.data),
-      finetune=dataclasses.replace(base.finetune, mode="full"),
-      train=dataclasses.replace(base.train, workdir="runs/sim_finetune"))
+    base,
+    model=mc.sim(object_branch=True),
+    data=experiments.sim_data(base.data),
+    finetune=dataclasses.replace(base.finetune, mode="full"),
+    train=dataclasses.replace(base.train, workdir="runs/sim_finetune"),
+  )

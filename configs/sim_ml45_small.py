@@ -11,25 +11,34 @@ Launch (every stage resumes):
 from controlvla_jax.sim.study import StudyConfig
 
 PRETRAIN_TASKS = (
-    "button-press-v3", "coffee-button-v3", "door-close-v3", "door-open-v3", "drawer-close-v3",
-    "drawer-open-v3", "faucet-open-v3", "handle-press-v3", "lever-pull-v3", "pick-place-v3",
-    "push-v3", "window-open-v3",
+  "button-press-v3",
+  "coffee-button-v3",
+  "door-close-v3",
+  "door-open-v3",
+  "drawer-close-v3",
+  "drawer-open-v3",
+  "faucet-open-v3",
+  "handle-press-v3",
+  "lever-pull-v3",
+  "pick-place-v3",
+  "push-v3",
+  "window-open-v3",
 )
 
 
 def get_config() -> StudyConfig:
   return StudyConfig(
-      out_dir="runs/ml45_small_wrist",
-      pretrain_tasks=PRETRAIN_TASKS,
-      pretrain_episodes=8,
-      eval_tasks=("door-unlock-v3",),
-      demos=(10,),
-      seeds=(0, 1),
-      trials=10,
-      scaling_task="door-unlock-v3",
-      scaling_demos=(10, 20, 50),
-      pretrain_steps=3000,
-      finetune_steps=500,
-      batch_size=32,
-      eval_max_steps=120,
+    out_dir="runs/ml45_small_wrist",
+    pretrain_tasks=PRETRAIN_TASKS,
+    pretrain_episodes=8,
+    eval_tasks=("door-unlock-v3",),
+    demos=(10,),
+    seeds=(0, 1),
+    trials=10,
+    scaling_task="door-unlock-v3",
+    scaling_demos=(10, 20, 50),
+    pretrain_steps=3000,
+    finetune_steps=500,
+    batch_size=32,
+    eval_max_steps=120,
   )

@@ -13,8 +13,18 @@ from controlvla_jax.sim.sweep import Arm, SweepConfig
 
 
 def get_config() -> SweepConfig:
-  return SweepConfig(out_dir="runs/sim_scratch_bin_picking", base="sim", task="bin-picking-v3",
-                     arms=(Arm("sim", "the simulation policy (mc.sim: x_0 prediction, no "
-                                      "augmentation), from scratch"),),
-                     demos=10, seeds=(0, 1, 2), trials=20, steps=3000, batch_size=32,
-                     max_steps=350, layouts="test")
+  return SweepConfig(
+    out_dir="runs/sim_scratch_bin_picking",
+    base="sim",
+    task="bin-picking-v3",
+    arms=(
+      Arm("sim", "the simulation policy (mc.sim: x_0 prediction, no augmentation), from scratch"),
+    ),
+    demos=10,
+    seeds=(0, 1, 2),
+    trials=20,
+    steps=3000,
+    batch_size=32,
+    max_steps=350,
+    layouts="test",
+  )

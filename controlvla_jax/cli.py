@@ -19,30 +19,71 @@ import traceback
 
 # name -> (module, one-line help). Keep in alphabetical order.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("controlvla_jax.commands.bench", "time training, sampling, data and serving; print the table"),
-    "collect": ("controlvla_jax.commands.collect", "scripted-expert Meta-World demos as a DROID-schema dataset"),
-    "convert-weights": ("controlvla_jax.commands.convert_weights", "convert CLIP ViT weights into our format"),
-    "demo": ("controlvla_jax.commands.demo",
-             "the built-in end-to-end run: collect, pre-train, fine-tune, serve, evaluate"),
-    "embed-text": ("controlvla_jax.commands.embed_text", "embed an instruction with the frozen text encoder"),
-    "eval": ("controlvla_jax.commands.eval", "closed-loop Meta-World evaluation through the policy server"),
-    "finetune": ("controlvla_jax.commands.finetune", "few-shot fine-tune a pre-trained policy with the object branch"),
-    "import-released": ("controlvla_jax.commands.import_released", "a run from the authors' released checkpoint"),
-    "info": ("controlvla_jax.commands.info", "print a config's parameter counts and shapes"),
-    "masks": ("controlvla_jax.commands.masks", "add object masks to a dataset (GroundingDINO+SAM2 or mask files)"),
-    "overlay": ("controlvla_jax.commands.overlay", "draw a dataset episode's object masks over its frames"),
-    "pretrain": ("controlvla_jax.commands.pretrain", "pre-train (or resume) a policy on RLDS data"),
-    "serve": ("controlvla_jax.commands.serve", "serve a policy to robot clients over WebSocket"),
-    "stats": ("controlvla_jax.commands.stats", "compute a dataset's normalization statistics (JSON)"),
-    "study": ("controlvla_jax.commands.study", "the simulation comparison and ablations (RESULTS.md)"),
-    "sweep": ("controlvla_jax.commands.sweep", "one-factor arms of a from-scratch policy on one task, evaluated"),
+  "bench": (
+    "controlvla_jax.commands.bench",
+    "time training, sampling, data and serving; print the table",
+  ),
+  "collect": (
+    "controlvla_jax.commands.collect",
+    "scripted-expert Meta-World demos as a DROID-schema dataset",
+  ),
+  "convert-weights": (
+    "controlvla_jax.commands.convert_weights",
+    "convert CLIP ViT weights into our format",
+  ),
+  "demo": (
+    "controlvla_jax.commands.demo",
+    "the built-in end-to-end run: collect, pre-train, fine-tune, serve, evaluate",
+  ),
+  "embed-text": (
+    "controlvla_jax.commands.embed_text",
+    "embed an instruction with the frozen text encoder",
+  ),
+  "eval": (
+    "controlvla_jax.commands.eval",
+    "closed-loop Meta-World evaluation through the policy server",
+  ),
+  "finetune": (
+    "controlvla_jax.commands.finetune",
+    "few-shot fine-tune a pre-trained policy with the object branch",
+  ),
+  "import-released": (
+    "controlvla_jax.commands.import_released",
+    "a run from the authors' released checkpoint",
+  ),
+  "info": ("controlvla_jax.commands.info", "print a config's parameter counts and shapes"),
+  "masks": (
+    "controlvla_jax.commands.masks",
+    "add object masks to a dataset (GroundingDINO+SAM2 or mask files)",
+  ),
+  "overlay": (
+    "controlvla_jax.commands.overlay",
+    "draw a dataset episode's object masks over its frames",
+  ),
+  "pretrain": ("controlvla_jax.commands.pretrain", "pre-train (or resume) a policy on RLDS data"),
+  "serve": ("controlvla_jax.commands.serve", "serve a policy to robot clients over WebSocket"),
+  "stats": ("controlvla_jax.commands.stats", "compute a dataset's normalization statistics (JSON)"),
+  "study": (
+    "controlvla_jax.commands.study",
+    "the simulation comparison and ablations (RESULTS.md)",
+  ),
+  "sweep": (
+    "controlvla_jax.commands.sweep",
+    "one-factor arms of a from-scratch policy on one task, evaluated",
+  ),
 }
 GLOBAL_FLAGS = ("--debug", "--verbose")
 # TensorFlow re-raises an error of a tf.data function as its own type, the Python one in the text.
 WRAPPED = re.compile(r"^\s*(?:ValueError|FileNotFoundError|UserError): (.+)$", re.M)
 # Errors that are about the user's input, not a bug: one line, no traceback.
-USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
-               PermissionError, ModuleNotFoundError)
+USER_ERRORS = (
+  ValueError,
+  FileNotFoundError,
+  FileExistsError,
+  NotADirectoryError,
+  PermissionError,
+  ModuleNotFoundError,
+)
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -57,14 +98,17 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 def _shows_default(action: argparse.Action) -> bool:
   d = action.default
-  return bool(action.option_strings) and not (d is None or d is False or d is argparse.SUPPRESS
-                                              or d == [] or d == "")
+  return bool(action.option_strings) and not (
+    d is None or d is False or d is argparse.SUPPRESS or d == [] or d == ""
+  )
 
 
 def _top_level_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
-      prog="controlvla", description="ControlVLA in JAX: pre-train, fine-tune, serve, evaluate.",
-      epilog="every command also takes --debug (tracebacks) and --verbose (library logs)")
+    prog="controlvla",
+    description="ControlVLA in JAX: pre-train, fine-tune, serve, evaluate.",
+    epilog="every command also takes --debug (tracebacks) and --verbose (library logs)",
+  )
   sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
   for name, (_, help_text) in sorted(COMMANDS.items()):
     sub.add_parser(name, help=help_text, add_help=False)
@@ -78,8 +122,10 @@ def _is_bug(e: BaseException) -> bool:
 
 def _one_line(e: BaseException) -> str:
   if isinstance(e, ModuleNotFoundError):
-    return (f"missing Python package {e.name!r}; install it (see pyproject.toml's extras: "
-            "pip install 'controlvla-jax[sim]' or '[segment]')")
+    return (
+      f"missing Python package {e.name!r}; install it (see pyproject.toml's extras: "
+      "pip install 'controlvla-jax[sim]' or '[segment]')"
+    )
   text = " ".join(str(getattr(e, "message", e)).split()) or type(e).__name__
   if not hasattr(e, "hint"):  # not one of ours: the traceback may be wanted
     return f"{text} (--debug shows where)"
@@ -98,10 +144,12 @@ def main(argv: list[str] | None = None) -> int:
   output.configure("--verbose" in flags)
   module_name, help_text = COMMANDS[argv[0]]
   module = importlib.import_module(module_name)
-  parser = argparse.ArgumentParser(prog=f"controlvla {argv[0]}",
-                                   description=(module.__doc__ or help_text).strip(),
-                                   epilog=getattr(module, "EPILOG", None),
-                                   formatter_class=HelpFormatter)
+  parser = argparse.ArgumentParser(
+    prog=f"controlvla {argv[0]}",
+    description=(module.__doc__ or help_text).strip(),
+    epilog=getattr(module, "EPILOG", None),
+    formatter_class=HelpFormatter,
+  )
   module.add_arguments(parser)
   for action in parser._actions:  # argparse prints no help line at all for help=None
     if action.help is None and _shows_default(action):

@@ -35,10 +35,16 @@ class DataConfig:
   # relative_10d's targets: "commanded" = action_dict/cartesian_position (the pose the controller
   # was sent; docs/action_targets.md measures why), "observed" = the next observed pose.
   action_target: str = "commanded"
-  normalization: str = "minmax"  # "minmax" (released: pos/gripper to [-1, 1], rotation as is) or "quantile"
-  proprio: str = "absolute"  # "absolute" pose, or "relative": the released keys (data/actions.py PROPRIO)
+  normalization: str = (
+    "minmax"  # "minmax" (released: pos/gripper to [-1, 1], rotation as is) or "quantile"
+  )
+  proprio: str = (
+    "absolute"  # "absolute" pose, or "relative": the released keys (data/actions.py PROPRIO)
+  )
   frame_stride: int = 1  # steps between frames and between actions (2 on DROID as released)
-  repeat_frame_prob: float = 0.0  # before the first grasp, history frames -> the current one (released: 0.5)
+  repeat_frame_prob: float = (
+    0.0  # before the first grasp, history frames -> the current one (released: 0.5)
+  )
   success_only: bool = True  # keep episodes whose file_path says "success", where metadata has it
   filter_idle: bool = False  # trim each episode's motionless start and end (DROID/openpi recipe)
   idle_threshold: float = 1e-3  # a step moves when a pose coordinate or the gripper changes more
@@ -49,7 +55,12 @@ class DataConfig:
   augment: bool = True  # random crop / rotation / colour jitter at training time
   crop_scale: float = 0.95  # random crop side as a fraction of the frame
   rotation_deg: float = 5.0  # random rotation range, +- degrees
-  color_jitter: tuple[float, float, float, float] = (0.3, 0.4, 0.5, 0.08)  # brightness, contrast, saturation, hue
+  color_jitter: tuple[float, float, float, float] = (
+    0.3,
+    0.4,
+    0.5,
+    0.08,
+  )  # brightness, contrast, saturation, hue
   stats_path: str | None = None  # norm statistics JSON; None = <checkpoint dir>/norm_stats.json
   text_encoder: str = "minilm"  # frozen text encoder for instruction embeddings: "minilm" or "clip"
   text_cache_dir: str | None = None  # where embeddings are cached; None = the user's cache dir
@@ -61,7 +72,9 @@ class DataConfig:
   # Few-shot sets held in memory (data/memory.py): episodes decoded once, windows gathered by
   # index and augmented in JAX on the accelerator; False streams through tf.data (DROID scale).
   in_memory: bool = False
-  in_memory_device_bytes: int = 8 * 2**30  # frames up to this size live on the accelerator, else on the host
+  in_memory_device_bytes: int = (
+    8 * 2**30
+  )  # frames up to this size live on the accelerator, else on the host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +94,9 @@ class FinetuneConfig:
   mode: str = "full"  # what trains (training/trainable.py): "full" (the paper's and the released
   # recipe: everything but the text encoder), or a gradient-masked preset: "branch" (the object
   # branch only), "branch_denoiser" (all but the ViT)
-  train_patterns: tuple[str, ...] = ()  # regexes of extra parameter paths that train in a masked mode
+  train_patterns: tuple[
+    str, ...
+  ] = ()  # regexes of extra parameter paths that train in a masked mode
   use_pretrained: bool = True  # ablation switch: False starts from random init ("w/o pre-train")
   reuse_norm_stats: bool = True  # take norm statistics from the pre-trained checkpoint
 
@@ -136,8 +151,9 @@ def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
   """
   cfg = load(name)
   if not isinstance(cfg, ExperimentConfig):
-    raise UserError(f"{config_path(name)}: get_config() returned {type(cfg).__name__}, not "
-                    "ExperimentConfig")
+    raise UserError(
+      f"{config_path(name)}: get_config() returned {type(cfg).__name__}, not ExperimentConfig"
+    )
   return validate(override(cfg, overrides))
 
 
@@ -148,8 +164,10 @@ def load(name: str):
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   if not callable(getattr(module, "get_config", None)):
-    raise UserError(f"{path} has no get_config()", "an experiment file defines get_config() "
-                    "returning an ExperimentConfig (see configs/tiny.py)")
+    raise UserError(
+      f"{path} has no get_config()",
+      "an experiment file defines get_config() returning an ExperimentConfig (see configs/tiny.py)",
+    )
   return module.get_config()
 
 
@@ -160,8 +178,11 @@ def config_path(name: str) -> pathlib.Path:
     if path.is_file():
       return path
     stem = path.name.removesuffix(".py")
-    hint = f"the named experiment {stem!r} is `--config {stem}`" if stem in available() else \
-        "give an existing .py file with a get_config(), or a name in configs/"
+    hint = (
+      f"the named experiment {stem!r} is `--config {stem}`"
+      if stem in available()
+      else "give an existing .py file with a get_config(), or a name in configs/"
+    )
     raise UserError(f"config file {name} does not exist", hint)
   path = CONFIG_DIR / f"{name}.py"
   if path.exists():
@@ -170,7 +191,7 @@ def config_path(name: str) -> pathlib.Path:
 
 
 def unknown_config_hint(name: str, sizes: typing.Sequence[str] = ()) -> str:
-  """"did you mean ...?" over the experiments (and the model `sizes` a command takes), or the
+  """ "did you mean ...?" over the experiments (and the model `sizes` a command takes), or the
   list of them; a model size given where an experiment is wanted is said so."""
   names = available()
   pool = list(dict.fromkeys(names + list(sizes) + list(model_config.VARIANTS)))
@@ -180,8 +201,10 @@ def unknown_config_hint(name: str, sizes: typing.Sequence[str] = ()) -> str:
   if sizes:
     listing = f"model sizes: {', '.join(sizes)}; {listing}"
   if close and close[0] in model_config.VARIANTS and close[0] not in names + list(sizes):
-    return (f"{close[0]!r} is a model size (for `controlvla info` and `serve --config`), not "
-            f"an experiment; {listing}")
+    return (
+      f"{close[0]!r} is a model size (for `controlvla info` and `serve --config`), not "
+      f"an experiment; {listing}"
+    )
   if close:
     return f"did you mean {' or '.join(close[:3])}? {listing}"
   return listing + "; or give the path of a .py file with a get_config()"
@@ -192,9 +215,18 @@ def override(cfg, overrides: typing.Sequence[str]):
   return overrides_lib.apply(cfg, overrides)
 
 
-POSITIVE = ("train.steps", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints",
-            "train.fsdp", "train.grad_accum", "data.batch_size", "data.shuffle_buffer",
-            "model.obs_horizon", "model.action_horizon")
+POSITIVE = (
+  "train.steps",
+  "train.log_every",
+  "train.checkpoint_every",
+  "train.keep_checkpoints",
+  "train.fsdp",
+  "train.grad_accum",
+  "data.batch_size",
+  "data.shuffle_buffer",
+  "model.obs_horizon",
+  "model.action_horizon",
+)
 
 
 def validate(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -204,8 +236,10 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     if key in flat and flat[key] < 1:
       raise UserError(f"{key} must be at least 1, got {flat[key]}")
   if cfg.data.batch_size % cfg.train.grad_accum:
-    raise UserError(f"data.batch_size {cfg.data.batch_size} is not divisible by train.grad_accum "
-                    f"{cfg.train.grad_accum}")
+    raise UserError(
+      f"data.batch_size {cfg.data.batch_size} is not divisible by train.grad_accum "
+      f"{cfg.train.grad_accum}"
+    )
   if not 0 < cfg.data.crop_scale <= 1:
     raise UserError(f"data.crop_scale must be in (0, 1], got {cfg.data.crop_scale}")
   for i, d in enumerate(cfg.data.datasets):

@@ -51,30 +51,77 @@ class PaperTask:
     return math.ceil(EPOCHS * self.demos * WINDOWS_PER_DEMO / BATCH_SIZE)
 
 
-PAPER_TASKS = {t.name: t for t in (
-    PaperTask("rearrange_cup", "RearrangeCup", "rigid pick & place",
-              "Rearrange the cup and set it on the light plate.", 14, ("cup", "light plate")),
-    PaperTask("organize_toy", "OrganizeToy", "soft pick & place",
-              "Pick up the green toy and place it in the blue bowl.", 20, ("green toy", "blue bowl"),
-              0.80, "the data-scaling study at 20 demos, 25 trials"),
-    PaperTask("organize_scissors", "OrganizeScissors", "precise pick & place",
-              "Pick up the scissors from the pen holder into the blue basket.", 15,
-              ("scissors", "pen holder", "blue basket")),
-    PaperTask("open_cabinet", "OpenCabinet", "articulated",
-              "Open the cabinet with the black handle.", 11, ("cabinet", "black handle")),
-    PaperTask("fold_clothes", "FoldClothes", "deformable",
-              "Fold up the sleeves of the pink clothing on the table.", 16,
-              ("sleeves", "pink clothing")),
-    PaperTask("pour_cubes", "PourCubes", "pouring",
-              "Pour the blocks from the green cup into the blue box.", 19,
-              ("blocks", "green cup", "blue box")),
-    PaperTask("organize_multi_objs", "OrganizeMultiObjs", "long horizon (3 stages)",
-              "Organize eggplant, strawberry, and carrot into the woven basket.", 25,
-              ("eggplant", "strawberry", "carrot", "woven basket")),
-    PaperTask("replace_obj_in_drawer", "ReplaceObjInDrawer", "long horizon (3 stages)",
-              "Open the drawer, take out the bread, and put the carrot in.", 25,
-              ("drawer", "bread", "carrot")),
-)}
+PAPER_TASKS = {
+  t.name: t
+  for t in (
+    PaperTask(
+      "rearrange_cup",
+      "RearrangeCup",
+      "rigid pick & place",
+      "Rearrange the cup and set it on the light plate.",
+      14,
+      ("cup", "light plate"),
+    ),
+    PaperTask(
+      "organize_toy",
+      "OrganizeToy",
+      "soft pick & place",
+      "Pick up the green toy and place it in the blue bowl.",
+      20,
+      ("green toy", "blue bowl"),
+      0.80,
+      "the data-scaling study at 20 demos, 25 trials",
+    ),
+    PaperTask(
+      "organize_scissors",
+      "OrganizeScissors",
+      "precise pick & place",
+      "Pick up the scissors from the pen holder into the blue basket.",
+      15,
+      ("scissors", "pen holder", "blue basket"),
+    ),
+    PaperTask(
+      "open_cabinet",
+      "OpenCabinet",
+      "articulated",
+      "Open the cabinet with the black handle.",
+      11,
+      ("cabinet", "black handle"),
+    ),
+    PaperTask(
+      "fold_clothes",
+      "FoldClothes",
+      "deformable",
+      "Fold up the sleeves of the pink clothing on the table.",
+      16,
+      ("sleeves", "pink clothing"),
+    ),
+    PaperTask(
+      "pour_cubes",
+      "PourCubes",
+      "pouring",
+      "Pour the blocks from the green cup into the blue box.",
+      19,
+      ("blocks", "green cup", "blue box"),
+    ),
+    PaperTask(
+      "organize_multi_objs",
+      "OrganizeMultiObjs",
+      "long horizon (3 stages)",
+      "Organize eggplant, strawberry, and carrot into the woven basket.",
+      25,
+      ("eggplant", "strawberry", "carrot", "woven basket"),
+    ),
+    PaperTask(
+      "replace_obj_in_drawer",
+      "ReplaceObjInDrawer",
+      "long horizon (3 stages)",
+      "Open the drawer, take out the bread, and put the carrot in.",
+      25,
+      ("drawer", "bread", "carrot"),
+    ),
+  )
+}
 
 
 def paper_task(config_name: str) -> PaperTask | None:
@@ -84,8 +131,14 @@ def paper_task(config_name: str) -> PaperTask | None:
 
 # The released data recipe: commanded targets, the min-max normalizer without clipping, the
 # relative proprio keys, DROID sub-sampled by 2, and repeat-frame augmentation before the grasp.
-RELEASED_DATA = dict(action_space="relative_10d", action_target="commanded", normalization="minmax",
-                     proprio="relative", frame_stride=2, repeat_frame_prob=0.5)
+RELEASED_DATA = dict(
+  action_space="relative_10d",
+  action_target="commanded",
+  normalization="minmax",
+  proprio="relative",
+  frame_stride=2,
+  repeat_frame_prob=0.5,
+)
 
 
 def paper_finetune(name: str) -> c.ExperimentConfig:
@@ -93,13 +146,23 @@ def paper_finetune(name: str) -> c.ExperimentConfig:
   demos at data/<name>/<name>_demos, with one mask per named object."""
   task = PAPER_TASKS[name]
   return c.ExperimentConfig(
-      model=mc.paper(object_branch=True, objects=mc.ObjectEncoderConfig(num_objects=len(task.objects))),
-      data=c.DataConfig(datasets=(c.DatasetSpec(name=f"{name}_demos", data_dir=f"data/{name}"),),
-                        batch_size=BATCH_SIZE, **RELEASED_DATA),
-      optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000, grad_clip=0.0),
-      finetune=c.FinetuneConfig(mode="full"),
-      train=c.TrainConfig(steps=task.steps, log_every=50, checkpoint_every=5000, keep_checkpoints=3,
-                          workdir=f"runs/finetune_{name}"),
-      task=task.instruction,
-      object_names=task.objects,
+    model=mc.paper(
+      object_branch=True, objects=mc.ObjectEncoderConfig(num_objects=len(task.objects))
+    ),
+    data=c.DataConfig(
+      datasets=(c.DatasetSpec(name=f"{name}_demos", data_dir=f"data/{name}"),),
+      batch_size=BATCH_SIZE,
+      **RELEASED_DATA,
+    ),
+    optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000, grad_clip=0.0),
+    finetune=c.FinetuneConfig(mode="full"),
+    train=c.TrainConfig(
+      steps=task.steps,
+      log_every=50,
+      checkpoint_every=5000,
+      keep_checkpoints=3,
+      workdir=f"runs/finetune_{name}",
+    ),
+    task=task.instruction,
+    object_names=task.objects,
   )

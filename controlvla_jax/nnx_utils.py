@@ -46,8 +46,10 @@ def pure(graphdef: nnx.GraphDef, fn: Callable[..., R]) -> Callable[..., R]:
   argument, traced, sharded or donated like any other, and the graphdef a constant. Changes `fn`
   makes to the merged module are dropped with it.
   """
+
   def run(state: nnx.State, *args, **kwargs) -> R:
     return fn(nnx.merge(graphdef, state), *args, **kwargs)
+
   return run
 
 
@@ -70,5 +72,6 @@ def module_jit(method: Callable[..., R], **jit_kwargs) -> Callable[..., R]:
   @functools.wraps(method)
   def call(*args, **kwargs) -> R:
     return jitted(state, *args, **kwargs)
+
   call.jitted = jitted
   return call

@@ -109,7 +109,11 @@ def coerce(hint, value, key: str, current=None):
     return value
   if hint is float and isinstance(value, int) and not isinstance(value, bool):
     return float(value)
-  if isinstance(hint, type) and isinstance(value, hint) and (hint is bool or not isinstance(value, bool)):
+  if (
+    isinstance(hint, type)
+    and isinstance(value, hint)
+    and (hint is bool or not isinstance(value, bool))
+  ):
     return value
   raise _mismatch(hint, value, key, current)
 
@@ -120,9 +124,13 @@ def _tuple(hint, args, value, key: str, current=None) -> tuple:
   if len(args) == 2 and args[1] is Ellipsis:
     return tuple(coerce(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
   if len(value) != len(args):
-    raise UserError(f"{key} expects {len(args)} values ({type_name(hint)}), got {value!r}",
-                    f"e.g. {key}={_example(hint, current)}")
-  return tuple(coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    raise UserError(
+      f"{key} expects {len(args)} values ({type_name(hint)}), got {value!r}",
+      f"e.g. {key}={_example(hint, current)}",
+    )
+  return tuple(
+    coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+  )
 
 
 def _dataclass(cls, value, key: str, current):
@@ -134,7 +142,9 @@ def _dataclass(cls, value, key: str, current):
     for k, v in value.items():
       _check_field(cls, k, key)
       hint = typing.get_type_hints(cls)[k]
-      current = dataclasses.replace(current, **{k: coerce(hint, v, f"{key}.{k}", getattr(current, k))})
+      current = dataclasses.replace(
+        current, **{k: coerce(hint, v, f"{key}.{k}", getattr(current, k))}
+      )
     return current
   return from_dict(cls, value, key)
 
@@ -142,8 +152,10 @@ def _dataclass(cls, value, key: str, current):
 def _check_field(cls, name, key: str) -> None:
   names = [f.name for f in dataclasses.fields(cls)]
   if name not in names:
-    raise UserError(f"{key}: {cls.__name__} has no field {name!r}",
-                    _did_you_mean(str(name), names) if isinstance(name, str) else "")
+    raise UserError(
+      f"{key}: {cls.__name__} has no field {name!r}",
+      _did_you_mean(str(name), names) if isinstance(name, str) else "",
+    )
 
 
 def from_dict(cls, d, key: str = ""):
@@ -154,8 +166,13 @@ def from_dict(cls, d, key: str = ""):
   for k in d:
     _check_field(cls, k, where)
   fields = dataclasses.fields(cls)
-  missing = [f.name for f in fields if f.name not in d and f.default is dataclasses.MISSING
-             and f.default_factory is dataclasses.MISSING]
+  missing = [
+    f.name
+    for f in fields
+    if f.name not in d
+    and f.default is dataclasses.MISSING
+    and f.default_factory is dataclasses.MISSING
+  ]
   if missing:
     raise UserError(f"{where} needs {', '.join(missing)}", f"e.g. {_example(cls)}")
   hints = typing.get_type_hints(cls)
@@ -164,8 +181,9 @@ def from_dict(cls, d, key: str = ""):
 
 
 def _mismatch(hint, value, key: str, current=None) -> UserError:
-  return UserError(f"{key} expects {type_name(hint)}, got {value!r}",
-                   f"e.g. {key}={_example(hint, current)}")
+  return UserError(
+    f"{key} expects {type_name(hint)}, got {value!r}", f"e.g. {key}={_example(hint, current)}"
+  )
 
 
 def type_name(hint) -> str:

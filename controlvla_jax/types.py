@@ -71,14 +71,22 @@ def check(x: Observation | Batch) -> Observation | Batch:
 
   obs, batch = (x.observation, x) if isinstance(x, Batch) else (x, None)
   jaxtyped(typechecker=beartype)(_fields)(
-      obs.image, obs.proprio, obs.text_embedding, obs.object_masks,
-      None if batch is None else batch.actions, None if batch is None else batch.action_is_pad)
+    obs.image,
+    obs.proprio,
+    obs.text_embedding,
+    obs.object_masks,
+    None if batch is None else batch.actions,
+    None if batch is None else batch.action_is_pad,
+  )
   return x
 
 
-def _fields(image: UInt8[Array, "B T_o H W 3"], proprio: Float[Array, "B T_o D_p"],
-            text_embedding: Float[Array, "B D_t"],
-            object_masks: UInt8[Array, "B T_o N H W"] | None,
-            actions: Float[Array, "B T_a D_a"] | None,
-            action_is_pad: Bool[Array, "B T_a"] | None) -> None:
+def _fields(
+  image: UInt8[Array, "B T_o H W 3"],
+  proprio: Float[Array, "B T_o D_p"],
+  text_embedding: Float[Array, "B D_t"],
+  object_masks: UInt8[Array, "B T_o N H W"] | None,
+  actions: Float[Array, "B T_a D_a"] | None,
+  action_is_pad: Bool[Array, "B T_a"] | None,
+) -> None:
   del image, proprio, text_embedding, object_masks, actions, action_is_pad

@@ -13,10 +13,15 @@ import json
 import pathlib
 
 # (target, offset, count, normalization): the old path first, then one change at a time.
-VARIANTS = (("observed", 3, 5, "quantile"), ("commanded", 3, 5, "quantile"),
-            ("observed", 0, 8, "minmax"), ("commanded", 0, 8, "quantile"),
-            ("commanded", 0, 8, "minmax"), ("commanded", 0, 16, "minmax"),
-            ("commanded", 1, 8, "minmax"))
+VARIANTS = (
+  ("observed", 3, 5, "quantile"),
+  ("commanded", 3, 5, "quantile"),
+  ("observed", 0, 8, "minmax"),
+  ("commanded", 0, 8, "quantile"),
+  ("commanded", 0, 8, "minmax"),
+  ("commanded", 0, 16, "minmax"),
+  ("commanded", 1, 8, "minmax"),
+)
 
 
 def main() -> None:
@@ -33,12 +38,21 @@ def main() -> None:
       demos = [expert.run_expert(env, seed) for seed in range(args.demos)]
       env.max_steps = min(int(2.5 * max(d.length for d in demos)), 500)
       for target, offset, count, norm in VARIANTS:
-        res = replay.replay(env, demos, action_target=target, offset=offset, count=count,
-                            normalization=norm)
-        rows.append({"task": task, "target": target, "offset": offset, "count": count,
-                     "normalization": norm, "demos": len(demos),
-                     "expert": sum(r.expert_success for r in res),
-                     "replay": sum(r.replay_success for r in res)})
+        res = replay.replay(
+          env, demos, action_target=target, offset=offset, count=count, normalization=norm
+        )
+        rows.append(
+          {
+            "task": task,
+            "target": target,
+            "offset": offset,
+            "count": count,
+            "normalization": norm,
+            "demos": len(demos),
+            "expert": sum(r.expert_success for r in res),
+            "replay": sum(r.replay_success for r in res),
+          }
+        )
         print(json.dumps(rows[-1]), flush=True)
   if args.out:
     with pathlib.Path(args.out).open("a") as f:
@@ -51,14 +65,22 @@ def table(rows: list[dict]) -> str:
   tasks = list(dict.fromkeys(r["task"] for r in rows))
   key = lambda r: (r["target"], r["offset"], r["count"], r["normalization"])  # noqa: E731
   cell = {(r["task"], key(r)): f"{r['replay']}/{r['demos']}" for r in rows}
-  lines = ["| targets | offset | count | normalization | " + " | ".join(tasks) + " |",
-           "|" + " --- |" * (4 + len(tasks))]
+  lines = [
+    "| targets | offset | count | normalization | " + " | ".join(tasks) + " |",
+    "|" + " --- |" * (4 + len(tasks)),
+  ]
   for variant in dict.fromkeys(map(key, rows)):
-    lines.append("| " + " | ".join(map(str, variant)) + " | "
-                 + " | ".join(cell.get((t, variant), "-") for t in tasks) + " |")
+    lines.append(
+      "| "
+      + " | ".join(map(str, variant))
+      + " | "
+      + " | ".join(cell.get((t, variant), "-") for t in tasks)
+      + " |"
+    )
   expert = {r["task"]: f"{r['expert']}/{r['demos']}" for r in rows}
   lines.append("| the expert itself | | | | " + " | ".join(expert[t] for t in tasks) + " |")
   return "\n".join(lines)
+
 
 if __name__ == "__main__":
   main()

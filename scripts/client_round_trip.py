@@ -24,22 +24,31 @@ def main(url: str) -> dict:
   with PolicyClient(url) as client:
     meta = client.metadata
     t, (h, w) = meta["obs_horizon"], meta["image_size"]
-    frame = {"image": np.zeros((h, w, 3), np.uint8),
-             "proprio": np.random.default_rng(0).uniform(-1, 1, meta["proprio_dim"]).astype("<f4"),
-             "instruction": "open the drawer"}
-    obs = {"image": np.stack([frame["image"]] * t), "proprio": np.stack([frame["proprio"]] * t),
-           "instruction": frame["instruction"]}
+    frame = {
+      "image": np.zeros((h, w, 3), np.uint8),
+      "proprio": np.random.default_rng(0).uniform(-1, 1, meta["proprio_dim"]).astype("<f4"),
+      "instruction": "open the drawer",
+    }
+    obs = {
+      "image": np.stack([frame["image"]] * t),
+      "proprio": np.stack([frame["proprio"]] * t),
+      "instruction": frame["instruction"],
+    }
     reply = client.infer(obs, seed=0)
     actions = reply["actions"]
     broker = ActionChunkBroker(client, seed=0)  # its first query repeats this one
     steps = [broker.act(frame) for _ in range(6)]
     handed_out = reply.get("targets", actions)[broker.offset]
     return {
-        "numpy": np.__version__, "client_file": controlvla_client.__file__,
-        "found": [m for m in ("jax", "tensorflow", "controlvla_jax") if importlib.util.find_spec(m)],
-        "actions": [list(actions.shape), actions.dtype.str], "health": client.health(),
-        "queries": broker.num_queries, "same_first_chunk": bool((steps[0] == handed_out).all()),
-        "meta": meta}
+      "numpy": np.__version__,
+      "client_file": controlvla_client.__file__,
+      "found": [m for m in ("jax", "tensorflow", "controlvla_jax") if importlib.util.find_spec(m)],
+      "actions": [list(actions.shape), actions.dtype.str],
+      "health": client.health(),
+      "queries": broker.num_queries,
+      "same_first_chunk": bool((steps[0] == handed_out).all()),
+      "meta": meta,
+    }
 
 
 if __name__ == "__main__":

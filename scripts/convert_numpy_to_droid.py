@@ -50,28 +50,38 @@ def to_episode(arrays: dict, source: str, instruction: str) -> dict:
   """One episode in DROID's nested layout (what data/writer.py writes)."""
   missing = [k for k in ("image", "cartesian_position", "gripper_position") if k not in arrays]
   if missing:
-    raise SystemExit(f"{source}: missing {', '.join(missing)} (see the list at the top of this script)")
+    raise SystemExit(
+      f"{source}: missing {', '.join(missing)} (see the list at the top of this script)"
+    )
   pose = np.asarray(arrays["cartesian_position"], np.float64).reshape(-1, 6)
   T = len(pose)
   grip = np.asarray(arrays["gripper_position"], np.float64).reshape(T, 1)
-  target = np.asarray(arrays.get("target_pose", np.concatenate([pose[1:], pose[-1:]])),
-                      np.float64).reshape(T, 6)
+  target = np.asarray(
+    arrays.get("target_pose", np.concatenate([pose[1:], pose[-1:]])), np.float64
+  ).reshape(T, 6)
   command = np.asarray(arrays.get("gripper_command", grip), np.float64).reshape(T, 1)
-  obs = {"wrist_image_left": np.asarray(arrays["image"], np.uint8), "cartesian_position": pose,
-         "gripper_position": grip}
+  obs = {
+    "wrist_image_left": np.asarray(arrays["image"], np.uint8),
+    "cartesian_position": pose,
+    "gripper_position": grip,
+  }
   if "exterior_image" in arrays:
     obs["exterior_image_1_left"] = np.asarray(arrays["exterior_image"], np.uint8)
   if "object_masks" in arrays:
     obs["object_masks"] = (np.asarray(arrays["object_masks"]) != 0).astype(np.uint8)
   text = str(arrays["instruction"]) if "instruction" in arrays else instruction
-  steps = {"observation": obs, "action": np.concatenate([target, command], 1),
-           "action_dict": {"cartesian_position": target, "gripper_position": command},
-           "language_instruction": text}
+  steps = {
+    "observation": obs,
+    "action": np.concatenate([target, command], 1),
+    "action_dict": {"cartesian_position": target, "gripper_position": command},
+    "language_instruction": text,
+  }
   return {"steps": steps, "episode_metadata": {"file_path": source}}
 
 
-def convert(src: pathlib.Path, data_dir: str, name: str, instruction: str,
-            overwrite: bool = False) -> pathlib.Path:
+def convert(
+  src: pathlib.Path, data_dir: str, name: str, instruction: str, overwrite: bool = False
+) -> pathlib.Path:
   from controlvla_jax.commands import output
   from controlvla_jax.data import writer
 
@@ -84,10 +94,16 @@ def convert(src: pathlib.Path, data_dir: str, name: str, instruction: str,
   image_shape = np.shape(first["image"])[1:]
   masks = np.shape(first.get("object_masks", np.zeros((0, 0, 1, 1))))
   episodes = (to_episode(read_file(p), p.name, instruction) for p in files)
-  out = writer.write_dataset(episodes, data_dir, name, image_shape=image_shape,
-                             num_objects=masks[1] if "object_masks" in first else 0,
-                             mask_shape=masks[2:] if "object_masks" in first else None,
-                             description=f"converted from {src.name}", overwrite=overwrite)
+  out = writer.write_dataset(
+    episodes,
+    data_dir,
+    name,
+    image_shape=image_shape,
+    num_objects=masks[1] if "object_masks" in first else 0,
+    mask_shape=masks[2:] if "object_masks" in first else None,
+    description=f"converted from {src.name}",
+    overwrite=overwrite,
+  )
   print(f"wrote {len(files)} episodes to {out}")
   return out
 
@@ -101,24 +117,32 @@ def write_example(out: pathlib.Path, episodes: int = 6, size: int = 32) -> None:
   for i in range(episodes):
     T = 14 + i
     t = np.arange(T, dtype=np.float64)[:, None]
-    pose = np.concatenate([0.4 + 0.01 * t, 0.02 * t, 0.2 - 0.005 * t, np.pi + 0 * t,
-                           0 * t, 0.05 * t], 1)
+    pose = np.concatenate(
+      [0.4 + 0.01 * t, 0.02 * t, 0.2 - 0.005 * t, np.pi + 0 * t, 0 * t, 0.05 * t], 1
+    )
     masks = np.zeros((T, 2, size, size), np.uint8)
     for k in range(T):
       x = 2 + k
-      masks[k, 0, 4:10, x:x + 6] = 1  # the cube, moving
+      masks[k, 0, 4:10, x : x + 6] = 1  # the cube, moving
       masks[k, 1, 20:28, 18:28] = 1  # the bowl, still
     image = r.integers(0, 60, (T, size, size, 3), dtype=np.uint8)
     image[masks[:, 0] == 1] = (200, 40, 40)
     image[masks[:, 1] == 1] = (40, 40, 200)
-    np.savez(out / f"episode_{i:03d}.npz", image=image, cartesian_position=pose,
-             gripper_position=(t > T / 2).astype(np.float64), instruction="put the cube in the bowl")
+    np.savez(
+      out / f"episode_{i:03d}.npz",
+      image=image,
+      cartesian_position=pose,
+      gripper_position=(t > T / 2).astype(np.float64),
+      instruction="put the cube in the bowl",
+    )
     mask_files.save_episode(out / "masks", i, masks, names=["cube", "bowl"])
   print(f"wrote {episodes} example episodes to {out} and their masks to {out / 'masks'}")
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("episodes", help="folder of episode files (.npz, .h5)")
   p.add_argument("--data-dir", help="TFDS data_dir to write into")
   p.add_argument("--name", help="dataset name, e.g. my_demos")

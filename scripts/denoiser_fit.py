@@ -81,15 +81,19 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
 
   def error_mm(normalized) -> float:
     chunk = stats.unnormalize_actions(np.asarray(normalized))
-    return float((np.linalg.norm(chunk[:, :8, :3] - truth[:, :8, :3], axis=-1) * 1000)[valid].mean())
+    return float(
+      (np.linalg.norm(chunk[:, :8, :3] - truth[:, :8, :3], axis=-1) * 1000)[valid].mean()
+    )
 
   start, losses = time.perf_counter(), []
   for i in range(steps):
     losses.append(float(step(model, opt, batch, jax.random.key(i + 1))))
   seconds = time.perf_counter() - start
-  row = {"loss": float(np.mean(losses[-20:])), "sampled_mm": error_mm(sample(model, batch.observation,
-                                                                               jax.random.key(0))),
-         "train_s": round(seconds, 1)}
+  row = {
+    "loss": float(np.mean(losses[-20:])),
+    "sampled_mm": error_mm(sample(model, batch.observation, jax.random.key(0))),
+    "train_s": round(seconds, 1),
+  }
   if mcfg.head == "diffusion":
     acp = diffusion.Schedule.create(mcfg.diffusion).alphas_cumprod
     x0 = jnp.asarray(batch.actions)
@@ -98,8 +102,11 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
       t_B = jnp.full((x0.shape[0],), t, jnp.int32)
       x_t = diffusion.Schedule.create(mcfg.diffusion).add_noise(x0, noise, t_B)
       out = np.asarray(one_step(model, batch.observation, x_t, t_B))
-      est = out if mcfg.diffusion.prediction == "sample" else (
-          (np.asarray(x_t) - np.sqrt(1 - acp[t]) * out) / np.sqrt(acp[t]))
+      est = (
+        out
+        if mcfg.diffusion.prediction == "sample"
+        else ((np.asarray(x_t) - np.sqrt(1 - acp[t]) * out) / np.sqrt(acp[t]))
+      )
       row[f"x0_mm_t{t}"] = error_mm(np.clip(est, -1, 1))
   return row
 
@@ -107,7 +114,9 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--sweep", default="sim_diagnosis")
-  parser.add_argument("--arm", default="conv_wide", help="the sweep arm whose model and data are fit")
+  parser.add_argument(
+    "--arm", default="conv_wide", help="the sweep arm whose model and data are fit"
+  )
   parser.add_argument("--targets", nargs="+", default=list(TARGETS), choices=TARGETS)
   parser.add_argument("--steps", type=int, default=300)
   parser.add_argument("--lr", type=float, default=3e-4)
@@ -119,20 +128,39 @@ def main() -> None:
   rlds.import_tf()
   cfg, batch, stats = batch_and_stats(args.sweep, args.arm, args.batch_size)
   truth = stats.unnormalize_actions(np.asarray(batch.actions))
-  still = float((np.linalg.norm(truth[:, :8, :3], axis=-1) * 1000)[~np.asarray(batch.action_is_pad)[:, :8]].mean())
-  print(f"{args.sweep}/{args.arm}: {args.batch_size} windows, {args.steps} steps at lr {args.lr}; "
-        f"a chunk that does not move errs by {still:.1f} mm")
-  print("| target | loss (last 20) | sampled chunk, mm | one-step x_0 at t = " +
-        ", ".join(map(str, LEVELS)) + ", mm | train s | load |")
+  still = float(
+    (np.linalg.norm(truth[:, :8, :3], axis=-1) * 1000)[
+      ~np.asarray(batch.action_is_pad)[:, :8]
+    ].mean()
+  )
+  print(
+    f"{args.sweep}/{args.arm}: {args.batch_size} windows, {args.steps} steps at lr {args.lr}; "
+    f"a chunk that does not move errs by {still:.1f} mm"
+  )
+  print(
+    "| target | loss (last 20) | sampled chunk, mm | one-step x_0 at t = "
+    + ", ".join(map(str, LEVELS))
+    + ", mm | train s | load |"
+  )
   print("| --- | --- | --- | --- | --- | --- |")
   for target in args.targets:
-    row = {"sweep": args.sweep, "arm": args.arm, "target": target, "steps": args.steps,
-           "lr": args.lr, "batch": args.batch_size, "still_mm": round(still, 1),
-           **fit(model_for(cfg, target), batch, stats, args.steps, args.lr),
-           "load": round(os.getloadavg()[0], 2)}
+    row = {
+      "sweep": args.sweep,
+      "arm": args.arm,
+      "target": target,
+      "steps": args.steps,
+      "lr": args.lr,
+      "batch": args.batch_size,
+      "still_mm": round(still, 1),
+      **fit(model_for(cfg, target), batch, stats, args.steps, args.lr),
+      "load": round(os.getloadavg()[0], 2),
+    }
     levels = ", ".join(f"{row[f'x0_mm_t{t}']:.0f}" for t in LEVELS if f"x0_mm_t{t}" in row) or "-"
-    print(f"| {target} | {row['loss']:.4f} | {row['sampled_mm']:.1f} | {levels} | {row['train_s']:.0f} "
-          f"| {row['load']} |", flush=True)
+    print(
+      f"| {target} | {row['loss']:.4f} | {row['sampled_mm']:.1f} | {levels} | {row['train_s']:.0f} "
+      f"| {row['load']} |",
+      flush=True,
+    )
     if args.out:
       with open(args.out, "a") as f:
         f.write(json.dumps(row) + "\n")

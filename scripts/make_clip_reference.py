@@ -20,18 +20,38 @@ import transformers
 
 MEAN = (0.48145466, 0.4578275, 0.40821073)
 STD = (0.26862954, 0.26130258, 0.27577711)
-VISION = dict(hidden_size=16, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-              image_size=16, patch_size=8, hidden_act="quick_gelu", projection_dim=8)
-TEXT = dict(vocab_size=64, hidden_size=16, intermediate_size=64, num_hidden_layers=2,
-            num_attention_heads=2, max_position_embeddings=8, hidden_act="quick_gelu",
-            projection_dim=8, eos_token_id=63, bos_token_id=62, pad_token_id=0)
+VISION = dict(
+  hidden_size=16,
+  intermediate_size=64,
+  num_hidden_layers=2,
+  num_attention_heads=2,
+  image_size=16,
+  patch_size=8,
+  hidden_act="quick_gelu",
+  projection_dim=8,
+)
+TEXT = dict(
+  vocab_size=64,
+  hidden_size=16,
+  intermediate_size=64,
+  num_hidden_layers=2,
+  num_attention_heads=2,
+  max_position_embeddings=8,
+  hidden_act="quick_gelu",
+  projection_dim=8,
+  eos_token_id=63,
+  bos_token_id=62,
+  pad_token_id=0,
+)
 
 
 def _randomize(model: torch.nn.Module) -> None:
   """Random values everywhere (LayerNorms too), so a swapped or transposed tensor shows."""
   with torch.no_grad():
     for p in model.parameters():
-      p.copy_(torch.randn_like(p) * 0.2 + (1.0 if p.ndim == 1 and "norm" in _name(model, p) else 0.0))
+      p.copy_(
+        torch.randn_like(p) * 0.2 + (1.0 if p.ndim == 1 and "norm" in _name(model, p) else 0.0)
+      )
 
 
 def _name(model, param) -> str:
@@ -42,7 +62,9 @@ def _vision(out: dict) -> None:
   model = transformers.CLIPVisionModel(transformers.CLIPVisionConfig(**VISION)).eval()
   _randomize(model)
   images = np.random.default_rng(0).integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
-  pixels = (torch.tensor(images, dtype=torch.float32) / 255 - torch.tensor(MEAN)) / torch.tensor(STD)
+  pixels = (torch.tensor(images, dtype=torch.float32) / 255 - torch.tensor(MEAN)) / torch.tensor(
+    STD
+  )
   with torch.no_grad():
     hidden = model(pixel_values=pixels.permute(0, 3, 1, 2)).last_hidden_state
     tokens = model.post_layernorm(hidden)  # all tokens, as our encoder returns them
@@ -63,7 +85,9 @@ def _text(out: dict) -> None:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  default = pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "clip_reference.npz"
+  default = (
+    pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "clip_reference.npz"
+  )
   parser.add_argument("--out", type=pathlib.Path, default=default)
   args = parser.parse_args()
   torch.manual_seed(0)

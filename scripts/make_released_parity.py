@@ -57,8 +57,9 @@ def stub_vision_packages() -> None:
       self.size = list(size)
 
     def forward(self, img):
-      return F.interpolate(img[None], size=self.size, mode="bilinear", align_corners=False,
-                           antialias=False)[0]
+      return F.interpolate(
+        img[None], size=self.size, mode="bilinear", align_corners=False, antialias=False
+      )[0]
 
   tv = types.ModuleType("torchvision")
   tv.transforms = types.ModuleType("torchvision.transforms")
@@ -104,9 +105,15 @@ def decoder_layer_cases() -> dict:
   memory = torch.randn(BATCH, MEMORY_TOKENS + 1, WIDTH, generator=g)
   control = torch.randn(BATCH, CONTROL_TOKENS + 1, WIDTH, generator=g)
   for case, zero in (("layer_zero", True), ("layer_live", False)):
-    layer = KVControlTransformerDecoderLayer(d_model=WIDTH, nhead=HEADS, dim_feedforward=4 * WIDTH,
-                                             dropout=0.1, activation="gelu", batch_first=True,
-                                             norm_first=True)
+    layer = KVControlTransformerDecoderLayer(
+      d_model=WIDTH,
+      nhead=HEADS,
+      dim_feedforward=4 * WIDTH,
+      dropout=0.1,
+      activation="gelu",
+      batch_first=True,
+      norm_first=True,
+    )
     randomize(layer, seed=10)
     if zero:
       zero_control(layer)
@@ -114,8 +121,14 @@ def decoder_layer_cases() -> dict:
     with torch.no_grad():
       y = layer(tgt, memory, control)
     out.update(tensors(case, layer.state_dict()))
-    out.update({f"{case}/in/tgt": tgt.numpy(), f"{case}/in/memory": memory.numpy(),
-                f"{case}/in/control": control.numpy(), f"{case}/out": y.numpy()})
+    out.update(
+      {
+        f"{case}/in/tgt": tgt.numpy(),
+        f"{case}/in/memory": memory.numpy(),
+        f"{case}/in/control": control.numpy(),
+        f"{case}/out": y.numpy(),
+      }
+    )
   return out
 
 
@@ -132,9 +145,17 @@ def denoiser_cases() -> dict:
   timestep = torch.tensor([3, 41])
   for case, zero in (("denoiser_zero", True), ("denoiser_live", False)):
     model = TransformerForActionKVControlDiffusion(
-        input_dim=ACTION_DIM, output_dim=ACTION_DIM, action_horizon=ACTION_HORIZON, n_layer=LAYERS,
-        n_head=HEADS, n_emb=WIDTH, max_cond_tokens=MEMORY_TOKENS + 1,
-        max_control_cond_tokens=CONTROL_TOKENS + 1, p_drop_attn=0.1, zeroinit_control=zero)
+      input_dim=ACTION_DIM,
+      output_dim=ACTION_DIM,
+      action_horizon=ACTION_HORIZON,
+      n_layer=LAYERS,
+      n_head=HEADS,
+      n_emb=WIDTH,
+      max_cond_tokens=MEMORY_TOKENS + 1,
+      max_control_cond_tokens=CONTROL_TOKENS + 1,
+      p_drop_attn=0.1,
+      zeroinit_control=zero,
+    )
     randomize(model, seed=20)
     if zero:
       zero_control(model)
@@ -142,9 +163,15 @@ def denoiser_cases() -> dict:
     with torch.no_grad():
       y = model(sample, timestep, cond=cond, control_cond=control)
     out.update(tensors(case, model.state_dict()))
-    out.update({f"{case}/in/sample": sample.numpy(), f"{case}/in/timestep": timestep.numpy(),
-                f"{case}/in/cond": cond.numpy(), f"{case}/in/control": control.numpy(),
-                f"{case}/out": y.numpy()})
+    out.update(
+      {
+        f"{case}/in/sample": sample.numpy(),
+        f"{case}/in/timestep": timestep.numpy(),
+        f"{case}/in/cond": cond.numpy(),
+        f"{case}/in/control": control.numpy(),
+        f"{case}/out": y.numpy(),
+      }
+    )
   return out
 
 
@@ -155,7 +182,7 @@ def fixture_masks() -> np.ndarray:
   m = np.zeros((3, NUM_OBJECTS, s, s), np.float32)
   m[0, 0, 5:50, 8:60] = 1  # 45 x 52: down-sampled to 32
   yy, xx = np.mgrid[:s, :s]
-  m[0, 1] = ((yy - 40) ** 2 / 80 + (xx - 20) ** 2 / 30 < 1)  # an ellipse, ~18 x 11
+  m[0, 1] = (yy - 40) ** 2 / 80 + (xx - 20) ** 2 / 30 < 1  # an ellipse, ~18 x 11
   m[1, 0, 30, 10:25] = 1  # one row: the box is widened
   m[1, 1, 63, 0] = 1  # one pixel in the corner
   m[2, 1] = 1  # full; m[2, 0] stays empty
@@ -166,25 +193,44 @@ def object_encoder_case() -> dict:
   from diffusion_policy.model.vision.oc_obs_encoder import OCObsEncoder
 
   key = "camera0_rgb_narrow_objs"
-  meta = {"control_obs": {key: {"shape": [MASK_SIDE, MASK_SIDE], "num_objs": NUM_OBJECTS,
-                                "horizon": 1, "type": "rgb", "positional_embedding": "sine",
-                                "local_feature": "graycnn"}}}
+  meta = {
+    "control_obs": {
+      key: {
+        "shape": [MASK_SIDE, MASK_SIDE],
+        "num_objs": NUM_OBJECTS,
+        "horizon": 1,
+        "type": "rgb",
+        "positional_embedding": "sine",
+        "local_feature": "graycnn",
+      }
+    }
+  }
   encoder = OCObsEncoder(shape_meta=meta, n_emb=WIDTH)
   randomize(encoder, seed=30, scale=0.5)
   encoder.eval()  # BatchNorm with its (random) running statistics
   masks = torch.from_numpy(fixture_masks())
   with torch.no_grad():
     y = encoder({key: masks})
-  return {**tensors("objects", encoder.state_dict()), "objects/in/masks": masks.numpy(),
-          "objects/out": y.numpy()}
+  return {
+    **tensors("objects", encoder.state_dict()),
+    "objects/in/masks": masks.numpy(),
+    "objects/out": y.numpy(),
+  }
 
 
 def scheduler_case() -> dict:
   """diffusers' DDIMScheduler as the released config builds it: the schedule, the 16 timesteps,
   add_noise, and one whole chunk with a fixed elementwise stand-in for the denoiser."""
-  sched = DDIMScheduler(num_train_timesteps=50, beta_start=0.0001, beta_end=0.02,
-                        beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-                        steps_offset=0, prediction_type="epsilon")
+  sched = DDIMScheduler(
+    num_train_timesteps=50,
+    beta_start=0.0001,
+    beta_end=0.02,
+    beta_schedule="squaredcos_cap_v2",
+    clip_sample=True,
+    set_alpha_to_one=True,
+    steps_offset=0,
+    prediction_type="epsilon",
+  )
   sched.set_timesteps(16)
   g = torch.Generator().manual_seed(4)
   x0 = torch.rand(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g) * 2 - 1
@@ -196,17 +242,29 @@ def scheduler_case() -> dict:
   for t in sched.timesteps:
     eps = torch.tanh(0.7 * x + 0.01 * float(t))  # the stand-in denoiser (tests use the same)
     x = sched.step(eps, t, x).prev_sample
-  return {"ddim/alphas_cumprod": sched.alphas_cumprod.numpy(),
-          "ddim/timesteps": sched.timesteps.numpy(), "ddim/in/x0": x0.numpy(),
-          "ddim/in/noise": noise.numpy(), "ddim/in/t_noise": t_noise.numpy(),
-          "ddim/out/noisy": noisy.numpy(), "ddim/in/x_T": x_T.numpy(), "ddim/out/x_0": x.numpy()}
+  return {
+    "ddim/alphas_cumprod": sched.alphas_cumprod.numpy(),
+    "ddim/timesteps": sched.timesteps.numpy(),
+    "ddim/in/x0": x0.numpy(),
+    "ddim/in/noise": noise.numpy(),
+    "ddim/in/t_noise": t_noise.numpy(),
+    "ddim/out/noisy": noisy.numpy(),
+    "ddim/in/x_T": x_T.numpy(),
+    "ddim/out/x_0": x.numpy(),
+  }
 
 
 IMAGE, PATCH = 32, 16  # the whole-policy case: a 32 px frame, 5 ViT tokens
-LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_rot_axis_angle": 6,
-           "robot0_eef_rot_axis_angle_wrt_start": 6, "robot0_gripper_width": 1}
+LOW_DIM = {
+  "robot0_eef_pos": 3,
+  "robot0_eef_rot_axis_angle": 6,
+  "robot0_eef_rot_axis_angle_wrt_start": 6,
+  "robot0_gripper_width": 1,
+}
 TEXT_DIM = 24
-CHECKPOINT = pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_checkpoint.ckpt"
+CHECKPOINT = (
+  pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_checkpoint.ckpt"
+)
 
 
 class TinyTimmClipViT(torch.nn.Module):
@@ -244,7 +302,11 @@ class TinyTimmClipViT(torch.nn.Module):
     x = self.norm_pre(x)
     for b in self.blocks:
       n, d = x.shape[1], x.shape[2]
-      q, k, v = b.attn.qkv(b.norm1(x)).reshape(x.shape[0], n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+      q, k, v = (
+        b.attn.qkv(b.norm1(x))
+        .reshape(x.shape[0], n, 3, self.heads, d // self.heads)
+        .permute(2, 0, 3, 1, 4)
+      )
       a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(x.shape[0], n, d)
       x = x + b.attn.proj(a)
       h = b.mlp.fc1(b.norm2(x))
@@ -272,11 +334,17 @@ def _normalizer(g):
   rand = lambda *shape: (torch.randn(*shape, generator=g) * 2).numpy()
   stat = lambda d: nu.array_to_stats(rand(50, d) + rand(d))
   norm = LinearNormalizer()
-  norm["action"] = nu.concatenate_normalizer([nu.get_range_normalizer_from_stat(stat(3)),
-                                               nu.get_identity_normalizer_from_stat(stat(6)),
-                                               nu.get_range_normalizer_from_stat(stat(1))])
+  norm["action"] = nu.concatenate_normalizer(
+    [
+      nu.get_range_normalizer_from_stat(stat(3)),
+      nu.get_identity_normalizer_from_stat(stat(6)),
+      nu.get_range_normalizer_from_stat(stat(1)),
+    ]
+  )
   for key, d in LOW_DIM.items():
-    make = nu.get_identity_normalizer_from_stat if "rot" in key else nu.get_range_normalizer_from_stat
+    make = (
+      nu.get_identity_normalizer_from_stat if "rot" in key else nu.get_range_normalizer_from_stat
+    )
     norm[key] = make(stat(d))
   norm["camera0_rgb_narrow"] = nu.get_image_identity_normalizer()
   norm["camera0_rgb_narrow_objs"] = nu.get_image_identity_normalizer()
@@ -299,21 +367,49 @@ def policy_case() -> dict:
 
   obs_meta = {"camera0_rgb_narrow": {"shape": [3, IMAGE, IMAGE], "horizon": 2, "type": "rgb"}}
   obs_meta.update({k: {"shape": [d], "horizon": 2, "type": "low_dim"} for k, d in LOW_DIM.items()})
-  meta = {"obs": obs_meta, "action": {"shape": [ACTION_DIM], "horizon": ACTION_HORIZON},
-          "control_obs": {"camera0_rgb_narrow_objs": {
-              "shape": [IMAGE, IMAGE], "num_objs": NUM_OBJECTS, "horizon": 1, "type": "rgb",
-              "positional_embedding": "sine", "local_feature": "graycnn"}}}
+  meta = {
+    "obs": obs_meta,
+    "action": {"shape": [ACTION_DIM], "horizon": ACTION_HORIZON},
+    "control_obs": {
+      "camera0_rgb_narrow_objs": {
+        "shape": [IMAGE, IMAGE],
+        "num_objs": NUM_OBJECTS,
+        "horizon": 1,
+        "type": "rgb",
+        "positional_embedding": "sine",
+        "local_feature": "graycnn",
+      }
+    },
+  }
   g = torch.Generator().manual_seed(5)
-  sched = DDIMScheduler(num_train_timesteps=50, beta_start=0.0001, beta_end=0.02,
-                        beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-                        steps_offset=0, prediction_type="epsilon")
+  sched = DDIMScheduler(
+    num_train_timesteps=50,
+    beta_start=0.0001,
+    beta_end=0.02,
+    beta_schedule="squaredcos_cap_v2",
+    clip_sample=True,
+    set_alpha_to_one=True,
+    steps_offset=0,
+    prediction_type="epsilon",
+  )
   policy = DiffusionTransformerTimmKVControlPolicy(
-      shape_meta=meta, noise_scheduler=sched,
-      obs_encoder=TransformerObsEncoder(shape_meta=meta, model_name="vit_base_patch16_clip_224.openai",
-                                        n_emb=WIDTH, pretrained=False, transforms=None),
-      control_obs_encoder=OCObsEncoder(shape_meta=meta, n_emb=WIDTH),
-      text_encoder=StandInTextEncoder(torch.randn(TEXT_DIM, generator=g)),
-      num_inference_steps=16, n_layer=LAYERS, n_head=HEADS, n_emb=WIDTH, zeroinit_control=False)
+    shape_meta=meta,
+    noise_scheduler=sched,
+    obs_encoder=TransformerObsEncoder(
+      shape_meta=meta,
+      model_name="vit_base_patch16_clip_224.openai",
+      n_emb=WIDTH,
+      pretrained=False,
+      transforms=None,
+    ),
+    control_obs_encoder=OCObsEncoder(shape_meta=meta, n_emb=WIDTH),
+    text_encoder=StandInTextEncoder(torch.randn(TEXT_DIM, generator=g)),
+    num_inference_steps=16,
+    n_layer=LAYERS,
+    n_head=HEADS,
+    n_emb=WIDTH,
+    zeroinit_control=False,
+  )
   randomize(policy, seed=50)
   policy.set_normalizer(_normalizer(g))
   policy.eval()
@@ -326,12 +422,19 @@ def policy_case() -> dict:
   noise = torch.randn(BATCH, ACTION_HORIZON, ACTION_DIM)
   torch.manual_seed(123)  # predict_action's first draw is its initial noise
   with torch.no_grad():
-    action = policy.predict_action(obs, text=["the task"] * BATCH,
-                                   control_obs_dict={"camera0_rgb_narrow_objs": torch.from_numpy(masks)})
+    action = policy.predict_action(
+      obs,
+      text=["the task"] * BATCH,
+      control_obs_dict={"camera0_rgb_narrow_objs": torch.from_numpy(masks)},
+    )
   save_like_the_workspace(policy, CHECKPOINT)
-  out = {"policy/in/pixels": pixels.numpy(), "policy/in/masks": masks,
-              "policy/in/text_feature": policy.text_encoder.feature.numpy(),
-              "policy/in/noise": noise.numpy(), "policy/out/action": action["action"].numpy()}
+  out = {
+    "policy/in/pixels": pixels.numpy(),
+    "policy/in/masks": masks,
+    "policy/in/text_feature": policy.text_encoder.feature.numpy(),
+    "policy/in/noise": noise.numpy(),
+    "policy/out/action": action["action"].numpy(),
+  }
   out.update({f"policy/in/{k}": v.numpy() for k, v in low.items()})
   return out
 
@@ -347,9 +450,13 @@ def save_like_the_workspace(policy, path: pathlib.Path) -> None:
   class Workspace(BaseWorkspace):
     include_keys = ("global_step", "epoch")
 
-  cfg = OmegaConf.create({"name": "kvcontrol_finetune_umi_diffusion_transformer_timm",
-                          "policy": {"n_layer": LAYERS, "n_head": HEADS, "n_emb": WIDTH},
-                          "task": {"dataset": {"language_condition": "the task"}}})
+  cfg = OmegaConf.create(
+    {
+      "name": "kvcontrol_finetune_umi_diffusion_transformer_timm",
+      "policy": {"n_layer": LAYERS, "n_head": HEADS, "n_emb": WIDTH},
+      "task": {"dataset": {"language_condition": "the task"}},
+    }
+  )
   with tempfile.TemporaryDirectory() as tmp:
     ws = Workspace(cfg, output_dir=tmp)
     ws.model, ws.ema_model, ws.global_step, ws.epoch = policy, None, 801, 3
@@ -358,16 +465,26 @@ def save_like_the_workspace(policy, path: pathlib.Path) -> None:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("released_root", type=pathlib.Path,
-                      help="an extracted tree of the released repository (holds diffusion_policy/)")
-  default_out = pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_parity.npz"
+  parser.add_argument(
+    "released_root",
+    type=pathlib.Path,
+    help="an extracted tree of the released repository (holds diffusion_policy/)",
+  )
+  default_out = (
+    pathlib.Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "released_parity.npz"
+  )
   parser.add_argument("--out", type=pathlib.Path, default=default_out)
   args = parser.parse_args()
   sys.path.insert(0, str(args.released_root.resolve()))
   stub_vision_packages()
   torch.manual_seed(0)
-  arrays = {**decoder_layer_cases(), **denoiser_cases(), **object_encoder_case(), **scheduler_case(),
-            **policy_case()}
+  arrays = {
+    **decoder_layer_cases(),
+    **denoiser_cases(),
+    **object_encoder_case(),
+    **scheduler_case(),
+    **policy_case(),
+  }
   np.savez_compressed(args.out, **arrays)
   print(f"wrote {args.out}: {len(arrays)} arrays, {args.out.stat().st_size / 1e3:.0f} kB")
 

@@ -44,22 +44,33 @@ def main() -> None:
   policy, instruction = policy_lib.from_run(args.run, step=args.step)
   policy.warmup(instruction)
   t_o, t_a = run_cfg.model.obs_horizon, run_cfg.model.action_horizon
-  paths = sorted(pathlib.Path(args.staging).rglob("*.npz"))[:args.demos]
+  paths = sorted(pathlib.Path(args.staging).rglob("*.npz"))[: args.demos]
   if not paths:
     raise SystemExit(f"no staged demos (*.npz) under {args.staging}")
   pos, grip, still, per_k, per_axis = [], [], [], [], []
   for path in paths:
     demo = staging.load(path)
-    w = windows.make_windows(replay.demo_episode(demo), obs_horizon=t_o, action_horizon=t_a,
-                             action_space=data.action_space, action_target=data.action_target)
+    w = windows.make_windows(
+      replay.demo_episode(demo),
+      obs_horizon=t_o,
+      action_horizon=t_a,
+      action_space=data.action_space,
+      action_target=data.action_target,
+    )
     images = demo.observation[data.image_key]
-    proprio = actions.proprio(demo.observation["cartesian_position"],
-                              demo.observation["gripper_position"], data.action_space)
+    proprio = actions.proprio(
+      demo.observation["cartesian_position"],
+      demo.observation["gripper_position"],
+      data.action_space,
+    )
     mine = []
     for t in range(0, demo.length - 1, args.every):
       frames = [max(t - k, 0) for k in range(t_o - 1, -1, -1)]
-      obs = {"image": images[frames], "proprio": proprio[frames].astype(np.float32),
-             "instruction": instruction}
+      obs = {
+        "image": images[frames],
+        "proprio": proprio[frames].astype(np.float32),
+        "instruction": instruction,
+      }
       chunk, _ = policy.infer(policy.prepare(obs), seed=t)
       truth, pad = w["actions"][t], w["action_is_pad"][t]
       keep = ~pad[:EXECUTED]
@@ -72,8 +83,10 @@ def main() -> None:
         per_axis.append(np.abs(chunk[:EXECUTED, :3] - truth[:EXECUTED, :3]).mean(0) * 1000)
     pos += mine
     print(f"{path.stem}: position error {np.mean(mine):.1f} mm over {len(mine)} chunks", flush=True)
-  print(f"all: position {np.mean(pos):.1f} mm (median {np.median(pos):.1f}); a chunk that does "
-        f"not move: {np.mean(still):.1f} mm; gripper {np.mean(grip):.3f}")
+  print(
+    f"all: position {np.mean(pos):.1f} mm (median {np.median(pos):.1f}); a chunk that does "
+    f"not move: {np.mean(still):.1f} mm; gripper {np.mean(grip):.3f}"
+  )
   print("by chunk position (mm):", " ".join(f"{e:.1f}" for e in np.mean(per_k, 0)))
   print("by axis x y z (mm):", " ".join(f"{e:.1f}" for e in np.mean(per_axis, 0)))
 

@@ -19,7 +19,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-_cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache")) / "controlvla_jax" / "jax"
+_cache = (
+  pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache"))
+  / "controlvla_jax"
+  / "jax"
+)
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -29,13 +33,16 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 def fake_batches():
   """cfg -> the trainer's `batches(start)`: fake batches that depend only on the step, so a
   resumed run sees the batches an uninterrupted one does."""
+
   def make(cfg):
     def batches(start):
       step = start
       while True:
         yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
         step += 1
+
     return batches
+
   return make
 
 
@@ -43,12 +50,19 @@ class CliServer:
   """`controlvla serve <args> --port 0` in a subprocess, its output read line by line."""
 
   def __init__(self, *args: str):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
-    self.proc = subprocess.Popen([sys.executable, "-m", "controlvla_jax.cli", "serve", *args,
-                                  "--port", "0"], stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True, env=env)
+    env = {
+      **os.environ,
+      "JAX_PLATFORMS": "cpu",
+      "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+      "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
+    }
+    self.proc = subprocess.Popen(
+      [sys.executable, "-m", "controlvla_jax.cli", "serve", *args, "--port", "0"],
+      stdout=subprocess.PIPE,
+      stderr=subprocess.STDOUT,
+      text=True,
+      env=env,
+    )
     self.seen: list[str] = []
     self._lines: queue.Queue[str | None] = queue.Queue()  # None once the output closes
     threading.Thread(target=self._forward, daemon=True).start()
@@ -94,6 +108,7 @@ def cli_server():
   def start(*args: str) -> CliServer:
     started.append(CliServer(*args))
     return started[-1]
+
   yield start
   for server in started:
     if server.proc.poll() is None:

@@ -22,8 +22,13 @@ print("exit", rc, "imported", ",".join(heavy) or "-")
 
 
 def probe(*argv: str):
-  p = subprocess.run([sys.executable, "-c", PROBE, *argv], capture_output=True, text=True,
-                     timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  p = subprocess.run(
+    [sys.executable, "-c", PROBE, *argv],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env={**os.environ, "JAX_PLATFORMS": "cpu"},
+  )
   return p.stdout.strip().splitlines()[-1], [line for line in p.stderr.splitlines() if line.strip()]
 
 
@@ -42,16 +47,25 @@ def test_debug_shows_the_traceback():
   assert status.startswith("exit 2") and err[0].startswith("Traceback")
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["pretrain", "--config", "papr"], ["unknown config 'papr'", "'paper' is a model size",
-                                        "pretrain_droid"]),
+@pytest.mark.parametrize(
+  "argv, words",
+  [
+    (
+      ["pretrain", "--config", "papr"],
+      ["unknown config 'papr'", "'paper' is a model size", "pretrain_droid"],
+    ),
     (["info", "--config", "papr"], ["did you mean paper"]),
-    (["finetune", "--config", "tiny_finetune", "--pretrained", "no/such/run"],
-     ["--pretrained no/such/run does not exist"]),
+    (
+      ["finetune", "--config", "tiny_finetune", "--pretrained", "no/such/run"],
+      ["--pretrained no/such/run does not exist"],
+    ),
     (["serve", "--checkpoint", "no/such/run"], ["--checkpoint no/such/run does not exist"]),
-    (["pretrain", "--config", "tiny", "--set", "model.vision.weights=no/such.npz"],
-     ["model.vision.weights no/such.npz does not exist", "convert-weights"]),
-])
+    (
+      ["pretrain", "--config", "tiny", "--set", "model.vision.weights=no/such.npz"],
+      ["model.vision.weights no/such.npz does not exist", "convert-weights"],
+    ),
+  ],
+)
 def test_misleading_messages_are_fixed(argv, words, capsys):
   assert cli.main(argv) == 2
   err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
@@ -66,8 +80,20 @@ def test_data_is_checked_before_statistics(tmp_path, capsys):
   for dataset, words in [("my_demo", "did you mean my_demos"), ("my_demos:1.0.2", "it has 1.0.1")]:
     assert cli.main(["stats", "--data-dir", str(tmp_path), "--dataset", dataset]) == 2
     assert words in capsys.readouterr().err
-  assert cli.main(["pretrain", "--config", "tiny", "--data-dir", str(tmp_path / "nope"),
-                   "--dataset", "my_demos"]) == 2
+  assert (
+    cli.main(
+      [
+        "pretrain",
+        "--config",
+        "tiny",
+        "--data-dir",
+        str(tmp_path / "nope"),
+        "--dataset",
+        "my_demos",
+      ]
+    )
+    == 2
+  )
   assert "does not exist" in capsys.readouterr().err
 
 
@@ -75,8 +101,20 @@ def test_one_device_gets_the_fsdp_hint(tmp_path, capsys):
   (tmp_path / "d" / "1.0.1").mkdir(parents=True)
   (tmp_path / "d" / "1.0.1" / "dataset_info.json").write_text("{}")
   import jax
-  argv = ["pretrain", "--config", "tiny", "--data-dir", str(tmp_path), "--dataset", "d",
-          "--workdir", str(tmp_path / "run"), "--set", f"train.fsdp={jax.device_count() + 1}"]
+
+  argv = [
+    "pretrain",
+    "--config",
+    "tiny",
+    "--data-dir",
+    str(tmp_path),
+    "--dataset",
+    "d",
+    "--workdir",
+    str(tmp_path / "run"),
+    "--set",
+    f"train.fsdp={jax.device_count() + 1}",
+  ]
   assert cli.main(argv) == 2
   assert "does not divide" in capsys.readouterr().err
   assert not (tmp_path / "run").exists()  # refused before the run directory was made
@@ -105,7 +143,9 @@ def test_help_shows_defaults(capsys):
 
 def test_a_data_error_inside_tf_data_is_one_line():
   tf = pytest.importorskip("tensorflow")
-  raised = ValueError("episode 3 lacks action_dict/cartesian_position: set data.action_target=observed")
+  raised = ValueError(
+    "episode 3 lacks action_dict/cartesian_position: set data.action_target=observed"
+  )
 
   def bad(x):
     raise raised

@@ -5,14 +5,26 @@ import pytest
 from controlvla_jax import config as config_lib, experiments
 from controlvla_jax.cli import main
 
-NAMES = ("rearrange_cup", "organize_toy", "organize_scissors", "open_cabinet", "fold_clothes",
-         "pour_cubes", "organize_multi_objs", "replace_obj_in_drawer")
+NAMES = (
+  "rearrange_cup",
+  "organize_toy",
+  "organize_scissors",
+  "open_cabinet",
+  "fold_clothes",
+  "pour_cubes",
+  "organize_multi_objs",
+  "replace_obj_in_drawer",
+)
 
 
 def test_the_eight_tasks_and_no_placeholders():
   assert tuple(experiments.PAPER_TASKS) == NAMES
-  assert {n for n in config_lib.available() if n.startswith("finetune_")} == {f"finetune_{n}" for n in NAMES}
-  assert sum(t.demos for t in experiments.PAPER_TASKS.values()) == 14 + 20 + 15 + 11 + 16 + 19 + 25 + 25
+  assert {n for n in config_lib.available() if n.startswith("finetune_")} == {
+    f"finetune_{n}" for n in NAMES
+  }
+  assert (
+    sum(t.demos for t in experiments.PAPER_TASKS.values()) == 14 + 20 + 15 + 11 + 16 + 19 + 25 + 25
+  )
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -31,7 +43,14 @@ def test_config_is_the_released_recipe(name):
 def test_info_prints_the_task(capsys):
   assert main(["info", "--config", "finetune_organize_toy"]) == 0
   out = capsys.readouterr().out
-  for text in ("Pick up the green toy and place it in the blue bowl.", "green toy, blue bowl",
-               "20 demos", "finetune mode full", f"{experiments.PAPER_TASKS['organize_toy'].steps:,d} steps",
-               "801 epochs", "3,543,552", "5,315,328"):
+  for text in (
+    "Pick up the green toy and place it in the blue bowl.",
+    "green toy, blue bowl",
+    "20 demos",
+    "finetune mode full",
+    f"{experiments.PAPER_TASKS['organize_toy'].steps:,d} steps",
+    "801 epochs",
+    "3,543,552",
+    "5,315,328",
+  ):
     assert text in out, text

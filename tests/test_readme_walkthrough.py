@@ -14,8 +14,15 @@ import jax
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-FEW_STEPS = ["--no-progress", "--set", "train.steps=2", "train.log_every=1",
-             "train.checkpoint_every=2", "data.batch_size=4", "data.shuffle_buffer=64"]
+FEW_STEPS = [
+  "--no-progress",
+  "--set",
+  "train.steps=2",
+  "train.log_every=1",
+  "train.checkpoint_every=2",
+  "data.batch_size=4",
+  "data.shuffle_buffer=64",
+]
 
 
 def block_after(heading: str, lang: str) -> str:
@@ -42,11 +49,21 @@ def local(argv: list[str]) -> list[str]:
 def test_the_own_data_walkthrough_runs_as_written(tmp_path, monkeypatch, cli_server):
   steps = commands(block_after("### Your own data, end to end", "bash"))
   assert [s[1] if s[0] == "controlvla" else s[0] for s in steps] == [
-      "python", "python", "masks", "stats", "pretrain", "finetune", "serve"]
+    "python",
+    "python",
+    "masks",
+    "stats",
+    "pretrain",
+    "finetune",
+    "serve",
+  ]
   (tmp_path / "scripts").symlink_to(ROOT / "scripts")
   monkeypatch.chdir(tmp_path)
-  env = {**os.environ, "JAX_PLATFORMS": "cpu",
-         "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
+  env = {
+    **os.environ,
+    "JAX_PLATFORMS": "cpu",
+    "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+  }
   for argv in steps[:-1]:
     argv = local(argv) + (FEW_STEPS if argv[1] in ("pretrain", "finetune") else [])
     p = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=1200)
@@ -57,8 +74,10 @@ def test_the_own_data_walkthrough_runs_as_written(tmp_path, monkeypatch, cli_ser
   url = server.url()
   snippet = block_after("### A client without this package", "python")
   assert "ws://127.0.0.1:8000/" in snippet and 'if "error" in reply' in snippet
-  check = snippet.replace("ws://127.0.0.1:8000/", url) + \
-      "\nprint(actions.shape, meta['uses_object_branch'], meta['num_objects'])\n"
+  check = (
+    snippet.replace("ws://127.0.0.1:8000/", url)
+    + "\nprint(actions.shape, meta['uses_object_branch'], meta['num_objects'])\n"
+  )
   p = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=300)
   assert p.returncode == 0, p.stderr[-3000:]
   assert p.stdout.split() == ["(16,", "10)", "True", "2"], p.stdout

@@ -16,12 +16,15 @@ def test_fake_batches_of_every_variant_fit_the_annotations():
     types.check(cfg.fake_obs(2))
 
 
-@pytest.mark.parametrize("field, bad", [
+@pytest.mark.parametrize(
+  "field, bad",
+  [
     ("image", lambda o: o.image[:, :1]),  # T_o of the image differs from the proprio's
     ("image", lambda o: o.image.astype(np.float32)),  # pixels are uint8
     ("text_embedding", lambda o: o.text_embedding[:1]),  # another batch size
     ("object_masks", lambda o: o.object_masks[..., :5]),  # masks of another width
-])
+  ],
+)
 def test_mismatched_fields_are_refused(field, bad):
   obs = mc.tiny().with_object_branch().fake_obs(2)
   with pytest.raises(TypeCheckError):

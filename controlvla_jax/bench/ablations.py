@@ -39,9 +39,14 @@ def stepwise_time_chunk(denoiser_, memory_BxMxD, control_BxCxD, noise_BxAxE):
 
 def concatenated_kv(kv_static, kv_time, batch: int):
   """The first memory + time keys/values: one concatenated set (copied, its gradient split)."""
-  return attention.Memory.of(attention.KV(*(
-      jnp.concatenate([s, jnp.broadcast_to(t, (batch,) + t.shape[1:])], axis=1)
-      for s, t in zip(kv_static, kv_time, strict=True))))
+  return attention.Memory.of(
+    attention.KV(
+      *(
+        jnp.concatenate([s, jnp.broadcast_to(t, (batch,) + t.shape[1:])], axis=1)
+        for s, t in zip(kv_static, kv_time, strict=True)
+      )
+    )
+  )
 
 
 @contextlib.contextmanager
@@ -55,10 +60,10 @@ def _patched(module, name: str, value) -> Iterator[None]:
 
 
 VARIANTS: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
-    "threefry dropout": lambda: _patched(attention, "dropout", bernoulli_dropout),
-    "time K/V every step": lambda: _patched(policy, "sample_chunk", stepwise_time_chunk),
-    "concatenated K/V": lambda: _patched(denoiser, "_kv_parts", concatenated_kv),
-    "optax clip": lambda: _patched(optimizer, "clip_by_global_norm", optax.clip_by_global_norm),
+  "threefry dropout": lambda: _patched(attention, "dropout", bernoulli_dropout),
+  "time K/V every step": lambda: _patched(policy, "sample_chunk", stepwise_time_chunk),
+  "concatenated K/V": lambda: _patched(denoiser, "_kv_parts", concatenated_kv),
+  "optax clip": lambda: _patched(optimizer, "clip_by_global_norm", optax.clip_by_global_norm),
 }
 
 
@@ -76,8 +81,14 @@ def compare(variant: str, cfg, batch: int, memory: int, rounds: int = 3, repeats
       wall[name].append(t["ms"])
       cpu[name].append(t["cpu_ms"])
   med = lambda d: {k: round(statistics.median(v), 1) for k, v in d.items()}
-  return {"variant": variant, "wall_ms": med(wall), "cpu_ms": med(cpu), "wall_all": wall,
-          "cpu_all": cpu, "load": timing.load_average()}
+  return {
+    "variant": variant,
+    "wall_ms": med(wall),
+    "cpu_ms": med(cpu),
+    "wall_all": wall,
+    "cpu_all": cpu,
+    "load": timing.load_average(),
+  }
 
 
 def compare_sampling(variant: str, cfg, memory: int, rounds: int = 3, repeats: int = 10) -> dict:
@@ -95,5 +106,11 @@ def compare_sampling(variant: str, cfg, memory: int, rounds: int = 3, repeats: i
       cpu[name].append(t["cpu_ms"])
   med = lambda d: {k: round(statistics.median(v), 2) for k, v in d.items()}
   same = bool(jnp.allclose(old(state, mem, noise), new(state, mem, noise), atol=1e-5))
-  return {"variant": variant, "memory_tokens": memory + 1, "chunk_wall_ms": med(wall),
-          "chunk_cpu_ms": med(cpu), "same_actions": same, "load": timing.load_average()}
+  return {
+    "variant": variant,
+    "memory_tokens": memory + 1,
+    "chunk_wall_ms": med(wall),
+    "chunk_cpu_ms": med(cpu),
+    "same_actions": same,
+    "load": timing.load_average(),
+  }

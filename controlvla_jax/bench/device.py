@@ -29,9 +29,21 @@ import sys
 import time
 
 # Dense bf16 peaks (TFLOP/s, no sparsity) by device_kind substring, first match wins.
-PEAKS = (("H200", 989.4), ("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.4),
-         ("A100", 312.0), ("L40S", 362.0), ("L4", 121.0), ("A10", 125.0), ("TPU v6", 918.0),
-         ("TPU v5 lite", 197.0), ("TPU v5e", 197.0), ("TPU v5", 459.0), ("TPU v4", 275.0))
+PEAKS = (
+  ("H200", 989.4),
+  ("H100 PCIe", 756.0),
+  ("H100 NVL", 835.0),
+  ("H100", 989.4),
+  ("A100", 312.0),
+  ("L40S", 362.0),
+  ("L4", 121.0),
+  ("A10", 125.0),
+  ("TPU v6", 918.0),
+  ("TPU v5 lite", 197.0),
+  ("TPU v5e", 197.0),
+  ("TPU v5", 459.0),
+  ("TPU v4", 275.0),
+)
 BATCH = 64
 
 
@@ -52,15 +64,23 @@ class Train:
   accum: int = 1
 
 
-TRAINS = (Train("paper policy, full, bf16, attention auto"),
-          Train("paper policy, full, bf16, attention einsum", attention="einsum"),
-          Train("paper policy, full, f32", dtype="float32"),
-          Train("paper policy, full, bf16, remat full", remat="full"),
-          Train("paper policy, branch_denoiser, bf16", mode="branch_denoiser"),
-          Train("paper policy, branch, bf16", mode="branch"),
-          Train("paper policy, full, bf16, grad_accum 4", accum=4))
-PLAN = (("device", None), ("train", 0), ("chunk", "bfloat16"), ("server", "bfloat16"),
-        ("chunk", "float32"), *(("train", i) for i in range(1, len(TRAINS))))
+TRAINS = (
+  Train("paper policy, full, bf16, attention auto"),
+  Train("paper policy, full, bf16, attention einsum", attention="einsum"),
+  Train("paper policy, full, f32", dtype="float32"),
+  Train("paper policy, full, bf16, remat full", remat="full"),
+  Train("paper policy, branch_denoiser, bf16", mode="branch_denoiser"),
+  Train("paper policy, branch, bf16", mode="branch"),
+  Train("paper policy, full, bf16, grad_accum 4", accum=4),
+)
+PLAN = (
+  ("device", None),
+  ("train", 0),
+  ("chunk", "bfloat16"),
+  ("server", "bfloat16"),
+  ("chunk", "float32"),
+  *(("train", i) for i in range(1, len(TRAINS))),
+)
 
 
 def _peak_bytes() -> int | None:
@@ -83,9 +103,16 @@ def device_figure() -> dict:
   a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
   f = jax.jit(lambda x: x @ x)
   t = timing.median_ms(lambda: timing.block(f(a)), 20, warmup=3)
-  return {"device_kind": d.device_kind, "platform": d.platform, "devices": len(jax.devices()),
-          "peak_key": key, "peak_bf16_tflops": peak, "jax": jax.__version__,
-          "matmul_bf16_tflops": 2 * n**3 / (t["ms"] * 1e-3) / 1e12, "matmul_n": n}
+  return {
+    "device_kind": d.device_kind,
+    "platform": d.platform,
+    "devices": len(jax.devices()),
+    "peak_key": key,
+    "peak_bf16_tflops": peak,
+    "jax": jax.__version__,
+    "matmul_bf16_tflops": 2 * n**3 / (t["ms"] * 1e-3) / 1e12,
+    "matmul_n": n,
+  }
 
 
 def train_figure(t: Train, size: str = "paper", batch: int = BATCH, steps: int = 10) -> dict:
@@ -96,8 +123,9 @@ def train_figure(t: Train, size: str = "paper", batch: int = BATCH, steps: int =
   from controlvla_jax.training import sharding, state as state_lib, step as step_lib
 
   model = mc.VARIANTS[size](compute_dtype=t.dtype, attention=t.attention, remat=t.remat)
-  cfg = memory_table.experiment(memory_table.Variant(t.mode, t.dtype, t.remat, t.accum), batch,
-                                model)
+  cfg = memory_table.experiment(
+    memory_table.Variant(t.mode, t.dtype, t.remat, t.accum), batch, model
+  )
   setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
   state = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
   batch_ = jax.device_put(cfg.model.fake_batch(batch), sharding.batch_sharding(setup.mesh))
@@ -110,13 +138,24 @@ def train_figure(t: Train, size: str = "paper", batch: int = BATCH, steps: int =
   step_flops = flops.policy_train_mode(cfg.model, batch, t.mode)
   _, peak = peak_tflops(jax.devices()[0].device_kind)
   achieved = step_flops / (times["ms"] * 1e-3) / 1e12
-  return {**dataclasses.asdict(t), "size": size, "batch": batch, "step_ms": times["ms"],
-          "step_ms_min": times["min_ms"], "samples_per_s": batch / (times["ms"] * 1e-3),
-          "tflop_per_step": step_flops / 1e12, "tflops": achieved,
-          "mfu": achieved / peak if peak else None, "peak_bytes_in_use": _peak_bytes(),
-          "compiled_temp_bytes": m.temp_size_in_bytes,
-          "compiled_peak_bytes": m.argument_size_in_bytes + m.output_size_in_bytes
-          - m.alias_size_in_bytes + m.temp_size_in_bytes, "compile_s": compile_s}
+  return {
+    **dataclasses.asdict(t),
+    "size": size,
+    "batch": batch,
+    "step_ms": times["ms"],
+    "step_ms_min": times["min_ms"],
+    "samples_per_s": batch / (times["ms"] * 1e-3),
+    "tflop_per_step": step_flops / 1e12,
+    "tflops": achieved,
+    "mfu": achieved / peak if peak else None,
+    "peak_bytes_in_use": _peak_bytes(),
+    "compiled_temp_bytes": m.temp_size_in_bytes,
+    "compiled_peak_bytes": m.argument_size_in_bytes
+    + m.output_size_in_bytes
+    - m.alias_size_in_bytes
+    + m.temp_size_in_bytes,
+    "compile_s": compile_s,
+  }
 
 
 def chunk_figure(dtype: str, size: str = "paper", calls: int = 30) -> dict:
@@ -133,16 +172,22 @@ def chunk_figure(dtype: str, size: str = "paper", calls: int = 30) -> dict:
     start = time.perf_counter()
     timing.block(fn(*args))
     times.append((time.perf_counter() - start) * 1e3)
-  return {"dtype": dtype, "size": size, "chunk_ms": statistics.median(times),
-          "chunk_ms_p90": float(np.percentile(times, 90)), "calls": calls,
-          "peak_bytes_in_use": _peak_bytes()}
+  return {
+    "dtype": dtype,
+    "size": size,
+    "chunk_ms": statistics.median(times),
+    "chunk_ms_p90": float(np.percentile(times, 90)),
+    "calls": calls,
+    "peak_bytes_in_use": _peak_bytes(),
+  }
 
 
 def server_figure(dtype: str, size: str = "paper", requests: int = 30) -> dict:
   from controlvla_jax.bench import serving
 
-  r = serving.serve_latency().measure(size, requests, None, True,
-                                      serve_args=("--compute-dtype", dtype))
+  r = serving.serve_latency().measure(
+    size, requests, None, True, serve_args=("--compute-dtype", dtype)
+  )
   return {"dtype": dtype, "size": size, **r}
 
 
@@ -158,8 +203,13 @@ def figure(kind: str, arg, size: str = "paper", batch: int = BATCH) -> dict:
   raise ValueError(kind)
 
 
-def run(budget_s: float = 500.0, per_figure_s: float = 240.0, log=print, size: str = "paper",
-        batch: int = BATCH) -> dict:
+def run(
+  budget_s: float = 500.0,
+  per_figure_s: float = 240.0,
+  log=print,
+  size: str = "paper",
+  batch: int = BATCH,
+) -> dict:
   """Every figure of PLAN in its own process, as long as the budget lasts."""
   start, out = time.perf_counter(), {"figures": [], "budget_s": budget_s, "size": size}
   env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # the server shares the card
@@ -170,14 +220,21 @@ def run(budget_s: float = 500.0, per_figure_s: float = 240.0, log=print, size: s
       out["figures"].append({**entry, "skipped": f"the {budget_s:.0f} s budget was spent"})
       log(f"{kind} {arg}: skipped (budget)")
       continue
-    code = ("import json, sys; from controlvla_jax.bench import device; "
-            f"print('RESULT', json.dumps(device.figure({kind!r}, {arg!r}, {size!r}, {batch})))")
+    code = (
+      "import json, sys; from controlvla_jax.bench import device; "
+      f"print('RESULT', json.dumps(device.figure({kind!r}, {arg!r}, {size!r}, {batch})))"
+    )
     try:
-      proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                            timeout=min(per_figure_s, left))
+      proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=min(per_figure_s, left),
+      )
       lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
       if lines:
-        entry.update(json.loads(lines[-1][len("RESULT "):]))
+        entry.update(json.loads(lines[-1][len("RESULT ") :]))
       else:
         entry["error"] = (proc.stderr or proc.stdout)[-1500:]
     except subprocess.TimeoutExpired:
@@ -194,12 +251,15 @@ def table(results: dict) -> str:
   figs = results["figures"]
   dev = next((f for f in figs if f["kind"] == "device" and "device_kind" in f), {})
   gb = lambda b: "-" if b is None else f"{b / 1e9:.1f} GB"
-  lines = [f"device: {dev.get('device_kind', '?')} x{dev.get('devices', '?')}; peak bf16 used for "
-           f"MFU: {dev.get('peak_bf16_tflops')} TFLOP/s ({dev.get('peak_key')}, dense); measured "
-           f"{dev.get('matmul_n')}^3 bf16 matmul {dev.get('matmul_bf16_tflops', 0):.0f} TFLOP/s; "
-           f"jax {dev.get('jax')}", "",
-           "| figure | step / latency | samples/s | MFU | peak memory (in use / compiled) |",
-           "|---|---|---|---|---|"]
+  lines = [
+    f"device: {dev.get('device_kind', '?')} x{dev.get('devices', '?')}; peak bf16 used for "
+    f"MFU: {dev.get('peak_bf16_tflops')} TFLOP/s ({dev.get('peak_key')}, dense); measured "
+    f"{dev.get('matmul_n')}^3 bf16 matmul {dev.get('matmul_bf16_tflops', 0):.0f} TFLOP/s; "
+    f"jax {dev.get('jax')}",
+    "",
+    "| figure | step / latency | samples/s | MFU | peak memory (in use / compiled) |",
+    "|---|---|---|---|---|",
+  ]
   size = f"{results.get('size', 'paper')} policy"  # the names in TRAINS say "paper policy"
   for f in figs:
     if "error" in f or "skipped" in f:
@@ -209,14 +269,20 @@ def table(results: dict) -> str:
     elif f["kind"] == "train":
       mfu = "-" if f["mfu"] is None else f"{f['mfu']:.0%}"
       name = f["name"].replace("paper policy", f"{f['size']} policy")
-      lines.append(f"| train {name} (batch {f['batch']}) | {f['step_ms']:.1f} ms | "
-                   f"{f['samples_per_s']:.0f} | {mfu} | {gb(f['peak_bytes_in_use'])} / "
-                   f"{gb(f['compiled_peak_bytes'])} |")
+      lines.append(
+        f"| train {name} (batch {f['batch']}) | {f['step_ms']:.1f} ms | "
+        f"{f['samples_per_s']:.0f} | {mfu} | {gb(f['peak_bytes_in_use'])} / "
+        f"{gb(f['compiled_peak_bytes'])} |"
+      )
     elif f["kind"] == "chunk":
-      lines.append(f"| chunk, batch 1, {f['size']} policy {f['dtype']} (2 frames + DDIM-16) | "
-                   f"{f['chunk_ms']:.1f} ms (p90 {f['chunk_ms_p90']:.1f}) | | | "
-                   f"{gb(f['peak_bytes_in_use'])} |")
+      lines.append(
+        f"| chunk, batch 1, {f['size']} policy {f['dtype']} (2 frames + DDIM-16) | "
+        f"{f['chunk_ms']:.1f} ms (p90 {f['chunk_ms_p90']:.1f}) | | | "
+        f"{gb(f['peak_bytes_in_use'])} |"
+      )
     elif f["kind"] == "server":
-      lines.append(f"| server round trip, {f['size']} {f['dtype']}, 1 client, loopback | "
-                   f"{f['round_trip']:.1f} ms (jitted call {f['infer']:.1f}) | | | |")
+      lines.append(
+        f"| server round trip, {f['size']} {f['dtype']}, 1 client, loopback | "
+        f"{f['round_trip']:.1f} ms (jitted call {f['infer']:.1f}) | | | |"
+      )
   return "\n".join(lines)

@@ -29,15 +29,21 @@ def attention_core(batch: int, queries: int, keys: int, width: int) -> int:
   return 2 * 2 * batch * queries * keys * width
 
 
-def denoiser_step(cfg: PolicyConfig, batch: int, memory: int, control: int = 0,
-                  time_kv: bool = True) -> int:
+def denoiser_step(
+  cfg: PolicyConfig, batch: int, memory: int, control: int = 0, time_kv: bool = True
+) -> int:
   """One denoiser call on x_t with the memory keys/values already cached (a denoising step);
   `time_kv=False`: the time token's keys/values are given too (the sampler computes them once)."""
   d, a, e = cfg.denoiser.width, cfg.action_horizon, cfg.action_dim
   f, rows = cfg.denoiser.mlp_ratio * d, batch * a
-  per_layer = (4 * dense(rows, d, d) + attention_core(batch, a, a, d)  # self-attention
-               + 2 * dense(rows, d, d) + attention_core(batch, a, memory + 1, d)  # cross Q, O
-               + dense(rows, d, f) + dense(rows, f, d))  # FFN
+  per_layer = (
+    4 * dense(rows, d, d)
+    + attention_core(batch, a, a, d)  # self-attention
+    + 2 * dense(rows, d, d)
+    + attention_core(batch, a, memory + 1, d)  # cross Q, O
+    + dense(rows, d, f)
+    + dense(rows, f, d)
+  )  # FFN
   if control:  # the control stream shares Q and the output projection
     per_layer += attention_core(batch, a, control + 1, d)
   if time_kv:
@@ -55,8 +61,11 @@ def vision_forward(cfg: VisionConfig, frames: int) -> int:
   """The ViT on `frames` images: patch embedding and every block (ln_post is elementwise)."""
   n, d, p = cfg.num_tokens, cfg.width, cfg.patch_size
   patches = (cfg.image_size // p) ** 2
-  block = (4 * dense(frames * n, d, d) + attention_core(frames, n, n, d)
-           + 2 * dense(frames * n, d, cfg.mlp_ratio * d))
+  block = (
+    4 * dense(frames * n, d, d)
+    + attention_core(frames, n, n, d)
+    + 2 * dense(frames * n, d, cfg.mlp_ratio * d)
+  )
   return dense(frames * patches, p * p * 3, d) + cfg.depth * block
 
 
@@ -64,16 +73,24 @@ def encoders_forward(cfg: PolicyConfig, batch: int) -> int:
   """Observation encoders of the policy: ViT, vision projection, proprio MLP, text projection."""
   t, d = cfg.obs_horizon, cfg.denoiser.width
   vision_tokens = batch * t * cfg.vision.num_tokens
-  proprio = (sum(dense(batch * t, n, d) for n in cfg.proprio_keys) if cfg.proprio_keys
-             else dense(batch * t, cfg.proprio_dim, d) + dense(batch * t, d, d))
-  return (vision_forward(cfg.vision, batch * t) + dense(vision_tokens, cfg.vision.width, d)
-          + proprio + dense(batch, cfg.text_dim, d))
+  proprio = (
+    sum(dense(batch * t, n, d) for n in cfg.proprio_keys)
+    if cfg.proprio_keys
+    else dense(batch * t, cfg.proprio_dim, d) + dense(batch * t, d, d)
+  )
+  return (
+    vision_forward(cfg.vision, batch * t)
+    + dense(vision_tokens, cfg.vision.width, d)
+    + proprio
+    + dense(batch, cfg.text_dim, d)
+  )
 
 
 def denoiser_train(cfg: PolicyConfig, batch: int, memory: int, control: int = 0) -> int:
   """A training step of the denoiser alone, on given memory tokens."""
-  return TRAIN_FACTOR * (memory_kv(cfg, batch, memory, control)
-                         + denoiser_step(cfg, batch, memory, control))
+  return TRAIN_FACTOR * (
+    memory_kv(cfg, batch, memory, control) + denoiser_step(cfg, batch, memory, control)
+  )
 
 
 def policy_train(cfg: PolicyConfig, batch: int) -> int:
@@ -112,11 +129,17 @@ def xla_cost(compiled: Any) -> dict[str, float]:
   cost = compiled.cost_analysis()
   if isinstance(cost, (list, tuple)):  # older jaxlibs return one dict per computation
     cost = cost[0]
-  return {k: float(v) for k, v in (cost or {}).items() if k in ("flops", "bytes accessed", "transcendentals")}
+  return {
+    k: float(v)
+    for k, v in (cost or {}).items()
+    if k in ("flops", "bytes accessed", "transcendentals")
+  }
 
 
-_DOT = re.compile(r"stablehlo\.dot_general.*?contracting_dims = \[([\d, ]*)\] x .*?"
-                  r": \(tensor<([\dx]+)x\w+>, tensor<[\dx]+x\w+>\) -> tensor<([\dx]+)x\w+>")
+_DOT = re.compile(
+  r"stablehlo\.dot_general.*?contracting_dims = \[([\d, ]*)\] x .*?"
+  r": \(tensor<([\dx]+)x\w+>, tensor<[\dx]+x\w+>\) -> tensor<([\dx]+)x\w+>"
+)
 
 
 def stablehlo_dot_flops(text: str) -> int:

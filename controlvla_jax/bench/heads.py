@@ -32,7 +32,9 @@ def _prefix(cfg) -> diffusion.Prefix:
   half = cfg.action_horizon // 2
   weights = np.zeros((1, cfg.action_horizon), np.float32)
   weights[:, :half] = np.linspace(1.0, 0.2, half)
-  return diffusion.Prefix(jnp.full((1, cfg.action_horizon, cfg.action_dim), 0.1), jnp.asarray(weights))
+  return diffusion.Prefix(
+    jnp.full((1, cfg.action_horizon, cfg.action_dim), 0.1), jnp.asarray(weights)
+  )
 
 
 def arms(base) -> dict[tuple[str, str], tuple]:
@@ -47,14 +49,19 @@ def arms(base) -> dict[tuple[str, str], tuple]:
     cfg = base.replace(head=head)
     # nnx_utils.pure, not module_jit: the one state runs under each head's graphdef
     graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
-    chunk = jax.jit(nnx_utils.pure(graphdef, lambda policy, m, c, n, p: policy_lib.sample_chunk(
-        policy.denoiser, m, c, n, p)))
+    chunk = jax.jit(
+      nnx_utils.pure(
+        graphdef, lambda policy, m, c, n, p: policy_lib.sample_chunk(policy.denoiser, m, c, n, p)
+      )
+    )
     out[("chunk", head)] = (chunk, (state, memory, control, noise, None))
     out[("chunk, soft prefix", head)] = (chunk, (state, memory, control, noise, _prefix(cfg)))
     whole = jax.jit(nnx_utils.pure(graphdef, policy_lib.ControlVLAPolicy.sample_actions))
     out[("policy", head)] = (whole, (state, obs, jax.random.key(2)))
   # interleaved, so the two heads of a figure are timed back to back in every round
-  return {(row, head): out[(row, head)] for row in dict.fromkeys(r for r, _ in out) for head in HEADS}
+  return {
+    (row, head): out[(row, head)] for row in dict.fromkeys(r for r, _ in out) for head in HEADS
+  }
 
 
 def measure(base, rounds: int, repeats: int, log=print) -> tuple[list[dict], list[float]]:
@@ -75,20 +82,33 @@ def measure(base, rounds: int, repeats: int, log=print) -> tuple[list[dict], lis
   rows = []
   for (row, head), s in samples.items():
     steps = len(denoiser_lib.action_head(base.replace(head=head)).step_times)
-    rows.append({"row": row, "head": head, "steps": steps,
-                 "ms": statistics.median(s["ms"]), "min_ms": min(s["ms"]), "max_ms": max(s["ms"]),
-                 "cpu_ms": statistics.median(s["cpu_ms"]), "round_ms": s["ms"],
-                 "round_cpu_ms": s["cpu_ms"]})
+    rows.append(
+      {
+        "row": row,
+        "head": head,
+        "steps": steps,
+        "ms": statistics.median(s["ms"]),
+        "min_ms": min(s["ms"]),
+        "max_ms": max(s["ms"]),
+        "cpu_ms": statistics.median(s["cpu_ms"]),
+        "round_ms": s["ms"],
+        "round_cpu_ms": s["cpu_ms"],
+      }
+    )
   return rows, loads
 
 
 def table(rows: list[dict]) -> str:
   by = {(r["row"], r["head"]): r for r in rows}
   f0, d0 = by[(rows[0]["row"], "flow")], by[(rows[0]["row"], "diffusion")]
-  lines = [f"| batch 1 | flow-{f0['steps']} | DDIM-{d0['steps']} | flow / DDIM |",
-           "| --- | --- | --- | --- |"]
+  lines = [
+    f"| batch 1 | flow-{f0['steps']} | DDIM-{d0['steps']} | flow / DDIM |",
+    "| --- | --- | --- | --- |",
+  ]
   for row in dict.fromkeys(r["row"] for r in rows):
     f, d = by[(row, "flow")], by[(row, "diffusion")]
-    cell = lambda x: f"{x['ms']:.1f} ms (CPU {x['cpu_ms']:.0f} ms; {x['min_ms']:.1f}-{x['max_ms']:.1f})"
+    cell = lambda x: (
+      f"{x['ms']:.1f} ms (CPU {x['cpu_ms']:.0f} ms; {x['min_ms']:.1f}-{x['max_ms']:.1f})"
+    )
     lines.append(f"| {row} | {cell(f)} | {cell(d)} | {f['ms'] / d['ms']:.2f} |")
   return "\n".join(lines)

@@ -29,13 +29,16 @@ def optimizer_state_bytes(model: PolicyConfig) -> dict:
 
   out = {}
   for mode in ("branch", "full"):
-    cfg = config_lib.ExperimentConfig(model=model.with_object_branch(),
-                                      finetune=config_lib.FinetuneConfig(mode=mode))
+    cfg = config_lib.ExperimentConfig(
+      model=model.with_object_branch(), finetune=config_lib.FinetuneConfig(mode=mode)
+    )
     setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
     abstract = state_lib.abstract_state(cfg, setup)
-    out[mode] = {"opt_state_bytes": tree_bytes(abstract.opt_state),
-                 "trainable_bytes": tree_bytes(abstract.trainable),
-                 "floor_bytes": 2 * tree_bytes(abstract.trainable)}  # AdamW: mu and nu
+    out[mode] = {
+      "opt_state_bytes": tree_bytes(abstract.opt_state),
+      "trainable_bytes": tree_bytes(abstract.trainable),
+      "floor_bytes": 2 * tree_bytes(abstract.trainable),
+    }  # AdamW: mu and nu
   out["ratio"] = out["full"]["opt_state_bytes"] / out["branch"]["opt_state_bytes"]
   out["config"] = model.name
   return out
@@ -57,25 +60,36 @@ def _fsdp_worker(variant: str) -> dict:
     mesh = sharding.make_mesh(fsdp)
     shardings = sharding.param_sharding(abstract, mesh, config_lib.TrainConfig().fsdp_min_size)
     params = jax.jit(lambda k: nnx.state(model.create(k), nnx.Param), out_shardings=shardings)(
-        jax.random.key(0))
-    out[name] = {"devices": len(jax.devices()), "fsdp": fsdp,
-                 "per_device_bytes": sharding.per_device_bytes(params), "total_bytes": tree_bytes(abstract)}
+      jax.random.key(0)
+    )
+    out[name] = {
+      "devices": len(jax.devices()),
+      "fsdp": fsdp,
+      "per_device_bytes": sharding.per_device_bytes(params),
+      "total_bytes": tree_bytes(abstract),
+    }
     del params
   return out
 
 
 def fsdp_bytes(variant: str = "paper", devices: int = 8) -> dict:
   """Per-device parameter bytes under FSDP and replicated, and the floor (total / devices)."""
-  env = {**os.environ, "JAX_PLATFORMS": "cpu",
-         "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
-  code = (f"import json; from controlvla_jax.bench import memory; "
-          f"print('RESULT', json.dumps(memory._fsdp_worker({variant!r})))")
-  proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                        timeout=900)
+  env = {
+    **os.environ,
+    "JAX_PLATFORMS": "cpu",
+    "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+  }
+  code = (
+    f"import json; from controlvla_jax.bench import memory; "
+    f"print('RESULT', json.dumps(memory._fsdp_worker({variant!r})))"
+  )
+  proc = subprocess.run(
+    [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
+  )
   lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
   if proc.returncode or not lines:
     raise RuntimeError(f"the {devices}-device worker failed:\n{proc.stderr[-2000:]}")
-  out = json.loads(lines[-1][len("RESULT "):])
+  out = json.loads(lines[-1][len("RESULT ") :])
   total = out["replicated"]["total_bytes"]
   out["floor_bytes"] = total / devices
   out["ratio"] = out["replicated"]["per_device_bytes"] / out["fsdp"]["per_device_bytes"]

@@ -54,9 +54,11 @@ class Variant:
 def experiment(v: Variant, batch: int, model: mc.PolicyConfig | None = None):
   model = (model or mc.paper()).replace(compute_dtype=v.dtype, remat=v.remat).with_object_branch()
   return config_lib.ExperimentConfig(
-      model=model, finetune=config_lib.FinetuneConfig(mode=v.mode),
-      data=config_lib.DataConfig(batch_size=batch),
-      train=config_lib.TrainConfig(steps=1000, grad_accum=v.accum))
+    model=model,
+    finetune=config_lib.FinetuneConfig(mode=v.mode),
+    data=config_lib.DataConfig(batch_size=batch),
+    train=config_lib.TrainConfig(steps=1000, grad_accum=v.accum),
+  )
 
 
 def compiled_step(cfg):
@@ -77,7 +79,9 @@ def residual_bytes(cfg, setup, state, micro: int) -> int:
   the trainable parameters, frozen parameters and batch they also keep are counted elsewhere)."""
   from jax._src.ad_checkpoint import saved_residuals  # jax.ad_checkpoint prints it only
 
-  batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cfg.model.fake_batch(micro))
+  batch = jax.tree.map(
+    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cfg.model.fake_batch(micro)
+  )
   found = []
 
   def outer(frozen, trainable, batch):
@@ -97,12 +101,14 @@ def layer_bytes(v: Variant, batch: int, model: mc.PolicyConfig | None = None) ->
   plain = experiment(Variant("full", v.dtype), batch, model)
   setup = state_lib.build(plain, "finetune", sharding.make_mesh(1))
   state = state_lib.abstract_state(plain, setup)
-  return residual_bytes(plain, setup, state, batch) // (plain.model.denoiser.depth
-                                                        + plain.model.vision.depth)
+  return residual_bytes(plain, setup, state, batch) // (
+    plain.model.denoiser.depth + plain.model.vision.depth
+  )
 
 
-def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None,
-             workspace: int | None = None) -> dict:
+def estimate(
+  v: Variant, batch: int, model: mc.PolicyConfig | None = None, workspace: int | None = None
+) -> dict:
   """The program's own count (module docstring), per part; `workspace` is layer_bytes at the
   micro-batch (computed when not given)."""
   cfg = experiment(v, batch, model)
@@ -113,11 +119,21 @@ def estimate(v: Variant, batch: int, model: mc.PolicyConfig | None = None,
   workspace = layer_bytes(v, micro, model) if workspace is None else workspace
   grads = _bytes(state.trainable) * (2 if v.accum > 1 else 1)
   batch_bytes = _bytes(cfg.model.fake_batch(batch))
-  parts = {"state_bytes": _bytes(state), "trainable_bytes": _bytes(state.trainable),
-           "optimizer_bytes": _bytes(state.opt_state), "batch_bytes": batch_bytes,
-           "gradient_bytes": grads, "residual_bytes": residuals, "workspace_bytes": workspace}
-  return {**dataclasses.asdict(v), "batch": batch, **parts,
-          "estimate_bytes": parts["state_bytes"] + batch_bytes + grads + residuals + workspace}
+  parts = {
+    "state_bytes": _bytes(state),
+    "trainable_bytes": _bytes(state.trainable),
+    "optimizer_bytes": _bytes(state.opt_state),
+    "batch_bytes": batch_bytes,
+    "gradient_bytes": grads,
+    "residual_bytes": residuals,
+    "workspace_bytes": workspace,
+  }
+  return {
+    **dataclasses.asdict(v),
+    "batch": batch,
+    **parts,
+    "estimate_bytes": parts["state_bytes"] + batch_bytes + grads + residuals + workspace,
+  }
 
 
 def measure(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dict:
@@ -125,16 +141,29 @@ def measure(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> dic
   compiled, state = compiled_step(experiment(v, batch, model))
   m = compiled.memory_analysis()
   nbytes = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
-  peak = m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes
-  return {**dataclasses.asdict(v), "batch": batch, "backend": jax.default_backend(),
-          "argument_bytes": m.argument_size_in_bytes, "output_bytes": m.output_size_in_bytes,
-          "alias_bytes": m.alias_size_in_bytes, "temp_bytes": m.temp_size_in_bytes,
-          "peak_bytes": peak, "state_bytes": nbytes(state),
-          "trainable_bytes": nbytes(state.trainable), "optimizer_bytes": nbytes(state.opt_state),
-          "compile_s": time.perf_counter() - start, "load": timing.load_average()}
+  peak = (
+    m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes
+  )
+  return {
+    **dataclasses.asdict(v),
+    "batch": batch,
+    "backend": jax.default_backend(),
+    "argument_bytes": m.argument_size_in_bytes,
+    "output_bytes": m.output_size_in_bytes,
+    "alias_bytes": m.alias_size_in_bytes,
+    "temp_bytes": m.temp_size_in_bytes,
+    "peak_bytes": peak,
+    "state_bytes": nbytes(state),
+    "trainable_bytes": nbytes(state.trainable),
+    "optimizer_bytes": nbytes(state.opt_state),
+    "compile_s": time.perf_counter() - start,
+    "load": timing.load_average(),
+  }
 
 
-def variants(dtypes=("float32", "bfloat16"), remats=("none", "full"), accums=(1, 4)) -> list[Variant]:
+def variants(
+  dtypes=("float32", "bfloat16"), remats=("none", "full"), accums=(1, 4)
+) -> list[Variant]:
   return [Variant(m, d, r, a) for m, d, r, a in itertools.product(MODES, dtypes, remats, accums)]
 
 
@@ -150,15 +179,20 @@ def fits(peak_bytes: float) -> str:
 def table(rows: list[dict], compiled: dict | None = None) -> str:
   """Markdown: one row per variant; `compiled` maps Variant names to XLA's peak bytes."""
   compiled = compiled or {}
-  lines = ["| mode | compute | remat | accum | state | activations kept | estimate | XLA:CPU compiled "
-           "| fits |", "|---|---|---|---|---|---|---|---|---|"]
+  lines = [
+    "| mode | compute | remat | accum | state | activations kept | estimate | XLA:CPU compiled "
+    "| fits |",
+    "|---|---|---|---|---|---|---|---|---|",
+  ]
   gb = lambda x: f"{x / 1e9:.1f} GB"
   for r in rows:
     name = Variant(r["mode"], r["dtype"], r["remat"], r["accum"]).name
     xla = gb(compiled[name]) if name in compiled else "-"
-    lines.append(f"| {r['mode']} | {r['dtype']} | {r['remat']} | {r['accum']} | "
-                 f"{gb(r['state_bytes'])} | {gb(r['residual_bytes'])} | "
-                 f"{gb(r['estimate_bytes'])} | {xla} | {fits(r['estimate_bytes'])} |")
+    lines.append(
+      f"| {r['mode']} | {r['dtype']} | {r['remat']} | {r['accum']} | "
+      f"{gb(r['state_bytes'])} | {gb(r['residual_bytes'])} | "
+      f"{gb(r['estimate_bytes'])} | {xla} | {fits(r['estimate_bytes'])} |"
+    )
   return "\n".join(lines)
 
 
@@ -170,33 +204,48 @@ def main(argv=None) -> int:
   parser.add_argument("--remats", nargs="+", default=["none", "full"])
   parser.add_argument("--accums", nargs="+", type=int, default=[1, 4])
   parser.add_argument("--modes", nargs="+", default=list(MODES))
-  parser.add_argument("--compile", nargs="*", default=["full,float32,none,1", "full,bfloat16,none,1",
-                                                       "branch,float32,none,1"],
-                      help="variants (mode,dtype,remat,accum) also compiled for XLA's own count")
+  parser.add_argument(
+    "--compile",
+    nargs="*",
+    default=["full,float32,none,1", "full,bfloat16,none,1", "branch,float32,none,1"],
+    help="variants (mode,dtype,remat,accum) also compiled for XLA's own count",
+  )
   args = parser.parse_args(argv)
   from controlvla_jax.bench import suite  # imports every figure's module
 
   rows, compiled, layers = [], [], {}
   machine = {**suite.machine(), "load_start": timing.load_average()}
-  save = lambda: pathlib.Path(args.json).write_text(json.dumps(
-      {"machine": machine, "batch": args.batch, "rows": rows, "compiled": compiled}, indent=1) + "\n")
+  save = lambda: pathlib.Path(args.json).write_text(
+    json.dumps(
+      {"machine": machine, "batch": args.batch, "rows": rows, "compiled": compiled}, indent=1
+    )
+    + "\n"
+  )
   for v in variants(args.dtypes, args.remats, args.accums):
     if v.mode in args.modes:
       key = (v.dtype, args.batch // v.accum)
       if key not in layers:
         layers[key] = layer_bytes(v, key[1])
       rows.append(estimate(v, args.batch, workspace=layers[key]))
-      print(f"{v.name}: estimate {rows[-1]['estimate_bytes'] / 1e9:.2f} GB", file=sys.stderr, flush=True)
+      print(
+        f"{v.name}: estimate {rows[-1]['estimate_bytes'] / 1e9:.2f} GB", file=sys.stderr, flush=True
+      )
       save()
   for spec in args.compile:
     mode, dtype, remat, accum = spec.split(",")
     compiled.append(measure(Variant(mode, dtype, remat, int(accum)), args.batch))
-    print(f"{spec}: compiled {compiled[-1]['peak_bytes'] / 1e9:.2f} GB "
-          f"(compile {compiled[-1]['compile_s']:.0f} s)", file=sys.stderr, flush=True)
+    print(
+      f"{spec}: compiled {compiled[-1]['peak_bytes'] / 1e9:.2f} GB "
+      f"(compile {compiled[-1]['compile_s']:.0f} s)",
+      file=sys.stderr,
+      flush=True,
+    )
     save()
   machine["load_end"] = timing.load_average()
   save()
-  names = {Variant(c["mode"], c["dtype"], c["remat"], c["accum"]).name: c["peak_bytes"] for c in compiled}
+  names = {
+    Variant(c["mode"], c["dtype"], c["remat"], c["accum"]).name: c["peak_bytes"] for c in compiled
+  }
   print(table(rows, names))
   return 0
 

@@ -20,7 +20,7 @@ CAMERA = (180, 320, 3)
 
 def episode(r: np.random.Generator, steps: int, index: int) -> dict:
   """A smooth random scene drifting across the frame (JPEG sizes like a real camera's)."""
-  y, x = np.mgrid[0:CAMERA[0], 0:CAMERA[1]].astype(np.float32)
+  y, x = np.mgrid[0 : CAMERA[0], 0 : CAMERA[1]].astype(np.float32)
   base = np.stack([x / 2, y, 128 + 0 * x], -1)
   frames = []
   for t in range(steps):
@@ -29,25 +29,35 @@ def episode(r: np.random.Generator, steps: int, index: int) -> dict:
     frames.append(np.clip(img, 0, 255).astype(np.uint8))
   pose = np.cumsum(r.normal(0, 0.01, (steps, 6)), 0)
   target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
-  steps_d = {"observation": {"wrist_image_left": np.stack(frames), "cartesian_position": pose,
-                             "gripper_position": r.uniform(0, 1, (steps, 1))},
-             "action": np.concatenate([target, r.uniform(0, 1, (steps, 1))], 1),
-             "action_dict": {"cartesian_position": target},
-             "language_instruction": "put the marker in the cup"}
-  return {"steps": steps_d, "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"}}
+  steps_d = {
+    "observation": {
+      "wrist_image_left": np.stack(frames),
+      "cartesian_position": pose,
+      "gripper_position": r.uniform(0, 1, (steps, 1)),
+    },
+    "action": np.concatenate([target, r.uniform(0, 1, (steps, 1))], 1),
+    "action_dict": {"cartesian_position": target},
+    "language_instruction": "put the marker in the cup",
+  }
+  return {
+    "steps": steps_d,
+    "episode_metadata": {"file_path": f"bench/success/{index}/trajectory.h5"},
+  }
 
 
 def write(data_dir: str, episodes: int = 12, steps: int = 60) -> None:
   from controlvla_jax.data import writer
 
   r = np.random.default_rng(0)
-  writer.write_dataset((episode(r, steps, i) for i in range(episodes)), data_dir, "bench",
-                       image_shape=CAMERA)
+  writer.write_dataset(
+    (episode(r, steps, i) for i in range(episodes)), data_dir, "bench", image_shape=CAMERA
+  )
 
 
 def experiment(model: PolicyConfig, data_dir: str, batch: int) -> config_lib.ExperimentConfig:
-  data = config_lib.DataConfig(datasets=(config_lib.DatasetSpec("bench", data_dir),),
-                               batch_size=batch, shuffle_buffer=1000)
+  data = config_lib.DataConfig(
+    datasets=(config_lib.DatasetSpec("bench", data_dir),), batch_size=batch, shuffle_buffer=1000
+  )
   return config_lib.ExperimentConfig(model=model.replace(object_branch=False), data=data)
 
 
@@ -57,8 +67,14 @@ def samples_per_s(model: PolicyConfig, data_dir: str, batch: int, batches: int) 
   from controlvla_jax.serving.policy import hash_embedder, identity_norm_stats
 
   cfg = experiment(model, data_dir, batch)
-  with pipeline.make_dataset(cfg, identity_norm_stats(cfg.model), hash_embedder(model.text_dim),
-                             train=True, process_index=0, process_count=1) as ds:
+  with pipeline.make_dataset(
+    cfg,
+    identity_norm_stats(cfg.model),
+    hash_embedder(model.text_dim),
+    train=True,
+    process_index=0,
+    process_count=1,
+  ) as ds:
     for _ in range(2):
       next(ds)
     start = time.perf_counter()
@@ -66,8 +82,13 @@ def samples_per_s(model: PolicyConfig, data_dir: str, batch: int, batches: int) 
       b = next(ds)
     wall = time.perf_counter() - start
   assert b.observation.image.shape[0] == batch
-  return {"samples_per_s": batches * batch / wall, "batch": batch, "batches": batches,
-          "image_size": model.vision.image_size, "camera": "x".join(map(str, CAMERA[:2]))}
+  return {
+    "samples_per_s": batches * batch / wall,
+    "batch": batch,
+    "batches": batches,
+    "image_size": model.vision.image_size,
+    "camera": "x".join(map(str, CAMERA[:2])),
+  }
 
 
 def run(models: dict[str, PolicyConfig], batch: int, batches: int) -> dict:

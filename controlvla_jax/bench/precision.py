@@ -32,8 +32,9 @@ KERNELS = ("einsum", "xla")
 
 def _compiled_steps(task) -> timing.TrainSteps:
   """The task's train step compiled ahead of time, called once (a warm-up)."""
-  call = timing.TrainSteps(task.step_fn.lower(task.state, task.batch).compile(), task.state,
-                           task.batch)
+  call = timing.TrainSteps(
+    task.step_fn.lower(task.state, task.batch).compile(), task.state, task.batch
+  )
   call()
   return call
 
@@ -44,7 +45,9 @@ def _policy_train(dtype, kernel, batch):
 
 
 def _policy_chunk(dtype, kernel, _batch):
-  fn, args = tasks.policy_sampler(mc.paper(compute_dtype=dtype, attention=kernel).with_object_branch())
+  fn, args = tasks.policy_sampler(
+    mc.paper(compute_dtype=dtype, attention=kernel).with_object_branch()
+  )
   fn = fn.lower(*args).compile()
   call = lambda: timing.block(fn(*args))
   call()
@@ -65,10 +68,10 @@ def _denoiser_chunk(dtype, kernel, _batch):
 
 
 FIGURES = {  # name -> (builder, variants, batch, calls per round)
-    "policy train": (_policy_train, list(itertools.product(DTYPES, KERNELS)), 2, 1),
-    "policy chunk": (_policy_chunk, list(itertools.product(DTYPES, KERNELS)), 1, 3),
-    "denoiser train": (_denoiser_train, [(d, "einsum") for d in DTYPES], 64, 1),
-    "denoiser chunk": (_denoiser_chunk, list(itertools.product(DTYPES, KERNELS)), 1, 3),
+  "policy train": (_policy_train, list(itertools.product(DTYPES, KERNELS)), 2, 1),
+  "policy chunk": (_policy_chunk, list(itertools.product(DTYPES, KERNELS)), 1, 3),
+  "denoiser train": (_denoiser_train, [(d, "einsum") for d in DTYPES], 64, 1),
+  "denoiser chunk": (_denoiser_chunk, list(itertools.product(DTYPES, KERNELS)), 1, 3),
 }
 
 
@@ -87,9 +90,17 @@ def measure(name: str, rounds: int, log) -> dict:
       t = timing.median_ms(fn, calls, warmup=0)
       wall[v].append(t["ms"])
       cpu[v].append(t["cpu_ms"])
-  rows = [{"dtype": v[0], "attention": v[1], "wall_ms": statistics.median(wall[v]),
-           "cpu_ms": statistics.median(cpu[v]), "wall_all": wall[v], "cpu_all": cpu[v]}
-          for v in variants]
+  rows = [
+    {
+      "dtype": v[0],
+      "attention": v[1],
+      "wall_ms": statistics.median(wall[v]),
+      "cpu_ms": statistics.median(cpu[v]),
+      "wall_all": wall[v],
+      "cpu_all": cpu[v],
+    }
+    for v in variants
+  ]
   base = rows[0]
   for r in rows:
     r["vs_f32_einsum_cpu"] = r["cpu_ms"] / base["cpu_ms"]
@@ -98,12 +109,16 @@ def measure(name: str, rounds: int, log) -> dict:
 
 
 def table(results: list[dict]) -> str:
-  lines = ["| figure | batch | compute | attention | wall ms | CPU ms | CPU vs f32 einsum |",
-           "|---|---|---|---|---|---|---|"]
+  lines = [
+    "| figure | batch | compute | attention | wall ms | CPU ms | CPU vs f32 einsum |",
+    "|---|---|---|---|---|---|---|",
+  ]
   for f in results:
     for r in f["rows"]:
-      lines.append(f"| {f['figure']} | {f['batch']} | {r['dtype']} | {r['attention']} | "
-                   f"{r['wall_ms']:.1f} | {r['cpu_ms']:.1f} | {r['vs_f32_einsum_cpu']:.2f}x |")
+      lines.append(
+        f"| {f['figure']} | {f['batch']} | {r['dtype']} | {r['attention']} | "
+        f"{r['wall_ms']:.1f} | {r['cpu_ms']:.1f} | {r['vs_f32_einsum_cpu']:.2f}x |"
+      )
   return "\n".join(lines)
 
 

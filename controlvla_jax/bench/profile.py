@@ -79,8 +79,10 @@ def main(argv=None) -> int:
   parser.add_argument("--top", type=int, default=25)
   args = parser.parse_args(argv)
   kinds, ops = train(args.memory, args.batch) if args.what == "train" else sample(args.memory)
-  print(f"paper denoiser {args.what}, memory {args.memory + 1} tokens: {sum(kinds.values()):.1f} ms "
-        f"of thunks per call (load {timing.load_average():.1f})")
+  print(
+    f"paper denoiser {args.what}, memory {args.memory + 1} tokens: {sum(kinds.values()):.1f} ms "
+    f"of thunks per call (load {timing.load_average():.1f})"
+  )
   for kind, ms in kinds.most_common(12):
     print(f"{ms:9.2f} ms  {kind}")
   print("by source op:")

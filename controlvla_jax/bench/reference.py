@@ -16,10 +16,16 @@ import tempfile
 SCRIPT = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "reference_torch.py"
 
 # memory tokens (with time) -> (train ms at batch 64, denoising step ms at batch 1)
-QUOTED = {"source": "quoted", "matmul_gflops_before": 325.0, "matmul_gflops_after": 325.0,
-          "jax_matmul_gflops": 275.0,
-          "memory": {"3": {"train_ms": 897.0, "denoise_step_ms": 12.0},
-                     "396": {"train_ms": 8800.0, "denoise_step_ms": 42.0}}}
+QUOTED = {
+  "source": "quoted",
+  "matmul_gflops_before": 325.0,
+  "matmul_gflops_after": 325.0,
+  "jax_matmul_gflops": 275.0,
+  "memory": {
+    "3": {"train_ms": 897.0, "denoise_step_ms": 12.0},
+    "396": {"train_ms": 8800.0, "denoise_step_ms": 42.0},
+  },
+}
 
 
 def measure(python: str | None, repeats: int = 5) -> dict:
@@ -31,8 +37,13 @@ def measure(python: str | None, repeats: int = 5) -> dict:
     # OpenMP's spinning barriers collapse when another process holds a core (a 3-token train
     # step took 12 s instead of 2.4 s at load 5): passive waiting is the fair setting here.
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    subprocess.run([python, str(SCRIPT), "--memory", "3", "396", "--repeats", str(repeats),
-                    "--json", str(out)], check=True, capture_output=True, timeout=1800, env=env)
+    subprocess.run(
+      [python, str(SCRIPT), "--memory", "3", "396", "--repeats", str(repeats), "--json", str(out)],
+      check=True,
+      capture_output=True,
+      timeout=1800,
+      env=env,
+    )
     result = json.loads(out.read_text())
   return {"source": f"measured ({result['torch']}, {result['threads']} threads)", **result}
 
@@ -41,8 +52,11 @@ def scaled_quoted(jax_matmul_gflops: float) -> dict:
   """The quoted reference moved to this machine: its times x (JAX's matmul rate there / here)."""
   f = QUOTED["jax_matmul_gflops"] / jax_matmul_gflops
   memory = {k: {n: v * f for n, v in m.items()} for k, m in QUOTED["memory"].items()}
-  return {"source": f"quoted, scaled by JAX matmul {QUOTED['jax_matmul_gflops']:.0f} -> "
-                    f"{jax_matmul_gflops:.0f} GFLOP/s (x{f:.2f})", "memory": memory}
+  return {
+    "source": f"quoted, scaled by JAX matmul {QUOTED['jax_matmul_gflops']:.0f} -> "
+    f"{jax_matmul_gflops:.0f} GFLOP/s (x{f:.2f})",
+    "memory": memory,
+  }
 
 
 def judged(results: dict) -> dict | None:

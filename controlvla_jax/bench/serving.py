@@ -13,7 +13,9 @@ BENCHMARKS_DIR = pathlib.Path(__file__).resolve().parents[2] / "benchmarks"
 def serve_latency():
   """The `serve_latency` module of the source tree (it imports its sibling `serve_load`)."""
   if not (BENCHMARKS_DIR / "serve_latency.py").exists():
-    raise FileNotFoundError(f"benchmarks/serve_latency.py is not next to the package ({BENCHMARKS_DIR})")
+    raise FileNotFoundError(
+      f"benchmarks/serve_latency.py is not next to the package ({BENCHMARKS_DIR})"
+    )
   if str(BENCHMARKS_DIR) not in sys.path:
     sys.path.insert(0, str(BENCHMARKS_DIR))
   return importlib.import_module("serve_latency")

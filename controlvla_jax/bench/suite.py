@@ -37,8 +37,15 @@ def machine() -> dict:
   except (OSError, StopIteration):
     pass
   import os
-  return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
-          "backend": jax.default_backend(), "devices": len(jax.devices()), **lscpu()}
+
+  return {
+    "cpu": cpu,
+    "cores": os.cpu_count(),
+    "jax": jax.__version__,
+    "backend": jax.default_backend(),
+    "devices": len(jax.devices()),
+    **lscpu(),
+  }
 
 
 def lscpu() -> dict:
@@ -51,8 +58,10 @@ def lscpu() -> dict:
     return {}
   fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
   flags = fields.get("Flags", "").split()
-  return {"lscpu_model": fields.get("Model name", "").strip(),
-          "lscpu_flags": [f for f in ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]}
+  return {
+    "lscpu_model": fields.get("Model name", "").strip(),
+    "lscpu_flags": [f for f in ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags],
+  }
 
 
 def _wants(opts: Options, group: str) -> bool:
@@ -61,35 +70,63 @@ def _wants(opts: Options, group: str) -> bool:
 
 def train_figures(opts: Options, log) -> list[dict]:
   tiny, paper = mc.tiny(), mc.paper()
-  runs = [("tiny denoiser", lambda: training.denoiser(tiny, PAPER_BATCH, SHORT_MEMORY, opts.repeats,
-                                                      "tiny denoiser")),
-          ("tiny policy", lambda: training.policy(tiny, PAPER_BATCH, opts.repeats, "tiny policy"))]
+  runs = [
+    (
+      "tiny denoiser",
+      lambda: training.denoiser(tiny, PAPER_BATCH, SHORT_MEMORY, opts.repeats, "tiny denoiser"),
+    ),
+    ("tiny policy", lambda: training.policy(tiny, PAPER_BATCH, opts.repeats, "tiny policy")),
+  ]
   if not opts.quick:
-    runs += [("paper denoiser, 3-token memory", lambda: training.denoiser(
-                 paper, PAPER_BATCH, SHORT_MEMORY, opts.repeats, "paper denoiser, 3-token memory")),
-             ("paper denoiser, 396-token memory", lambda: training.denoiser(
-                 paper, PAPER_BATCH, LONG_MEMORY, max(2, opts.repeats // 2),
-                 "paper denoiser, 396-token memory")),
-             ("paper policy", lambda: training.policy(paper, POLICY_BATCH, max(2, opts.repeats // 2),
-                                                      "paper policy"))]
+    runs += [
+      (
+        "paper denoiser, 3-token memory",
+        lambda: training.denoiser(
+          paper, PAPER_BATCH, SHORT_MEMORY, opts.repeats, "paper denoiser, 3-token memory"
+        ),
+      ),
+      (
+        "paper denoiser, 396-token memory",
+        lambda: training.denoiser(
+          paper,
+          PAPER_BATCH,
+          LONG_MEMORY,
+          max(2, opts.repeats // 2),
+          "paper denoiser, 396-token memory",
+        ),
+      ),
+      (
+        "paper policy",
+        lambda: training.policy(paper, POLICY_BATCH, max(2, opts.repeats // 2), "paper policy"),
+      ),
+    ]
   out = []
   for name, fn in runs:
     log(f"train: {name} ...")
     out.append(fn())
     f = out[-1]
-    log(f"  {f['step_ms']:.1f} ms/step, {f['samples_per_s']:.1f} samples/s, {f['utilization']:.0%} "
-        f"of {f['matmul_gflops']:.0f} GFLOP/s (compile {f['compile_s']:.0f} s, load {f['load']:.1f})")
+    log(
+      f"  {f['step_ms']:.1f} ms/step, {f['samples_per_s']:.1f} samples/s, {f['utilization']:.0%} "
+      f"of {f['matmul_gflops']:.0f} GFLOP/s (compile {f['compile_s']:.0f} s, load {f['load']:.1f})"
+    )
   return out
 
 
 def sampling_figures(opts: Options, bandwidth: float, log) -> list[dict]:
   tiny, paper = mc.tiny(), mc.paper()
-  runs = [lambda: sampling.denoiser(tiny, SHORT_MEMORY, 10, bandwidth, "tiny denoiser, 3-token memory")]
+  runs = [
+    lambda: sampling.denoiser(tiny, SHORT_MEMORY, 10, bandwidth, "tiny denoiser, 3-token memory")
+  ]
   if not opts.quick:
-    runs += [lambda: sampling.denoiser(paper, SHORT_MEMORY, 10, bandwidth, "paper denoiser, 3-token memory"),
-             lambda: sampling.denoiser(paper, LONG_MEMORY, 10, bandwidth,
-                                       "paper denoiser, 396-token memory"),
-             lambda: sampling.policy(paper, 5, "paper policy (ViT-B/16, 2 frames)")]
+    runs += [
+      lambda: sampling.denoiser(
+        paper, SHORT_MEMORY, 10, bandwidth, "paper denoiser, 3-token memory"
+      ),
+      lambda: sampling.denoiser(
+        paper, LONG_MEMORY, 10, bandwidth, "paper denoiser, 396-token memory"
+      ),
+      lambda: sampling.policy(paper, 5, "paper policy (ViT-B/16, 2 frames)"),
+    ]
   out = []
   for fn in runs:
     out.append(fn())
@@ -100,14 +137,20 @@ def sampling_figures(opts: Options, bandwidth: float, log) -> list[dict]:
 def run(opts: Options) -> dict:
   log = opts.log
   start = time.perf_counter()
-  results: dict = {"machine": {**machine(), "load_start": timing.load_average()}, "quick": opts.quick}
+  results: dict = {
+    "machine": {**machine(), "load_start": timing.load_average()},
+    "quick": opts.quick,
+  }
   rates = [timing.matmul_rate()]
   bandwidth = timing.read_bandwidth()
-  log(f"matmul {rates[0]['gflops']:.0f} GFLOP/s, read bandwidth {bandwidth['gbs']:.0f} GB/s, "
-      f"load {results['machine']['load_start']:.1f}")
+  log(
+    f"matmul {rates[0]['gflops']:.0f} GFLOP/s, read bandwidth {bandwidth['gbs']:.0f} GB/s, "
+    f"load {results['machine']['load_start']:.1f}"
+  )
   if _wants(opts, "train") and not opts.quick:
     log("reference ...")
     from controlvla_jax.bench import reference
+
     results["reference"] = reference.measure(opts.reference_python, opts.repeats)
   if _wants(opts, "train"):
     results["train"] = train_figures(opts, log)
@@ -117,14 +160,17 @@ def run(opts: Options) -> dict:
     results["ddim_steps"] = mc.paper().diffusion.inference_steps
   if _wants(opts, "pipeline") and not opts.quick:
     from controlvla_jax.bench import pipeline
+
     log("input pipeline ...")
     results["pipeline"] = pipeline.run({"tiny": mc.tiny(), "paper": mc.paper()}, PAPER_BATCH, 20)
   if _wants(opts, "serving") and not opts.quick:
     from controlvla_jax.bench import serving
+
     log("server round trip ...")
     results["serving"] = serving.run(["tiny", "paper"], 30)
   if "heads" in opts.only:
     from controlvla_jax.bench import heads
+
     log("flow-10 vs DDIM-16 chunk latency ...")
     base = (mc.tiny() if opts.quick else mc.paper()).with_object_branch()
     results["heads"], results["heads_load_per_round"] = heads.measure(base, 3, opts.repeats, log)
@@ -136,6 +182,12 @@ def run(opts: Options) -> dict:
       results["fsdp"] = memory.fsdp_bytes("paper")
   rates.append(timing.matmul_rate())
   results["machine"].update(
-      matmul={"gflops": statistics.median(r["gflops"] for r in rates), "all": [r["gflops"] for r in rates]},
-      bandwidth=bandwidth, load_end=timing.load_average(), wall_s=time.perf_counter() - start)
+    matmul={
+      "gflops": statistics.median(r["gflops"] for r in rates),
+      "all": [r["gflops"] for r in rates],
+    },
+    bandwidth=bandwidth,
+    load_end=timing.load_average(),
+    wall_s=time.perf_counter() - start,
+  )
   return results

@@ -38,9 +38,11 @@ def memory_batch(cfg: PolicyConfig, batch: int, memory: int, seed: int = 0) -> d
   r = np.random.default_rng(seed)
   pad = np.zeros((batch, cfg.action_horizon), bool)
   pad[:, -2:] = True
-  return {"memory": r.standard_normal((batch, memory, cfg.denoiser.width)).astype(np.float32),
-          "actions": r.uniform(-1, 1, (batch, cfg.action_horizon, cfg.action_dim)).astype(np.float32),
-          "action_is_pad": pad}
+  return {
+    "memory": r.standard_normal((batch, memory, cfg.denoiser.width)).astype(np.float32),
+    "actions": r.uniform(-1, 1, (batch, cfg.action_horizon, cfg.action_dim)).astype(np.float32),
+    "action_is_pad": pad,
+  }
 
 
 def experiment(model: PolicyConfig, batch: int) -> ExperimentConfig:
@@ -66,8 +68,9 @@ def train_task(exp: ExperimentConfig, create: state_lib.Create, batch_np) -> Tra
 
 
 def denoiser_train_task(cfg: PolicyConfig, batch: int, memory: int) -> TrainTask:
-  return train_task(experiment(cfg, batch), lambda k: MemoryDenoiser(cfg, k),
-                    memory_batch(cfg, batch, memory))
+  return train_task(
+    experiment(cfg, batch), lambda k: MemoryDenoiser(cfg, k), memory_batch(cfg, batch, memory)
+  )
 
 
 def policy_train_task(cfg: PolicyConfig, batch: int) -> TrainTask:

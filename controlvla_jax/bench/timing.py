@@ -37,8 +37,13 @@ def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str,
     fn()
     times.append((time.perf_counter() - start) * 1e3)
     cpu.append((time.process_time() - start_cpu) * 1e3)
-  return {"ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times), "n": repeats,
-          "cpu_ms": statistics.median(cpu)}
+  return {
+    "ms": statistics.median(times),
+    "min_ms": min(times),
+    "max_ms": max(times),
+    "n": repeats,
+    "cpu_ms": statistics.median(cpu),
+  }
 
 
 class TrainSteps:
@@ -66,8 +71,12 @@ def matmul_rate(n: int = 2048, dtype=jnp.float32, repeats: int = 20) -> dict[str
   a, b = jax.random.normal(k1, (n, n), dtype), jax.random.normal(k2, (n, n), dtype)
   f = jax.jit(jnp.matmul)
   t = median_ms(lambda: block(f(a, b)), repeats, warmup=3)
-  return {"gflops": 2 * n**3 / (t["ms"] * 1e-3) / 1e9, "ms": t["ms"], "n": n,
-          "dtype": jnp.dtype(dtype).name}
+  return {
+    "gflops": 2 * n**3 / (t["ms"] * 1e-3) / 1e9,
+    "ms": t["ms"],
+    "n": n,
+    "dtype": jnp.dtype(dtype).name,
+  }
 
 
 def load_average() -> float:

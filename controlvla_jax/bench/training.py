@@ -37,28 +37,50 @@ def measure(name: str, make_task, analytic_flops: int, batch: int, repeats: int)
     cpu.append(t["cpu_ms"])
   step_ms, rate = statistics.median(steps), statistics.median(rates)
   achieved = analytic_flops / (step_ms * 1e-3) / 1e9
-  utilization = statistics.median(analytic_flops / (s * 1e-3) / 1e9 / r
-                                  for s, r in zip(steps, rates, strict=True))
-  return {"name": name, "batch": batch, "step_ms": step_ms, "step_ms_min": min(steps),
-          "step_cpu_ms": statistics.median(cpu), "repeats": repeats,
-          "samples_per_s": batch / (step_ms * 1e-3),
-          "gflop": analytic_flops / 1e9, "xla_gflop": cost.get("flops", 0.0) / 1e9,
-          "hlo_dot_gflop": flops.stablehlo_dot_flops(lowered.as_text()) / 1e9,
-          "xla_gb_accessed": cost.get("bytes accessed", 0.0) / 1e9,
-          "gflops": achieved, "matmul_gflops": rate, "matmul_gflops_all": rates,
-          "utilization": utilization, "floor_ms": analytic_flops / (rate * 1e9) * 1e3,
-          "compile_s": compile_s, "load": timing.load_average()}
+  utilization = statistics.median(
+    analytic_flops / (s * 1e-3) / 1e9 / r for s, r in zip(steps, rates, strict=True)
+  )
+  return {
+    "name": name,
+    "batch": batch,
+    "step_ms": step_ms,
+    "step_ms_min": min(steps),
+    "step_cpu_ms": statistics.median(cpu),
+    "repeats": repeats,
+    "samples_per_s": batch / (step_ms * 1e-3),
+    "gflop": analytic_flops / 1e9,
+    "xla_gflop": cost.get("flops", 0.0) / 1e9,
+    "hlo_dot_gflop": flops.stablehlo_dot_flops(lowered.as_text()) / 1e9,
+    "xla_gb_accessed": cost.get("bytes accessed", 0.0) / 1e9,
+    "gflops": achieved,
+    "matmul_gflops": rate,
+    "matmul_gflops_all": rates,
+    "utilization": utilization,
+    "floor_ms": analytic_flops / (rate * 1e9) * 1e3,
+    "compile_s": compile_s,
+    "load": timing.load_average(),
+  }
 
 
 def denoiser(cfg: PolicyConfig, batch: int, memory: int, repeats: int, name: str) -> dict:
   """The denoiser alone on `memory` random tokens (M without the time token)."""
-  out = measure(name, lambda: tasks.denoiser_train_task(cfg, batch, memory),
-                flops.denoiser_train(cfg, batch, memory), batch, repeats)
+  out = measure(
+    name,
+    lambda: tasks.denoiser_train_task(cfg, batch, memory),
+    flops.denoiser_train(cfg, batch, memory),
+    batch,
+    repeats,
+  )
   return {**out, "memory_tokens": memory + 1}
 
 
 def policy(cfg: PolicyConfig, batch: int, repeats: int, name: str) -> dict:
   """The whole policy (ViT included), every parameter training (pre-training / full mode)."""
-  out = measure(name, lambda: tasks.policy_train_task(cfg, batch),
-                flops.policy_train(cfg, batch), batch, repeats)
+  out = measure(
+    name,
+    lambda: tasks.policy_train_task(cfg, batch),
+    flops.policy_train(cfg, batch),
+    batch,
+    repeats,
+  )
   return {**out, "memory_tokens": cfg.memory_length}

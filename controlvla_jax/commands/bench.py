@@ -16,25 +16,46 @@ import argparse
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--quick", action="store_true", help="tiny figures only (about a minute)")
   parser.add_argument("--repeats", type=int, default=5, help="timed train steps per figure")
-  parser.add_argument("--only", nargs="*", default=[],
-                      choices=["train", "sampling", "pipeline", "serving", "memory", "heads"],
-                      help="run these figure groups only (heads: flow-10 vs DDIM-16 chunk "
-                           "latency, run only when named)")
-  parser.add_argument("--reference-python", default=None,
-                      help="a Python with torch: time the PyTorch reference in this run "
-                           "(default: the reference numbers quoted in BENCHMARKS.md)")
-  parser.add_argument("--device", action="store_true",
-                      help="the accelerator figures (bench/device.py): bf16 training MFU, peak "
-                           "memory, batch-1 chunk and server latency; the default where JAX "
-                           "finds an accelerator")
-  parser.add_argument("--budget-s", type=float, default=500.0,
-                      help="with --device: figures that would start later are skipped")
-  parser.add_argument("--device-size", default="paper", choices=["tiny", "paper"],
-                      help="with --device: the model (tiny: a smoke run on any backend)")
+  parser.add_argument(
+    "--only",
+    nargs="*",
+    default=[],
+    choices=["train", "sampling", "pipeline", "serving", "memory", "heads"],
+    help="run these figure groups only (heads: flow-10 vs DDIM-16 chunk "
+    "latency, run only when named)",
+  )
+  parser.add_argument(
+    "--reference-python",
+    default=None,
+    help="a Python with torch: time the PyTorch reference in this run "
+    "(default: the reference numbers quoted in BENCHMARKS.md)",
+  )
+  parser.add_argument(
+    "--device",
+    action="store_true",
+    help="the accelerator figures (bench/device.py): bf16 training MFU, peak "
+    "memory, batch-1 chunk and server latency; the default where JAX "
+    "finds an accelerator",
+  )
+  parser.add_argument(
+    "--budget-s",
+    type=float,
+    default=500.0,
+    help="with --device: figures that would start later are skipped",
+  )
+  parser.add_argument(
+    "--device-size",
+    default="paper",
+    choices=["tiny", "paper"],
+    help="with --device: the model (tiny: a smoke run on any backend)",
+  )
   parser.add_argument("--device-batch", type=int, default=64, help="with --device: batch size")
-  parser.add_argument("--json", default=None,
-                      help="where to write the results (default: benchmarks/bench_cpu.json, or "
-                           "benchmarks/bench_gpu.json for the accelerator figures)")
+  parser.add_argument(
+    "--json",
+    default=None,
+    help="where to write the results (default: benchmarks/bench_cpu.json, or "
+    "benchmarks/bench_gpu.json for the accelerator figures)",
+  )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,15 +76,22 @@ def run(args: argparse.Namespace) -> int:
     print(f"results in {path}")
     return 0
   args.json = args.json or "benchmarks/bench_cpu.json"
-  opts = suite.Options(quick=args.quick, repeats=args.repeats, only=tuple(args.only),
-                       reference_python=args.reference_python, log=log)
+  opts = suite.Options(
+    quick=args.quick,
+    repeats=args.repeats,
+    only=tuple(args.only),
+    reference_python=args.reference_python,
+    log=log,
+  )
   results = suite.run(opts)
   report.write_json(results, args.json)
   print(report.machine_lines(results))
   print()
   print(report.table(results))
   for f in results.get("train", []):
-    print(f"FLOP count check, {f['name']}: analytic {f['gflop']:.3f} GFLOP, StableHLO dots "
-          f"{f['hlo_dot_gflop']:.3f}, XLA cost analysis (all ops) {f['xla_gflop']:.3f}")
+    print(
+      f"FLOP count check, {f['name']}: analytic {f['gflop']:.3f} GFLOP, StableHLO dots "
+      f"{f['hlo_dot_gflop']:.3f}, XLA cost analysis (all ops) {f['xla_gflop']:.3f}"
+    )
   print(f"results in {args.json}")
   return 0

@@ -15,15 +15,30 @@ import dataclasses
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   from controlvla_jax.weights.clip_vision import LAYOUTS, default_weights_dir
 
-  parser.add_argument("--input", required=True,
-                      help="checkpoint file: .safetensors, .npz, or a PyTorch file where torch is installed")
-  parser.add_argument("--layout", default="auto", choices=("auto",) + LAYOUTS,
-                      help="key names: OpenAI/open_clip, Hugging Face CLIPVisionModel/CLIPModel, or timm")
-  parser.add_argument("--out", default=str(default_weights_dir() / "clip_vit_b16"),
-                      help="folder to write vision.npz into (default: %(default)s)")
+  parser.add_argument(
+    "--input",
+    required=True,
+    help="checkpoint file: .safetensors, .npz, or a PyTorch file where torch is installed",
+  )
+  parser.add_argument(
+    "--layout",
+    default="auto",
+    choices=("auto",) + LAYOUTS,
+    help="key names: OpenAI/open_clip, Hugging Face CLIPVisionModel/CLIPModel, or timm",
+  )
+  parser.add_argument(
+    "--out",
+    default=str(default_weights_dir() / "clip_vit_b16"),
+    help="folder to write vision.npz into (default: %(default)s)",
+  )
   parser.add_argument("--variant", default="paper", help="policy config whose vision tower to fill")
-  parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                      help="override a VisionConfig field, e.g. --set image_size=336 (repeatable)")
+  parser.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="FIELD=VALUE",
+    help="override a VisionConfig field, e.g. --set image_size=336 (repeatable)",
+  )
 
 
 def _vision_config(variant: str, overrides: list[str]):
@@ -37,7 +52,9 @@ def _vision_config(variant: str, overrides: list[str]):
   for item in overrides:
     name, _, value = item.partition("=")
     if name not in fields:
-      raise SystemExit(f"--set {item}: VisionConfig has no field {name!r}; fields: {sorted(fields)}")
+      raise SystemExit(
+        f"--set {item}: VisionConfig has no field {name!r}; fields: {sorted(fields)}"
+      )
     kind = type(getattr(cfg, name))
     changes[name] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
   return dataclasses.replace(cfg, **changes)
@@ -50,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
   out, report = clip_vision.convert_vision_file(args.input, args.out, cfg, args.layout)
   print(f"{args.input}: {report['layout']} layout -> {out}")
   if report["unused"]:
-    print(f"left unused ({len(report['unused'])}: projection heads, other towers): "
-          + ", ".join(report["unused"][:8]) + (" ..." if len(report["unused"]) > 8 else ""))
+    print(
+      f"left unused ({len(report['unused'])}: projection heads, other towers): "
+      + ", ".join(report["unused"][:8])
+      + (" ..." if len(report["unused"]) > 8 else "")
+    )
   return 0

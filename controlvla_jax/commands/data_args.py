@@ -1,8 +1,8 @@
 """`--data-dir`, `--dataset` and `--split`: the datasets of a command, in place of the config's.
 
-  --data-dir D --dataset my_demos                       one dataset
-  --data-dir D --dataset droid_100=3 my_demos=1         a mixture, sampled 3:1
-  --data-dir D1 D2 --dataset droid my_demos:1.0.1       one data_dir per dataset, in order
+--data-dir D --dataset my_demos                       one dataset
+--data-dir D --dataset droid_100=3 my_demos=1         a mixture, sampled 3:1
+--data-dir D1 D2 --dataset droid my_demos:1.0.1       one data_dir per dataset, in order
 """
 
 from __future__ import annotations
@@ -14,14 +14,27 @@ from controlvla_jax.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--data-dir", nargs="+", action="extend", metavar="DIR",
-                      help="TFDS data_dir holding <dataset>/<version>/: one for every --dataset, "
-                      "or one per dataset, in order")
-  parser.add_argument("--dataset", nargs="+", action="extend", metavar="NAME[:VERSION][=WEIGHT]",
-                      help="dataset(s) in DROID's schema, replacing the config's data.datasets; "
-                      "several make a mixture sampled by WEIGHT (default 1)")
-  parser.add_argument("--split", help="TFDS split of every --dataset, slicing allowed: train[:10] "
-                      "(default: the config's, train)")
+  parser.add_argument(
+    "--data-dir",
+    nargs="+",
+    action="extend",
+    metavar="DIR",
+    help="TFDS data_dir holding <dataset>/<version>/: one for every --dataset, "
+    "or one per dataset, in order",
+  )
+  parser.add_argument(
+    "--dataset",
+    nargs="+",
+    action="extend",
+    metavar="NAME[:VERSION][=WEIGHT]",
+    help="dataset(s) in DROID's schema, replacing the config's data.datasets; "
+    "several make a mixture sampled by WEIGHT (default 1)",
+  )
+  parser.add_argument(
+    "--split",
+    help="TFDS split of every --dataset, slicing allowed: train[:10] "
+    "(default: the config's, train)",
+  )
 
 
 def specs(args: argparse.Namespace):
@@ -34,11 +47,14 @@ def specs(args: argparse.Namespace):
       raise UserError("--split goes with --dataset")
     return None
   if not names or not dirs:
-    raise UserError("give --data-dir and --dataset together",
-                    "e.g. --data-dir data --dataset my_demos")
+    raise UserError(
+      "give --data-dir and --dataset together", "e.g. --data-dir data --dataset my_demos"
+    )
   if len(dirs) not in (1, len(names)):
-    raise UserError(f"{len(dirs)} --data-dir for {len(names)} --dataset",
-                    "give one --data-dir for all, or one per --dataset")
+    raise UserError(
+      f"{len(dirs)} --data-dir for {len(names)} --dataset",
+      "give one --data-dir for all, or one per --dataset",
+    )
   dirs = dirs * len(names) if len(dirs) == 1 else dirs
   out = []
   for item, data_dir in zip(names, dirs, strict=True):
@@ -46,8 +62,10 @@ def specs(args: argparse.Namespace):
     try:
       w = float(weight) if sep else 1.0
     except ValueError:
-      raise UserError(f"--dataset {item}: the weight after '=' must be a number",
-                      "e.g. --dataset droid=3 my_demos=1") from None
+      raise UserError(
+        f"--dataset {item}: the weight after '=' must be a number",
+        "e.g. --dataset droid=3 my_demos=1",
+      ) from None
     out.append(DatasetSpec(name=name, data_dir=data_dir, weight=w, split=args.split or "train"))
   return tuple(out)
 

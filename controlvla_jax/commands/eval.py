@@ -25,15 +25,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--video-dir", help="write rollout videos here")
   parser.add_argument("--videos", type=int, default=2, help="how many trials get a video")
   parser.add_argument("--out", help="append the result as a JSON line to this file")
-  parser.add_argument("--delay-steps", type=int, default=None,
-                      help="control steps between a request and its reply (the simulation "
-                           "keeps stepping meanwhile)")
-  parser.add_argument("--execution", choices=EXECUTIONS, default=None,
-                      help="sync: stop while the policy computes; async: request the next "
-                           "chunk while this one runs; rtc: async with the running chunk as the "
-                           "next one's prefix (default with --delay-steps: sync)")
-  parser.add_argument("--prefix-mode", choices=["soft", "hard"], default="soft",
-                      help="with --execution rtc: guidance (soft) or inpainting (hard)")
+  parser.add_argument(
+    "--delay-steps",
+    type=int,
+    default=None,
+    help="control steps between a request and its reply (the simulation keeps stepping meanwhile)",
+  )
+  parser.add_argument(
+    "--execution",
+    choices=EXECUTIONS,
+    default=None,
+    help="sync: stop while the policy computes; async: request the next "
+    "chunk while this one runs; rtc: async with the running chunk as the "
+    "next one's prefix (default with --delay-steps: sync)",
+  )
+  parser.add_argument(
+    "--prefix-mode",
+    choices=["soft", "hard"],
+    default="soft",
+    help="with --execution rtc: guidance (soft) or inpainting (hard)",
+  )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,8 +53,13 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax.errors import UserError
   from controlvla_jax.sim import delayed, evaluate
 
-  common = dict(camera=args.camera, seed=args.seed, max_steps=args.max_steps,
-                video_dir=args.video_dir, num_videos=args.videos)
+  common = dict(
+    camera=args.camera,
+    seed=args.seed,
+    max_steps=args.max_steps,
+    video_dir=args.video_dir,
+    num_videos=args.videos,
+  )
   record = {}
   if args.delay_steps is None and args.execution is None:
     res = evaluate.evaluate(args.run, args.task, args.trials, **common)
@@ -51,18 +67,39 @@ def run(args: argparse.Namespace) -> int:
     if (args.delay_steps or 0) < 0:
       raise UserError(f"--delay-steps must be >= 0, got {args.delay_steps}")
     execution, delay = args.execution or "sync", args.delay_steps or 0
-    res, stats = delayed.evaluate_delayed(args.run, args.task, args.trials, execution=execution,
-                                          delay_steps=delay, prefix_mode=args.prefix_mode,
-                                          **common)
-    record = {"execution": execution, "delay_steps": delay, "prefix_mode": args.prefix_mode,
-              **delayed.stats_record(stats)}
+    res, stats = delayed.evaluate_delayed(
+      args.run,
+      args.task,
+      args.trials,
+      execution=execution,
+      delay_steps=delay,
+      prefix_mode=args.prefix_mode,
+      **common,
+    )
+    record = {
+      "execution": execution,
+      "delay_steps": delay,
+      "prefix_mode": args.prefix_mode,
+      **delayed.stats_record(stats),
+    }
     print(delayed.describe(stats))
   print(evaluate.summarize([res]))
   if args.out:
     with open(args.out, "a") as f:
-      f.write(json.dumps({"run": args.run, "task": res.task, "camera": res.camera,
-                          "successes": res.successes, "trials": len(res.trials),
-                          "seeds": [t.seed for t in res.trials],
-                          "success": [t.success for t in res.trials],
-                          "trial_steps": [t.steps for t in res.trials], **record}) + "\n")
+      f.write(
+        json.dumps(
+          {
+            "run": args.run,
+            "task": res.task,
+            "camera": res.camera,
+            "successes": res.successes,
+            "trials": len(res.trials),
+            "seeds": [t.seed for t in res.trials],
+            "success": [t.success for t in res.trials],
+            "trial_steps": [t.steps for t in res.trials],
+            **record,
+          }
+        )
+        + "\n"
+      )
   return 0

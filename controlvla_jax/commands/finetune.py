@@ -17,8 +17,11 @@ from controlvla_jax.commands import train
 
 def add_arguments(parser):
   train.add_common(parser)
-  parser.add_argument("--pretrained", help="run directory of the pre-training (config.json, "
-                      "norm_stats.json, checkpoints/); omit with --set finetune.use_pretrained=False")
+  parser.add_argument(
+    "--pretrained",
+    help="run directory of the pre-training (config.json, "
+    "norm_stats.json, checkpoints/); omit with --set finetune.use_pretrained=False",
+  )
 
 
 def run(args):

@@ -29,13 +29,27 @@ from controlvla_jax.errors import UserError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("checkpoint", help="a .ckpt the released workspace saved")
   parser.add_argument("--out", required=True, help="the run directory to write")
-  parser.add_argument("--num-heads", type=int, default=None,
-                      help="the denoiser's attention heads (default: the checkpoint's cfg, else 4)")
-  parser.add_argument("--vision-heads", type=int, default=None,
-                      help="the ViT's attention heads (default: width / 64, CLIP's)")
-  parser.add_argument("--state", choices=["ema_model", "model"], default=None,
-                      help="which policy of the checkpoint (default: ema_model when saved)")
-  parser.add_argument("--task", default=None, help="the instruction (default: the cfg's language_condition)")
+  parser.add_argument(
+    "--num-heads",
+    type=int,
+    default=None,
+    help="the denoiser's attention heads (default: the checkpoint's cfg, else 4)",
+  )
+  parser.add_argument(
+    "--vision-heads",
+    type=int,
+    default=None,
+    help="the ViT's attention heads (default: width / 64, CLIP's)",
+  )
+  parser.add_argument(
+    "--state",
+    choices=["ema_model", "model"],
+    default=None,
+    help="which policy of the checkpoint (default: ema_model when saved)",
+  )
+  parser.add_argument(
+    "--task", default=None, help="the instruction (default: the cfg's language_condition)"
+  )
 
 
 class _Record:
@@ -64,8 +78,11 @@ class _Unpickler(pickle.Unpickler):
       return type(name, (_Record,), {"where": f"{module}.{name}"})
 
 
-_PICKLE = types.SimpleNamespace(Unpickler=_Unpickler, load=lambda f, **kw: _Unpickler(f, **kw).load(),
-                                __name__="controlvla_released_pickle")
+_PICKLE = types.SimpleNamespace(
+  Unpickler=_Unpickler,
+  load=lambda f, **kw: _Unpickler(f, **kw).load(),
+  __name__="controlvla_released_pickle",
+)
 
 
 def _plain(node):
@@ -96,12 +113,16 @@ class ReleasedCheckpoint:
 def read_checkpoint(path, which: str | None = None) -> ReleasedCheckpoint:
   import torch  # the one command that needs it
 
-  payload = torch.load(pathlib.Path(path), map_location="cpu", pickle_module=_PICKLE, weights_only=False)
+  payload = torch.load(
+    pathlib.Path(path), map_location="cpu", pickle_module=_PICKLE, weights_only=False
+  )
   dicts = payload.get("state_dicts", {})
   which = which or ("ema_model" if "ema_model" in dicts else "model")
   if which not in dicts:
-    raise UserError(f"{path} holds no {which!r} state dict (it has {sorted(dicts)})",
-                    "give a checkpoint the released workspace saved")
+    raise UserError(
+      f"{path} holds no {which!r} state dict (it has {sorted(dicts)})",
+      "give a checkpoint the released workspace saved",
+    )
   state = {k: v.detach().cpu().numpy() for k, v in dicts[which].items()}
   pickles = payload.get("pickles", {})
   step = int(pickle.loads(pickles["global_step"])) if "global_step" in pickles else 0
@@ -143,8 +164,10 @@ def convert(ckpt: ReleasedCheckpoint, num_heads=None, vision_heads=None):
     cfg = released_policy.infer_config(ckpt.state, num_heads=int(heads), vision_heads=vision_heads)
     params, mapping = released_policy.policy_params(ckpt.state, cfg)
   except (KeyError, ValueError) as e:
-    raise UserError(f"the checkpoint's {ckpt.which} is not a released ControlVLA policy: {e}",
-                    "every tensor must be used or deliberately ignored") from e
+    raise UserError(
+      f"the checkpoint's {ckpt.which} is not a released ControlVLA policy: {e}",
+      "every tensor must be used or deliberately ignored",
+    ) from e
   model = cfg.create(jax.random.key(0))
   released.load_into(model, params)
   return cfg, model, mapping
@@ -159,14 +182,20 @@ def run(args: argparse.Namespace) -> int:
 
   ckpt = read_checkpoint(args.checkpoint, args.state)
   cfg, model, mapping = convert(ckpt, args.num_heads, args.vision_heads)
-  task = args.task if args.task is not None else (
-      ((ckpt.cfg.get("task") or {}).get("dataset") or {}).get("language_condition") or "")
+  task = (
+    args.task
+    if args.task is not None
+    else (((ckpt.cfg.get("task") or {}).get("dataset") or {}).get("language_condition") or "")
+  )
   # The released low-dim keys are the relative proprio's (data/actions.PROPRIO): the run then
   # reads (and its server computes) proprio the released way, from absolute poses.
   released = experiments.RELEASED_DATA if cfg.proprio_keys == (3, 6, 6, 1) else {}
   exp = config_lib.ExperimentConfig(
-      model=cfg, data=config_lib.DataConfig(text_encoder="clip", **released), task=str(task),
-      train=config_lib.TrainConfig(steps=ckpt.step, workdir=str(args.out)))
+    model=cfg,
+    data=config_lib.DataConfig(text_encoder="clip", **released),
+    task=str(task),
+    train=config_lib.TrainConfig(steps=ckpt.step, workdir=str(args.out)),
+  )
   phase = "finetune" if cfg.object_branch else "pretrain"
   out = pathlib.Path(args.out)
   rundir.write_metadata(out, exp, phase, norm_stats(ckpt.state), pretrained=None)
@@ -175,8 +204,10 @@ def run(args: argparse.Namespace) -> int:
   mngr.wait_until_finished()
   mngr.close()
   n = sum(int(np.prod(v.shape)) for v in jax.tree.leaves(nnx.state(model, nnx.Param)))
-  print(f"imported {ckpt.which} of {args.checkpoint} (step {ckpt.step}) into {out}: {phase} policy, "
-        f"{n:,d} parameters; {len(mapping.used)} tensors used, {len(mapping.ignored)} ignored")
+  print(
+    f"imported {ckpt.which} of {args.checkpoint} (step {ckpt.step}) into {out}: {phase} policy, "
+    f"{n:,d} parameters; {len(mapping.used)} tensors used, {len(mapping.ignored)} ignored"
+  )
   for name, why in sorted(mapping.partial.items()):
     print(f"  in part: {name}: {why}")
   return 0

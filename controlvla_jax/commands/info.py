@@ -7,10 +7,19 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", default="paper",
-                      help="a model size (tiny, paper), an experiment in configs/ or a .py file")
-  parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
-                      help="typed overrides, e.g. model.denoiser.depth=4")
+  parser.add_argument(
+    "--config",
+    default="paper",
+    help="a model size (tiny, paper), an experiment in configs/ or a .py file",
+  )
+  parser.add_argument(
+    "--set",
+    nargs="*",
+    action="extend",
+    default=[],
+    metavar="KEY=VALUE",
+    help="typed overrides, e.g. model.denoiser.depth=4",
+  )
 
 
 def _experiment(name: str, overrides):
@@ -22,8 +31,9 @@ def _experiment(name: str, overrides):
     base = experiment.ExperimentConfig(model=mc.VARIANTS[name]())
     return None, experiment.validate(experiment.override(base, overrides)).model
   if name not in experiment.available() and not name.endswith(".py") and "/" not in name:
-    raise experiment.UserError(f"unknown config {name!r}",
-                               experiment.unknown_config_hint(name, list(mc.VARIANTS)))
+    raise experiment.UserError(
+      f"unknown config {name!r}", experiment.unknown_config_hint(name, list(mc.VARIANTS))
+    )
   exp = experiment.get(name, overrides)
   return exp, exp.model
 
@@ -31,12 +41,16 @@ def _experiment(name: str, overrides):
 def _head(cfg) -> str:
   if cfg.head == "flow":
     f = cfg.flow
-    return (f"flow (velocity of x_t = t noise + (1 - t) actions; t ~ {f.time_min:g} + "
-            f"{1 - f.time_min:g} Beta({f.time_beta_a:g}, {f.time_beta_b:g}); "
-            f"{f.euler_steps} Euler steps)")
+    return (
+      f"flow (velocity of x_t = t noise + (1 - t) actions; t ~ {f.time_min:g} + "
+      f"{1 - f.time_min:g} Beta({f.time_beta_a:g}, {f.time_beta_b:g}); "
+      f"{f.euler_steps} Euler steps)"
+    )
   d = cfg.diffusion
-  return (f"diffusion (DDPM epsilon, {d.train_steps} steps {d.beta_schedule}; "
-          f"{d.inference_steps} DDIM steps)")
+  return (
+    f"diffusion (DDPM epsilon, {d.train_steps} steps {d.beta_schedule}; "
+    f"{d.inference_steps} DDIM steps)"
+  )
 
 
 def _row(width: int, name: str, n: int) -> str:
@@ -51,9 +65,11 @@ def _print_branch(cfg, counts: dict[str, int], width: int) -> None:
   packed = depth * 3 * (d * d + d)
   branch = summary.branch_params(cfg)
   print(_row(width, "fine-tuning adds (the object branch)", branch))
-  print(f"  of which the live control K_z, V_z: {live:,d} ({live / 1e6:.2f}M) = {depth} layers x 2 x "
-        f"({d} x {d} + {d}); the released packed control projection holds a Q third more, computed "
-        f"and discarded: {packed:,d} ({packed / 1e6:.2f}M), the paper's \"~5M\"")
+  print(
+    f"  of which the live control K_z, V_z: {live:,d} ({live / 1e6:.2f}M) = {depth} layers x 2 x "
+    f"({d} x {d} + {d}); the released packed control projection holds a Q third more, computed "
+    f'and discarded: {packed:,d} ({packed / 1e6:.2f}M), the paper\'s "~5M"'
+  )
 
 
 def _print_experiment(name: str, exp) -> None:
@@ -66,17 +82,24 @@ def _print_experiment(name: str, exp) -> None:
     print(f"  objects       {', '.join(exp.object_names)} (mask order)")
   task = experiments.paper_task(name)
   if task is not None:
-    rate = (f"{task.success_rate:.1%} ({task.success_note})" if task.success_rate is not None
-            else "not published per task")
+    rate = (
+      f"{task.success_rate:.1%} ({task.success_note})"
+      if task.success_rate is not None
+      else "not published per task"
+    )
     print(f"  paper task    {task.title}, {task.kind}; {task.demos} demos; success {rate}")
   print(f"  finetune mode {exp.finetune.mode}")
   budget = f"{exp.train.steps:,d} steps at batch {exp.data.batch_size}"
   if task is not None:
-    budget += (f" (the released {experiments.EPOCHS} epochs x {task.demos} demos x "
-               f"~{experiments.WINDOWS_PER_DEMO} windows / {experiments.BATCH_SIZE})")
+    budget += (
+      f" (the released {experiments.EPOCHS} epochs x {task.demos} demos x "
+      f"~{experiments.WINDOWS_PER_DEMO} windows / {experiments.BATCH_SIZE})"
+    )
   print(f"  step budget   {budget}")
-  print(f"  optimizer     lr {exp.optim.lr:g}, vision + object encoder lr {exp.optim.vision_lr:g}, "
-        f"warm-up {exp.optim.warmup_steps}, grad clip {exp.optim.grad_clip or 'off'}")
+  print(
+    f"  optimizer     lr {exp.optim.lr:g}, vision + object encoder lr {exp.optim.vision_lr:g}, "
+    f"warm-up {exp.optim.warmup_steps}, grad clip {exp.optim.grad_clip or 'off'}"
+  )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,12 +109,16 @@ def run(args: argparse.Namespace) -> int:
   with_branch = cfg.with_object_branch(cfg.zero_init_control)
   counts = summary.count_by_component(with_branch)
   width = max(len(k) for k in counts) + 2
-  print(f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
-        f"action_dim={cfg.action_dim} proprio_dim={cfg.proprio_dim} text_dim={cfg.text_dim}")
+  print(
+    f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
+    f"action_dim={cfg.action_dim} proprio_dim={cfg.proprio_dim} text_dim={cfg.text_dim}"
+  )
   print(f"action head {_head(cfg)}")
-  print(f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o x "
-        f"{cfg.proprio_tokens} proprio + text + time); control tokens {with_branch.control_length} "
-        f"({cfg.objects.num_objects} objects x 2 of the current frame + time)\n")
+  print(
+    f"memory tokens {cfg.memory_length} (T_o x {cfg.vision.num_tokens} vision + T_o x "
+    f"{cfg.proprio_tokens} proprio + text + time); control tokens {with_branch.control_length} "
+    f"({cfg.objects.num_objects} objects x 2 of the current frame + time)\n"
+  )
   print(f"{'component':<{width}}{'parameters':>14}")
   for name, n in counts.items():
     print(_row(width, name, n))

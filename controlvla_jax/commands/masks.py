@@ -36,12 +36,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out-data-dir", help="where to write it (default: --data-dir)")
   parser.add_argument("--objects", help="comma-separated object names, one per mask channel")
   parser.add_argument("--image-key", default="wrist_image_left", help="camera to segment")
-  parser.add_argument("--provider", choices=["grounded_sam2", "files"], default="grounded_sam2",
-                      help="GroundingDINO + SAM2 (default), or masks given as files")
+  parser.add_argument(
+    "--provider",
+    choices=["grounded_sam2", "files"],
+    default="grounded_sam2",
+    help="GroundingDINO + SAM2 (default), or masks given as files",
+  )
   parser.add_argument("--detector", help="grounded_sam2: local Grounding DINO model directory")
   parser.add_argument("--segmenter", help="grounded_sam2: local SAM2 video model directory")
-  parser.add_argument("--box-threshold", type=float, default=0.3,
-                      help="grounded_sam2: least detection score of an object's box")
+  parser.add_argument(
+    "--box-threshold",
+    type=float,
+    default=0.3,
+    help="grounded_sam2: least detection score of an object's box",
+  )
   parser.add_argument("--device", help="grounded_sam2: torch device (default: cuda if available)")
   parser.add_argument("--masks-dir", help="files: one mask file or PNG folder per episode")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing --out dataset")
@@ -56,7 +64,8 @@ def _provider(args: argparse.Namespace, names: list[str] | None):
     from controlvla_jax.objects import grounded_sam2
 
     provider = grounded_sam2.GroundedSam2Provider.from_dirs(
-        args.detector, args.segmenter, box_threshold=args.box_threshold, device=args.device)
+      args.detector, args.segmenter, box_threshold=args.box_threshold, device=args.device
+    )
     return (lambda i: provider), names, names, f"grounded_sam2 box_threshold={args.box_threshold}"
   if not args.masks_dir:
     raise UserError("--provider files needs --masks-dir")
@@ -69,14 +78,20 @@ def _provider(args: argparse.Namespace, names: list[str] | None):
   names = names or stored
   channels = files.load_episode(args.masks_dir, 0).shape[1] if stored is None else len(stored)
   if stored is None and channels != len(names):
-    raise UserError(f"--objects names {len(names)} objects; the masks in {args.masks_dir} have "
-                     f"{channels} channels")
-  return (lambda i: files.FileMaskProvider(args.masks_dir, i)), prompt, names, \
-      f"files {args.masks_dir}"
+    raise UserError(
+      f"--objects names {len(names)} objects; the masks in {args.masks_dir} have "
+      f"{channels} channels"
+    )
+  return (
+    (lambda i: files.FileMaskProvider(args.masks_dir, i)),
+    prompt,
+    names,
+    f"files {args.masks_dir}",
+  )
 
 
 def _note(obj: dict) -> str:
-  """"'cup' first seen at step 3, lost at step 9, 12 empty steps" (one object of the report)."""
+  """ "'cup' first seen at step 3, lost at step 9, 12 empty steps" (one object of the report)."""
   if obj["first_seen"] is None:
     return f"{obj['name']!r} never found"
   parts = [f"first seen at step {obj['first_seen']}"] if obj["first_seen"] else []
@@ -97,9 +112,18 @@ def run(args: argparse.Namespace) -> int:
   names = [s.strip() for s in args.objects.split(",")] if args.objects else None
   make_provider, prompt, names, source = _provider(args, names)
   report = extract.extract_masks(
-      args.data_dir, args.dataset, args.out, names, make_provider, prompt=prompt,
-      image_key=args.image_key, out_data_dir=args.out_data_dir, source=source,
-      overwrite=args.overwrite, progress=not args.quiet)
+    args.data_dir,
+    args.dataset,
+    args.out,
+    names,
+    make_provider,
+    prompt=prompt,
+    image_key=args.image_key,
+    out_data_dir=args.out_data_dir,
+    source=source,
+    overwrite=args.overwrite,
+    progress=not args.quiet,
+  )
   eps = report["episodes"]
   problems = 0
   for ep in eps:
@@ -107,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
     if notes:
       problems += 1
       print(f"episode {ep['episode']} ({ep['steps']} steps): " + "; ".join(notes))
-  print(f"wrote {report['out']}: {len(eps)} episodes ({sum(e['reused'] for e in eps)} from "
-        f"staged masks), {problems} with empty or lost masks; report in "
-        f"{extract.stage_dir(args.out_data_dir or args.data_dir, args.out) / 'report.json'}")
+  print(
+    f"wrote {report['out']}: {len(eps)} episodes ({sum(e['reused'] for e in eps)} from "
+    f"staged masks), {problems} with empty or lost masks; report in "
+    f"{extract.stage_dir(args.out_data_dir or args.data_dir, args.out) / 'report.json'}"
+  )
   return 0

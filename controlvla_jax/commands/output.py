@@ -18,8 +18,10 @@ def configure(verbose: bool) -> None:
   if not verbose:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # before TensorFlow loads
     os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
-  logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                      format="%(levelname)s %(name)s: %(message)s" if verbose else "%(message)s")
+  logging.basicConfig(
+    level=logging.INFO if verbose else logging.WARNING,
+    format="%(levelname)s %(name)s: %(message)s" if verbose else "%(message)s",
+  )
   logging.getLogger("controlvla_jax").setLevel(logging.INFO)
   if not verbose:
     for name in ("absl", "orbax", "tensorflow", "jax"):

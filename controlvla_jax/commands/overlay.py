@@ -18,8 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--dataset", required=True, help="dataset name (or name:version)")
   parser.add_argument("--episode", type=int, default=0, help="episode index in the train split")
   parser.add_argument("--out", required=True, help="image file for the grid (png)")
-  parser.add_argument("--image-key", help="observation camera the masks align with "
-                      "(default: the manifest's, else wrist_image_left)")
+  parser.add_argument(
+    "--image-key",
+    help="observation camera the masks align with (default: the manifest's, else wrist_image_left)",
+  )
   parser.add_argument("--names", help="comma-separated object names for the legend")
   parser.add_argument("--frames", type=int, default=8, help="frames in the grid")
   parser.add_argument("--scale", type=int, default=4, help="integer upscaling of each frame")
@@ -42,10 +44,10 @@ def read_episode(data_dir: str, dataset: str, index: int, image_key: str) -> dic
   if "object_masks" not in steps[0]["observation"]:
     raise ValueError(f"dataset {dataset!r} has no observation/object_masks")
   return {
-      "frames": np.stack([s["observation"][image_key] for s in steps]),
-      "masks": np.stack([s["observation"]["object_masks"] for s in steps]),
-      "instruction": steps[0]["language_instruction"].decode(),
-      "file_path": tf.get_static_value(episode["episode_metadata"]["file_path"]).decode(),
+    "frames": np.stack([s["observation"][image_key] for s in steps]),
+    "masks": np.stack([s["observation"]["object_masks"] for s in steps]),
+    "instruction": steps[0]["language_instruction"].decode(),
+    "file_path": tf.get_static_value(episode["episode_metadata"]["file_path"]).decode(),
   }
 
 
@@ -61,8 +63,9 @@ def run(args: argparse.Namespace) -> int:
   aligned = manifest.get("mask_image_key")
   image_key = args.image_key or aligned or "wrist_image_left"
   if aligned and image_key != aligned:
-    raise SystemExit(f"the masks of {args.dataset!r} were rendered for {aligned!r}, "
-                     f"not {image_key!r}")
+    raise SystemExit(
+      f"the masks of {args.dataset!r} were rendered for {aligned!r}, not {image_key!r}"
+    )
   ep = read_episode(args.data_dir, args.dataset, args.episode, image_key)
   n = ep["masks"].shape[1]
   if args.names:
@@ -75,11 +78,13 @@ def run(args: argparse.Namespace) -> int:
   # Channels past a task's own objects pad a multi-task dataset to its N and are always empty.
   filler = "(padding)" if manifest and not args.names else "object {}"
   names = (list(names) + [filler.format(i) for i in range(len(names), n)])[:n]
-  title = f"{ep['file_path']}: \"{ep['instruction']}\" ({image_key})"
-  steps = overlay.grid(ep["frames"], ep["masks"], names, args.out, count=args.frames,
-                       scale=args.scale, title=title)
-  print(f"wrote {args.out}: steps {[int(t) for t in steps]} of {len(ep['frames'])}; "
-        f"objects {names}")
+  title = f'{ep["file_path"]}: "{ep["instruction"]}" ({image_key})'
+  steps = overlay.grid(
+    ep["frames"], ep["masks"], names, args.out, count=args.frames, scale=args.scale, title=title
+  )
+  print(
+    f"wrote {args.out}: steps {[int(t) for t in steps]} of {len(ep['frames'])}; objects {names}"
+  )
   if args.video:
     overlay.save_video(ep["frames"], ep["masks"], args.video, scale=args.scale)
     print(f"wrote {args.video}")

@@ -28,28 +28,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   source = parser.add_mutually_exclusive_group(required=True)
   source.add_argument("--checkpoint", help="training output to serve (config, weights, norm stats)")
   source.add_argument("--config", choices=sorted(VARIANTS), help="model config, with --random-init")
-  parser.add_argument("--random-init", action="store_true",
-                      help="random weights, identity normalization, a hash text embedding")
-  parser.add_argument("--object-branch", action="store_true",
-                      help="with --config: add the object branch")
-  parser.add_argument("--head", choices=["diffusion", "flow"], default=None,
-                      help="with --config: the action head (model.head; default: the config's)")
+  parser.add_argument(
+    "--random-init",
+    action="store_true",
+    help="random weights, identity normalization, a hash text embedding",
+  )
+  parser.add_argument(
+    "--object-branch", action="store_true", help="with --config: add the object branch"
+  )
+  parser.add_argument(
+    "--head",
+    choices=["diffusion", "flow"],
+    default=None,
+    help="with --config: the action head (model.head; default: the config's)",
+  )
   parser.add_argument("--seed", type=int, default=0, help="init seed of --random-init")
-  parser.add_argument("--compute-dtype", choices=["float32", "bfloat16"], default=None,
-                      help="serve in this compute dtype (default: the one the policy trained in; "
-                           "the metadata says which)")
+  parser.add_argument(
+    "--compute-dtype",
+    choices=["float32", "bfloat16"],
+    default=None,
+    help="serve in this compute dtype (default: the one the policy trained in; "
+    "the metadata says which)",
+  )
   parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: loopback)")
-  parser.add_argument("--port", type=int, default=8000, help="0 picks a free port; checked "
-                      "before the policy compiles")
-  parser.add_argument("--token", default=os.environ.get("CONTROLVLA_SERVE_TOKEN"),
-                      help="shared token clients must send (default: $CONTROLVLA_SERVE_TOKEN)")
+  parser.add_argument(
+    "--port", type=int, default=8000, help="0 picks a free port; checked before the policy compiles"
+  )
+  parser.add_argument(
+    "--token",
+    default=os.environ.get("CONTROLVLA_SERVE_TOKEN"),
+    help="shared token clients must send (default: $CONTROLVLA_SERVE_TOKEN)",
+  )
   parser.add_argument("--max-message-mb", type=float, default=32.0, help="largest request served")
   parser.add_argument("--request-timeout", type=float, default=30.0, help="seconds per request")
-  parser.add_argument("--batch-sizes", type=_batch_sizes, default="1", metavar="N,N,...",
-                      help="batch sizes compiled at warm-up: requests queued together (from any "
-                           "robots) share one call, padded to the next size; e.g. 1,2,4,8 for "
-                           "several robots")
+  parser.add_argument(
+    "--batch-sizes",
+    type=_batch_sizes,
+    default="1",
+    metavar="N,N,...",
+    help="batch sizes compiled at warm-up: requests queued together (from any "
+    "robots) share one call, padded to the next size; e.g. 1,2,4,8 for "
+    "several robots",
+  )
   from controlvla_jax.objects import tracker
+
   tracker.add_arguments(parser)  # --segmenter-provider, --detector, --segmenter, --box-threshold
 
 
@@ -79,17 +101,22 @@ def _load(args: argparse.Namespace):
   if args.object_branch:
     cfg = cfg.with_object_branch()
   model = cfg.create(jax.random.key(args.seed))
-  return policy.ServingPolicy(cfg, model, policy.identity_norm_stats(cfg),
-                              policy.hash_embedder(cfg.text_dim),
-                              crop_scale=DataConfig().crop_scale,
-                              compute_dtype=args.compute_dtype,
-                              batch_sizes=args.batch_sizes), ""
+  return policy.ServingPolicy(
+    cfg,
+    model,
+    policy.identity_norm_stats(cfg),
+    policy.hash_embedder(cfg.text_dim),
+    crop_scale=DataConfig().crop_scale,
+    compute_dtype=args.compute_dtype,
+    batch_sizes=args.batch_sizes,
+  ), ""
 
 
 def _is_loopback(host: str) -> bool:
   try:
-    return all(ipaddress.ip_address(info[4][0]).is_loopback
-               for info in socket.getaddrinfo(host, None))
+    return all(
+      ipaddress.ip_address(info[4][0]).is_loopback for info in socket.getaddrinfo(host, None)
+    )
   except (OSError, ValueError):
     return False
 
@@ -118,8 +145,10 @@ def check_port_free(host: str, port: int) -> None:
     try:
       s.bind(address)
     except OSError as e:
-      raise UserError(f"cannot listen on {host}:{port}: {e.strerror}",
-                      "stop what holds that port, or pick another --port (0 picks a free one)") from None
+      raise UserError(
+        f"cannot listen on {host}:{port}: {e.strerror}",
+        "stop what holds that port, or pick another --port (0 picks a free one)",
+      ) from None
 
 
 def check_sources(args: argparse.Namespace) -> None:
@@ -132,8 +161,10 @@ def check_sources(args: argparse.Namespace) -> None:
 
     rundir.read_config(args.checkpoint, "--checkpoint")  # a run directory, or one line now
     if not any(p.name.isdigit() for p in (pathlib.Path(args.checkpoint) / "checkpoints").glob("*")):
-      raise UserError(f"{args.checkpoint} holds no checkpoint yet",
-                      "train it first, or wait for its first checkpoint (train.checkpoint_every)")
+      raise UserError(
+        f"{args.checkpoint} holds no checkpoint yet",
+        "train it first, or wait for its first checkpoint (train.checkpoint_every)",
+      )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -142,15 +173,23 @@ def run(args: argparse.Namespace) -> int:
   logging.getLogger("websockets.server").setLevel(logging.INFO)
   from controlvla_jax.objects import tracker
   from controlvla_jax.serving.server import PolicyServer, ServerConfig
-  make_tracker = tracker.from_args(args)  # None without --segmenter-provider; fails fast on bad flags
+
+  make_tracker = tracker.from_args(
+    args
+  )  # None without --segmenter-provider; fails fast on bad flags
   policy, task = _load(args)
   print(f"compiled and warmed up in {policy.warmup(task):.1f} s", flush=True)
   if args.token is None and not _is_loopback(args.host):
-    logging.warning("serving on %s without a token: anyone who can reach it can drive the robot",
-                    args.host)
-  config = ServerConfig(host=args.host, port=args.port, token=args.token,
-                        max_message_bytes=int(args.max_message_mb * 2**20),
-                        request_timeout_s=args.request_timeout)
+    logging.warning(
+      "serving on %s without a token: anyone who can reach it can drive the robot", args.host
+    )
+  config = ServerConfig(
+    host=args.host,
+    port=args.port,
+    token=args.token,
+    max_message_bytes=int(args.max_message_mb * 2**20),
+    request_timeout_s=args.request_timeout,
+  )
   name = policy.metadata["model"]
   asyncio.run(_serve_until_signal(PolicyServer(policy, config, make_tracker), args.host, name))
   return 0

@@ -7,14 +7,24 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -> None:
-  parser.add_argument("--config", default=default, required=default is None,
-                      help="a study in configs/ (sim_demo, sim_ml45, ...)")
-  parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                      help="overrides, e.g. trials=20 seeds=[0] out_dir=runs/x")
+  parser.add_argument(
+    "--config",
+    default=default,
+    required=default is None,
+    help="a study in configs/ (sim_demo, sim_ml45, ...)",
+  )
+  parser.add_argument(
+    "--set",
+    nargs="*",
+    default=[],
+    metavar="KEY=VALUE",
+    help="overrides, e.g. trials=20 seeds=[0] out_dir=runs/x",
+  )
 
 
 def run(args: argparse.Namespace) -> int:
   import logging
+
   logging.basicConfig(level=logging.WARNING)
   from controlvla_jax import config as config_lib
   from controlvla_jax.sim import study

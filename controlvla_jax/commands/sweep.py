@@ -8,8 +8,13 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--config", required=True, help="a sweep in configs/ (e.g. sim_diagnosis)")
-  parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                      help="typed overrides of the sweep, e.g. task=hand-insert-v3 out_dir=runs/x")
+  parser.add_argument(
+    "--set",
+    nargs="*",
+    default=[],
+    metavar="KEY=VALUE",
+    help="typed overrides of the sweep, e.g. task=hand-insert-v3 out_dir=runs/x",
+  )
 
 
 def run(args: argparse.Namespace) -> int:

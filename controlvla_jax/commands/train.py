@@ -13,25 +13,44 @@ from controlvla_jax.commands import data_args
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True,
-                      help="an experiment in configs/ (e.g. tiny), or the path of a .py file "
-                      "with a get_config()")
-  parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
-                      help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
-                      "task='pick up the cube' object_names=\"['cube', 'bowl']\"")
+  parser.add_argument(
+    "--config",
+    required=True,
+    help="an experiment in configs/ (e.g. tiny), or the path of a .py file with a get_config()",
+  )
+  parser.add_argument(
+    "--set",
+    nargs="*",
+    action="extend",
+    default=[],
+    metavar="KEY=VALUE",
+    help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
+    "task='pick up the cube' object_names=\"['cube', 'bowl']\"",
+  )
   parser.add_argument("--workdir", help="the run directory; shorthand for --set train.workdir=DIR")
-  parser.add_argument("--stats", metavar="FILE_OR_RUN",
-                      help="norm statistics: the JSON `controlvla stats` wrote, or a run directory "
-                      "(its norm_stats.json); shorthand for --set data.stats_path=FILE")
+  parser.add_argument(
+    "--stats",
+    metavar="FILE_OR_RUN",
+    help="norm statistics: the JSON `controlvla stats` wrote, or a run directory "
+    "(its norm_stats.json); shorthand for --set data.stats_path=FILE",
+  )
   data_args.add_arguments(parser)
-  parser.add_argument("--distributed", action="store_true",
-                      help="call jax.distributed.initialize() first; on TPU pods and SLURM the "
-                      "coordinator is detected, elsewhere give the three flags below")
+  parser.add_argument(
+    "--distributed",
+    action="store_true",
+    help="call jax.distributed.initialize() first; on TPU pods and SLURM the "
+    "coordinator is detected, elsewhere give the three flags below",
+  )
   parser.add_argument("--coordinator", help="HOST:PORT of process 0 (explicit multi-process)")
   parser.add_argument("--num-processes", type=int, help="processes in all (explicit multi-process)")
-  parser.add_argument("--process-id", type=int, help="this process's index (explicit multi-process)")
-  parser.add_argument("--no-progress", action="store_true",
-                      help="no progress bar: a loss line every train.log_every steps (log files)")
+  parser.add_argument(
+    "--process-id", type=int, help="this process's index (explicit multi-process)"
+  )
+  parser.add_argument(
+    "--no-progress",
+    action="store_true",
+    help="no progress bar: a loss line every train.log_every steps (log files)",
+  )
 
 
 def resolve_config(args: argparse.Namespace, phase: str, pretrained: str | None = None):
@@ -69,7 +88,8 @@ def run_phase(args: argparse.Namespace, phase: str, pretrained: str | None = Non
 
   changed = preflight.check(cfg, phase, pretrained)
   output.load_tensorflow(args.verbose)
-  state = trainer.train(cfg, phase, pretrained=pretrained, progress=not args.no_progress,
-                        checked=changed)
+  state = trainer.train(
+    cfg, phase, pretrained=pretrained, progress=not args.no_progress, checked=changed
+  )
   trainer.say(f"{phase} done: step {int(state.step)}, run directory {cfg.train.workdir}")
   return 0

@@ -30,9 +30,11 @@ def euler_xyz_to_matrix(rpy_Nx3: np.ndarray) -> np.ndarray:
   """[..., 3] extrinsic XYZ angles (radians) -> [..., 3, 3] rotation matrices."""
   r, p, y = np.moveaxis(np.asarray(rpy_Nx3, np.float64), -1, 0)
   cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-  rows = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-          [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-          [-sp, cp * sr, cp * cr]]
+  rows = [
+    [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+    [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+    [-sp, cp * sr, cp * cr],
+  ]
   return np.stack([np.stack(row, -1) for row in rows], -2)
 
 
@@ -42,8 +44,9 @@ def matrix_to_euler_xyz(R_Nx3x3: np.ndarray) -> np.ndarray:
   pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
   locked = np.abs(R[..., 2, 0]) > 1.0 - 1e-9
   roll = np.where(locked, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
-  yaw = np.where(locked, np.arctan2(-R[..., 0, 1], R[..., 1, 1]),
-                 np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+  yaw = np.where(
+    locked, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0])
+  )
   return np.stack([roll, pitch, yaw], -1)
 
 
@@ -66,8 +69,11 @@ def rot6d_to_matrix(r6_Nx6: np.ndarray) -> np.ndarray:
   x = a / np.linalg.norm(a, axis=-1, keepdims=True)
   b = b - np.sum(x * b, -1, keepdims=True) * x
   fallback = e2 - np.sum(x * e2, -1, keepdims=True) * x
-  fallback = np.where(np.linalg.norm(fallback, axis=-1, keepdims=True) < _EPS,
-                      np.cross(x, e2 + np.array([0.0, 0.0, 1.0])), fallback)
+  fallback = np.where(
+    np.linalg.norm(fallback, axis=-1, keepdims=True) < _EPS,
+    np.cross(x, e2 + np.array([0.0, 0.0, 1.0])),
+    fallback,
+  )
   b = np.where(np.linalg.norm(b, axis=-1, keepdims=True) < _EPS, fallback, b)
   y = b / np.linalg.norm(b, axis=-1, keepdims=True)
   return np.stack([x, y, np.cross(x, y)], -1)
@@ -82,8 +88,9 @@ def proprio(cartesian_Nx6: np.ndarray, gripper_Nx1: np.ndarray, action_space: st
   return np.concatenate([cart[..., :3], rot, grip], -1)
 
 
-def relative_10d(current_Nx6: np.ndarray, target_Nx6: np.ndarray,
-                 gripper_Nx1: np.ndarray) -> np.ndarray:
+def relative_10d(
+  current_Nx6: np.ndarray, target_Nx6: np.ndarray, gripper_Nx1: np.ndarray
+) -> np.ndarray:
   """T_c^-1 T_g as [..., 10]; `current` broadcasts against `target` ([W, 1, 6] vs [W, T_a, 6])."""
   cur, tgt = np.asarray(current_Nx6, np.float64), np.asarray(target_Nx6, np.float64)
   Rc_T = np.swapaxes(euler_xyz_to_matrix(cur[..., 3:]), -1, -2)
@@ -92,8 +99,9 @@ def relative_10d(current_Nx6: np.ndarray, target_Nx6: np.ndarray,
   return np.concatenate([pos, rot, np.broadcast_to(gripper_Nx1, (*pos.shape[:-1], 1))], -1)
 
 
-def relative_to_absolute(current_pose: np.ndarray, rel_Tx10: np.ndarray, *,
-                         rotation: str = "euler") -> np.ndarray:
+def relative_to_absolute(
+  current_pose: np.ndarray, rel_Tx10: np.ndarray, *, rotation: str = "euler"
+) -> np.ndarray:
   """Absolute targets of a relative_10d chunk (the inverse of `relative_10d`).
 
   Args:
@@ -116,8 +124,9 @@ def relative_to_absolute(current_pose: np.ndarray, rel_Tx10: np.ndarray, *,
   return np.concatenate([pos, rot, rel[..., 9:10]], -1)
 
 
-def absolute_targets(current_proprio: np.ndarray, chunk_TxD: np.ndarray,
-                     action_space: str) -> np.ndarray:
+def absolute_targets(
+  current_proprio: np.ndarray, chunk_TxD: np.ndarray, action_space: str
+) -> np.ndarray:
   """A chunk as absolute targets in the proprio representation, for the robot to execute as is.
 
   Every action of a relative_10d chunk is relative to the pose of the observation it was
@@ -156,8 +165,9 @@ PROPRIO = {"absolute": (10,), "relative": (3, 6, 6, 1)}
 def proprio_keys(representation: str, action_space: str) -> tuple[int, ...]:
   """Sizes of the proprio vector's parts (the model's `proprio_keys` for "relative")."""
   if representation not in PROPRIO:
-    raise ValueError(f"unknown proprio representation {representation!r}; expected one of "
-                     f"{sorted(PROPRIO)}")
+    raise ValueError(
+      f"unknown proprio representation {representation!r}; expected one of {sorted(PROPRIO)}"
+    )
   if representation == "absolute":
     return (dims(action_space),)
   if dims(action_space) != 10:
@@ -186,7 +196,9 @@ def relative_proprio(frames_Tx10: np.ndarray, start_10: np.ndarray) -> np.ndarra
   return np.concatenate([pos, rot, wrt_start, f[..., 9:10]], -1)
 
 
-def model_proprio(frames_TxD: np.ndarray, start_D: np.ndarray | None, representation: str) -> np.ndarray:
+def model_proprio(
+  frames_TxD: np.ndarray, start_D: np.ndarray | None, representation: str
+) -> np.ndarray:
   """The model's proprio from the absolute frames a robot (or the dataset) gives. [..., T_o, D']"""
   if representation == "absolute":
     return np.asarray(frames_TxD)

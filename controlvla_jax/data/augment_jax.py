@@ -41,14 +41,20 @@ class Params(NamedTuple):
   hue: jax.Array
 
 
-def sample_params(keys_B: jax.Array, crop_scale: float, rotation_deg: float,
-                  jitter: tuple[float, float, float, float]) -> Params:
+def sample_params(
+  keys_B: jax.Array,
+  crop_scale: float,
+  rotation_deg: float,
+  jitter: tuple[float, float, float, float],
+) -> Params:
   """One draw per window from its key, from the ranges of frames.sample_params."""
   b, c, s, h = jitter
-  lows = jnp.asarray([0.0, 0.0, -rotation_deg, max(0.0, 1 - b), max(0.0, 1 - c),
-                      max(0.0, 1 - s), -h], jnp.float32)
-  highs = jnp.asarray([1.0 - crop_scale, 1.0 - crop_scale, rotation_deg, 1 + b, 1 + c, 1 + s, h],
-                      jnp.float32)
+  lows = jnp.asarray(
+    [0.0, 0.0, -rotation_deg, max(0.0, 1 - b), max(0.0, 1 - c), max(0.0, 1 - s), -h], jnp.float32
+  )
+  highs = jnp.asarray(
+    [1.0 - crop_scale, 1.0 - crop_scale, rotation_deg, 1 + b, 1 + c, 1 + s, h], jnp.float32
+  )
   u_Bx7 = jax.vmap(lambda k: jax.random.uniform(k, (7,), jnp.float32))(keys_B)
   v = lows[None] + u_Bx7 * (highs - lows)[None]
   scale = jnp.full(v.shape[:1], crop_scale, jnp.float32)
@@ -63,7 +69,9 @@ def eval_params(batch: int, crop_scale: float) -> Params:
 
 def from_host(params: list[frames.Params]) -> Params:
   """frames.Params of B windows (e.g. drawn by the host pipeline) as a batched Params."""
-  return Params(*(jnp.asarray([getattr(p, f) for p in params], jnp.float32) for f in Params._fields))
+  return Params(
+    *(jnp.asarray([getattr(p, f) for p in params], jnp.float32) for f in Params._fields)
+  )
 
 
 def affine(size: int, p: Params) -> jax.Array:
@@ -73,8 +81,9 @@ def affine(size: int, p: Params) -> jax.Array:
   cy = p.crop_y * size + side / 2 - 0.5
   a = jnp.deg2rad(p.angle_deg)
   k = side / size
-  A = k[:, None, None] * jnp.stack([jnp.stack([jnp.cos(a), -jnp.sin(a)], -1),
-                                    jnp.stack([jnp.sin(a), jnp.cos(a)], -1)], -2)
+  A = k[:, None, None] * jnp.stack(
+    [jnp.stack([jnp.cos(a), -jnp.sin(a)], -1), jnp.stack([jnp.sin(a), jnp.cos(a)], -1)], -2
+  )
   mid = (size - 1) / 2
   t = jnp.stack([cx, cy], -1) - mid * A.sum(-1)
   return jnp.concatenate([A, t[..., None]], -1)
@@ -86,10 +95,17 @@ def colour_map(p: Params) -> tuple[jax.Array, jax.Array]:
   sat = s * jnp.eye(3)[None] + (1 - s) * jnp.outer(jnp.ones(3), _GREY)[None]
   a = 2 * jnp.pi * p.hue
   zero, one = jnp.zeros_like(a), jnp.ones_like(a)
-  rot = jnp.stack([jnp.stack([one, zero, zero], -1), jnp.stack([zero, jnp.cos(a), -jnp.sin(a)], -1),
-                   jnp.stack([zero, jnp.sin(a), jnp.cos(a)], -1)], -2)
-  hue = jnp.einsum("ij,bjk,kl->bil", jnp.asarray(_YIQ_INV, jnp.float32), rot,
-                   jnp.asarray(_YIQ, jnp.float32))
+  rot = jnp.stack(
+    [
+      jnp.stack([one, zero, zero], -1),
+      jnp.stack([zero, jnp.cos(a), -jnp.sin(a)], -1),
+      jnp.stack([zero, jnp.sin(a), jnp.cos(a)], -1),
+    ],
+    -2,
+  )
+  hue = jnp.einsum(
+    "ij,bjk,kl->bil", jnp.asarray(_YIQ_INV, jnp.float32), rot, jnp.asarray(_YIQ, jnp.float32)
+  )
   gain = (p.contrast * p.brightness)[:, None, None] * hue @ sat
   return gain, (1 - p.contrast) * p.brightness
 
@@ -128,8 +144,13 @@ def colour(x_BxTxSxSx3: jax.Array, p: Params) -> jax.Array:
   # batched [S*S, 3] x [3, 3] matmul was 3x slower on XLA:CPU
   g = gain[:, None, None, None]  # [B, 1, 1, 1, 3, 3]
   x = x_BxTxSxSx3
-  y = jnp.stack([x[..., 0] * g[..., d, 0] + x[..., 1] * g[..., d, 1] + x[..., 2] * g[..., d, 2]
-                 for d in range(3)], -1)
+  y = jnp.stack(
+    [
+      x[..., 0] * g[..., d, 0] + x[..., 1] * g[..., d, 1] + x[..., 2] * g[..., d, 2]
+      for d in range(3)
+    ],
+    -1,
+  )
   y = y + (blend[:, None] * grey_BxT)[:, :, None, None, None]
   return jnp.clip(jnp.round(y), 0, 255).astype(jnp.uint8)
 
@@ -139,8 +160,9 @@ def warp_masks(bits_BxTxNxHxWb: jax.Array, width: int, size: int, M_Bx2x3: jax.A
   h = bits_BxTxNxHxWb.shape[-2]
   sx, sy = width / size, h / size  # the S x S view's pixel centres -> the mask's (frames._masks)
   scale = jnp.asarray([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5]], jnp.float32)
-  M3 = jnp.concatenate([M_Bx2x3, jnp.broadcast_to(jnp.asarray([[0.0, 0.0, 1.0]]),
-                                                  (M_Bx2x3.shape[0], 1, 3))], 1)
+  M3 = jnp.concatenate(
+    [M_Bx2x3, jnp.broadcast_to(jnp.asarray([[0.0, 0.0, 1.0]]), (M_Bx2x3.shape[0], 1, 3))], 1
+  )
   x, y = _grid(size, jnp.einsum("ij,bjk->bik", scale, M3))
   col = jnp.clip(jnp.floor(x + 0.5), 0, width - 1).astype(jnp.int32)
   row = jnp.clip(jnp.floor(y + 0.5), 0, h - 1).astype(jnp.int32)

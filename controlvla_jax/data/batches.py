@@ -30,8 +30,9 @@ class Batches(Iterator[types.Batch]):
   interpreter exits (open ones are closed at exit).
   """
 
-  def __init__(self, host: host_lib.Host, stats, texts: language.TextEmbeddings,
-               prefetch: int = PREFETCH):
+  def __init__(
+    self, host: host_lib.Host, stats, texts: language.TextEmbeddings, prefetch: int = PREFETCH
+  ):
     self.host, self._stats, self._texts, self._prefetch = host, stats, texts, prefetch
     self.summaries, self.frames = host.summaries, host.frames
     self._position = host.start() if host.train else None
@@ -72,8 +73,9 @@ class Batches(Iterator[types.Batch]):
         self._inline = self.host.batches(self._position or self.host.start())
       return next(self._inline)
     if self._thread is None:
-      self._thread = threading.Thread(target=self._produce, args=(self._position,), daemon=True,
-                                      name="input-pipeline")
+      self._thread = threading.Thread(
+        target=self._produce, args=(self._position,), daemon=True, name="input-pipeline"
+      )
       self._thread.start()
     item = self._queue.get()
     if isinstance(item, BaseException):
@@ -104,7 +106,9 @@ class Batches(Iterator[types.Batch]):
       raise StopIteration
     x, self._position = self._next_raw()
     obs = types.Observation(
-        image=x["image"], proprio=self._stats.normalize_proprio(x["proprio"]),
-        text_embedding=self._texts([str(t) for t in x["instruction"]]),
-        object_masks=x.get("masks"))
+      image=x["image"],
+      proprio=self._stats.normalize_proprio(x["proprio"]),
+      text_embedding=self._texts([str(t) for t in x["instruction"]]),
+      object_masks=x.get("masks"),
+    )
     return types.Batch(obs, self._stats.normalize_actions(x["actions"]), x["action_is_pad"])

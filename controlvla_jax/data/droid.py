@@ -12,14 +12,23 @@ import re
 import numpy as np
 
 CAMERAS = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")
-ACTION_DICT_DIMS = {"cartesian_position": 6, "cartesian_velocity": 6, "gripper_position": 1,
-                    "gripper_velocity": 1, "joint_position": 7, "joint_velocity": 7}
+ACTION_DICT_DIMS = {
+  "cartesian_position": 6,
+  "cartesian_velocity": 6,
+  "gripper_position": 1,
+  "gripper_velocity": 1,
+  "joint_position": 7,
+  "joint_velocity": 7,
+}
 METADATA_KEYS = ("file_path", "recording_folderpath")
 INSTRUCTION_KEYS = ("language_instruction", "language_instruction_2", "language_instruction_3")
 # What the pipeline reads: feature path -> shape of one step (None: any shape, checked elsewhere).
-REQUIRED = {"steps/observation/cartesian_position": (6,),
-            "steps/observation/gripper_position": (1,),
-            "steps/action": (7,), "steps/language_instruction": ()}
+REQUIRED = {
+  "steps/observation/cartesian_position": (6,),
+  "steps/observation/gripper_position": (1,),
+  "steps/action": (7,),
+  "steps/language_instruction": (),
+}
 
 _FAILURE = re.compile(r"(?<![a-z])(failure|failed|fail)(?![a-z])")
 _SUCCESS = re.compile(r"(?<![a-z])success(?![a-z])")
@@ -30,36 +39,47 @@ def feature_spec(image_shape=(180, 320, 3), num_objects: int = 0, mask_shape=Non
   import tensorflow_datasets as tfds
 
   f64 = lambda d, doc: tfds.features.Tensor(shape=(d,), dtype=np.float64, doc=doc)
-  obs = {cam: tfds.features.Image(shape=tuple(image_shape), dtype=np.uint8, encoding_format="jpeg")
-         for cam in CAMERAS}
-  obs.update(cartesian_position=f64(6, "end-effector pose: xyz + extrinsic XYZ euler angles"),
-             gripper_position=f64(1, "gripper closure in [0, 1]"),
-             joint_position=f64(7, "joint angles"))
+  obs = {
+    cam: tfds.features.Image(shape=tuple(image_shape), dtype=np.uint8, encoding_format="jpeg")
+    for cam in CAMERAS
+  }
+  obs.update(
+    cartesian_position=f64(6, "end-effector pose: xyz + extrinsic XYZ euler angles"),
+    gripper_position=f64(1, "gripper closure in [0, 1]"),
+    joint_position=f64(7, "joint angles"),
+  )
   if num_objects:
     # zlib: the default int64 upcast makes masks 10x slower to write and read; zlib is 2-3x
     # smaller than raw bytes on disk and still reads faster than the frames decode.
     obs["object_masks"] = tfds.features.Tensor(
-        shape=(num_objects, *mask_shape), dtype=np.uint8, encoding="zlib",
-        doc="one {0, 1} mask per task object")
+      shape=(num_objects, *mask_shape),
+      dtype=np.uint8,
+      encoding="zlib",
+      doc="one {0, 1} mask per task object",
+    )
   steps = {
-      "observation": tfds.features.FeaturesDict(obs),
-      # DROID documents [6x joint velocities, 1x gripper position]; the pipeline only uses the
-      # gripper entry (and all 7 for the droid_7d action space), so the wording is kept as is.
-      "action": f64(7, "Robot action, consists of [6x joint velocities, 1x gripper position]."),
-      "action_dict": tfds.features.FeaturesDict(
-          {k: f64(d, f"commanded {k}") for k, d in ACTION_DICT_DIMS.items()}),
-      "discount": tfds.features.Scalar(dtype=np.float32),
-      "reward": tfds.features.Scalar(dtype=np.float32),
-      "is_first": tfds.features.Scalar(dtype=np.bool_),
-      "is_last": tfds.features.Scalar(dtype=np.bool_),
-      "is_terminal": tfds.features.Scalar(dtype=np.bool_),
-      **{k: tfds.features.Text() for k in INSTRUCTION_KEYS},
+    "observation": tfds.features.FeaturesDict(obs),
+    # DROID documents [6x joint velocities, 1x gripper position]; the pipeline only uses the
+    # gripper entry (and all 7 for the droid_7d action space), so the wording is kept as is.
+    "action": f64(7, "Robot action, consists of [6x joint velocities, 1x gripper position]."),
+    "action_dict": tfds.features.FeaturesDict(
+      {k: f64(d, f"commanded {k}") for k, d in ACTION_DICT_DIMS.items()}
+    ),
+    "discount": tfds.features.Scalar(dtype=np.float32),
+    "reward": tfds.features.Scalar(dtype=np.float32),
+    "is_first": tfds.features.Scalar(dtype=np.bool_),
+    "is_last": tfds.features.Scalar(dtype=np.bool_),
+    "is_terminal": tfds.features.Scalar(dtype=np.bool_),
+    **{k: tfds.features.Text() for k in INSTRUCTION_KEYS},
   }
-  return tfds.features.FeaturesDict({
+  return tfds.features.FeaturesDict(
+    {
       "steps": tfds.features.Dataset(steps),
       "episode_metadata": tfds.features.FeaturesDict(
-          {k: tfds.features.Text() for k in METADATA_KEYS}),
-  })
+        {k: tfds.features.Text() for k in METADATA_KEYS}
+      ),
+    }
+  )
 
 
 def check_schema(features, where: str, image_key: str, num_objects: int) -> None:
@@ -76,15 +96,20 @@ def check_schema(features, where: str, image_key: str, num_objects: int) -> None
   if num_objects:
     need["steps/observation/object_masks"] = None
   problems = [f"{k} (missing)" for k in need if k not in flat]
-  problems += [f"{k} (shape {flat[k]}, expected {s})" for k, s in need.items()
-               if k in flat and s is not None and tuple(flat[k]) != s]
+  problems += [
+    f"{k} (shape {flat[k]}, expected {s})"
+    for k, s in need.items()
+    if k in flat and s is not None and tuple(flat[k]) != s
+  ]
   masks = flat.get("steps/observation/object_masks")
   if num_objects and masks is not None and (len(masks) != 3 or masks[0] != num_objects):
     problems.append(
-        f"steps/observation/object_masks (shape {masks}, expected ({num_objects}, H, W))")
+      f"steps/observation/object_masks (shape {masks}, expected ({num_objects}, H, W))"
+    )
   if problems:
-    raise ValueError(f"dataset at {where} is not in DROID's schema as this config needs it: "
-                     + "; ".join(problems))
+    raise ValueError(
+      f"dataset at {where} is not in DROID's schema as this config needs it: " + "; ".join(problems)
+    )
 
 
 def _flat_shapes(features, prefix: str = "") -> dict[str, tuple]:
@@ -114,7 +139,11 @@ def episode_problem(ep: dict, success_only: bool) -> str | None:
     return "empty"
   if T == 1:
     return "one_step"  # no motion to learn, and relative_10d has no next pose
-  if len(ep.get("image", ep["pose"])) != T or len(ep["action"]) != T or len(ep.get("masks", ep["pose"])) != T:
+  if (
+    len(ep.get("image", ep["pose"])) != T
+    or len(ep["action"]) != T
+    or len(ep.get("masks", ep["pose"])) != T
+  ):
     return "inconsistent_lengths"
   if success_only and is_success(ep["file_path"]) is False:
     return "not_success"

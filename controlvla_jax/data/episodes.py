@@ -20,8 +20,11 @@ PER_STEP = ("image", "pose", "target", "gripper", "action", "masks")
 def active_range(ep: dict, threshold: float) -> tuple[int, int]:
   """[start, stop) of the steps kept: (0, 0) when nothing moves."""
   signal = np.concatenate([ep["pose"], ep["gripper"], np.asarray(ep["action"])[:, 6:7]], 1)
-  moves = np.abs(np.diff(signal, axis=0)).max(1, initial=0.0) > threshold if len(signal) > 1 else \
-      np.zeros(0, bool)
+  moves = (
+    np.abs(np.diff(signal, axis=0)).max(1, initial=0.0) > threshold
+    if len(signal) > 1
+    else np.zeros(0, bool)
+  )
   if not moves.any():
     return 0, 0
   first = int(np.argmax(moves))

@@ -40,13 +40,24 @@ def eval_params(crop_scale: float) -> Params:
   return Params(crop_scale, offset, offset)
 
 
-def sample_params(rng: np.random.Generator, crop_scale: float, rotation_deg: float,
-                  jitter: tuple[float, float, float, float]) -> Params:
+def sample_params(
+  rng: np.random.Generator,
+  crop_scale: float,
+  rotation_deg: float,
+  jitter: tuple[float, float, float, float],
+) -> Params:
   b, c, s, h = jitter
   x, y = rng.uniform(0.0, 1.0 - crop_scale, size=2)
-  return Params(crop_scale, x, y, rng.uniform(-rotation_deg, rotation_deg),
-                rng.uniform(max(0.0, 1 - b), 1 + b), rng.uniform(max(0.0, 1 - c), 1 + c),
-                rng.uniform(max(0.0, 1 - s), 1 + s), rng.uniform(-h, h))
+  return Params(
+    crop_scale,
+    x,
+    y,
+    rng.uniform(-rotation_deg, rotation_deg),
+    rng.uniform(max(0.0, 1 - b), 1 + b),
+    rng.uniform(max(0.0, 1 - c), 1 + c),
+    rng.uniform(max(0.0, 1 - s), 1 + s),
+    rng.uniform(-h, h),
+  )
 
 
 def decode(jpeg: bytes, size: int) -> np.ndarray:
@@ -58,8 +69,11 @@ def decode(jpeg: bytes, size: int) -> np.ndarray:
   buf = np.frombuffer(jpeg, np.uint8)
   h, w = _jpeg_size(buf)
   flags = cv2.IMREAD_COLOR_RGB
-  for factor, reduced in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
-                          (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
+  for factor, reduced in (
+    (8, cv2.IMREAD_REDUCED_GRAYSCALE_8),
+    (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+    (2, cv2.IMREAD_REDUCED_GRAYSCALE_2),
+  ):
     if min(h, w) >= factor * size:  # the DCT-domain downscale is nearly free and anti-aliased
       flags = reduced | cv2.IMREAD_COLOR_RGB  # the GRAYSCALE name only picks the scale here
       break
@@ -95,21 +109,26 @@ def transform(images: np.ndarray, masks: np.ndarray | None, size: int, p: Params
     (uint8 [T, S, S, 3], uint8 [T, N, S, S] or None)
   """
   M = _affine(size, p)
-  warp = lambda x, interp: cv2.warpAffine(x, M, (size, size), flags=interp | cv2.WARP_INVERSE_MAP,
-                                          borderMode=cv2.BORDER_REPLICATE)
+  warp = lambda x, interp: cv2.warpAffine(
+    x, M, (size, size), flags=interp | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+  )
   colour = _colour_map(p)
   out = []
   for image in images:
     x = warp(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA), cv2.INTER_LINEAR)
     if colour is not None:
       gain, blend = colour  # the offset blends towards this frame's own mean grey (contrast)
-      x = cv2.transform(x, np.concatenate(
-          [gain, np.full((3, 1), blend * np.dot(cv2.mean(x)[:3], _GREY))], 1))
+      x = cv2.transform(
+        x, np.concatenate([gain, np.full((3, 1), blend * np.dot(cv2.mean(x)[:3], _GREY))], 1)
+      )
     out.append(x)
   out_masks = None
   if masks is not None:
-    out_masks = np.stack([_masks(m, size, M) for m in masks]) if len(masks) else \
-        np.zeros((0, masks.shape[1], size, size), np.uint8)
+    out_masks = (
+      np.stack([_masks(m, size, M) for m in masks])
+      if len(masks)
+      else np.zeros((0, masks.shape[1], size, size), np.uint8)
+    )
   return np.stack(out) if out else np.zeros((0, size, size, 3), np.uint8), out_masks
 
 
@@ -124,8 +143,12 @@ def _masks(masks_NxHxW: np.ndarray, size: int, M: np.ndarray) -> np.ndarray:
   sx, sy = w / size, h / size  # output pixel centres of the S x S view -> the mask's pixel centres
   to_mask = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5]]) @ np.vstack([M, [0, 0, 1]])
   flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-  out = [cv2.warpAffine(np.ascontiguousarray(m), to_mask, (size, size), flags=flags,
-                        borderMode=cv2.BORDER_REPLICATE) for m in masks_NxHxW]
+  out = [
+    cv2.warpAffine(
+      np.ascontiguousarray(m), to_mask, (size, size), flags=flags, borderMode=cv2.BORDER_REPLICATE
+    )
+    for m in masks_NxHxW
+  ]
   return np.stack(out) if out else np.zeros((0, size, size), np.uint8)
 
 

@@ -36,17 +36,29 @@ class Host:
     self.readers, self.stages, self.summaries = [], [], []
     for source, spec in enumerate(self.specs):
       builder = rlds.open_builder(spec.name, spec.data_dir)
-      droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key,
-                         cfg.model.num_objects)
+      droid.check_schema(
+        builder.info.features, builder.data_dir, cfg.data.image_key, cfg.model.num_objects
+      )
       files, n = rlds.host_files(builder, spec.split, process_index, process_count)
       counts = summary.Summary(spec.name, n, f" (process {process_index}/{process_count})")
       key = (cfg.data.seed, process_index, source)
-      self.readers.append(rlds.EpisodeReader(builder, files, fields, counts, key=key, shuffle=train,
-                                             repeat=train, deterministic=cfg.data.deterministic))
+      self.readers.append(
+        rlds.EpisodeReader(
+          builder,
+          files,
+          fields,
+          counts,
+          key=key,
+          shuffle=train,
+          repeat=train,
+          deterministic=cfg.data.deterministic,
+        )
+      )
       self.stages.append(stages.EpisodeStage(cfg, counts, key, train))
       self.summaries.append(counts)
-    self.frames = stages.FrameStage(cfg, train and cfg.data.augment, self.summaries,
-                                    (cfg.data.seed, process_index))
+    self.frames = stages.FrameStage(
+      cfg, train and cfg.data.augment, self.summaries, (cfg.data.seed, process_index)
+    )
     self.windows_to_frames = 0  # windows handed to the frame stage (each is decoded)
 
   def start(self) -> dict:
@@ -84,8 +96,13 @@ class Host:
     local = d.batch_size // self.pc
     position = position_lib.resume(position, self.ids, self.pi, self.pc)
     windows = self._counted(self.windows(position))
-    decoded = parallel.parallel_map(self.frames, windows, workers=workers,
-                                    depth=max(2 * local, 4 * workers), ordered=d.deterministic)
+    decoded = parallel.parallel_map(
+      self.frames,
+      windows,
+      workers=workers,
+      depth=max(2 * local, 4 * workers),
+      ordered=d.deterministic,
+    )
     rows = []
     for window, frames in decoded:
       if self.train:
@@ -109,8 +126,6 @@ BATCH_FIELDS = ("proprio", "actions", "action_is_pad", "instruction")
 
 def _stack(rows: list[dict]) -> dict:
   return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
-
-
 
 
 def as_spec(spec) -> config.DatasetSpec:

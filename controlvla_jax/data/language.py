@@ -44,8 +44,10 @@ class TextEmbeddings:
       if missing:
         vectors = np.asarray(self._embed_fn(missing), np.float32)
         if vectors.shape != (len(missing), self._dim):
-          raise ValueError(f"embed_fn returned shape {vectors.shape} for {len(missing)} strings; "
-                           f"expected ({len(missing)}, {self._dim}) (model.text_dim)")
+          raise ValueError(
+            f"embed_fn returned shape {vectors.shape} for {len(missing)} strings; "
+            f"expected ({len(missing)}, {self._dim}) (model.text_dim)"
+          )
         self._cache.update(zip(missing, vectors, strict=True))
       if not texts:
         return np.zeros((0, self._dim), np.float32)

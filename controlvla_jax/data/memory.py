@@ -87,8 +87,9 @@ def load(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray]) -> Store:
   for spec in cfg.data.datasets:
     spec = config.DatasetSpec(**spec) if isinstance(spec, dict) else spec
     builder = rlds.open_builder(spec.name, spec.data_dir)
-    droid.check_schema(builder.info.features, builder.data_dir, cfg.data.image_key,
-                       cfg.model.num_objects)
+    droid.check_schema(
+      builder.info.features, builder.data_dir, cfg.data.image_key, cfg.model.num_objects
+    )
     files, _ = rlds.host_files(builder, spec.split, 0, 1)  # every process holds the whole set
     for ep in rlds.read_episodes(builder, files, fields):
       acc.add(ep)
@@ -101,9 +102,11 @@ def _check_mixture(cfg) -> None:
     raise UserError("data.datasets is empty", "name the few-shot dataset to hold in memory")
   weights = {float(s["weight"] if isinstance(s, dict) else s.weight) for s in specs}
   if len(weights) > 1:
-    raise UserError("data.in_memory reads a mixture as one set of windows, so it takes equal "
-                    f"weights only (got {sorted(weights)})",
-                    "give the datasets equal weights, or set data.in_memory=false")
+    raise UserError(
+      "data.in_memory reads a mixture as one set of windows, so it takes equal "
+      f"weights only (got {sorted(weights)})",
+      "give the datasets equal weights, or set data.in_memory=false",
+    )
 
 
 class _Accumulator:
@@ -118,27 +121,43 @@ class _Accumulator:
   def add(self, ep: dict) -> None:
     d, m = self.cfg.data, self.cfg.model
     ep = {**ep, "file_path": ep["file_path"].decode()}
-    ep, reason, idle = episodes.check(ep, success_only=d.success_only, filter_idle=d.filter_idle,
-                                      threshold=d.idle_threshold)
+    ep, reason, idle = episodes.check(
+      ep, success_only=d.success_only, filter_idle=d.filter_idle, threshold=d.idle_threshold
+    )
     self.counts["episodes"] += 1
     self.counts["idle_steps"] += idle
     if reason:
       self.counts[f"skipped_{reason}"] += 1
       return
     T = len(ep["pose"])
-    self.frames.append(np.stack([cv2.resize(frames.decode(j, self.size), (self.size, self.size),
-                                            interpolation=cv2.INTER_AREA) for j in ep["image"]]))
+    self.frames.append(
+      np.stack(
+        [
+          cv2.resize(
+            frames.decode(j, self.size), (self.size, self.size), interpolation=cv2.INTER_AREA
+          )
+          for j in ep["image"]
+        ]
+      )
+    )
     if "masks" in ep:
       packed = packing.pack_masks(ep["masks"])
       if self.mask_width not in (None, packed["width"]):
         raise ValueError(f"masks of {packed['width']} and {self.mask_width} pixels wide in one set")
       self.masks.append(packed["bits"])
       self.mask_width = packed["width"]
-    ids = {**{k: v for k, v in ep.items() if k != "masks"},
-           "image": self.num_frames + np.arange(T, dtype=np.int32)}
-    kw = dict(obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
-              action_space=d.action_space, action_target=d.action_target, proprio=d.proprio,
-              frame_stride=d.frame_stride)
+    ids = {
+      **{k: v for k, v in ep.items() if k != "masks"},
+      "image": self.num_frames + np.arange(T, dtype=np.int32),
+    }
+    kw = dict(
+      obs_horizon=m.obs_horizon,
+      action_horizon=m.action_horizon,
+      action_space=d.action_space,
+      action_target=d.action_target,
+      proprio=d.proprio,
+      frame_stride=d.frame_stride,
+    )
     w = windows.make_windows(ids, **kw)
     n = len(w["step"])
     rep = windows.make_windows(ids, **kw, repeat=np.ones(n, bool))
@@ -156,30 +175,41 @@ class _Accumulator:
 
   def finish(self, stats, texts: language.TextEmbeddings) -> Store:
     if not self.windows:
-      raise UserError(f"no usable episodes to hold in memory ({dict(self.counts)})",
-                      "check data.datasets, data.success_only and data.filter_idle")
+      raise UserError(
+        f"no usable episodes to hold in memory ({dict(self.counts)})",
+        "check data.datasets, data.success_only and data.filter_idle",
+      )
     w = {k: np.concatenate([x[k] for x in self.windows]) for k in self.windows[0]}
     distinct = sorted({t for ts in self.texts for t in ts})
     index = {t: i for i, t in enumerate(distinct)}
     options = np.zeros((len(self.texts), 3), np.int32)
     for e, ts in enumerate(self.texts):
-      options[e, :len(ts)] = [index[t] for t in ts[:3]]
+      options[e, : len(ts)] = [index[t] for t in ts[:3]]
     return Store(
-        frames=np.concatenate(self.frames), mask_bits=np.concatenate(self.masks) if self.masks else None,
-        mask_width=self.mask_width, frame_ids=w["image"].astype(np.int32),
-        repeat_ids=w["repeat_ids"].astype(np.int32),
-        proprio=stats.normalize_proprio(w["proprio"]),
-        repeat_proprio=stats.normalize_proprio(w["repeat_proprio"]),
-        actions=stats.normalize_actions(w["actions"]), action_is_pad=w["action_is_pad"],
-        repeatable=w["repeatable"], episode=w["episode"], step=w["step"],
-        file_paths=self.paths, texts=texts(distinct),
-        text_options=options, text_count=np.asarray([min(len(t), 3) for t in self.texts], np.int32),
-        counts=dict(self.counts))
+      frames=np.concatenate(self.frames),
+      mask_bits=np.concatenate(self.masks) if self.masks else None,
+      mask_width=self.mask_width,
+      frame_ids=w["image"].astype(np.int32),
+      repeat_ids=w["repeat_ids"].astype(np.int32),
+      proprio=stats.normalize_proprio(w["proprio"]),
+      repeat_proprio=stats.normalize_proprio(w["repeat_proprio"]),
+      actions=stats.normalize_actions(w["actions"]),
+      action_is_pad=w["action_is_pad"],
+      repeatable=w["repeatable"],
+      episode=w["episode"],
+      step=w["step"],
+      file_paths=self.paths,
+      texts=texts(distinct),
+      text_options=options,
+      text_count=np.asarray([min(len(t), 3) for t in self.texts], np.int32),
+      counts=dict(self.counts),
+    )
 
 
 def generator(seed: int, purpose: int, *index: int) -> np.random.Generator:
-  return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed) % 2**63, purpose,
-                                                                    *map(int, index)])))
+  return np.random.Generator(
+    np.random.PCG64(np.random.SeedSequence([int(seed) % 2**63, purpose, *map(int, index)]))
+  )
 
 
 class Feeder:
@@ -201,15 +231,18 @@ class Feeder:
     place = lambda x: None if x is None else jax.device_put(x, self.replicated)
     self.tables = (place(store.frames), place(store.mask_bits)) if self.on_device else None
     self._orders: dict[int, np.ndarray] = {}
-    self._assemble = jax.jit(functools.partial(_assemble, _augment_options(cfg), store.mask_width),
-                             out_shardings=mesh_lib.batch_sharding(mesh))
+    self._assemble = jax.jit(
+      functools.partial(_assemble, _augment_options(cfg), store.mask_width),
+      out_shardings=mesh_lib.batch_sharding(mesh),
+    )
 
   def order(self, epoch: int) -> np.ndarray:
     """The windows of one epoch, in its seeded order."""
     if epoch not in self._orders:
       self._orders = {e: o for e, o in self._orders.items() if e >= epoch - 1}
       self._orders[epoch] = generator(self.cfg.data.seed, ORDER, epoch).permutation(
-          self.store.num_windows)
+        self.store.num_windows
+      )
     return self._orders[epoch]
 
   def rows(self, step: int) -> dict[str, np.ndarray]:
@@ -223,11 +256,15 @@ class Feeder:
     repeat = (u[0] < self.cfg.data.repeat_frame_prob) & s.repeatable[win]
     ep = s.episode[win]
     text = s.text_options[ep, np.minimum((u[1] * s.text_count[ep]).astype(np.int32), 2)]
-    return {"window": win, "repeat": repeat,
-            "frame_ids": np.where(repeat[:, None], s.repeat_ids[win], s.frame_ids[win]),
-            "proprio": np.where(repeat[:, None, None], s.repeat_proprio[win], s.proprio[win]),
-            "actions": s.actions[win], "action_is_pad": s.action_is_pad[win],
-            "text_embedding": s.texts[text]}
+    return {
+      "window": win,
+      "repeat": repeat,
+      "frame_ids": np.where(repeat[:, None], s.repeat_ids[win], s.frame_ids[win]),
+      "proprio": np.where(repeat[:, None, None], s.repeat_proprio[win], s.proprio[win]),
+      "actions": s.actions[win],
+      "action_is_pad": s.action_is_pad[win],
+      "text_embedding": s.texts[text],
+    }
 
   def __call__(self, step: int) -> types.Batch:
     """The global batch of `step` (dispatched, not waited for)."""
@@ -238,8 +275,11 @@ class Feeder:
     else:  # the host gathers this batch's frames; they still augment on the device
       flat = ids.reshape(-1)
       frames_ = jax.device_put(self.store.frames[flat], self.replicated)
-      bits = None if self.store.mask_bits is None else \
-          jax.device_put(self.store.mask_bits[flat], self.replicated)
+      bits = (
+        None
+        if self.store.mask_bits is None
+        else jax.device_put(self.store.mask_bits[flat], self.replicated)
+      )
       ids = np.arange(ids.size, dtype=np.int32).reshape(ids.shape)
     small = {k: r[k] for k in ("proprio", "actions", "action_is_pad", "text_embedding")}
     small, ids = jax.device_put((small, ids), self.replicated)
@@ -275,13 +315,18 @@ def _assemble(opts: _AugmentOptions, mask_width, frames_FxSxSx3, bits, ids_BxT, 
     from controlvla_jax.models import keys
 
     rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(opts.seed), AUGMENT), step)
-    p = augment_jax.sample_params(keys.per_sample(rng, b), opts.crop_scale, opts.rotation_deg,
-                                  opts.color_jitter)
+    p = augment_jax.sample_params(
+      keys.per_sample(rng, b), opts.crop_scale, opts.rotation_deg, opts.color_jitter
+    )
   else:
     p = augment_jax.eval_params(b, opts.crop_scale)
   image, masks = augment_jax.transform(images, mask_bits, mask_width, p)
-  obs = types.Observation(image=image, proprio=small["proprio"],
-                          text_embedding=small["text_embedding"], object_masks=masks)
+  obs = types.Observation(
+    image=image,
+    proprio=small["proprio"],
+    text_embedding=small["text_embedding"],
+    object_masks=masks,
+  )
   return types.Batch(obs, small["actions"], small["action_is_pad"])
 
 
@@ -293,8 +338,12 @@ def batches(cfg, stats, embed_fn) -> Callable[[int], Iterator[types.Batch]]:
     store = load(cfg, stats, embed_fn)
     feeder = Feeder(cfg, store, mesh_lib.make_mesh(cfg.train.fsdp))
     if jax.process_index() == 0:
-      print(f"in memory: {store.counts.get('used', 0)} episodes ({dict(store.counts)}), "
-            f"{store.num_windows} windows, {store.frame_bytes / 2**20:.0f} MB of frames on the "
-            f"{'accelerator' if feeder.on_device else 'host'}", flush=True)
+      print(
+        f"in memory: {store.counts.get('used', 0)} episodes ({dict(store.counts)}), "
+        f"{store.num_windows} windows, {store.frame_bytes / 2**20:.0f} MB of frames on the "
+        f"{'accelerator' if feeder.on_device else 'host'}",
+        flush=True,
+      )
     return feeder.batches(start)
+
   return make

@@ -53,7 +53,9 @@ class Stats:
     keys = ("mean", "std", "q01", "q99") + (("min", "max") if "min" in d else ())
     arrays = {k: np.asarray(d[k], np.float64) for k in keys}
     if len({a.shape for a in arrays.values()}) != 1:
-      raise ValueError(f"inconsistent statistic shapes: { {k: a.shape for k, a in arrays.items()} }")
+      raise ValueError(
+        f"inconsistent statistic shapes: { {k: a.shape for k, a in arrays.items()} }"
+      )
     return cls(**arrays, count=int(d.get("count", 0)))
 
   def bounds(self, scheme: str) -> tuple[np.ndarray, np.ndarray]:
@@ -61,8 +63,10 @@ class Stats:
     if scheme == "quantile":
       return self.q01, self.q99
     if self.min is None:
-      raise ValueError("these statistics have no min/max (written by an older version): "
-                       "recompute them with `controlvla stats`, or use the quantile scheme")
+      raise ValueError(
+        "these statistics have no min/max (written by an older version): "
+        "recompute them with `controlvla stats`, or use the quantile scheme"
+      )
     return self.min, self.max
 
 
@@ -96,7 +100,7 @@ class NormStats:
     absolute proprio, 3..14 of the 16-D relative proprio (two rotations, data/actions.PROPRIO)."""
     keep = np.zeros(d, bool)
     if self.action_space == "relative_10d" and self.scheme == "minmax":
-      keep[3:15 if d == 16 else 9] = True
+      keep[3 : 15 if d == 16 else 9] = True
     return keep
 
   def normalize_actions(self, a: np.ndarray) -> np.ndarray:
@@ -116,9 +120,12 @@ class NormStats:
     return ((np.asarray(p, np.float64) - mid) / half).astype(np.float32)
 
   def to_json(self) -> dict:
-    return {"action_space": self.action_space, "scheme": self.scheme,
-            "actions": self.actions.to_json(),
-            "proprio": self.proprio.to_json()}
+    return {
+      "action_space": self.action_space,
+      "scheme": self.scheme,
+      "actions": self.actions.to_json(),
+      "proprio": self.proprio.to_json(),
+    }
 
   @classmethod
   def from_json(cls, d: dict) -> NormStats:
@@ -126,8 +133,12 @@ class NormStats:
     if missing:
       raise ValueError(f"norm statistics lack {sorted(missing)}")
     # Files written before schemes existed hold quantile-normalized policies.
-    return cls(Stats.from_json(d["actions"]), Stats.from_json(d["proprio"]),
-               d.get("action_space", "relative_10d"), d.get("scheme", "quantile"))
+    return cls(
+      Stats.from_json(d["actions"]),
+      Stats.from_json(d["proprio"]),
+      d.get("action_space", "relative_10d"),
+      d.get("scheme", "quantile"),
+    )
 
   def save(self, path: str | pathlib.Path) -> None:
     path = pathlib.Path(path)

@@ -13,8 +13,9 @@ import concurrent.futures as cf
 from collections.abc import Callable, Iterable, Iterator
 
 
-def parallel_map(fn: Callable, items: Iterable, *, workers: int, depth: int,
-                 ordered: bool = True) -> Iterator[tuple]:
+def parallel_map(
+  fn: Callable, items: Iterable, *, workers: int, depth: int, ordered: bool = True
+) -> Iterator[tuple]:
   """(item, fn(item)) for every item; an exception in `fn` is raised here."""
   items = iter(items)
   with cf.ThreadPoolExecutor(max(workers, 1), thread_name_prefix="frames") as pool:

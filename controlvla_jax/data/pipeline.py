@@ -25,10 +25,17 @@ from controlvla_jax.data.batches import PREFETCH, Batches
 from controlvla_jax.data.host import Host, as_spec
 
 
-def make_dataset(cfg, stats, embed_fn: Callable[[Sequence[str]], np.ndarray], *,
-                 train: bool = True, process_index: int | None = None,
-                 process_count: int | None = None, position: dict | None = None,
-                 prefetch: int = PREFETCH) -> Batches:
+def make_dataset(
+  cfg,
+  stats,
+  embed_fn: Callable[[Sequence[str]], np.ndarray],
+  *,
+  train: bool = True,
+  process_index: int | None = None,
+  process_count: int | None = None,
+  position: dict | None = None,
+  prefetch: int = PREFETCH,
+) -> Batches:
   """Per-host batches of `cfg.data.batch_size // process_count` windows (see types.Batch).
 
   Args:
@@ -60,20 +67,25 @@ def check_config(cfg, stats=None) -> None:
   d = actions.dims(space)
   keys = actions.proprio_keys(cfg.data.proprio, space)
   if (m.action_dim, m.proprio_dim) != (d, sum(keys)):
-    raise ValueError(f"data.action_space={space!r} and data.proprio={cfg.data.proprio!r} give "
-                     f"action_dim={d}, proprio_dim={sum(keys)}, but the model has "
-                     f"action_dim={m.action_dim}, proprio_dim={m.proprio_dim}")
+    raise ValueError(
+      f"data.action_space={space!r} and data.proprio={cfg.data.proprio!r} give "
+      f"action_dim={d}, proprio_dim={sum(keys)}, but the model has "
+      f"action_dim={m.action_dim}, proprio_dim={m.proprio_dim}"
+    )
   if cfg.data.proprio == "relative" and m.proprio_keys != keys:
-    raise ValueError(f"data.proprio='relative' is {len(keys)} keys {keys}: set "
-                     f"model.proprio_keys={keys}")
+    raise ValueError(
+      f"data.proprio='relative' is {len(keys)} keys {keys}: set model.proprio_keys={keys}"
+    )
   if not cfg.data.datasets:
     raise ValueError("data.datasets is empty: name at least one DatasetSpec(name, data_dir)")
   if stats is not None:
     shapes = (stats.actions.mean.shape, stats.proprio.mean.shape)
     if stats.action_space != space or shapes != ((d,), (sum(keys),)):
-      raise ValueError(f"norm statistics are for {stats.action_space!r} with shapes {shapes}; "
-                       f"the config needs {space!r} with ({d},), ({sum(keys)},): recompute them with "
-                       "`controlvla stats`")
+      raise ValueError(
+        f"norm statistics are for {stats.action_space!r} with shapes {shapes}; "
+        f"the config needs {space!r} with ({d},), ({sum(keys)},): recompute them with "
+        "`controlvla stats`"
+      )
 
 
 def window_stream(cfg, *, train: bool, process_index: int = 0, process_count: int = 1):
@@ -97,5 +109,12 @@ def _process(index, count) -> tuple[int, int]:
   return index, count
 
 
-__all__ = ["PREFETCH", "Batches", "Host", "as_spec", "check_config", "make_dataset",
-           "window_stream"]
+__all__ = [
+  "PREFETCH",
+  "Batches",
+  "Host",
+  "as_spec",
+  "check_config",
+  "make_dataset",
+  "window_stream",
+]

@@ -30,8 +30,13 @@ def source_ids(specs) -> list[str]:
 
 def start(ids: list[str], process_index: int, process_count: int) -> dict:
   """The position of a fresh stream."""
-  return {"format": FORMAT, "process_index": process_index, "process_count": process_count,
-          "index": 0, "sources": {i: dict(ORIGIN) for i in ids}}
+  return {
+    "format": FORMAT,
+    "process_index": process_index,
+    "process_count": process_count,
+    "index": 0,
+    "sources": {i: dict(ORIGIN) for i in ids},
+  }
 
 
 def advance(position: dict, ids: list[str], window: dict) -> None:
@@ -53,16 +58,23 @@ def resume(saved: dict, ids: list[str], process_index: int, process_count: int) 
     shard of the files, which the process count decides).
   """
   if saved.get("format") != FORMAT:
-    raise UserError(f"the checkpoint's data position has format {saved.get('format')!r}, this "
-                    f"version reads {FORMAT}", "resume with the version that wrote the run")
+    raise UserError(
+      f"the checkpoint's data position has format {saved.get('format')!r}, this "
+      f"version reads {FORMAT}",
+      "resume with the version that wrote the run",
+    )
   if saved["process_count"] != process_count:
     raise UserError(
-        f"the checkpoint's data positions are for {saved['process_count']} processes, this run "
-        f"has {process_count}: each process reads its own shard of the files, so the positions "
-        "do not carry over", f"resume with {saved['process_count']} processes, or start a new "
-        "--workdir (fine-tune or initialize from this run's weights)")
+      f"the checkpoint's data positions are for {saved['process_count']} processes, this run "
+      f"has {process_count}: each process reads its own shard of the files, so the positions "
+      "do not carry over",
+      f"resume with {saved['process_count']} processes, or start a new "
+      "--workdir (fine-tune or initialize from this run's weights)",
+    )
   if saved["process_index"] != process_index:
-    raise ValueError(f"process {process_index} was given process {saved['process_index']}'s position")
+    raise ValueError(
+      f"process {process_index} was given process {saved['process_index']}'s position"
+    )
   out = start(ids, process_index, process_count)
   out["index"] = int(saved["index"])
   for i in ids:

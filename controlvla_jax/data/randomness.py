@@ -24,18 +24,21 @@ MIX_BLOCK = 4096
 
 def generator(seed: int, purpose: int, *index: int) -> np.random.Generator:
   """A fresh generator for one (seed, purpose, index); the same arguments give the same draws."""
-  return np.random.Generator(np.random.PCG64(np.random.SeedSequence(
-      [int(seed) % 2**63, purpose, *(int(i) for i in index)])))
+  return np.random.Generator(
+    np.random.PCG64(np.random.SeedSequence([int(seed) % 2**63, purpose, *(int(i) for i in index)]))
+  )
 
 
-def mixture_sources(seed: int, host: int, weights: np.ndarray, start: int, count: int) -> np.ndarray:
+def mixture_sources(
+  seed: int, host: int, weights: np.ndarray, start: int, count: int
+) -> np.ndarray:
   """int [count]: the dataset of host elements start .. start + count - 1, drawn by `weights`."""
   p = np.asarray(weights, np.float64) / np.sum(weights)
   out, i = [], start
   while i < start + count:
     block, lo = divmod(i, MIX_BLOCK)
     draws = generator(seed, MIX, host, block).choice(len(p), size=MIX_BLOCK, p=p)
-    take = draws[lo:lo + start + count - i]
+    take = draws[lo : lo + start + count - i]
     out.append(take)
     i += len(take)
   return np.concatenate(out) if out else np.zeros(0, np.int64)

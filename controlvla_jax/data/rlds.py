@@ -39,7 +39,9 @@ def import_tf():
     tf.config.set_visible_devices([], "GPU")
   except RuntimeError as e:  # TF was initialized earlier; then it must not have kept a GPU either
     if tf.config.get_visible_devices("GPU"):
-      raise RuntimeError("TensorFlow was initialized with a visible GPU before the input pipeline") from e
+      raise RuntimeError(
+        "TensorFlow was initialized with a visible GPU before the input pipeline"
+      ) from e
   return tf
 
 
@@ -61,13 +63,23 @@ def open_builder(name: str, data_dir: str):
   gfile = tf.io.gfile
   root = join(data_dir, name)
   found = [v.rstrip("/") for v in gfile.listdir(root)] if gfile.isdir(root) else []
-  found = [v for v in found if tfds.core.Version.is_valid(v)
-           and gfile.exists(join(root, v, "dataset_info.json")) and (not version or v == version)]
+  found = [
+    v
+    for v in found
+    if tfds.core.Version.is_valid(v)
+    and gfile.exists(join(root, v, "dataset_info.json"))
+    and (not version or v == version)
+  ]
   if not found:
-    there = (f"it holds {sorted(p.rstrip('/') for p in gfile.listdir(data_dir))}"
-             if gfile.isdir(data_dir) else "that directory does not exist")
-    raise FileNotFoundError(f"no TFDS dataset {name!r} (version {version or 'any'}) in {data_dir}: "
-                            f"expected {root}/<version>/dataset_info.json; {there}")
+    there = (
+      f"it holds {sorted(p.rstrip('/') for p in gfile.listdir(data_dir))}"
+      if gfile.isdir(data_dir)
+      else "that directory does not exist"
+    )
+    raise FileNotFoundError(
+      f"no TFDS dataset {name!r} (version {version or 'any'}) in {data_dir}: "
+      f"expected {root}/<version>/dataset_info.json; {there}"
+    )
   return tfds.builder_from_directory(join(root, max(found, key=tfds.core.Version)))
 
 
@@ -81,8 +93,10 @@ def host_files(builder, split: str, process_index: int, process_count: int) -> t
   except (KeyError, ValueError) as e:
     raise ValueError(f"split {split!r} of {builder.data_dir}: {e} (splits: {list(splits)})") from e
   if not sub.num_examples:
-    raise ValueError(f"process {process_index} of {process_count} gets no episodes of {split!r} "
-                     f"in {builder.data_dir} ({splits[split].num_examples} in all)")
+    raise ValueError(
+      f"process {process_index} of {process_count} gets no episodes of {split!r} "
+      f"in {builder.data_dir} ({splits[split].num_examples} in all)"
+    )
   return list(sub.file_instructions), int(sub.num_examples)
 
 
@@ -113,8 +127,16 @@ class Entry(NamedTuple):
   first_record: int = 0
 
 
-def episode_dataset(builder, entries: list[Entry], fields: Fields, *, deterministic: bool = True,
-                    parse=None, files_at_once: int = 1, readers: int = 1):
+def episode_dataset(
+  builder,
+  entries: list[Entry],
+  fields: Fields,
+  *,
+  deterministic: bool = True,
+  parse=None,
+  files_at_once: int = 1,
+  readers: int = 1,
+):
   """tf.data of (epoch, slot, record, episode) over the `entries`, in their order.
 
   Unreadable records (corrupt or truncated tfrecords, undecodable protos) are dropped; a corrupt
@@ -125,9 +147,14 @@ def episode_dataset(builder, entries: list[Entry], fields: Fields, *, determinis
   """
   tf = import_tf()
   take = lambda f: f.take if f.take >= 0 else f.examples_in_shard - f.skip
-  columns = ([e.epoch for e in entries], [e.slot for e in entries],
-             [e.file.filename for e in entries], [e.file.skip for e in entries],
-             [take(e.file) for e in entries], [e.first_record for e in entries])
+  columns = (
+    [e.epoch for e in entries],
+    [e.slot for e in entries],
+    [e.file.filename for e in entries],
+    [e.file.skip for e in entries],
+    [take(e.file) for e in entries],
+    [e.first_record for e in entries],
+  )
 
   def read(epoch, slot, name, skip, count, first):
     records = tf.data.TFRecordDataset(name, buffer_size=READ_BUFFER).skip(skip).take(count)
@@ -135,13 +162,22 @@ def episode_dataset(builder, entries: list[Entry], fields: Fields, *, determinis
     numbers = tf.data.Dataset.range(first, tf.int64.max)
     return tf.data.Dataset.zip((numbers, records)).map(lambda r, x: (epoch, slot, r, x))
 
-  ds = tf.data.Dataset.from_tensor_slices(tuple(tf.constant(c, tf.string if i == 2 else tf.int64)
-                                                for i, c in enumerate(columns)))
+  ds = tf.data.Dataset.from_tensor_slices(
+    tuple(tf.constant(c, tf.string if i == 2 else tf.int64) for i, c in enumerate(columns))
+  )
   parse = parse or parser(builder, fields)
-  ds = ds.flat_map(read) if files_at_once == 1 else ds.interleave(
-      read, cycle_length=files_at_once, num_parallel_calls=readers, deterministic=True)
-  ds = ds.map(lambda e, k, r, x: (e, k, r, parse(x)), deterministic=deterministic,
-                             num_parallel_calls=tf.data.AUTOTUNE)
+  ds = (
+    ds.flat_map(read)
+    if files_at_once == 1
+    else ds.interleave(
+      read, cycle_length=files_at_once, num_parallel_calls=readers, deterministic=True
+    )
+  )
+  ds = ds.map(
+    lambda e, k, r, x: (e, k, r, parse(x)),
+    deterministic=deterministic,
+    num_parallel_calls=tf.data.AUTOTUNE,
+  )
   return ds.ignore_errors().prefetch(2)
 
 
@@ -151,7 +187,9 @@ def parser(builder, fields: Fields):
   import tensorflow_datasets as tfds
 
   subset = _subset(builder.info.features, fields)
-  mask_feature = subset["steps"].feature["observation"]["object_masks"] if fields.num_objects else None
+  mask_feature = (
+    subset["steps"].feature["observation"]["object_masks"] if fields.num_objects else None
+  )
   decoders = {"steps": tfds.decode.SkipDecoding()}  # stacked [T, ...] tensors, images as bytes
 
   def parse(serialized):
@@ -159,11 +197,16 @@ def parser(builder, fields: Fields):
     steps, obs = ep["steps"], ep["steps"]["observation"]
     first = lambda k: tf.concat([steps[k][:1], [""]], 0)[0] if k in steps else tf.constant("")
     pose = obs["cartesian_position"]
-    out = {"pose": pose, "gripper": obs["gripper_position"], "action": steps["action"],
-           "target": steps["action_dict"]["cartesian_position"] if "action_dict" in steps else
-           tf.zeros_like(pose),
-           "instructions": tf.stack([first(k) for k in droid.INSTRUCTION_KEYS]),
-           "file_path": ep.get("episode_metadata", {}).get("file_path", tf.constant(""))}
+    out = {
+      "pose": pose,
+      "gripper": obs["gripper_position"],
+      "action": steps["action"],
+      "target": steps["action_dict"]["cartesian_position"]
+      if "action_dict" in steps
+      else tf.zeros_like(pose),
+      "instructions": tf.stack([first(k) for k in droid.INSTRUCTION_KEYS]),
+      "file_path": ep.get("episode_metadata", {}).get("file_path", tf.constant("")),
+    }
     if fields.camera:
       out["image"] = obs[fields.camera]
     if fields.num_objects:
@@ -172,6 +215,7 @@ def parser(builder, fields: Fields):
         masks = mask_feature.decode_batch_example(masks)
       out["masks"] = tf.cast(tf.not_equal(masks, 0), tf.uint8)  # any dtype, any "on" value -> 1
     return out
+
   return tf.function(parse, input_signature=[tf.TensorSpec([], tf.string)])
 
 
@@ -182,11 +226,15 @@ def _subset(features, fields: Fields):
   steps = features["steps"].feature
   obs_keys = ["cartesian_position", "gripper_position"] + ([fields.camera] if fields.camera else [])
   obs_keys += ["object_masks"] if fields.num_objects else []
-  sub = {"observation": tfds.features.FeaturesDict({k: steps["observation"][k] for k in obs_keys}),
-         "action": steps["action"], **{k: steps[k] for k in droid.INSTRUCTION_KEYS if k in steps}}
+  sub = {
+    "observation": tfds.features.FeaturesDict({k: steps["observation"][k] for k in obs_keys}),
+    "action": steps["action"],
+    **{k: steps[k] for k in droid.INSTRUCTION_KEYS if k in steps},
+  }
   if "action_dict" in steps and "cartesian_position" in steps["action_dict"]:
     sub["action_dict"] = tfds.features.FeaturesDict(
-        {"cartesian_position": steps["action_dict"]["cartesian_position"]})
+      {"cartesian_position": steps["action_dict"]["cartesian_position"]}
+    )
   out = {"steps": tfds.features.Dataset(sub)}
   meta = features["episode_metadata"] if "episode_metadata" in features else {}
   if "file_path" in meta:
@@ -216,8 +264,18 @@ class EpisodeReader:
     repeat: pass after pass forever (training); else one pass.
   """
 
-  def __init__(self, builder, files: list, fields: Fields, counts: summary.Summary, *,
-               key: tuple[int, int, int], shuffle: bool, repeat: bool, deterministic: bool = True):
+  def __init__(
+    self,
+    builder,
+    files: list,
+    fields: Fields,
+    counts: summary.Summary,
+    *,
+    key: tuple[int, int, int],
+    shuffle: bool,
+    repeat: bool,
+    deterministic: bool = True,
+  ):
     self.builder, self.files, self.fields, self.counts = builder, files, fields, counts
     self.key, self.shuffle, self.repeat, self.deterministic = key, shuffle, repeat, deterministic
     self.epochs_per_read = max(1, -(-512 // len(files))) if repeat else 1
@@ -228,14 +286,21 @@ class EpisodeReader:
     if not self.shuffle:
       return np.arange(len(self.files))
     seed, host, source = self.key
-    return randomness.generator(seed, randomness.SHARDS, host, source, epoch).permutation(len(self.files))
+    return randomness.generator(seed, randomness.SHARDS, host, source, epoch).permutation(
+      len(self.files)
+    )
 
   def episodes(self, start: Location = START) -> Iterator[tuple[Location, dict]]:
     first, open_epoch = start, start.epoch
     while True:
       epochs = range(first.epoch, first.epoch + self.epochs_per_read)
-      ds = episode_dataset(self.builder, self._entries(epochs, first), self.fields,
-                           deterministic=self.deterministic, parse=self.parse)
+      ds = episode_dataset(
+        self.builder,
+        self._entries(epochs, first),
+        self.fields,
+        deterministic=self.deterministic,
+        parse=self.parse,
+      )
       for e, k, r, ep in ds.as_numpy_iterator():
         for closed in range(open_epoch, int(e)):
           self._close(closed, start)
@@ -252,8 +317,10 @@ class EpisodeReader:
     for epoch in epochs:
       order = self.order(epoch)
       begin = first.slot if epoch == first.epoch else 0
-      out += [Entry(epoch, k, self.files[order[k]], first.record if (epoch, k) == first[:2] else 0)
-              for k in range(begin, len(order))]
+      out += [
+        Entry(epoch, k, self.files[order[k]], first.record if (epoch, k) == first[:2] else 0)
+        for k in range(begin, len(order))
+      ]
     return out
 
   def _close(self, epoch: int, start: Location) -> None:

@@ -31,8 +31,10 @@ def global_batch(batch: types.Batch, mesh: Mesh, spec: PartitionSpec = BATCH_SPE
     if isinstance(x, jax.Array) and x.sharding.is_equivalent_to(sharding, x.ndim):  # global already
       return x
     if x.shape[0] % local:
-      raise ValueError(f"a local batch of {x.shape[0]} does not split over this process' "
-                       f"{local} devices of the mesh")
+      raise ValueError(
+        f"a local batch of {x.shape[0]} does not split over this process' "
+        f"{local} devices of the mesh"
+      )
     return jax.make_array_from_process_local_data(sharding, x)
 
   return jax.tree.map(to_global, batch)

@@ -41,8 +41,9 @@ class EpisodeStage:
   def __call__(self, loc: rlds.Location, ep: dict) -> dict:
     d, m = self.cfg.data, self.cfg.model
     ep = {**ep, "file_path": ep["file_path"].decode()}
-    ep, reason, idle = episodes.check(ep, success_only=d.success_only, filter_idle=d.filter_idle,
-                                      threshold=d.idle_threshold)
+    ep, reason, idle = episodes.check(
+      ep, success_only=d.success_only, filter_idle=d.filter_idle, threshold=d.idle_threshold
+    )
     if reason:
       ep = {k: v if k in ("file_path", "instructions") else v[:0] for k, v in ep.items()}
     seed, host, source = self.key
@@ -55,9 +56,16 @@ class EpisodeStage:
     if "masks" in ep:
       packed = packing.pack_masks(ep["masks"])
       ep["masks"], width = packed["bits"], packed["width"]
-    w = windows.make_windows(ep, obs_horizon=m.obs_horizon, action_horizon=m.action_horizon,
-                             action_space=d.action_space, action_target=d.action_target,
-                             proprio=d.proprio, frame_stride=d.frame_stride, repeat=repeat)
+    w = windows.make_windows(
+      ep,
+      obs_horizon=m.obs_horizon,
+      action_horizon=m.action_horizon,
+      action_space=d.action_space,
+      action_target=d.action_target,
+      proprio=d.proprio,
+      frame_stride=d.frame_stride,
+      repeat=repeat,
+    )
     n = len(w["step"])
     self.counts.episode(reason, n, idle)
     w["instruction"] = language.pick_instructions(ep["instructions"], n, rng)
@@ -67,8 +75,14 @@ class EpisodeStage:
     return w
 
 
-def pooled(stream: Iterator[tuple[rlds.Location, dict]], *, source: int, pool_windows: int,
-           key: tuple[int, int, int] | None, skip: int = 0) -> Iterator[dict]:
+def pooled(
+  stream: Iterator[tuple[rlds.Location, dict]],
+  *,
+  source: int,
+  pool_windows: int,
+  key: tuple[int, int, int] | None,
+  skip: int = 0,
+) -> Iterator[dict]:
   """One window at a time from pools of whole episodes (EpisodeStage outputs, in stream order).
 
   A pool takes episodes until it holds `pool_windows` windows or its epoch ends, then hands its
@@ -79,7 +93,9 @@ def pooled(stream: Iterator[tuple[rlds.Location, dict]], *, source: int, pool_wi
   ahead = next(stream, None)
   while ahead is not None:
     start, members, n = ahead[0], [], 0
-    while ahead is not None and (not members or (n < pool_windows and ahead[0].epoch == start.epoch)):
+    while ahead is not None and (
+      not members or (n < pool_windows and ahead[0].epoch == start.epoch)
+    ):
       members.append(ahead[1])
       n += len(ahead[1]["step"])
       ahead = next(stream, None)
@@ -88,12 +104,21 @@ def pooled(stream: Iterator[tuple[rlds.Location, dict]], *, source: int, pool_wi
       skip = 0
       continue
     pool = {k: np.concatenate([w[k] for w in members]) for k in members[0]}
-    order = np.arange(n) if key is None else \
-        randomness.generator(key[0], randomness.POOL, key[1], key[2], *start).permutation(n)
+    order = (
+      np.arange(n)
+      if key is None
+      else randomness.generator(key[0], randomness.POOL, key[1], key[2], *start).permutation(n)
+    )
     for offset in range(skip, n):
       window = {k: v[order[offset]] for k, v in pool.items()}
-      yield {**window, "source": source, "pool": start, "offset": offset, "pool_size": n,
-             "next": after}
+      yield {
+        **window,
+        "source": source,
+        "pool": start,
+        "offset": offset,
+        "pool_size": n,
+        "next": after,
+      }
     skip = 0
 
 

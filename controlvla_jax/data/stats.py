@@ -52,8 +52,10 @@ class Accumulator:
     if room > 0:
       self._chunks.append(x[:room])
       self._kept += len(x[:room])
-    if len(x) > room:  # algorithm R: overall row i (0-based) takes a random slot with prob cap/(i+1)
-      rows = x[max(room, 0):]
+    if (
+      len(x) > room
+    ):  # algorithm R: overall row i (0-based) takes a random slot with prob cap/(i+1)
+      rows = x[max(room, 0) :]
       first = self.count - len(x) + max(room, 0)
       slots = self.rng.integers(0, first + np.arange(1, len(rows) + 1))
       keep = slots < self.cap
@@ -86,12 +88,26 @@ class Accumulator:
     if not self.count:
       raise ValueError("cannot compute statistics of zero samples")
     q01, q99 = np.percentile(self.sample, [1.0, 99.0], axis=0)
-    return normalize.Stats(self.mean.copy(), np.sqrt(self.m2 / self.count), q01, q99, self.count,
-                           self.low.copy(), self.high.copy())
+    return normalize.Stats(
+      self.mean.copy(),
+      np.sqrt(self.m2 / self.count),
+      q01,
+      q99,
+      self.count,
+      self.low.copy(),
+      self.high.copy(),
+    )
 
 
-def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: int = 1,
-                  progress: bool = True, workers: int | None = None) -> normalize.NormStats:
+def compute_stats(
+  cfg,
+  embed_fn=None,
+  *,
+  process_index: int = 0,
+  process_count: int = 1,
+  progress: bool = True,
+  workers: int | None = None,
+) -> normalize.NormStats:
   """NormStats of cfg.data's mixture (every dataset read once, in full).
 
   For a quick estimate on part of a dataset, slice its split (DatasetSpec.split="train[:1000]").
@@ -105,24 +121,31 @@ def compute_stats(cfg, embed_fn=None, *, process_index: int = 0, process_count: 
   """
   del embed_fn
   pipeline.check_config(cfg)
-  datasets = [_open(cfg, spec, process_index, process_count)
-              for spec in map(host.as_spec, cfg.data.datasets)]
+  datasets = [
+    _open(cfg, spec, process_index, process_count) for spec in map(host.as_spec, cfg.data.datasets)
+  ]
   dims = (cfg.model.action_dim, cfg.model.proprio_dim)
   total = [Accumulator(d, seed=cfg.data.seed + i) for i, d in enumerate(dims)]
   workers = workers or cfg.data.workers or os.cpu_count() or 1
-  with tqdm(total=sum(counts.expected for *_, counts in datasets), unit="episode",
-            disable=not progress, desc="norm stats") as bar:
+  with tqdm(
+    total=sum(counts.expected for *_, counts in datasets),
+    unit="episode",
+    disable=not progress,
+    desc="norm stats",
+  ) as bar:
     for builder, files, counts in datasets:
       stage = stages.EpisodeStage(cfg, counts, (cfg.data.seed, 0, 0), train=False)
       parse = rlds.parser(builder, LOW_DIM)
       for start in range(0, len(files), WAVE):
-        for part in _wave(builder, parse, stage, files[start:start + WAVE], start, workers, dims,
-                          bar):
+        for part in _wave(
+          builder, parse, stage, files[start : start + WAVE], start, workers, dims, bar
+        ):
           for acc, more in zip(total, part, strict=True):
             acc.merge(more)
       counts.end_pass(0)
-  return normalize.NormStats(total[0].stats(), total[1].stats(), cfg.data.action_space,
-                             cfg.data.normalization)
+  return normalize.NormStats(
+    total[0].stats(), total[1].stats(), cfg.data.action_space, cfg.data.normalization
+  )
 
 
 def _open(cfg, spec, process_index: int, process_count: int):
@@ -137,11 +160,14 @@ def _wave(builder, parse, stage, wave: list, start: int, workers: int, dims, bar
   """[(action, proprio) Accumulators] of the files of a wave (the first one is file `start`),
   opened at once and read by `workers` threads, in file order: each file's rows in record
   order, seeded by its name, so neither the waves nor the thread schedule change the result."""
-  parts = {k: [Accumulator(d, seed=_seed(f.filename) + i) for i, d in enumerate(dims)]
-           for k, f in enumerate(wave, start)}
+  parts = {
+    k: [Accumulator(d, seed=_seed(f.filename) + i) for i, d in enumerate(dims)]
+    for k, f in enumerate(wave, start)
+  }
   entries = [rlds.Entry(0, k, f) for k, f in enumerate(wave, start)]
-  records = rlds.episode_dataset(builder, entries, LOW_DIM, parse=parse, files_at_once=len(wave),
-                                 readers=workers)
+  records = rlds.episode_dataset(
+    builder, entries, LOW_DIM, parse=parse, files_at_once=len(wave), readers=workers
+  )
   for _, k, _, ep in records.as_numpy_iterator():
     w = stage(rlds.Location(0, 0, 0), ep)
     acts, prop = parts[int(k)]
@@ -156,7 +182,7 @@ def _seed(name: str) -> int:
 
 
 def degenerate_dims(stats: normalize.NormStats, eps: float = DEGENERATE) -> list[str]:
-  """"actions[5]: min = max = 0.0"-style lines for every dimension with (almost) no range."""
+  """ "actions[5]: min = max = 0.0"-style lines for every dimension with (almost) no range."""
   out = []
   for name, s in (("actions", stats.actions), ("proprio", stats.proprio)):
     lo, hi = s.bounds("minmax") if s.min is not None else (s.q01, s.q99)

@@ -66,11 +66,14 @@ class Summary:
       self.totals.update({k: v for k, v in c.items() if k != "windows_bad_frames"})
       detail = ", ".join(f"{k} {v}" for k, v in skipped.items())
       of = f"{c['episodes_read']} read since the resume" if partial else str(self.expected)
-      line = (f"data {self.name}{self.process} pass {self.epoch}: "
-              f"{c['episodes_used']}/{of} episodes used, {c['windows']} windows; "
-              f"skipped {sum(skipped.values())} episodes" + (f" ({detail})" if skipped else "")
-              + (f"; {c['idle_steps']} idle steps trimmed" if c["idle_steps"] else "")
-              + f"; {c['windows_bad_frames']} windows with undecodable frames")
+      line = (
+        f"data {self.name}{self.process} pass {self.epoch}: "
+        f"{c['episodes_used']}/{of} episodes used, {c['windows']} windows; "
+        f"skipped {sum(skipped.values())} episodes"
+        + (f" ({detail})" if skipped else "")
+        + (f"; {c['idle_steps']} idle steps trimmed" if c["idle_steps"] else "")
+        + f"; {c['windows_bad_frames']} windows with undecodable frames"
+      )
       bad = bool(skipped or c["windows_bad_frames"])
       first = len(self.lines) == 0
       repeat = not first and (skipped, c["windows_bad_frames"]) == self._first

@@ -50,9 +50,17 @@ def indices(T: int, obs_horizon: int, action_horizon: int, offset: int, stride: 
   return t, obs_idx, np.minimum(j, last), j > last
 
 
-def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_space: str,
-                 action_target: str = "commanded", proprio: str = "absolute",
-                 frame_stride: int = 1, repeat: np.ndarray | None = None) -> dict:
+def make_windows(
+  ep: dict,
+  *,
+  obs_horizon: int,
+  action_horizon: int,
+  action_space: str,
+  action_target: str = "commanded",
+  proprio: str = "absolute",
+  frame_stride: int = 1,
+  repeat: np.ndarray | None = None,
+) -> dict:
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
   Args:
@@ -75,16 +83,24 @@ def make_windows(ep: dict, *, obs_horizon: int, action_horizon: int, action_spac
     obs_idx = np.where(np.asarray(repeat)[:, None], t[:, None], obs_idx)
   absolute = actions.proprio(ep["pose"], ep["gripper"], action_space)
   start = absolute[0] if T else None
-  frames = actions.model_proprio(absolute[obs_idx], start, proprio) if T else \
-      np.zeros((0, obs_horizon, sum(actions.proprio_keys(proprio, action_space))))
+  frames = (
+    actions.model_proprio(absolute[obs_idx], start, proprio)
+    if T
+    else np.zeros((0, obs_horizon, sum(actions.proprio_keys(proprio, action_space))))
+  )
   if actions.dims(action_space) == 7:
     chunk = ep["action"][act_idx]
   else:
     goal = target_poses(ep, action_target)
-    chunk = actions.relative_10d(ep["pose"][t][:, None], goal[act_idx + offset],
-                                 ep["action"][act_idx, 6:7])
-  out = {"proprio": frames.astype(np.float32), "actions": chunk.astype(np.float32),
-         "action_is_pad": pad, "step": t.astype(np.int32)}
+    chunk = actions.relative_10d(
+      ep["pose"][t][:, None], goal[act_idx + offset], ep["action"][act_idx, 6:7]
+    )
+  out = {
+    "proprio": frames.astype(np.float32),
+    "actions": chunk.astype(np.float32),
+    "action_is_pad": pad,
+    "step": t.astype(np.int32),
+  }
   for key in ("image", "masks"):  # absent when not read (the statistics read no image)
     if key in ep:
       out[key] = ep[key][obs_idx]
@@ -97,8 +113,10 @@ def target_poses(ep: dict, action_target: str) -> np.ndarray:
     return ep["pose"]
   target = ep.get("target")
   if target is None or (len(target) and not np.any(target)):
-    raise ValueError("data.action_target='commanded' needs action_dict/cartesian_position, which "
-                     "this episode lacks (or holds only zeros): set data.action_target=observed")
+    raise ValueError(
+      "data.action_target='commanded' needs action_dict/cartesian_position, which "
+      "this episode lacks (or holds only zeros): set data.action_target=observed"
+    )
   return target
 
 

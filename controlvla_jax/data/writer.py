@@ -20,10 +20,19 @@ import numpy as np
 from controlvla_jax.data import droid
 
 
-def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version: str = "1.0.1",
-                  image_shape=(180, 320, 3), num_objects: int = 0, mask_shape=None,
-                  description: str = "", overwrite: bool = False,
-                  num_shards: int | None = None) -> pathlib.Path:
+def write_dataset(
+  episodes: Iterable[dict],
+  data_dir: str,
+  name: str,
+  *,
+  version: str = "1.0.1",
+  image_shape=(180, 320, 3),
+  num_objects: int = 0,
+  mask_shape=None,
+  description: str = "",
+  overwrite: bool = False,
+  num_shards: int | None = None,
+) -> pathlib.Path:
   """Writes `episodes` as the TFDS dataset `<data_dir>/<name>/<version>/` (split "train").
 
   Args:
@@ -67,8 +76,9 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version
     code_path = None
 
     def _info(self):
-      return tfds.core.DatasetInfo(builder=self, description=description, features=features,
-                                   disable_shuffling=True)
+      return tfds.core.DatasetInfo(
+        builder=self, description=description, features=features, disable_shuffling=True
+      )
 
     def _split_generators(self, dl_manager):
       return {"train": self._generate_examples()}
@@ -79,8 +89,9 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str, *, version
   _Builder.name = name
   builder = _Builder(data_dir=str(data_dir))
   with tempfile.TemporaryDirectory() as downloads:  # keeps TFDS's download folder out of data_dir
-    builder.download_and_prepare(download_dir=downloads, download_config=tfds.download.DownloadConfig(
-        num_shards=num_shards))
+    builder.download_and_prepare(
+      download_dir=downloads, download_config=tfds.download.DownloadConfig(num_shards=num_shards)
+    )
   return pathlib.Path(builder.data_dir)
 
 
@@ -95,17 +106,24 @@ def complete_episode(ep: dict, image_shape, num_objects: int, mask_shape) -> dic
   T = len(obs["cartesian_position"])
   last, image = np.arange(T) == T - 1, ((T, *image_shape), np.uint8)
   # field -> (shape, dtype, default; None = required)
-  obs_fields = {"wrist_image_left": (*image, None), "exterior_image_1_left": (*image, 0),
-                "exterior_image_2_left": (*image, 0),
-                "cartesian_position": ((T, 6), np.float64, None),
-                "gripper_position": ((T, 1), np.float64, None),
-                "joint_position": ((T, 7), np.float64, 0)}
+  obs_fields = {
+    "wrist_image_left": (*image, None),
+    "exterior_image_1_left": (*image, 0),
+    "exterior_image_2_left": (*image, 0),
+    "cartesian_position": ((T, 6), np.float64, None),
+    "gripper_position": ((T, 1), np.float64, None),
+    "joint_position": ((T, 7), np.float64, 0),
+  }
   if num_objects:
     obs_fields["object_masks"] = ((T, num_objects, *mask_shape), np.uint8, None)
-  step_fields = {"action": ((T, 7), np.float64, None),
-                 "reward": ((T,), np.float32, last),  # DROID: 1 on the last step of a demo
-                 "discount": ((T,), np.float32, 1), "is_first": ((T,), np.bool_, np.arange(T) == 0),
-                 "is_last": ((T,), np.bool_, last), "is_terminal": ((T,), np.bool_, last)}
+  step_fields = {
+    "action": ((T, 7), np.float64, None),
+    "reward": ((T,), np.float32, last),  # DROID: 1 on the last step of a demo
+    "discount": ((T,), np.float32, 1),
+    "is_first": ((T,), np.bool_, np.arange(T) == 0),
+    "is_last": ((T,), np.bool_, last),
+    "is_terminal": ((T,), np.bool_, last),
+  }
   dict_fields = {k: ((T, d), np.float64, 0) for k, d in droid.ACTION_DICT_DIMS.items()}
   out = _fill(steps, step_fields, "")
   out["observation"] = _fill(obs, obs_fields, "observation/")

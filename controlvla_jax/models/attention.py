@@ -59,12 +59,14 @@ FLOAT32 = Compute()
 
 class KV(NamedTuple):
   """Keys and values of one memory part, each [B, S, H, K]."""
+
   key: jax.Array
   value: jax.Array
 
 
 class Memory(NamedTuple):
   """The key/value parts of one memory, attended as one set (one softmax over all their keys)."""
+
   parts: tuple[KV, ...]
 
   @classmethod
@@ -110,8 +112,17 @@ class HeadProjection(nnx.Module):
   """x [..., D] -> [..., H, K] (or the inverse with `merge=True`: [..., H, K] -> [..., D]), in
   the compute dtype."""
 
-  def __init__(self, width: int, num_heads: int, *, rngs: nnx.Rngs, merge: bool = False,
-               kernel_init=default_init, bias_init=zeros, dtype=jnp.float32):
+  def __init__(
+    self,
+    width: int,
+    num_heads: int,
+    *,
+    rngs: nnx.Rngs,
+    merge: bool = False,
+    kernel_init=default_init,
+    bias_init=zeros,
+    dtype=jnp.float32,
+  ):
     head_dim = width // num_heads
     shape = (num_heads, head_dim, width) if merge else (width, num_heads, head_dim)
     self.merge, self.dtype = merge, jnp.dtype(dtype)
@@ -141,7 +152,7 @@ def attend(q_BxTxHxK, memory: Memory, *, mask_TxS=None, rate=0.0, rng=None, kern
   if kernel != "einsum" and (rate == 0.0 or rng is None):
     return _dot_product(q_BxTxHxK, memory, mask_TxS, kernel, fallback)
   if len(memory.parts) == 1:
-    (k, v), = memory.parts
+    ((k, v),) = memory.parts
     return _attend_one(q_BxTxHxK, k, v, mask_TxS, rate, rng)
   if mask_TxS is not None:
     raise ValueError("a mask applies to a one-part memory only")
@@ -159,7 +170,7 @@ def attend(q_BxTxHxK, memory: Memory, *, mask_TxS=None, rate=0.0, rng=None, kern
 
 
 def auto_kernel(dtype) -> str:
-  """"auto": einsum on CPU; cudnn on a GPU in 16-bit (cuDNN's flash kernel has no f32); xla."""
+  """ "auto": einsum on CPU; cudnn on a GPU in 16-bit (cuDNN's flash kernel has no f32); xla."""
   backend = jax.default_backend()
   if backend == "cpu":
     return "einsum"
@@ -186,7 +197,9 @@ def _dot_product(q_BxTxHxK, memory: Memory, mask_TxS, kernel: str, fallback: boo
   """jax.nn.dot_product_attention over the memory's parts (concatenated: it takes one set).
   With `fallback`, a "cudnn" call that cuDNN refuses at trace time (head width, dtype) runs on
   XLA instead; without it the refusal is raised."""
-  k, v = (jnp.concatenate(x, axis=1) if len(x) > 1 else x[0] for x in zip(*memory.parts, strict=True))
+  k, v = (
+    jnp.concatenate(x, axis=1) if len(x) > 1 else x[0] for x in zip(*memory.parts, strict=True)
+  )
   if mask_TxS is not None and len(memory.parts) > 1:
     raise ValueError("a mask applies to a one-part memory only")
   mask = None if mask_TxS is None else mask_TxS[None, None]
@@ -201,8 +214,15 @@ def _dot_product(q_BxTxHxK, memory: Memory, mask_TxS, kernel: str, fallback: boo
 class MultiHeadAttention(nnx.Module):
   """Self- or cross-attention with separate Q, K, V, O projections."""
 
-  def __init__(self, width: int, num_heads: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.0,
-               compute: Compute = FLOAT32):
+  def __init__(
+    self,
+    width: int,
+    num_heads: int,
+    *,
+    rngs: nnx.Rngs,
+    dropout_rate: float = 0.0,
+    compute: Compute = FLOAT32,
+  ):
     if width % num_heads:
       raise ValueError(f"width {width} is not divisible by num_heads {num_heads}")
     self.dropout_rate, self.compute = dropout_rate, compute
@@ -213,8 +233,9 @@ class MultiHeadAttention(nnx.Module):
     self.out = HeadProjection(width, num_heads, rngs=rngs, merge=True, dtype=dt)
 
   def _attend(self, q, memory, mask_TxS=None, rng=None):
-    return attend(q, memory, mask_TxS=mask_TxS, rate=self.dropout_rate, rng=rng,
-                  kernel=self.compute.attention)
+    return attend(
+      q, memory, mask_TxS=mask_TxS, rate=self.dropout_rate, rng=rng, kernel=self.compute.attention
+    )
 
   def project_kv(self, memory_BxSxD: jax.Array) -> KV:
     return KV(self.key(memory_BxSxD), self.value(memory_BxSxD))
@@ -238,21 +259,32 @@ class DualCrossAttention(MultiHeadAttention):
   `zero_init=False` is the "w/o zero-init" ablation: normal(0.02) weights, zero biases.
   """
 
-  def __init__(self, width: int, num_heads: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.0,
-               zero_init: bool = True, compute: Compute = FLOAT32):
+  def __init__(
+    self,
+    width: int,
+    num_heads: int,
+    *,
+    rngs: nnx.Rngs,
+    dropout_rate: float = 0.0,
+    zero_init: bool = True,
+    compute: Compute = FLOAT32,
+  ):
     super().__init__(width, num_heads, rngs=rngs, dropout_rate=dropout_rate, compute=compute)
     control_init = zeros if zero_init else default_init
     dt = compute.jnp_dtype
-    self.key_z = HeadProjection(width, num_heads, rngs=rngs, kernel_init=control_init,
-                                bias_init=zeros, dtype=dt)
-    self.value_z = HeadProjection(width, num_heads, rngs=rngs, kernel_init=control_init,
-                                  bias_init=zeros, dtype=dt)
+    self.key_z = HeadProjection(
+      width, num_heads, rngs=rngs, kernel_init=control_init, bias_init=zeros, dtype=dt
+    )
+    self.value_z = HeadProjection(
+      width, num_heads, rngs=rngs, kernel_init=control_init, bias_init=zeros, dtype=dt
+    )
 
   def project_control_kv(self, control_BxSxD: jax.Array) -> KV:
     return KV(self.key_z(control_BxSxD), self.value_z(control_BxSxD))
 
-  def __call__(self, x_BxTxD, *, memory: Memory, control: Memory | None = None, mask_TxS=None,
-               rng=None):
+  def __call__(
+    self, x_BxTxD, *, memory: Memory, control: Memory | None = None, mask_TxS=None, rng=None
+  ):
     """Cross-attends x to `memory` and, when given, to the control memory `control`.
 
     The main stream uses `rng` exactly as the plain attention does (same dropout masks), so a

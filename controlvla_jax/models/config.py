@@ -28,9 +28,16 @@ class VisionConfig:
   # image normalizer is the identity; timm models do not normalize); "clip" = CLIP's own
   # per-channel mean/std preprocessing.
   pixel_norm: str = "unit"
-  weights: str | None = None  # path of converted weights (see `controlvla convert-weights`); None = from scratch
-  kind: str = "vit"  # "vit" (CLIP's layout, the paper's) or "conv" (models/conv_vision.py, for small images)
-  conv_channels: tuple[int, ...] = (32, 64)  # conv: patchify to the first, a stride-2 stage per further one
+  weights: str | None = (
+    None  # path of converted weights (see `controlvla convert-weights`); None = from scratch
+  )
+  kind: str = (
+    "vit"  # "vit" (CLIP's layout, the paper's) or "conv" (models/conv_vision.py, for small images)
+  )
+  conv_channels: tuple[int, ...] = (
+    32,
+    64,
+  )  # conv: patchify to the first, a stride-2 stage per further one
 
   @property
   def num_tokens(self) -> int:
@@ -93,11 +100,16 @@ class FlowConfig:
   time_scale: float = 1000.0
 
   def __post_init__(self):
-    if self.euler_steps < 1 or not 0.0 <= self.time_min < 1.0 or min(self.time_beta_a,
-                                                                    self.time_beta_b) <= 0:
+    if (
+      self.euler_steps < 1
+      or not 0.0 <= self.time_min < 1.0
+      or min(self.time_beta_a, self.time_beta_b) <= 0
+    ):
       from controlvla_jax.errors import UserError
 
-      raise UserError(f"bad model.flow {self}", "euler_steps >= 1, 0 <= time_min < 1, Beta a, b > 0")
+      raise UserError(
+        f"bad model.flow {self}", "euler_steps >= 1, 0 <= time_min < 1, Beta a, b > 0"
+      )
 
 
 HEADS = ("diffusion", "flow")
@@ -180,14 +192,18 @@ class PolicyConfig:
     from controlvla_jax.models import policy  # the module imports this one
 
     if self.proprio_keys and sum(self.proprio_keys) != self.proprio_dim:
-      raise ValueError(f"proprio_keys {self.proprio_keys} do not add up to proprio_dim {self.proprio_dim}")
+      raise ValueError(
+        f"proprio_keys {self.proprio_keys} do not add up to proprio_dim {self.proprio_dim}"
+      )
     from controlvla_jax.models import remat
 
     _ = self.compute  # validates compute_dtype and attention
     remat.check(self.remat)
     if self.object_branch and self.objects.num_objects < 1:
-      raise ValueError("the object branch needs objects.num_objects >= 1: name the task's objects "
-                       "(object_names) and set model.objects.num_objects to their count")
+      raise ValueError(
+        "the object branch needs objects.num_objects >= 1: name the task's objects "
+        "(object_names) and set model.objects.num_objects to their count"
+      )
 
     return policy.ControlVLAPolicy(self, rng)
 
@@ -200,12 +216,13 @@ class PolicyConfig:
     masks = None
     if self.object_branch:
       masks = jax.ShapeDtypeStruct(
-          (batch_size, self.obs_horizon, self.objects.num_objects, s, s), jnp.uint8)
+        (batch_size, self.obs_horizon, self.objects.num_objects, s, s), jnp.uint8
+      )
     return types.Observation(
-        image=jax.ShapeDtypeStruct((batch_size, self.obs_horizon, s, s, 3), jnp.uint8),
-        proprio=jax.ShapeDtypeStruct((batch_size, self.obs_horizon, self.proprio_dim), jnp.float32),
-        text_embedding=jax.ShapeDtypeStruct((batch_size, self.text_dim), jnp.float32),
-        object_masks=masks,
+      image=jax.ShapeDtypeStruct((batch_size, self.obs_horizon, s, s, 3), jnp.uint8),
+      proprio=jax.ShapeDtypeStruct((batch_size, self.obs_horizon, self.proprio_dim), jnp.float32),
+      text_embedding=jax.ShapeDtypeStruct((batch_size, self.text_dim), jnp.float32),
+      object_masks=masks,
     )
 
   def actions_spec(self, batch_size: int = 1) -> jax.ShapeDtypeStruct:
@@ -225,10 +242,10 @@ class PolicyConfig:
           y1, x1 = y0 + r.integers(2, s - y0 + 1), x0 + r.integers(2, s - x0 + 1)
           masks[idx][y0:y1, x0:x1] = 1
     return types.Observation(
-        image=r.integers(0, 256, spec.image.shape, dtype=np.uint8),
-        proprio=r.standard_normal(spec.proprio.shape).astype(np.float32),
-        text_embedding=r.standard_normal(spec.text_embedding.shape).astype(np.float32),
-        object_masks=masks,
+      image=r.integers(0, 256, spec.image.shape, dtype=np.uint8),
+      proprio=r.standard_normal(spec.proprio.shape).astype(np.float32),
+      text_embedding=r.standard_normal(spec.text_embedding.shape).astype(np.float32),
+      object_masks=masks,
     )
 
   def fake_batch(self, batch_size: int = 2, seed: int = 0) -> types.Batch:
@@ -237,9 +254,9 @@ class PolicyConfig:
     pad = np.zeros(shape[:2], bool)
     pad[:, -3:] = r.random((batch_size, 3)) < 0.5
     return types.Batch(
-        observation=self.fake_obs(batch_size, seed),
-        actions=r.uniform(-1, 1, shape).astype(np.float32),
-        action_is_pad=pad,
+      observation=self.fake_obs(batch_size, seed),
+      actions=r.uniform(-1, 1, shape).astype(np.float32),
+      action_is_pad=pad,
     )
 
 
@@ -260,8 +277,9 @@ def paper(**kw) -> PolicyConfig:
   return dataclasses.replace(base, **kw)
 
 
-SIM_VISION = dataclasses.replace(TINY_VISION, kind="conv", patch_size=4, conv_channels=(32, 64),
-                                 width=128)
+SIM_VISION = dataclasses.replace(
+  TINY_VISION, kind="conv", patch_size=4, conv_channels=(32, 64), width=128
+)
 SIM_DENOISER = DenoiserConfig(width=128, depth=3, num_heads=4)
 
 
@@ -270,8 +288,12 @@ def sim(**kw) -> PolicyConfig:
   token grid of a 64 px frame, and a 128-wide 3-layer denoiser (~1M parameters) that predicts the
   clean chunk (diffusion.prediction="sample"). Where it departs from the paper's (ViT-B/16 at
   224 px, 768 wide, epsilon prediction) and why: docs/sim_policy.md."""
-  base = PolicyConfig(name="sim", vision=SIM_VISION, denoiser=SIM_DENOISER,
-                      diffusion=DiffusionConfig(prediction="sample"))
+  base = PolicyConfig(
+    name="sim",
+    vision=SIM_VISION,
+    denoiser=SIM_DENOISER,
+    diffusion=DiffusionConfig(prediction="sample"),
+  )
   return dataclasses.replace(base, **kw)
 
 

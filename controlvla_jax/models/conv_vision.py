@@ -34,8 +34,9 @@ class ConvStage(nnx.Module):
   """[B, H, W, C_in] -> [B, H/2, W/2, C_out]: a strided conv, then a residual conv."""
 
   def __init__(self, c_in: int, c_out: int, *, rngs: nnx.Rngs, dtype=jnp.float32):
-    self.down = nnx.Conv(c_in, c_out, kernel_size=(3, 3), strides=(2, 2), padding="SAME",
-                         dtype=dtype, rngs=rngs)
+    self.down = nnx.Conv(
+      c_in, c_out, kernel_size=(3, 3), strides=(2, 2), padding="SAME", dtype=dtype, rngs=rngs
+    )
     self.norm1 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
     self.conv = nnx.Conv(c_out, c_out, kernel_size=(3, 3), padding="SAME", dtype=dtype, rngs=rngs)
     self.norm2 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
@@ -52,12 +53,17 @@ class ConvEncoder(nnx.Module):
     p, channels = cfg.patch_size, cfg.conv_channels
     grid = cfg.image_size // (p * 2 ** (len(channels) - 1))
     if grid * p * 2 ** (len(channels) - 1) != cfg.image_size:
-      raise ValueError(f"image_size {cfg.image_size} is not divisible by patch_size {p} x "
-                       f"2^{len(channels) - 1}")
+      raise ValueError(
+        f"image_size {cfg.image_size} is not divisible by patch_size {p} x 2^{len(channels) - 1}"
+      )
     self.cfg = cfg
     self.patchify = nnx.Linear(p * p * 3, channels[0], kernel_init=normal, dtype=dtype, rngs=rngs)
-    self.stages = nnx.List([ConvStage(a, b, rngs=rngs, dtype=dtype)
-                            for a, b in zip(channels[:-1], channels[1:], strict=True)])
+    self.stages = nnx.List(
+      [
+        ConvStage(a, b, rngs=rngs, dtype=dtype)
+        for a, b in zip(channels[:-1], channels[1:], strict=True)
+      ]
+    )
     self.proj = nnx.Linear(channels[-1], cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
     self.pos_embedding = nnx.Param(normal(rngs.params(), (grid * grid, cfg.width), jnp.float32))
     self.norm = nnx.LayerNorm(cfg.width, rngs=rngs)
@@ -68,11 +74,14 @@ class ConvEncoder(nnx.Module):
       raise ValueError(f"expected images [..., {s}, {s}, 3], got {image.shape}")
     lead, g = image.shape[:-3], s // p
     x = image.reshape((-1, g, p, g, p, 3)).astype(jnp.float32) / 127.5 - 1.0
-    x_BxGxGxC = jax.nn.gelu(self.patchify(
-        jnp.einsum("bgphqc->bghpqc", x).reshape((-1, g, g, p * p * 3))))
+    x_BxGxGxC = jax.nn.gelu(
+      self.patchify(jnp.einsum("bgphqc->bghpqc", x).reshape((-1, g, g, p * p * 3)))
+    )
     for stage in self.stages:
       x_BxGxGxC = stage(x_BxGxGxC)
     b = x_BxGxGxC.shape[0]
-    tokens_BxNxD = self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...][None]
+    tokens_BxNxD = (
+      self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...][None]
+    )
     tokens_BxNxD = self.norm(tokens_BxNxD.astype(jnp.float32))  # norm statistics in f32
     return tokens_BxNxD.reshape(lead + tokens_BxNxD.shape[1:])

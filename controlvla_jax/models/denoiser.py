@@ -51,6 +51,7 @@ _fold = keys.fold
 
 class Cache(NamedTuple):
   """Per-layer keys/values of one memory and of the control memory ([B or S, tokens, H, K])."""
+
   memory: tuple[KV, ...]
   control: tuple[KV, ...] | None  # None without the object branch
 
@@ -59,13 +60,16 @@ def time_embedding(t_B: jax.Array, dim: int) -> jax.Array:
   """Diffusion Policy's `SinusoidalPosEmb`: [B] -> [B, dim], [sin | cos], frequencies
   10000^(-i / (dim/2 - 1))."""
   half = dim // 2
-  freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * jnp.float32(-math.log(10000.0) / (half - 1)))
+  freqs = jnp.exp(
+    jnp.arange(half, dtype=jnp.float32) * jnp.float32(-math.log(10000.0) / (half - 1))
+  )
   angles = t_B.astype(jnp.float32)[:, None] * freqs[None, :]
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
 class ActionHead(NamedTuple):
   """The action head of `cfg.head`: the one place the loss and the sampler read it from."""
+
   # (x0 [B, A, E], r_noise, r_perturb, r_t: [B] keys) -> (x_t, t [B], the denoiser's target)
   training_example: Callable
   # (fn(x_t, t, i) -> the denoiser's output, noise, prefix=, hard=) -> x_0: the chunk sampler
@@ -77,12 +81,18 @@ class ActionHead(NamedTuple):
 def action_head(cfg: PolicyConfig) -> ActionHead:
   """diffusion: DDPM epsilon targets, DDIM steps; flow: velocity targets, Euler steps."""
   if cfg.head == "flow":
-    return ActionHead(functools.partial(flow.training_example, cfg.flow),
-                functools.partial(flow.euler_sample, cfg=cfg.flow),
-                flow.euler_times(cfg.flow)[:-1], cfg.flow.time_scale)
-  return ActionHead(functools.partial(diffusion.training_example, cfg.diffusion),
-              functools.partial(diffusion.ddim_sample, cfg=cfg.diffusion),
-              diffusion.ddim_timesteps(cfg.diffusion), None)
+    return ActionHead(
+      functools.partial(flow.training_example, cfg.flow),
+      functools.partial(flow.euler_sample, cfg=cfg.flow),
+      flow.euler_times(cfg.flow)[:-1],
+      cfg.flow.time_scale,
+    )
+  return ActionHead(
+    functools.partial(diffusion.training_example, cfg.diffusion),
+    functools.partial(diffusion.ddim_sample, cfg=cfg.diffusion),
+    diffusion.ddim_timesteps(cfg.diffusion),
+    None,
+  )
 
 
 class DecoderLayer(nnx.Module):
@@ -98,15 +108,17 @@ class DecoderLayer(nnx.Module):
     self.norm2 = norm()
     if cfg.object_branch:
       self.cross_attn = attention.DualCrossAttention(
-          d, h, rngs=rngs, dropout_rate=p, zero_init=cfg.zero_init_control, compute=c)
+        d, h, rngs=rngs, dropout_rate=p, zero_init=cfg.zero_init_control, compute=c
+      )
     else:
       self.cross_attn = attention.MultiHeadAttention(d, h, rngs=rngs, dropout_rate=p, compute=c)
     self.norm3 = norm()
     self.fc1 = nnx.Linear(d, cfg.denoiser.mlp_ratio * d, kernel_init=init, dtype=dt, rngs=rngs)
     self.fc2 = nnx.Linear(cfg.denoiser.mlp_ratio * d, d, kernel_init=init, dtype=dt, rngs=rngs)
 
-  def __call__(self, x_BxAxD, *, memory: Memory, control: Memory | None = None,
-               self_mask_AxA=None, rng=None):
+  def __call__(
+    self, x_BxAxD, *, memory: Memory, control: Memory | None = None, self_mask_AxA=None, rng=None
+  ):
     drop = lambda y, i: attention.dropout(y, self.rate, _fold(rng, i))
     y = self.self_attn(self.norm1(x_BxAxD), mask_TxS=self_mask_AxA, rng=_fold(rng, 0))
     x = x_BxAxD + drop(y, 1)
@@ -120,7 +132,6 @@ class DecoderLayer(nnx.Module):
 
 
 class Denoiser(nnx.Module):
-
   def __init__(self, cfg: PolicyConfig, *, rngs: nnx.Rngs):
     d, dt = cfg.denoiser.width, cfg.compute.jnp_dtype
     self.cfg = cfg
@@ -133,7 +144,9 @@ class Denoiser(nnx.Module):
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
       # std 1: the released `control_cond_pos_emb` keeps its torch.randn init (its _init_weights
       # re-draws only pos_emb and cond_pos_emb at 0.02).
-      self.control_pos = nnx.Param(nnx.initializers.normal(1.0)(rngs.params(), (cfg.control_length, d)))
+      self.control_pos = nnx.Param(
+        nnx.initializers.normal(1.0)(rngs.params(), (cfg.control_length, d))
+      )
 
   def _embed_dropout(self, x, rng):
     return attention.dropout(x, self.cfg.denoiser.embedding_dropout, rng)
@@ -161,15 +174,28 @@ class Denoiser(nnx.Module):
     scale = action_head(self.cfg).time_scale
     t_S = t_S if scale is None else t_S.astype(jnp.float32) * scale
     time = time_embedding(t_S, self.cfg.denoiser.width)[:, None, :]
-    kv = tuple(layer.cross_attn.project_kv(time + self.memory_pos[None, -1:]) for layer in self.layers)
+    kv = tuple(
+      layer.cross_attn.project_kv(time + self.memory_pos[None, -1:]) for layer in self.layers
+    )
     if not self.cfg.object_branch:
       return Cache(kv, None)
-    return Cache(kv, tuple(layer.cross_attn.project_control_kv(time + self.control_pos[None, -1:])
-                           for layer in self.layers))
+    return Cache(
+      kv,
+      tuple(
+        layer.cross_attn.project_control_kv(time + self.control_pos[None, -1:])
+        for layer in self.layers
+      ),
+    )
 
-  def __call__(self, x_BxAxE: Float[jax.Array, "B A E"], t_B: Real[jax.Array, " B"],
-               cache: Cache, *, rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None,
-               time_kv: Cache | None = None) -> Float32[jax.Array, "B A E"]:
+  def __call__(
+    self,
+    x_BxAxE: Float[jax.Array, "B A E"],
+    t_B: Real[jax.Array, " B"],
+    cache: Cache,
+    *,
+    rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None,
+    time_kv: Cache | None = None,
+  ) -> Float32[jax.Array, "B A E"]:
     """Predicts the noise in x_t (diffusion) or its velocity (flow) at the head's times t_B [B],
     given the cached memory keys/values. -> float32 [B, A, E].
 
@@ -178,18 +204,31 @@ class Denoiser(nnx.Module):
     b, a = x_BxAxE.shape[:2]
     time = self.time_kv(t_B) if time_kv is None else time_kv
     x = self._embed_dropout(self.action_in(x_BxAxE) + self.action_pos[None, :a], _fold(rng, 0))
-    self_mask = jnp.tril(jnp.ones((a, a), bool)) if self.cfg.denoiser.causal_self_attention else None
+    self_mask = (
+      jnp.tril(jnp.ones((a, a), bool)) if self.cfg.denoiser.causal_self_attention else None
+    )
     for i, layer in enumerate(self.layers):
       memory = _kv_parts(cache.memory[i], time.memory[i], b)
       control = None if cache.control is None else _kv_parts(cache.control[i], time.control[i], b)
-      x = remat.call(layer, self.cfg.remat, x, memory=memory, control=control,
-                     self_mask_AxA=self_mask, rng=_fold(rng, i + 1))
+      x = remat.call(
+        layer,
+        self.cfg.remat,
+        x,
+        memory=memory,
+        control=control,
+        self_mask_AxA=self_mask,
+        rng=_fold(rng, i + 1),
+      )
     return self.head(self.norm_out(x)).astype(jnp.float32)
 
-  def loss(self, x0_BxAxE: Float[jax.Array, "B A E"], is_pad_BxA: Bool[jax.Array, "B A"],
-           memory_BxMxD: Float[jax.Array, "B M D"],
-           control_BxCxD: Float[jax.Array, "B C D"] | None = None,
-           rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None) -> Float32[jax.Array, ""]:
+  def loss(
+    self,
+    x0_BxAxE: Float[jax.Array, "B A E"],
+    is_pad_BxA: Bool[jax.Array, "B A"],
+    memory_BxMxD: Float[jax.Array, "B M D"],
+    control_BxCxD: Float[jax.Array, "B C D"] | None = None,
+    rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None,
+  ) -> Float32[jax.Array, ""]:
     """The head's loss given the memory tokens (DDPM's epsilon or flow matching's velocity
     regression), averaged over non-padded actions.
 

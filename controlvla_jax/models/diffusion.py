@@ -82,6 +82,7 @@ class Prefix(NamedTuple):
   weights: [B, T_a] in [0, 1]: with `hard`, the positions > 0 are kept exactly; otherwise each
     position's guidance weight (0 where the chunk is free).
   """
+
   actions: jax.Array
   weights: jax.Array
 
@@ -109,10 +110,14 @@ def pull_toward(prefix: Prefix, x0_fn: Callable, x_BxAxE):
   return x0, grad, aux
 
 
-def ddim_sample(eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], noise,
-                cfg: DiffusionConfig,
-                prefix: Prefix | None = None, hard: bool = False,
-                guidance_max: float = GUIDANCE_MAX):
+def ddim_sample(
+  eps_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+  noise,
+  cfg: DiffusionConfig,
+  prefix: Prefix | None = None,
+  hard: bool = False,
+  guidance_max: float = GUIDANCE_MAX,
+):
   """Deterministic DDIM (eta = 0) from `noise` [B, T_a, D_a] to x_0.
 
   Args:

@@ -66,9 +66,14 @@ def guidance_weight(t, guidance_max: float = GUIDANCE_MAX):
   return jnp.minimum(jnp.float32(guidance_max), w)
 
 
-def euler_sample(v_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array], noise,
-                 cfg: FlowConfig, prefix: Prefix | None = None, hard: bool = False,
-                 guidance_max: float = GUIDANCE_MAX):
+def euler_sample(
+  v_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+  noise,
+  cfg: FlowConfig,
+  prefix: Prefix | None = None,
+  hard: bool = False,
+  guidance_max: float = GUIDANCE_MAX,
+):
   """`euler_steps` Euler steps of the velocity field from `noise` [B, T_a, D_a] (t = 1) to t = 0.
 
   Args:

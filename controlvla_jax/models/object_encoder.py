@@ -40,10 +40,14 @@ def sine_2d(x: jax.Array, y: jax.Array, dim: int) -> jax.Array:
   if dim % 4:
     raise ValueError(f"the 2-D sine table needs a width divisible by 4, got {dim}")
   half = dim // 2
-  freqs = jnp.exp(jnp.arange(0, half, 2, dtype=jnp.float32) * jnp.float32(-math.log(10000.0) / half))
+  freqs = jnp.exp(
+    jnp.arange(0, half, 2, dtype=jnp.float32) * jnp.float32(-math.log(10000.0) / half)
+  )
+
   def one(p):
     angles = p.astype(jnp.float32)[..., None] * freqs.reshape((1,) * p.ndim + (-1,))
     return jnp.stack([jnp.sin(angles), jnp.cos(angles)], axis=-1).reshape(p.shape + (half,))
+
   return jnp.concatenate([one(x), one(y)], axis=-1)
 
 
@@ -107,8 +111,11 @@ class ShapeCNN(nnx.Module):
       raise ValueError(f"objects.norm={cfg.norm!r}; use one of {NORMS}")
     c1, c2 = cfg.cnn_channels
     conv = lambda i, o: nnx.Conv(i, o, (3, 3), padding="SAME", rngs=rngs)
-    norm = lambda c: (nnx.GroupNorm(c, num_groups=cfg.norm_groups, epsilon=1e-5, rngs=rngs)
-                      if cfg.norm == "group" else None)
+    norm = lambda c: (
+      nnx.GroupNorm(c, num_groups=cfg.norm_groups, epsilon=1e-5, rngs=rngs)
+      if cfg.norm == "group"
+      else None
+    )
     self.conv1, self.norm1 = conv(1, c1), norm(c1)
     self.conv2, self.norm2 = conv(c1, c2), norm(c2)
     self.fc = nnx.Linear(c2, width, rngs=rngs)
@@ -124,7 +131,6 @@ class ShapeCNN(nnx.Module):
 
 
 class ObjectEncoder(nnx.Module):
-
   def __init__(self, cfg: ObjectEncoderConfig, width: int, *, rngs: nnx.Rngs):
     self.cfg, self.width = cfg, width
     # std 1: the released per-object embeddings keep their torch.randn init.
@@ -145,6 +151,8 @@ class ObjectEncoder(nnx.Module):
     crops = jax.vmap(crop_resize, in_axes=(0, 0, None))(flat, box, self.cfg.crop_size)
     crops = crops.reshape(b, n, self.cfg.crop_size, self.cfg.crop_size)
     features = jnp.stack([cnn(crops[:, k]) for k, cnn in enumerate(self.shape_cnns)], axis=1)
-    size = sine_2d(box[:, 3] - box[:, 1], box[:, 2] - box[:, 0], self.width).reshape(b, n, self.width)
+    size = sine_2d(box[:, 3] - box[:, 1], box[:, 2] - box[:, 0], self.width).reshape(
+      b, n, self.width
+    )
     shape_tok = features + size
     return jnp.stack([pos, shape_tok], axis=2).reshape(b, n * 2, self.width)

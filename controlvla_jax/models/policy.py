@@ -28,11 +28,11 @@ init = attention.default_init
 # Parameters that exist only with the object branch: taken from init when a pre-trained
 # checkpoint (which has none of them) is loaded, and trained by every fine-tuning mode.
 OBJECT_BRANCH_PATTERN = re.compile(
-    r"^object_encoder/|/cross_attn/(key_z|value_z)/|^denoiser/control_pos$")
+  r"^object_encoder/|/cross_attn/(key_z|value_z)/|^denoiser/control_pos$"
+)
 
 
 class ControlVLAPolicy(nnx.Module):
-
   def __init__(self, cfg: PolicyConfig, rng: jax.Array):
     rngs = nnx.Rngs(params=rng)
     d, dt = cfg.denoiser.width, cfg.compute.jnp_dtype
@@ -50,8 +50,9 @@ class ControlVLAPolicy(nnx.Module):
     if cfg.object_branch:  # created last, so the pre-trained parameters keep their init keys
       self.object_encoder = object_encoder.ObjectEncoder(cfg.objects, d, rngs=rngs)
 
-  def encode_observation(self, obs: types.Observation
-                         ) -> tuple[Float[jax.Array, "B M D"], Float[jax.Array, "B C D"] | None]:
+  def encode_observation(
+    self, obs: types.Observation
+  ) -> tuple[Float[jax.Array, "B M D"], Float[jax.Array, "B C D"] | None]:
     """-> memory [B, M, D] without the time token, control [B, C, D] (or None)."""
     b, t = obs.image.shape[:2]
     tokens = self.vision_proj(self.vision(obs.image))  # [B, T_o, V, D]
@@ -72,19 +73,29 @@ class ControlVLAPolicy(nnx.Module):
     if not self.cfg.proprio_keys:
       return self.proprio_out(jax.nn.gelu(self.proprio_in(proprio_BxTxP)))
     bounds = np.cumsum((0,) + self.cfg.proprio_keys)
-    return jnp.concatenate([proj(proprio_BxTxP[..., lo:hi]) for proj, lo, hi
-                            in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)], axis=1)
+    return jnp.concatenate(
+      [
+        proj(proprio_BxTxP[..., lo:hi])
+        for proj, lo, hi in zip(self.proprio_keys, bounds[:-1], bounds[1:], strict=True)
+      ],
+      axis=1,
+    )
 
-  def compute_loss(self, batch: types.Batch, rng: Key[jax.Array, ""] | Key[jax.Array, " B"]
-                   ) -> Float32[jax.Array, ""]:
+  def compute_loss(
+    self, batch: types.Batch, rng: Key[jax.Array, ""] | Key[jax.Array, " B"]
+  ) -> Float32[jax.Array, ""]:
     """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions.
     -> scalar."""
     memory, control = self.encode_observation(batch.observation)
     return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
 
-  def sample_actions(self, obs: types.Observation, rng: Key[jax.Array, ""],
-                     prefix: diffusion.Prefix | None = None,
-                     hard: bool = False) -> Float32[jax.Array, "B T_a D_a"]:
+  def sample_actions(
+    self,
+    obs: types.Observation,
+    rng: Key[jax.Array, ""],
+    prefix: diffusion.Prefix | None = None,
+    hard: bool = False,
+  ) -> Float32[jax.Array, "B T_a D_a"]:
     """One action chunk by the head's sampler (DDIM or Euler): -> normalized actions [B, T_a, D_a].
 
     `prefix` (normalized) conditions the chunk on the actions it must continue, kept exactly
@@ -96,10 +107,14 @@ class ControlVLAPolicy(nnx.Module):
     return sample_chunk(self.denoiser, memory, control, noise, prefix, hard)
 
 
-def sample_chunk(denoiser_: denoiser.Denoiser, memory_BxMxD: Float[jax.Array, "B M D"],
-                 control_BxCxD: Float[jax.Array, "B C D"] | None,
-                 noise_BxAxE: Float[jax.Array, "B A E"], prefix: diffusion.Prefix | None = None,
-                 hard: bool = False) -> Float32[jax.Array, "B A E"]:
+def sample_chunk(
+  denoiser_: denoiser.Denoiser,
+  memory_BxMxD: Float[jax.Array, "B M D"],
+  control_BxCxD: Float[jax.Array, "B C D"] | None,
+  noise_BxAxE: Float[jax.Array, "B A E"],
+  prefix: diffusion.Prefix | None = None,
+  hard: bool = False,
+) -> Float32[jax.Array, "B A E"]:
   """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
   keys/values, and the time token's for every step, are computed once for the chunk.
   -> x_0 [B, A, E]."""

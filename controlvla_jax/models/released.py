@@ -64,8 +64,9 @@ class Mapping:
     """-> our parameters; raises if a tensor is missing or was neither used nor ignored."""
     extra = sorted(set(self.state) - self.used - set(self.ignored))
     if self.missing or extra:
-      raise ValueError(f"released weights do not match: missing {sorted(self.missing)}; "
-                       f"unexpected {extra}")
+      raise ValueError(
+        f"released weights do not match: missing {sorted(self.missing)}; unexpected {extra}"
+      )
     return self.params
 
 
@@ -90,7 +91,7 @@ def attention(m: Mapping, src: str, dst: str, d: int, heads: int, control: bool 
   """nn.MultiheadAttention / the released KVControlMultiheadAttention -> ours."""
   w, b = m.take(f"{src}.in_proj_weight", (3 * d, d)), m.take(f"{src}.in_proj_bias", (3 * d,))
   for i, name in enumerate(("query", "key", "value")):
-    _heads(m, w[i * d:(i + 1) * d], b[i * d:(i + 1) * d], f"{dst}/{name}", heads)
+    _heads(m, w[i * d : (i + 1) * d], b[i * d : (i + 1) * d], f"{dst}/{name}", heads)
   out_w = m.take(f"{src}.out_proj.weight", (d, d))
   m.put(f"{dst}/out/kernel", out_w.T.reshape(heads, d // heads, d))
   m.put(f"{dst}/out/bias", m.take(f"{src}.out_proj.bias", (d,)))
@@ -98,13 +99,18 @@ def attention(m: Mapping, src: str, dst: str, d: int, heads: int, control: bool 
     w = m.take(f"{src}.control_in_proj_weight", (3 * d, d))
     b = m.take(f"{src}.control_in_proj_bias", (3 * d,))
     for name in ("control_in_proj_weight", "control_in_proj_bias"):
-      m.partly(f"{src}.{name}", "its first third, the control Q: computed and discarded by the "
-               "released forward (the shared Q is used)")
-    _heads(m, w[d:2 * d], b[d:2 * d], f"{dst}/key_z", heads)
-    _heads(m, w[2 * d:], b[2 * d:], f"{dst}/value_z", heads)
+      m.partly(
+        f"{src}.{name}",
+        "its first third, the control Q: computed and discarded by the "
+        "released forward (the shared Q is used)",
+      )
+    _heads(m, w[d : 2 * d], b[d : 2 * d], f"{dst}/key_z", heads)
+    _heads(m, w[2 * d :], b[2 * d :], f"{dst}/value_z", heads)
 
 
-def decoder_layer(m: Mapping, src: str, dst: str, d: int, heads: int, mlp: int, control: bool) -> None:
+def decoder_layer(
+  m: Mapping, src: str, dst: str, d: int, heads: int, mlp: int, control: bool
+) -> None:
   """The released KVControlTransformerDecoderLayer (or nn.TransformerDecoderLayer) -> DecoderLayer."""
   attention(m, f"{src}self_attn", f"{dst}self_attn", d, heads)
   attention(m, f"{src}multihead_attn", f"{dst}cross_attn", d, heads, control=control)
@@ -124,8 +130,15 @@ def denoiser(m: Mapping, src: str, dst: str, cfg) -> None:
   if cfg.object_branch:
     m.put(f"{dst}control_pos", m.take(f"{src}control_cond_pos_emb", (1, cfg.control_length, d))[0])
   for i in range(cfg.denoiser.depth):
-    decoder_layer(m, f"{src}decoder.layers.{i}.", f"{dst}layers/{i}/", d, cfg.denoiser.num_heads,
-                  cfg.denoiser.mlp_ratio * d, cfg.object_branch)
+    decoder_layer(
+      m,
+      f"{src}decoder.layers.{i}.",
+      f"{dst}layers/{i}/",
+      d,
+      cfg.denoiser.num_heads,
+      cfg.denoiser.mlp_ratio * d,
+      cfg.object_branch,
+    )
   norm(m, f"{src}ln_f", f"{dst}norm_out", d)
   linear(m, f"{src}head", f"{dst}head", d, e)
   m.ignore(f"{src}_dummy_variable", "ModuleAttrMixin's empty device marker")
@@ -136,7 +149,10 @@ def _conv_bn(m: Mapping, src: str, conv: str, bn: str, dst: str, c_in: int, c_ou
   w = m.take(f"{src}{conv}.weight", (c_out, c_in, 3, 3))
   b = m.take(f"{src}{conv}.bias", (c_out,))
   gamma, beta = m.take(f"{src}{bn}.weight", (c_out,)), m.take(f"{src}{bn}.bias", (c_out,))
-  mean, var = m.take(f"{src}{bn}.running_mean", (c_out,)), m.take(f"{src}{bn}.running_var", (c_out,))
+  mean, var = (
+    m.take(f"{src}{bn}.running_mean", (c_out,)),
+    m.take(f"{src}{bn}.running_var", (c_out,)),
+  )
   m.ignore(f"{src}{bn}.num_batches_tracked", "BatchNorm's update counter (momentum is set)")
   scale = gamma / np.sqrt(var + BN_EPS)
   m.put(f"{dst}{conv}/kernel", w.transpose(2, 3, 1, 0) * scale)
@@ -146,13 +162,21 @@ def _conv_bn(m: Mapping, src: str, conv: str, bn: str, dst: str, c_in: int, c_ou
 def object_encoder(m: Mapping, src: str, dst: str, cfg, width: int) -> None:
   """OCObsEncoder (sine positions, graycnn shape features) -> ObjectEncoder with norm="none"."""
   if cfg.norm != "none":
-    raise ValueError("the released object encoder has BatchNorm2d: load it with objects.norm=none "
-                     "(its evaluation-mode affine is folded into the convs)")
+    raise ValueError(
+      "the released object encoder has BatchNorm2d: load it with objects.norm=none "
+      "(its evaluation-mode affine is folded into the convs)"
+    )
   c1, c2 = cfg.cnn_channels
   pos, local = f"{src}key_model_map.{MASK_KEY}.", f"{src}key_model_map_local.{MASK_KEY}."
   n = cfg.num_objects
-  m.put(f"{dst}object_embed", np.stack([m.take(f"{pos}{k}.global_object_embedding", (width,)) for k in range(n)]))
-  m.put(f"{dst}empty_embed", np.stack([m.take(f"{pos}{k}.empty_object_embedding", (width,)) for k in range(n)]))
+  m.put(
+    f"{dst}object_embed",
+    np.stack([m.take(f"{pos}{k}.global_object_embedding", (width,)) for k in range(n)]),
+  )
+  m.put(
+    f"{dst}empty_embed",
+    np.stack([m.take(f"{pos}{k}.empty_object_embedding", (width,)) for k in range(n)]),
+  )
   for k in range(n):
     _conv_bn(m, f"{local}{k}.", "conv1", "bn1", f"{dst}shape_cnns/{k}/", 1, c1)
     _conv_bn(m, f"{local}{k}.", "conv2", "bn2", f"{dst}shape_cnns/{k}/", c1, c2)

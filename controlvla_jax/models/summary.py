@@ -16,14 +16,14 @@ CONTROL_KV = "object branch: control attention K_z, V_z"
 
 # Component name -> regex on parameter paths; the first match wins, so order matters.
 COMPONENTS = (
-    (CONTROL_KV, re.compile(r"/cross_attn/(key_z|value_z)/")),
-    ("object branch: control memory positions", re.compile(r"^denoiser/control_pos$")),
-    ("object encoder", re.compile(r"^object_encoder/")),
-    ("vision encoder", re.compile(r"^vision/")),
-    ("vision projection", re.compile(r"^vision_proj/")),
-    ("proprio tokens", re.compile(r"^proprio_")),
-    ("text projection", re.compile(r"^text_proj/")),
-    ("denoiser", re.compile(r"^denoiser/")),
+  (CONTROL_KV, re.compile(r"/cross_attn/(key_z|value_z)/")),
+  ("object branch: control memory positions", re.compile(r"^denoiser/control_pos$")),
+  ("object encoder", re.compile(r"^object_encoder/")),
+  ("vision encoder", re.compile(r"^vision/")),
+  ("vision projection", re.compile(r"^vision_proj/")),
+  ("proprio tokens", re.compile(r"^proprio_")),
+  ("text projection", re.compile(r"^text_proj/")),
+  ("denoiser", re.compile(r"^denoiser/")),
 )
 
 
@@ -44,5 +44,8 @@ def count_by_component(cfg: PolicyConfig) -> dict[str, int]:
 
 def branch_params(cfg: PolicyConfig) -> int:
   """Parameters that the object branch adds (everything matching OBJECT_BRANCH_PATTERN)."""
-  return sum(int(np.prod(v.shape)) for p, v in nnx_utils.flat_state(abstract_state(cfg)).items()
-             if policy_lib.OBJECT_BRANCH_PATTERN.search(p))
+  return sum(
+    int(np.prod(v.shape))
+    for p, v in nnx_utils.flat_state(abstract_state(cfg)).items()
+    if policy_lib.OBJECT_BRANCH_PATTERN.search(p)
+  )

@@ -41,8 +41,12 @@ class MLP(nnx.Module):
 
   def __init__(self, width: int, hidden: int, quick: bool, *, rngs: nnx.Rngs, dtype=jnp.float32):
     self.quick = quick
-    self.fc1 = nnx.Linear(width, hidden, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs)
-    self.fc2 = nnx.Linear(hidden, width, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs)
+    self.fc1 = nnx.Linear(
+      width, hidden, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs
+    )
+    self.fc2 = nnx.Linear(
+      hidden, width, kernel_init=normal, bias_init=zeros, dtype=dtype, rngs=rngs
+    )
 
   def __call__(self, x: jax.Array) -> jax.Array:
     h = self.fc1(x)
@@ -56,8 +60,16 @@ class ResidualBlock(nnx.Module):
   Shared with CLIP's text tower (controlvla_jax/text/clip_text.py), which passes a causal mask.
   """
 
-  def __init__(self, width: int, num_heads: int, mlp_width: int, quick: bool, *, rngs: nnx.Rngs,
-               compute: Compute = FLOAT32):
+  def __init__(
+    self,
+    width: int,
+    num_heads: int,
+    mlp_width: int,
+    quick: bool,
+    *,
+    rngs: nnx.Rngs,
+    compute: Compute = FLOAT32,
+  ):
     self.ln_1 = nnx.LayerNorm(width, epsilon=LN_EPS, rngs=rngs)
     self.attn = MultiHeadAttention(width, num_heads, rngs=rngs, compute=compute)
     self.ln_2 = nnx.LayerNorm(width, epsilon=LN_EPS, rngs=rngs)
@@ -71,20 +83,42 @@ class ResidualBlock(nnx.Module):
 class VisionEncoder(nnx.Module):
   """uint8 images [..., H, W, 3] -> float32 tokens [..., N, D] (class token first)."""
 
-  def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs, compute: Compute = FLOAT32,
-               remat_policy: str = "none"):
+  def __init__(
+    self,
+    cfg: VisionConfig,
+    *,
+    rngs: nnx.Rngs,
+    compute: Compute = FLOAT32,
+    remat_policy: str = "none",
+  ):
     if cfg.image_size % cfg.patch_size:
-      raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch_size {cfg.patch_size}")
+      raise ValueError(
+        f"image_size {cfg.image_size} is not a multiple of patch_size {cfg.patch_size}"
+      )
     p, d = cfg.patch_size, cfg.width
     self.cfg, self.remat_policy = cfg, remat_policy
-    self.patch_embed = nnx.Conv(3, d, kernel_size=(p, p), strides=(p, p), padding="VALID",
-                                use_bias=False, kernel_init=normal, dtype=compute.jnp_dtype,
-                                rngs=rngs)  # kernel [P, P, 3, D]
+    self.patch_embed = nnx.Conv(
+      3,
+      d,
+      kernel_size=(p, p),
+      strides=(p, p),
+      padding="VALID",
+      use_bias=False,
+      kernel_init=normal,
+      dtype=compute.jnp_dtype,
+      rngs=rngs,
+    )  # kernel [P, P, 3, D]
     self.class_embedding = nnx.Param(normal(rngs.params(), (d,), jnp.float32))
     self.pos_embedding = nnx.Param(normal(rngs.params(), (cfg.num_tokens, d), jnp.float32))
     self.ln_pre = nnx.LayerNorm(d, epsilon=LN_EPS, rngs=rngs)
-    self.blocks = nnx.List([ResidualBlock(d, cfg.num_heads, cfg.mlp_ratio * d, cfg.quick_gelu,
-                                          rngs=rngs, compute=compute) for _ in range(cfg.depth)])
+    self.blocks = nnx.List(
+      [
+        ResidualBlock(
+          d, cfg.num_heads, cfg.mlp_ratio * d, cfg.quick_gelu, rngs=rngs, compute=compute
+        )
+        for _ in range(cfg.depth)
+      ]
+    )
     self.ln_post = nnx.LayerNorm(d, epsilon=LN_EPS, rngs=rngs)
 
   def normalize(self, image_BxHxWx3: jax.Array) -> jax.Array:
@@ -119,12 +153,14 @@ class VisionEncoder(nnx.Module):
     return x_BxNxD.reshape(lead + x_BxNxD.shape[1:])
 
 
-def build(cfg: VisionConfig, *, rngs: nnx.Rngs, compute: Compute = FLOAT32,
-          remat_policy: str = "none") -> nnx.Module:
+def build(
+  cfg: VisionConfig, *, rngs: nnx.Rngs, compute: Compute = FLOAT32, remat_policy: str = "none"
+) -> nnx.Module:
   """The image encoder `cfg.kind` names: the CLIP ViT, or the small conv encoder."""
   if cfg.kind == "vit":
     return VisionEncoder(cfg, rngs=rngs, compute=compute, remat_policy=remat_policy)
   if cfg.kind == "conv":
     from controlvla_jax.models.conv_vision import ConvEncoder
+
     return ConvEncoder(cfg, rngs=rngs, dtype=compute.jnp_dtype)
   raise ValueError(f"vision.kind={cfg.kind!r}; use vit or conv")

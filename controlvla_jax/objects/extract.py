@@ -28,11 +28,20 @@ def stage_dir(out_data_dir: str | pathlib.Path, out: str) -> pathlib.Path:
   return pathlib.Path(out_data_dir) / f"{out}.masks"
 
 
-def extract_masks(data_dir: str, dataset: str, out: str, names: Sequence[str],
-                  make_provider: Callable[[int], masks_lib.MaskProvider], *,
-                  prompt: masks_lib.Prompt | None = None, image_key: str = "wrist_image_left",
-                  out_data_dir: str | None = None, source: str = "", overwrite: bool = False,
-                  progress: bool = True) -> dict:
+def extract_masks(
+  data_dir: str,
+  dataset: str,
+  out: str,
+  names: Sequence[str],
+  make_provider: Callable[[int], masks_lib.MaskProvider],
+  *,
+  prompt: masks_lib.Prompt | None = None,
+  image_key: str = "wrist_image_left",
+  out_data_dir: str | None = None,
+  source: str = "",
+  overwrite: bool = False,
+  progress: bool = True,
+) -> dict:
   """Writes `<out_data_dir>/<out>/<version>/` and returns the report (also in the stage).
 
   Args:
@@ -53,11 +62,15 @@ def extract_masks(data_dir: str, dataset: str, out: str, names: Sequence[str],
     raise ValueError(f"--out {out!r} would overwrite the input dataset; pick another name")
   spec = builder.info.features["steps"].feature
   if image_key not in spec["observation"]:
-    raise ValueError(f"{dataset!r} has no observation/{image_key}; cameras: "
-                     f"{sorted(k for k in spec['observation'] if 'image' in k)}")
+    raise ValueError(
+      f"{dataset!r} has no observation/{image_key}; cameras: "
+      f"{sorted(k for k in spec['observation'] if 'image' in k)}"
+    )
   image_shape = tuple(spec["observation"][image_key].shape)
-  stage = _open_stage(stage_dir(out_data_dir, out), dict(
-      dataset=dataset, image_key=image_key, objects=list(names), provider=source))
+  stage = _open_stage(
+    stage_dir(out_data_dir, out),
+    dict(dataset=dataset, image_key=image_key, objects=list(names), provider=source),
+  )
   prompt = list(names) if prompt is None else prompt
   total = builder.info.splits["train"].num_examples
   episodes_report: list[dict] = []
@@ -66,8 +79,10 @@ def extract_masks(data_dir: str, dataset: str, out: str, names: Sequence[str],
   def episodes():
     read = tfds.as_numpy(builder.as_dataset(split="train", shuffle_files=False))
     for i, ep in enumerate(read):
-      ep = {"steps": _stack(list(ep["steps"]), spec),
-            "episode_metadata": {k: v.decode() for k, v in ep.get("episode_metadata", {}).items()}}
+      ep = {
+        "steps": _stack(list(ep["steps"]), spec),
+        "episode_metadata": {k: v.decode() for k, v in ep.get("episode_metadata", {}).items()},
+      }
       path = ep["episode_metadata"].get("file_path", "")
       frames = ep["steps"]["observation"][image_key]
       masks, reused = _staged(stage, i, path, frames, len(names))
@@ -82,19 +97,33 @@ def extract_masks(data_dir: str, dataset: str, out: str, names: Sequence[str],
 
   try:
     written = writer.write_dataset(
-        episodes(), out_data_dir, out, version=str(builder.info.version), image_shape=image_shape,
-        num_objects=len(names), mask_shape=image_shape[:2], overwrite=overwrite,
-        description=f"{dataset} with masks of {list(names)} on {image_key} ({source})")
+      episodes(),
+      out_data_dir,
+      out,
+      version=str(builder.info.version),
+      image_shape=image_shape,
+      num_objects=len(names),
+      mask_shape=image_shape[:2],
+      overwrite=overwrite,
+      description=f"{dataset} with masks of {list(names)} on {image_key} ({source})",
+    )
   finally:
     bar.close()
-  report = {"dataset": dataset, "out": str(written), "image_key": image_key,
-            "objects": list(names), "provider": source, "episodes": episodes_report}
+  report = {
+    "dataset": dataset,
+    "out": str(written),
+    "image_key": image_key,
+    "objects": list(names),
+    "provider": source,
+    "episodes": episodes_report,
+  }
   (stage / "report.json").write_text(json.dumps(report, indent=1))
   return report
 
 
-def episode_report(index: int, file_path: str, masks: np.ndarray, names: Sequence[str],
-                   reused: bool) -> dict:
+def episode_report(
+  index: int, file_path: str, masks: np.ndarray, names: Sequence[str], reused: bool
+) -> dict:
   """Per object of one episode's uint8 [T, N, H, W] masks: empty steps, first seen, lost at."""
   present = masks.any(axis=(2, 3))  # [T, N]
   objects = []
@@ -102,17 +131,30 @@ def episode_report(index: int, file_path: str, masks: np.ndarray, names: Sequenc
     seen = np.flatnonzero(present[:, k])
     first = int(seen[0]) if len(seen) else None
     gone = np.flatnonzero(~present[first:, k]) if first is not None else []
-    objects.append({"name": name, "empty_steps": int((~present[:, k]).sum()),
-                    "first_seen": first, "lost_at": int(first + gone[0]) if len(gone) else None})
-  return {"episode": index, "file_path": file_path, "steps": int(masks.shape[0]),
-          "reused": reused, "objects": objects}
+    objects.append(
+      {
+        "name": name,
+        "empty_steps": int((~present[:, k]).sum()),
+        "first_seen": first,
+        "lost_at": int(first + gone[0]) if len(gone) else None,
+      }
+    )
+  return {
+    "episode": index,
+    "file_path": file_path,
+    "steps": int(masks.shape[0]),
+    "reused": reused,
+    "objects": objects,
+  }
 
 
 def _open_stage(stage: pathlib.Path, options: dict) -> pathlib.Path:
   record = stage / "extract.json"
   if record.exists() and json.loads(record.read_text()) != options:
-    raise ValueError(f"{stage} holds masks made with {record.read_text()}, not {options}: use "
-                     "the same options to resume, or delete that folder to start afresh")
+    raise ValueError(
+      f"{stage} holds masks made with {record.read_text()}, not {options}: use "
+      "the same options to resume, or delete that folder to start afresh"
+    )
   stage.mkdir(parents=True, exist_ok=True)
   record.write_text(json.dumps(options))
   (stage / "objects.json").write_text(json.dumps({"names": options["objects"]}))
@@ -136,8 +178,10 @@ def _make(provider, frames: np.ndarray, prompt, n: int) -> np.ndarray:
     return np.zeros((0, n, *frames.shape[1:3]), np.uint8)
   masks = provider.masks_for_episode(frames, prompt)
   if masks.shape != (len(frames), n, *frames.shape[1:3]):
-    raise ValueError(f"the provider gave masks of shape {masks.shape} for {n} objects and "
-                     f"frames of shape {frames.shape}")
+    raise ValueError(
+      f"the provider gave masks of shape {masks.shape} for {n} objects and "
+      f"frames of shape {frames.shape}"
+    )
   return (np.asarray(masks) != 0).astype(np.uint8)
 
 

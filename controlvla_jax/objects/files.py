@@ -46,11 +46,14 @@ def load_episode(root: str | pathlib.Path, episode: int) -> np.ndarray:
   elif stem.is_dir():
     stack = _from_labels(sorted(stem.glob("*.png")), None if names is None else len(names))
   else:
-    raise FileNotFoundError(f"no masks for episode {episode}: expected {stem}.npz, .npy or a "
-                            f"folder of PNGs at {stem}/")
+    raise FileNotFoundError(
+      f"no masks for episode {episode}: expected {stem}.npz, .npy or a folder of PNGs at {stem}/"
+    )
   if stack.ndim != 4 or (names is not None and stack.shape[1] != len(names)):
-    raise ValueError(f"masks of episode {episode} have shape {stack.shape}; expected [T, N, H, W]"
-                     + (f" with N = {len(names)} (objects.json)" if names is not None else ""))
+    raise ValueError(
+      f"masks of episode {episode} have shape {stack.shape}; expected [T, N, H, W]"
+      + (f" with N = {len(names)} (objects.json)" if names is not None else "")
+    )
   return (stack != 0).astype(np.uint8)
 
 
@@ -66,8 +69,9 @@ def _from_labels(paths: list[pathlib.Path], num_objects: int | None) -> np.ndarr
   return (labels[:, None] == np.arange(1, n + 1)[None, :, None, None]).astype(np.uint8)
 
 
-def save_episode(root: str | pathlib.Path, episode: int, masks: np.ndarray,
-                 names: Sequence[str] | None = None) -> pathlib.Path:
+def save_episode(
+  root: str | pathlib.Path, episode: int, masks: np.ndarray, names: Sequence[str] | None = None
+) -> pathlib.Path:
   """Writes uint8 [T, N, H, W] masks as `episode_<i>.npz`, and objects.json if names are given."""
   root = pathlib.Path(root)
   root.mkdir(parents=True, exist_ok=True)

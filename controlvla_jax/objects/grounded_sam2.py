@@ -36,7 +36,7 @@ def phrase_spans(tokenizer, names, input_ids: list[int]) -> list[slice]:
   spans, pos = [], 1  # after [CLS]
   for name in names:
     ids = tokenizer(name.strip().lower(), add_special_tokens=False)["input_ids"]
-    if not ids or input_ids[pos:pos + len(ids)] != ids:
+    if not ids or input_ids[pos : pos + len(ids)] != ids:
       raise ValueError(f"cannot find the tokens of {name!r} in the detector's text input")
     spans.append(slice(pos, pos + len(ids)))
     pos += len(ids) + 1  # and the "." after it
@@ -72,16 +72,24 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
     image_mean, image_std: SAM2's input normalization (ImageNet's unless given).
   """
 
-  def __init__(self, detector, detector_processor, segmenter, *, box_threshold: float = 0.3,
-               device: str | None = None, keep_all_memory: bool = False,
-               image_mean=IMAGENET_MEAN, image_std=IMAGENET_STD):
+  def __init__(
+    self,
+    detector,
+    detector_processor,
+    segmenter,
+    *,
+    box_threshold: float = 0.3,
+    device: str | None = None,
+    keep_all_memory: bool = False,
+    image_mean=IMAGENET_MEAN,
+    image_std=IMAGENET_STD,
+  ):
     self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     self.detector = detector.to(self.device).eval()
     self.segmenter = segmenter.to(self.device).eval()
     self.processor, self.box_threshold = detector_processor, box_threshold
     c = segmenter.config
-    self.history = None if keep_all_memory else max(c.num_maskmem,
-                                                    c.max_object_pointers_in_encoder)
+    self.history = None if keep_all_memory else max(c.num_maskmem, c.max_object_pointers_in_encoder)
     self._mean = torch.tensor(image_mean, device=self.device)[:, None, None]
     self._std = torch.tensor(image_std, device=self.device)[:, None, None]
     self._session, self._n, self._t, self._size = None, 0, 0, (0, 0)
@@ -121,8 +129,9 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
     query = assign(scores, self.box_threshold)
     cx, cy, w, h = out.pred_boxes[0].float().cpu().numpy().T  # normalized to the frame
     height, width = frame.shape[:2]
-    boxes = np.stack([(cx - w / 2) * width, (cy - h / 2) * height,
-                      (cx + w / 2) * width, (cy + h / 2) * height], -1).astype(np.float32)
+    boxes = np.stack(
+      [(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height], -1
+    ).astype(np.float32)
     boxes = np.where(query[:, None] >= 0, boxes[query.clip(0)], np.nan).astype(np.float32)
     return boxes, np.where(query >= 0, scores[np.arange(len(query)), query.clip(0)], 0.0)
 
@@ -130,24 +139,36 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
     if isinstance(prompt, np.ndarray):
       coords = np.asarray(prompt, np.float32)
     elif any("." in n or not n.strip() for n in prompt):
-      raise ValueError(f"object names must be non-empty and without '.' (Grounding DINO's "
-                       f"separator): {list(prompt)}")
+      raise ValueError(
+        f"object names must be non-empty and without '.' (Grounding DINO's "
+        f"separator): {list(prompt)}"
+      )
     else:
       coords = self.detect(first_frame, list(prompt))[0]
     if coords.ndim != 2 or coords.shape[1] not in (2, 4):
       raise ValueError(f"prompt arrays are boxes [N, 4] or points [N, 2], got {coords.shape}")
     self._n, self._t, self._size = len(coords), 0, tuple(first_frame.shape[:2])
     self._session = transformers.Sam2VideoInferenceSession(
-        video_height=self._size[0], video_width=self._size[1], inference_device=self.device,
-        inference_state_device=self.device, video_storage_device=self.device, dtype=torch.float32)
+      video_height=self._size[0],
+      video_width=self._size[1],
+      inference_device=self.device,
+      inference_state_device=self.device,
+      video_storage_device=self.device,
+      dtype=torch.float32,
+    )
     s = self.segmenter.config.image_size
-    scale = np.array([s / self._size[1], s / self._size[0]] * 2, np.float32)[:coords.shape[1]]
+    scale = np.array([s / self._size[1], s / self._size[0]] * 2, np.float32)[: coords.shape[1]]
     labels = [2, 3] if coords.shape[1] == 4 else [1]  # box corners, or one positive click
     found = [i for i in range(self._n) if np.isfinite(coords[i]).all()]
     for i in found:  # obj_id i is channel i
-      self._session.add_point_inputs(self._session.obj_id_to_idx(i), 0, {
+      self._session.add_point_inputs(
+        self._session.obj_id_to_idx(i),
+        0,
+        {
           "point_coords": torch.tensor(coords[i] * scale, device=self.device).reshape(1, 1, -1, 2),
-          "point_labels": torch.tensor([[labels]], dtype=torch.int32, device=self.device)})
+          "point_labels": torch.tensor([[labels]], dtype=torch.int32, device=self.device),
+        },
+      )
     self._session.obj_with_new_inputs = found
 
   @torch.inference_mode()
@@ -158,10 +179,12 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
       raise ValueError(f"frame of shape {frame.shape}; this episode's are {(*self._size, 3)}")
     out = np.zeros((self._n, *self._size), np.uint8)
     if self._session.get_obj_num():
-      res = self.segmenter(inference_session=self._session, frame=self._pixels(frame),
-                           frame_idx=self._t)
-      logits = F.interpolate(res.pred_masks.float(), size=self._size, mode="bilinear",
-                             align_corners=False)[:, 0]
+      res = self.segmenter(
+        inference_session=self._session, frame=self._pixels(frame), frame_idx=self._t
+      )
+      logits = F.interpolate(
+        res.pred_masks.float(), size=self._size, mode="bilinear", align_corners=False
+      )[:, 0]
       out[res.object_ids] = (logits > 0).cpu().numpy()
       self._forget_before(self._t)
     self._t += 1
@@ -181,8 +204,10 @@ class GroundedSam2Provider(masks_lib.MaskProvider):
       del s.processed_frames[k]
     if self.history is None:
       return
-    for store in [*(o["non_cond_frame_outputs"] for o in s.output_dict_per_obj.values()),
-                  *s.frames_tracked_per_obj.values()]:
+    for store in [
+      *(o["non_cond_frame_outputs"] for o in s.output_dict_per_obj.values()),
+      *s.frames_tracked_per_obj.values(),
+    ]:
       for k in [k for k in store if k <= t - self.history]:
         del store[k]
 
@@ -192,40 +217,87 @@ def tiny_models(seed: int = 0, image_size: int = 64):
   parameters each: the real architectures and code path, for tests and demos without weights.
   Names tokenize to [UNK] pieces, which is enough to locate them in the text input."""
   torch.manual_seed(seed)
-  backbone = transformers.SwinConfig(image_size=image_size, patch_size=4, embed_dim=8,
-                                     depths=[1] * 4, num_heads=[1] * 4, window_size=4,
-                                     out_indices=[2, 3, 4])
+  backbone = transformers.SwinConfig(
+    image_size=image_size,
+    patch_size=4,
+    embed_dim=8,
+    depths=[1] * 4,
+    num_heads=[1] * 4,
+    window_size=4,
+    out_indices=[2, 3, 4],
+  )
   vocab = {t: i for i, t in enumerate(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "."])}
-  text = transformers.BertConfig(vocab_size=len(vocab), hidden_size=16, num_hidden_layers=1,
-                                 num_attention_heads=2, intermediate_size=32)
-  detector = transformers.GroundingDinoForObjectDetection(transformers.GroundingDinoConfig(
-      backbone_config=backbone, text_config=text, d_model=32, num_queries=16, encoder_layers=1,
-      decoder_layers=2, encoder_ffn_dim=32, decoder_ffn_dim=32, encoder_attention_heads=2,
-      decoder_attention_heads=2, encoder_n_points=2, decoder_n_points=2, max_text_len=64))
+  text = transformers.BertConfig(
+    vocab_size=len(vocab),
+    hidden_size=16,
+    num_hidden_layers=1,
+    num_attention_heads=2,
+    intermediate_size=32,
+  )
+  detector = transformers.GroundingDinoForObjectDetection(
+    transformers.GroundingDinoConfig(
+      backbone_config=backbone,
+      text_config=text,
+      d_model=32,
+      num_queries=16,
+      encoder_layers=1,
+      decoder_layers=2,
+      encoder_ffn_dim=32,
+      decoder_ffn_dim=32,
+      encoder_attention_heads=2,
+      decoder_attention_heads=2,
+      encoder_n_points=2,
+      decoder_n_points=2,
+      max_text_len=64,
+    )
+  )
   processor = transformers.GroundingDinoProcessor(
-      image_processor=transformers.GroundingDinoImageProcessorPil(
-          size={"shortest_edge": image_size, "longest_edge": 2 * image_size}),
-      tokenizer=transformers.BertTokenizer(vocab=vocab))
+    image_processor=transformers.GroundingDinoImageProcessorPil(
+      size={"shortest_edge": image_size, "longest_edge": 2 * image_size}
+    ),
+    tokenizer=transformers.BertTokenizer(vocab=vocab),
+  )
   s = image_size
   hiera = transformers.Sam2HieraDetConfig(
-      hidden_size=8, image_size=[s, s], blocks_per_stage=[1, 1, 2, 1],
-      embed_dim_per_stage=[8, 16, 32, 64], num_attention_heads_per_stage=[1] * 4,
-      window_size_per_stage=[2] * 4, global_attention_blocks=[3],  # not a stage's first block
-      window_positional_embedding_background_size=[2, 2])
+    hidden_size=8,
+    image_size=[s, s],
+    blocks_per_stage=[1, 1, 2, 1],
+    embed_dim_per_stage=[8, 16, 32, 64],
+    num_attention_heads_per_stage=[1] * 4,
+    window_size_per_stage=[2] * 4,
+    global_attention_blocks=[3],  # not a stage's first block
+    window_positional_embedding_background_size=[2, 2],
+  )
   vision = transformers.Sam2VisionConfig(
-      backbone_config=hiera, backbone_channel_list=[64, 32, 16, 8], fpn_hidden_size=128,
-      backbone_feature_sizes=[[s // 4] * 2, [s // 8] * 2, [s // 16] * 2])
+    backbone_config=hiera,
+    backbone_channel_list=[64, 32, 16, 8],
+    fpn_hidden_size=128,
+    backbone_feature_sizes=[[s // 4] * 2, [s // 8] * 2, [s // 16] * 2],
+  )
   # 128 wide: SAM2's memory attention reads 64-channel memories (hard-coded) split from it.
-  segmenter = transformers.Sam2VideoModel(transformers.Sam2VideoConfig(
-      vision_config=vision, image_size=s, num_maskmem=3, max_object_pointers_in_encoder=4,
-      prompt_encoder_config=dict(hidden_size=128, image_size=s, patch_size=16,
-                                 mask_input_channels=4),
-      mask_decoder_config=dict(hidden_size=128, mlp_dim=64, num_attention_heads=2,
-                               iou_head_hidden_dim=32),
-      memory_attention_hidden_size=128, memory_attention_num_layers=1,
-      memory_attention_feed_forward_hidden_size=64, memory_attention_rope_feat_sizes=[s // 16] * 2,
-      memory_encoder_hidden_size=128, memory_encoder_output_channels=64,
-      mask_downsampler_embed_dim=128, memory_fuser_embed_dim=128, memory_fuser_intermediate_dim=64))
+  segmenter = transformers.Sam2VideoModel(
+    transformers.Sam2VideoConfig(
+      vision_config=vision,
+      image_size=s,
+      num_maskmem=3,
+      max_object_pointers_in_encoder=4,
+      prompt_encoder_config=dict(
+        hidden_size=128, image_size=s, patch_size=16, mask_input_channels=4
+      ),
+      mask_decoder_config=dict(
+        hidden_size=128, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32
+      ),
+      memory_attention_hidden_size=128,
+      memory_attention_num_layers=1,
+      memory_attention_feed_forward_hidden_size=64,
+      memory_attention_rope_feat_sizes=[s // 16] * 2,
+      memory_encoder_hidden_size=128,
+      memory_encoder_output_channels=64,
+      mask_downsampler_embed_dim=128,
+      memory_fuser_embed_dim=128,
+      memory_fuser_intermediate_dim=64,
+    )
+  )
   with torch.no_grad():  # random weights: every object "present", so masks are not all empty
     segmenter.mask_decoder.pred_obj_score_head.proj_out.bias.fill_(10.0)
   return detector.eval(), processor, segmenter.eval()

@@ -13,8 +13,19 @@ import cv2
 import numpy as np
 
 # Distinct colours (Sasha Trubetskoy's list), object i gets PALETTE[i % len(PALETTE)].
-PALETTE = np.array([(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48),
-                    (145, 30, 180), (70, 240, 240), (240, 50, 230)], np.uint8)
+PALETTE = np.array(
+  [
+    (230, 25, 75),
+    (60, 180, 75),
+    (255, 225, 25),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+  ],
+  np.uint8,
+)
 
 
 def upscale(image: np.ndarray, scale: int) -> np.ndarray:
@@ -22,8 +33,9 @@ def upscale(image: np.ndarray, scale: int) -> np.ndarray:
   return np.repeat(np.repeat(image, scale, axis=0), scale, axis=1)
 
 
-def draw(frame: np.ndarray, masks: np.ndarray, scale: int = 1, alpha: float = 0.5,
-         outline: bool = True) -> np.ndarray:
+def draw(
+  frame: np.ndarray, masks: np.ndarray, scale: int = 1, alpha: float = 0.5, outline: bool = True
+) -> np.ndarray:
   """Overlays masks on a frame.
 
   Args:
@@ -42,8 +54,9 @@ def draw(frame: np.ndarray, masks: np.ndarray, scale: int = 1, alpha: float = 0.
     inside = upscale(mask, scale).astype(bool)
     out[inside] = (1 - alpha) * out[inside] + alpha * colour
     if outline and inside.any():
-      contours, _ = cv2.findContours(inside.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                     cv2.CHAIN_APPROX_NONE)
+      contours, _ = cv2.findContours(
+        inside.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+      )
       edge = cv2.drawContours(np.zeros(inside.shape, np.uint8), contours, -1, 1, 1).astype(bool)
       out[edge & inside] = colour
   return np.round(out).astype(np.uint8)
@@ -54,8 +67,16 @@ def pick_frames(length: int, count: int) -> np.ndarray:
   return np.unique(np.linspace(0, length - 1, min(count, length)).round().astype(int))
 
 
-def grid(frames: np.ndarray, masks: np.ndarray, names: Sequence[str], path: str, *,
-         count: int = 8, scale: int = 4, title: str = "") -> np.ndarray:
+def grid(
+  frames: np.ndarray,
+  masks: np.ndarray,
+  names: Sequence[str],
+  path: str,
+  *,
+  count: int = 8,
+  scale: int = 4,
+  title: str = "",
+) -> np.ndarray:
   """Saves a figure of `count` steps (raw frame above overlay) with a legend; returns the steps.
 
   Args:
@@ -78,10 +99,13 @@ def grid(frames: np.ndarray, masks: np.ndarray, names: Sequence[str], path: str,
     axes[0, col].set_title(f"t={t}", fontsize=8)
     for ax in axes[:, col]:
       ax.set_axis_off()
-  handles = [patches.Patch(color=PALETTE[i % len(PALETTE)] / 255, label=f"{i}: {n}")
-             for i, n in enumerate(names)]
-  fig.legend(handles=handles, loc="lower center", ncol=max(1, len(names)), fontsize=8,
-             frameon=False)
+  handles = [
+    patches.Patch(color=PALETTE[i % len(PALETTE)] / 255, label=f"{i}: {n}")
+    for i, n in enumerate(names)
+  ]
+  fig.legend(
+    handles=handles, loc="lower center", ncol=max(1, len(names)), fontsize=8, frameon=False
+  )
   if title:
     fig.suptitle(title, fontsize=9)
   fig.tight_layout(rect=(0, 0.07, 1, 0.95 if title else 1))
@@ -89,8 +113,9 @@ def grid(frames: np.ndarray, masks: np.ndarray, names: Sequence[str], path: str,
   return steps
 
 
-def save_video(frames: np.ndarray, masks: np.ndarray, path: str, fps: int = 10,
-               scale: int = 4) -> None:
+def save_video(
+  frames: np.ndarray, masks: np.ndarray, path: str, fps: int = 10, scale: int = 4
+) -> None:
   """Writes the overlay of every step (GIF through Pillow; MP4 needs imageio-ffmpeg)."""
   import imageio.v2 as imageio
 

@@ -36,17 +36,23 @@ class PromptTracker:
     self.prompt: tuple[str, ...] | None = None
     self.frames_tracked = 0  # in the current episode
     self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
-        maxlen=remember)
+      maxlen=remember
+    )
 
-  def update(self, frames: np.ndarray, prompt: Sequence[str],
-             episode_start: bool = False) -> np.ndarray:
+  def update(
+    self, frames: np.ndarray, prompt: Sequence[str], episode_start: bool = False
+  ) -> np.ndarray:
     """uint8 [T, N, H, W] masks for frames uint8 [T, H, W, 3] (oldest first), N = len(prompt)."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or not len(frames):
       raise ValueError(f"frames must be [T, H, W, 3] with T > 0, got {frames.shape}")
     size = frames.shape[1:3]
-    if episode_start or self.prompt != tuple(prompt) or not self._recent \
-        or self._recent[-1][0].shape[:2] != size:
+    if (
+      episode_start
+      or self.prompt != tuple(prompt)
+      or not self._recent
+      or self._recent[-1][0].shape[:2] != size
+    ):
       self._start(frames[-1], tuple(prompt))
     last = self._recent[-1][0]
     newest_seen = max((i for i, f in enumerate(frames) if np.array_equal(f, last)), default=-1)
@@ -77,8 +83,9 @@ class PromptTracker:
     return None
 
 
-def grounded_sam2_factory(detector_dir: str, segmenter_dir: str,
-                          **kwargs) -> Callable[[], PromptTracker]:
+def grounded_sam2_factory(
+  detector_dir: str, segmenter_dir: str, **kwargs
+) -> Callable[[], PromptTracker]:
   """Loads GroundingDINO + SAM2 once; each call gives a tracker of its own over those models."""
   from controlvla_jax.objects import grounded_sam2  # torch and transformers load here only
 
@@ -88,12 +95,19 @@ def grounded_sam2_factory(detector_dir: str, segmenter_dir: str,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   """The `controlvla serve` options that let requests carry `object_prompt`."""
-  parser.add_argument("--segmenter-provider", choices=["grounded_sam2"],
-                      help="segment requests that send object_prompt instead of object_masks")
+  parser.add_argument(
+    "--segmenter-provider",
+    choices=["grounded_sam2"],
+    help="segment requests that send object_prompt instead of object_masks",
+  )
   parser.add_argument("--detector", help="local Grounding DINO model directory")
   parser.add_argument("--segmenter", help="local SAM2 video model directory")
-  parser.add_argument("--box-threshold", type=float, default=0.3,
-                      help="least Grounding DINO score of an object's first-frame box")
+  parser.add_argument(
+    "--box-threshold",
+    type=float,
+    default=0.3,
+    help="least Grounding DINO score of an object's first-frame box",
+  )
 
 
 def from_args(args: argparse.Namespace) -> Callable[[], PromptTracker] | None:

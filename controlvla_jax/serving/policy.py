@@ -29,11 +29,21 @@ EmbedFn = Callable[[list[str]], np.ndarray]  # N instructions -> float32 [N, D_t
 
 def identity_norm_stats(cfg: PolicyConfig) -> NormStats:
   """Statistics that leave proprio and actions as they are (for a randomly initialized policy)."""
+
   def stats(d: int) -> Stats:
-    return Stats(mean=np.zeros(d), std=np.ones(d), q01=-np.ones(d), q99=np.ones(d),
-                 min=-np.ones(d), max=np.ones(d))
+    return Stats(
+      mean=np.zeros(d),
+      std=np.ones(d),
+      q01=-np.ones(d),
+      q99=np.ones(d),
+      min=-np.ones(d),
+      max=np.ones(d),
+    )
+
   space = {d: name for name, d in SPACES.items()}[cfg.action_dim]
-  return NormStats(actions=stats(cfg.action_dim), proprio=stats(cfg.proprio_dim), action_space=space)
+  return NormStats(
+    actions=stats(cfg.action_dim), proprio=stats(cfg.proprio_dim), action_space=space
+  )
 
 
 def hash_embedder(text_dim: int) -> EmbedFn:
@@ -42,6 +52,7 @@ def hash_embedder(text_dim: int) -> EmbedFn:
   Same string, same vector, across processes; it carries no meaning, so it only suits randomly
   initialized policies and tests.
   """
+
   def embed(texts: list[str]) -> np.ndarray:
     rows = []
     for text in texts:
@@ -49,6 +60,7 @@ def hash_embedder(text_dim: int) -> EmbedFn:
       v = np.random.default_rng(seed).standard_normal(text_dim)
       rows.append(v / np.linalg.norm(v))
     return np.stack(rows).astype(np.float32)
+
   return embed
 
 
@@ -74,10 +86,21 @@ class ServingPolicy:
       policy trained in (same parameters; the metadata says which is served).
   """
 
-  def __init__(self, cfg: PolicyConfig, model: nnx.Module, norm_stats: NormStats,
-               embed_fn: EmbedFn, *, crop_scale: float, cache_size: int = 1024,
-               model_name: str | None = None, proprio: str = "absolute", frame_stride: int = 1,
-               compute_dtype: str | None = None, batch_sizes: Sequence[int] = (1,)):
+  def __init__(
+    self,
+    cfg: PolicyConfig,
+    model: nnx.Module,
+    norm_stats: NormStats,
+    embed_fn: EmbedFn,
+    *,
+    crop_scale: float,
+    cache_size: int = 1024,
+    model_name: str | None = None,
+    proprio: str = "absolute",
+    frame_stride: int = 1,
+    compute_dtype: str | None = None,
+    batch_sizes: Sequence[int] = (1,),
+  ):
     if compute_dtype and compute_dtype != cfg.compute_dtype:
       from controlvla_jax.models.policy import with_compute_dtype
 
@@ -85,8 +108,10 @@ class ServingPolicy:
       cfg = model.cfg
     self.proprio, self.frame_stride = proprio, int(frame_stride)
     self.pose_dim = SPACES[norm_stats.action_space]  # what the robot sends per frame
-    for name, stats, dim in (("actions", norm_stats.actions, cfg.action_dim),
-                             ("proprio", norm_stats.proprio, cfg.proprio_dim)):
+    for name, stats, dim in (
+      ("actions", norm_stats.actions, cfg.action_dim),
+      ("proprio", norm_stats.proprio, cfg.proprio_dim),
+    ):
       if np.shape(stats.mean) != (dim,):
         raise ValueError(f"{name} statistics have shape {np.shape(stats.mean)}, the config {dim}")
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
@@ -104,29 +129,48 @@ class ServingPolicy:
   def metadata(self) -> dict[str, Any]:
     """What the server sends on connect (the wire format's metadata message)."""
     s = self.cfg.vision.image_size
-    return {"obs_horizon": self.cfg.obs_horizon, "action_horizon": self.cfg.action_horizon,
-            "action_dim": self.cfg.action_dim, "image_size": [s, s],
-            "proprio_dim": self.pose_dim, "proprio": self.proprio,
-            "frame_stride": self.frame_stride, "num_objects": self.cfg.num_objects,
-            "uses_object_branch": self.cfg.object_branch, "model": self.model_name,
-            "action_space": self.norm_stats.action_space, "compute_dtype": self.cfg.compute_dtype}
+    return {
+      "obs_horizon": self.cfg.obs_horizon,
+      "action_horizon": self.cfg.action_horizon,
+      "action_dim": self.cfg.action_dim,
+      "image_size": [s, s],
+      "proprio_dim": self.pose_dim,
+      "proprio": self.proprio,
+      "frame_stride": self.frame_stride,
+      "num_objects": self.cfg.num_objects,
+      "uses_object_branch": self.cfg.object_branch,
+      "model": self.model_name,
+      "action_space": self.norm_stats.action_space,
+      "compute_dtype": self.cfg.compute_dtype,
+    }
 
-  def prepare(self, observation: Any,
-              prefix: prefix_lib.PrefixRequest | None = None) -> dict[str, Any]:
+  def prepare(
+    self, observation: Any, prefix: prefix_lib.PrefixRequest | None = None
+  ) -> dict[str, Any]:
     """Validates, resizes and normalizes one observation and its action prefix, if any
     (thread-safe; raises ObservationError)."""
-    obs = validate.check_observation(observation, self.cfg, self.pose_dim,
-                                     needs_start=self.proprio == "relative")
+    obs = validate.check_observation(
+      observation, self.cfg, self.pose_dim, needs_start=self.proprio == "relative"
+    )
     proprio = self.norm_stats.normalize_proprio(
-        model_proprio(obs["proprio"], obs.get("proprio_start"), self.proprio))
-    out = {"proprio": proprio, "instruction": obs["instruction"],
-           "current_pose": np.asarray(obs["proprio"][-1], np.float64),  # the query pose
-           **self._prefix(prefix)}
+      model_proprio(obs["proprio"], obs.get("proprio_start"), self.proprio)
+    )
+    out = {
+      "proprio": proprio,
+      "instruction": obs["instruction"],
+      "current_pose": np.asarray(obs["proprio"][-1], np.float64),  # the query pose
+      **self._prefix(prefix),
+    }
     if "object_prompt" in obs:  # the frames wait for their masks (`with_masks`)
-      return {**out, "raw_image": obs["image"], "object_prompt": obs["object_prompt"],
-              "episode_start": obs["episode_start"]}
-    image, masks = frames.eval_transform(obs["image"], obs.get("object_masks"),
-                                         self.cfg.vision.image_size, self.crop_scale)
+      return {
+        **out,
+        "raw_image": obs["image"],
+        "object_prompt": obs["object_prompt"],
+        "episode_start": obs["episode_start"],
+      }
+    image, masks = frames.eval_transform(
+      obs["image"], obs.get("object_masks"), self.cfg.vision.image_size, self.crop_scale
+    )
     return {**out, "image": image, "object_masks": masks}
 
   def _prefix(self, spec: prefix_lib.PrefixRequest | None) -> dict[str, Any]:
@@ -134,9 +178,11 @@ class ServingPolicy:
     if spec is None:
       return {"prefix_mode": None}
     horizon = self.cfg.action_horizon
-    return {"prefix_mode": spec.mode,
-            "prefix": prefix_lib.padded(self.norm_stats.normalize_actions(spec.actions), horizon),
-            "prefix_weights": prefix_lib.weights(spec, horizon)}
+    return {
+      "prefix_mode": spec.mode,
+      "prefix": prefix_lib.padded(self.norm_stats.normalize_actions(spec.actions), horizon),
+      "prefix_weights": prefix_lib.weights(spec, horizon),
+    }
 
   def with_masks(self, prepared: dict[str, Any], masks: np.ndarray) -> dict[str, Any]:
     """A prompted `prepare` result completed with the tracker's uint8 [T_o, N, H, W] masks."""
@@ -144,10 +190,10 @@ class ServingPolicy:
     want = (len(image), self.cfg.objects.num_objects, *image.shape[1:3])
     if np.shape(masks) != want:
       raise RuntimeError(f"the tracker gave masks of shape {np.shape(masks)}, expected {want}")
-    image, masks = frames.eval_transform(image, masks, self.cfg.vision.image_size,
-                                         self.crop_scale)
-    kept = {k: v for k, v in prepared.items()
-            if k not in ("raw_image", "object_prompt", "episode_start")}
+    image, masks = frames.eval_transform(image, masks, self.cfg.vision.image_size, self.crop_scale)
+    kept = {
+      k: v for k, v in prepared.items() if k not in ("raw_image", "object_prompt", "episode_start")
+    }
     return {**kept, "image": image, "object_masks": masks}
 
   def targets(self, prepared: dict[str, Any], actions: np.ndarray) -> np.ndarray:
@@ -175,8 +221,9 @@ class ServingPolicy:
     actions, infer_ms, _ = self.infer_many([prepared], [seed])[0]
     return actions, infer_ms
 
-  def infer_many(self, prepared: Sequence[dict[str, Any]],
-                 seeds: Sequence[int]) -> list[tuple[np.ndarray, float, int]]:
+  def infer_many(
+    self, prepared: Sequence[dict[str, Any]], seeds: Sequence[int]
+  ) -> list[tuple[np.ndarray, float, int]]:
     """Samples a chunk for each `prepare`d observation: one jitted call per prefix mode (and per
     largest batch size), padded to a compiled batch size (call from one thread only).
 
@@ -188,9 +235,11 @@ class ServingPolicy:
     largest = self.batch_sizes[-1]
     for mode in sampler.MODES:
       group = [i for i, p in enumerate(prepared) if p["prefix_mode"] == mode]
-      for part in (group[lo:lo + largest] for lo in range(0, len(group), largest)):
-        rows = [{**prepared[i], "text_embedding": self._embed(prepared[i]["instruction"])[0]}
-                for i in part]
+      for part in (group[lo : lo + largest] for lo in range(0, len(group), largest)):
+        rows = [
+          {**prepared[i], "text_embedding": self._embed(prepared[i]["instruction"])[0]}
+          for i in part
+        ]
         actions, infer_ms = self._sampler(rows, [seeds[i] for i in part], mode)
         if not np.isfinite(actions).all():
           raise RuntimeError("the policy produced non-finite actions")
@@ -221,8 +270,12 @@ class ServingPolicy:
     return time.perf_counter() - start
 
 
-def from_run(run_dir: str, compute_dtype: str | None = None, batch_sizes: Sequence[int] = (1,),
-             step: int | None = None) -> tuple[ServingPolicy, str]:
+def from_run(
+  run_dir: str,
+  compute_dtype: str | None = None,
+  batch_sizes: Sequence[int] = (1,),
+  step: int | None = None,
+) -> tuple[ServingPolicy, str]:
   """The newest (or `step`'s) policy of a training run, with its statistics, text encoder and
   crop (served in `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`).
 
@@ -235,8 +288,16 @@ def from_run(run_dir: str, compute_dtype: str | None = None, batch_sizes: Sequen
   cfg, model, norm_stats, step = checkpoints.load_policy(run_dir, step)
   run, _ = checkpoints.read_run_config(run_dir)
   embedder = TextEmbedder(run.data.text_encoder, run.data.text_cache_dir)
-  policy = ServingPolicy(cfg, model, norm_stats, embedder, crop_scale=run.data.crop_scale,
-                         model_name=f"{cfg.name}@{step}", proprio=run.data.proprio,
-                         frame_stride=run.data.frame_stride, compute_dtype=compute_dtype,
-                         batch_sizes=batch_sizes)
+  policy = ServingPolicy(
+    cfg,
+    model,
+    norm_stats,
+    embedder,
+    crop_scale=run.data.crop_scale,
+    model_name=f"{cfg.name}@{step}",
+    proprio=run.data.proprio,
+    frame_stride=run.data.frame_stride,
+    compute_dtype=compute_dtype,
+    batch_sizes=batch_sizes,
+  )
   return policy, run.task

@@ -48,8 +48,10 @@ def parse(request: dict[str, Any], action_horizon: int, action_dim: int) -> Pref
     got = a.dtype.str if isinstance(a, np.ndarray) else type(a).__name__
     raise ObservationError(f"'action_prefix' must be a float32 array map, got {got}")
   if a.ndim != 2 or a.shape[1] != action_dim or not 0 < a.shape[0] < action_horizon:
-    raise ObservationError(f"'action_prefix' must have shape [d, {action_dim}] with 0 < d < "
-                           f"{action_horizon} (the reply's action_horizon), got {list(a.shape)}")
+    raise ObservationError(
+      f"'action_prefix' must have shape [d, {action_dim}] with 0 < d < "
+      f"{action_horizon} (the reply's action_horizon), got {list(a.shape)}"
+    )
   if not np.isfinite(a).all():
     raise ObservationError("'action_prefix' holds NaN or infinite values")
   mode = request.get("prefix_mode", DEFAULT_MODE)
@@ -58,7 +60,9 @@ def parse(request: dict[str, Any], action_horizon: int, action_dim: int) -> Pref
   length = a.shape[0]
   frozen = request.get("prefix_frozen", length)
   if mode == "hard" and "prefix_frozen" in request:
-    raise ObservationError("'prefix_frozen' goes with prefix_mode 'soft' (a hard prefix is all kept)")
+    raise ObservationError(
+      "'prefix_frozen' goes with prefix_mode 'soft' (a hard prefix is all kept)"
+    )
   if not isinstance(frozen, int) or isinstance(frozen, bool) or not 0 <= frozen <= length:
     raise ObservationError(f"'prefix_frozen' must be an int in [0, {length}], got {frozen!r}")
   return PrefixRequest(a.astype(np.float32, copy=False), mode, frozen)
@@ -84,5 +88,5 @@ def weights(spec: PrefixRequest, horizon: int) -> np.ndarray:
 def padded(normalized_PxD: np.ndarray, horizon: int) -> np.ndarray:
   """float32 [horizon, D]: the normalized prefix, zeros after it."""
   out = np.zeros((horizon, normalized_PxD.shape[1]), np.float32)
-  out[:len(normalized_PxD)] = normalized_PxD
+  out[: len(normalized_PxD)] = normalized_PxD
   return out

@@ -26,8 +26,14 @@ from controlvla_jax.models import diffusion, policy as policy_lib
 MODES = (None, "hard", "soft")
 
 
-def _sample(model: policy_lib.ControlVLAPolicy, obs: types.Observation, seeds_B: jax.Array,
-            prefix: diffusion.Prefix | None, *, hard: bool) -> jax.Array:
+def _sample(
+  model: policy_lib.ControlVLAPolicy,
+  obs: types.Observation,
+  seeds_B: jax.Array,
+  prefix: diffusion.Prefix | None,
+  *,
+  hard: bool,
+) -> jax.Array:
   memory, control = model.encode_observation(obs)
   shape = (model.cfg.action_horizon, model.cfg.action_dim)
   noise = jax.vmap(lambda s: jax.random.normal(jax.random.key(s), shape, jnp.float32))(seeds_B)
@@ -55,8 +61,9 @@ class BatchSampler:
     """The compiled batch size a group of n (<= the largest) runs at."""
     return next(b for b in self.batch_sizes if b >= n)
 
-  def __call__(self, rows: Sequence[dict], seeds: Sequence[int],
-               mode: str | None) -> tuple[np.ndarray, float]:
+  def __call__(
+    self, rows: Sequence[dict], seeds: Sequence[int], mode: str | None
+  ) -> tuple[np.ndarray, float]:
     """Samples one chunk per row.
 
     Args:
@@ -76,8 +83,12 @@ class BatchSampler:
     order = list(range(n)) + [0] * (self.bucket(n) - n)  # pad with the first row
     stack = lambda key: np.stack([rows[i][key] for i in order])
     masks = None if rows[0]["object_masks"] is None else stack("object_masks")
-    obs = types.Observation(image=stack("image"), proprio=stack("proprio"),
-                            text_embedding=stack("text_embedding"), object_masks=masks)
+    obs = types.Observation(
+      image=stack("image"),
+      proprio=stack("proprio"),
+      text_embedding=stack("text_embedding"),
+      object_masks=masks,
+    )
     prefix = None if mode is None else diffusion.Prefix(stack("prefix"), stack("prefix_weights"))
     seeds_B = np.asarray([seeds[i] for i in order], np.uint32)
     start = time.perf_counter()

@@ -71,8 +71,12 @@ class PolicyServer:
     make_tracker: builds one connection's `PromptTracker`; None refuses `object_prompt`.
   """
 
-  def __init__(self, policy: ServingPolicy, config: ServerConfig = ServerConfig(),
-               make_tracker: Callable[[], Any] | None = None):
+  def __init__(
+    self,
+    policy: ServingPolicy,
+    config: ServerConfig = ServerConfig(),
+    make_tracker: Callable[[], Any] | None = None,
+  ):
     self.policy, self.config, self._make_tracker = policy, config, make_tracker
     self.batcher: Batcher | None = None  # the policy thread, started by `serve`
     self._metadata = wire.pack(policy.metadata)
@@ -102,13 +106,19 @@ class PolicyServer:
       if isinstance(message, str):
         raise wire.WireError("send binary msgpack frames, not text frames")
       if len(message) > self.config.max_message_bytes:
-        raise MessageTooLarge(f"the request has {len(message)} bytes; the limit is "
-                              f"{self.config.max_message_bytes}")
-      return await asyncio.wait_for(self._answer(message, start, state),
-                                    self.config.request_timeout_s)
+        raise MessageTooLarge(
+          f"the request has {len(message)} bytes; the limit is {self.config.max_message_bytes}"
+        )
+      return await asyncio.wait_for(
+        self._answer(message, start, state), self.config.request_timeout_s
+      )
     except (wire.WireError, RequestError, ObservationError, MessageTooLarge) as e:
-      kind = {wire.WireError: "WireError", RequestError: "InvalidRequest",
-              ObservationError: "InvalidObservation", MessageTooLarge: "MessageTooLarge"}[type(e)]
+      kind = {
+        wire.WireError: "WireError",
+        RequestError: "InvalidRequest",
+        ObservationError: "InvalidObservation",
+        MessageTooLarge: "MessageTooLarge",
+      }[type(e)]
       return _error(kind, str(e))
     except TimeoutError:
       return _error("Timeout", f"no reply within {self.config.request_timeout_s} s")
@@ -118,11 +128,16 @@ class PolicyServer:
 
   def _decode(self, message: bytes) -> tuple[dict[str, Any], int]:
     request = wire.unpack(message)
-    if not isinstance(request, dict) or "observation" not in request \
-        or not set(request) <= {"observation", "seed", *prefix_lib.KEYS}:
+    if (
+      not isinstance(request, dict)
+      or "observation" not in request
+      or not set(request) <= {"observation", "seed", *prefix_lib.KEYS}
+    ):
       keys = sorted(map(str, request)) if isinstance(request, dict) else type(request).__name__
-      raise RequestError(f"a request is a map of 'observation' and the optional 'seed', "
-                         f"{', '.join(map(repr, prefix_lib.KEYS))}; got {keys}")
+      raise RequestError(
+        f"a request is a map of 'observation' and the optional 'seed', "
+        f"{', '.join(map(repr, prefix_lib.KEYS))}; got {keys}"
+      )
     seed = request.get("seed")
     if seed is None:
       seed = self._seeds.randrange(2**32)
@@ -132,9 +147,11 @@ class PolicyServer:
     prefix = prefix_lib.parse(request, meta["action_horizon"], meta["action_dim"])
     prepared = self.policy.prepare(request["observation"], prefix)
     if "object_prompt" in prepared and self._make_tracker is None:
-      raise ObservationError("this server has no segmenter for 'object_prompt': send "
-                             "'object_masks', or start it with --segmenter-provider grounded_sam2 "
-                             "--detector DIR --segmenter DIR")
+      raise ObservationError(
+        "this server has no segmenter for 'object_prompt': send "
+        "'object_masks', or start it with --segmenter-provider grounded_sam2 "
+        "--detector DIR --segmenter DIR"
+      )
     return prepared, seed
 
   def _track(self, prepared: dict[str, Any], state: _Connection, timing: dict) -> dict[str, Any]:
@@ -142,8 +159,9 @@ class PolicyServer:
     start = time.perf_counter()
     if state.tracker is None:
       state.tracker = self._make_tracker()
-    masks = state.tracker.update(prepared["raw_image"], prepared["object_prompt"],
-                                 prepared["episode_start"])
+    masks = state.tracker.update(
+      prepared["raw_image"], prepared["object_prompt"], prepared["episode_start"]
+    )
     timing["track_ms"] = (time.perf_counter() - start) * 1e3
     return self.policy.with_masks(prepared, masks)
 
@@ -154,12 +172,14 @@ class PolicyServer:
     ready, timings = [], [{} for _ in jobs]
     for i, (prepared, _, state) in enumerate(jobs):
       try:
-        ready.append((i, self._track(prepared, state, timings[i])
-                      if "object_prompt" in prepared else prepared))
+        ready.append(
+          (i, self._track(prepared, state, timings[i]) if "object_prompt" in prepared else prepared)
+        )
       except Exception as e:  # this request fails; the others are served
         results[i] = e
-    served = self.policy.infer_many([p for _, p in ready], [jobs[i][1] for i, _ in ready]) \
-        if ready else []
+    served = (
+      self.policy.infer_many([p for _, p in ready], [jobs[i][1] for i, _ in ready]) if ready else []
+    )
     for (i, prepared), (actions, infer_ms, batch) in zip(ready, served, strict=True):
       timings[i].update(infer_ms=infer_ms, batch=batch)
       reply = {"actions": actions, "targets": self.policy.targets(prepared, actions)}
@@ -180,9 +200,14 @@ class PolicyServer:
     """
     self.batcher = Batcher(self._serve_batch, max(getattr(self.policy, "batch_sizes", (1,))))
     try:
-      async with serve(self._handle, self.config.host, self.config.port,
-                       process_request=self._process_request, compression=None,
-                       max_size=2 * self.config.max_message_bytes) as server:
+      async with serve(
+        self._handle,
+        self.config.host,
+        self.config.port,
+        process_request=self._process_request,
+        compression=None,
+        max_size=2 * self.config.max_message_bytes,
+      ) as server:
         if on_ready is not None:
           on_ready(server.sockets[0].getsockname()[1])
         await stop.wait()
@@ -210,6 +235,7 @@ class ServerThread:
     def ready(port: int) -> None:
       self.port = port
       self._ready.set()
+
     try:
       await server.serve(self._stop, on_ready=ready)
     except BaseException as e:  # e.g. the port is taken: hand it to the starting thread

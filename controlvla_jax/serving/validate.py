@@ -24,15 +24,20 @@ def _array(obs: dict, key: str, dtype: type, shape: tuple[int | None, ...]) -> n
     raise ObservationError(f"observation['{key}'] must be an array map, got {type(a).__name__}")
   if a.dtype.newbyteorder("=") != np.dtype(dtype):  # either byte order will do
     raise ObservationError(
-        f"observation['{key}'] must be {np.dtype(dtype).str} {want}, got {a.dtype.str}")
-  if a.ndim != len(shape) or any(d is not None and n != d for n, d in zip(a.shape, shape, strict=True)) \
-      or min(a.shape, default=1) < 1:
+      f"observation['{key}'] must be {np.dtype(dtype).str} {want}, got {a.dtype.str}"
+    )
+  if (
+    a.ndim != len(shape)
+    or any(d is not None and n != d for n, d in zip(a.shape, shape, strict=True))
+    or min(a.shape, default=1) < 1
+  ):
     raise ObservationError(f"observation['{key}'] must have shape {want}, got {list(a.shape)}")
   return a.astype(dtype, copy=False)
 
 
-def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
-                      needs_start: bool = False) -> dict[str, Any]:
+def check_observation(
+  obs: Any, cfg: PolicyConfig, pose_dim: int | None = None, needs_start: bool = False
+) -> dict[str, Any]:
   """Returns the observation's fields if they fit `cfg`; raises ObservationError otherwise.
 
   Expects {"image": uint8 [T_o, H, W, 3], "proprio": float32 [T_o, D_p], "instruction": str,
@@ -45,7 +50,10 @@ def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
   pose_dim = cfg.proprio_dim if pose_dim is None else pose_dim
   if not isinstance(obs, dict):
     raise ObservationError(f"'observation' must be a map, got {type(obs).__name__}")
-  required, optional = {"image", "proprio", "instruction"} | ({"proprio_start"} if needs_start else set()), set()
+  required, optional = (
+    {"image", "proprio", "instruction"} | ({"proprio_start"} if needs_start else set()),
+    set(),
+  )
   prompted = cfg.object_branch and "object_prompt" in obs and "object_masks" not in obs
   if prompted:
     required.add("object_prompt")
@@ -61,8 +69,9 @@ def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
       hint = " (send object_masks or object_prompt, not both)"
     elif "episode_start" in extra:
       hint = " (episode_start goes with object_prompt)"
-    raise ObservationError(f"observation keys must be {sorted(required)}; missing {missing}, "
-                           f"unexpected {extra}{hint}")
+    raise ObservationError(
+      f"observation keys must be {sorted(required)}; missing {missing}, unexpected {extra}{hint}"
+    )
   t = cfg.obs_horizon
   image = _array(obs, "image", np.uint8, (t, None, None, 3))
   proprio = _array(obs, "proprio", np.float32, (t, pose_dim))
@@ -75,8 +84,9 @@ def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
       raise ObservationError("observation['proprio_start'] holds NaN or infinite values")
   instruction = obs["instruction"]
   if not isinstance(instruction, str) or len(instruction) > MAX_INSTRUCTION_CHARS:
-    raise ObservationError(f"observation['instruction'] must be a str of at most "
-                           f"{MAX_INSTRUCTION_CHARS} characters")
+    raise ObservationError(
+      f"observation['instruction'] must be a str of at most {MAX_INSTRUCTION_CHARS} characters"
+    )
   out = {"image": image, "proprio": proprio, "instruction": instruction}
   if start is not None:
     out["proprio_start"] = start
@@ -96,10 +106,16 @@ def check_observation(obs: Any, cfg: PolicyConfig, pose_dim: int | None = None,
 
 def _prompt(prompt: Any, n: int) -> list[str]:
   """N object names: non-empty str without '.' (the detector's separator), in channel order."""
-  if not (isinstance(prompt, list) and len(prompt) == n and all(
+  if not (
+    isinstance(prompt, list)
+    and len(prompt) == n
+    and all(
       isinstance(p, str) and p.strip() and "." not in p and len(p) <= MAX_OBJECT_NAME_CHARS
-      for p in prompt)):
+      for p in prompt
+    )
+  ):
     raise ObservationError(
-        f"observation['object_prompt'] must be a list of {n} object names (one per mask channel, "
-        f"non-empty str of at most {MAX_OBJECT_NAME_CHARS} characters without '.')")
+      f"observation['object_prompt'] must be a list of {n} object names (one per mask channel, "
+      f"non-empty str of at most {MAX_OBJECT_NAME_CHARS} characters without '.')"
+    )
   return list(prompt)

@@ -37,8 +37,11 @@ def _bind_mesa_to_its_own_llvm() -> None:
   if os.environ.get("MUJOCO_GL") != "egl":
     return
   # Mesa's software driver (Debian, Fedora layouts); from Mesa 24.2 on its code is libgallium.
-  patterns = ("/usr/lib/*/dri/swrast_dri.so", "/usr/lib*/dri/swrast_dri.so",
-              "/usr/lib/*/libgallium-*.so")
+  patterns = (
+    "/usr/lib/*/dri/swrast_dri.so",
+    "/usr/lib*/dri/swrast_dri.so",
+    "/usr/lib/*/libgallium-*.so",
+  )
   for path in sorted({p for pattern in patterns for p in glob.glob(pattern)}):
     try:
       ctypes.CDLL(path, mode=os.RTLD_NOW | os.RTLD_LOCAL | os.RTLD_DEEPBIND)

@@ -41,9 +41,17 @@ class Settings:
   extra_steps: int = 5  # steps recorded after the first success
 
 
-def collect(task_names: Sequence[str], episodes: int, seed: int, out_dir: str, name: str,
-            settings: Settings = Settings(), workers: int = 2, version: str = "1.0.1",
-            overwrite: bool = True) -> dict:
+def collect(
+  task_names: Sequence[str],
+  episodes: int,
+  seed: int,
+  out_dir: str,
+  name: str,
+  settings: Settings = Settings(),
+  workers: int = 2,
+  version: str = "1.0.1",
+  overwrite: bool = True,
+) -> dict:
   """Collects (or resumes) demos, writes the dataset and the manifest; returns the manifest."""
   from controlvla_jax.data import rlds, writer
 
@@ -62,10 +70,17 @@ def collect(task_names: Sequence[str], episodes: int, seed: int, out_dir: str, n
   specs = {t: task_lib.get(t) for t in task_names}
   demos = (staging.load(staging.episode_path(stage, t, s)) for t, s in items)
   size = settings.image_size
-  writer.write_dataset((to_episode(d, specs[d.task], manifest["num_objects"]) for d in demos),
-                       str(root), name, version=version, image_shape=(size, size, 3),
-                       num_objects=manifest["num_objects"], mask_shape=(size, size),
-                       description=_description(manifest), overwrite=overwrite)
+  writer.write_dataset(
+    (to_episode(d, specs[d.task], manifest["num_objects"]) for d in demos),
+    str(root),
+    name,
+    version=version,
+    image_shape=(size, size, 3),
+    num_objects=manifest["num_objects"],
+    mask_shape=(size, size),
+    description=_description(manifest),
+    overwrite=overwrite,
+  )
   (root / f"{name}.collection.json").write_text(json.dumps(manifest, indent=2))
   return manifest
 
@@ -79,21 +94,25 @@ def to_episode(demo: expert.Demo, spec: task_lib.TaskSpec, num_objects: int) -> 
   last = np.arange(t) == t - 1
   velocity = np.concatenate([demo.delta[:, :3], np.zeros((t, 3))], axis=1)
   steps = {
-      "observation": obs,
-      "action": demo.action,
-      # DROID's commanded pose and normalized velocity; Meta-World's delta in [-1, 1] is the latter.
-      "action_dict": {"cartesian_position": demo.action[:, :6],
-                      "gripper_position": demo.action[:, 6:], "cartesian_velocity": velocity},
-      "reward": demo.reward,
-      "is_first": np.arange(t) == 0,
-      "is_last": last,
-      "is_terminal": last & demo.success,
-      "language_instruction": spec.instruction,
+    "observation": obs,
+    "action": demo.action,
+    # DROID's commanded pose and normalized velocity; Meta-World's delta in [-1, 1] is the latter.
+    "action_dict": {
+      "cartesian_position": demo.action[:, :6],
+      "gripper_position": demo.action[:, 6:],
+      "cartesian_velocity": velocity,
+    },
+    "reward": demo.reward,
+    "is_first": np.arange(t) == 0,
+    "is_last": last,
+    "is_terminal": last & demo.success,
+    "language_instruction": spec.instruction,
   }
   folder = episode_folder(demo.task, demo.seed, demo.success)
-  return {"steps": steps,
-          "episode_metadata": {"file_path": f"{folder}/trajectory.npz",
-                               "recording_folderpath": folder}}
+  return {
+    "steps": steps,
+    "episode_metadata": {"file_path": f"{folder}/trajectory.npz", "recording_folderpath": folder},
+  }
 
 
 def episode_folder(task: str, seed: int, success: bool) -> str:
@@ -106,27 +125,44 @@ def _manifest(items, stage: pathlib.Path, settings: Settings, name: str, version
   for index, (task, seed) in enumerate(items):
     with np.load(staging.episode_path(stage, task, seed)) as f:
       success, length = bool(f["success"]), int(f["action"].shape[0])
-    episodes.append({"index": index, "task": task, "seed": seed, "success": success,
-                     "length": length,
-                     "file_path": f"{episode_folder(task, seed, success)}/trajectory.npz"})
+    episodes.append(
+      {
+        "index": index,
+        "task": task,
+        "seed": seed,
+        "success": success,
+        "length": length,
+        "file_path": f"{episode_folder(task, seed, success)}/trajectory.npz",
+      }
+    )
   specs = {t: task_lib.get(t) for t, _ in items}
   wrist = settings.camera == camera_lib.WRIST_CAMERA
   return {
-      "name": name, "version": version, "settings": dataclasses.asdict(settings),
-      "cameras": {"wrist_image_left": camera_lib.WRIST_CAMERA,
-                  "exterior_image_1_left": settings.exterior_camera if wrist else settings.camera},
-      "mask_image_key": "wrist_image_left" if wrist else "exterior_image_1_left",
-      "num_objects": max(len(s.objects) for s in specs.values()),
-      "tasks": {t: {"instruction": s.instruction, "objects": list(s.objects),
-                    "success_rate": float(np.mean([e["success"] for e in episodes
-                                                   if e["task"] == t]))}
-                for t, s in specs.items()},
-      "episodes": episodes,
+    "name": name,
+    "version": version,
+    "settings": dataclasses.asdict(settings),
+    "cameras": {
+      "wrist_image_left": camera_lib.WRIST_CAMERA,
+      "exterior_image_1_left": settings.exterior_camera if wrist else settings.camera,
+    },
+    "mask_image_key": "wrist_image_left" if wrist else "exterior_image_1_left",
+    "num_objects": max(len(s.objects) for s in specs.values()),
+    "tasks": {
+      t: {
+        "instruction": s.instruction,
+        "objects": list(s.objects),
+        "success_rate": float(np.mean([e["success"] for e in episodes if e["task"] == t])),
+      }
+      for t, s in specs.items()
+    },
+    "episodes": episodes,
   }
 
 
 def _description(manifest: dict) -> str:
   tasks = ", ".join(manifest["tasks"])
   size = manifest["settings"]["image_size"]
-  return (f"Meta-World v3 scripted-expert demos ({tasks}), {size} px; object masks align with "
-          f"{manifest['mask_image_key']}. See {manifest['name']}.collection.json.")
+  return (
+    f"Meta-World v3 scripted-expert demos ({tasks}), {size} px; object masks align with "
+    f"{manifest['mask_image_key']}. See {manifest['name']}.collection.json."
+  )

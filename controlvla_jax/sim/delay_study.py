@@ -19,36 +19,75 @@ import numpy as np
 from controlvla_jax.sim import delayed, evaluate
 
 
-def run(run_dir: str, task: str, out: pathlib.Path, *, delays=(0, 2, 4, 6),
-        executions=delayed.EXECUTIONS, seeds=(0, 1, 2), trials: int = 20, max_steps: int = 200,
-        camera: str = "gripperPOV", prefix_mode: str = "soft") -> list[dict]:
+def run(
+  run_dir: str,
+  task: str,
+  out: pathlib.Path,
+  *,
+  delays=(0, 2, 4, 6),
+  executions=delayed.EXECUTIONS,
+  seeds=(0, 1, 2),
+  trials: int = 20,
+  max_steps: int = 200,
+  camera: str = "gripperPOV",
+  prefix_mode: str = "soft",
+) -> list[dict]:
   """Runs (or resumes) every cell; returns all rows of `out`."""
   from controlvla_jax.data import rlds
 
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   done = {(label(r), r["delay_steps"], r["seed"]) for r in read(out)}
-  todo = [(e, d, s) for d in delays for e in executions for s in seeds
-          if (label({"execution": e, "prefix_mode": prefix_mode}), d, s) not in done]
+  todo = [
+    (e, d, s)
+    for d in delays
+    for e in executions
+    for s in seeds
+    if (label({"execution": e, "prefix_mode": prefix_mode}), d, s) not in done
+  ]
   if todo:
     with evaluate._served(run_dir) as url:
       for execution, delay, seed in todo:
         res, stats = delayed.evaluate_delayed(
-            run_dir, task, trials, execution=execution, delay_steps=delay, seed=seed,
-            prefix_mode=prefix_mode, url=url, camera=camera, max_steps=max_steps, progress=False)
-        row = {"run": run_dir, "task": task, "execution": execution, "delay_steps": delay,
-               "seed": seed, "prefix_mode": prefix_mode, "successes": res.successes,
-               "trials": len(res.trials), "success": [t.success for t in res.trials],
-               "trial_steps": [t.steps for t in res.trials], **delayed.stats_record(stats)}
+          run_dir,
+          task,
+          trials,
+          execution=execution,
+          delay_steps=delay,
+          seed=seed,
+          prefix_mode=prefix_mode,
+          url=url,
+          camera=camera,
+          max_steps=max_steps,
+          progress=False,
+        )
+        row = {
+          "run": run_dir,
+          "task": task,
+          "execution": execution,
+          "delay_steps": delay,
+          "seed": seed,
+          "prefix_mode": prefix_mode,
+          "successes": res.successes,
+          "trials": len(res.trials),
+          "success": [t.success for t in res.trials],
+          "trial_steps": [t.steps for t in res.trials],
+          **delayed.stats_record(stats),
+        }
         with out.open("a") as f:
           f.write(json.dumps(row) + "\n")
-        print(f"{execution} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
-              f"{delayed.describe(stats)}", flush=True)
+        print(
+          f"{execution} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
+          f"{delayed.describe(stats)}",
+          flush=True,
+        )
   return read(out)
 
 
 def label(row: dict) -> str:
   """The row's mode: its execution, "rtc_hard" for real-time chunking with hard prefixes."""
-  return "rtc_hard" if row["execution"] == "rtc" and row["prefix_mode"] == "hard" else row["execution"]
+  return (
+    "rtc_hard" if row["execution"] == "rtc" and row["prefix_mode"] == "hard" else row["execution"]
+  )
 
 
 def read(path: pathlib.Path) -> list[dict]:
@@ -59,31 +98,42 @@ def cells(rows: list[dict]) -> dict[tuple[str, int], dict]:
   """(mode, delay) -> pooled figures over the seeds, modes in sync, async, rtc order."""
   order = {m: i for i, m in enumerate((*delayed.EXECUTIONS, "rtc_hard"))}
   out = {}
-  for key in sorted({(label(r), r["delay_steps"]) for r in rows}, key=lambda k: (order[k[0]], k[1])):
+  for key in sorted(
+    {(label(r), r["delay_steps"]) for r in rows}, key=lambda k: (order[k[0]], k[1])
+  ):
     rs = [r for r in rows if (label(r), r["delay_steps"]) == key]
     success = [s for r in rs for s in r["success"]]
     steps = [n for r in rs for n in r["trial_steps"]]
     won = [n for r in rs for n, s in zip(r["trial_steps"], r["success"], strict=True) if s]
     jumps = [j for r in rs for j in r["seam_jump_mm"] if j is not None]
-    out[key] = {"k": int(sum(success)), "n": len(success), "seeds": len(rs),
-                "steps": float(np.mean(steps)), "steps_success": float(np.mean(won)) if won else None,
-                "seam_mm": float(np.mean(jumps)) if jumps else None,
-                "step_mm": float(np.mean([m for r in rs for m in r["step_mm"]])),
-                "held": float(np.mean([h for r in rs for h in r["held_steps"]]))}
+    out[key] = {
+      "k": int(sum(success)),
+      "n": len(success),
+      "seeds": len(rs),
+      "steps": float(np.mean(steps)),
+      "steps_success": float(np.mean(won)) if won else None,
+      "seam_mm": float(np.mean(jumps)) if jumps else None,
+      "step_mm": float(np.mean([m for r in rs for m in r["step_mm"]])),
+      "held": float(np.mean([h for r in rs for h in r["held_steps"]])),
+    }
   return out
 
 
 def table(rows: list[dict]) -> str:
-  lines = ["| execution | delay (steps) | success | 95% interval | episode length (all / successes) "
-           "| seam jump (mm) | motion per step (mm) | held steps |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  lines = [
+    "| execution | delay (steps) | success | 95% interval | episode length (all / successes) "
+    "| seam jump (mm) | motion per step (mm) | held steps |",
+    "| --- | --- | --- | --- | --- | --- | --- | --- |",
+  ]
   for (execution, delay), c in cells(rows).items():
     lo, hi = evaluate.wilson_interval(c["k"], c["n"])
     won = "-" if c["steps_success"] is None else f"{c['steps_success']:.0f}"
     seam = "-" if c["seam_mm"] is None else f"{c['seam_mm']:.2f}"
-    lines.append(f"| {execution} | {delay} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
-                 f"| [{lo:.0%}, {hi:.0%}] | {c['steps']:.0f} / {won} | {seam} "
-                 f"| {c['step_mm']:.2f} | {c['held']:.1f} |")
+    lines.append(
+      f"| {execution} | {delay} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
+      f"| [{lo:.0%}, {hi:.0%}] | {c['steps']:.0f} / {won} | {seam} "
+      f"| {c['step_mm']:.2f} | {c['held']:.1f} |"
+    )
   return "\n".join(lines)
 
 
@@ -122,10 +172,18 @@ def main(argv=None) -> int:
   parser.add_argument("--prefix-mode", default="soft", choices=["soft", "hard"])
   args = parser.parse_args(argv)
   ints = lambda s: tuple(int(x) for x in s.split(","))
-  rows = run(args.run, args.task, args.out, delays=ints(args.delays),
-             executions=tuple(args.executions.split(",")), seeds=ints(args.seeds),
-             trials=args.trials, max_steps=args.max_steps, camera=args.camera,
-             prefix_mode=args.prefix_mode)
+  rows = run(
+    args.run,
+    args.task,
+    args.out,
+    delays=ints(args.delays),
+    executions=tuple(args.executions.split(",")),
+    seeds=ints(args.seeds),
+    trials=args.trials,
+    max_steps=args.max_steps,
+    camera=args.camera,
+    prefix_mode=args.prefix_mode,
+  )
   print(table(rows))
   if args.plot:
     print(f"wrote {plot(rows, args.plot)}")

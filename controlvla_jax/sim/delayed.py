@@ -75,17 +75,31 @@ class DelayedBroker:
   It has the synchronous broker's interface (`reset`, `act`), so `evaluate.run_trial` drives it.
   """
 
-  def __init__(self, client: Any, execution: str, delay_steps: int, *, seed: int | None = 0,
-               count: int = evaluate_lib.COUNT, prefix_mode: str = "soft"):
+  def __init__(
+    self,
+    client: Any,
+    execution: str,
+    delay_steps: int,
+    *,
+    seed: int | None = 0,
+    count: int = evaluate_lib.COUNT,
+    prefix_mode: str = "soft",
+  ):
     from controlvla_client import AsyncChunkBroker
 
     if execution not in EXECUTIONS:
       raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
     horizon = int(client.metadata["action_horizon"])
     self.executor = StepDelayExecutor(delay_steps)
-    self.broker = AsyncChunkBroker(client, execution=execution, trigger=horizon - count,
-                                   count=count, prefix_mode=prefix_mode, seed=seed,
-                                   executor=self.executor)
+    self.broker = AsyncChunkBroker(
+      client,
+      execution=execution,
+      trigger=horizon - count,
+      count=count,
+      prefix_mode=prefix_mode,
+      seed=seed,
+      executor=self.executor,
+    )
     self.trials: list[TrialStats] = []
     self._actions: list[np.ndarray] = []
 
@@ -104,39 +118,73 @@ class DelayedBroker:
     if not self._actions:
       return
     jumps = [1e3 * float(np.linalg.norm(j[:3])) for j in self.broker.seam_jumps]
-    steps = np.linalg.norm(np.diff(np.stack(self._actions), axis=0), axis=1) if len(
-        self._actions) > 1 else np.zeros(1)
-    self.trials.append(TrialStats(float(np.mean(jumps)) if jumps else None, len(jumps),
-                                  1e3 * float(steps.mean()), self.broker.held_steps))
+    steps = (
+      np.linalg.norm(np.diff(np.stack(self._actions), axis=0), axis=1)
+      if len(self._actions) > 1
+      else np.zeros(1)
+    )
+    self.trials.append(
+      TrialStats(
+        float(np.mean(jumps)) if jumps else None,
+        len(jumps),
+        1e3 * float(steps.mean()),
+        self.broker.held_steps,
+      )
+    )
     self._actions = []
 
 
-def evaluate_delayed(run_dir: str, task: str, trials: int, *, execution: str, delay_steps: int,
-                     seed: int = 0, prefix_mode: str = "soft", url: str | None = None,
-                     **kwargs) -> tuple[evaluate_lib.EvalResult, list[TrialStats]]:
+def evaluate_delayed(
+  run_dir: str,
+  task: str,
+  trials: int,
+  *,
+  execution: str,
+  delay_steps: int,
+  seed: int = 0,
+  prefix_mode: str = "soft",
+  url: str | None = None,
+  **kwargs,
+) -> tuple[evaluate_lib.EvalResult, list[TrialStats]]:
   """`evaluate.evaluate` with the delay and execution mode injected; query k of every trial uses
   noise seed 1000 * seed + k. -> (the result, one TrialStats per trial)."""
   made: list[DelayedBroker] = []
 
   def make(client):
-    made.append(DelayedBroker(client, execution, delay_steps, seed=1000 * seed,
-                              prefix_mode=prefix_mode, count=kwargs.get("count", evaluate_lib.COUNT)))
+    made.append(
+      DelayedBroker(
+        client,
+        execution,
+        delay_steps,
+        seed=1000 * seed,
+        prefix_mode=prefix_mode,
+        count=kwargs.get("count", evaluate_lib.COUNT),
+      )
+    )
     return made[-1]
-  result = evaluate_lib.evaluate(run_dir, task, trials, seed=seed, make_broker=make, url=url,
-                                 **kwargs)
+
+  result = evaluate_lib.evaluate(
+    run_dir, task, trials, seed=seed, make_broker=make, url=url, **kwargs
+  )
   made[0].finish()
   return result, made[0].trials
 
 
 def stats_record(stats: list[TrialStats]) -> dict:
   """Per-trial statistics as JSON-ready lists."""
-  return {"seam_jump_mm": [s.seam_jump_mm for s in stats], "seams": [s.seams for s in stats],
-          "step_mm": [s.step_mm for s in stats], "held_steps": [s.held_steps for s in stats]}
+  return {
+    "seam_jump_mm": [s.seam_jump_mm for s in stats],
+    "seams": [s.seams for s in stats],
+    "step_mm": [s.step_mm for s in stats],
+    "held_steps": [s.held_steps for s in stats],
+  }
 
 
 def describe(stats: list[TrialStats]) -> str:
   """One line: the mean seam jump, motion per step and held steps over the trials."""
   jumps = [s.seam_jump_mm for s in stats if s.seam_jump_mm is not None]
   seam = f"{np.mean(jumps):.2f} mm" if jumps else "-"
-  return (f"seam jump {seam} (motion per step {np.mean([s.step_mm for s in stats]):.2f} mm), "
-          f"held {np.mean([s.held_steps for s in stats]):.1f} steps per trial")
+  return (
+    f"seam jump {seam} (motion per step {np.mean([s.step_mm for s in stats]):.2f} mm), "
+    f"held {np.mean([s.held_steps for s in stats]):.1f} steps per trial"
+  )

@@ -76,10 +76,17 @@ class MetaWorldEnv:
 
   RENDERED = ("wrist_image_left", "exterior_image_1_left", "object_masks")
 
-  def __init__(self, task: str, camera: str = camera_lib.WRIST_CAMERA, image_size: int = 64,
-               seed: int = 0, object_bodies: typing.Sequence[str] | None = None,
-               exterior_camera: str = camera_lib.DEFAULT_EXTERIOR, max_steps: int | None = None,
-               render: typing.Sequence[str] = RENDERED):
+  def __init__(
+    self,
+    task: str,
+    camera: str = camera_lib.WRIST_CAMERA,
+    image_size: int = 64,
+    seed: int = 0,
+    object_bodies: typing.Sequence[str] | None = None,
+    exterior_camera: str = camera_lib.DEFAULT_EXTERIOR,
+    max_steps: int | None = None,
+    render: typing.Sequence[str] = RENDERED,
+  ):
     unknown = set(render) - set(self.RENDERED)
     if unknown:
       raise ValueError(f"cannot render {sorted(unknown)}; choose from {self.RENDERED}")
@@ -125,12 +132,14 @@ class MetaWorldEnv:
     hand = self.data.body("hand")
     fingers = self.data.body("rightclaw").xpos - self.data.body("leftclaw").xpos
     obs = {
-        "cartesian_position": pose.tool_pose(hand.xpos, hand.xmat),
-        "gripper_position": np.array([pose.gripper_closedness(np.linalg.norm(fingers))]),
-        "joint_position": self.data.qpos[self._qpos].astype(np.float64),
+      "cartesian_position": pose.tool_pose(hand.xpos, hand.xmat),
+      "gripper_position": np.array([pose.gripper_closedness(np.linalg.norm(fingers))]),
+      "joint_position": self.data.qpos[self._qpos].astype(np.float64),
     }
-    cameras = {"wrist_image_left": camera_lib.WRIST_CAMERA,
-               "exterior_image_1_left": self.exterior_camera}
+    cameras = {
+      "wrist_image_left": camera_lib.WRIST_CAMERA,
+      "exterior_image_1_left": self.exterior_camera,
+    }
     for key, name in cameras.items():
       if key in self.render:
         obs[key] = self.cameras.rgb(self.data, name)
@@ -147,8 +156,9 @@ class MetaWorldEnv:
     action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
     self._state, reward, _, _, info = self._env.step(action)
     self.steps += 1
-    return StepResult(self.observe(), float(reward), bool(info["success"]),
-                      self.steps >= self.max_steps)
+    return StepResult(
+      self.observe(), float(reward), bool(info["success"]), self.steps >= self.max_steps
+    )
 
   def step_target(self, target: np.ndarray) -> StepResult:
     """Steps towards a DROID-style absolute target float [7] (orientation ignored)."""
@@ -164,8 +174,11 @@ class MetaWorldEnv:
   def target_from_delta(self, action: np.ndarray) -> np.ndarray:
     """The DROID-style absolute target float [7] of Meta-World's action float [4]."""
     action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-    position = np.clip(self.data.mocap_pos[0] + action[:3] * self.action_scale,
-                       self._env.mocap_low, self._env.mocap_high)
+    position = np.clip(
+      self.data.mocap_pos[0] + action[:3] * self.action_scale,
+      self._env.mocap_low,
+      self._env.mocap_high,
+    )
     return np.concatenate([position, pose.NEUTRAL_EULER, [pose.gripper_command(action[3])]])
 
   def expert_action(self) -> np.ndarray:

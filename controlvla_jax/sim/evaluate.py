@@ -63,14 +63,16 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 _BLANK = np.zeros((1, 1, 3), np.uint8)  # the frame of an env that renders no image (replays)
 
 
-def frame_for_policy(obs: dict, image_key: str, action_space: str, instruction: str,
-                     with_masks: bool) -> dict:
+def frame_for_policy(
+  obs: dict, image_key: str, action_space: str, instruction: str, with_masks: bool
+) -> dict:
   """One env observation -> the per-step frame the broker sends (unnormalized proprio)."""
   frame = {
-      "image": obs[image_key] if image_key in obs else _BLANK,
-      "proprio": actions_lib.proprio(obs["cartesian_position"], obs["gripper_position"],
-                                     action_space).astype(np.float32),
-      "instruction": instruction,
+    "image": obs[image_key] if image_key in obs else _BLANK,
+    "proprio": actions_lib.proprio(
+      obs["cartesian_position"], obs["gripper_position"], action_space
+    ).astype(np.float32),
+    "instruction": instruction,
   }
   if with_masks:
     frame["object_masks"] = obs["object_masks"]
@@ -85,16 +87,26 @@ def to_target(action: np.ndarray, action_space: str) -> np.ndarray:
   return actions_lib.target_to_droid(action)
 
 
-def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_masks: bool,
-              video_path: pathlib.Path | None = None) -> TrialResult:
+def run_trial(
+  env,
+  broker,
+  seed: int,
+  image_key: str,
+  action_space: str,
+  with_masks: bool,
+  video_path: pathlib.Path | None = None,
+) -> TrialResult:
   obs = env.reset(seed)
   broker.reset()
   frames, success, steps = [], False, 0
   while steps < env.max_steps:
     steps += 1
     if video_path is not None:
-      frames.append(np.concatenate([obs[k] for k in ("wrist_image_left", "exterior_image_1_left")
-                                    if k in obs], 1))
+      frames.append(
+        np.concatenate(
+          [obs[k] for k in ("wrist_image_left", "exterior_image_1_left") if k in obs], 1
+        )
+      )
     action = broker.act(frame_for_policy(obs, image_key, action_space, env.instruction, with_masks))
     result = env.step_target(to_target(action, action_space))
     obs = result.obs
@@ -105,6 +117,7 @@ def run_trial(env, broker, seed: int, image_key: str, action_space: str, with_ma
       break
   if video_path is not None:
     from controlvla_jax.sim import video
+
     video.write(video_path, frames, fps=20)
   return TrialResult(seed, success, steps, str(video_path) if video_path else None)
 
@@ -114,12 +127,25 @@ def layout_seed(seed: int, trial: int, base: int = EVAL_SEED_OFFSET) -> int:
   return base + seed * 10_000 + trial
 
 
-def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV",
-             image_size: int | None = None, seed: int = 0, max_steps: int | None = None,
-             video_dir: str | None = None, num_videos: int = 2, offset: int = OFFSET,
-             count: int = COUNT, layout_base: int = EVAL_SEED_OFFSET,
-             progress: bool = True, make_broker: Callable | None = None,
-             url: str | None = None, step: int | None = None) -> EvalResult:
+def evaluate(
+  run_dir: str,
+  task: str,
+  trials: int,
+  *,
+  camera: str = "gripperPOV",
+  image_size: int | None = None,
+  seed: int = 0,
+  max_steps: int | None = None,
+  video_dir: str | None = None,
+  num_videos: int = 2,
+  offset: int = OFFSET,
+  count: int = COUNT,
+  layout_base: int = EVAL_SEED_OFFSET,
+  progress: bool = True,
+  make_broker: Callable | None = None,
+  url: str | None = None,
+  step: int | None = None,
+) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
 
@@ -136,24 +162,46 @@ def evaluate(run_dir: str, task: str, trials: int, *, camera: str = "gripperPOV"
 
   run_cfg, _ = checkpoints.read_run_config(run_dir)
   size = image_size or run_cfg.model.vision.image_size
-  policy_render = (run_cfg.data.image_key,) + (("object_masks",) if run_cfg.model.object_branch else ())
+  policy_render = (run_cfg.data.image_key,) + (
+    ("object_masks",) if run_cfg.model.object_branch else ()
+  )
   video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
   served = contextlib.nullcontext(url) if url else _served(run_dir, step)
-  with served as url, MetaWorldEnv(task, camera=camera, image_size=size,
-                                             max_steps=max_steps, render=video_render) as env:
+  with (
+    served as url,
+    MetaWorldEnv(
+      task, camera=camera, image_size=size, max_steps=max_steps, render=video_render
+    ) as env,
+  ):
     if env.mask_image_key != run_cfg.data.image_key:
-      raise ValueError(f"the run was trained on {run_cfg.data.image_key!r} but camera {camera!r} "
-                       f"fills {env.mask_image_key!r}: pass the run's camera")
+      raise ValueError(
+        f"the run was trained on {run_cfg.data.image_key!r} but camera {camera!r} "
+        f"fills {env.mask_image_key!r}: pass the run's camera"
+      )
     client = PolicyClient(url, timeout=120.0)
     with_masks = bool(client.metadata["uses_object_branch"])
-    broker = make_broker(client) if make_broker else ActionChunkBroker(client, offset=offset,
-                                                                       count=count)
+    broker = (
+      make_broker(client) if make_broker else ActionChunkBroker(client, offset=offset, count=count)
+    )
     results = []
     for i in tqdm(range(trials), desc=f"eval {task}", disable=not progress):
-      video = pathlib.Path(video_dir) / f"{task}_trial{i:03d}.gif" if video_dir and i < num_videos else None
+      video = (
+        pathlib.Path(video_dir) / f"{task}_trial{i:03d}.gif"
+        if video_dir and i < num_videos
+        else None
+      )
       env.render = video_render if video else policy_render
-      results.append(run_trial(env, broker, layout_seed(seed, i, layout_base),
-                               run_cfg.data.image_key, run_cfg.data.action_space, with_masks, video))
+      results.append(
+        run_trial(
+          env,
+          broker,
+          layout_seed(seed, i, layout_base),
+          run_cfg.data.image_key,
+          run_cfg.data.action_space,
+          with_masks,
+          video,
+        )
+      )
     client.close()
   return EvalResult(task, camera, tuple(results))
 
@@ -181,6 +229,8 @@ def summarize(results: Sequence[EvalResult]) -> str:
   lines = ["| task | camera | success | 95% interval |", "| --- | --- | --- | --- |"]
   for r in results:
     lo, hi = r.interval
-    lines.append(f"| {r.task} | {r.camera} | {r.successes}/{len(r.trials)} ({r.rate:.0%}) "
-                 f"| [{lo:.0%}, {hi:.0%}] |")
+    lines.append(
+      f"| {r.task} | {r.camera} | {r.successes}/{len(r.trials)} ({r.rate:.0%}) "
+      f"| [{lo:.0%}, {hi:.0%}] |"
+    )
   return "\n".join(lines)

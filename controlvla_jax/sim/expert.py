@@ -14,8 +14,14 @@ import numpy as np
 
 from controlvla_jax.sim import env as env_lib
 
-OBSERVATION_KEYS = ("wrist_image_left", "exterior_image_1_left", "cartesian_position",
-                    "gripper_position", "joint_position", "object_masks")
+OBSERVATION_KEYS = (
+  "wrist_image_left",
+  "exterior_image_1_left",
+  "cartesian_position",
+  "gripper_position",
+  "joint_position",
+  "object_masks",
+)
 
 
 @dataclasses.dataclass
@@ -55,5 +61,12 @@ def run_expert(env: env_lib.MetaWorldEnv, seed: int, extra_steps: int = 5) -> De
       break
   # An env that renders nothing (env.render) records the low-dimensional keys only.
   observation = {k: np.stack([f[k] for f in frames]) for k in OBSERVATION_KEYS if k in obs}
-  return Demo(env.spec.name, seed, success, observation, np.stack(actions), np.stack(deltas),
-              np.asarray(rewards, np.float32))
+  return Demo(
+    env.spec.name,
+    seed,
+    success,
+    observation,
+    np.stack(actions),
+    np.stack(deltas),
+    np.asarray(rewards, np.float32),
+  )

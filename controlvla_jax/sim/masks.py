@@ -51,8 +51,10 @@ def object_ids(model: mujoco.MjModel, names: Sequence[str]) -> ObjectIds:
     elif name in sites:
       site_object[sites[name]] = k
     else:
-      raise ValueError(f"{name!r} is neither a body nor a site of this model; bodies: "
-                       f"{sorted(bodies)}; sites: {sorted(sites)}")
+      raise ValueError(
+        f"{name!r} is neither a body nor a site of this model; bodies: "
+        f"{sorted(bodies)}; sites: {sorted(sites)}"
+      )
   for b in range(1, model.nbody):  # parents come before children in MuJoCo's body order
     if owner[b] < 0:
       owner[b] = owner[model.body_parentid[b]]
@@ -79,8 +81,9 @@ class SimMaskProvider(masks_lib.MaskProvider):
   rendering each observation. The frame argument is used for its size only.
   """
 
-  def __init__(self, model: mujoco.MjModel, data: mujoco.MjData,
-               cameras: camera_lib.Cameras, camera: str):
+  def __init__(
+    self, model: mujoco.MjModel, data: mujoco.MjData, cameras: camera_lib.Cameras, camera: str
+  ):
     self._model, self._data, self._cameras, self.camera = model, data, cameras, camera
     self.ids: ObjectIds | None = None
 

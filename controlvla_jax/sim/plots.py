@@ -13,8 +13,10 @@ from controlvla_jax.sim.evaluate import wilson_interval
 def pyplot():
   """matplotlib.pyplot on the file-only backend (no display on a server or in CI)."""
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+
   return plt
 
 
@@ -66,8 +68,12 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   for v in study.scaling_variants:
     ks = [stats.get((study.scaling_task, d, v), (0, 0)) for d in study.scaling_demos]
     success_curve(ax, study.scaling_demos, ks, LABELS.get(v, v))
-  ax.set(xlabel="demonstrations", ylabel="success rate", ylim=(0, 1),
-         title=f"{study.scaling_task} ({study.camera})")
+  ax.set(
+    xlabel="demonstrations",
+    ylabel="success rate",
+    ylim=(0, 1),
+    title=f"{study.scaling_task} ({study.camera})",
+  )
   ax.legend(fontsize=8)
   ax.grid(alpha=0.3)
   return save(fig, out)

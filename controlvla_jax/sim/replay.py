@@ -22,9 +22,13 @@ from controlvla_jax.sim import evaluate, expert
 def demo_episode(demo: expert.Demo) -> dict:
   """A staged demo in the pipeline's internal episode layout (rlds.py), images left out."""
   obs = demo.observation
-  return {"image": np.zeros(demo.length, object), "pose": obs["cartesian_position"],
-          "target": demo.action[:, :6], "gripper": obs["gripper_position"],
-          "action": demo.action}
+  return {
+    "image": np.zeros(demo.length, object),
+    "pose": obs["cartesian_position"],
+    "target": demo.action[:, :6],
+    "gripper": obs["gripper_position"],
+    "action": demo.action,
+  }
 
 
 class ReplayClient:
@@ -37,21 +41,40 @@ class ReplayClient:
     action_space, action_target, obs_horizon, action_horizon: as the training config's.
   """
 
-  def __init__(self, demo: expert.Demo, env, stats: normalize.NormStats, *, action_space: str,
-               action_target: str, obs_horizon: int = 2, action_horizon: int = 16):
-    self.metadata = {"obs_horizon": obs_horizon, "action_horizon": action_horizon,
-                     "uses_object_branch": False, "action_space": action_space}
-    w = windows.make_windows(demo_episode(demo), obs_horizon=obs_horizon,
-                             action_horizon=action_horizon, action_space=action_space,
-                             action_target=action_target)
+  def __init__(
+    self,
+    demo: expert.Demo,
+    env,
+    stats: normalize.NormStats,
+    *,
+    action_space: str,
+    action_target: str,
+    obs_horizon: int = 2,
+    action_horizon: int = 16,
+  ):
+    self.metadata = {
+      "obs_horizon": obs_horizon,
+      "action_horizon": action_horizon,
+      "uses_object_branch": False,
+      "action_space": action_space,
+    }
+    w = windows.make_windows(
+      demo_episode(demo),
+      obs_horizon=obs_horizon,
+      action_horizon=action_horizon,
+      action_space=action_space,
+      action_target=action_target,
+    )
     self._chunks = stats.unnormalize_actions(stats.normalize_actions(w["actions"]))
     self._env, self._space = env, action_space
 
   def infer(self, observation: dict, seed=None) -> dict:
     t = min(self._env.steps, len(self._chunks) - 1)  # past the demo's end: its last chunk
     chunk = self._chunks[t]
-    return {"actions": chunk,
-            "targets": actions.absolute_targets(observation["proprio"][-1], chunk, self._space)}
+    return {
+      "actions": chunk,
+      "targets": actions.absolute_targets(observation["proprio"][-1], chunk, self._space),
+    }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,37 +86,64 @@ class ReplayResult:
   steps: int
 
 
-def replay(env, demos: list[expert.Demo], *, action_space: str = "relative_10d",
-           action_target: str = "commanded", offset: int = evaluate.OFFSET,
-           count: int = evaluate.COUNT, obs_horizon: int = 2, action_horizon: int = 16,
-           normalization: str = "minmax") -> list[ReplayResult]:
+def replay(
+  env,
+  demos: list[expert.Demo],
+  *,
+  action_space: str = "relative_10d",
+  action_target: str = "commanded",
+  offset: int = evaluate.OFFSET,
+  count: int = evaluate.COUNT,
+  obs_horizon: int = 2,
+  action_horizon: int = 16,
+  normalization: str = "minmax",
+) -> list[ReplayResult]:
   """Replays every demo on its own layout; statistics are those of all the demos together."""
   from controlvla_client import ActionChunkBroker
 
-  stats = demo_stats(demos, action_space, action_target, obs_horizon, action_horizon,
-                     normalization)
+  stats = demo_stats(demos, action_space, action_target, obs_horizon, action_horizon, normalization)
   out = []
   for demo in demos:
-    client = ReplayClient(demo, env, stats, action_space=action_space,
-                          action_target=action_target, obs_horizon=obs_horizon,
-                          action_horizon=action_horizon)
+    client = ReplayClient(
+      demo,
+      env,
+      stats,
+      action_space=action_space,
+      action_target=action_target,
+      obs_horizon=obs_horizon,
+      action_horizon=action_horizon,
+    )
     broker = ActionChunkBroker(client, offset=offset, count=count)
-    trial = evaluate.run_trial(env, broker, demo.seed, "wrist_image_left", action_space,
-                               with_masks=False)
+    trial = evaluate.run_trial(
+      env, broker, demo.seed, "wrist_image_left", action_space, with_masks=False
+    )
     out.append(ReplayResult(demo.task, demo.seed, demo.success, trial.success, trial.steps))
   return out
 
 
-def demo_stats(demos, action_space: str, action_target: str, obs_horizon: int,
-               action_horizon: int, scheme: str = "minmax") -> normalize.NormStats:
+def demo_stats(
+  demos,
+  action_space: str,
+  action_target: str,
+  obs_horizon: int,
+  action_horizon: int,
+  scheme: str = "minmax",
+) -> normalize.NormStats:
   """The statistics `controlvla stats` computes, from the demos' windows."""
   acts, props = [], []
   for demo in demos:
-    w = windows.make_windows(demo_episode(demo), obs_horizon=obs_horizon,
-                             action_horizon=action_horizon, action_space=action_space,
-                             action_target=action_target)
+    w = windows.make_windows(
+      demo_episode(demo),
+      obs_horizon=obs_horizon,
+      action_horizon=action_horizon,
+      action_space=action_space,
+      action_target=action_target,
+    )
     acts.append(w["actions"][~w["action_is_pad"]])
     props.append(w["proprio"][:, -1])
-  return normalize.NormStats(normalize.Stats.from_samples(np.concatenate(acts)),
-                             normalize.Stats.from_samples(np.concatenate(props)), action_space,
-                             scheme)
+  return normalize.NormStats(
+    normalize.Stats.from_samples(np.concatenate(acts)),
+    normalize.Stats.from_samples(np.concatenate(props)),
+    action_space,
+    scheme,
+  )

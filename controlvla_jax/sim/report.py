@@ -10,15 +10,15 @@ import pathlib
 from controlvla_jax.sim.evaluate import EvalResult, wilson_interval
 
 LABELS = {
-    "controlvla": "ControlVLA (`full` mode)",
-    "no_object_branch": "w/o object-centric (`full`)",
-    "no_zero_init": "w/o zero init (`full`)",
-    "branch_no_pretrain": "w/o pre-training (`full`)",
-    "dp_scratch": "Diffusion Policy, scratch",
-    "branch_only": "ControlVLA, gradient-masked `branch` preset (branch only trains)",
-    "dp_scratch_matched": "Diffusion Policy, scratch, pre-training's steps + B (compute-matched)",
-    "controlvla_flow": "ControlVLA, flow-matching head (`full`; the paper's ControlVLA@pi0)",
-    "flow_no_object_branch": "flow-matching head w/o object-centric (`full`)",
+  "controlvla": "ControlVLA (`full` mode)",
+  "no_object_branch": "w/o object-centric (`full`)",
+  "no_zero_init": "w/o zero init (`full`)",
+  "branch_no_pretrain": "w/o pre-training (`full`)",
+  "dp_scratch": "Diffusion Policy, scratch",
+  "branch_only": "ControlVLA, gradient-masked `branch` preset (branch only trains)",
+  "dp_scratch_matched": "Diffusion Policy, scratch, pre-training's steps + B (compute-matched)",
+  "controlvla_flow": "ControlVLA, flow-matching head (`full`; the paper's ControlVLA@pi0)",
+  "flow_no_object_branch": "flow-matching head w/o object-centric (`full`)",
 }
 
 
@@ -29,9 +29,14 @@ def read(path: pathlib.Path) -> list[dict]:
 
 
 def append(path: pathlib.Path, cell: tuple, result: EvalResult) -> None:
-  row = {"cell": list(cell), "task": result.task, "camera": result.camera,
-         "successes": result.successes, "trials": len(result.trials),
-         "per_trial": [dataclasses.asdict(t) for t in result.trials]}
+  row = {
+    "cell": list(cell),
+    "task": result.task,
+    "camera": result.camera,
+    "successes": result.successes,
+    "trials": len(result.trials),
+    "per_trial": [dataclasses.asdict(t) for t in result.trials],
+  }
   with path.open("a") as f:
     f.write(json.dumps(row) + "\n")
 
@@ -72,16 +77,22 @@ def write(study, results: pathlib.Path, out: pathlib.Path, wall_s: float) -> pat
   rows = read(results)
   bars = plots.bars(study, pooled(rows), out / "results.png")
   curve = plots.scaling(study, pooled(rows), out / "scaling.png") if study.scaling_task else None
-  md = [f"# Meta-World few-shot study ({study.camera} camera, {study.image_size} px)", "",
-        f"Pre-training: {len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos, "
-        f"{study.pretrain_steps} steps ({study.pretrain_config}). Fine-tuning: "
-        f"{study.finetune_steps} steps for every arm (B), "
-        f"batch {study.batch_size}, seeds {list(study.seeds)}. Evaluation: {study.trials} "
-        f"trials per seed on held-out layouts, at most {study.eval_max_steps} steps, through the "
-        f"policy server and the chunk broker (actions 0..7 of each chunk: the simulation waits "
-        f"for the policy). Success rates are "
-        f"pooled over seeds with 95% Wilson intervals. Wall time {wall_s / 60:.1f} min.", "",
-        table(study, rows), "", f"![success rates]({bars.name})"]
+  md = [
+    f"# Meta-World few-shot study ({study.camera} camera, {study.image_size} px)",
+    "",
+    f"Pre-training: {len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos, "
+    f"{study.pretrain_steps} steps ({study.pretrain_config}). Fine-tuning: "
+    f"{study.finetune_steps} steps for every arm (B), "
+    f"batch {study.batch_size}, seeds {list(study.seeds)}. Evaluation: {study.trials} "
+    f"trials per seed on held-out layouts, at most {study.eval_max_steps} steps, through the "
+    f"policy server and the chunk broker (actions 0..7 of each chunk: the simulation waits "
+    f"for the policy). Success rates are "
+    f"pooled over seeds with 95% Wilson intervals. Wall time {wall_s / 60:.1f} min.",
+    "",
+    table(study, rows),
+    "",
+    f"![success rates]({bars.name})",
+  ]
   if curve:
     md += ["", f"Data scaling on {study.scaling_task}:", "", f"![data scaling]({curve.name})"]
   path = out / "RESULTS.md"

@@ -35,8 +35,10 @@ def check_settings(staging: pathlib.Path, settings: dict) -> None:
     old = json.loads(path.read_text())
     diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
     if diff:
-      raise ValueError(f"{staging} holds episodes recorded with other settings "
-                       f"(staged, requested): {diff}; use another --name or delete that folder")
+      raise ValueError(
+        f"{staging} holds episodes recorded with other settings "
+        f"(staged, requested): {diff}; use another --name or delete that folder"
+      )
     return
   staging.mkdir(parents=True, exist_ok=True)
   path.write_text(json.dumps(settings, indent=2, sort_keys=True))
@@ -46,8 +48,14 @@ def save(path: pathlib.Path, demo: expert.Demo) -> None:
   """Writes a demo atomically (temporary file, then rename)."""
   path.parent.mkdir(parents=True, exist_ok=True)
   arrays = {f"observation/{k}": v for k, v in demo.observation.items()}
-  arrays.update(action=demo.action, delta=demo.delta, reward=demo.reward,
-                seed=np.int64(demo.seed), success=np.bool_(demo.success), task=np.str_(demo.task))
+  arrays.update(
+    action=demo.action,
+    delta=demo.delta,
+    reward=demo.reward,
+    seed=np.int64(demo.seed),
+    success=np.bool_(demo.success),
+    task=np.str_(demo.task),
+  )
   tmp = path.with_name(path.name + ".tmp.npz")
   np.savez_compressed(tmp, **arrays)
   os.replace(tmp, path)
@@ -56,5 +64,12 @@ def save(path: pathlib.Path, demo: expert.Demo) -> None:
 def load(path: pathlib.Path) -> expert.Demo:
   with np.load(path) as f:
     observation = {k.split("/", 1)[1]: f[k] for k in f.files if k.startswith("observation/")}
-    return expert.Demo(str(f["task"]), int(f["seed"]), bool(f["success"]), observation,
-                       f["action"], f["delta"], f["reward"])
+    return expert.Demo(
+      str(f["task"]),
+      int(f["seed"]),
+      bool(f["success"]),
+      observation,
+      f["action"],
+      f["delta"],
+      f["reward"],
+    )

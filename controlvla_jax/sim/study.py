@@ -30,16 +30,16 @@ class Variant:
 
 
 VARIANTS: dict[str, Variant] = {
-    "controlvla": Variant(pretrained=True, branch=True),
-    "no_object_branch": Variant(pretrained=True, branch=False),  # "w/o object-centric"
-    "no_zero_init": Variant(pretrained=True, branch=True, zero_init=False),
-    "branch_no_pretrain": Variant(pretrained=False, branch=True),  # "w/o pre-training"
-    "dp_scratch": Variant(pretrained=False, branch=False),  # Diffusion Policy from scratch
-    "branch_only": Variant(pretrained=True, branch=True, mode="branch"),  # gradient-masked preset
-    "dp_scratch_matched": Variant(pretrained=False, branch=False, extra_steps=True),
-    # The paper's ControlVLA@pi0: the same branch on a flow-matching head, and that head alone.
-    "controlvla_flow": Variant(pretrained=True, branch=True, head="flow"),
-    "flow_no_object_branch": Variant(pretrained=True, branch=False, head="flow"),
+  "controlvla": Variant(pretrained=True, branch=True),
+  "no_object_branch": Variant(pretrained=True, branch=False),  # "w/o object-centric"
+  "no_zero_init": Variant(pretrained=True, branch=True, zero_init=False),
+  "branch_no_pretrain": Variant(pretrained=False, branch=True),  # "w/o pre-training"
+  "dp_scratch": Variant(pretrained=False, branch=False),  # Diffusion Policy from scratch
+  "branch_only": Variant(pretrained=True, branch=True, mode="branch"),  # gradient-masked preset
+  "dp_scratch_matched": Variant(pretrained=False, branch=False, extra_steps=True),
+  # The paper's ControlVLA@pi0: the same branch on a flow-matching head, and that head alone.
+  "controlvla_flow": Variant(pretrained=True, branch=True, head="flow"),
+  "flow_no_object_branch": Variant(pretrained=True, branch=False, head="flow"),
 }
 # The arms a study runs unless it names its own: the flow arms need a second pre-training, so
 # a study takes them by naming them (variants=(..., "controlvla_flow", "flow_no_object_branch")).
@@ -80,23 +80,26 @@ def collect_data(study: StudyConfig) -> None:
   from controlvla_jax.sim import collect
 
   data = pathlib.Path(study.out_dir) / "data"
-  settings = collect.Settings(camera=study.camera, image_size=study.image_size,
-                              max_steps=max(study.eval_max_steps, 200))
+  settings = collect.Settings(
+    camera=study.camera, image_size=study.image_size, max_steps=max(study.eval_max_steps, 200)
+  )
   sets = [("pretrain", study.pretrain_tasks, study.pretrain_episodes)]
   most = max((*study.demos, *(study.scaling_demos if study.scaling_task else ())), default=0)
   sets += [(f"fewshot_{_slug(t)}", (t,), most) for t in _fewshot_tasks(study)]
   for name, tasks, episodes in sets:
     if tasks and not (data / f"{name}.collection.json").exists():
-      collect.collect(tasks, episodes, study.collect_seed, str(data), name, settings,
-                      workers=study.workers)
+      collect.collect(
+        tasks, episodes, study.collect_seed, str(data), name, settings, workers=study.workers
+      )
 
 
 def pretrain(study: StudyConfig, head: str = "diffusion"):
   from controlvla_jax.training import trainer
 
   run = pretrain_dir(study, head)
-  cfg = _on_data(config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run,
-                 study.pretrain_steps)
+  cfg = _on_data(
+    config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run, study.pretrain_steps
+  )
   cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
   if not finished(run, cfg.train.steps):
     trainer.train(cfg, "pretrain")
@@ -109,19 +112,30 @@ def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
   return pathlib.Path(study.out_dir) / "runs" / name
 
 
-def _on_data(cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path,
-             steps: int):
+def _on_data(
+  cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path, steps: int
+):
   """`cfg` on one of the study's datasets, camera, image size, seed, budget and run directory."""
   data_dir = str(pathlib.Path(study.out_dir) / "data")
   vision = dataclasses.replace(cfg.model.vision, image_size=study.image_size)
   return dataclasses.replace(
-      cfg, model=cfg.model.replace(vision=vision),
-      data=dataclasses.replace(cfg.data, datasets=(config_lib.DatasetSpec(dataset, data_dir,
-                                                                         split=split),),
-                               batch_size=study.batch_size, image_key=image_key(study.camera),
-                               seed=seed),
-      train=dataclasses.replace(cfg.train, workdir=str(run), steps=steps, seed=seed,
-                                checkpoint_every=min(cfg.train.checkpoint_every, steps)))
+    cfg,
+    model=cfg.model.replace(vision=vision),
+    data=dataclasses.replace(
+      cfg.data,
+      datasets=(config_lib.DatasetSpec(dataset, data_dir, split=split),),
+      batch_size=study.batch_size,
+      image_key=image_key(study.camera),
+      seed=seed,
+    ),
+    train=dataclasses.replace(
+      cfg.train,
+      workdir=str(run),
+      steps=steps,
+      seed=seed,
+      checkpoint_every=min(cfg.train.checkpoint_every, steps),
+    ),
+  )
 
 
 def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, seed: int):
@@ -131,36 +145,59 @@ def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, see
   run = pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
   steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
   spec = task_lib.get(task)
-  cfg = _on_data(config_lib.get(study.finetune_config), study, f"fewshot_{_slug(task)}",
-                 f"train[:{demos}]", seed, run, steps)
+  cfg = _on_data(
+    config_lib.get(study.finetune_config),
+    study,
+    f"fewshot_{_slug(task)}",
+    f"train[:{demos}]",
+    seed,
+    run,
+    steps,
+  )
   objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
   cfg = dataclasses.replace(
-      cfg, model=cfg.model.replace(object_branch=v.branch, zero_init_control=v.zero_init,
-                                   objects=objects, head=v.head),
-      finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
-      task=spec.instruction, object_names=tuple(spec.objects))
+    cfg,
+    model=cfg.model.replace(
+      object_branch=v.branch, zero_init_control=v.zero_init, objects=objects, head=v.head
+    ),
+    finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
+    task=spec.instruction,
+    object_names=tuple(spec.objects),
+  )
   return config_lib.validate(cfg), run
 
 
-def finetune(study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int, variant: str,
-             seed: int) -> pathlib.Path:
+def finetune(
+  study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int, variant: str, seed: int
+) -> pathlib.Path:
   from controlvla_jax.training import trainer
 
   cfg, run = finetune_config(study, task, demos, variant, seed)
   if not finished(run, cfg.train.steps):
     # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
     # that scale); from-scratch variants compute the few-shot data's own.
-    trainer.train(cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant].pretrained else None)
+    trainer.train(
+      cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant].pretrained else None
+    )
   return run
 
 
 def cells(study: StudyConfig):
   """(task, demos, variant, seed) of every fine-tune + evaluation the study runs, in order."""
-  out = [(t, d, v, s) for t in study.eval_tasks for d in study.demos for v in study.variants
-         for s in study.seeds]
+  out = [
+    (t, d, v, s)
+    for t in study.eval_tasks
+    for d in study.demos
+    for v in study.variants
+    for s in study.seeds
+  ]
   if study.scaling_task:
-    out += [(study.scaling_task, d, v, s) for d in study.scaling_demos
-            for v in study.scaling_variants for s in study.seeds]
+    out += [
+      (study.scaling_task, d, v, s)
+      for d in study.scaling_demos
+      for v in study.scaling_variants
+      for s in study.seeds
+    ]
   return list(dict.fromkeys(out))
 
 
@@ -186,16 +223,25 @@ def run(study: StudyConfig) -> pathlib.Path:
       continue
     run_dir = finetune(study, pre[VARIANTS[variant].head], task, demos, variant, seed)
     videos = out / "videos" / f"{_slug(task)}_{demos}_{variant}" if seed == study.seeds[0] else None
-    res = evaluate.evaluate(str(run_dir), task, study.trials, camera=study.camera, seed=seed,
-                            max_steps=study.eval_max_steps, video_dir=videos and str(videos),
-                            num_videos=study.num_videos)
+    res = evaluate.evaluate(
+      str(run_dir),
+      task,
+      study.trials,
+      camera=study.camera,
+      seed=seed,
+      max_steps=study.eval_max_steps,
+      video_dir=videos and str(videos),
+      num_videos=study.num_videos,
+    )
     report.append(results, (task, demos, variant, seed), res)
     print(f"{task} {demos} demos {variant} seed {seed}: {res.successes}/{len(res.trials)}")
   return report.write(study, results, out, wall_s=time.time() - t0)
 
 
 def _fewshot_tasks(study: StudyConfig) -> list[str]:
-  return list(dict.fromkeys([*study.eval_tasks, *([study.scaling_task] if study.scaling_task else [])]))
+  return list(
+    dict.fromkeys([*study.eval_tasks, *([study.scaling_task] if study.scaling_task else [])])
+  )
 
 
 def _slug(task: str) -> str:

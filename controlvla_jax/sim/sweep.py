@@ -48,7 +48,9 @@ class SweepConfig:
   batch_size: int = 32
   max_steps: int = 300  # rollout cap (at least 2.5x the longest demo)
   layouts: str = "validation"  # "validation" (diagnosis, pilots) or "test" (held-out results)
-  data_dir: str | None = None  # where the demos are (collected there if missing); None: out_dir/data
+  data_dir: str | None = (
+    None  # where the demos are (collected there if missing); None: out_dir/data
+  )
 
 
 def dataset_name(sweep: SweepConfig) -> str:
@@ -63,16 +65,26 @@ def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
   data = _data_dir(sweep)
   spec = config_lib.DatasetSpec(dataset_name(sweep), str(data), split=f"train[:{sweep.demos}]")
   cfg = dataclasses.replace(
-      cfg,
-      model=cfg.model.replace(vision=dataclasses.replace(cfg.model.vision,
-                                                         image_size=sweep.image_size)),
-      data=dataclasses.replace(cfg.data, datasets=(spec,), batch_size=sweep.batch_size,
-                               image_key=study.image_key(sweep.camera), seed=seed),
-      train=dataclasses.replace(cfg.train, steps=sweep.steps, seed=seed,
-                                workdir=str(pathlib.Path(sweep.out_dir) / "runs" /
-                                            f"{arm.trained_as or arm.name}_s{seed}"),
-                                checkpoint_every=min(arm.curve or (sweep.steps,)),
-                                keep_checkpoints=len(arm.curve) + 1))
+    cfg,
+    model=cfg.model.replace(
+      vision=dataclasses.replace(cfg.model.vision, image_size=sweep.image_size)
+    ),
+    data=dataclasses.replace(
+      cfg.data,
+      datasets=(spec,),
+      batch_size=sweep.batch_size,
+      image_key=study.image_key(sweep.camera),
+      seed=seed,
+    ),
+    train=dataclasses.replace(
+      cfg.train,
+      steps=sweep.steps,
+      seed=seed,
+      workdir=str(pathlib.Path(sweep.out_dir) / "runs" / f"{arm.trained_as or arm.name}_s{seed}"),
+      checkpoint_every=min(arm.curve or (sweep.steps,)),
+      keep_checkpoints=len(arm.curve) + 1,
+    ),
+  )
   if arm.trained_as:
     arm = next(a for a in sweep.arms if a.name == arm.trained_as)
   return arm.change(cfg)
@@ -112,8 +124,11 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int, done: set) -> list[dict]:
     trainer.train(cfg, "pretrain")
   train_s = _train_seconds(cfg.train.workdir, time.time() - start)
   steps = sorted({*arm.curve, cfg.train.steps})
-  return [evaluate_cell(sweep, arm, seed, cfg, step, train_s * step / cfg.train.steps)
-          for step in steps if (arm.name, seed, step) not in done]
+  return [
+    evaluate_cell(sweep, arm, seed, cfg, step, train_s * step / cfg.train.steps)
+    for step in steps
+    if (arm.name, seed, step) not in done
+  ]
 
 
 def evaluate_cell(sweep: SweepConfig, arm: Arm, seed: int, cfg, step: int, train_s: float) -> dict:
@@ -121,16 +136,37 @@ def evaluate_cell(sweep: SweepConfig, arm: Arm, seed: int, cfg, step: int, train
   from controlvla_jax.sim import evaluate
 
   start = time.time()
-  res = evaluate.evaluate(cfg.train.workdir, sweep.task, sweep.trials, camera=sweep.camera,
-                          seed=seed, max_steps=sweep.max_steps, layout_base=layout_base(sweep),
-                          count=arm.count or evaluate.COUNT, progress=False, step=step)
+  res = evaluate.evaluate(
+    cfg.train.workdir,
+    sweep.task,
+    sweep.trials,
+    camera=sweep.camera,
+    seed=seed,
+    max_steps=sweep.max_steps,
+    layout_base=layout_base(sweep),
+    count=arm.count or evaluate.COUNT,
+    progress=False,
+    step=step,
+  )
   eval_s = time.time() - start
-  return {"sweep": pathlib.Path(sweep.out_dir).name, "task": sweep.task, "camera": sweep.camera,
-          "demos": sweep.demos, "arm": arm.name, "what": arm.what, "seed": seed,
-          "successes": res.successes, "trials": len(res.trials), "steps": step,
-          "train_s": round(train_s, 1), "eval_s_per_trial": round(eval_s / len(res.trials), 2),
-          "load": round(os.getloadavg()[0], 2), "mode": "scratch", "layouts": sweep.layouts,
-          "trial_steps": [t.steps for t in res.trials]}
+  return {
+    "sweep": pathlib.Path(sweep.out_dir).name,
+    "task": sweep.task,
+    "camera": sweep.camera,
+    "demos": sweep.demos,
+    "arm": arm.name,
+    "what": arm.what,
+    "seed": seed,
+    "successes": res.successes,
+    "trials": len(res.trials),
+    "steps": step,
+    "train_s": round(train_s, 1),
+    "eval_s_per_trial": round(eval_s / len(res.trials), 2),
+    "load": round(os.getloadavg()[0], 2),
+    "mode": "scratch",
+    "layouts": sweep.layouts,
+    "trial_steps": [t.steps for t in res.trials],
+  }
 
 
 def _train_seconds(workdir: str, measured: float) -> float:
@@ -159,9 +195,12 @@ def run(sweep: SweepConfig) -> pathlib.Path:
       for row in run_cell(sweep, arm, seed, done):
         with results.open("a") as f:
           f.write(json.dumps(row) + "\n")
-        print(f"{arm.name} seed {seed} step {row['steps']}: {row['successes']}/{row['trials']} "
-              f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, "
-              f"load {row['load']})", flush=True)
+        print(
+          f"{arm.name} seed {seed} step {row['steps']}: {row['successes']}/{row['trials']} "
+          f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, "
+          f"load {row['load']})",
+          flush=True,
+        )
   path = out / "table.md"
   path.write_text(report(sweep, read(results)))
   return path
@@ -179,13 +218,18 @@ def _steps(sweep: SweepConfig, arm: Arm) -> int:
 
 def report(sweep: SweepConfig, rows: list[dict]) -> str:
   """The results lines as a table: one row per arm and evaluated step, seeds pooled."""
-  lines = [f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
-           f"batch {sweep.batch_size}, {sweep.trials} {sweep.layouts} layouts per seed, EMA weights",
-           "", "| arm | what changes | steps | seeds | success | 95% interval | train s | s/trial "
-           "| load |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  lines = [
+    f"{sweep.task}, {sweep.camera} {sweep.image_size} px, {sweep.demos} demos, from scratch, "
+    f"batch {sweep.batch_size}, {sweep.trials} {sweep.layouts} layouts per seed, EMA weights",
+    "",
+    "| arm | what changes | steps | seeds | success | 95% interval | train s | s/trial | load |",
+    "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+  ]
   for arm in sweep.arms:
     for step in sorted({r["steps"] for r in rows if r["arm"] == arm.name}):
-      lines.append(_row(arm, step, [r for r in rows if r["arm"] == arm.name and r["steps"] == step]))
+      lines.append(
+        _row(arm, step, [r for r in rows if r["arm"] == arm.name and r["steps"] == step])
+      )
   return "\n".join(lines) + "\n"
 
 
@@ -195,7 +239,10 @@ def _row(arm: Arm, step: int, mine: list[dict]) -> str:
   k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
   lo, hi = wilson_interval(k, n)
   per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
-  train_s, per_trial, load = (sum(r[key] for r in mine) / len(mine)
-                              for key in ("train_s", "eval_s_per_trial", "load"))
-  return (f"| {arm.name} | {arm.what} | {step} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
-          f"| {train_s:.0f} | {per_trial:.1f} | {load:.1f} |")
+  train_s, per_trial, load = (
+    sum(r[key] for r in mine) / len(mine) for key in ("train_s", "eval_s_per_trial", "load")
+  )
+  return (
+    f"| {arm.name} | {arm.what} | {step} | {per_seed} | {k / n:.0%} | [{lo:.0%}, {hi:.0%}] "
+    f"| {train_s:.0f} | {per_trial:.1f} | {load:.1f} |"
+  )

@@ -20,15 +20,20 @@ import tqdm
 Item = tuple[str, int]  # (task, layout seed)
 
 
-def collect_items(items: Sequence[Item], settings: dict, stage: pathlib.Path,
-                  report: Callable[[tuple], None]) -> None:
+def collect_items(
+  items: Sequence[Item], settings: dict, stage: pathlib.Path, report: Callable[[tuple], None]
+) -> None:
   """Records and stages each (task, seed) in order, reusing one environment per run of a task."""
   from controlvla_jax.sim import env as env_lib, expert, staging
 
   for task, group in itertools.groupby(items, key=lambda item: item[0]):
-    with env_lib.MetaWorldEnv(task, camera=settings["camera"], image_size=settings["image_size"],
-                              exterior_camera=settings["exterior_camera"],
-                              max_steps=settings["max_steps"]) as env:
+    with env_lib.MetaWorldEnv(
+      task,
+      camera=settings["camera"],
+      image_size=settings["image_size"],
+      exterior_camera=settings["exterior_camera"],
+      max_steps=settings["max_steps"],
+    ) as env:
       for _, seed in group:
         demo = expert.run_expert(env, seed, settings["extra_steps"])
         staging.save(staging.episode_path(stage, task, seed), demo)
@@ -71,8 +76,10 @@ def run(items: Sequence[Item], settings: dict, stage: pathlib.Path, workers: int
 def _run_processes(items, settings, stage, workers: int, record) -> None:
   ctx = mp.get_context("spawn")
   queue = ctx.Queue()
-  procs = [ctx.Process(target=_worker, args=(list(items[k::workers]), settings, stage, queue),
-                       daemon=True) for k in range(workers)]
+  procs = [
+    ctx.Process(target=_worker, args=(list(items[k::workers]), settings, stage, queue), daemon=True)
+    for k in range(workers)
+  ]
   for p in procs:
     p.start()
   try:

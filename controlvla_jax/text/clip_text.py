@@ -44,8 +44,9 @@ class ClipText(nnx.Module):
     self.cfg = cfg
     self.token_embedding = nnx.Embed(cfg.vocab_size, w, embedding_init=normal, rngs=rngs)
     self.pos_embedding = nnx.Param(normal(rngs.params(), (cfg.context_length, w), jnp.float32))
-    self.blocks = nnx.List([ResidualBlock(w, cfg.num_heads, 4 * w, True, rngs=rngs)
-                            for _ in range(cfg.depth)])
+    self.blocks = nnx.List(
+      [ResidualBlock(w, cfg.num_heads, 4 * w, True, rngs=rngs) for _ in range(cfg.depth)]
+    )
     self.ln_final = nnx.LayerNorm(w, epsilon=LN_EPS, rngs=rngs)
     self.projection = nnx.Param(normal(rngs.params(), (w, cfg.embed_dim), jnp.float32))
 
@@ -62,7 +63,9 @@ class ClipText(nnx.Module):
     return pooled_BxW @ self.projection[...]
 
 
-def infer_config(tensors: dict[str, np.ndarray], eot_token_id: int = 49407) -> tuple[str, ClipTextConfig]:
+def infer_config(
+  tensors: dict[str, np.ndarray], eot_token_id: int = 49407
+) -> tuple[str, ClipTextConfig]:
   """(layout, config) from a file's tensors; heads = width // 64, as in every CLIP text tower."""
   if "token_embedding.weight" in tensors:
     layout, tok, pos = "openai", "token_embedding.weight", "positional_embedding"
@@ -79,8 +82,9 @@ def infer_config(tensors: dict[str, np.ndarray], eot_token_id: int = 49407) -> t
   return layout, ClipTextConfig(v, w, depth, max(w // 64, 1), c, proj.shape[0], eot_token_id)
 
 
-def load(path, cfg: ClipTextConfig | None = None, eot_token_id: int = 49407,
-         num_heads: int | None = None) -> ClipText:
+def load(
+  path, cfg: ClipTextConfig | None = None, eot_token_id: int = 49407, num_heads: int | None = None
+) -> ClipText:
   """The text tower of a CLIP checkpoint (either layout), built straight from its weights.
 
   Without `cfg` the shapes come from the file and the heads from `num_heads` (width // 64 if None).

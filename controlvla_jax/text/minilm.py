@@ -41,11 +41,23 @@ class BertConfig:
   @classmethod
   def from_hf(cls, c: dict) -> BertConfig:
     """From a Hugging Face BertModel config.json."""
-    if c.get("hidden_act", "gelu") != "gelu" or c.get("position_embedding_type", "absolute") != "absolute":
-      raise ValueError(f"unsupported BERT variant: {c.get('hidden_act')}, {c.get('position_embedding_type')}")
-    return cls(c["vocab_size"], c["hidden_size"], c["num_hidden_layers"], c["num_attention_heads"],
-               c["intermediate_size"], c["max_position_embeddings"], c["type_vocab_size"],
-               c["layer_norm_eps"])
+    if (
+      c.get("hidden_act", "gelu") != "gelu"
+      or c.get("position_embedding_type", "absolute") != "absolute"
+    ):
+      raise ValueError(
+        f"unsupported BERT variant: {c.get('hidden_act')}, {c.get('position_embedding_type')}"
+      )
+    return cls(
+      c["vocab_size"],
+      c["hidden_size"],
+      c["num_hidden_layers"],
+      c["num_attention_heads"],
+      c["intermediate_size"],
+      c["max_position_embeddings"],
+      c["type_vocab_size"],
+      c["layer_norm_eps"],
+    )
 
 
 class BertLayer(nnx.Module):
@@ -70,15 +82,22 @@ class MiniLM(nnx.Module):
 
   def __init__(self, cfg: BertConfig, *, rngs: nnx.Rngs):
     self.word_embeddings = nnx.Embed(cfg.vocab_size, cfg.width, embedding_init=normal, rngs=rngs)
-    self.position_embeddings = nnx.Embed(cfg.max_positions, cfg.width, embedding_init=normal, rngs=rngs)
-    self.token_type_embeddings = nnx.Embed(cfg.type_vocab_size, cfg.width, embedding_init=normal, rngs=rngs)
+    self.position_embeddings = nnx.Embed(
+      cfg.max_positions, cfg.width, embedding_init=normal, rngs=rngs
+    )
+    self.token_type_embeddings = nnx.Embed(
+      cfg.type_vocab_size, cfg.width, embedding_init=normal, rngs=rngs
+    )
     self.embed_ln = nnx.LayerNorm(cfg.width, epsilon=cfg.ln_eps, rngs=rngs)
     self.layers = nnx.List([BertLayer(cfg, rngs=rngs) for _ in range(cfg.depth)])
 
   def __call__(self, ids_BxT: jax.Array, mask_BxT: jax.Array) -> jax.Array:
     t = ids_BxT.shape[1]
-    x = (self.word_embeddings(ids_BxT) + self.position_embeddings(jnp.arange(t))[None]
-         + self.token_type_embeddings(jnp.zeros_like(ids_BxT)))  # one segment: type 0 throughout
+    x = (
+      self.word_embeddings(ids_BxT)
+      + self.position_embeddings(jnp.arange(t))[None]
+      + self.token_type_embeddings(jnp.zeros_like(ids_BxT))
+    )  # one segment: type 0 throughout
     x = self.embed_ln(x)
     valid_BxT = mask_BxT.astype(bool)
     for layer in self.layers:
@@ -91,11 +110,15 @@ class MiniLM(nnx.Module):
 
 def check_sentence_transformer(model_dir: pathlib.Path) -> int:
   """Checks the folder's pipeline is Transformer -> mean Pooling -> Normalize. -> max_seq_length."""
-  modules = [m["type"].rsplit(".", 1)[-1] for m in json.loads((model_dir / "modules.json").read_text())]
+  modules = [
+    m["type"].rsplit(".", 1)[-1] for m in json.loads((model_dir / "modules.json").read_text())
+  ]
   pooling = json.loads((model_dir / "1_Pooling" / "config.json").read_text())
   modes = sorted(k for k, v in pooling.items() if k.startswith("pooling_mode") and v)
   if modules != ["Transformer", "Pooling", "Normalize"] or modes != ["pooling_mode_mean_tokens"]:
-    raise ValueError(f"{model_dir}: expected Transformer, mean Pooling, Normalize; got {modules}, {modes}")
+    raise ValueError(
+      f"{model_dir}: expected Transformer, mean Pooling, Normalize; got {modules}, {modes}"
+    )
   return json.loads((model_dir / "sentence_bert_config.json").read_text())["max_seq_length"]
 
 
@@ -103,7 +126,11 @@ def load(model_dir: pathlib.Path) -> MiniLM:
   """The MiniLM of a sentence-transformers folder, built straight from its weights (no random init)."""
   cfg = BertConfig.from_hf(json.loads((model_dir / "config.json").read_text()))
   path = model_dir / "model.safetensors"
-  ignored = {"embeddings.position_ids", "pooler.dense.weight", "pooler.dense.bias"}  # unused by the pipeline
+  ignored = {
+    "embeddings.position_ids",
+    "pooler.dense.weight",
+    "pooler.dense.bias",
+  }  # unused by the pipeline
   flat = convert(read_tensors(path), bert_rules(cfg), str(path), ignored=ignored.__contains__)
   graphdef, abstract = nnx.split(nnx_utils.abstract(lambda key: MiniLM(cfg, rngs=nnx.Rngs(key))))
   return nnx.merge(graphdef, assemble(abstract, flat, str(path)))

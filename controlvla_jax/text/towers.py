@@ -50,13 +50,17 @@ def load(kind: str, files: dict) -> Tower:
   """`files` as `embedder.locate` returns them."""
   if kind == "minilm":
     max_length = minilm.check_sentence_transformer(files["model_dir"])
-    return Tower(minilm.load(files["model_dir"]), tokenizer(files["tokenizer"], max_length), max_length)
+    return Tower(
+      minilm.load(files["model_dir"]), tokenizer(files["tokenizer"], max_length), max_length
+    )
   if kind == "clip":
     probe = tokenizers.Tokenizer.from_file(str(files["tokenizer"]))
     eot = probe.token_to_id(EOT)
     if eot is None:
       raise ValueError(f"{files['tokenizer']} has no {EOT} token: not a CLIP tokenizer")
-    module = clip_text.load(files["weights"], eot_token_id=eot, num_heads=_hf_text_heads(files["model_dir"]))
+    module = clip_text.load(
+      files["weights"], eot_token_id=eot, num_heads=_hf_text_heads(files["model_dir"])
+    )
     n = module.cfg.context_length
     return Tower(module, tokenizer(files["tokenizer"], n), n)
   raise ValueError(f"unknown text encoder {kind!r}")

@@ -43,16 +43,18 @@ class CheckpointMismatchError(UserError):
 def manager(workdir: pathlib.Path, cfg=None) -> ocp.CheckpointManager:
   """The run's CheckpointManager; `cfg` (a TrainConfig) sets how many steps are kept."""
   options = ocp.CheckpointManagerOptions(
-      max_to_keep=cfg.keep_checkpoints if cfg else None,
-      enable_async_checkpointing=True, create=True)
+    max_to_keep=cfg.keep_checkpoints if cfg else None, enable_async_checkpointing=True, create=True
+  )
   handlers = {name: ocp.StandardCheckpointHandler() for name in ("state", "policy")}
   handlers["data"] = ocp.JsonCheckpointHandler()
-  return ocp.CheckpointManager(pathlib.Path(workdir).resolve() / "checkpoints", options=options,
-                               item_handlers=handlers)
+  return ocp.CheckpointManager(
+    pathlib.Path(workdir).resolve() / "checkpoints", options=options, item_handlers=handlers
+  )
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state, policy_params: nnx.State,
-         data: dict | None = None) -> None:
+def save(
+  mngr: ocp.CheckpointManager, step: int, state, policy_params: nnx.State, data: dict | None = None
+) -> None:
   """Asynchronous save; `mngr.wait_until_finished()` before the process exits.
 
   Args:
@@ -78,9 +80,11 @@ def gather_json(obj) -> list:
   from jax.experimental import multihost_utils
 
   raw = np.frombuffer(json.dumps(obj).encode(), np.uint8)
-  lengths = np.asarray(multihost_utils.process_allgather(np.array([len(raw)], np.int32))).reshape(-1)
+  lengths = np.asarray(multihost_utils.process_allgather(np.array([len(raw)], np.int32))).reshape(
+    -1
+  )
   padded = np.zeros(int(lengths.max()), np.uint8)
-  padded[:len(raw)] = raw
+  padded[: len(raw)] = raw
   rows = np.asarray(multihost_utils.process_allgather(padded))
   return [json.loads(bytes(row[:n])) for row, n in zip(rows, lengths, strict=True)]
 
@@ -90,24 +94,34 @@ def check_against(abstract, metadata, where: str = "checkpoint") -> None:
   want, have = _shapes_by_path(abstract), _shapes_by_path(metadata)
   problems = [f"missing {k}" for k in want if k not in have]
   problems += [f"extra {k}" for k in have if k not in want]
-  problems += [f"mis-shaped {k} (expected {want[k]}, has {have[k]})"
-               for k in want if k in have and want[k] != have[k]]
+  problems += [
+    f"mis-shaped {k} (expected {want[k]}, has {have[k]})"
+    for k in want
+    if k in have and want[k] != have[k]
+  ]
   if problems:
     more = f" and {len(problems) - 6} more" if len(problems) > 6 else ""
     raise CheckpointMismatchError(
-        f"{where} does not match the expected state: {'; '.join(problems[:6])}{more}",
-        "it was written with another model config or code version")
+      f"{where} does not match the expected state: {'; '.join(problems[:6])}{more}",
+      "it was written with another model config or code version",
+    )
 
 
 def _shapes_by_path(tree) -> dict[str, tuple]:
   """'a/b/0/c' -> shape; the same string whether a level is an attribute, a key or an index."""
   name = lambda k: str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
-  return {"/".join(name(k) for k in path): tuple(x.shape)
-          for path, x in jax.tree_util.tree_leaves_with_path(tree)}
+  return {
+    "/".join(name(k) for k in path): tuple(x.shape)
+    for path, x in jax.tree_util.tree_leaves_with_path(tree)
+  }
 
 
-def restore(mngr: ocp.CheckpointManager, items: dict, step: int | None = None,
-            set_aside: pathlib.Path | None = None):
+def restore(
+  mngr: ocp.CheckpointManager,
+  items: dict,
+  step: int | None = None,
+  set_aside: pathlib.Path | None = None,
+):
   """Restores the `items` ({name: abstract tree}) of `step`, or of the newest step that restores.
 
   Args:
@@ -128,8 +142,13 @@ def restore(mngr: ocp.CheckpointManager, items: dict, step: int | None = None,
       reason = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
       moved = _set_aside(mngr, s, set_aside, reason) if set_aside is not None else None
       then = f"trying step {steps[i + 1]}" if i + 1 < len(steps) else "no older step left"
-      log.warning("checkpoint at step %d failed to restore (%s)%s; %s", s, reason,
-                  f", moved to {moved}" if moved else "", then)
+      log.warning(
+        "checkpoint at step %d failed to restore (%s)%s; %s",
+        s,
+        reason,
+        f", moved to {moved}" if moved else "",
+        then,
+      )
   return None, None
 
 
@@ -139,13 +158,18 @@ def _restore_step(mngr: ocp.CheckpointManager, step: int, items: dict) -> dict:
     if metadata.get(name) is None:
       raise FileNotFoundError(f"step {step} has no readable {name!r} item")
     check_against(abstract, metadata[name], f"checkpoint {name!r} at step {step}")
-  restored = mngr.restore(step, args=ocp.args.Composite(
-      **{name: ocp.args.StandardRestore(abstract) for name, abstract in items.items()}))
+  restored = mngr.restore(
+    step,
+    args=ocp.args.Composite(
+      **{name: ocp.args.StandardRestore(abstract) for name, abstract in items.items()}
+    ),
+  )
   return {name: restored[name] for name in items}
 
 
-def _set_aside(mngr: ocp.CheckpointManager, step: int, dest_root: pathlib.Path,
-               reason: str) -> pathlib.Path:
+def _set_aside(
+  mngr: ocp.CheckpointManager, step: int, dest_root: pathlib.Path, reason: str
+) -> pathlib.Path:
   """Moves a damaged step out of orbax's sight (process 0; the others wait) and reloads."""
   src = pathlib.Path(mngr.directory) / str(step)
   dest, n = dest_root / str(step), 1
@@ -158,13 +182,16 @@ def _set_aside(mngr: ocp.CheckpointManager, step: int, dest_root: pathlib.Path,
     dest.with_name(dest.name + ".error.txt").write_text(reason + "\n")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
+
     multihost_utils.sync_global_devices(f"set aside checkpoint {step}")
   mngr.reload()
   return dest
 
 
 def abstract_with_sharding(tree, shardings):
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+  return jax.tree.map(
+    lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings
+  )
 
 
 def load_policy(workdir: str | pathlib.Path, step: int | None = None):
@@ -178,7 +205,9 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   stats = NormStats.load(workdir / "norm_stats.json")
   graphdef, abstract = nnx.split(nnx_utils.abstract(cfg.model.create))
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
+  abstract = jax.tree.map(
+    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract
+  )
   mngr = manager(workdir)
   try:
     got, restored = restore(mngr, {"policy": abstract}, step)
@@ -186,10 +215,17 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   finally:
     mngr.close()
   if got is None:
-    raise UserError(f"{workdir} holds no checkpoint yet", "train it first, or wait for its "
-                    "first checkpoint (train.checkpoint_every)")
-  check_stats(data, stats, f"the norm statistics in {workdir / 'norm_stats.json'}", got,
-              "put back the run's own norm_stats.json, or serve the run they belong to")
+    raise UserError(
+      f"{workdir} holds no checkpoint yet",
+      "train it first, or wait for its first checkpoint (train.checkpoint_every)",
+    )
+  check_stats(
+    data,
+    stats,
+    f"the norm statistics in {workdir / 'norm_stats.json'}",
+    got,
+    "put back the run's own norm_stats.json, or serve the run they belong to",
+  )
   return cfg.model, nnx.merge(graphdef, restored["policy"]), stats, got
 
 
@@ -200,5 +236,8 @@ def check_stats(data: dict | None, stats: NormStats, what: str, step: int, hint:
 
   want, have = (data or {}).get("stats_hash"), fingerprint(stats)
   if want is not None and want != have:
-    raise UserError(f"{what} (hash {have}) are not the ones the checkpoint at step {step} was "
-                    f"trained with (hash {want}): proprio and actions would be scaled wrongly", hint)
+    raise UserError(
+      f"{what} (hash {have}) are not the ones the checkpoint at step {step} was "
+      f"trained with (hash {want}): proprio and actions would be scaled wrongly",
+      hint,
+    )

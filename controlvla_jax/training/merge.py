@@ -15,7 +15,9 @@ from flax import nnx
 from controlvla_jax.nnx_utils import flat_state, path_str
 
 
-def merge_pretrained(target: nnx.State, pretrained: nnx.State, new_pattern: re.Pattern | str | None):
+def merge_pretrained(
+  target: nnx.State, pretrained: nnx.State, new_pattern: re.Pattern | str | None
+):
   """Returns `target` with every leaf not matching `new_pattern` replaced by the pre-trained one.
 
   Args:

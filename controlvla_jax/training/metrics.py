@@ -26,6 +26,7 @@ class MetricsWriter:
       try:
         import tensorboard  # noqa: F401  tf.summary writes nothing without it
         import tensorflow as tf  # the pipeline has imported it already; CPU only
+
         self._tb = tf.summary.create_file_writer(str(workdir / "tensorboard"))
       except ImportError:
         self._tb = None  # metrics.jsonl still has every record
@@ -37,6 +38,7 @@ class MetricsWriter:
       f.write(json.dumps({"step": step, **scalars}) + "\n")
     if self._tb is not None:
       import tensorflow as tf
+
       with self._tb.as_default(step=step):
         for k, v in scalars.items():
           tf.summary.scalar(k, v)
@@ -70,16 +72,19 @@ def read_rows(path: pathlib.Path) -> list[dict]:
 
 def loss_line(step: int, total: int, scalars: dict[str, float], steps_per_s: float) -> str:
   """'step 200/300  loss 0.0412  lr 2.9e-04  3.10 steps/s': what the bar shows, for log files."""
-  return (f"step {step}/{total}  loss {scalars['loss']:.4f}  lr {scalars.get('lr', 0.0):.2e}  "
-          f"{steps_per_s:.2f} steps/s")
+  return (
+    f"step {step}/{total}  loss {scalars['loss']:.4f}  lr {scalars.get('lr', 0.0):.2e}  "
+    f"{steps_per_s:.2f} steps/s"
+  )
 
 
 def check_finite(step: int, scalars: dict[str, float]) -> None:
   if not math.isfinite(scalars["loss"]):
     raise NonFiniteLossError(
-        f"loss is {scalars['loss']} at step {step}; the run stops here and its last checkpoint "
-        "(before this step) is kept",
-        "lower optim.lr, check the data (`controlvla stats`), or resume")
+      f"loss is {scalars['loss']} at step {step}; the run stops here and its last checkpoint "
+      "(before this step) is kept",
+      "lower optim.lr, check the data (`controlvla stats`), or resume",
+    )
 
 
 def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pathlib.Path | None:
@@ -87,6 +92,7 @@ def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pa
   if not jsonl.exists():
     return None
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 

@@ -33,19 +33,24 @@ def schedule(peak: float, cfg: OptimizerConfig, total_steps: int) -> optax.Sched
 
 def labels(trainable: nnx.State) -> nnx.State:
   """Group name of every trainable leaf, as a state of the same structure (a prefix for optax)."""
+
   def label(path, _):
     p = path_str(path)
     return next((g for g, match in GROUPS.items() if match(p)), "default")
+
   return nnx.map_state(label, trainable)
 
 
 def make(cfg: OptimizerConfig, total_steps: int, trainable: nnx.State) -> Optimizer:
   """The transformation over `trainable` and the schedules it was built with (built once: the
   train step reads the logged learning rate from the same functions)."""
-  schedules = {"default": schedule(cfg.lr, cfg, total_steps),
-               "vision": schedule(cfg.vision_lr, cfg, total_steps)}
-  adamw = lambda lr: optax.adamw(lr, b1=cfg.betas[0], b2=cfg.betas[1],
-                                 weight_decay=cfg.weight_decay)
+  schedules = {
+    "default": schedule(cfg.lr, cfg, total_steps),
+    "vision": schedule(cfg.vision_lr, cfg, total_steps),
+  }
+  adamw = lambda lr: optax.adamw(
+    lr, b1=cfg.betas[0], b2=cfg.betas[1], weight_decay=cfg.weight_decay
+  )
   groups = optax.multi_transform({g: adamw(lr) for g, lr in schedules.items()}, labels(trainable))
   clip = clip_by_global_norm(cfg.grad_clip) if cfg.grad_clip > 0 else optax.identity()
   return Optimizer(optax.chain(clip, groups), schedules)
@@ -58,11 +63,13 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
   which XLA:CPU writes out as a clipped copy of every gradient (read twice more by AdamW's mu and
   nu updates); a scalar multiply fuses into them instead: 3 fewer passes over the gradients.
   """
+
   def update(updates, state, params=None):
     del params
     g_norm = optax.global_norm(updates)
     scale = jnp.where(g_norm < max_norm, 1.0, max_norm / g_norm).astype(jnp.float32)
     return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
+
   return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 

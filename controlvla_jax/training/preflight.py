@@ -20,7 +20,9 @@ from controlvla_jax.training import rundir
 BRANCH_KEYS = ("object_branch", "zero_init_control", "objects")
 
 
-def check(cfg: ExperimentConfig, phase: str, pretrained: str | None, *, data: bool = True) -> list[str]:
+def check(
+  cfg: ExperimentConfig, phase: str, pretrained: str | None, *, data: bool = True
+) -> list[str]:
   """Every fast check of a run; `data=False` skips the datasets (batches given by the caller).
 
   Returns:
@@ -30,8 +32,10 @@ def check(cfg: ExperimentConfig, phase: str, pretrained: str | None, *, data: bo
   check_modes(cfg, phase)
   check_devices(cfg)
   if cfg.data.stats_path and not pathlib.Path(cfg.data.stats_path).is_file():
-    raise UserError(f"data.stats_path {cfg.data.stats_path} does not exist",
-                    "write it with `controlvla stats`, or leave data.stats_path unset")
+    raise UserError(
+      f"data.stats_path {cfg.data.stats_path} does not exist",
+      "write it with `controlvla stats`, or leave data.stats_path unset",
+    )
   if phase == "finetune" and cfg.finetune.use_pretrained:
     check_pretrained(pretrained, cfg)
   else:
@@ -45,9 +49,11 @@ def check_objects(cfg: ExperimentConfig) -> None:
   """The object names (when given) are the masks' channels: one per object, in order."""
   n = cfg.model.objects.num_objects
   if cfg.model.object_branch and cfg.object_names and len(cfg.object_names) != n:
-    raise UserError(f"object_names {list(cfg.object_names)} name {len(cfg.object_names)} objects "
-                    f"but model.objects.num_objects={n}",
-                    f"set model.objects.num_objects={len(cfg.object_names)}")
+    raise UserError(
+      f"object_names {list(cfg.object_names)} name {len(cfg.object_names)} objects "
+      f"but model.objects.num_objects={n}",
+      f"set model.objects.num_objects={len(cfg.object_names)}",
+    )
 
 
 def check_modes(cfg: ExperimentConfig, phase: str) -> None:
@@ -64,9 +70,11 @@ def check_modes(cfg: ExperimentConfig, phase: str) -> None:
   except ValueError as e:
     raise UserError(str(e)) from None
   if cfg.model.action_dim != dim:
-    raise UserError(f"data.action_space={cfg.data.action_space} has {dim}-D actions but "
-                    f"model.action_dim={cfg.model.action_dim}",
-                    f"set model.action_dim={dim} model.proprio_dim={dim}")
+    raise UserError(
+      f"data.action_space={cfg.data.action_space} has {dim}-D actions but "
+      f"model.action_dim={cfg.model.action_dim}",
+      f"set model.action_dim={dim} model.proprio_dim={dim}",
+    )
   if cfg.data.text_encoder not in KINDS:
     raise UserError(f"data.text_encoder={cfg.data.text_encoder!r} is not one of {', '.join(KINDS)}")
 
@@ -76,16 +84,18 @@ def check_devices(cfg: ExperimentConfig) -> None:
 
   n = jax.device_count()
   if n % cfg.train.fsdp:
-    raise UserError(f"train.fsdp={cfg.train.fsdp} does not divide the {n} devices",
-                    "set train.fsdp=1 for one device" if n == 1 else
-                    f"set train.fsdp to a divisor of {n}")
+    raise UserError(
+      f"train.fsdp={cfg.train.fsdp} does not divide the {n} devices",
+      "set train.fsdp=1 for one device" if n == 1 else f"set train.fsdp to a divisor of {n}",
+    )
 
 
 def check_datasets(cfg: ExperimentConfig) -> None:
   """Every dataset of the mixture exists where the config says, at the version it names."""
   if not cfg.data.datasets:
-    raise UserError("the config names no dataset",
-                    "give --data-dir DIR --dataset NAME, or set data.datasets")
+    raise UserError(
+      "the config names no dataset", "give --data-dir DIR --dataset NAME, or set data.datasets"
+    )
   for spec in cfg.data.datasets:
     dataset_dir(spec.name, spec.data_dir)
 
@@ -98,39 +108,54 @@ def dataset_dir(name: str, data_dir: str) -> pathlib.Path:
   here = sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
   if not (base / name).is_dir():
     import difflib
+
     close = difflib.get_close_matches(name, here, n=1)
-    raise UserError(f"no dataset {name!r} in {data_dir}",
-                    f"did you mean {close[0]}?" if close else f"it holds {', '.join(here) or 'nothing'}")
+    raise UserError(
+      f"no dataset {name!r} in {data_dir}",
+      f"did you mean {close[0]}?" if close else f"it holds {', '.join(here) or 'nothing'}",
+    )
   versions = sorted(p.name for p in (base / name).iterdir() if (p / "dataset_info.json").exists())
   if not versions:
-    raise UserError(f"{base / name} holds no finished dataset version (no */dataset_info.json)",
-                    "was it written completely? write it again")
+    raise UserError(
+      f"{base / name} holds no finished dataset version (no */dataset_info.json)",
+      "was it written completely? write it again",
+    )
   if version and version not in versions:
-    raise UserError(f"dataset {name!r} in {data_dir} has no version {version}",
-                    f"it has {', '.join(versions)}: use {name}:{versions[-1]} or just {name}")
+    raise UserError(
+      f"dataset {name!r} in {data_dir} has no version {version}",
+      f"it has {', '.join(versions)}: use {name}:{versions[-1]} or just {name}",
+    )
   return base / name / (version or versions[-1])
 
 
 def check_vision_weights(cfg: ExperimentConfig) -> None:
   path = cfg.model.vision.weights
   if path and not pathlib.Path(os.path.expandvars(os.path.expanduser(path))).exists():
-    raise UserError(f"model.vision.weights {path} does not exist",
-                    "convert CLIP weights with `controlvla convert-weights`, or set "
-                    "model.vision.weights=None to train the ViT from scratch")
+    raise UserError(
+      f"model.vision.weights {path} does not exist",
+      "convert CLIP weights with `controlvla convert-weights`, or set "
+      "model.vision.weights=None to train the ViT from scratch",
+    )
 
 
 def check_pretrained(pretrained: str | None, cfg: ExperimentConfig) -> None:
   """--pretrained is a finished pre-training run whose model the fine-tune's fits."""
   if not pretrained:
-    raise UserError("fine-tuning needs --pretrained RUN_DIR",
-                    "the run directory of a pre-training, or --set finetune.use_pretrained=False")
+    raise UserError(
+      "fine-tuning needs --pretrained RUN_DIR",
+      "the run directory of a pre-training, or --set finetune.use_pretrained=False",
+    )
   pre, phase = rundir.read_config(pretrained, "--pretrained")
   if phase != "pretrain" or pre.model.object_branch:
-    raise UserError(f"--pretrained {pretrained} is not a pre-training run (it is a {phase} run)",
-                    "give the run directory of a pre-training")
+    raise UserError(
+      f"--pretrained {pretrained} is not a pre-training run (it is a {phase} run)",
+      "give the run directory of a pre-training",
+    )
   if not any(p.name.isdigit() for p in (pathlib.Path(pretrained) / "checkpoints").glob("*")):
-    raise UserError(f"--pretrained {pretrained} holds no checkpoint yet",
-                    "wait for its first checkpoint (train.checkpoint_every) or finish it")
+    raise UserError(
+      f"--pretrained {pretrained} holds no checkpoint yet",
+      "wait for its first checkpoint (train.checkpoint_every) or finish it",
+    )
   check_fits(pre.model, cfg.model, pretrained)
 
 
@@ -145,15 +170,18 @@ def check_fits(pre_model, model, pretrained: str) -> None:
   changed = config_lib.diff(pre_model, base)
   if not changed:
     return
-  shapes = lambda m: jax.tree.map(lambda x: (x.shape, x.dtype),
-                                  nnx.state(nnx_utils.abstract(m.create), nnx.Param))
+  shapes = lambda m: jax.tree.map(
+    lambda x: (x.shape, x.dtype), nnx.state(nnx_utils.abstract(m.create), nnx.Param)
+  )
   # Another head, or another diffusion target, fits every tensor but reads the denoiser's output
   # as another quantity.
   meaning = lambda m: (m.head, m.diffusion.prediction)
   if shapes(pre_model) != shapes(base) or meaning(pre_model) != meaning(base):
     keys = "; ".join(f"model.{k} is {a!r} there, {b!r} here" for k, a, b in changed)
-    raise UserError(f"the fine-tune's model does not fit the pre-trained run {pretrained}: {keys}",
-                    "fine-tuning takes the model from --pretrained: drop these model overrides")
+    raise UserError(
+      f"the fine-tune's model does not fit the pre-trained run {pretrained}: {keys}",
+      "fine-tuning takes the model from --pretrained: drop these model overrides",
+    )
 
 
 def finetune_model(cfg: ExperimentConfig, pretrained: str, overrides=()) -> ExperimentConfig:

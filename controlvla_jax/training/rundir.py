@@ -29,18 +29,27 @@ def read_config(workdir: str | pathlib.Path, flag: str = "run directory"):
   """(ExperimentConfig, phase) a run was started with; `flag` names it in errors (--pretrained)."""
   workdir = pathlib.Path(workdir)
   if not workdir.is_dir():
-    raise UserError(f"{flag} {workdir} does not exist",
-                    "give the directory that `controlvla pretrain`/`finetune` wrote (train.workdir)")
+    raise UserError(
+      f"{flag} {workdir} does not exist",
+      "give the directory that `controlvla pretrain`/`finetune` wrote (train.workdir)",
+    )
   path = workdir / "config.json"
   if not path.exists():
-    raise UserError(f"{flag} {workdir} is not a run directory: it has no config.json",
-                    "give the directory that `controlvla pretrain`/`finetune` wrote (train.workdir)")
+    raise UserError(
+      f"{flag} {workdir} is not a run directory: it has no config.json",
+      "give the directory that `controlvla pretrain`/`finetune` wrote (train.workdir)",
+    )
   d = json.loads(path.read_text())
   return config_lib.from_dict(config_lib.ExperimentConfig, d["config"]), d["phase"]
 
 
-def write_metadata(workdir: pathlib.Path, cfg: config_lib.ExperimentConfig, phase: str,
-                   stats: NormStats, pretrained: str | None = None) -> None:
+def write_metadata(
+  workdir: pathlib.Path,
+  cfg: config_lib.ExperimentConfig,
+  phase: str,
+  stats: NormStats,
+  pretrained: str | None = None,
+) -> None:
   """config.json (always: a resume may extend train.steps) and norm_stats.json (when absent)."""
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
@@ -63,12 +72,16 @@ def check_resume(workdir: pathlib.Path, cfg: config_lib.ExperimentConfig, phase:
     return []
   old, old_phase = read_config(workdir)
   if old_phase != phase:
-    raise UserError(f"{workdir} holds a {old_phase} run; this is {phase}",
-                    "give another --workdir")
+    raise UserError(f"{workdir} holds a {old_phase} run; this is {phase}", "give another --workdir")
   changed = config_lib.diff(old, cfg)
-  fixed = [f"{k} is {a!r} there, {b!r} here" for k, a, b in changed
-           if k.startswith(FIXED) and k not in LABELS]
+  fixed = [
+    f"{k} is {a!r} there, {b!r} here"
+    for k, a, b in changed
+    if k.startswith(FIXED) and k not in LABELS
+  ]
   if fixed:
-    raise UserError(f"{workdir} was started with another model config: " + "; ".join(fixed),
-                    "resume with the run's own model config, or give another --workdir")
+    raise UserError(
+      f"{workdir} was started with another model config: " + "; ".join(fixed),
+      "resume with the run's own model config, or give another --workdir",
+    )
   return [f"{k}: {a!r} -> {b!r}" for k, a, b in changed]

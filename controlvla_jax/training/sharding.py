@@ -33,7 +33,8 @@ def param_sharding(abstract_tree, mesh: Mesh, min_size: int = 2**16):
   state; tensors of fewer than `min_size` elements are replicated."""
   fsdp_size = mesh.shape[FSDP]
   return jax.tree.map(
-      lambda x: NamedSharding(mesh, leaf_spec(tuple(x.shape), fsdp_size, min_size)), abstract_tree)
+    lambda x: NamedSharding(mesh, leaf_spec(tuple(x.shape), fsdp_size, min_size)), abstract_tree
+  )
 
 
 def per_device_bytes(tree) -> int:

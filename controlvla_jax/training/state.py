@@ -46,8 +46,9 @@ class Setup:
 Create = Callable[[jax.Array], nnx.Module]  # init key -> a module with `compute_loss(batch, rng)`
 
 
-def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh,
-          create: Create | None = None) -> Setup:
+def build(
+  cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh, create: Create | None = None
+) -> Setup:
   """Abstract shapes -> sharding rules, without allocating any parameter.
 
   Args:
@@ -64,11 +65,19 @@ def build(cfg: ExperimentConfig, phase: str, mesh: jax.sharding.Mesh,
   _, params = nnx.split(abstract, nnx.Param)
   opt = optimizer.make(cfg.optim, cfg.train.steps, tr)
   min_size = cfg.train.fsdp_min_size
-  setup = Setup(graphdef, opt.tx, opt.schedules["default"], pred, mesh, None,
-                sharding.param_sharding(params, mesh, min_size))
+  setup = Setup(
+    graphdef,
+    opt.tx,
+    opt.schedules["default"],
+    pred,
+    mesh,
+    None,
+    sharding.param_sharding(params, mesh, min_size),
+  )
   abstract_state = jax.eval_shape(lambda p: from_params(setup, p), params)
   return dataclasses.replace(
-      setup, state_sharding=sharding.param_sharding(abstract_state, mesh, min_size))
+    setup, state_sharding=sharding.param_sharding(abstract_state, mesh, min_size)
+  )
 
 
 def init_params(cfg: ExperimentConfig, setup: Setup, create: Create | None = None) -> nnx.State:

@@ -32,9 +32,12 @@ def train_step(cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: ty
   updates, opt_state = setup.tx.update(grads, state.opt_state, state.trainable)
   trainable = optax.apply_updates(state.trainable, updates)
   ema = optimizer.ema_update(state.ema, trainable, optimizer.ema_decay(state.step, cfg.optim))
-  metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
-             "param_norm": optax.tree.norm(trainable),
-             "lr": jnp.asarray(setup.lr(state.step), jnp.float32)}
+  metrics = {
+    "loss": loss,
+    "grad_norm": optax.tree.norm(grads),
+    "param_norm": optax.tree.norm(trainable),
+    "lr": jnp.asarray(setup.lr(state.step), jnp.float32),
+  }
   new_state = TrainState(state.step + 1, trainable, state.frozen, opt_state, ema)
   return new_state, metrics
 
@@ -59,8 +62,9 @@ def loss_and_grads(setup: Setup, state: TrainState, batch, rng: jax.Array, accum
     return grad_fn(state.trainable, batch, keys_B)
   if b % accum:
     raise ValueError(f"a batch of {b} does not split into {accum} micro-batches")
-  micro = jax.tree.map(lambda x: jnp.swapaxes(x.reshape(b // accum, accum, *x.shape[1:]), 0, 1),
-                       (batch, keys_B))
+  micro = jax.tree.map(
+    lambda x: jnp.swapaxes(x.reshape(b // accum, accum, *x.shape[1:]), 0, 1), (batch, keys_B)
+  )
   valid = (~_pad_mask(micro[0])).sum(axis=(1, 2)).astype(jnp.float32)  # [accum]
   weights = valid / jnp.maximum(valid.sum(), 1.0)
 
@@ -83,8 +87,8 @@ def jit_train_step(cfg: ExperimentConfig, setup: Setup):
   """train_step jitted with the state's and the batch's shardings; the old state is donated."""
   batch_sh = sharding.batch_sharding(setup.mesh)
   return jax.jit(
-      functools.partial(train_step, cfg, setup),
-      in_shardings=(setup.state_sharding, batch_sh),
-      out_shardings=(setup.state_sharding, sharding.replicated(setup.mesh)),
-      donate_argnums=(0,),
+    functools.partial(train_step, cfg, setup),
+    in_shardings=(setup.state_sharding, batch_sh),
+    out_shardings=(setup.state_sharding, sharding.replicated(setup.mesh)),
+    donate_argnums=(0,),
   )

@@ -27,9 +27,9 @@ from controlvla_jax.nnx_utils import path_str
 
 # Mode -> what trains besides the object branch (None: everything).
 MODES: dict[str, tuple[str, ...] | None] = {
-    "full": None,
-    "branch": (),
-    "branch_denoiser": (r"^(?!vision/)",),
+  "full": None,
+  "branch": (),
+  "branch_denoiser": (r"^(?!vision/)",),
 }
 
 
@@ -47,8 +47,12 @@ def predicate(cfg: ExperimentConfig, phase: str) -> Callable[[str], bool]:
     return lambda path: True
   patterns = [re.compile(p) for p in MODES[mode] + tuple(cfg.finetune.train_patterns)]
   if not cfg.model.object_branch and not patterns:
-    raise ValueError(f"finetune.mode={mode} without an object branch or train_patterns trains nothing")
-  return lambda path: bool(OBJECT_BRANCH_PATTERN.search(path) or any(p.search(path) for p in patterns))
+    raise ValueError(
+      f"finetune.mode={mode} without an object branch or train_patterns trains nothing"
+    )
+  return lambda path: bool(
+    OBJECT_BRANCH_PATTERN.search(path) or any(p.search(path) for p in patterns)
+  )
 
 
 def nnx_filter(pred: Callable[[str], bool]):
@@ -61,7 +65,9 @@ def split(model: nnx.Module, pred: Callable[[str], bool]):
   graphdef, trainable, frozen, rest = nnx.split(model, nnx_filter(pred), nnx.Param, ...)
   leftovers = [path_str(p) for p, _ in nnx.to_flat_state(rest)]
   if leftovers:
-    raise ValueError(f"the policy holds non-parameter state the trainer does not handle: {leftovers}")
+    raise ValueError(
+      f"the policy holds non-parameter state the trainer does not handle: {leftovers}"
+    )
   if not list(nnx.to_flat_state(trainable)):
     raise ValueError("the trainable filter selects no parameter")
   return graphdef, trainable, frozen

@@ -41,11 +41,13 @@ BatchFn = Callable[[int], Iterator[types.Batch]]
 
 def text_embedder(cfg: ExperimentConfig):
   from controlvla_jax.text.embedder import TextEmbedder
+
   return TextEmbedder(kind=cfg.data.text_encoder, cache_dir=cfg.data.text_cache_dir)
 
 
-def resolve_stats(cfg: ExperimentConfig, phase: str, pretrained: str | None, embed_fn,
-                  progress: bool = True) -> NormStats:
+def resolve_stats(
+  cfg: ExperimentConfig, phase: str, pretrained: str | None, embed_fn, progress: bool = True
+) -> NormStats:
   """The run's norm statistics: a given file, the pre-trained run's, or computed once now."""
   if cfg.data.stats_path:
     return NormStats.load(cfg.data.stats_path)
@@ -63,13 +65,21 @@ def pipeline_batches(cfg: ExperimentConfig, stats: NormStats, embed_fn) -> Batch
   function of its step, so it starts at `start`)."""
   if cfg.data.in_memory:
     from controlvla_jax.data import memory
+
     return memory.batches(cfg, stats, embed_fn)
   from controlvla_jax.data import pipeline
 
   def batches(start: int):
     del start  # a resumed stream is positioned by restore(), in O(1)
-    return pipeline.make_dataset(cfg, stats, embed_fn, train=True,
-                                 process_index=jax.process_index(), process_count=jax.process_count())
+    return pipeline.make_dataset(
+      cfg,
+      stats,
+      embed_fn,
+      train=True,
+      process_index=jax.process_index(),
+      process_count=jax.process_count(),
+    )
+
   return batches
 
 
@@ -83,8 +93,10 @@ def restore_position(batch_iter, data: dict | None, start: int) -> None:
     return
   saved = (data or {}).get("pipeline")
   if saved is None:
-    say(f"the checkpoint at step {start} holds no input-pipeline position (an older version, or "
-        "batches given by the caller): the data stream starts from its beginning")
+    say(
+      f"the checkpoint at step {start} holds no input-pipeline position (an older version, or "
+      "batches given by the caller): the data stream starts from its beginning"
+    )
     return
   hosts, me = saved["hosts"], jax.process_index()
   batch_iter.restore(hosts[me] if me < len(hosts) else hosts[0])  # a count change is refused
@@ -117,19 +129,25 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
   pre_cfg, _ = checkpoints.read_run_config(pretrained)  # preflight checked that it fits
   pre_model = pre_cfg.model.replace(object_branch=False)
   from flax import nnx
+
   abstract = nnx.state(nnx_utils.abstract(pre_model.create), nnx.Param)
   shardings = sharding.param_sharding(abstract, setup.mesh, cfg.train.fsdp_min_size)
   mngr = checkpoints.manager(pathlib.Path(pretrained))
   try:
     step, pre = checkpoints.restore(
-        mngr, {"policy": checkpoints.abstract_with_sharding(abstract, shardings)})
+      mngr, {"policy": checkpoints.abstract_with_sharding(abstract, shardings)}
+    )
   finally:
     mngr.close()
   if step is None:
     raise UserError(f"--pretrained {pretrained} holds no checkpoint")
   merged, from_init = merge.merge_pretrained(params, pre["policy"], OBJECT_BRANCH_PATTERN)
-  log.info("loaded pre-trained step %d from %s; %d tensors from init (object branch)",
-           step, pretrained, len(from_init))
+  log.info(
+    "loaded pre-trained step %d from %s; %d tensors from init (object branch)",
+    step,
+    pretrained,
+    len(from_init),
+  )
   return merged
 
 
@@ -142,13 +160,17 @@ def with_vision_weights(cfg: ExperimentConfig, params):
 
   from controlvla_jax.weights import clip_vision as weights
 
-  loaded = {trainable.path_str(p): v for p, v in
-            nnx.to_flat_state(weights.load_vision_weights(cfg.model.vision.weights, cfg.model.vision))}
+  loaded = {
+    trainable.path_str(p): v
+    for p, v in nnx.to_flat_state(
+      weights.load_vision_weights(cfg.model.vision.weights, cfg.model.vision)
+    )
+  }
   out = []
   for path, leaf in nnx.to_flat_state(params):
     key = trainable.path_str(path)
     if key.startswith("vision/"):
-      value = loaded.pop(key[len("vision/"):])[...]
+      value = loaded.pop(key[len("vision/") :])[...]
       leaf = leaf.replace(jax.device_put(value, leaf[...].sharding))
     out.append((path, leaf))
   if loaded:
@@ -159,8 +181,10 @@ def with_vision_weights(cfg: ExperimentConfig, params):
 
 def log_param_counts(setup, state) -> None:
   count = lambda tree: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
-  print(f"trainable {count(state.trainable):,d} params, frozen {count(state.frozen):,d}, "
-        f"optimizer state {count(state.opt_state):,d} values; mesh {dict(setup.mesh.shape)}")
+  print(
+    f"trainable {count(state.trainable):,d} params, frozen {count(state.frozen):,d}, "
+    f"optimizer state {count(state.opt_state):,d} values; mesh {dict(setup.mesh.shape)}"
+  )
 
 
 def say(message: str) -> None:
@@ -169,17 +193,27 @@ def say(message: str) -> None:
     print(message, flush=True)
 
 
-def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
-          batches: BatchFn | None = None, stats: NormStats | None = None, progress: bool = True,
-          checked: list[str] | None = None):
+def train(
+  cfg: ExperimentConfig,
+  phase: str,
+  *,
+  pretrained: str | None = None,
+  batches: BatchFn | None = None,
+  stats: NormStats | None = None,
+  progress: bool = True,
+  checked: list[str] | None = None,
+):
   """Runs (or resumes) a run in cfg.train.workdir. Returns the final TrainState.
 
   The fast checks (preflight; `checked` is their result where the caller ran them) come first,
   then the statistics, then the state; the run directory is written only once the config has
   been accepted against what it holds.
   """
-  changed = checked if checked is not None else preflight.check(cfg, phase, pretrained,
-                                                                  data=batches is None)
+  changed = (
+    checked
+    if checked is not None
+    else preflight.check(cfg, phase, pretrained, data=batches is None)
+  )
   workdir = pathlib.Path(cfg.train.workdir)
   embed_fn = None if batches is not None and stats is not None else text_embedder(cfg)
   stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn, progress)
@@ -190,15 +224,21 @@ def train(cfg: ExperimentConfig, phase: str, *, pretrained: str | None = None,
     start, state, data = resume(cfg, setup, mngr, workdir, changed)
     if state is None:
       start, state = 0, state_lib.init_state(setup, initial_params(cfg, phase, setup, pretrained))
-    checkpoints.check_stats(data, stats, "this run's statistics", start,
-                            "resume without --stats / data.stats_path, or give another --workdir")
+    checkpoints.check_stats(
+      data,
+      stats,
+      "this run's statistics",
+      start,
+      "resume without --stats / data.stats_path, or give another --workdir",
+    )
     checkpoints.write_run_metadata(workdir, cfg, phase, stats, pretrained)
     metrics_lib.drop_after(workdir / "metrics.jsonl", start)
     log_param_counts(setup, state)
     batch_iter = batches(start)
     restore_position(batch_iter, data, start)
-    state = run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress,
-                     stats_lib.fingerprint(stats))
+    state = run_loop(
+      cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_lib.fingerprint(stats)
+    )
   finally:
     mngr.wait_until_finished()
     mngr.close()
@@ -214,23 +254,31 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
   Both items of a step must restore; a damaged step is moved to broken_checkpoints/ (kept) and
   the one before it is used, so the run can write that step again.
   """
-  abstract = checkpoints.abstract_with_sharding(state_lib.abstract_state(cfg, setup),
-                                                setup.state_sharding)
+  abstract = checkpoints.abstract_with_sharding(
+    state_lib.abstract_state(cfg, setup), setup.state_sharding
+  )
   policy = checkpoints.abstract_with_sharding(
-      jax.eval_shape(state_lib.policy_params, abstract), state_lib.policy_params(setup.state_sharding))
+    jax.eval_shape(state_lib.policy_params, abstract), state_lib.policy_params(setup.state_sharding)
+  )
   had = mngr.all_steps()
   try:
-    step, restored = checkpoints.restore(mngr, {"state": abstract, "policy": policy},
-                                         set_aside=workdir / checkpoints.BROKEN_DIR)
+    step, restored = checkpoints.restore(
+      mngr, {"state": abstract, "policy": policy}, set_aside=workdir / checkpoints.BROKEN_DIR
+    )
   except checkpoints.CheckpointMismatchError as e:
     if not changed:
       raise
-    raise UserError(e.message, f"this resume changes {'; '.join(changed)}: resume without "
-                    "those overrides, or give another --workdir") from None
+    raise UserError(
+      e.message,
+      f"this resume changes {'; '.join(changed)}: resume without "
+      "those overrides, or give another --workdir",
+    ) from None
   if restored is None:
     if had:
-      say(f"no checkpoint of {workdir} restores (kept in {checkpoints.BROKEN_DIR}/): "
-          "starting at step 0")
+      say(
+        f"no checkpoint of {workdir} restores (kept in {checkpoints.BROKEN_DIR}/): "
+        "starting at step 0"
+      )
     return 0, None, None
   say(f"resumed from step {step}" + (f"; changed: {', '.join(changed)}" if changed else ""))
   return step, restored["state"], checkpoints.restore_data(mngr, step)
@@ -239,15 +287,21 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
 def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None):
   step_fn = step_lib.jit_train_step(cfg, setup)
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
-  bar = tqdm(range(start, cfg.train.steps), initial=start, total=cfg.train.steps,
-             disable=not progress or jax.process_index() != 0, dynamic_ncols=True)
+  bar = tqdm(
+    range(start, cfg.train.steps),
+    initial=start,
+    total=cfg.train.steps,
+    disable=not progress or jax.process_index() != 0,
+    dynamic_ncols=True,
+  )
   t0, last = time.perf_counter(), start
   try:
     for step in bar:
       local = next(batch_iter, None)
       if local is None:
-        raise UserError(f"the data ran out at step {step}",
-                        "check the dataset and its split (data.datasets)")
+        raise UserError(
+          f"the data ran out at step {step}", "check the dataset and its split (data.datasets)"
+        )
       state, m = step_fn(state, global_batch(local, setup.mesh))
       done = step + 1
       log_now = done % cfg.train.log_every == 0 or done == cfg.train.steps
@@ -263,8 +317,9 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
         if not progress:
           say(metrics_lib.loss_line(done, cfg.train.steps, scalars, rate))
       if save_now:
-        checkpoints.save(mngr, done, state, state_lib.policy_params(state),
-                         data_item(stats_hash, batch_iter))
+        checkpoints.save(
+          mngr, done, state, state_lib.policy_params(state), data_item(stats_hash, batch_iter)
+        )
   finally:
     writer.close()
     bar.close()

@@ -16,22 +16,36 @@ def text_rules(layout: str, cfg):
   """-> (rules, in_scope, ignored) for the text tower of an "openai" or "hf" file."""
   w, v, c, e = cfg.width, cfg.vocab_size, cfg.context_length, cfg.embed_dim
   if layout == "openai":
-    names = ("token_embedding.weight", "positional_embedding", "transformer.resblocks.{}.", "ln_final.")
+    names = (
+      "token_embedding.weight",
+      "positional_embedding",
+      "transformer.resblocks.{}.",
+      "ln_final.",
+    )
     projection = Rule("text_projection", (w, e), ("projection",))  # used as x @ P
     in_scope = lambda k: not k.startswith("visual.")
     ignored = {"logit_scale", "input_resolution", "context_length", "vocab_size"}  # JIT-file extras
   elif layout == "hf":
-    names = ("text_model.embeddings.token_embedding.weight",
-             "text_model.embeddings.position_embedding.weight",
-             "text_model.encoder.layers.{}.", "text_model.final_layer_norm.")
-    projection = Rule("text_projection.weight", (e, w), ("projection",), lambda a: (a.T,))  # a Linear
+    names = (
+      "text_model.embeddings.token_embedding.weight",
+      "text_model.embeddings.position_embedding.weight",
+      "text_model.encoder.layers.{}.",
+      "text_model.final_layer_norm.",
+    )
+    projection = Rule(
+      "text_projection.weight", (e, w), ("projection",), lambda a: (a.T,)
+    )  # a Linear
     in_scope = lambda k: k.startswith(("text_model.", "text_projection."))
     ignored = {"text_model.embeddings.position_ids"}
   else:
     raise ValueError(f"unknown text layout {layout!r}: expected 'openai' or 'hf'")
-  rules = [Rule(names[0], (v, w), ("token_embedding/embedding",)), Rule(names[1], (c, w), ("pos_embedding",)),
-           projection, Rule(names[3] + "weight", (w,), ("ln_final/scale",)),
-           Rule(names[3] + "bias", (w,), ("ln_final/bias",))]
+  rules = [
+    Rule(names[0], (v, w), ("token_embedding/embedding",)),
+    Rule(names[1], (c, w), ("pos_embedding",)),
+    projection,
+    Rule(names[3] + "weight", (w,), ("ln_final/scale",)),
+    Rule(names[3] + "bias", (w,), ("ln_final/bias",)),
+  ]
   for i in range(cfg.depth):
     rules += block_rules(layout, names[2].format(i), f"blocks/{i}/", w, cfg.num_heads, 4 * w)
   return rules, in_scope, ignored.__contains__

@@ -49,29 +49,52 @@ def infer_config(state, *, num_heads: int = 4, vision_heads: int | None = None) 
   horizon, rest = divmod(memory - 2, tokens + len(sizes))  # T_o x (vision + proprio) + text + time
   if rest:
     raise ValueError(f"cond_pos_emb holds {memory} tokens: not T_o x ({tokens} + {len(sizes)}) + 2")
-  n_obj = _count(state, r"control_obs_encoder\.key_model_map\.[^.]+\.(\d+)\.global_object_embedding")
+  n_obj = _count(
+    state, r"control_obs_encoder\.key_model_map\.[^.]+\.(\d+)\.global_object_embedding"
+  )
   local = f"control_obs_encoder.key_model_map_local.{released.MASK_KEY}.0."
-  channels = (state[local + "conv1.weight"].shape[0], state[local + "conv2.weight"].shape[0]) if n_obj else (16, 64)
+  channels = (
+    (state[local + "conv1.weight"].shape[0], state[local + "conv2.weight"].shape[0])
+    if n_obj
+    else (16, 64)
+  )
   vision = mc.VisionConfig(
-      image_size=p * math.isqrt(tokens - 1), patch_size=p, width=dv,
-      depth=_count(state, re.escape(vit) + r"blocks\.(\d+)\."), num_heads=vision_heads or max(dv // 64, 1),
-      mlp_ratio=state[vit + "blocks.0.mlp.fc1.weight"].shape[0] // dv, quick_gelu=True, pixel_norm="unit")
+    image_size=p * math.isqrt(tokens - 1),
+    patch_size=p,
+    width=dv,
+    depth=_count(state, re.escape(vit) + r"blocks\.(\d+)\."),
+    num_heads=vision_heads or max(dv // 64, 1),
+    mlp_ratio=state[vit + "blocks.0.mlp.fc1.weight"].shape[0] // dv,
+    quick_gelu=True,
+    pixel_norm="unit",
+  )
   return mc.PolicyConfig(
-      name="released", obs_horizon=horizon, action_horizon=state["model.pos_emb"].shape[1],
-      action_dim=e, proprio_dim=sum(sizes), proprio_keys=sizes,
-      text_dim=state["text_encoder.out_projection.weight"].shape[1], vision=vision,
-      denoiser=mc.DenoiserConfig(width=d, depth=_count(state, r"model\.decoder\.layers\.(\d+)\."),
-                                 num_heads=num_heads,
-                                 mlp_ratio=state["model.decoder.layers.0.linear1.weight"].shape[0] // d),
-      objects=mc.ObjectEncoderConfig(num_objects=max(n_obj, 1), cnn_channels=channels, norm="none"),
-      object_branch=n_obj > 0)
+    name="released",
+    obs_horizon=horizon,
+    action_horizon=state["model.pos_emb"].shape[1],
+    action_dim=e,
+    proprio_dim=sum(sizes),
+    proprio_keys=sizes,
+    text_dim=state["text_encoder.out_projection.weight"].shape[1],
+    vision=vision,
+    denoiser=mc.DenoiserConfig(
+      width=d,
+      depth=_count(state, r"model\.decoder\.layers\.(\d+)\."),
+      num_heads=num_heads,
+      mlp_ratio=state["model.decoder.layers.0.linear1.weight"].shape[0] // d,
+    ),
+    objects=mc.ObjectEncoderConfig(num_objects=max(n_obj, 1), cnn_channels=channels, norm="none"),
+    object_branch=n_obj > 0,
+  )
 
 
 def _vision(m: released.Mapping, cfg: mc.PolicyConfig) -> None:
   pre = f"obs_encoder.key_model_map.{RGB_KEY}."
-  sub = {k[len(pre):]: v for k, v in m.state.items() if k.startswith(pre)}
+  sub = {k[len(pre) :]: v for k, v in m.state.items() if k.startswith(pre)}
   rules, in_scope, ignored = clip_vision.vision_rules("timm", cfg.vision)
-  for path, value in convert(sub, rules, "the released ViT (timm layout)", in_scope, ignored).items():
+  for path, value in convert(
+    sub, rules, "the released ViT (timm layout)", in_scope, ignored
+  ).items():
     m.put(f"vision/{path}", value)
   m.used.update(pre + k for k in sub)
   d, dv = cfg.denoiser.width, cfg.vision.width
@@ -109,6 +132,11 @@ def policy_params(state, cfg: mc.PolicyConfig) -> tuple[dict[str, np.ndarray], r
 def normalizer(state) -> dict[str, tuple[np.ndarray, np.ndarray]]:
   """The released LinearNormalizer: key -> (scale, offset), normalized = x * scale + offset."""
   pre = "normalizer.params_dict."
-  keys = {k[len(pre):].split(".")[0] for k in state if k.startswith(pre)}
-  return {k: (np.asarray(state[f"{pre}{k}.scale"], np.float32),
-              np.asarray(state[f"{pre}{k}.offset"], np.float32)) for k in sorted(keys)}
+  keys = {k[len(pre) :].split(".")[0] for k in state if k.startswith(pre)}
+  return {
+    k: (
+      np.asarray(state[f"{pre}{k}.scale"], np.float32),
+      np.asarray(state[f"{pre}{k}.offset"], np.float32),
+    )
+    for k in sorted(keys)
+  }

@@ -26,14 +26,23 @@ FORMAT = "controlvla_jax.weights/1"
 class WeightsMismatchError(ValueError):
   """Tensors that do not fit: every missing, extra and mis-shaped one, in one message."""
 
-  def __init__(self, source: str, missing: Iterable[str] = (), extra: Iterable[str] = (),
-               misshaped: Iterable[tuple[str, tuple, tuple]] = ()):
+  def __init__(
+    self,
+    source: str,
+    missing: Iterable[str] = (),
+    extra: Iterable[str] = (),
+    misshaped: Iterable[tuple[str, tuple, tuple]] = (),
+  ):
     self.missing, self.extra, self.misshaped = sorted(missing), sorted(extra), sorted(misshaped)
-    lines = [f"{source}: the tensors do not match the model "
-             f"({len(self.missing)} missing, {len(self.extra)} extra, {len(self.misshaped)} mis-shaped)"]
+    lines = [
+      f"{source}: the tensors do not match the model "
+      f"({len(self.missing)} missing, {len(self.extra)} extra, {len(self.misshaped)} mis-shaped)"
+    ]
     lines += [f"  missing:    {k}" for k in self.missing]
     lines += [f"  extra:      {k}" for k in self.extra]
-    lines += [f"  mis-shaped: {k}: file has {got}, model needs {want}" for k, got, want in self.misshaped]
+    lines += [
+      f"  mis-shaped: {k}: file has {got}, model needs {want}" for k, got, want in self.misshaped
+    ]
     super().__init__("\n".join(lines))
 
 
@@ -66,9 +75,11 @@ def _read_torch(path: pathlib.Path) -> dict[str, np.ndarray]:
   try:
     import torch
   except ImportError:
-    raise ImportError(f"{path} is a PyTorch file: reading it needs torch. Convert it once where "
-                      "torch is installed (`controlvla convert-weights`), or save it as "
-                      ".safetensors") from None
+    raise ImportError(
+      f"{path} is a PyTorch file: reading it needs torch. Convert it once where "
+      "torch is installed (`controlvla convert-weights`), or save it as "
+      ".safetensors"
+    ) from None
   try:
     obj = torch.load(path, map_location="cpu", weights_only=True)
   except RuntimeError:  # OpenAI's released CLIP files are TorchScript archives
@@ -78,9 +89,13 @@ def _read_torch(path: pathlib.Path) -> dict[str, np.ndarray]:
   return {k: (v.float() if v.is_floating_point() else v).numpy() for k, v in obj.items()}
 
 
-def convert(tensors: dict[str, np.ndarray], rules: list[Rule], source: str,
-            in_scope: Callable[[str], bool] = lambda k: True,
-            ignored: Callable[[str], bool] = lambda k: False) -> dict[str, np.ndarray]:
+def convert(
+  tensors: dict[str, np.ndarray],
+  rules: list[Rule],
+  source: str,
+  in_scope: Callable[[str], bool] = lambda k: True,
+  ignored: Callable[[str], bool] = lambda k: False,
+) -> dict[str, np.ndarray]:
   """Checks `tensors` against `rules`, then converts them: -> {our path: float32 array}.
 
   Tensors outside `in_scope` (other towers of the same file) and the `ignored` ones are left
@@ -88,8 +103,11 @@ def convert(tensors: dict[str, np.ndarray], rules: list[Rule], source: str,
   """
   by_source = {r.source: r for r in rules}
   missing = [k for k in by_source if k not in tensors]
-  misshaped = [(k, tuple(tensors[k].shape), r.shape) for k, r in by_source.items()
-               if k in tensors and tuple(tensors[k].shape) != r.shape]
+  misshaped = [
+    (k, tuple(tensors[k].shape), r.shape)
+    for k, r in by_source.items()
+    if k in tensors and tuple(tensors[k].shape) != r.shape
+  ]
   extra = [k for k in tensors if in_scope(k) and k not in by_source and not ignored(k)]
   if missing or extra or misshaped:
     raise WeightsMismatchError(source, missing, extra, misshaped)
@@ -105,8 +123,11 @@ def assemble(abstract: nnx.State, flat: dict[str, np.ndarray], source: str) -> n
   wanted = {path_str(p): (p, v) for p, v in nnx.to_flat_state(abstract)}
   missing = [k for k in wanted if k not in flat]
   extra = [k for k in flat if k not in wanted]
-  misshaped = [(k, tuple(flat[k].shape), tuple(v.shape)) for k, (_, v) in wanted.items()
-               if k in flat and tuple(flat[k].shape) != tuple(v.shape)]
+  misshaped = [
+    (k, tuple(flat[k].shape), tuple(v.shape))
+    for k, (_, v) in wanted.items()
+    if k in flat and tuple(flat[k].shape) != tuple(v.shape)
+  ]
   if missing or extra or misshaped:
     raise WeightsMismatchError(source, missing, extra, misshaped)
   return nnx.from_flat_state([(p, v.replace(_place(flat[k], v))) for k, (p, v) in wanted.items()])

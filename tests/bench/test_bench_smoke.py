@@ -33,14 +33,21 @@ def test_ddim_chunk_is_memory_once_plus_every_step():
   cfg = mc.tiny()
   chunk = flops.ddim_chunk(cfg, 1, 5)
   time_kv = cfg.denoiser.depth * 2 * flops.dense(16, cfg.denoiser.width, cfg.denoiser.width)
-  assert chunk == flops.memory_kv(cfg, 1, 5) + time_kv + 16 * flops.denoiser_step(cfg, 1, 5, time_kv=False)
+  assert chunk == flops.memory_kv(cfg, 1, 5) + time_kv + 16 * flops.denoiser_step(
+    cfg, 1, 5, time_kv=False
+  )
   assert flops.memory_kv(cfg, 1, 0) == 0
 
 
 def test_report_judges_the_optimizer_ratio():
-  r = {"optimizer": {"config": "paper", "ratio": 9.0,
-                     "branch": {"opt_state_bytes": 1e6, "floor_bytes": 1e6},
-                     "full": {"opt_state_bytes": 9e6, "floor_bytes": 9e6}}}
+  r = {
+    "optimizer": {
+      "config": "paper",
+      "ratio": 9.0,
+      "branch": {"opt_state_bytes": 1e6, "floor_bytes": 1e6},
+      "full": {"opt_state_bytes": 9e6, "floor_bytes": 9e6},
+    }
+  }
   (row,) = report.memory_rows(r)
   assert row[-1] == "MISSED"
   r["optimizer"]["ratio"] = 12.0

@@ -7,9 +7,18 @@ from controlvla_jax.bench import device, memory_table as mt, pod
 from controlvla_jax.models import config as mc
 
 
-@pytest.mark.parametrize("kind, peak", [("NVIDIA H100 80GB HBM3", 989.4), ("NVIDIA H100 PCIe", 756.0),
-                                        ("NVIDIA H200", 989.4), ("NVIDIA A100-SXM4-80GB", 312.0),
-                                        ("TPU v5 lite", 197.0), ("TPU v5", 459.0), ("cpu", None)])
+@pytest.mark.parametrize(
+  "kind, peak",
+  [
+    ("NVIDIA H100 80GB HBM3", 989.4),
+    ("NVIDIA H100 PCIe", 756.0),
+    ("NVIDIA H200", 989.4),
+    ("NVIDIA A100-SXM4-80GB", 312.0),
+    ("TPU v5 lite", 197.0),
+    ("TPU v5", 459.0),
+    ("cpu", None),
+  ],
+)
 def test_peak_by_device_kind(kind, peak):
   assert device.peak_tflops(kind)[1] == peak
 
@@ -35,7 +44,9 @@ def test_memory_estimate_parts_and_levers():
 def test_pod_plan_arithmetic():
   p = pod.plan(mfu=0.4, pipeline_per_core=400.0)
   h100 = next(r for r in p["rows"] if r["chip"].startswith("H100"))
-  assert h100["samples_per_s_per_chip"] == pytest.approx(0.4 * 989.4e12 / (p["gflop_per_sample"] * 1e9))
+  assert h100["samples_per_s_per_chip"] == pytest.approx(
+    0.4 * 989.4e12 / (p["gflop_per_sample"] * 1e9)
+  )
   assert h100["input_cores_per_host"] == pytest.approx(8 * h100["samples_per_s_per_chip"] / 400.0)
   assert p["target_samples_per_s"] == pytest.approx(350 * 3600 * 15 / 86400)
   assert h100["hosts_for_target"] >= 1

@@ -22,8 +22,11 @@ class FakeClient:
 
 
 def _frame(i: int) -> dict:
-  return {"image": np.full((4, 4, 3), i, np.uint8), "proprio": np.full(3, i, np.float32),
-          "instruction": f"step {i}"}
+  return {
+    "image": np.full((4, 4, 3), i, np.uint8),
+    "proprio": np.full(3, i, np.float32),
+    "instruction": f"step {i}",
+  }
 
 
 def test_default_executes_actions_3_to_7_then_requeries_with_the_last_two_frames():
@@ -81,8 +84,14 @@ def test_run_keeps_the_control_rate_and_counts_overruns():
     sleeps.append(s)
     now[0] += s
 
-  overruns = broker.run(lambda: _frame(0), applied.append, num_steps=10, control_hz=10.0,
-                        clock=lambda: now[0], sleep=sleep)
+  overruns = broker.run(
+    lambda: _frame(0),
+    applied.append,
+    num_steps=10,
+    control_hz=10.0,
+    clock=lambda: now[0],
+    sleep=sleep,
+  )
   assert len(applied) == 10 and overruns == 2  # the two query steps
   np.testing.assert_allclose(sleeps, [0.1] * 8)
   np.testing.assert_allclose(now[0], 2 * 0.25 + 8 * 0.1)

@@ -23,8 +23,11 @@ ROUND_TRIP = ROOT / "scripts" / "client_round_trip.py"
 def _fresh_client_venv(path: pathlib.Path) -> pathlib.Path:
   """A venv with NumPy 1.x and the client package (not editable) in it; returns its python."""
   # Built from a copy: pip builds in the source tree and would leave build/ in the checkout.
-  source = shutil.copytree(ROOT / "packages" / "controlvla-client", path / "controlvla-client",
-                           ignore=shutil.ignore_patterns("build", "*.egg-info"))
+  source = shutil.copytree(
+    ROOT / "packages" / "controlvla-client",
+    path / "controlvla-client",
+    ignore=shutil.ignore_patterns("build", "*.egg-info"),
+  )
   subprocess.run([sys.executable, "-m", "venv", str(path / "venv")], check=True)
   python = path / "venv" / "bin" / "python"
   pip = [str(python), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
@@ -38,8 +41,14 @@ def test_round_trip_from_a_fresh_numpy1_venv_without_jax(tmp_path, cli_server):
   server = cli_server("--config", "tiny", "--random-init")  # compiles while the venv is built
   python = _fresh_client_venv(tmp_path)
   env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-  out = subprocess.run([str(python), str(ROUND_TRIP), server.url()], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=300)
+  out = subprocess.run(
+    [str(python), str(ROUND_TRIP), server.url()],
+    cwd=tmp_path,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
   assert out.returncode == 0, out.stderr
   assert server.stop() == 0, server.output()
   got = json.loads(out.stdout)

@@ -41,6 +41,7 @@ print("ok")
 
 def test_importing_the_client_pulls_in_no_jax_or_tensorflow():
   root = pathlib.Path(__file__).resolve().parents[2]
-  out = subprocess.run([sys.executable, "-c", _CHECK], cwd=root, capture_output=True, text=True,
-                       timeout=60)
+  out = subprocess.run(
+    [sys.executable, "-c", _CHECK], cwd=root, capture_output=True, text=True, timeout=60
+  )
   assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -57,8 +57,11 @@ class StepExecutor:
 
 
 def _frame(i, dim=3):
-  return {"image": np.full((4, 4, 3), i, np.uint8), "proprio": np.full(dim, -i, np.float32),
-          "instruction": "go"}
+  return {
+    "image": np.full((4, 4, 3), i, np.uint8),
+    "proprio": np.full(dim, -i, np.float32),
+    "instruction": "go",
+  }
 
 
 def _drive(broker, executor, steps, dim=3):
@@ -85,8 +88,30 @@ def test_async_aligns_a_late_chunk_by_time_and_holds_only_before_the_first():
   got = [a[0] for a in _drive(broker, executor, 22)]
   # Steps 0-2 hold the current pose (proprio -i at step 0); query 1 goes out at position 8
   # (step 8) and arrives at step 11, where its position is 3; query 2 at step 16, in at 19.
-  assert got == [0, 0, 0, 3, 4, 5, 6, 7, 8, 9, 10, 103, 104, 105, 106, 107, 108, 109, 110,
-                 203, 204, 205]
+  assert got == [
+    0,
+    0,
+    0,
+    3,
+    4,
+    5,
+    6,
+    7,
+    8,
+    9,
+    10,
+    103,
+    104,
+    105,
+    106,
+    107,
+    108,
+    109,
+    110,
+    203,
+    204,
+    205,
+  ]
   assert broker.held_steps == 3 and list(broker.delays) == [3, 3, 3]
   assert [float(j[0]) for j in broker.seam_jumps] == [103 - 10, 203 - 110]
 
@@ -141,10 +166,17 @@ def test_the_control_loop_never_waits_for_a_slow_server():
 
   def sleep(dt):  # the injected clock moves only when the loop sleeps
     now[0] += dt
+
   broker = AsyncChunkBroker(Slow(), execution="async", trigger=8, executor=executor)
   try:
-    overruns = broker.run(lambda: _frame(len(applied)), apply, num_steps=40, control_hz=10.0,
-                          clock=lambda: now[0], sleep=sleep)
+    overruns = broker.run(
+      lambda: _frame(len(applied)),
+      apply,
+      num_steps=40,
+      control_hz=10.0,
+      clock=lambda: now[0],
+      sleep=sleep,
+    )
     assert not release.is_set()  # steps 9-39 ran while the request hung
   finally:
     release.set()
@@ -172,8 +204,9 @@ def test_rtc_sends_the_running_chunk_as_the_prefix_in_the_replys_units():
 
 def test_rtc_hard_sends_only_the_frozen_actions():
   client, executor = TargetClient(action_space="relative_10d"), StepExecutor(3)
-  broker = AsyncChunkBroker(client, execution="rtc", prefix_mode="hard", trigger=8,
-                            executor=executor)
+  broker = AsyncChunkBroker(
+    client, execution="rtc", prefix_mode="hard", trigger=8, executor=executor
+  )
   for i in range(12):
     broker.act(_pose_frame(i))
     executor.tick()
@@ -202,8 +235,16 @@ def test_object_prompts_are_forwarded_with_episode_start_on_the_first_request():
   assert [s["episode_start"] for s in client.sent] == [True, False]
 
 
-@pytest.mark.parametrize("kw", [{"execution": "later"}, {"prefix_mode": "medium"},
-                                {"trigger": 0}, {"trigger": 16}, {"count": 0}])
+@pytest.mark.parametrize(
+  "kw",
+  [
+    {"execution": "later"},
+    {"prefix_mode": "medium"},
+    {"trigger": 0},
+    {"trigger": 16},
+    {"count": 0},
+  ],
+)
 def test_impossible_settings_are_refused(kw):
   with pytest.raises(ValueError):
     AsyncChunkBroker(FakeClient(), **kw)
@@ -221,8 +262,10 @@ class TargetClient(FakeClient):
     self.sent.append(observation)
     self.kwargs.append({"seed": seed, **prefix})
     r = np.random.default_rng(len(self.sent))
-    rel = np.concatenate([0.02 * r.standard_normal((16, 3)), np.tile([1, 0, 0, 0, 1, 0], (16, 1)),
-                          r.random((16, 1))], 1).astype(np.float32)
+    rel = np.concatenate(
+      [0.02 * r.standard_normal((16, 3)), np.tile([1, 0, 0, 0, 1, 0], (16, 1)), r.random((16, 1))],
+      1,
+    ).astype(np.float32)
     targets = actions_lib.absolute_targets(observation["proprio"][-1], rel, "relative_10d")
     self.targets.append(targets)
     return {"actions": rel, "targets": targets}

@@ -18,10 +18,14 @@ def _raw(obj) -> bytes:
 
 def test_arrays_anywhere_round_trip_with_dtype_and_shape():
   r = np.random.default_rng(0)
-  message = {"a": r.integers(0, 256, (2, 5, 4, 3), dtype=np.uint8),
-             "nested": {"list": [np.arange(6, dtype=np.int64).reshape(2, 3), "text", 1.5, None]},
-             "empty": np.zeros((0, 3), np.float32), "flags": np.array([True, False]),
-             "scalar": np.float32(2.5), "strided": np.arange(20, dtype=np.float64)[::3]}
+  message = {
+    "a": r.integers(0, 256, (2, 5, 4, 3), dtype=np.uint8),
+    "nested": {"list": [np.arange(6, dtype=np.int64).reshape(2, 3), "text", 1.5, None]},
+    "empty": np.zeros((0, 3), np.float32),
+    "flags": np.array([True, False]),
+    "scalar": np.float32(2.5),
+    "strided": np.arange(20, dtype=np.float64)[::3],
+  }
   out = wire.unpack(wire.pack(message))
   for key in ("a", "empty", "flags", "strided"):
     assert out[key].dtype == message[key].dtype and out[key].shape == message[key].shape
@@ -32,8 +36,14 @@ def test_arrays_anywhere_round_trip_with_dtype_and_shape():
 
 def test_the_map_layout_is_exactly_the_documented_one():
   packed = msgpack.unpackb(wire.pack({"x": np.array([1.0, 2.0], np.float32)}), raw=False)
-  assert packed == {"x": {"__ndarray__": True, "data": np.array([1.0, 2.0], "<f4").tobytes(),
-                          "dtype": "<f4", "shape": [2]}}
+  assert packed == {
+    "x": {
+      "__ndarray__": True,
+      "data": np.array([1.0, 2.0], "<f4").tobytes(),
+      "dtype": "<f4",
+      "shape": [2],
+    }
+  }
   assert msgpack.unpackb(wire.pack(np.zeros(1, np.uint8)))["dtype"] == "|u1"
 
 
@@ -52,10 +62,24 @@ def test_object_and_text_arrays_are_refused_when_packing():
     wire.pack({"x": object()})
 
 
-@pytest.mark.parametrize("override", [
-    {"dtype": "|O"}, {"dtype": "O8"}, {"dtype": "<U2"}, {"dtype": "|V8"}, {"dtype": "no-such"},
-    {"dtype": 5}, {"data": "not bytes"}, {"shape": [3]}, {"shape": [-2, -2]}, {"shape": "2,2"},
-    {"shape": [2.0, 2]}, {"__ndarray__": 1}, {"extra": 0}])
+@pytest.mark.parametrize(
+  "override",
+  [
+    {"dtype": "|O"},
+    {"dtype": "O8"},
+    {"dtype": "<U2"},
+    {"dtype": "|V8"},
+    {"dtype": "no-such"},
+    {"dtype": 5},
+    {"data": "not bytes"},
+    {"shape": [3]},
+    {"shape": [-2, -2]},
+    {"shape": "2,2"},
+    {"shape": [2.0, 2]},
+    {"__ndarray__": 1},
+    {"extra": 0},
+  ],
+)
 def test_malformed_array_maps_are_refused(override):
   a = np.zeros((2, 2), np.float32)
   with pytest.raises(wire.WireError):
@@ -68,8 +92,17 @@ def test_decoded_arrays_are_read_only_views_of_the_message():
     out[0] = 2
 
 
-@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x92\x01", wire.pack({"a": 1}) + b"\x00",
-                                     _raw(msgpack.ExtType(3, b"zz")), _raw({1: 2})])
+@pytest.mark.parametrize(
+  "payload",
+  [
+    b"",
+    b"\xc1",
+    b"\x92\x01",
+    wire.pack({"a": 1}) + b"\x00",
+    _raw(msgpack.ExtType(3, b"zz")),
+    _raw({1: 2}),
+  ],
+)
 def test_bytes_that_are_not_one_msgpack_message_raise_wire_error(payload):
   with pytest.raises(wire.WireError):
     wire.unpack(payload)

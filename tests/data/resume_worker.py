@@ -19,11 +19,23 @@ def digest(batch) -> str:
 def config(workdir: str, data_dir: str, steps: int):
   from controlvla_jax import config as config_lib
 
-  cfg = config_lib.get("tiny", [
-      f"train.workdir={workdir}", f"train.steps={steps}", "train.log_every=1",
-      "train.checkpoint_every=5", "optim.warmup_steps=2", "model.vision.depth=1",
-      "model.denoiser.depth=1", "model.vision.image_size=32", "data.batch_size=4",
-      "data.shuffle_buffer=16", "data.workers=2", "data.repeat_frame_prob=0.5"])
+  cfg = config_lib.get(
+    "tiny",
+    [
+      f"train.workdir={workdir}",
+      f"train.steps={steps}",
+      "train.log_every=1",
+      "train.checkpoint_every=5",
+      "optim.warmup_steps=2",
+      "model.vision.depth=1",
+      "model.denoiser.depth=1",
+      "model.vision.image_size=32",
+      "data.batch_size=4",
+      "data.shuffle_buffer=16",
+      "data.workers=2",
+      "data.repeat_frame_prob=0.5",
+    ],
+  )
   spec = config_lib.DatasetSpec("droidlike", data_dir)
   return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=(spec,)))
 
@@ -45,11 +57,13 @@ def main():
   args = p.parse_args()
   os.environ["JAX_PLATFORMS"] = "cpu"
   import jax
+
   jax.config.update("jax_compilation_cache_dir", os.environ.get("CONTROLVLA_TEST_JAX_CACHE", ""))
   if args.processes > 1:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(f"127.0.0.1:{args.port}", num_processes=args.processes,
-                               process_id=args.process_id)
+    jax.distributed.initialize(
+      f"127.0.0.1:{args.port}", num_processes=args.processes, process_id=args.process_id
+    )
   from controlvla_jax.data.normalize import NormStats
   from controlvla_jax.errors import UserError
   from controlvla_jax.serving.policy import hash_embedder
@@ -81,8 +95,13 @@ def main():
 
   out = {"process": jax.process_index()}
   try:
-    trainer.train(cfg, "pretrain", batches=lambda start: Recorder(inner(start), start),
-                  stats=stats, progress=False)
+    trainer.train(
+      cfg,
+      "pretrain",
+      batches=lambda start: Recorder(inner(start), start),
+      stats=stats,
+      progress=False,
+    )
   except Stop:
     pass
   except UserError as e:

@@ -28,16 +28,27 @@ def _homogeneous(pose6):
 
 def _poses(n, seed=0):
   r = np.random.default_rng(seed)
-  return np.concatenate([r.normal(size=(n, 3)), r.uniform(-3, 3, (n, 1)), r.uniform(-1.4, 1.4, (n, 1)),
-                         r.uniform(-3, 3, (n, 1))], 1)
+  return np.concatenate(
+    [
+      r.normal(size=(n, 3)),
+      r.uniform(-3, 3, (n, 1)),
+      r.uniform(-1.4, 1.4, (n, 1)),
+      r.uniform(-3, 3, (n, 1)),
+    ],
+    1,
+  )
 
 
 def test_euler_matches_extrinsic_xyz_composition():
   for p in _poses(20):
-    np.testing.assert_allclose(actions.euler_xyz_to_matrix(p[3:]), _homogeneous(p)[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(
+      actions.euler_xyz_to_matrix(p[3:]), _homogeneous(p)[:3, :3], atol=1e-12
+    )
   angles = _poses(50)[:, 3:]
   back = actions.matrix_to_euler_xyz(actions.euler_xyz_to_matrix(angles))
-  np.testing.assert_allclose(actions.euler_xyz_to_matrix(back), actions.euler_xyz_to_matrix(angles), atol=1e-12)
+  np.testing.assert_allclose(
+    actions.euler_xyz_to_matrix(back), actions.euler_xyz_to_matrix(angles), atol=1e-12
+  )
 
 
 def test_relative_10d_is_inverse_current_times_target():
@@ -65,19 +76,23 @@ def test_relative_to_absolute_inverts_from_both_pose_formats():
   np.testing.assert_allclose(from_6, from_10, atol=1e-12)
   assert from_6.shape == (6, 7)
   np.testing.assert_allclose(from_6[:, :3], tgt[:, :3], atol=1e-12)
-  np.testing.assert_allclose(actions.euler_xyz_to_matrix(from_6[:, 3:6]),
-                             actions.euler_xyz_to_matrix(tgt[:, 3:]), atol=1e-12)
+  np.testing.assert_allclose(
+    actions.euler_xyz_to_matrix(from_6[:, 3:6]), actions.euler_xyz_to_matrix(tgt[:, 3:]), atol=1e-12
+  )
   np.testing.assert_allclose(from_6[:, 6:], grip)
   as_6d = actions.relative_to_absolute(cur, rel, rotation="rot6d")
-  np.testing.assert_allclose(as_6d[:, 3:9], actions.matrix_to_rot6d(actions.euler_xyz_to_matrix(tgt[:, 3:])),
-                             atol=1e-12)
+  np.testing.assert_allclose(
+    as_6d[:, 3:9], actions.matrix_to_rot6d(actions.euler_xyz_to_matrix(tgt[:, 3:])), atol=1e-12
+  )
 
 
 def test_rot6d_to_matrix_orthonormalizes_a_noisy_prediction():
   R = actions.euler_xyz_to_matrix(_poses(10, 6)[:, 3:])
   noisy = actions.matrix_to_rot6d(R) + np.random.default_rng(7).normal(0, 0.05, (10, 6))
   M = actions.rot6d_to_matrix(noisy)
-  np.testing.assert_allclose(M @ np.swapaxes(M, -1, -2), np.broadcast_to(np.eye(3), M.shape), atol=1e-12)
+  np.testing.assert_allclose(
+    M @ np.swapaxes(M, -1, -2), np.broadcast_to(np.eye(3), M.shape), atol=1e-12
+  )
   np.testing.assert_allclose(np.linalg.det(M), 1.0, atol=1e-12)
   assert np.abs(M - R).max() < 0.2
 

@@ -41,7 +41,7 @@ def _records(path):
   """(offset, length) of each record of a tfrecord file."""
   data, out, i = path.read_bytes(), [], 0
   while i < len(data):
-    (n,) = struct.unpack("<Q", data[i:i + 8])
+    (n,) = struct.unpack("<Q", data[i : i + 8])
     out.append((i, 8 + 4 + n + 4))
     i += 8 + 4 + n + 4
   return out
@@ -49,7 +49,7 @@ def _records(path):
 
 def _copy(fixture_dir, tmp_path):
   shutil.copytree(fixture_dir / "fixture", tmp_path / "fixture")
-  shard, = (tmp_path / "fixture" / "1.0.1").glob("*.tfrecord*")
+  (shard,) = (tmp_path / "fixture" / "1.0.1").glob("*.tfrecord*")
   return shard
 
 
@@ -63,7 +63,7 @@ def test_corrupt_records_are_skipped_and_counted(fixture_dir, tmp_path, make_cfg
     data[start + 20] ^= 0xFF
   else:  # the file ends inside the static episode's record: it and all later ones are lost
     start, length = records[3]
-    data = data[:start + length // 2]
+    data = data[: start + length // 2]
   shard.write_bytes(bytes(data))
   keys, s = _one_pass(helpers.build_cfg(tmp_path, "droid_7d"))
   lost = 1 if damage == "flip" else 3
@@ -85,15 +85,23 @@ def test_undecodable_frames_lose_their_windows_only(fixture_dir, tmp_path, helpe
     for r in records:
       w.write(r)
   cfg = helpers.build_cfg(tmp_path, "droid_7d", batch_size=64)
-  with pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(), train=False,
-                             process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("droid_7d"),
+    helpers.fake_embed(),
+    train=False,
+    process_index=0,
+    process_count=1,
+  ) as it:
     n = sum(b.actions.shape[0] for b in it)
   assert n == 12 - 2  # the windows at t=3 and t=4 show frame 3
   assert it.summaries[0].totals["windows_bad_frames"] == 2
 
 
 def test_missing_dataset_names_what_was_expected(fixture_dir):
-  want = r"no TFDS dataset 'droid'.*expected .*droid/<version>/dataset_info.json; it holds \['fixture'\]"
+  want = (
+    r"no TFDS dataset 'droid'.*expected .*droid/<version>/dataset_info.json; it holds \['fixture'\]"
+  )
   with pytest.raises(FileNotFoundError, match=want):
     rlds.open_builder("droid", str(fixture_dir))
   with pytest.raises(FileNotFoundError, match="version 9.9.9"):
@@ -104,27 +112,50 @@ def test_missing_dataset_names_what_was_expected(fixture_dir):
 
 def test_wrong_schema_names_every_missing_feature(make_cfg):
   import dataclasses
+
   cfg = make_cfg("droid_7d")
   cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, image_key="wrist_image_right"))
   with pytest.raises(ValueError, match=r"steps/observation/wrist_image_right \(missing\)"):
     pipeline.window_stream(cfg, train=False)
   import tensorflow_datasets as tfds
-  features = tfds.features.FeaturesDict({"steps": tfds.features.Dataset({
-      "observation": {"wrist_image_left": tfds.features.Image(shape=(8, 8, 3)),
-                      "gripper_position": tfds.features.Tensor(shape=(1,), dtype=np.float64)},
-      "action": tfds.features.Tensor(shape=(8,), dtype=np.float64)})})
+
+  features = tfds.features.FeaturesDict(
+    {
+      "steps": tfds.features.Dataset(
+        {
+          "observation": {
+            "wrist_image_left": tfds.features.Image(shape=(8, 8, 3)),
+            "gripper_position": tfds.features.Tensor(shape=(1,), dtype=np.float64),
+          },
+          "action": tfds.features.Tensor(shape=(8,), dtype=np.float64),
+        }
+      )
+    }
+  )
   with pytest.raises(ValueError) as e:
     droid.check_schema(features, "somewhere", "wrist_image_left", num_objects=2)
-  for part in ("steps/observation/cartesian_position (missing)", "steps/language_instruction (missing)",
-               "steps/action (shape (8,), expected (7,))", "steps/observation/object_masks (missing)"):
+  for part in (
+    "steps/observation/cartesian_position (missing)",
+    "steps/language_instruction (missing)",
+    "steps/action (shape (8,), expected (7,))",
+    "steps/observation/object_masks (missing)",
+  ):
     assert part in str(e.value)
 
 
 def test_a_training_stream_without_usable_episodes_raises(tmp_path, helpers):
   one_step, empty, _, _ = helpers.bad_episodes()
-  writer.write_dataset(iter([one_step, empty]), str(tmp_path), "fixture", image_shape=(24, 32, 3), num_objects=2)
+  writer.write_dataset(
+    iter([one_step, empty]), str(tmp_path), "fixture", image_shape=(24, 32, 3), num_objects=2
+  )
   cfg = helpers.build_cfg(tmp_path, "droid_7d")
-  with pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(), train=True,
-                             process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("droid_7d"),
+    helpers.fake_embed(),
+    train=True,
+    process_index=0,
+    process_count=1,
+  ) as it:
     with pytest.raises(Exception, match="no usable windows"):
       next(it)

@@ -11,20 +11,37 @@ from controlvla_jax.data import pipeline, randomness
 
 def _cfg(helpers, droidlike_dir, **data):
   data = {"batch_size": 6, "shuffle_buffer": 20, "repeat_frame_prob": 0.5, **data}
-  return helpers.build_cfg(droidlike_dir, "relative_10d", object_branch=True, name="droidlike",
-                           **data)
+  return helpers.build_cfg(
+    droidlike_dir, "relative_10d", object_branch=True, name="droidlike", **data
+  )
 
 
 def _bytes(batches) -> list[bytes]:
-  return [b"".join(np.ascontiguousarray(x).tobytes() for x in
-                   (b.observation.image, b.observation.object_masks, b.observation.proprio,
-                    b.observation.text_embedding, b.actions, b.action_is_pad)) for b in batches]
+  return [
+    b"".join(
+      np.ascontiguousarray(x).tobytes()
+      for x in (
+        b.observation.image,
+        b.observation.object_masks,
+        b.observation.proprio,
+        b.observation.text_embedding,
+        b.actions,
+        b.action_is_pad,
+      )
+    )
+    for b in batches
+  ]
 
 
 def _take(cfg, helpers, n, **kw):
-  with pipeline.make_dataset(cfg, helpers.wide_stats("relative_10d"), helpers.fake_embed(),
-                             train=True, process_index=kw.get("pi", 0),
-                             process_count=kw.get("pc", 1)) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("relative_10d"),
+    helpers.fake_embed(),
+    train=True,
+    process_index=kw.get("pi", 0),
+    process_count=kw.get("pc", 1),
+  ) as it:
     return _bytes(itertools.islice(it, n))
 
 
@@ -47,19 +64,29 @@ def test_hosts_draw_their_own_streams(helpers, droidlike_dir):
 
 def test_the_fast_switch_still_gives_whole_batches(helpers, droidlike_dir):
   cfg = _cfg(helpers, droidlike_dir, deterministic=False, workers=2)
-  with pipeline.make_dataset(cfg, helpers.wide_stats("relative_10d"), helpers.fake_embed(),
-                             train=True, process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("relative_10d"),
+    helpers.fake_embed(),
+    train=True,
+    process_index=0,
+    process_count=1,
+  ) as it:
     b = next(it)
   assert b.observation.image.shape == (6, 2, 16, 16, 3) and it.position()["index"] >= 6
 
 
 def test_generators_and_mixture_draws_are_pure_functions():
   a = randomness.generator(3, randomness.POOL, 0, 1, 2, 3, 4).random(4)
-  np.testing.assert_array_equal(a, randomness.generator(3, randomness.POOL, 0, 1, 2, 3, 4).random(4))
+  np.testing.assert_array_equal(
+    a, randomness.generator(3, randomness.POOL, 0, 1, 2, 3, 4).random(4)
+  )
   assert not np.array_equal(a, randomness.generator(3, randomness.POOL, 1, 1, 2, 3, 4).random(4))
   w = np.array([3.0, 1.0])
   whole = randomness.mixture_sources(0, 0, w, 0, 10_000)
-  parts = [randomness.mixture_sources(0, 0, w, s, n) for s, n in ((0, 4000), (4000, 97), (4097, 5903))]
+  parts = [
+    randomness.mixture_sources(0, 0, w, s, n) for s, n in ((0, 4000), (4000, 97), (4097, 5903))
+  ]
   np.testing.assert_array_equal(np.concatenate(parts), whole)  # any start, across blocks
   assert abs((whole == 0).mean() - 0.75) < 0.02
 
@@ -70,6 +97,7 @@ def test_parallel_map_keeps_order(workers):
 
   out = list(parallel.parallel_map(lambda x: x * x, range(50), workers=workers, depth=7))
   assert out == [(i, i * i) for i in range(50)]
-  unordered = list(parallel.parallel_map(lambda x: x, range(50), workers=workers, depth=7,
-                                         ordered=False))
+  unordered = list(
+    parallel.parallel_map(lambda x: x, range(50), workers=workers, depth=7, ordered=False)
+  )
   assert sorted(unordered) == [(i, i) for i in range(50)]

@@ -32,7 +32,9 @@ def test_idle_steps_are_trimmed_and_counted(helpers, droidlike_dir):
   by_episode = collections.Counter(w["file_path"] for w in trimmed)
   for i in range(used):
     T = helpers.droidlike_episode(i)["steps"]["action"].shape[0]
-    assert by_episode[f"/droid_raw/1.0.1/LAB/success/{i}/trajectory.h5"] == T - (3 if i % 2 == 0 else 0)
+    assert by_episode[f"/droid_raw/1.0.1/LAB/success/{i}/trajectory.h5"] == T - (
+      3 if i % 2 == 0 else 0
+    )
 
 
 def test_active_range_by_hand():
@@ -42,8 +44,12 @@ def test_active_range_by_hand():
   assert episodes.active_range(ep, 1e-3) == (1, 5)  # keeps the step motion starts from and ends at
   still = {**ep, "pose": np.zeros((6, 6))}
   assert episodes.active_range(still, 1e-3) == (0, 0)
-  _, reason, _ = episodes.check({**still, "image": np.zeros(6, object), "file_path": ""},
-                                success_only=False, filter_idle=True, threshold=1e-3)
+  _, reason, _ = episodes.check(
+    {**still, "image": np.zeros(6, object), "file_path": ""},
+    success_only=False,
+    filter_idle=True,
+    threshold=1e-3,
+  )
   assert reason == "idle"
   grip = {**still, "action": np.zeros((6, 7))}
   grip["action"][3:, 6] = 1.0  # only the commanded gripper moves: that is motion too
@@ -61,12 +67,15 @@ def test_each_window_draws_one_of_its_episodes_instructions(helpers, droidlike_d
     assert texts <= phrasings
     assert len(texts) == (2 if i % 3 == 0 else 3)  # the empty first instruction is never drawn
   evaluation, _ = _windows(_cfg(helpers, droidlike_dir))
-  assert {w["instruction"] for w in evaluation if w["file_path"].endswith("/3/trajectory.h5")} == \
-      {"block 3 into the bowl"}  # evaluation: the first non-empty one
+  assert {w["instruction"] for w in evaluation if w["file_path"].endswith("/3/trajectory.h5")} == {
+    "block 3 into the bowl"
+  }  # evaluation: the first non-empty one
 
 
-@pytest.mark.parametrize("camera, grey", [("wrist_image_left", None), ("exterior_image_1_left", 120),
-                                          ("exterior_image_2_left", 200)])
+@pytest.mark.parametrize(
+  "camera, grey",
+  [("wrist_image_left", None), ("exterior_image_1_left", 120), ("exterior_image_2_left", 200)],
+)
 def test_the_camera_is_selectable(helpers, droidlike_dir, camera, grey):
   windows, _ = _windows(_cfg(helpers, droidlike_dir, image_key=camera))
   w = windows[5]
@@ -87,13 +96,18 @@ def test_data_dir_uris_keep_their_scheme(droidlike_dir, monkeypatch):
     def wrapped(path, *a):
       calls.append(path)
       return fn(path.replace("gs://bucket/data", local), *a)
+
     return wrapped
+
   for name in ("listdir", "isdir", "exists"):
     monkeypatch.setattr(tf.io.gfile, name, through(getattr(tf.io.gfile, name)))
   opened = []
   real = tfds.builder_from_directory
-  monkeypatch.setattr(tfds, "builder_from_directory",
-                      lambda d: opened.append(d) or real(d.replace("gs://bucket/data", local)))
+  monkeypatch.setattr(
+    tfds,
+    "builder_from_directory",
+    lambda d: opened.append(d) or real(d.replace("gs://bucket/data", local)),
+  )
   builder = rlds.open_builder("droidlike", "gs://bucket/data")
   assert opened == ["gs://bucket/data/droidlike/1.0.1"]
   assert all(c.startswith("gs://bucket/data") for c in calls) and builder.info.name == "droidlike"

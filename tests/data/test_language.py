@@ -22,8 +22,14 @@ def test_each_distinct_instruction_is_embedded_once(helpers):
 def test_training_draws_among_an_episodes_instructions(make_cfg, helpers):
   calls = []
   cfg = make_cfg("droid_7d", batch_size=12, shuffle_buffer=4)
-  with pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(calls), train=True,
-                             process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("droid_7d"),
+    helpers.fake_embed(calls),
+    train=True,
+    process_index=0,
+    process_count=1,
+  ) as it:
     seen = {tuple(e) for _ in range(12) for e in next(it).observation.text_embedding}
   embedded = [t for c in calls for t in c]
   assert len(embedded) == len(set(embedded))  # never twice

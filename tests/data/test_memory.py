@@ -15,18 +15,33 @@ PROPRIO_KEYS = (3, 6, 6, 1)  # data.proprio="relative"
 
 
 def _stats() -> normalize.NormStats:
-  stats = lambda d, lo: normalize.Stats(np.zeros(d), np.ones(d), np.full(d, -lo), np.full(d, lo),
-                                        min=np.full(d, -lo), max=np.full(d, lo))
+  stats = lambda d, lo: normalize.Stats(
+    np.zeros(d),
+    np.ones(d),
+    np.full(d, -lo),
+    np.full(d, lo),
+    min=np.full(d, -lo),
+    max=np.full(d, lo),
+  )
   return normalize.NormStats(stats(10, 2.0), stats(16, 1.0), "relative_10d", scheme="minmax")
 
 
 def _cfg(helpers, droidlike_dir, **data):
   """The released data recipe: commanded targets, stride 2, relative proprio, idle trimming."""
-  base = dict(name="droidlike", action_space="relative_10d", object_branch=True,
-              action_target="commanded", proprio="relative", frame_stride=2, filter_idle=True,
-              in_memory=True)
+  base = dict(
+    name="droidlike",
+    action_space="relative_10d",
+    object_branch=True,
+    action_target="commanded",
+    proprio="relative",
+    frame_stride=2,
+    filter_idle=True,
+    in_memory=True,
+  )
   cfg = helpers.build_cfg(droidlike_dir, **{**base, **data})
-  return dataclasses.replace(cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=PROPRIO_KEYS))
+  return dataclasses.replace(
+    cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=PROPRIO_KEYS)
+  )
 
 
 def test_windows_are_the_pipelines(helpers, droidlike_dir):
@@ -34,8 +49,10 @@ def test_windows_are_the_pipelines(helpers, droidlike_dir):
   stats = _stats()
   store = memory.load(cfg, stats, helpers.fake_embed())
   reference = helpers.windows_by_key(cfg)
-  mine = {(store.file_paths[e], int(s)): i for i, (e, s) in enumerate(zip(store.episode, store.step,
-                                                                          strict=True))}
+  mine = {
+    (store.file_paths[e], int(s)): i
+    for i, (e, s) in enumerate(zip(store.episode, store.step, strict=True))
+  }
   assert set(mine) == set(reference) and len(mine) == store.num_windows
   assert store.counts["skipped_not_success"] == 1 and store.counts["idle_steps"] > 0
   for key, w in reference.items():
@@ -44,12 +61,14 @@ def test_windows_are_the_pipelines(helpers, droidlike_dir):
     np.testing.assert_allclose(store.proprio[i], stats.normalize_proprio(w["proprio"]), atol=1e-6)
     np.testing.assert_array_equal(store.action_is_pad[i], w["action_is_pad"])
     for t, jpeg in enumerate(w["image"]):  # the same frames, decoded and resized once
-      want = cv2.resize(frames.decode(jpeg, helpers.SIZE), (helpers.SIZE,) * 2,
-                        interpolation=cv2.INTER_AREA)
+      want = cv2.resize(
+        frames.decode(jpeg, helpers.SIZE), (helpers.SIZE,) * 2, interpolation=cv2.INTER_AREA
+      )
       np.testing.assert_array_equal(store.frames[store.frame_ids[i, t]], want)
       np.testing.assert_array_equal(
-          packing.unpack_masks(store.mask_bits[store.frame_ids[i, t]], store.mask_width),
-          packing.unpack_masks(w["masks"][t], w["mask_width"]))
+        packing.unpack_masks(store.mask_bits[store.frame_ids[i, t]], store.mask_width),
+        packing.unpack_masks(w["masks"][t], w["mask_width"]),
+      )
 
 
 def test_repeat_frame_windows_and_instructions(helpers, droidlike_dir):
@@ -70,7 +89,7 @@ def test_repeat_frame_windows_and_instructions(helpers, droidlike_dir):
       (text,) = np.flatnonzero((store.texts == emb).all(1))
       drawn.setdefault(int(store.episode[w]), set()).add(int(text))
   for e, texts in drawn.items():  # every non-empty phrasing of an episode, and nothing else
-    assert texts == set(store.text_options[e, :store.text_count[e]].tolist())
+    assert texts == set(store.text_options[e, : store.text_count[e]].tolist())
   assert {int(c) for c in store.text_count} == {2, 3}  # the first is empty in every third episode
 
 
@@ -79,7 +98,7 @@ def test_epochs_visit_every_window_once(helpers, droidlike_dir):
   store = memory.load(cfg, _stats(), helpers.fake_embed())
   feeder = memory.Feeder(cfg, store, sharding.make_mesh(1))
   w = store.num_windows
-  seen = np.concatenate([feeder.rows(s)["window"] for s in range(-(-2 * w // 4))])[:2 * w]
+  seen = np.concatenate([feeder.rows(s)["window"] for s in range(-(-2 * w // 4))])[: 2 * w]
   assert sorted(seen[:w]) == list(range(w)) and sorted(seen[w:]) == list(range(w))
   assert list(seen[:w]) != list(seen[w:])  # each epoch its own order
 
@@ -107,8 +126,11 @@ def test_eval_batches_match_the_pipelines_frames(helpers, droidlike_dir):
   for b, i in enumerate(rows["window"]):
     w = reference[(store.file_paths[store.episode[i]], int(store.step[i]))]
     image, masks = frames.eval_transform(
-        [frames.decode(j, helpers.SIZE) for j in w["image"]],
-        packing.unpack_masks(w["masks"], w["mask_width"]), helpers.SIZE, cfg.data.crop_scale)
+      [frames.decode(j, helpers.SIZE) for j in w["image"]],
+      packing.unpack_masks(w["masks"], w["mask_width"]),
+      helpers.SIZE,
+      cfg.data.crop_scale,
+    )
     assert np.abs(batch.observation.image[b].astype(int) - image).max() <= 1
     np.testing.assert_array_equal(batch.observation.object_masks[b], masks)
 
@@ -120,8 +142,11 @@ def test_frames_on_the_host_give_the_same_batches(helpers, droidlike_dir):
   host_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, in_memory_device_bytes=0))
   on_host = memory.Feeder(host_cfg, store, sharding.make_mesh(1))
   assert on_device.on_device and not on_host.on_device
-  for x, y in zip(jax.tree.leaves(jax.device_get(on_device(2))),
-                  jax.tree.leaves(jax.device_get(on_host(2))), strict=True):
+  for x, y in zip(
+    jax.tree.leaves(jax.device_get(on_device(2))),
+    jax.tree.leaves(jax.device_get(on_host(2))),
+    strict=True,
+  ):
     np.testing.assert_array_equal(x, y)
 
 
@@ -130,8 +155,10 @@ def test_unequal_mixture_weights_are_refused(helpers, droidlike_dir):
   from controlvla_jax.errors import UserError
 
   cfg = _cfg(helpers, droidlike_dir)
-  specs = (config.DatasetSpec("droidlike", str(droidlike_dir), weight=1.0),
-           config.DatasetSpec("droidlike", str(droidlike_dir), weight=2.0))
+  specs = (
+    config.DatasetSpec("droidlike", str(droidlike_dir), weight=1.0),
+    config.DatasetSpec("droidlike", str(droidlike_dir), weight=2.0),
+  )
   cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=specs))
   with pytest.raises(UserError, match="equal"):
     memory.load(cfg, _stats(), helpers.fake_embed())
@@ -143,9 +170,13 @@ def test_trainer_trains_from_memory(helpers, droidlike_dir, tmp_path):
   from controlvla_jax.training import trainer
 
   cfg = _cfg(helpers, droidlike_dir)
-  cfg = dataclasses.replace(cfg, train=config.TrainConfig(
-      steps=3, log_every=1, checkpoint_every=3, workdir=str(tmp_path / "run")),
-      optim=config.OptimizerConfig(warmup_steps=1))
+  cfg = dataclasses.replace(
+    cfg,
+    train=config.TrainConfig(
+      steps=3, log_every=1, checkpoint_every=3, workdir=str(tmp_path / "run")
+    ),
+    optim=config.OptimizerConfig(warmup_steps=1),
+  )
   batch_fn = trainer.pipeline_batches(cfg, _stats(), helpers.fake_embed())
   state = trainer.train(cfg, "pretrain", batches=batch_fn, stats=_stats(), progress=False)
   assert int(state.step) == 3

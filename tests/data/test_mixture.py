@@ -8,11 +8,18 @@ from controlvla_jax.data import pipeline, writer
 
 
 def test_weighted_mixture(fixture_dir, tmp_path, make_cfg, helpers):
-  writer.write_dataset(iter([helpers.moving_episode()]), str(tmp_path), "second",
-                       image_shape=(helpers.H, helpers.W, 3), num_objects=helpers.N)
+  writer.write_dataset(
+    iter([helpers.moving_episode()]),
+    str(tmp_path),
+    "second",
+    image_shape=(helpers.H, helpers.W, 3),
+    num_objects=helpers.N,
+  )
   cfg = make_cfg("droid_7d")
-  specs = (config.DatasetSpec("fixture", str(fixture_dir), weight=3.0),
-           config.DatasetSpec("second", str(tmp_path), weight=1.0))
+  specs = (
+    config.DatasetSpec("fixture", str(fixture_dir), weight=3.0),
+    config.DatasetSpec("second", str(tmp_path), weight=1.0),
+  )
   cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=specs))
   windows, summaries = pipeline.window_stream(cfg, train=True)
   sources = [int(w["source"]) for w in itertools.islice(windows, 800)]

@@ -27,7 +27,9 @@ def test_minmax_round_trip_is_exact_where_quantiles_clip():
   r = np.random.default_rng(1)
   x = r.standard_t(2, size=(1000, 10))  # heavy tails: 2% of rows lie outside q01..q99
   mm, q = _stats(x), _stats(x, scheme="quantile")
-  np.testing.assert_allclose(mm.unnormalize_actions(mm.normalize_actions(x)), x, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(
+    mm.unnormalize_actions(mm.normalize_actions(x)), x, rtol=1e-5, atol=1e-5
+  )
   lost = np.abs(q.unnormalize_actions(q.normalize_actions(x)) - x).max(1) > 1e-3
   assert lost.mean() > 0.01  # the quantile scheme clips the tails
 
@@ -44,4 +46,6 @@ def test_constant_dimensions_pass_through_and_old_files_need_the_quantile_scheme
   del old["scheme"]
   assert normalize.NormStats.from_json(old).scheme == "quantile"
   with pytest.raises(ValueError, match="min/max"):
-    normalize.NormStats(normalize.NormStats.from_json(old).actions, s.proprio, "droid_7d").normalize_actions(x)
+    normalize.NormStats(
+      normalize.NormStats.from_json(old).actions, s.proprio, "droid_7d"
+    ).normalize_actions(x)

@@ -14,19 +14,33 @@ N, M = 40, 4  # resume after N batches (more than a pass over the data), then co
 
 def _cfg(helpers, droidlike_dir, **data):
   data = {"batch_size": 4, "shuffle_buffer": 12, "repeat_frame_prob": 0.5, "workers": 2, **data}
-  return helpers.build_cfg(droidlike_dir, "relative_10d", object_branch=True, name="droidlike",
-                           **data)
+  return helpers.build_cfg(
+    droidlike_dir, "relative_10d", object_branch=True, name="droidlike", **data
+  )
 
 
 def _open(cfg, helpers, pi=0, pc=1, position=None, prefetch=pipeline.PREFETCH):
-  return pipeline.make_dataset(cfg, helpers.wide_stats("relative_10d"), helpers.fake_embed(),
-                               train=True, process_index=pi, process_count=pc, position=position,
-                               prefetch=prefetch)
+  return pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("relative_10d"),
+    helpers.fake_embed(),
+    train=True,
+    process_index=pi,
+    process_count=pc,
+    position=position,
+    prefetch=prefetch,
+  )
 
 
 def _digest(b) -> bytes:
-  parts = (b.observation.image, b.observation.object_masks, b.observation.proprio,
-           b.observation.text_embedding, b.actions, b.action_is_pad)
+  parts = (
+    b.observation.image,
+    b.observation.object_masks,
+    b.observation.proprio,
+    b.observation.text_embedding,
+    b.actions,
+    b.action_is_pad,
+  )
   return b"".join(x.tobytes() for x in parts)
 
 

@@ -35,24 +35,46 @@ def _launch(processes: int, workdir, data_dir, stats, stop=None) -> list[dict]:
   env = {**os.environ, "CONTROLVLA_TEST_JAX_CACHE": str(jax.config.jax_compilation_cache_dir or "")}
   env.pop("XLA_FLAGS", None)
   port = _port()
-  cmd = [sys.executable, str(WORKER), "--workdir", str(workdir), "--data-dir", str(data_dir),
-         "--stats", str(stats), "--steps", str(STEPS), "--processes", str(processes),
-         "--port", str(port)] + (["--stop-at", str(stop)] if stop else [])
-  procs = [subprocess.Popen(cmd + ["--process-id", str(i)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env) for i in range(processes)]
+  cmd = [
+    sys.executable,
+    str(WORKER),
+    "--workdir",
+    str(workdir),
+    "--data-dir",
+    str(data_dir),
+    "--stats",
+    str(stats),
+    "--steps",
+    str(STEPS),
+    "--processes",
+    str(processes),
+    "--port",
+    str(port),
+  ] + (["--stop-at", str(stop)] if stop else [])
+  procs = [
+    subprocess.Popen(
+      cmd + ["--process-id", str(i)],
+      stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE,
+      text=True,
+      env=env,
+    )
+    for i in range(processes)
+  ]
   results = []
   for proc in procs:
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err[-4000:]
     line = next(x for x in out.splitlines() if x.startswith("RESULT "))
-    results.append(json.loads(line[len("RESULT "):]))
+    results.append(json.loads(line[len("RESULT ") :]))
   return sorted(results, key=lambda r: r["process"])
 
 
 def _uninterrupted(cfg, stats, pi: int, pc: int) -> dict[str, str]:
   """The digests of this host's first STEPS batches, straight from the pipeline."""
-  with pipeline.make_dataset(cfg, stats, hash_embedder(cfg.model.text_dim), train=True,
-                             process_index=pi, process_count=pc) as it:
+  with pipeline.make_dataset(
+    cfg, stats, hash_embedder(cfg.model.text_dim), train=True, process_index=pi, process_count=pc
+  ) as it:
     return {str(s + 1): resume_worker.digest(b) for s, b in enumerate(itertools.islice(it, STEPS))}
 
 
@@ -72,6 +94,6 @@ def test_no_replay_resume_through_checkpoints(processes, droidlike_dir, tmp_path
     ahead = (pipeline.PREFETCH + 1) * local + max(2 * local, 4 * 2)
     assert resumed[pi]["windows_to_frames"] <= (STEPS - STOP) * local + ahead < STEPS * local
   if processes == 2:
-    other, = _launch(1, tmp_path / "run", droidlike_dir, tmp_path / "stats.json")
+    (other,) = _launch(1, tmp_path / "run", droidlike_dir, tmp_path / "stats.json")
     assert "data positions are for 2 processes, this run has 1" in other["error"]
     assert not other["digests"]

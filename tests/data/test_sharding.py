@@ -14,23 +14,32 @@ def test_host_shards_are_disjoint_and_cover_the_data(make_cfg, helpers):
   cfg = make_cfg("relative_10d")
   everything = set(helpers.windows_by_key(cfg))
   for count in (2, 3):  # with 3 hosts, the last reads only skipped episodes (next test)
-    shards = [set(helpers.windows_by_key(cfg, process_index=i, process_count=count)) for i in range(2)]
+    shards = [
+      set(helpers.windows_by_key(cfg, process_index=i, process_count=count)) for i in range(2)
+    ]
     assert all(shards) and not shards[0] & shards[1]
     assert shards[0] | shards[1] == everything
   assert len(everything) == 7 + 5  # one window per step (commanded targets): T = 7 and 5
 
 
 def test_a_host_without_usable_episodes_says_so(make_cfg):
-  windows, _ = pipeline.window_stream(make_cfg("droid_7d"), train=False, process_index=2,
-                                      process_count=3)
+  windows, _ = pipeline.window_stream(
+    make_cfg("droid_7d"), train=False, process_index=2, process_count=3
+  )
   with pytest.raises(ValueError, match="no usable windows") as e:
     list(windows)
   assert "non_finite 1" in str(e.value) and "not_success 1" in str(e.value)
 
 
 def test_per_host_batch_size(make_cfg, helpers):
-  with pipeline.make_dataset(make_cfg("droid_7d", batch_size=4), helpers.wide_stats("droid_7d"),
-                             helpers.fake_embed(), train=True, process_index=1, process_count=2) as it:
+  with pipeline.make_dataset(
+    make_cfg("droid_7d", batch_size=4),
+    helpers.wide_stats("droid_7d"),
+    helpers.fake_embed(),
+    train=True,
+    process_index=1,
+    process_count=2,
+  ) as it:
     b = next(it)
   assert b.actions.shape[0] == 2 and b.observation.image.shape[0] == 2
 
@@ -65,5 +74,7 @@ _GLOBAL = textwrap.dedent("""
 
 def test_global_batch_on_eight_devices():
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-  out = subprocess.run([sys.executable, "-c", _GLOBAL], env=env, capture_output=True, text=True, timeout=120)
+  out = subprocess.run(
+    [sys.executable, "-c", _GLOBAL], env=env, capture_output=True, text=True, timeout=120
+  )
   assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out.stderr[-3000:]

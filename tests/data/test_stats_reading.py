@@ -38,10 +38,18 @@ def test_stats_decode_no_image(helpers, droidlike_dir, tmp_path, monkeypatch):
 
   def no_decoding(*args, **kwargs):
     raise AssertionError("an image was decoded")
+
   tf = rlds.import_tf()
   import cv2
-  for owner, name in ((frames, "decode"), (cv2, "imdecode"), (tf.io, "decode_jpeg"),
-                      (tf.io, "decode_image"), (tf.image, "decode_jpeg"), (tf.image, "decode_image")):
+
+  for owner, name in (
+    (frames, "decode"),
+    (cv2, "imdecode"),
+    (tf.io, "decode_jpeg"),
+    (tf.io, "decode_image"),
+    (tf.image, "decode_jpeg"),
+    (tf.image, "decode_image"),
+  ):
     monkeypatch.setattr(owner, name, no_decoding)
   got = stats.compute_stats(_cfg(helpers, tmp_path), progress=False)
   assert got.to_json() == want.to_json()  # the frames are garbage and nothing noticed
@@ -106,8 +114,9 @@ def test_fingerprint_survives_the_file_and_sees_any_change(tmp_path):
   assert stats.fingerprint(normalize.NormStats(bumped, s, "droid_7d")) != stats.fingerprint(ns)
 
 
-def test_unreadable_records_count_in_the_statistics_summary(helpers, droidlike_dir, tmp_path,
-                                                           caplog):
+def test_unreadable_records_count_in_the_statistics_summary(
+  helpers, droidlike_dir, tmp_path, caplog
+):
   shutil.copytree(droidlike_dir / "droidlike", tmp_path / "droidlike")
   shard = sorted((tmp_path / "droidlike" / "1.0.1").glob("*.tfrecord*"))[1]
   shard.write_bytes(shard.read_bytes()[:100])  # the second file's episodes are lost

@@ -45,11 +45,23 @@ class StopAfter:
 
 
 def _cfg(workdir, droidlike_dir):
-  cfg = config_lib.get("tiny", [
-      f"train.workdir={workdir}", f"train.steps={STEPS}", "train.log_every=1",
-      "train.checkpoint_every=20", "optim.warmup_steps=5", "model.vision.depth=1",
-      "model.denoiser.depth=1", "data.batch_size=4", "data.shuffle_buffer=16", "data.workers=2",
-      "data.repeat_frame_prob=0.5", "data.filter_idle=True"])
+  cfg = config_lib.get(
+    "tiny",
+    [
+      f"train.workdir={workdir}",
+      f"train.steps={STEPS}",
+      "train.log_every=1",
+      "train.checkpoint_every=20",
+      "optim.warmup_steps=5",
+      "model.vision.depth=1",
+      "model.denoiser.depth=1",
+      "data.batch_size=4",
+      "data.shuffle_buffer=16",
+      "data.workers=2",
+      "data.repeat_frame_prob=0.5",
+      "data.filter_idle=True",
+    ],
+  )
   spec = config_lib.DatasetSpec("droidlike", str(droidlike_dir))
   return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=(spec,)))
 
@@ -62,6 +74,7 @@ def _run(cfg, stats, stop=None, opened=None):
     if opened is not None:
       opened.append(it.inner)
     return it
+
   return trainer.train(cfg, "pretrain", batches=batches, stats=stats, progress=False)
 
 
@@ -92,7 +105,7 @@ def test_fresh_runs_agree_and_a_resume_continues_the_stream(straight, droidlike_
   assert _losses(tmp_path) == want  # steps 41-60 after the resume, bit for bit
   # The resumed stream took at most its 20 batches, what its prefetch holds and the windows in
   # flight: never the 40 batches before the checkpoint.
-  resumed, = opened
+  (resumed,) = opened
   ahead = (pipeline.PREFETCH + 1) * 4 + max(2 * 4, 4 * 2)
   assert resumed.host.windows_to_frames <= (STEPS - STOP) * 4 + ahead < STOP * 4
   mngr = checkpoints.manager(tmp_path)
@@ -101,5 +114,5 @@ def test_fresh_runs_agree_and_a_resume_continues_the_stream(straight, droidlike_
   finally:
     mngr.close()
   assert data["stats_hash"] == stats_lib.fingerprint(stats)
-  host, = data["pipeline"]["hosts"]
+  (host,) = data["pipeline"]["hosts"]
   assert data["pipeline"]["process_count"] == 1 and host["index"] >= STEPS * 4

@@ -26,13 +26,19 @@ def test_indices_by_hand():
 
 def test_droid_7d_windows(make_cfg, episodes):
   ep = episodes["moving"]["steps"]
-  pose, grip, act = ep["observation"]["cartesian_position"], ep["observation"]["gripper_position"], ep["action"]
+  pose, grip, act = (
+    ep["observation"]["cartesian_position"],
+    ep["observation"]["gripper_position"],
+    ep["action"],
+  )
   got = {step: w for (path, step), w in _windows(make_cfg("droid_7d")).items() if path == MOVING}
   assert sorted(got) == list(range(7))  # every step is a decision step in droid_7d
-  cases = {0: ([0, 0], [0, 1, 2, 3], [0, 0, 0, 0]),  # first: the first frame repeats
-           3: ([2, 3], [3, 4, 5, 6], [0, 0, 0, 0]),  # middle
-           4: ([3, 4], [4, 5, 6, 6], [0, 0, 0, 1]),
-           6: ([5, 6], [6, 6, 6, 6], [0, 1, 1, 1])}  # last: padded past the end
+  cases = {
+    0: ([0, 0], [0, 1, 2, 3], [0, 0, 0, 0]),  # first: the first frame repeats
+    3: ([2, 3], [3, 4, 5, 6], [0, 0, 0, 0]),  # middle
+    4: ([3, 4], [4, 5, 6, 6], [0, 0, 0, 1]),
+    6: ([5, 6], [6, 6, 6, 6], [0, 1, 1, 1]),
+  }  # last: padded past the end
   for t, (obs_idx, act_idx, pad) in cases.items():
     w = got[t]
     np.testing.assert_allclose(w["proprio"], np.concatenate([pose, grip], 1)[obs_idx], rtol=1e-6)
@@ -44,7 +50,9 @@ def test_relative_10d_windows_aim_at_the_commanded_poses(make_cfg, episodes):
   ep = episodes["moving"]["steps"]
   pose, act = ep["observation"]["cartesian_position"], ep["action"]
   goal = ep["action_dict"]["cartesian_position"]
-  got = {step: w for (path, step), w in _windows(make_cfg("relative_10d")).items() if path == MOVING}
+  got = {
+    step: w for (path, step), w in _windows(make_cfg("relative_10d")).items() if path == MOVING
+  }
   assert sorted(got) == list(range(7))  # a commanded target exists at every step
   for t in (0, 2, 6):
     w = got[t]
@@ -75,12 +83,18 @@ def test_relative_10d_windows_with_observed_targets(make_cfg, episodes):
 
 
 def test_commanded_targets_need_the_commanded_pose():
-  ep = {"pose": np.zeros((3, 6)), "gripper": np.zeros((3, 1)), "action": np.zeros((3, 7)),
-        "target": np.zeros((3, 6)), "image": np.zeros(3, object)}
+  ep = {
+    "pose": np.zeros((3, 6)),
+    "gripper": np.zeros((3, 1)),
+    "action": np.zeros((3, 7)),
+    "target": np.zeros((3, 6)),
+    "image": np.zeros(3, object),
+  }
   with pytest.raises(ValueError, match="action_target=observed"):
     windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d")
-  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d",
-                           action_target="observed")
+  w = windows.make_windows(
+    ep, obs_horizon=2, action_horizon=4, action_space="relative_10d", action_target="observed"
+  )
   assert len(w["step"]) == 2
 
 
@@ -95,8 +109,14 @@ def _rel_pos(cur, tgt):
 
 def test_batches_are_normalized_and_frames_follow_the_window(make_cfg, helpers, episodes):
   cfg = make_cfg("droid_7d", batch_size=7)
-  with pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(),
-                             train=False, process_index=0, process_count=1) as it:
+  with pipeline.make_dataset(
+    cfg,
+    helpers.wide_stats("droid_7d"),
+    helpers.fake_embed(),
+    train=False,
+    process_index=0,
+    process_count=1,
+  ) as it:
     b = next(it)  # eval order: the moving episode's 7 windows first
   types.check(b)  # the shape annotations of controlvla_jax/types.py hold for the pipeline's batches
   obs = b.observation
@@ -107,7 +127,9 @@ def test_batches_are_normalized_and_frames_follow_the_window(make_cfg, helpers, 
   act = episodes["moving"]["steps"]["action"]
   np.testing.assert_allclose(b.actions[0] * 1000, act[:4], rtol=1e-5, atol=1e-4)
   grey = obs.image.astype(float).mean(axis=(2, 3, 4))  # frame t is a flat grey of 10 + 30 t
-  np.testing.assert_allclose(grey, 10 + 30 * np.maximum(np.arange(7)[:, None] - 1 + np.arange(2), 0), atol=2)
+  np.testing.assert_allclose(
+    grey, 10 + 30 * np.maximum(np.arange(7)[:, None] - 1 + np.arange(2), 0), atol=2
+  )
   np.testing.assert_array_equal(obs.text_embedding, helpers.fake_embed()(["pick up the cup"] * 7))
 
 
@@ -115,11 +137,17 @@ def test_model_dims_must_match_the_action_space(make_cfg, helpers):
   cfg = make_cfg("droid_7d")
   cfg = cfg.__class__(**{**cfg.__dict__, "model": cfg.model.replace(action_dim=10)})
   with pytest.raises(ValueError, match="give action_dim=7, proprio_dim=7"):
-    pipeline.make_dataset(cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(), process_index=0,
-                          process_count=1)
+    pipeline.make_dataset(
+      cfg, helpers.wide_stats("droid_7d"), helpers.fake_embed(), process_index=0, process_count=1
+    )
   with pytest.raises(ValueError, match="recompute them"):
-    pipeline.make_dataset(make_cfg("droid_7d"), helpers.wide_stats("relative_10d"), helpers.fake_embed(),
-                          process_index=0, process_count=1)
+    pipeline.make_dataset(
+      make_cfg("droid_7d"),
+      helpers.wide_stats("relative_10d"),
+      helpers.fake_embed(),
+      process_index=0,
+      process_count=1,
+    )
 
 
 def _windows(cfg):
@@ -129,8 +157,9 @@ def _windows(cfg):
 
 def test_windows_with_stride_2_pick_every_other_frame_and_action(episodes):
   ep = _internal(episodes["moving"])
-  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="droid_7d",
-                           frame_stride=2)
+  w = windows.make_windows(
+    ep, obs_horizon=2, action_horizon=4, action_space="droid_7d", frame_stride=2
+  )
   assert w["step"].tolist() == list(range(7))  # every step is still a decision step
   t = 3
   np.testing.assert_array_equal(w["image"][t], ep["image"][[1, 3]])  # frames t - 2 and t
@@ -141,8 +170,9 @@ def test_windows_with_stride_2_pick_every_other_frame_and_action(episodes):
 
 def test_relative_proprio_is_the_identity_for_the_current_frame(episodes):
   ep = _internal(episodes["moving"])
-  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="relative_10d",
-                           proprio="relative")
+  w = windows.make_windows(
+    ep, obs_horizon=2, action_horizon=4, action_space="relative_10d", proprio="relative"
+  )
   p = w["proprio"]
   assert p.shape == (7, 2, 16)
   identity6 = np.array([1, 0, 0, 0, 1, 0], np.float32)
@@ -159,9 +189,13 @@ def test_relative_proprio_is_the_identity_for_the_current_frame(episodes):
 def _internal(ep):
   """A writer-layout episode (conftest) as the pipeline's internal layout (rlds.py)."""
   steps, obs = ep["steps"], ep["steps"]["observation"]
-  return {"image": np.arange(len(obs["cartesian_position"])), "pose": obs["cartesian_position"],
-          "target": steps["action_dict"]["cartesian_position"], "gripper": obs["gripper_position"],
-          "action": steps["action"]}
+  return {
+    "image": np.arange(len(obs["cartesian_position"])),
+    "pose": obs["cartesian_position"],
+    "target": steps["action_dict"]["cartesian_position"],
+    "gripper": obs["gripper_position"],
+    "action": steps["action"],
+  }
 
 
 def test_repeat_frame_keeps_each_objects_own_mask_and_stops_at_the_first_grasp(episodes):
@@ -176,11 +210,14 @@ def test_repeat_frame_keeps_each_objects_own_mask_and_stops_at_the_first_grasp(e
   ep["action"][:, 6] = [0, 0, 0, 0.9, 0.9, 0, 0]  # the first grasp at step 3
   repeat = windows.repeat_draws(ep, T, 1.0, np.random.default_rng(0))
   assert repeat.tolist() == [True, True, True, False, False, False, False]
-  w = windows.make_windows(ep, obs_horizon=2, action_horizon=4, action_space="droid_7d",
-                           repeat=repeat)
+  w = windows.make_windows(
+    ep, obs_horizon=2, action_horizon=4, action_space="droid_7d", repeat=repeat
+  )
   for t in range(T):
     want = [t, t] if repeat[t] else [max(t - 1, 0), t]
     np.testing.assert_array_equal(w["image"][t], ep["image"][want])
     np.testing.assert_array_equal(w["masks"][t], masks[want])  # object k keeps object k's mask
-  assert not np.array_equal(w["masks"][2][:, 0], w["masks"][2][:, 1])  # (the released bug copies the last object's)
+  assert not np.array_equal(
+    w["masks"][2][:, 0], w["masks"][2][:, 1]
+  )  # (the released bug copies the last object's)
   assert windows.repeat_draws(ep, T, 0.0, np.random.default_rng(0)).sum() == 0

@@ -6,16 +6,32 @@ import pytest
 from controlvla_jax.data import droid, rlds, writer
 
 DROID_STEP_KEYS = {
-    "observation/exterior_image_1_left", "observation/exterior_image_2_left",
-    "observation/wrist_image_left", "observation/cartesian_position", "observation/gripper_position",
-    "observation/joint_position", "action", "action_dict/cartesian_position",
-    "action_dict/cartesian_velocity", "action_dict/gripper_position", "action_dict/gripper_velocity",
-    "action_dict/joint_position", "action_dict/joint_velocity", "discount", "reward", "is_first",
-    "is_last", "is_terminal", "language_instruction", "language_instruction_2", "language_instruction_3"}
+  "observation/exterior_image_1_left",
+  "observation/exterior_image_2_left",
+  "observation/wrist_image_left",
+  "observation/cartesian_position",
+  "observation/gripper_position",
+  "observation/joint_position",
+  "action",
+  "action_dict/cartesian_position",
+  "action_dict/cartesian_velocity",
+  "action_dict/gripper_position",
+  "action_dict/gripper_velocity",
+  "action_dict/joint_position",
+  "action_dict/joint_velocity",
+  "discount",
+  "reward",
+  "is_first",
+  "is_last",
+  "is_terminal",
+  "language_instruction",
+  "language_instruction_2",
+  "language_instruction_3",
+}
 
 
 def _step_keys(features):
-  return {k[len("steps/"):] for k in droid._flat_shapes(features) if k.startswith("steps/")}
+  return {k[len("steps/") :] for k in droid._flat_shapes(features) if k.startswith("steps/")}
 
 
 def test_feature_spec_is_droids():
@@ -24,7 +40,10 @@ def test_feature_spec_is_droids():
   shapes = droid._flat_shapes(plain)
   assert shapes["steps/observation/wrist_image_left"] == (180, 320, 3)
   assert shapes["steps/action_dict/joint_velocity"] == (7,)
-  assert shapes["episode_metadata/file_path"] == () and shapes["episode_metadata/recording_folderpath"] == ()
+  assert (
+    shapes["episode_metadata/file_path"] == ()
+    and shapes["episode_metadata/recording_folderpath"] == ()
+  )
   steps = plain["steps"].feature
   assert steps["observation"]["cartesian_position"].dtype == np.float64
   assert steps["observation"]["wrist_image_left"].encoding_format == "jpeg"
@@ -37,6 +56,7 @@ def test_feature_spec_is_droids():
 def test_round_trip_through_plain_tfds(fixture_dir, episodes):
   rlds.import_tf()
   import tensorflow_datasets as tfds
+
   builder = tfds.builder_from_directory(str(fixture_dir / "fixture" / "1.0.1"))
   assert builder.info.splits["train"].num_examples == 6
   ep = next(iter(tfds.as_numpy(builder.as_dataset(split="train"))))  # written order is kept
@@ -44,20 +64,27 @@ def test_round_trip_through_plain_tfds(fixture_dir, episodes):
   src = episodes["moving"]["steps"]
   assert len(steps) == 7
   f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # TFDS keeps float64 in float_list
-  np.testing.assert_array_equal(np.stack([s["observation"]["cartesian_position"] for s in steps]),
-                                f32(src["observation"]["cartesian_position"]))
+  np.testing.assert_array_equal(
+    np.stack([s["observation"]["cartesian_position"] for s in steps]),
+    f32(src["observation"]["cartesian_position"]),
+  )
   np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), f32(src["action"]))
-  np.testing.assert_array_equal(np.stack([s["observation"]["object_masks"] for s in steps]),
-                                src["observation"]["object_masks"])
+  np.testing.assert_array_equal(
+    np.stack([s["observation"]["object_masks"] for s in steps]), src["observation"]["object_masks"]
+  )
   img = np.stack([s["observation"]["wrist_image_left"] for s in steps]).astype(int)
   assert np.abs(img - src["observation"]["wrist_image_left"]).max() <= 2  # JPEG, flat frames
   assert [s["is_first"] for s in steps] == [True] + [False] * 6
   assert [s["is_last"] for s in steps] == [s["is_terminal"] for s in steps] == [False] * 6 + [True]
-  assert [s["reward"] for s in steps] == [0.0] * 6 + [1.0] and all(s["discount"] == 1.0 for s in steps)
+  assert [s["reward"] for s in steps] == [0.0] * 6 + [1.0] and all(
+    s["discount"] == 1.0 for s in steps
+  )
   assert {s["language_instruction_2"] for s in steps} == {b"grab the cup"}
   assert {s["language_instruction_3"] for s in steps} == {b""}
   assert not steps[0]["observation"]["exterior_image_1_left"].any()
-  assert not steps[0]["action_dict"]["joint_velocity"].any() and steps[0]["observation"]["joint_position"].shape == (7,)
+  assert not steps[0]["action_dict"]["joint_velocity"].any() and steps[0]["observation"][
+    "joint_position"
+  ].shape == (7,)
   assert ep["episode_metadata"]["file_path"] == b"lab/success/2024-01-01/moving/trajectory.h5"
   assert ep["episode_metadata"]["recording_folderpath"] == b""
 
@@ -76,6 +103,8 @@ def test_bad_episodes_and_existing_datasets_are_refused(tmp_path, helpers):
   assert path == tmp_path / "twice" / "1.0.1" and (path / "dataset_info.json").exists()
   with pytest.raises(FileExistsError, match="overwrite=True"):
     writer.write_dataset(ok(), str(tmp_path), "twice", image_shape=(24, 32, 3), num_objects=2)
-  writer.write_dataset(ok(), str(tmp_path), "twice", image_shape=(24, 32, 3), num_objects=2, overwrite=True)
+  writer.write_dataset(
+    ok(), str(tmp_path), "twice", image_shape=(24, 32, 3), num_objects=2, overwrite=True
+  )
   assert "downloads" not in {p.name for p in tmp_path.iterdir()}  # TFDS's scratch stays out
   assert not (tmp_path / "bad" / "1.0.1").exists()  # a refused episode leaves no half dataset

@@ -35,15 +35,22 @@ def _every_function(cfg: mc.PolicyConfig, b: int = 2):
   chunk = checked(policy_lib.sample_chunk)(model.denoiser, memory, control, noise)
   cache = model.denoiser.encode_memory(memory, control)
   eps = checked(Denoiser.__call__)(model.denoiser, noise, jnp.full((b,), 3), cache, rng=keys_B)
-  loss = checked(Denoiser.loss)(model.denoiser, batch.actions, batch.action_is_pad, memory,
-                                control, keys_B)
+  loss = checked(Denoiser.loss)(
+    model.denoiser, batch.actions, batch.action_is_pad, memory, control, keys_B
+  )
   return tokens, actions, chunk, eps, [loss, *losses]
 
 
-@pytest.mark.parametrize("cfg", [mc.tiny(), mc.tiny().with_object_branch(),
-                                 mc.sim().with_object_branch(),  # the conv encoder
-                                 mc.tiny(compute_dtype="bfloat16").with_object_branch()],
-                         ids=["tiny", "tiny_branch", "sim_conv_branch", "tiny_bf16_branch"])
+@pytest.mark.parametrize(
+  "cfg",
+  [
+    mc.tiny(),
+    mc.tiny().with_object_branch(),
+    mc.sim().with_object_branch(),  # the conv encoder
+    mc.tiny(compute_dtype="bfloat16").with_object_branch(),
+  ],
+  ids=["tiny", "tiny_branch", "sim_conv_branch", "tiny_bf16_branch"],
+)
 def test_the_public_functions_fit_their_annotations(cfg):
   tokens, actions, chunk, eps, losses = jax.eval_shape(lambda: _every_function(cfg))
   assert tokens.shape[:2] == (2, cfg.obs_horizon) and tokens.dtype == jnp.float32
@@ -68,8 +75,9 @@ def test_mismatched_arguments_are_refused():
   def loss_with_a_short_pad_mask():
     model, batch, obs = _setup(cfg, 2)
     memory, control = model.encode_observation(obs)
-    checked(Denoiser.loss)(model.denoiser, batch.actions, batch.action_is_pad[:, 1:], memory,
-                           control, jax.random.key(0))
+    checked(Denoiser.loss)(
+      model.denoiser, batch.actions, batch.action_is_pad[:, 1:], memory, control, jax.random.key(0)
+    )
 
   def float_pixels(wrap):
     model, _, obs = _setup(cfg, 2)

@@ -97,8 +97,9 @@ def models():
   pretrained = BASE.create(jax.random.key(0))
   expert = BASE.with_object_branch().create(jax.random.key(1))
   graphdef, fresh = nnx.split(expert)
-  merged, from_init = merge.merge_pretrained(fresh, nnx.state(pretrained),
-                                             policy_lib.OBJECT_BRANCH_PATTERN)
+  merged, from_init = merge.merge_pretrained(
+    fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN
+  )
   assert from_init and all(policy_lib.OBJECT_BRANCH_PATTERN.search(p) for p in from_init)
   return pretrained, nnx.merge(graphdef, merged)
 
@@ -129,13 +130,18 @@ def test_flow_loss_and_actions_equal_pretrained_bitwise(models, batch):
   a_exp = _sample(expert, batch.observation, rng)
   np.testing.assert_array_equal(np.asarray(a_pre), np.asarray(a_exp))
   # and the flow head is not the diffusion one in disguise: another loss, other actions
-  diffusion_model = nnx.merge(nnx.graphdef(mc.tiny().create(jax.random.key(0))), nnx.state(pretrained))
+  diffusion_model = nnx.merge(
+    nnx.graphdef(mc.tiny().create(jax.random.key(0))), nnx.state(pretrained)
+  )
   assert float(jnp.abs(_sample(diffusion_model, base_obs, rng) - a_pre).max()) > 1e-3
 
 
 def _control_kernels(state, name):
-  return [v[...] for path, v in nnx.to_flat_state(state)
-          if name in [str(k) for k in path] and str(path[-1]) == "kernel"]
+  return [
+    v[...]
+    for path, v in nnx.to_flat_state(state)
+    if name in [str(k) for k in path] and str(path[-1]) == "kernel"
+  ]
 
 
 def test_flow_gradients_and_updates_of_kz_vz(models, batch):
@@ -156,8 +162,10 @@ def test_flow_gradients_and_updates_of_kz_vz(models, batch):
   for step in range(2):
     params, opt_state = update(params, opt_state, jax.random.key(step))
     history.append(params)
-  moved = lambda a, b, name: [bool(jnp.any(x != y)) for x, y in
-                              zip(_control_kernels(a, name), _control_kernels(b, name), strict=True)]
+  moved = lambda a, b, name: [
+    bool(jnp.any(x != y))
+    for x, y in zip(_control_kernels(a, name), _control_kernels(b, name), strict=True)
+  ]
   assert all(moved(history[0], history[1], "value_z")), "V_z must move at step 1"
   assert not any(moved(history[0], history[1], "key_z")), "K_z must not move at step 1"
   assert all(moved(history[0], history[2], "key_z")), "K_z must move by step 2"
@@ -171,7 +179,9 @@ def test_a_tiny_flow_policy_fits_a_fixed_batch(models, batch):
 
   @jax.jit
   def step(params, opt_state, rng):
-    loss, g = jax.value_and_grad(lambda p: nnx.merge(graphdef, p, rest).compute_loss(b, rng))(params)
+    loss, g = jax.value_and_grad(lambda p: nnx.merge(graphdef, p, rest).compute_loss(b, rng))(
+      params
+    )
     updates, opt_state = tx.update(g, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss
 

@@ -38,8 +38,16 @@ def test_crop_resize_is_bilinear_with_half_pixel_centres():
 def test_sine_table_interleaves_sin_and_cos():
   t = oe.sine_2d(jnp.asarray([3]), jnp.asarray([5]), 8)[0]
   f = np.exp(np.arange(0, 4, 2) * -(np.log(1e4) / 4))
-  expect = [np.sin(3 * f[0]), np.cos(3 * f[0]), np.sin(3 * f[1]), np.cos(3 * f[1]),
-            np.sin(5 * f[0]), np.cos(5 * f[0]), np.sin(5 * f[1]), np.cos(5 * f[1])]
+  expect = [
+    np.sin(3 * f[0]),
+    np.cos(3 * f[0]),
+    np.sin(3 * f[1]),
+    np.cos(3 * f[1]),
+    np.sin(5 * f[0]),
+    np.cos(5 * f[0]),
+    np.sin(5 * f[1]),
+    np.cos(5 * f[1]),
+  ]
   np.testing.assert_allclose(np.asarray(t), expect, rtol=1e-6)
 
 
@@ -63,7 +71,7 @@ def test_tokens_empty_embedding_and_per_object_weights(encoder):
   np.testing.assert_allclose(t2[0, 1, 0] - tokens[0, 0, 0], delta, atol=1e-5)
   assert float(jnp.abs(t2[0, 1, 1] - tokens[0, 0, 1]).max()) > 1e-4
   # Batched call == one call per sample.
-  single = jnp.concatenate([enc(jnp.asarray(masks[i:i + 1])) for i in range(2)])
+  single = jnp.concatenate([enc(jnp.asarray(masks[i : i + 1])) for i in range(2)])
   np.testing.assert_allclose(np.asarray(single), np.asarray(enc(jnp.asarray(masks))), atol=1e-5)
 
 

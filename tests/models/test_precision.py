@@ -15,12 +15,16 @@ BF16 = mc.tiny(compute_dtype="bfloat16")
 
 def _jit_loss(model):
   graphdef, state = nnx.split(model)
-  return lambda b, r: jax.jit(lambda s, b, r: nnx.merge(graphdef, s).compute_loss(b, r))(state, b, r)
+  return lambda b, r: jax.jit(lambda s, b, r: nnx.merge(graphdef, s).compute_loss(b, r))(
+    state, b, r
+  )
 
 
 def _jit_sample(model):
   graphdef, state = nnx.split(model)
-  return lambda o, r: jax.jit(lambda s, o, r: nnx.merge(graphdef, s).sample_actions(o, r))(state, o, r)
+  return lambda o, r: jax.jit(lambda s, o, r: nnx.merge(graphdef, s).sample_actions(o, r))(
+    state, o, r
+  )
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +43,9 @@ def bf16_models():
 
 def test_bf16_params_stay_f32_and_matmuls_run_in_bf16(bf16_models, batch):
   _, expert = bf16_models
-  assert {v.dtype for v in jax.tree.leaves(nnx.state(expert, nnx.Param))} == {jnp.dtype(jnp.float32)}
+  assert {v.dtype for v in jax.tree.leaves(nnx.state(expert, nnx.Param))} == {
+    jnp.dtype(jnp.float32)
+  }
   memory, control = expert.encode_observation(batch.observation)
   assert memory.dtype == jnp.bfloat16 and control.dtype == jnp.float32  # object encoder: f32
   cache = expert.denoiser.encode_memory(memory, control)
@@ -66,7 +72,9 @@ def test_bf16_control_stream_is_exactly_zero(bf16_models, batch):
   q = layer.query(jnp.ones((2, BF16.action_horizon, BF16.denoiser.width)))
   kz, vz = cache.control[0]
   assert q.dtype == kz.dtype == vz.dtype == jnp.bfloat16
-  assert not np.asarray(kz.astype(jnp.float32)).any() and not np.asarray(vz.astype(jnp.float32)).any()
+  assert (
+    not np.asarray(kz.astype(jnp.float32)).any() and not np.asarray(vz.astype(jnp.float32)).any()
+  )
   out = attention.attend(q, attention.Memory.of(cache.control[0]))
   assert out.dtype == jnp.bfloat16
   assert np.asarray(out.astype(jnp.float32)).tobytes() == np.zeros(out.shape, np.float32).tobytes()
@@ -87,11 +95,19 @@ def test_bf16_loss_is_within_2_percent_of_f32(batch, branch):
 def test_dot_product_attention_equals_einsum_function():
   r = np.random.default_rng(0)
   q = jnp.asarray(r.standard_normal((2, 5, 3, 8)), jnp.float32)
-  parts = [attention.KV(jnp.asarray(r.standard_normal((2, s, 3, 8)), jnp.float32),
-                        jnp.asarray(r.standard_normal((2, s, 3, 8)), jnp.float32)) for s in (7, 1)]
+  parts = [
+    attention.KV(
+      jnp.asarray(r.standard_normal((2, s, 3, 8)), jnp.float32),
+      jnp.asarray(r.standard_normal((2, s, 3, 8)), jnp.float32),
+    )
+    for s in (7, 1)
+  ]
   mask = jnp.tril(jnp.ones((5, 7), bool))
-  for memory, m in ((attention.Memory.of(parts[0]), None), (attention.Memory.of(parts[0]), mask),
-                    (attention.Memory.of(*parts), None)):
+  for memory, m in (
+    (attention.Memory.of(parts[0]), None),
+    (attention.Memory.of(parts[0]), mask),
+    (attention.Memory.of(*parts), None),
+  ):
     ref = attention.attend(q, memory, mask_TxS=m, kernel="einsum")
     out = attention.attend(q, memory, mask_TxS=m, kernel="xla")
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5, rtol=1e-5)
@@ -102,15 +118,22 @@ def test_dot_product_attention_policy_equals_einsum_policy(batch):
   """ViT, sampling and the loss (whose dropped-out attention stays on einsum) agree to 1e-5."""
   cfg = mc.tiny(attention="einsum").with_object_branch()
   ein = cfg.create(jax.random.key(0))
-  graphdef = nnx.graphdef(nnx.eval_shape(lambda: cfg.replace(attention="xla").create(jax.random.key(0))))
+  graphdef = nnx.graphdef(
+    nnx.eval_shape(lambda: cfg.replace(attention="xla").create(jax.random.key(0)))
+  )
   dpa = nnx.merge(graphdef, nnx.state(ein))
   assert dpa.cfg.attention == "xla"
   rng = jax.random.key(3)
-  for fn in (_jit_sample, lambda m: (lambda o, r: m.vision(o.image))):
-    np.testing.assert_allclose(np.asarray(fn(dpa)(batch.observation, rng)),
-                               np.asarray(fn(ein)(batch.observation, rng)), atol=1e-5, rtol=1e-5)
-  np.testing.assert_allclose(float(_jit_loss(dpa)(batch, rng)), float(_jit_loss(ein)(batch, rng)),
-                             rtol=1e-5)
+  for fn in (_jit_sample, lambda m: lambda o, r: m.vision(o.image)):
+    np.testing.assert_allclose(
+      np.asarray(fn(dpa)(batch.observation, rng)),
+      np.asarray(fn(ein)(batch.observation, rng)),
+      atol=1e-5,
+      rtol=1e-5,
+    )
+  np.testing.assert_allclose(
+    float(_jit_loss(dpa)(batch, rng)), float(_jit_loss(ein)(batch, rng)), rtol=1e-5
+  )
 
 
 def test_bf16_served_actions_are_close_to_f32_served(batch):
@@ -119,15 +142,24 @@ def test_bf16_served_actions_are_close_to_f32_served(batch):
 
   cfg = mc.tiny().with_object_branch()
   model = cfg.create(jax.random.key(0))
-  serve = lambda dtype: ServingPolicy(cfg, model, identity_norm_stats(cfg), hash_embedder(cfg.text_dim),
-                                      crop_scale=0.95, compute_dtype=dtype)
+  serve = lambda dtype: ServingPolicy(
+    cfg,
+    model,
+    identity_norm_stats(cfg),
+    hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+    compute_dtype=dtype,
+  )
   f32, bf16 = serve(None), serve("bfloat16")
   assert (f32.metadata["compute_dtype"], bf16.metadata["compute_dtype"]) == ("float32", "bfloat16")
   errors = []
   for seed in range(4):
-    obs = {"image": np.asarray(batch.observation.image[seed % 2]),
-           "proprio": np.asarray(batch.observation.proprio[seed % 2]), "instruction": "pick",
-           "object_masks": np.asarray(batch.observation.object_masks[seed % 2])}
+    obs = {
+      "image": np.asarray(batch.observation.image[seed % 2]),
+      "proprio": np.asarray(batch.observation.proprio[seed % 2]),
+      "instruction": "pick",
+      "object_masks": np.asarray(batch.observation.object_masks[seed % 2]),
+    }
     a32, _ = f32.infer(f32.prepare(obs), seed)
     a16, _ = bf16.infer(bf16.prepare(obs), seed)
     errors.append(np.abs(a16 - a32))

@@ -25,10 +25,12 @@ RTOL = 1e-5
 
 # The fixture's sizes: width 32, 4 heads, 2 layers, memory 13 (+ time), 2 objects on 64 px masks.
 CFG = mc.PolicyConfig(
-    name="released_parity", vision=mc.VisionConfig(image_size=32, patch_size=16, width=32, depth=1,
-                                                   num_heads=2),
-    denoiser=mc.DenoiserConfig(width=32, depth=2, num_heads=4),
-    objects=mc.ObjectEncoderConfig(num_objects=2, norm="none"), object_branch=True)
+  name="released_parity",
+  vision=mc.VisionConfig(image_size=32, patch_size=16, width=32, depth=1, num_heads=2),
+  denoiser=mc.DenoiserConfig(width=32, depth=2, num_heads=4),
+  objects=mc.ObjectEncoderConfig(num_objects=2, norm="none"),
+  object_branch=True,
+)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,7 @@ def fx():
 
 def weights(fx, case):
   prefix = f"{case}/w/"
-  return {k[len(prefix):]: v for k, v in fx.items() if k.startswith(prefix)}
+  return {k[len(prefix) :]: v for k, v in fx.items() if k.startswith(prefix)}
 
 
 def assert_close(ours, theirs, rtol=RTOL):
@@ -62,7 +64,10 @@ def test_dual_attention_decoder_layer(fx, case):
   d, h = CFG.denoiser.width, CFG.denoiser.num_heads
   layer = denoiser_lib.DecoderLayer(CFG, rngs=nnx.Rngs(params=0))
   m, params = mapped(fx, case, lambda m: released.decoder_layer(m, "", "", d, h, 4 * d, True))
-  assert set(m.partial) == {"multihead_attn.control_in_proj_weight", "multihead_attn.control_in_proj_bias"}
+  assert set(m.partial) == {
+    "multihead_attn.control_in_proj_weight",
+    "multihead_attn.control_in_proj_bias",
+  }
   released.load_into(layer, params)
   memory = layer.cross_attn.project_kv(jnp.asarray(fx[f"{case}/in/memory"]))
   control = layer.cross_attn.project_control_kv(jnp.asarray(fx[f"{case}/in/control"]))
@@ -79,7 +84,9 @@ def test_denoiser(fx, case):
   m, params = mapped(fx, case, lambda m: released.denoiser(m, "", "", CFG))
   assert m.ignored == {"_dummy_variable": "ModuleAttrMixin's empty device marker"}
   released.load_into(model, params)
-  cache = model.encode_memory(jnp.asarray(fx[f"{case}/in/cond"]), jnp.asarray(fx[f"{case}/in/control"]))
+  cache = model.encode_memory(
+    jnp.asarray(fx[f"{case}/in/cond"]), jnp.asarray(fx[f"{case}/in/control"])
+  )
   eps = model(jnp.asarray(fx[f"{case}/in/sample"]), jnp.asarray(fx[f"{case}/in/timestep"]), cache)
   assert_close(eps, fx[f"{case}/out"])
 
@@ -88,7 +95,10 @@ def test_the_live_branch_changes_the_released_output(fx):
   """The two denoiser cases differ only in the control weights: the fixture exercises them."""
   zero, live = weights(fx, "denoiser_zero"), weights(fx, "denoiser_live")
   assert [k for k in zero if not np.array_equal(zero[k], live[k])] == [
-      f"decoder.layers.{i}.multihead_attn.control_in_proj_{w}" for i in range(2) for w in ("weight", "bias")]
+    f"decoder.layers.{i}.multihead_attn.control_in_proj_{w}"
+    for i in range(2)
+    for w in ("weight", "bias")
+  ]
   assert np.abs(fx["denoiser_zero/out"] - fx["denoiser_live/out"]).max() > 1e-2
 
 
@@ -122,8 +132,11 @@ def test_ddim_schedule_and_update(fx):
   sched = diffusion.Schedule.create(cfg)
   assert_close(sched.alphas_cumprod, fx["ddim/alphas_cumprod"], rtol=1e-6)
   np.testing.assert_array_equal(diffusion.ddim_timesteps(cfg), fx["ddim/timesteps"])
-  noisy = sched.add_noise(jnp.asarray(fx["ddim/in/x0"]), jnp.asarray(fx["ddim/in/noise"]),
-                          jnp.asarray(fx["ddim/in/t_noise"]))
+  noisy = sched.add_noise(
+    jnp.asarray(fx["ddim/in/x0"]),
+    jnp.asarray(fx["ddim/in/noise"]),
+    jnp.asarray(fx["ddim/in/t_noise"]),
+  )
   assert_close(noisy, fx["ddim/out/noisy"])
   eps_fn = lambda x, t, i: jnp.tanh(0.7 * x + 0.01 * t.astype(jnp.float32))
   x0 = jax.jit(lambda x: diffusion.ddim_sample(eps_fn, x, cfg))(jnp.asarray(fx["ddim/in/x_T"]))

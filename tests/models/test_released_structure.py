@@ -61,6 +61,8 @@ def test_proprio_keys_give_one_linear_token_per_key_and_frame():
   assert memory.shape == (2, cfg.memory_length - 1, cfg.denoiser.width)
   tokens = model.encode_proprio(obs.proprio)  # key-major: [pos t0, pos t1, rot t0, ...]
   third_key_frame_1 = model.proprio_keys[2](obs.proprio[:, 1, 9:15])
-  np.testing.assert_allclose(np.asarray(tokens[:, 2 * 2 + 1]), np.asarray(third_key_frame_1), rtol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(tokens[:, 2 * 2 + 1]), np.asarray(third_key_frame_1), rtol=1e-6
+  )
   with pytest.raises(ValueError, match="add up"):
     mc.tiny(proprio_dim=10, proprio_keys=(3, 6, 6, 1)).create(jax.random.key(0))

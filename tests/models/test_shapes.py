@@ -15,9 +15,14 @@ def _forward(cfg: mc.PolicyConfig, b: int, key):
   memory, control = model.encode_observation(obs)
   cache = model.denoiser.encode_memory(memory, control)
   x = jnp.zeros((b, cfg.action_horizon, cfg.action_dim))
-  return {"vision": model.vision(obs.image), "memory": memory, "control": control,
-          "kv": cache.memory[0].key, "eps": model.denoiser(x, jnp.zeros((b,), jnp.int32), cache),
-          "actions": model.sample_actions(obs, key)}
+  return {
+    "vision": model.vision(obs.image),
+    "memory": memory,
+    "control": control,
+    "kv": cache.memory[0].key,
+    "eps": model.denoiser(x, jnp.zeros((b,), jnp.int32), cache),
+    "actions": model.sample_actions(obs, key),
+  }
 
 
 @pytest.mark.parametrize("variant", ["tiny", "paper"])
@@ -59,4 +64,5 @@ def test_paper_parameter_counts():
   # holds a dead Q third more: 5.31M, the paper's "~5M").
   assert counts[summary.CONTROL_KV] == 3 * 2 * (768 * 768 + 768)
   assert summary.branch_params(mc.paper().with_object_branch()) == sum(
-      n for k, n in counts.items() if k.startswith("object"))
+    n for k, n in counts.items() if k.startswith("object")
+  )

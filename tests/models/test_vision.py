@@ -44,7 +44,9 @@ def test_pixel_norm_unit_as_released_or_clip_statistics():
   pixel = jnp.asarray(np.array([[[[255, 0, 128]]]], np.uint8))
   assert VisionConfig().pixel_norm == "unit"  # the released encoder feeds x / 255 to its ViT
   unit = vision.VisionEncoder(TINY_VISION, rngs=nnx.Rngs(0))
-  np.testing.assert_allclose(np.asarray(unit.normalize(pixel))[0, 0, 0], [1.0, 0.0, 128 / 255], rtol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(unit.normalize(pixel))[0, 0, 0], [1.0, 0.0, 128 / 255], rtol=1e-6
+  )
   clip = vision.VisionEncoder(dataclasses.replace(TINY_VISION, pixel_norm="clip"), rngs=nnx.Rngs(0))
   got = np.asarray(clip.normalize(pixel))[0, 0, 0]
   want = (np.array([1.0, 0.0, 128 / 255]) - np.array(vision.CLIP_MEAN)) / np.array(vision.CLIP_STD)
@@ -52,8 +54,9 @@ def test_pixel_norm_unit_as_released_or_clip_statistics():
 
 
 def test_init_is_normal_002_and_layernorm_ones_zeros():
-  enc = vision.VisionEncoder(VisionConfig(image_size=32, width=64, depth=1, num_heads=2),
-                             rngs=nnx.Rngs(0))
+  enc = vision.VisionEncoder(
+    VisionConfig(image_size=32, width=64, depth=1, num_heads=2), rngs=nnx.Rngs(0)
+  )
   assert 0.015 < float(jnp.std(enc.pos_embedding[...])) < 0.025
   assert 0.015 < float(jnp.std(enc.patch_embed.kernel[...])) < 0.025
   assert enc.patch_embed.bias is None  # CLIP's conv1 has no bias
@@ -86,7 +89,12 @@ def test_wrong_image_size_is_an_error():
 
 def test_mlp_activation_switch():
   x = jax.random.normal(jax.random.key(0), (3, 8))
-  for quick, act in ((True, vision.quick_gelu), (False, lambda h: jax.nn.gelu(h, approximate=False))):
+  for quick, act in (
+    (True, vision.quick_gelu),
+    (False, lambda h: jax.nn.gelu(h, approximate=False)),
+  ):
     mlp = vision.MLP(8, 32, quick, rngs=nnx.Rngs(0))
     np.testing.assert_allclose(np.asarray(mlp(x)), np.asarray(mlp.fc2(act(mlp.fc1(x)))), atol=1e-6)
-  np.testing.assert_allclose(float(vision.quick_gelu(jnp.float32(1.0))), 1 / (1 + np.exp(-1.702)), rtol=1e-6)
+  np.testing.assert_allclose(
+    float(vision.quick_gelu(jnp.float32(1.0))), 1 / (1 + np.exp(-1.702)), rtol=1e-6
+  )

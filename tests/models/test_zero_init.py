@@ -18,7 +18,8 @@ def _expert_from(pretrained, zero_init=True, seed=1):
   expert = BASE.with_object_branch(zero_init=zero_init).create(jax.random.key(seed))
   graphdef, fresh = nnx.split(expert)
   merged, from_init = merge.merge_pretrained(
-      fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN)
+    fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN
+  )
   assert from_init and all(policy_lib.OBJECT_BRANCH_PATTERN.search(p) for p in from_init)
   return nnx.merge(graphdef, merged)
 
@@ -74,8 +75,12 @@ def test_branch_adds_no_output_projection(models):
   pre = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(pretrained, nnx.Param))}
   exp = {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(expert, nnx.Param))}
   added = {p for p in exp - pre if "/cross_attn/" in p}
-  assert added == {f"denoiser/layers/{i}/cross_attn/{m}/{w}" for i in range(BASE.denoiser.depth)
-                   for m in ("key_z", "value_z") for w in ("kernel", "bias")}
+  assert added == {
+    f"denoiser/layers/{i}/cross_attn/{m}/{w}"
+    for i in range(BASE.denoiser.depth)
+    for m in ("key_z", "value_z")
+    for w in ("kernel", "bias")
+  }
 
 
 def _grads(model, batch, rng):
@@ -94,8 +99,11 @@ def _grad_fn(graphdef):
 
 
 def _control_leaves(state, name):
-  return [v[...] for path, v in nnx.to_flat_state(state)
-          if name in [str(k) for k in path] and str(path[-1]) == "kernel"]
+  return [
+    v[...]
+    for path, v in nnx.to_flat_state(state)
+    if name in [str(k) for k in path] and str(path[-1]) == "kernel"
+  ]
 
 
 def test_gradients_and_updates_of_kz_vz(models, batch):
@@ -115,8 +123,10 @@ def test_gradients_and_updates_of_kz_vz(models, batch):
     params = optax.apply_updates(params, updates)
     history.append(params)
 
-  moved = lambda a, b, name: [bool(jnp.any(x != y)) for x, y in
-                              zip(_control_leaves(a, name), _control_leaves(b, name), strict=True)]
+  moved = lambda a, b, name: [
+    bool(jnp.any(x != y))
+    for x, y in zip(_control_leaves(a, name), _control_leaves(b, name), strict=True)
+  ]
   assert all(moved(history[0], history[1], "value_z")), "V_z must move at step 1"
   assert not any(moved(history[0], history[1], "key_z")), "K_z must not move at step 1"
   assert all(moved(history[0], history[2], "key_z")), "K_z must move by step 2"

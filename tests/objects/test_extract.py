@@ -17,7 +17,7 @@ LENGTHS = (5, 6, 0)  # the last episode is empty
 def scene(t: int, box: bool = True) -> np.ndarray:
   """A white square that moves 3 px a step, and a grey box that stays (unless taken away)."""
   f = np.zeros((H, W, 3), np.uint8)
-  f[4:12, 2 + 3 * t: 10 + 3 * t] = 255
+  f[4:12, 2 + 3 * t : 10 + 3 * t] = 255
   if box:
     f[14:22, 22:30] = 128
   return f
@@ -28,11 +28,19 @@ def episode(i: int, T: int) -> dict:
   image = np.zeros((T, H, W, 3), np.uint8)
   for t in range(T):
     image[t] = scene(t, box=not (i == 1 and t >= 3))  # episode 1 loses its box at step 3
-  obs = {"wrist_image_left": image, "cartesian_position": r.normal(size=(T, 6)),
-         "gripper_position": r.uniform(size=(T, 1))}
-  return {"steps": {"observation": obs, "action": r.normal(size=(T, 7)),
-                    "language_instruction": f"task {i}"},
-          "episode_metadata": {"file_path": f"lab/success/ep{i}/trajectory.h5"}}
+  obs = {
+    "wrist_image_left": image,
+    "cartesian_position": r.normal(size=(T, 6)),
+    "gripper_position": r.uniform(size=(T, 1)),
+  }
+  return {
+    "steps": {
+      "observation": obs,
+      "action": r.normal(size=(T, 7)),
+      "language_instruction": f"task {i}",
+    },
+    "episode_metadata": {"file_path": f"lab/success/ep{i}/trajectory.h5"},
+  }
 
 
 class Threshold(masks_lib.MaskProvider):
@@ -54,8 +62,9 @@ class Threshold(masks_lib.MaskProvider):
 
 @pytest.fixture
 def data_dir(tmp_path):
-  writer.write_dataset((episode(i, T) for i, T in enumerate(LENGTHS)), str(tmp_path), "toy",
-                       image_shape=(H, W, 3))
+  writer.write_dataset(
+    (episode(i, T) for i, T in enumerate(LENGTHS)), str(tmp_path), "toy", image_shape=(H, W, 3)
+  )
   return tmp_path
 
 
@@ -72,8 +81,9 @@ def _iou(a, b) -> float:
 
 
 def test_masks_come_back_through_the_pipeline_aligned_with_their_frames(data_dir):
-  report = extract.extract_masks(str(data_dir), "toy", "toy_masks", NAMES,
-                                 lambda i: Threshold([]), progress=False)
+  report = extract.extract_masks(
+    str(data_dir), "toy", "toy_masks", NAMES, lambda i: Threshold([]), progress=False
+  )
   source, masked = _read(data_dir, "toy", 0), _read(data_dir, "toy_masks", 2)
   assert [len(ep["pose"]) for ep in masked] == list(LENGTHS)
   for src, ep in zip(source, masked, strict=True):
@@ -96,26 +106,58 @@ def test_masks_come_back_through_the_pipeline_aligned_with_their_frames(data_dir
 def test_a_stopped_run_resumes_with_the_episodes_already_done(data_dir):
   first = []
   with pytest.raises(RuntimeError, match="stopped"):
-    extract.extract_masks(str(data_dir), "toy", "toy_masks", NAMES,
-                          lambda i: Threshold(first, fail_on=1), progress=False)
+    extract.extract_masks(
+      str(data_dir),
+      "toy",
+      "toy_masks",
+      NAMES,
+      lambda i: Threshold(first, fail_on=1),
+      progress=False,
+    )
   assert first == [2]  # episode 0 done (its cube starts at column 2), then episode 1 failed
   second = []
-  report = extract.extract_masks(str(data_dir), "toy", "toy_masks", NAMES,
-                                 lambda i: Threshold(second), progress=False)
+  report = extract.extract_masks(
+    str(data_dir), "toy", "toy_masks", NAMES, lambda i: Threshold(second), progress=False
+  )
   assert second == [2]  # only episode 1 (the empty episode needs no provider)
   assert [e["reused"] for e in report["episodes"]] == [True, False, False]
   assert len(_read(data_dir, "toy_masks", 2)) == 3
   with pytest.raises(ValueError, match="delete that folder"):
-    extract.extract_masks(str(data_dir), "toy", "toy_masks", NAMES[::-1],
-                          lambda i: Threshold([]), progress=False, overwrite=True)
+    extract.extract_masks(
+      str(data_dir),
+      "toy",
+      "toy_masks",
+      NAMES[::-1],
+      lambda i: Threshold([]),
+      progress=False,
+      overwrite=True,
+    )
 
 
 def test_the_command_with_mask_files_reuses_a_stage(data_dir, capsys):
-  extract.extract_masks(str(data_dir), "toy", "toy_masks", NAMES, lambda i: Threshold([]),
-                        progress=False)
+  extract.extract_masks(
+    str(data_dir), "toy", "toy_masks", NAMES, lambda i: Threshold([]), progress=False
+  )
   stage = extract.stage_dir(data_dir, "toy_masks")
-  assert cli.main(["masks", "--data-dir", str(data_dir), "--dataset", "toy", "--out", "again",
-                   "--provider", "files", "--masks-dir", str(stage), "--quiet"]) == 0
+  assert (
+    cli.main(
+      [
+        "masks",
+        "--data-dir",
+        str(data_dir),
+        "--dataset",
+        "toy",
+        "--out",
+        "again",
+        "--provider",
+        "files",
+        "--masks-dir",
+        str(stage),
+        "--quiet",
+      ]
+    )
+    == 0
+  )
   printed = capsys.readouterr().out
   assert "episode 1 (6 steps): 'grey box' lost at step 3, 3 empty steps" in printed
   assert "3 episodes (0 from staged masks), 1 with empty or lost masks" in printed
@@ -135,9 +177,29 @@ def test_the_command_with_grounded_sam2_from_model_dirs(data_dir, tmp_path):
   torch.set_num_threads(1)
   try:
     detector, segmenter = grounded_sam2.save_tiny(tmp_path / "models")
-    assert cli.main(["masks", "--data-dir", str(data_dir), "--dataset", "toy", "--out", "gs",
-                     "--objects", ",".join(NAMES), "--detector", detector, "--segmenter",
-                     segmenter, "--box-threshold", "0", "--quiet"]) == 0
+    assert (
+      cli.main(
+        [
+          "masks",
+          "--data-dir",
+          str(data_dir),
+          "--dataset",
+          "toy",
+          "--out",
+          "gs",
+          "--objects",
+          ",".join(NAMES),
+          "--detector",
+          detector,
+          "--segmenter",
+          segmenter,
+          "--box-threshold",
+          "0",
+          "--quiet",
+        ]
+      )
+      == 0
+    )
   finally:
     torch.set_num_threads(before)
   eps = _read(data_dir, "gs", 2)

@@ -95,14 +95,19 @@ def test_points_prompt_one_click_per_object(provider, frames):
 def test_forgetting_old_memory_changes_no_mask(dirs, provider, frames):
   long = np.concatenate([frames, frames[::-1]])  # 14 frames, past the 4-frame memory window
   everything = grounded_sam2.GroundedSam2Provider.from_dirs(*dirs, keep_all_memory=True)
-  np.testing.assert_array_equal(_by_boxes(provider, long, BOXES),
-                                _by_boxes(everything, long, BOXES))
+  np.testing.assert_array_equal(
+    _by_boxes(provider, long, BOXES), _by_boxes(everything, long, BOXES)
+  )
   session = provider._session
   assert len(session.processed_frames) == 1
-  assert all(len(o["non_cond_frame_outputs"]) == provider.history == 4
-             for o in session.output_dict_per_obj.values())
-  assert all(len(o["non_cond_frame_outputs"]) == len(long) - 1
-             for o in everything._session.output_dict_per_obj.values())
+  assert all(
+    len(o["non_cond_frame_outputs"]) == provider.history == 4
+    for o in session.output_dict_per_obj.values()
+  )
+  assert all(
+    len(o["non_cond_frame_outputs"]) == len(long) - 1
+    for o in everything._session.output_dict_per_obj.values()
+  )
 
 
 def test_greedy_assignment_gives_each_object_its_own_box():

@@ -23,8 +23,8 @@ class ColourProvider(masks.MaskProvider):
 def moving_squares(t_len=4, size=12) -> np.ndarray:
   frames = np.zeros((t_len, size, size, 3), np.uint8)
   for t in range(t_len):
-    frames[t, 1:4, t:t + 3] = (255, 0, 0)
-    frames[t, 7:10, 8 - t:11 - t] = (0, 0, 255)
+    frames[t, 1:4, t : t + 3] = (255, 0, 0)
+    frames[t, 7:10, 8 - t : 11 - t] = (0, 0, 255)
   return frames
 
 
@@ -35,7 +35,7 @@ def test_channel_i_is_prompt_i_at_every_step():
   assert out.shape == (4, 3, 12, 12) and out.dtype == np.uint8
   np.testing.assert_array_equal(out[:, [1, 0, 2]], swapped)
   for t in range(4):
-    assert out[t, 0, 1:4, t:t + 3].all() and out[t, 0].sum() == 9
+    assert out[t, 0, 1:4, t : t + 3].all() and out[t, 0].sum() == 9
   assert not out[:, 2].any()  # an absent object keeps its (empty) channel
 
 

@@ -48,19 +48,37 @@ def test_overlay_command_on_a_written_dataset(tmp_path):
 
   frame, masks = scene()
   t_len = 4
-  episode = {"steps": {"observation": {
-      "wrist_image_left": np.stack([frame + 30 * t for t in range(t_len)]),  # GIF drops repeats
-      "cartesian_position": np.zeros((t_len, 6)), "gripper_position": np.zeros((t_len, 1)),
-      "object_masks": np.repeat(masks[None], t_len, 0)},
-      "action": np.zeros((t_len, 7)), "language_instruction": "stack the blocks"},
-      "episode_metadata": {"file_path": "lab/success/ep0/trajectory.h5"}}
+  episode = {
+    "steps": {
+      "observation": {
+        "wrist_image_left": np.stack([frame + 30 * t for t in range(t_len)]),  # GIF drops repeats
+        "cartesian_position": np.zeros((t_len, 6)),
+        "gripper_position": np.zeros((t_len, 1)),
+        "object_masks": np.repeat(masks[None], t_len, 0),
+      },
+      "action": np.zeros((t_len, 7)),
+      "language_instruction": "stack the blocks",
+    },
+    "episode_metadata": {"file_path": "lab/success/ep0/trajectory.h5"},
+  }
   writer.write_dataset([episode], str(tmp_path), "tiny", image_shape=(10, 12, 3), num_objects=2)
-  manifest = {"mask_image_key": "wrist_image_left", "episodes": [{"task": "t"}],
-              "tasks": {"t": {"objects": ["red block", "blue block"]}}}
+  manifest = {
+    "mask_image_key": "wrist_image_left",
+    "episodes": [{"task": "t"}],
+    "tasks": {"t": {"objects": ["red block", "blue block"]}},
+  }
   (tmp_path / "tiny.collection.json").write_text(json.dumps(manifest))
-  args = argparse.Namespace(data_dir=str(tmp_path), dataset="tiny", episode=0,
-                            out=str(tmp_path / "o.png"), image_key=None, names=None, frames=2,
-                            scale=2, video=str(tmp_path / "o.gif"))
+  args = argparse.Namespace(
+    data_dir=str(tmp_path),
+    dataset="tiny",
+    episode=0,
+    out=str(tmp_path / "o.png"),
+    image_key=None,
+    names=None,
+    frames=2,
+    scale=2,
+    video=str(tmp_path / "o.gif"),
+  )
   assert command.run(args) == 0
   assert Image.open(tmp_path / "o.png").size[0] > 100
   assert Image.open(tmp_path / "o.gif").n_frames == t_len

@@ -61,8 +61,12 @@ def test_skipped_frames_are_all_new_and_old_frames_of_a_first_window_take_its_ma
   np.testing.assert_array_equal(first, expected([4, 4]))
   out = tracker.update(np.stack([frame(9), frame(10)]), PROMPT)  # a query every 5 steps
   np.testing.assert_array_equal(out, expected([9, 10]))
-  assert provider.calls == [("start", 4, ("cup", "bowl")), ("track", 4), ("track", 9),
-                            ("track", 10)]
+  assert provider.calls == [
+    ("start", 4, ("cup", "bowl")),
+    ("track", 4),
+    ("track", 9),
+    ("track", 10),
+  ]
 
 
 def test_a_new_episode_on_request_prompt_change_or_frame_size():
@@ -74,8 +78,12 @@ def test_a_new_episode_on_request_prompt_change_or_frame_size():
   big = np.stack([frame(3, (H + 4, W)), frame(4, (H + 4, W))])
   assert tracker.update(big, ["bowl", "cup"]).shape == (2, 2, H + 4, W)
   starts = [c for c in provider.calls if c[0] == "start"]
-  assert starts == [("start", 1, ("cup", "bowl")), ("start", 2, ("cup", "bowl")),
-                    ("start", 3, ("bowl", "cup")), ("start", 4, ("bowl", "cup"))]
+  assert starts == [
+    ("start", 1, ("cup", "bowl")),
+    ("start", 2, ("cup", "bowl")),
+    ("start", 3, ("bowl", "cup")),
+    ("start", 4, ("bowl", "cup")),
+  ]
   assert len(provider.calls) == 2 * len(starts)  # each start tracks only the prompted frame
 
 
@@ -83,6 +91,7 @@ def test_masks_of_the_wrong_shape_are_refused():
   class Broken(Recorder):
     def track(self, frame):
       return super().track(frame)[:1]
+
   with pytest.raises(ValueError, match="expected masks of shape"):
     tracker_lib.PromptTracker(Broken()).update(frame(0)[None], PROMPT)
 
@@ -115,9 +124,20 @@ def test_online_masks_equal_offline_masks_with_grounded_sam2(tmp_path, one_torch
   dirs = grounded_sam2.save_tiny(tmp_path)
   parser = argparse.ArgumentParser()
   tracker_lib.add_arguments(parser)
-  make = tracker_lib.from_args(parser.parse_args(
-      ["--segmenter-provider", "grounded_sam2", "--detector", dirs[0], "--segmenter", dirs[1],
-       "--box-threshold", "0"]))
+  make = tracker_lib.from_args(
+    parser.parse_args(
+      [
+        "--segmenter-provider",
+        "grounded_sam2",
+        "--detector",
+        dirs[0],
+        "--segmenter",
+        dirs[1],
+        "--box-threshold",
+        "0",
+      ]
+    )
+  )
   frames = np.stack([np.roll(np.indices((24, 32, 3)).sum(0) * 9, t, 1) for t in range(6)])
   frames = frames.astype(np.uint8)
   offline = grounded_sam2.GroundedSam2Provider.from_dirs(*dirs, box_threshold=0.0)

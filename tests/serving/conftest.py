@@ -17,9 +17,13 @@ def cfg():
 
 @pytest.fixture(scope="session")
 def policy(cfg):
-  p = serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)),
-                                   serving_policy.identity_norm_stats(cfg),
-                                   serving_policy.hash_embedder(cfg.text_dim), crop_scale=0.95)
+  p = serving_policy.ServingPolicy(
+    cfg,
+    cfg.create(jax.random.key(0)),
+    serving_policy.identity_norm_stats(cfg),
+    serving_policy.hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+  )
   p.warmup()
   return p
 
@@ -32,6 +36,7 @@ def start_server(policy):
   def start(wrapped=None, **kw):
     running.append(_start(wrapped or policy, **kw))
     return running[-1]
+
   yield start
   for r in running:
     r.stop()
@@ -59,13 +64,15 @@ def make_observation(cfg, seed: int = 0, size: tuple[int, int] | None = None) ->
   r = np.random.default_rng(seed)
   h, w = size or (cfg.vision.image_size,) * 2
   t = cfg.obs_horizon
-  obs = {"image": r.integers(0, 256, (t, h, w, 3), dtype=np.uint8),
-         "proprio": r.standard_normal((t, cfg.proprio_dim)).astype(np.float32),
-         "instruction": "put the cube in the bowl"}
+  obs = {
+    "image": r.integers(0, 256, (t, h, w, 3), dtype=np.uint8),
+    "proprio": r.standard_normal((t, cfg.proprio_dim)).astype(np.float32),
+    "instruction": "put the cube in the bowl",
+  }
   if cfg.object_branch:
     masks = np.zeros((t, cfg.objects.num_objects, h, w), np.uint8)
-    masks[:, 0, h // 4: h // 2, w // 4: w // 2] = 1
-    masks[:, 1, h // 2:, w // 2:] = 1
+    masks[:, 0, h // 4 : h // 2, w // 4 : w // 2] = 1
+    masks[:, 1, h // 2 :, w // 2 :] = 1
     obs["object_masks"] = masks
   return obs
 
@@ -73,7 +80,11 @@ def make_observation(cfg, seed: int = 0, size: tuple[int, int] | None = None) ->
 @pytest.fixture(scope="session")
 def batched_policy(cfg):
   """The session policy's weights served with batch sizes 1, 2 and 4 (compiled when first used)."""
-  return serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)),
-                                      serving_policy.identity_norm_stats(cfg),
-                                      serving_policy.hash_embedder(cfg.text_dim), crop_scale=0.95,
-                                      batch_sizes=(1, 2, 4))
+  return serving_policy.ServingPolicy(
+    cfg,
+    cfg.create(jax.random.key(0)),
+    serving_policy.identity_norm_stats(cfg),
+    serving_policy.hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+    batch_sizes=(1, 2, 4),
+  )

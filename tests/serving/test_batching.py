@@ -32,7 +32,11 @@ def test_jobs_queued_while_a_batch_runs_are_served_together_in_order():
   assert batcher.wait_queued(4, timeout=600)
   gate.release.set()
   assert first.result(timeout=600) == "HOLD"
-  assert [f.result(timeout=600) for f in later[:2]] + [later[3].result(timeout=600)] == ["A", "B", "C"]
+  assert [f.result(timeout=600) for f in later[:2]] + [later[3].result(timeout=600)] == [
+    "A",
+    "B",
+    "C",
+  ]
   with pytest.raises(ValueError):
     later[2].result(timeout=600)  # one job's error fails that job alone
   batcher.close()
@@ -64,16 +68,20 @@ def test_a_batched_call_equals_the_single_calls(policy, batched_policy, make_obs
   assert not np.allclose(served[0][0], served[1][0])
 
 
-def test_concurrent_clients_are_batched_and_get_their_own_answers(batched_policy, start_server,
-                                                                  make_obs):
+def test_concurrent_clients_are_batched_and_get_their_own_answers(
+  batched_policy, start_server, make_obs
+):
   gated = GatedPolicy(batched_policy)
   server = start_server(gated)
-  expected = [batched_policy.infer(batched_policy.prepare(make_obs(seed=i)), i)[0] for i in range(4)]
+  expected = [
+    batched_policy.infer(batched_policy.prepare(make_obs(seed=i)), i)[0] for i in range(4)
+  ]
   replies = [None] * 4
 
   def ask(i):
     with PolicyClient(server.url) as client:
       replies[i] = client.infer(make_obs(seed=i), seed=i)
+
   first = threading.Thread(target=ask, args=(0,))
   first.start()
   assert gated.entered.wait(timeout=600)  # request 0 holds the policy thread

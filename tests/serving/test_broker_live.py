@@ -8,15 +8,21 @@ from controlvla_client import ActionChunkBroker, PolicyClient
 def _frame(make_obs, i: int) -> dict:
   """The last frame of a random observation: image [H, W, 3], proprio [D_p], masks [N, H, W]."""
   obs = make_obs(seed=i)
-  return {"image": obs["image"][-1], "proprio": obs["proprio"][-1],
-          "object_masks": obs["object_masks"][-1], "instruction": obs["instruction"]}
+  return {
+    "image": obs["image"][-1],
+    "proprio": obs["proprio"][-1],
+    "object_masks": obs["object_masks"][-1],
+    "instruction": obs["instruction"],
+  }
 
 
 def _stack(frames: list[dict]) -> dict:
-  return {"image": np.stack([f["image"] for f in frames]),
-          "proprio": np.stack([f["proprio"] for f in frames]),
-          "object_masks": np.stack([f["object_masks"] for f in frames]),
-          "instruction": frames[-1]["instruction"]}
+  return {
+    "image": np.stack([f["image"] for f in frames]),
+    "proprio": np.stack([f["proprio"] for f in frames]),
+    "object_masks": np.stack([f["object_masks"] for f in frames]),
+    "instruction": frames[-1]["instruction"],
+  }
 
 
 def test_broker_executes_actions_3_to_7_of_each_chunk_then_requeries(server, make_obs):

@@ -19,8 +19,9 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   stats = serving_policy.identity_norm_stats(exp.model)
   # Positions and gripper mapped to [0, 10], so the reply shows that the run's statistics were
   # applied (rotation entries pass through the released normalizer).
-  stats = dataclasses.replace(stats, actions=dataclasses.replace(
-      stats.actions, min=np.zeros(10), max=np.full(10, 10.0)))
+  stats = dataclasses.replace(
+    stats, actions=dataclasses.replace(stats.actions, min=np.zeros(10), max=np.full(10, 10.0))
+  )
   checkpoints.write_run_metadata(tmp_path, exp, "pretrain", stats)
   mngr = checkpoints.manager(tmp_path)
   checkpoints.save(mngr, 7, {"step": np.zeros(())}, nnx.state(model))
@@ -33,8 +34,14 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   for a, b in zip(jax.tree.leaves(policy.state), saved, strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   fake = exp.model.fake_obs()
-  prepared = policy.prepare({"image": fake.image[0], "proprio": fake.proprio[0],
-                             "object_masks": fake.object_masks[0], "instruction": exp.task})
+  prepared = policy.prepare(
+    {
+      "image": fake.image[0],
+      "proprio": fake.proprio[0],
+      "object_masks": fake.object_masks[0],
+      "instruction": exp.task,
+    }
+  )
   actions, _ = policy.infer(prepared, seed=0)
   scaled = actions[:, [0, 1, 2, 9]]
   assert actions.shape == (16, 10) and 0 <= scaled.min() and scaled.max() <= 10

@@ -18,10 +18,19 @@ def flow_policy():
   cfg = mc.tiny(head="flow").with_object_branch()
   stats = serving_policy.identity_norm_stats(cfg)
   # statistics that are not the identity, so the prefix goes through normalization and back
-  stats = dataclasses.replace(stats, actions=dataclasses.replace(
-      stats.actions, min=np.full(cfg.action_dim, -0.5), max=np.full(cfg.action_dim, 3.0)))
-  return serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)), stats,
-                                      serving_policy.hash_embedder(cfg.text_dim), crop_scale=0.95)
+  stats = dataclasses.replace(
+    stats,
+    actions=dataclasses.replace(
+      stats.actions, min=np.full(cfg.action_dim, -0.5), max=np.full(cfg.action_dim, 3.0)
+    ),
+  )
+  return serving_policy.ServingPolicy(
+    cfg,
+    cfg.create(jax.random.key(0)),
+    stats,
+    serving_policy.hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+  )
 
 
 def _served(policy, obs, seed, spec=None):

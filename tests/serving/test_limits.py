@@ -91,8 +91,11 @@ def test_cli_server_answers_then_shuts_down_cleanly_on_sigterm(cli_server):
   client = PolicyClient(url, retries=0)
   assert client.metadata["uses_object_branch"] is False and client.metadata["num_objects"] == 0
   r = np.random.default_rng(0)
-  obs = {"image": r.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
-         "proprio": np.zeros((2, 10), np.float32), "instruction": "open the drawer"}
+  obs = {
+    "image": r.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
+    "proprio": np.zeros((2, 10), np.float32),
+    "instruction": "open the drawer",
+  }
   assert client.infer(obs)["actions"].shape == (16, 10)
   assert server.stop() == 0, server.output()
   with pytest.raises(ConnectionError):
@@ -121,6 +124,7 @@ def test_the_client_retries_until_the_server_is_up(start_server, make_obs):
     waits.append(seconds)
     if len(waits) == 2:
       start_server(port=port)
+
   with PolicyClient(f"ws://127.0.0.1:{port}/", retries=40, retry_delay=0.05, sleep=wait) as client:
     assert waits == [0.05, 0.05]  # two refused attempts, then the third connected
     assert client.infer(make_obs(), seed=0)["actions"].shape == (16, 10)

@@ -77,9 +77,11 @@ def tracking_server(recording, log):
   def make_tracker():
     made.append(tracker_lib.PromptTracker(Halves(log)))
     return made[-1]
+
   config = serving_server.ServerConfig(port=0)
   running = serving_server.ServerThread(
-      serving_server.PolicyServer(recording, config, make_tracker))
+    serving_server.PolicyServer(recording, config, make_tracker)
+  )
   running.made = made
   yield running
   running.stop()
@@ -103,8 +105,9 @@ def test_the_policy_gets_the_trackers_masks(tracking_server, recording, cfg, mak
     with_masks = client.infer({**obs, "object_masks": np.stack([first, first])}, seed=5)
   got = [p["object_masks"] for p in recording.seen[-3:]]
   np.testing.assert_array_equal(got[0], served_masks(cfg, obs["image"], np.stack([first, first])))
-  np.testing.assert_array_equal(got[1], served_masks(
-      cfg, slid, np.stack([first, expected_masks(later)])))
+  np.testing.assert_array_equal(
+    got[1], served_masks(cfg, slid, np.stack([first, expected_masks(later)]))
+  )
   np.testing.assert_array_equal(got[2], got[0])
   assert got[0][:, 0].any() and (got[0][:, 0] != got[1][:, 0]).any()
   np.testing.assert_array_equal(reply["actions"], with_masks["actions"])
@@ -130,14 +133,16 @@ def test_one_tracker_per_connection_in_the_policy_thread(tracking_server, log, m
 
 def test_bad_prompts_get_errors_and_the_connection_keeps_serving(tracking_server, make_obs):
   obs = make_obs()
-  cases = {"one name": prompted(obs, object_prompt=PROMPT[:1]),
-           "not a list": prompted(obs, object_prompt="red cube, blue bowl"),
-           "not str": prompted(obs, object_prompt=["red cube", 7]),
-           "a dot": prompted(obs, object_prompt=["red cube.", "blue bowl"]),
-           "empty name": prompted(obs, object_prompt=["  ", "blue bowl"]),
-           "masks and prompt": {**obs, "object_prompt": PROMPT},
-           "episode_start not bool": prompted(obs, episode_start=1),
-           "episode_start with masks": {**obs, "episode_start": True}}
+  cases = {
+    "one name": prompted(obs, object_prompt=PROMPT[:1]),
+    "not a list": prompted(obs, object_prompt="red cube, blue bowl"),
+    "not str": prompted(obs, object_prompt=["red cube", 7]),
+    "a dot": prompted(obs, object_prompt=["red cube.", "blue bowl"]),
+    "empty name": prompted(obs, object_prompt=["  ", "blue bowl"]),
+    "masks and prompt": {**obs, "object_prompt": PROMPT},
+    "episode_start not bool": prompted(obs, episode_start=1),
+    "episode_start with masks": {**obs, "episode_start": True},
+  }
   with connect(tracking_server.url, compression=None, proxy=None, max_size=2**22) as ws:
     ws.recv(timeout=10)
     for name, observation in cases.items():
@@ -164,8 +169,9 @@ def test_grounded_sam2_behind_the_server(policy, cfg, make_obs, tmp_path):
     offline.start(obs["image"][-1], PROMPT)  # the tracker prompts the newest frame
     masks = np.stack([offline.track(obs["image"][-1])] * 2)
     recording = Recording(policy)
-    running = serving_server.ServerThread(serving_server.PolicyServer(
-        recording, serving_server.ServerConfig(port=0), make))
+    running = serving_server.ServerThread(
+      serving_server.PolicyServer(recording, serving_server.ServerConfig(port=0), make)
+    )
     try:
       with PolicyClient(running.url) as client:
         assert client.infer(prompted(obs), seed=1)["actions"].shape == (16, 10)
@@ -174,8 +180,9 @@ def test_grounded_sam2_behind_the_server(policy, cfg, make_obs, tmp_path):
   finally:
     torch.set_num_threads(before)
   assert masks.any()
-  np.testing.assert_array_equal(recording.seen[0]["object_masks"],
-                                served_masks(cfg, obs["image"], masks))
+  np.testing.assert_array_equal(
+    recording.seen[0]["object_masks"], served_masks(cfg, obs["image"], masks)
+  )
 
 
 def test_the_server_and_pipeline_import_no_torch():
@@ -191,6 +198,7 @@ import controlvla_jax.objects.extract, controlvla_jax.commands.masks, controlvla
 print("ok")
 """
   root = pathlib.Path(__file__).resolve().parents[2]
-  out = subprocess.run([sys.executable, "-c", check], cwd=root, capture_output=True, text=True,
-                       timeout=120)
+  out = subprocess.run(
+    [sys.executable, "-c", check], cwd=root, capture_output=True, text=True, timeout=120
+  )
   assert out.stdout.strip() == "ok", out.stderr[-2000:]

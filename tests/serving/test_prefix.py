@@ -27,8 +27,12 @@ def _served(policy, obs, seed, prefix=None):
 def test_a_hard_prefix_is_kept_within_1e_4_after_unnormalization(policy, cfg, make_obs):
   stats = policy.norm_stats
   scaled = copy.copy(policy)  # the same compiled sampler with statistics that are not the identity
-  scaled.norm_stats = dataclasses.replace(stats, actions=dataclasses.replace(
-      stats.actions, min=np.full(cfg.action_dim, -0.5), max=np.full(cfg.action_dim, 3.0)))
+  scaled.norm_stats = dataclasses.replace(
+    stats,
+    actions=dataclasses.replace(
+      stats.actions, min=np.full(cfg.action_dim, -0.5), max=np.full(cfg.action_dim, 3.0)
+    ),
+  )
   want = 1.2 + _prefix(cfg)
   spec = prefix_lib.PrefixRequest(want, "hard", D)
   actions = _served(scaled, make_obs(), 4, spec)
@@ -51,8 +55,11 @@ def test_no_prefix_gives_bitwise_the_unconditioned_sampler(policy, cfg, make_obs
   old = jax.jit(lambda st, o, s: nnx.merge(graphdef, st).sample_actions(o, jax.random.key(s)))
   prepared = policy.prepare(make_obs())
   obs = cfg.fake_obs().replace(
-      image=prepared["image"][None], proprio=prepared["proprio"][None],
-      text_embedding=policy._embed(prepared["instruction"]), object_masks=prepared["object_masks"][None])
+    image=prepared["image"][None],
+    proprio=prepared["proprio"][None],
+    text_embedding=policy._embed(prepared["instruction"]),
+    object_masks=prepared["object_masks"][None],
+  )
   want = policy.norm_stats.unnormalize_actions(np.asarray(old(state, obs, np.uint32(9)))[0])
   np.testing.assert_array_equal(policy.infer(prepared, 9)[0], want)
 
@@ -74,20 +81,23 @@ def test_a_prefix_over_the_wire(server, cfg, make_obs):
 
 
 BAD = {
-    "too long": {"action_prefix": np.zeros((16, 10), np.float32)},
-    "empty": {"action_prefix": np.zeros((0, 10), np.float32)},
-    "wrong dim": {"action_prefix": np.zeros((4, 7), np.float32)},
-    "one action": {"action_prefix": np.zeros(10, np.float32)},
-    "float64": {"action_prefix": np.zeros((4, 10), np.float64)},
-    "not an array": {"action_prefix": [[0.0] * 10] * 4},
-    "nan": {"action_prefix": np.full((4, 10), np.nan, np.float32)},
-    "inf": {"action_prefix": np.full((4, 10), np.inf, np.float32)},
-    "bad mode": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_mode": "medium"},
-    "frozen too large": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_frozen": 5},
-    "frozen not int": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_frozen": 1.5},
-    "frozen with hard": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_mode": "hard",
-                         "prefix_frozen": 2},
-    "mode alone": {"prefix_mode": "hard"},
+  "too long": {"action_prefix": np.zeros((16, 10), np.float32)},
+  "empty": {"action_prefix": np.zeros((0, 10), np.float32)},
+  "wrong dim": {"action_prefix": np.zeros((4, 7), np.float32)},
+  "one action": {"action_prefix": np.zeros(10, np.float32)},
+  "float64": {"action_prefix": np.zeros((4, 10), np.float64)},
+  "not an array": {"action_prefix": [[0.0] * 10] * 4},
+  "nan": {"action_prefix": np.full((4, 10), np.nan, np.float32)},
+  "inf": {"action_prefix": np.full((4, 10), np.inf, np.float32)},
+  "bad mode": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_mode": "medium"},
+  "frozen too large": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_frozen": 5},
+  "frozen not int": {"action_prefix": np.zeros((4, 10), np.float32), "prefix_frozen": 1.5},
+  "frozen with hard": {
+    "action_prefix": np.zeros((4, 10), np.float32),
+    "prefix_mode": "hard",
+    "prefix_frozen": 2,
+  },
+  "mode alone": {"prefix_mode": "hard"},
 }
 
 

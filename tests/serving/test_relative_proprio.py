@@ -17,12 +17,24 @@ from controlvla_jax.serving.validate import ObservationError
 def relative_policy():
   cfg = mc.tiny(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
   stats = serving_policy.identity_norm_stats(mc.tiny())
-  stats = dataclasses.replace(stats, proprio=dataclasses.replace(
-      stats.proprio, **{k: np.resize(getattr(stats.proprio, k), 16)
-                        for k in ("mean", "std", "q01", "q99", "min", "max")}))
-  return serving_policy.ServingPolicy(cfg, cfg.create(jax.random.key(0)), stats,
-                                      serving_policy.hash_embedder(cfg.text_dim), crop_scale=0.95,
-                                      proprio="relative")
+  stats = dataclasses.replace(
+    stats,
+    proprio=dataclasses.replace(
+      stats.proprio,
+      **{
+        k: np.resize(getattr(stats.proprio, k), 16)
+        for k in ("mean", "std", "q01", "q99", "min", "max")
+      },
+    ),
+  )
+  return serving_policy.ServingPolicy(
+    cfg,
+    cfg.create(jax.random.key(0)),
+    stats,
+    serving_policy.hash_embedder(cfg.text_dim),
+    crop_scale=0.95,
+    proprio="relative",
+  )
 
 
 def _pose(x, yaw):
@@ -33,8 +45,12 @@ def _pose(x, yaw):
 def test_server_computes_the_pipelines_relative_proprio(relative_policy):
   frames = np.stack([_pose(0.40, 0.1), _pose(0.42, 0.2)])
   start = _pose(0.3, 0.0)
-  obs = {"image": np.zeros((2, 64, 64, 3), np.uint8), "proprio": frames, "proprio_start": start,
-         "instruction": "x"}
+  obs = {
+    "image": np.zeros((2, 64, 64, 3), np.uint8),
+    "proprio": frames,
+    "proprio_start": start,
+    "instruction": "x",
+  }
   assert relative_policy.metadata["proprio"] == "relative"
   assert relative_policy.metadata["proprio_dim"] == 10  # robots send absolute poses
   prepared = relative_policy.prepare(obs)
@@ -45,7 +61,10 @@ def test_server_computes_the_pipelines_relative_proprio(relative_policy):
 
 
 def test_relative_proprio_needs_the_episode_start(relative_policy):
-  obs = {"image": np.zeros((2, 64, 64, 3), np.uint8), "instruction": "x",
-         "proprio": np.stack([_pose(0.4, 0.1)] * 2)}
+  obs = {
+    "image": np.zeros((2, 64, 64, 3), np.uint8),
+    "instruction": "x",
+    "proprio": np.stack([_pose(0.4, 0.1)] * 2),
+  }
   with pytest.raises(ObservationError, match="proprio_start"):
     relative_policy.prepare(obs)

@@ -12,12 +12,19 @@ from controlvla_jax.data import actions as actions_lib, frames
 def test_metadata_matches_the_config(server, cfg):
   with PolicyClient(server.url) as client:
     assert client.metadata == {
-        "obs_horizon": cfg.obs_horizon, "action_horizon": cfg.action_horizon,
-        "action_dim": cfg.action_dim, "image_size": [cfg.vision.image_size] * 2,
-        "proprio_dim": cfg.proprio_dim, "proprio": "absolute", "frame_stride": 1,
-        "num_objects": cfg.objects.num_objects,
-        "uses_object_branch": True, "model": "tiny", "action_space": "relative_10d",
-        "compute_dtype": "float32"}
+      "obs_horizon": cfg.obs_horizon,
+      "action_horizon": cfg.action_horizon,
+      "action_dim": cfg.action_dim,
+      "image_size": [cfg.vision.image_size] * 2,
+      "proprio_dim": cfg.proprio_dim,
+      "proprio": "absolute",
+      "frame_stride": 1,
+      "num_objects": cfg.objects.num_objects,
+      "uses_object_branch": True,
+      "model": "tiny",
+      "action_space": "relative_10d",
+      "compute_dtype": "float32",
+    }
 
 
 def test_round_trip_gives_an_unnormalized_float32_chunk(server, cfg, make_obs):
@@ -52,8 +59,9 @@ def test_same_seed_same_actions_other_seed_other_actions(server, make_obs):
 
 def test_frames_get_the_pipelines_eval_transform_at_any_size(server, policy, cfg, make_obs):
   big = make_obs(size=(96, 128))
-  image, masks = frames.eval_transform(big["image"], big["object_masks"], cfg.vision.image_size,
-                                       crop_scale=0.95)
+  image, masks = frames.eval_transform(
+    big["image"], big["object_masks"], cfg.vision.image_size, crop_scale=0.95
+  )
   prepared = policy.prepare(big)
   np.testing.assert_array_equal(prepared["image"], image)
   np.testing.assert_array_equal(prepared["object_masks"], masks)
@@ -90,5 +98,6 @@ def test_big_endian_proprio_gives_the_same_actions(server, make_obs):
   obs = make_obs()
   swapped = {**obs, "proprio": obs["proprio"].astype(">f4")}
   with PolicyClient(server.url) as client:
-    np.testing.assert_array_equal(client.infer(obs, seed=2)["actions"],
-                                  client.infer(swapped, seed=2)["actions"])
+    np.testing.assert_array_equal(
+      client.infer(obs, seed=2)["actions"], client.infer(swapped, seed=2)["actions"]
+    )

@@ -23,7 +23,9 @@ def test_action_round_trip_replays_expert_demos_as_well_as_the_expert(task):
   expert_successes = sum(r.expert_success for r in results)
   replayed = sum(r.replay_success for r in results)
   assert expert_successes >= DEMOS - 1  # the scripted experts solve these tasks
-  assert replayed >= expert_successes - 1, [(r.seed, r.expert_success, r.replay_success) for r in results]
+  assert replayed >= expert_successes - 1, [
+    (r.seed, r.expert_success, r.replay_success) for r in results
+  ]
 
 
 def test_action_round_trip_fails_with_the_old_path():

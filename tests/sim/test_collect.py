@@ -90,4 +90,3 @@ def test_worker_processes_stage_episodes_and_report_failures(tmp_path):
   assert staging.load(staging.episode_path(tmp_path, TASK, 8)).length == 6
   with pytest.raises(RuntimeError, match="Unknown Meta-World task"):
     workers.run([("no-such-task-v3", 0), (TASK, 9)], settings, tmp_path, workers=2)
-

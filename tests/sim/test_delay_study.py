@@ -4,17 +4,29 @@ from controlvla_jax.sim import delay_study
 
 
 def _row(execution, delay, seed, success, seams, prefix_mode="soft"):
-  return {"execution": execution, "delay_steps": delay, "seed": seed, "prefix_mode": prefix_mode,
-          "successes": sum(success), "trials": len(success), "success": success,
-          "trial_steps": [50 if s else 200 for s in success], "seam_jump_mm": seams,
-          "seams": [3] * len(success), "step_mm": [2.0] * len(success),
-          "held_steps": [delay] * len(success)}
+  return {
+    "execution": execution,
+    "delay_steps": delay,
+    "seed": seed,
+    "prefix_mode": prefix_mode,
+    "successes": sum(success),
+    "trials": len(success),
+    "success": success,
+    "trial_steps": [50 if s else 200 for s in success],
+    "seam_jump_mm": seams,
+    "seams": [3] * len(success),
+    "step_mm": [2.0] * len(success),
+    "held_steps": [delay] * len(success),
+  }
 
 
 def test_cells_pool_the_seeds_and_the_table_lists_every_mode_and_delay(tmp_path):
-  rows = [_row("sync", 0, 0, [True, False], [1.0, None]), _row("sync", 0, 1, [True, True], [3.0, 2.0]),
-          _row("rtc", 4, 0, [False, False], [0.5, 0.5]),
-          _row("rtc", 4, 0, [True, False], [0.2, 0.4], prefix_mode="hard")]
+  rows = [
+    _row("sync", 0, 0, [True, False], [1.0, None]),
+    _row("sync", 0, 1, [True, True], [3.0, 2.0]),
+    _row("rtc", 4, 0, [False, False], [0.5, 0.5]),
+    _row("rtc", 4, 0, [True, False], [0.2, 0.4], prefix_mode="hard"),
+  ]
   cells = delay_study.cells(rows)
   assert list(cells) == [("sync", 0), ("rtc", 4), ("rtc_hard", 4)]
   sync = cells[("sync", 0)]

@@ -24,8 +24,11 @@ class FakeClient:
 
 
 def _frame():
-  return {"image": np.zeros((4, 4, 3), np.uint8), "proprio": np.zeros(7, np.float32),
-          "instruction": "go"}
+  return {
+    "image": np.zeros((4, 4, 3), np.uint8),
+    "proprio": np.zeros(7, np.float32),
+    "instruction": "go",
+  }
 
 
 def test_a_reply_arrives_after_exactly_delay_ticks_and_errors_come_with_it():
@@ -81,16 +84,26 @@ def run_dir(tmp_path_factory, fake_batches):
   from controlvla_jax.training import trainer
 
   workdir = tmp_path_factory.mktemp("run")
-  cfg = config_lib.get("tiny", [f"train.workdir={workdir}", "train.steps=1", "data.batch_size=2",
-                                "train.checkpoint_every=1", "optim.warmup_steps=0"])
-  trainer.train(cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model),
-                progress=False)
+  cfg = config_lib.get(
+    "tiny",
+    [
+      f"train.workdir={workdir}",
+      "train.steps=1",
+      "data.batch_size=2",
+      "train.checkpoint_every=1",
+      "optim.warmup_steps=0",
+    ],
+  )
+  trainer.train(
+    cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
+  )
   return workdir
 
 
 def test_delayed_rtc_evaluation_end_to_end(run_dir):
-  res, stats = delayed.evaluate_delayed(str(run_dir), "reach-v3", 2, execution="rtc",
-                                        delay_steps=2, max_steps=20, progress=False)
+  res, stats = delayed.evaluate_delayed(
+    str(run_dir), "reach-v3", 2, execution="rtc", delay_steps=2, max_steps=20, progress=False
+  )
   assert len(res.trials) == len(stats) == 2
   for trial, s in zip(res.trials, stats, strict=True):
     assert s.held_steps >= 2  # the first chunk is 2 steps late

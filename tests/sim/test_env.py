@@ -115,7 +115,7 @@ def test_a_third_person_policy_camera_gets_the_masks():
 def test_mask_of_an_object_out_of_view_is_empty(env):
   env.reset(0)
   joint = env.model.joint(env.model.body("obj").jntadr[0])
-  env.data.qpos[joint.qposadr[0]:joint.qposadr[0] + 3] = [0.0, 5.0, -3.0]  # far below the floor
+  env.data.qpos[joint.qposadr[0] : joint.qposadr[0] + 3] = [0.0, 5.0, -3.0]  # far below the floor
   import mujoco
 
   mujoco.mj_forward(env.model, env.data)

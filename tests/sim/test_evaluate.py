@@ -14,10 +14,19 @@ def run_dir(tmp_path_factory, fake_batches):
   from controlvla_jax.training import trainer
 
   workdir = tmp_path_factory.mktemp("run")
-  cfg = config_lib.get("tiny", [f"train.workdir={workdir}", "train.steps=1", "data.batch_size=2",
-                                "train.checkpoint_every=1", "optim.warmup_steps=0"])
-  trainer.train(cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model),
-                progress=False)
+  cfg = config_lib.get(
+    "tiny",
+    [
+      f"train.workdir={workdir}",
+      "train.steps=1",
+      "data.batch_size=2",
+      "train.checkpoint_every=1",
+      "optim.warmup_steps=0",
+    ],
+  )
+  trainer.train(
+    cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
+  )
   return workdir
 
 

@@ -24,9 +24,15 @@ def test_success_curve_draws_the_rate_and_its_wilson_interval():
 
 @pytest.mark.parametrize("figure", ["bars", "scaling"])
 def test_the_study_figures_are_written(tmp_path, figure):
-  study = types.SimpleNamespace(eval_tasks=["reach-v3"], demos=[5, 10], variants=["controlvla"],
-                                camera="corner", scaling_task="reach-v3", scaling_demos=[5, 10],
-                                scaling_variants=["controlvla", "dp_scratch"])
+  study = types.SimpleNamespace(
+    eval_tasks=["reach-v3"],
+    demos=[5, 10],
+    variants=["controlvla"],
+    camera="corner",
+    scaling_task="reach-v3",
+    scaling_demos=[5, 10],
+    scaling_variants=["controlvla", "dp_scratch"],
+  )
   stats = {("reach-v3", 5, "controlvla"): (2, 4), ("reach-v3", 10, "controlvla"): (4, 4)}
   out = getattr(plots, figure)(study, stats, tmp_path / f"{figure}.png")
   assert out.stat().st_size > 1000

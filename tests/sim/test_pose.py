@@ -12,8 +12,9 @@ def test_commanded_hand_orientation_is_droids_top_down_pose():
   # Meta-World's mocap quaternion [1, 0, 1, 0]: 90 degrees about y.
   hand = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
   angles = pose.tool_pose(np.zeros(3), hand)[3:]
-  np.testing.assert_allclose(actions.euler_xyz_to_matrix(angles),
-                             actions.euler_xyz_to_matrix(pose.NEUTRAL_EULER), atol=1e-12)
+  np.testing.assert_allclose(
+    actions.euler_xyz_to_matrix(angles), actions.euler_xyz_to_matrix(pose.NEUTRAL_EULER), atol=1e-12
+  )
   np.testing.assert_allclose(np.abs(angles), [np.pi, 0.0, 0.0], atol=1e-12)
   tool = hand @ pose.HAND_TO_TOOL
   np.testing.assert_allclose(tool[:, 2], [0.0, 0.0, -1.0])  # the approach axis points down

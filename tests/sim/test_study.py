@@ -11,13 +11,27 @@ from controlvla_jax.sim import study as study_lib
 @pytest.mark.slow
 def test_study_runs_every_stage_and_resumes(tmp_path):
   cfg = study_lib.StudyConfig(
-      out_dir=str(tmp_path / "study"), pretrain_config="tiny", finetune_config="tiny_finetune",
-      pretrain_tasks=("reach-v3",), pretrain_episodes=2,
-      eval_tasks=("button-press-topdown-v3",), demos=(2,), variants=("controlvla", "dp_scratch"),
-      seeds=(0,), trials=1, pretrain_steps=4, finetune_steps=4, batch_size=4, eval_max_steps=6,
-      image_size=32, num_videos=0)
+    out_dir=str(tmp_path / "study"),
+    pretrain_config="tiny",
+    finetune_config="tiny_finetune",
+    pretrain_tasks=("reach-v3",),
+    pretrain_episodes=2,
+    eval_tasks=("button-press-topdown-v3",),
+    demos=(2,),
+    variants=("controlvla", "dp_scratch"),
+    seeds=(0,),
+    trials=1,
+    pretrain_steps=4,
+    finetune_steps=4,
+    batch_size=4,
+    eval_max_steps=6,
+    image_size=32,
+    num_videos=0,
+  )
   path = study_lib.run(cfg)
-  rows = [json.loads(line) for line in (tmp_path / "study" / "results.jsonl").read_text().splitlines()]
+  rows = [
+    json.loads(line) for line in (tmp_path / "study" / "results.jsonl").read_text().splitlines()
+  ]
   assert [r["cell"][2] for r in rows] == ["controlvla", "dp_scratch"]
   assert all(r["trials"] == 1 for r in rows)
   text = path.read_text()

@@ -7,8 +7,13 @@ TASK = "button-press-topdown-v3"
 
 
 def test_flow_arms_are_flow_models_from_a_flow_pretraining(tmp_path):
-  study = study_lib.StudyConfig(out_dir=str(tmp_path), eval_tasks=(TASK,), demos=(2,), seeds=(0,),
-                                variants=("controlvla", "controlvla_flow", "flow_no_object_branch"))
+  study = study_lib.StudyConfig(
+    out_dir=str(tmp_path),
+    eval_tasks=(TASK,),
+    demos=(2,),
+    seeds=(0,),
+    variants=("controlvla", "controlvla_flow", "flow_no_object_branch"),
+  )
   for name, branch in (("controlvla_flow", True), ("flow_no_object_branch", False)):
     cfg, _ = study_lib.finetune_config(study, TASK, 2, name, 0)
     assert cfg.model.head == "flow" and cfg.model.object_branch is branch

@@ -34,5 +34,6 @@ def test_every_object_is_a_visible_body_or_site_of_its_model(name):
   for k, obj in enumerate(spec.objects):
     geoms = int(np.sum((ids.geom_object == k) & shown))
     sites = int(np.sum(ids.site_object == k))
-    assert geoms + sites > 0, f"{name}: {obj!r} owns nothing that renders; bodies " \
-                              f"{sim_masks.body_names(model)}"
+    assert geoms + sites > 0, (
+      f"{name}: {obj!r} owns nothing that renders; bodies {sim_masks.body_names(model)}"
+    )

@@ -13,8 +13,9 @@ from controlvla_jax.text.embedder import TextEmbedder
 from controlvla_jax.weights.tensors import WeightsMismatchError
 
 FIXTURE = np.load(pathlib.Path(__file__).parent.parent / "fixtures" / "clip_reference.npz")
-CFG = clip_text.ClipTextConfig(vocab_size=64, width=16, depth=2, num_heads=2, context_length=8,
-                               embed_dim=8, eot_token_id=63)
+CFG = clip_text.ClipTextConfig(
+  vocab_size=64, width=16, depth=2, num_heads=2, context_length=8, embed_dim=8, eot_token_id=63
+)
 
 
 def save_file(tensors: dict, path: str) -> None:
@@ -23,25 +24,35 @@ def save_file(tensors: dict, path: str) -> None:
 
 
 def hf_tensors() -> dict:
-  return {k[len("text/"):]: FIXTURE[k] for k in FIXTURE.files if k.startswith("text/")}
+  return {k[len("text/") :]: FIXTURE[k] for k in FIXTURE.files if k.startswith("text/")}
 
 
 def openai_tensors() -> dict:
   hf = hf_tensors()
-  out = {"token_embedding.weight": hf["text_model.embeddings.token_embedding.weight"],
-         "positional_embedding": hf["text_model.embeddings.position_embedding.weight"],
-         "text_projection": hf["text_projection.weight"].T, "logit_scale": np.ones((), np.float32),
-         "ln_final.weight": hf["text_model.final_layer_norm.weight"],
-         "ln_final.bias": hf["text_model.final_layer_norm.bias"],
-         "visual.class_embedding": np.ones(16, np.float32)}  # the image tower is not the text tower's
+  out = {
+    "token_embedding.weight": hf["text_model.embeddings.token_embedding.weight"],
+    "positional_embedding": hf["text_model.embeddings.position_embedding.weight"],
+    "text_projection": hf["text_projection.weight"].T,
+    "logit_scale": np.ones((), np.float32),
+    "ln_final.weight": hf["text_model.final_layer_norm.weight"],
+    "ln_final.bias": hf["text_model.final_layer_norm.bias"],
+    "visual.class_embedding": np.ones(16, np.float32),
+  }  # the image tower is not the text tower's
   for i in range(2):
     src, dst = f"text_model.encoder.layers.{i}.", f"transformer.resblocks.{i}."
-    for ours, theirs in (("ln_1", "layer_norm1"), ("ln_2", "layer_norm2"), ("attn.out_proj", "self_attn.out_proj"),
-                         ("mlp.c_fc", "mlp.fc1"), ("mlp.c_proj", "mlp.fc2")):
+    for ours, theirs in (
+      ("ln_1", "layer_norm1"),
+      ("ln_2", "layer_norm2"),
+      ("attn.out_proj", "self_attn.out_proj"),
+      ("mlp.c_fc", "mlp.fc1"),
+      ("mlp.c_proj", "mlp.fc2"),
+    ):
       for p in ("weight", "bias"):
         out[f"{dst}{ours}.{p}"] = hf[f"{src}{theirs}.{p}"]
     for p in ("weight", "bias"):
-      out[f"{dst}attn.in_proj_{p}"] = np.concatenate([hf[f"{src}self_attn.{n}_proj.{p}"] for n in "qkv"])
+      out[f"{dst}attn.in_proj_{p}"] = np.concatenate(
+        [hf[f"{src}self_attn.{n}_proj.{p}"] for n in "qkv"]
+      )
   return out
 
 
@@ -57,7 +68,13 @@ def test_config_is_inferred_from_either_layout():
   for make, layout in ((hf_tensors, "hf"), (openai_tensors, "openai")):
     got_layout, cfg = clip_text.infer_config(make(), eot_token_id=63)
     assert got_layout == layout
-    assert (cfg.vocab_size, cfg.width, cfg.depth, cfg.context_length, cfg.embed_dim) == (64, 16, 2, 8, 8)
+    assert (cfg.vocab_size, cfg.width, cfg.depth, cfg.context_length, cfg.embed_dim) == (
+      64,
+      16,
+      2,
+      8,
+      8,
+    )
 
 
 def test_missing_and_misshaped_text_tensors_are_named(tmp_path):
@@ -76,7 +93,9 @@ def _clip_like_tokenizer() -> tokenizers.Tokenizer:
   tok = tokenizers.Tokenizer(models.WordLevel(vocab, unk_token="w0"))
   tok.pre_tokenizer = pre_tokenizers.Whitespace()
   tok.post_processor = processors.TemplateProcessing(
-      single="<|startoftext|> $A <|endoftext|>", special_tokens=[("<|startoftext|>", 62), ("<|endoftext|>", 63)])
+    single="<|startoftext|> $A <|endoftext|>",
+    special_tokens=[("<|startoftext|>", 62), ("<|endoftext|>", 63)],
+  )
   return tok
 
 
@@ -85,11 +104,15 @@ def test_embedder_runs_the_clip_tower_from_a_folder(tmp_path):
   folder.mkdir()
   save_file(openai_tensors(), str(folder / "ViT-tiny.safetensors"))
   _clip_like_tokenizer().save(str(folder / "tokenizer.json"))
-  (folder / "config.json").write_text('{"text_config": {"num_attention_heads": 2}}')  # as HF's CLIPModel
+  (folder / "config.json").write_text(
+    '{"text_config": {"num_attention_heads": 2}}'
+  )  # as HF's CLIPModel
   embedder = TextEmbedder("clip", cache_dir=tmp_path / "cache", weights=folder)
   # Fixture row 0 is [SOT, 5, 17, 33, EOT, 0, 0, 0]; a long text is truncated to 8 tokens, EOT kept.
   got = embedder(["w5 w17 w33", " ".join(f"w{i}" for i in range(20))])
   assert embedder.dim == 8 and got.shape == (2, 8)
   np.testing.assert_allclose(got[0], FIXTURE["text_embeds"][0], atol=2e-5)
   ids = [62] + list(range(6)) + [63]
-  np.testing.assert_allclose(got[1], np.asarray(embedder._load().module(np.array([ids]))[0]), atol=1e-6)
+  np.testing.assert_allclose(
+    got[1], np.asarray(embedder._load().module(np.array([ids]))[0]), atol=1e-6
+  )

@@ -49,7 +49,9 @@ def test_empty_input_and_bad_kinds(tmp_path):
 
 def test_import_is_light():
   # Serving cached embeddings needs neither JAX nor TensorFlow: importing the embedder loads neither.
-  code = ("import sys, controlvla_jax.text.embedder; "
-          "print(sorted(m for m in ('jax', 'flax', 'tensorflow', 'torch') if m in sys.modules))")
+  code = (
+    "import sys, controlvla_jax.text.embedder; "
+    "print(sorted(m for m in ('jax', 'flax', 'tensorflow', 'torch') if m in sys.modules))"
+  )
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
   assert out.stdout.strip() == "[]"

@@ -14,9 +14,11 @@ from controlvla_jax.training import sharding, state as state_lib, step as step_l
 
 def _setup(model, batch_size=64, accum=1, mode="full"):
   cfg = config_lib.ExperimentConfig(
-      model=model, finetune=config_lib.FinetuneConfig(mode=mode),
-      data=config_lib.DataConfig(batch_size=batch_size),
-      train=config_lib.TrainConfig(steps=10, grad_accum=accum))
+    model=model,
+    finetune=config_lib.FinetuneConfig(mode=mode),
+    data=config_lib.DataConfig(batch_size=batch_size),
+    train=config_lib.TrainConfig(steps=10, grad_accum=accum),
+  )
   setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
   return cfg, setup, state_lib.init_state(setup, state_lib.init_params(cfg, setup))
 
@@ -67,8 +69,11 @@ def test_grad_accum_train_step_matches(batch64):
 
 def test_grad_accum_must_divide_the_batch():
   with pytest.raises(config_lib.UserError, match="grad_accum"):
-    config_lib.validate(config_lib.ExperimentConfig(
-        data=config_lib.DataConfig(batch_size=6), train=config_lib.TrainConfig(grad_accum=4)))
+    config_lib.validate(
+      config_lib.ExperimentConfig(
+        data=config_lib.DataConfig(batch_size=6), train=config_lib.TrainConfig(grad_accum=4)
+      )
+    )
 
 
 @pytest.mark.parametrize("policy", ["full", "dots"])

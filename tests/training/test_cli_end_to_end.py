@@ -22,11 +22,15 @@ def _episodes(n, num_objects, seed, instruction):
   for i in range(n):
     T = 12 + i
     t = np.arange(T, dtype=np.float64)[:, None]
-    pose = np.concatenate([0.3 + 0.01 * t, 0.02 * t, 0.2 - 0.01 * t, np.pi + 0 * t,
-                           0.05 * np.sin(t), 0.1 * t], 1)
+    pose = np.concatenate(
+      [0.3 + 0.01 * t, 0.02 * t, 0.2 - 0.01 * t, np.pi + 0 * t, 0.05 * np.sin(t), 0.1 * t], 1
+    )
     frames = r.integers(0, 255, (T, S, S, 3), dtype=np.uint8)
-    obs = {"wrist_image_left": frames, "cartesian_position": pose,
-           "gripper_position": (t > T / 2).astype(np.float64)}
+    obs = {
+      "wrist_image_left": frames,
+      "cartesian_position": pose,
+      "gripper_position": (t > T / 2).astype(np.float64),
+    }
     if num_objects:
       masks = np.zeros((T, num_objects, S, S), np.uint8)
       masks[:, 0, 4:12, 6:14] = 1
@@ -34,25 +38,48 @@ def _episodes(n, num_objects, seed, instruction):
       obs["object_masks"] = masks
     target = np.concatenate([pose[1:], pose[-1:]])  # the pose commanded at each step
     grip = (t > T / 2).astype(np.float64)
-    yield {"steps": {"observation": obs, "action": np.concatenate([target, grip], 1),
-                     "action_dict": {"cartesian_position": target, "gripper_position": grip},
-                     "language_instruction": instruction},
-           "episode_metadata": {"file_path": f"sim/success/ep{i}/trajectory.h5"}}
+    yield {
+      "steps": {
+        "observation": obs,
+        "action": np.concatenate([target, grip], 1),
+        "action_dict": {"cartesian_position": target, "gripper_position": grip},
+        "language_instruction": instruction,
+      },
+      "episode_metadata": {"file_path": f"sim/success/ep{i}/trajectory.h5"},
+    }
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
   d = tmp_path_factory.mktemp("data")
   writer.write_dataset(_episodes(4, 0, 0, "press the button"), str(d), "pre", image_shape=(S, S, 3))
-  writer.write_dataset(_episodes(3, 2, 1, "pick up the puck"), str(d), "few",
-                       image_shape=(S, S, 3), num_objects=2, mask_shape=(S, S))
+  writer.write_dataset(
+    _episodes(3, 2, 1, "pick up the puck"),
+    str(d),
+    "few",
+    image_shape=(S, S, 3),
+    num_objects=2,
+    mask_shape=(S, S),
+  )
   return d
 
 
 def _common(workdir, data_dir, name, cache):
-  return ["--workdir", str(workdir), "--data-dir", str(data_dir), "--dataset", name, "--set",
-          "train.steps=4", "train.log_every=2", "train.checkpoint_every=4", "data.batch_size=4",
-          "data.shuffle_buffer=64", f"data.text_cache_dir={cache}"]
+  return [
+    "--workdir",
+    str(workdir),
+    "--data-dir",
+    str(data_dir),
+    "--dataset",
+    name,
+    "--set",
+    "train.steps=4",
+    "train.log_every=2",
+    "train.checkpoint_every=4",
+    "data.batch_size=4",
+    "data.shuffle_buffer=64",
+    f"data.text_cache_dir={cache}",
+  ]
 
 
 # Non-default model keys of the pre-training: the fine-tune must take them from --pretrained.
@@ -61,16 +88,51 @@ PRE_MODEL = ["model.denoiser.depth=1", "model.vision.depth=1", "model.denoiser.n
 
 def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path, capsys):
   pre, fine, cache = tmp_path / "pre", tmp_path / "fine", tmp_path / "text_cache"
-  assert cli.main(["pretrain", "--config", "tiny", "--no-progress",
-                   *_common(pre, data_dir, "pre", cache), *PRE_MODEL]) == 0
+  assert (
+    cli.main(
+      [
+        "pretrain",
+        "--config",
+        "tiny",
+        "--no-progress",
+        *_common(pre, data_dir, "pre", cache),
+        *PRE_MODEL,
+      ]
+    )
+    == 0
+  )
   assert "step 4/4  loss" in capsys.readouterr().out  # --no-progress prints the loss lines
   # A model override that changes the pre-trained tensors is refused by its key, before any work.
-  assert cli.main(["finetune", "--config", "tiny_finetune", "--pretrained", str(pre),
-                   *_common(fine, data_dir, "few", cache), "model.denoiser.depth=2"]) == 2
+  assert (
+    cli.main(
+      [
+        "finetune",
+        "--config",
+        "tiny_finetune",
+        "--pretrained",
+        str(pre),
+        *_common(fine, data_dir, "few", cache),
+        "model.denoiser.depth=2",
+      ]
+    )
+    == 2
+  )
   assert "model.denoiser.depth is 1 there, 2 here" in capsys.readouterr().err
   assert not fine.exists()
-  assert cli.main(["finetune", "--config", "tiny_finetune", "--pretrained", str(pre),
-                   "--no-progress", *_common(fine, data_dir, "few", cache)]) == 0
+  assert (
+    cli.main(
+      [
+        "finetune",
+        "--config",
+        "tiny_finetune",
+        "--pretrained",
+        str(pre),
+        "--no-progress",
+        *_common(fine, data_dir, "few", cache),
+      ]
+    )
+    == 0
+  )
 
   for run in (pre, fine):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
@@ -90,5 +152,7 @@ def test_pretrain_then_finetune_from_the_cli(data_dir, tmp_path, capsys):
   assert set(pre_params) < set(fine_params)
   for path, value in pre_params.items():
     assert np.asarray(value[...]).tobytes() == np.asarray(fine_params[path][...]).tobytes(), path
-  assert any("value_z" in path_str(p) and np.abs(np.asarray(v[...])).max() > 0
-             for p, v in fine_params.items())
+  assert any(
+    "value_z" in path_str(p) and np.abs(np.asarray(v[...])).max() > 0
+    for p, v in fine_params.items()
+  )

@@ -17,8 +17,14 @@ from controlvla_jax import cli, config as config_lib
 from controlvla_jax.serving.policy import identity_norm_stats
 from controlvla_jax.training import metrics as metrics_lib, trainer
 
-SETS = ["train.steps=4", "train.log_every=1", "train.checkpoint_every=2", "train.keep_checkpoints=3",
-        "data.batch_size=2", "optim.warmup_steps=1"]
+SETS = [
+  "train.steps=4",
+  "train.log_every=1",
+  "train.checkpoint_every=2",
+  "train.keep_checkpoints=3",
+  "data.batch_size=2",
+  "optim.warmup_steps=1",
+]
 
 
 def tiny_cfg(workdir, *sets):
@@ -28,6 +34,7 @@ def tiny_cfg(workdir, *sets):
 def batches_of(cfg, kill_at: int | None = None):
   """Fake batches that depend only on the step (a resumed run sees what an uninterrupted one
   does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch."""
+
   def batches(start):
     step = start
     while True:
@@ -35,12 +42,20 @@ def batches_of(cfg, kill_at: int | None = None):
         os.kill(os.getpid(), signal.SIGKILL)
       yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
       step += 1
+
   return batches
 
 
 def run(cfg, kill_at: int | None = None):
-  return jax.device_get(trainer.train(cfg, "pretrain", batches=batches_of(cfg, kill_at),
-                                      stats=identity_norm_stats(cfg.model), progress=False))
+  return jax.device_get(
+    trainer.train(
+      cfg,
+      "pretrain",
+      batches=batches_of(cfg, kill_at),
+      stats=identity_norm_stats(cfg.model),
+      progress=False,
+    )
+  )
 
 
 def steps(workdir: pathlib.Path) -> list[int]:
@@ -58,8 +73,10 @@ def same(a, b) -> bool:
 
 def tree(root: pathlib.Path) -> dict[str, bytes | None]:
   """Every path under `root` with its bytes (None for folders)."""
-  return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
-          for p in sorted(root.rglob("*"))}
+  return {
+    str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
+    for p in sorted(root.rglob("*"))
+  }
 
 
 @pytest.fixture(scope="module")
@@ -74,10 +91,14 @@ def clone(straight, dst: pathlib.Path):
   return tiny_cfg(dst)
 
 
-def test_a_damaged_newest_checkpoint_is_set_aside_and_every_rerun_finishes(straight, tmp_path, capsys):
+def test_a_damaged_newest_checkpoint_is_set_aside_and_every_rerun_finishes(
+  straight, tmp_path, capsys
+):
   cfg, workdir = clone(straight, tmp_path / "run"), tmp_path / "run"
-  victim = max((p for p in (workdir / "checkpoints" / "4" / "state").rglob("*") if p.is_file()),
-               key=lambda p: p.stat().st_size)
+  victim = max(
+    (p for p in (workdir / "checkpoints" / "4" / "state").rglob("*") if p.is_file()),
+    key=lambda p: p.stat().st_size,
+  )
   cut = victim.read_bytes()[: victim.stat().st_size // 2]
   victim.write_bytes(cut)
   capsys.readouterr()
@@ -123,10 +144,14 @@ test_faults.run(test_faults.tiny_cfg({workdir!r}, "train.steps=6"), kill_at=4)
 def test_a_run_killed_during_a_save_resumes_and_finishes(tmp_path):
   workdir = tmp_path / "run"
   code = KILLED_WORKER.format(here=str(pathlib.Path(__file__).parent), workdir=str(workdir))
-  env = {**os.environ, "JAX_PLATFORMS": "cpu",
-         "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir)}
-  p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                     timeout=600)
+  env = {
+    **os.environ,
+    "JAX_PLATFORMS": "cpu",
+    "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+  }
+  p = subprocess.run(
+    [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+  )
   assert p.returncode == -9, p.stderr[-3000:]
   assert 2 in steps(workdir)  # step 4 is there or not, whichever the kill left
   for _ in range(2):
@@ -141,8 +166,20 @@ def test_a_resume_with_another_model_is_refused_and_touches_nothing(straight, tm
   (data / "pre" / "1.0.1").mkdir(parents=True)  # present: the refusal must not depend on data
   (data / "pre" / "1.0.1" / "dataset_info.json").write_text("{}")
   before = tree(workdir)
-  argv = ["pretrain", "--config", "tiny", "--workdir", str(workdir), "--data-dir", str(data),
-          "--dataset", "pre", "--set", "model.denoiser.depth=3", "train.steps=8"]
+  argv = [
+    "pretrain",
+    "--config",
+    "tiny",
+    "--workdir",
+    str(workdir),
+    "--data-dir",
+    str(data),
+    "--dataset",
+    "pre",
+    "--set",
+    "model.denoiser.depth=3",
+    "train.steps=8",
+  ]
   assert cli.main(argv) == 2
   err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
   assert len(err) == 1 and "model.denoiser.depth is 2 there, 3 here" in err[0], err
@@ -162,15 +199,30 @@ def test_a_metrics_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
 def test_a_resume_whose_state_no_longer_fits_names_the_changed_keys(tmp_path):
   """finetune.mode decides which tensors have optimizer state: a resume that changes it cannot
   restore the run's checkpoints, and says which of its changes is why (nothing is written)."""
-  sets = ["train.steps=2", "train.checkpoint_every=2", "data.batch_size=2",
-          f"train.workdir={tmp_path}", "finetune.use_pretrained=False"]
+  sets = [
+    "train.steps=2",
+    "train.checkpoint_every=2",
+    "data.batch_size=2",
+    f"train.workdir={tmp_path}",
+    "finetune.use_pretrained=False",
+  ]
   branch = config_lib.get("tiny_finetune", [*sets, "finetune.mode=branch"])
-  trainer.train(branch, "finetune", batches=batches_of(branch),
-                stats=identity_norm_stats(branch.model), progress=False)
+  trainer.train(
+    branch,
+    "finetune",
+    batches=batches_of(branch),
+    stats=identity_norm_stats(branch.model),
+    progress=False,
+  )
   before = tree(tmp_path)
   full = config_lib.override(branch, ["finetune.mode=full"])
   with pytest.raises(config_lib.UserError) as e:
-    trainer.train(full, "finetune", batches=batches_of(full), stats=identity_norm_stats(full.model),
-                  progress=False)
+    trainer.train(
+      full,
+      "finetune",
+      batches=batches_of(full),
+      stats=identity_norm_stats(full.model),
+      progress=False,
+    )
   assert "does not match" in e.value.message and "finetune.mode: 'branch' -> 'full'" in e.value.hint
   assert tree(tmp_path) == before

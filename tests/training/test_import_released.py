@@ -36,18 +36,25 @@ def test_the_imported_run_acts_as_the_released_policy(run_dir):
     fx = {k: z[k] for k in z.files if k.startswith("policy/")}
   cfg, model, stats, step = checkpoints.load_policy(run_dir)
   exp, phase = checkpoints.read_run_config(run_dir)
-  assert step == 801 and phase == "finetune" and exp.task == "the task"  # the cfg's language_condition
+  assert (
+    step == 801 and phase == "finetune" and exp.task == "the task"
+  )  # the cfg's language_condition
   assert cfg.denoiser.num_heads == 4 and cfg.proprio_keys == (3, 6, 6, 1)  # heads from the cfg
-  keys = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_eef_rot_axis_angle_wrt_start",
-          "robot0_gripper_width")
+  keys = (
+    "robot0_eef_pos",
+    "robot0_eef_rot_axis_angle",
+    "robot0_eef_rot_axis_angle_wrt_start",
+    "robot0_gripper_width",
+  )
   raw = np.concatenate([fx[f"policy/in/{k}"] for k in keys], -1)
   masks = fx["policy/in/masks"].astype(np.uint8)
   b = masks.shape[0]
   obs = types.Observation(
-      image=jnp.asarray(fx["policy/in/pixels"]),
-      proprio=jnp.asarray(stats.normalize_proprio(raw)),  # the server's own normalization code
-      text_embedding=jnp.asarray(np.broadcast_to(fx["policy/in/text_feature"], (b, cfg.text_dim))),
-      object_masks=jnp.asarray(np.stack([masks, masks], 1)))
+    image=jnp.asarray(fx["policy/in/pixels"]),
+    proprio=jnp.asarray(stats.normalize_proprio(raw)),  # the server's own normalization code
+    text_embedding=jnp.asarray(np.broadcast_to(fx["policy/in/text_feature"], (b, cfg.text_dim))),
+    object_masks=jnp.asarray(np.stack([masks, masks], 1)),
+  )
   memory, control = model.encode_observation(obs)
   x0 = policy_lib.sample_chunk(model.denoiser, memory, control, jnp.asarray(fx["policy/in/noise"]))
   action = stats.unnormalize_actions(np.asarray(x0))
@@ -63,14 +70,21 @@ def _resave(tmp_path, edit):
   return path
 
 
-@pytest.mark.parametrize("edit, names", [
+@pytest.mark.parametrize(
+  "edit, names",
+  [
     (lambda s: s.pop("model.head.bias"), r"missing \['model.head.bias'\]"),
-    (lambda s: s.update({"model.decoder.layers.0.extra.weight": torch.zeros(3)}),
-     r"unexpected \['model.decoder.layers.0.extra.weight'\]"),
-])
+    (
+      lambda s: s.update({"model.decoder.layers.0.extra.weight": torch.zeros(3)}),
+      r"unexpected \['model.decoder.layers.0.extra.weight'\]",
+    ),
+  ],
+)
 def test_a_missing_or_extra_tensor_is_refused_by_name(tmp_path, capsys, edit, names):
   path = _resave(tmp_path, edit)
-  assert main(["import-released", str(path), "--out", str(tmp_path / "run"), "--vision-heads", "2"]) == 2
+  assert (
+    main(["import-released", str(path), "--out", str(tmp_path / "run"), "--vision-heads", "2"]) == 2
+  )
   assert re.search(names, capsys.readouterr().err)
   assert not (tmp_path / "run").exists()
   with pytest.raises(UserError, match=names):

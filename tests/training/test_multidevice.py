@@ -23,17 +23,32 @@ def _env():
 
 
 def _launch(workdir, devices, fsdp, processes=1, process_id=0, port=0):
-  cmd = [sys.executable, str(WORKER), "--workdir", str(workdir), "--devices", str(devices),
-         "--fsdp", str(fsdp), "--processes", str(processes), "--process-id", str(process_id),
-         "--port", str(port)]
-  return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+  cmd = [
+    sys.executable,
+    str(WORKER),
+    "--workdir",
+    str(workdir),
+    "--devices",
+    str(devices),
+    "--fsdp",
+    str(fsdp),
+    "--processes",
+    str(processes),
+    "--process-id",
+    str(process_id),
+    "--port",
+    str(port),
+  ]
+  return subprocess.Popen(
+    cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
+  )
 
 
 def _result(proc, timeout=600):
   out, err = proc.communicate(timeout=timeout)
   assert proc.returncode == 0, err[-4000:]
   line = next(x for x in out.splitlines() if x.startswith("RESULT "))
-  return json.loads(line[len("RESULT "):])
+  return json.loads(line[len("RESULT ") :])
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +68,9 @@ def test_two_processes_four_devices_each(single, tmp_path):
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
-  procs = [_launch(tmp_path, devices=4, fsdp=2, processes=2, process_id=i, port=port) for i in range(2)]
+  procs = [
+    _launch(tmp_path, devices=4, fsdp=2, processes=2, process_id=i, port=port) for i in range(2)
+  ]
   results = [_result(p) for p in procs]
   assert all(r["devices"] == 8 and r["processes"] == 2 for r in results)
   np.testing.assert_allclose(results[0]["losses"], single["losses"], rtol=2e-5)

@@ -13,7 +13,9 @@ from controlvla_jax.training import optimizer
 
 def test_each_group_steps_with_the_schedule_it_returns():
   cfg = OptimizerConfig(lr=1e-3, vision_lr=2e-5, warmup_steps=4, weight_decay=0.0)
-  params = nnx.State({"vision": {"w": nnx.Param(jnp.zeros(3))}, "head": {"w": nnx.Param(jnp.zeros(3))}})
+  params = nnx.State(
+    {"vision": {"w": nnx.Param(jnp.zeros(3))}, "head": {"w": nnx.Param(jnp.zeros(3))}}
+  )
   opt = optimizer.make(cfg, 100, params)
   grads = jax.tree.map(lambda p: jnp.array([1.0, -2.0, 0.5]), params)
   state = opt.tx.init(params)
@@ -22,6 +24,8 @@ def test_each_group_steps_with_the_schedule_it_returns():
     # AdamW's update of a constant gradient is -lr(step) * sign(g) (the groups differ 50x)
     for group, key in (("default", "head"), ("vision", "vision")):
       want = -opt.schedules[group](step) * np.sign([1.0, -2.0, 0.5])
-      np.testing.assert_allclose(updates[key]["w"][...], want, rtol=1e-4, atol=1e-12)  # f32 bias correction
+      np.testing.assert_allclose(
+        updates[key]["w"][...], want, rtol=1e-4, atol=1e-12
+      )  # f32 bias correction
   assert opt.schedules["default"](2) == optimizer.schedule(cfg.lr, cfg, 100)(2) > 0
   assert isinstance(opt.tx, optax.GradientTransformation)

@@ -16,7 +16,8 @@ def test_a_renamed_model_resumes_and_another_architecture_does_not(tmp_path):
   rundir.write_metadata(tmp_path, cfg, "pretrain", identity_norm_stats(cfg.model))
   renamed = dataclasses.replace(cfg, model=cfg.model.replace(name="sim"))
   assert rundir.check_resume(tmp_path, renamed, "pretrain") == ["model.name: 'tiny' -> 'sim'"]
-  deeper = dataclasses.replace(cfg, model=cfg.model.replace(
-      denoiser=dataclasses.replace(cfg.model.denoiser, depth=3)))
+  deeper = dataclasses.replace(
+    cfg, model=cfg.model.replace(denoiser=dataclasses.replace(cfg.model.denoiser, depth=3))
+  )
   with pytest.raises(UserError, match="model.denoiser.depth"):
     rundir.check_resume(tmp_path, deeper, "pretrain")

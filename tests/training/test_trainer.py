@@ -22,20 +22,38 @@ DEPTH = 2  # tiny denoiser layers
 
 
 def tiny_cfg(workdir, **train):
-  overrides = [f"train.workdir={workdir}", "train.steps=4", "train.log_every=1",
-               "train.checkpoint_every=2", "data.batch_size=2", "optim.warmup_steps=1"]
+  overrides = [
+    f"train.workdir={workdir}",
+    "train.steps=4",
+    "train.log_every=1",
+    "train.checkpoint_every=2",
+    "data.batch_size=2",
+    "optim.warmup_steps=1",
+  ]
   overrides += [f"train.{k}={v}" for k, v in train.items()]
   return config_lib.get("tiny_finetune", overrides)
 
 
 def expected_object_branch_paths():
-  cnn = [f"object_encoder/shape_cnns/{k}/{m}/{p}" for k in range(2)
-         for m, ps in (("conv1", ("kernel", "bias")), ("norm1", ("scale", "bias")),
-                       ("conv2", ("kernel", "bias")), ("norm2", ("scale", "bias")),
-                       ("fc", ("kernel", "bias"))) for p in ps]
+  cnn = [
+    f"object_encoder/shape_cnns/{k}/{m}/{p}"
+    for k in range(2)
+    for m, ps in (
+      ("conv1", ("kernel", "bias")),
+      ("norm1", ("scale", "bias")),
+      ("conv2", ("kernel", "bias")),
+      ("norm2", ("scale", "bias")),
+      ("fc", ("kernel", "bias")),
+    )
+    for p in ps
+  ]
   enc = cnn + ["object_encoder/object_embed", "object_encoder/empty_embed"]
-  ctrl = [f"denoiser/layers/{i}/cross_attn/{m}/{p}" for i in range(DEPTH)
-          for m in ("key_z", "value_z") for p in ("kernel", "bias")]
+  ctrl = [
+    f"denoiser/layers/{i}/cross_attn/{m}/{p}"
+    for i in range(DEPTH)
+    for m in ("key_z", "value_z")
+    for p in ("kernel", "bias")
+  ]
   return set(enc + ctrl + ["denoiser/control_pos"])
 
 
@@ -53,7 +71,10 @@ def test_exact_trainable_paths_of_each_finetune_mode(tmp_path):
   # Extra layers named by pattern join the trainables, nothing else does.
   cfg2 = config_lib.override(cfg, ["finetune.train_patterns=['^denoiser/head/']"])
   _, tr2, _ = trainable.split(model, trainable.predicate(cfg2, "finetune"))
-  assert _paths(tr2) == expected_object_branch_paths() | {"denoiser/head/kernel", "denoiser/head/bias"}
+  assert _paths(tr2) == expected_object_branch_paths() | {
+    "denoiser/head/kernel",
+    "denoiser/head/bias",
+  }
   # branch_denoiser: all but the ViT.
   cfg3 = config_lib.override(cfg, ["finetune.mode=branch_denoiser"])
   _, tr3, fr3 = trainable.split(model, trainable.predicate(cfg3, "finetune"))
@@ -84,8 +105,9 @@ def four_steps(tmp_path_factory, fake_batches):
   setup = state_lib.build(cfg, "finetune", trainer.sharding.make_mesh(1))
   init = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
   init = jax.device_get(init)
-  final = trainer.train(cfg, "finetune", batches=fake_batches(cfg),
-                        stats=identity_norm_stats(cfg.model), progress=False)
+  final = trainer.train(
+    cfg, "finetune", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
+  )
   return cfg, init, jax.device_get(final)
 
 
@@ -128,10 +150,14 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
       yield b
 
   with pytest.raises(Interrupt):
-    trainer.train(cfg, "finetune", batches=interrupted, stats=identity_norm_stats(cfg.model),
-                  progress=False)
-  resumed = jax.device_get(trainer.train(cfg, "finetune", batches=batches,
-                                         stats=identity_norm_stats(cfg.model), progress=False))
+    trainer.train(
+      cfg, "finetune", batches=interrupted, stats=identity_norm_stats(cfg.model), progress=False
+    )
+  resumed = jax.device_get(
+    trainer.train(
+      cfg, "finetune", batches=batches, stats=identity_norm_stats(cfg.model), progress=False
+    )
+  )
   assert int(resumed.step) == 4
   for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
     assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
@@ -140,8 +166,9 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
   assert (tmp_path / "loss.png").exists()
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(four_steps, tmp_path,
-                                                                 fake_batches):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
+  four_steps, tmp_path, fake_batches
+):
   cfg4, _, _ = four_steps
   cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
   good = fake_batches(cfg)
@@ -149,12 +176,16 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(four_steps, tm
   def poisoned(start):
     for i, b in enumerate(good(start)):
       if start + i == 2:  # the third step sees a NaN action
-        b = b.replace(actions=np.where(np.arange(b.actions.size).reshape(b.actions.shape) == 0,
-                                       np.nan, b.actions).astype(np.float32))
+        b = b.replace(
+          actions=np.where(
+            np.arange(b.actions.size).reshape(b.actions.shape) == 0, np.nan, b.actions
+          ).astype(np.float32)
+        )
       yield b
 
   with pytest.raises(metrics_lib.NonFiniteLossError, match="step 3"):
-    trainer.train(cfg, "finetune", batches=poisoned, stats=identity_norm_stats(cfg.model),
-                  progress=False)
+    trainer.train(
+      cfg, "finetune", batches=poisoned, stats=identity_norm_stats(cfg.model), progress=False
+    )
   steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
   assert steps == [2]

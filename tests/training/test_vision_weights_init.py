@@ -17,24 +17,36 @@ VISION = VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=
 
 def test_init_params_take_the_converted_vision_weights(tmp_path):
   ref = np.load(FIXTURE)
-  hf = {k[len("vision/"):]: np.ascontiguousarray(ref[k]) for k in ref.files if k.startswith("vision/")}
+  hf = {
+    k[len("vision/") :]: np.ascontiguousarray(ref[k]) for k in ref.files if k.startswith("vision/")
+  }
   save_file(hf, str(tmp_path / "clip.safetensors"))
-  out, _ = clip_vision.convert_vision_file(tmp_path / "clip.safetensors", tmp_path / "converted", VISION, "hf")
+  out, _ = clip_vision.convert_vision_file(
+    tmp_path / "clip.safetensors", tmp_path / "converted", VISION, "hf"
+  )
   cfg = config_lib.get("tiny", [f"train.workdir={tmp_path / 'run'}"])
-  cfg = config_lib.override(cfg, [f"model.vision.{k}={v}" for k, v in
-                                  dict(image_size=16, patch_size=8, width=16, depth=2, num_heads=2,
-                                       weights=str(out)).items()])
+  cfg = config_lib.override(
+    cfg,
+    [
+      f"model.vision.{k}={v}"
+      for k, v in dict(
+        image_size=16, patch_size=8, width=16, depth=2, num_heads=2, weights=str(out)
+      ).items()
+    ],
+  )
   setup = state_lib.build(cfg, "pretrain", sharding.make_mesh(1))
   fresh = state_lib.init_params(cfg, setup)
   params = trainer.with_vision_weights(cfg, fresh)
   values = lambda state: {k: v[...] for k, v in flat_state(state).items()}
   loaded, got = values(clip_vision.load_vision_weights(out, cfg.model.vision)), values(params)
-  assert {k[len("vision/"):] for k in got if k.startswith("vision/")} == set(loaded)
+  assert {k[len("vision/") :] for k in got if k.startswith("vision/")} == set(loaded)
   for k, v in loaded.items():
     np.testing.assert_array_equal(np.asarray(got["vision/" + k]), np.asarray(v))
   # Everything outside the vision encoder keeps its init.
   fresh_flat = values(fresh)
-  np.testing.assert_array_equal(np.asarray(got["denoiser/head/kernel"]),
-                                np.asarray(fresh_flat["denoiser/head/kernel"]))
-  assert not np.array_equal(np.asarray(fresh_flat["vision/pos_embedding"]),
-                            np.asarray(got["vision/pos_embedding"]))
+  np.testing.assert_array_equal(
+    np.asarray(got["denoiser/head/kernel"]), np.asarray(fresh_flat["denoiser/head/kernel"])
+  )
+  assert not np.array_equal(
+    np.asarray(fresh_flat["vision/pos_embedding"]), np.asarray(got["vision/pos_embedding"])
+  )

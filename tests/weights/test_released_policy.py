@@ -27,6 +27,7 @@ def state():
   """The released policy's state dict, from the checkpoint its workspace saved."""
   pytest.importorskip("torch")
   from controlvla_jax.commands import import_released
+
   return import_released.read_checkpoint(FIXTURE.parent / "released_checkpoint.ckpt").state
 
 
@@ -34,7 +35,12 @@ def test_config_from_the_shapes(state):
   cfg = released_policy.infer_config(state, num_heads=4, vision_heads=2)
   assert (cfg.obs_horizon, cfg.action_horizon, cfg.action_dim) == (2, 16, 10)
   assert cfg.proprio_keys == (3, 6, 6, 1) and cfg.proprio_dim == 16 and cfg.text_dim == 24
-  assert (cfg.vision.image_size, cfg.vision.patch_size, cfg.vision.width, cfg.vision.depth) == (32, 16, 32, 1)
+  assert (cfg.vision.image_size, cfg.vision.patch_size, cfg.vision.width, cfg.vision.depth) == (
+    32,
+    16,
+    32,
+    1,
+  )
   assert (cfg.denoiser.width, cfg.denoiser.depth) == (32, 2)
   assert cfg.object_branch and cfg.objects.num_objects == 2 and cfg.objects.norm == "none"
   assert cfg.memory_length == state["model.cond_pos_emb"].shape[1]
@@ -52,9 +58,11 @@ def test_predict_action_matches(fx, state):
   masks = fx["policy/in/masks"].astype(np.uint8)
   b = masks.shape[0]
   obs = types.Observation(
-      image=jnp.asarray(fx["policy/in/pixels"]), proprio=jnp.asarray(proprio, jnp.float32),
-      text_embedding=jnp.asarray(np.broadcast_to(fx["policy/in/text_feature"], (b, cfg.text_dim))),
-      object_masks=jnp.asarray(np.stack([np.zeros_like(masks), masks], 1)))  # T_o = 2 frames
+    image=jnp.asarray(fx["policy/in/pixels"]),
+    proprio=jnp.asarray(proprio, jnp.float32),
+    text_embedding=jnp.asarray(np.broadcast_to(fx["policy/in/text_feature"], (b, cfg.text_dim))),
+    object_masks=jnp.asarray(np.stack([np.zeros_like(masks), masks], 1)),
+  )  # T_o = 2 frames
   memory, control = model.encode_observation(obs)
   x0 = policy_lib.sample_chunk(model.denoiser, memory, control, jnp.asarray(fx["policy/in/noise"]))
   scale, offset = norm["action"]
@@ -69,5 +77,7 @@ def test_a_tensor_too_many_or_too_few_is_refused_by_name(state):
   broken = dict(state)
   del broken["model.head.bias"]
   broken["model.decoder.layers.0.extra.weight"] = np.zeros(3)
-  with pytest.raises(ValueError, match=r"missing \['model.head.bias'\].*model.decoder.layers.0.extra.weight"):
+  with pytest.raises(
+    ValueError, match=r"missing \['model.head.bias'\].*model.decoder.layers.0.extra.weight"
+  ):
     released_policy.policy_params(broken, cfg)

@@ -11,5 +11,13 @@ from controlvla_client.connection import AuthenticationError, PolicyClient, Serv
 from controlvla_client.realtime import AsyncChunkBroker
 from controlvla_client.wire import WireError, pack, unpack
 
-__all__ = ["ActionChunkBroker", "AsyncChunkBroker", "AuthenticationError", "PolicyClient",
-           "ServerError", "WireError", "pack", "unpack"]
+__all__ = [
+  "ActionChunkBroker",
+  "AsyncChunkBroker",
+  "AuthenticationError",
+  "PolicyClient",
+  "ServerError",
+  "WireError",
+  "pack",
+  "unpack",
+]

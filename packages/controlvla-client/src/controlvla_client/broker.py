@@ -43,18 +43,27 @@ class ActionChunkBroker:
       episode gets the same actions.
   """
 
-  def __init__(self, client: Any, offset: int = 3, count: int = 5,
-               ensemble_decay: float | None = None, seed: int | None = None):
+  def __init__(
+    self,
+    client: Any,
+    offset: int = 3,
+    count: int = 5,
+    ensemble_decay: float | None = None,
+    seed: int | None = None,
+  ):
     self._client = client
     self.obs_horizon = int(client.metadata["obs_horizon"])
     self.action_horizon = int(client.metadata["action_horizon"])
     # Frames (and actions) of the training data were `stride` control steps apart.
     self.stride = int(client.metadata.get("frame_stride", 1))
-    self._history = FrameHistory(self.obs_horizon, self.stride,
-                                 needs_start=client.metadata.get("proprio") == "relative")
+    self._history = FrameHistory(
+      self.obs_horizon, self.stride, needs_start=client.metadata.get("proprio") == "relative"
+    )
     if offset < 0 or count < 1 or offset + count > self.action_horizon:
-      raise ValueError(f"need 0 <= offset and 1 <= count with offset + count <= "
-                       f"{self.action_horizon}; got offset={offset}, count={count}")
+      raise ValueError(
+        f"need 0 <= offset and 1 <= count with offset + count <= "
+        f"{self.action_horizon}; got offset={offset}, count={count}"
+      )
     if ensemble_decay is not None and ensemble_decay < 0:
       raise ValueError(f"ensemble_decay must be >= 0, got {ensemble_decay}")
     self.offset, self.count, self.ensemble_decay, self.seed = offset, count, ensemble_decay, seed
@@ -92,8 +101,9 @@ class ActionChunkBroker:
     action = self._action_at(self.step)
     self.step += 1
     # Keep only the chunks that still cover a future step.
-    self._chunks = [(s, a) for s, a in self._chunks
-                    if self.offset + (self.step - s) / self.stride <= len(a) - 1]
+    self._chunks = [
+      (s, a) for s, a in self._chunks if self.offset + (self.step - s) / self.stride <= len(a) - 1
+    ]
     return action
 
   def _action_at(self, t: int) -> np.ndarray:
@@ -107,9 +117,15 @@ class ActionChunkBroker:
   def _lookup(self, actions: np.ndarray, dt: int) -> np.ndarray:
     return chunk_at(actions, self.offset + dt / self.stride)
 
-  def run(self, get_frame: Callable[[], dict], apply_action: Callable[[np.ndarray], None],
-          num_steps: int, control_hz: float, clock: Callable[[], float] = time.monotonic,
-          sleep: Callable[[float], None] = time.sleep) -> int:
+  def run(
+    self,
+    get_frame: Callable[[], dict],
+    apply_action: Callable[[np.ndarray], None],
+    num_steps: int,
+    control_hz: float,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+  ) -> int:
     """Runs `num_steps` control steps at `control_hz` (`control_loop`); returns the overruns."""
     return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
 
@@ -119,13 +135,20 @@ def chunk_at(actions: np.ndarray, u: float) -> np.ndarray:
   actions (stride > 1) linearly interpolated, as targets that far apart are on a robot."""
   i = min(int(u), len(actions) - 1)
   j, frac = min(i + 1, len(actions) - 1), u - int(u)
-  return actions[i] if frac == 0 else ((1 - frac) * actions[i] + frac * actions[j]).astype(np.float32)
+  return (
+    actions[i] if frac == 0 else ((1 - frac) * actions[i] + frac * actions[j]).astype(np.float32)
+  )
 
 
-def control_loop(act: Callable[[dict], np.ndarray], get_frame: Callable[[], dict],
-                 apply_action: Callable[[np.ndarray], None], num_steps: int, control_hz: float,
-                 clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> int:
+def control_loop(
+  act: Callable[[dict], np.ndarray],
+  get_frame: Callable[[], dict],
+  apply_action: Callable[[np.ndarray], None],
+  num_steps: int,
+  control_hz: float,
+  clock: Callable[[], float] = time.monotonic,
+  sleep: Callable[[float], None] = time.sleep,
+) -> int:
   """Runs `num_steps` control steps at `control_hz`; returns how many overran their period.
 
   A step that overruns (a query slower than the period, say) starts the next one at once and

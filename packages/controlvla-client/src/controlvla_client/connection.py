@@ -45,9 +45,16 @@ class PolicyClient:
     sleep: waits `retry_delay` between attempts (a test passes its own to count the waits).
   """
 
-  def __init__(self, url: str = "ws://127.0.0.1:8000/", token: str | None = None,
-               timeout: float = 10.0, retries: int = 5, retry_delay: float = 1.0, *,
-               sleep: Callable[[float], None] = time.sleep):
+  def __init__(
+    self,
+    url: str = "ws://127.0.0.1:8000/",
+    token: str | None = None,
+    timeout: float = 10.0,
+    retries: int = 5,
+    retry_delay: float = 1.0,
+    *,
+    sleep: Callable[[float], None] = time.sleep,
+  ):
     self.url, self.timeout = url, timeout
     self._token, self._retries, self._retry_delay, self._sleep = token, retries, retry_delay, sleep
     self._ws: ClientConnection | None = None
@@ -62,8 +69,16 @@ class PolicyClient:
         # No proxy: a robot talks to its policy server directly; no compression: it costs more
         # CPU than it saves on camera frames.
         stack = contextlib.ExitStack()  # websockets >= 16 wants connect() used as a context
-        ws = stack.enter_context(connect(self.url, additional_headers=headers, compression=None,
-                                         open_timeout=self.timeout, proxy=None, max_size=2**24))
+        ws = stack.enter_context(
+          connect(
+            self.url,
+            additional_headers=headers,
+            compression=None,
+            open_timeout=self.timeout,
+            proxy=None,
+            max_size=2**24,
+          )
+        )
         try:
           self.metadata = self._decode(ws.recv(timeout=self.timeout))
         except BaseException:
@@ -79,8 +94,10 @@ class PolicyClient:
         error = e
       if attempt < self._retries:
         self._sleep(self._retry_delay)
-    raise ConnectionError(f"could not connect to {self.url} after {self._retries + 1} attempts: "
-                          f"{type(error).__name__}: {error}") from error
+    raise ConnectionError(
+      f"could not connect to {self.url} after {self._retries + 1} attempts: "
+      f"{type(error).__name__}: {error}"
+    ) from error
 
   @staticmethod
   def _decode(payload: bytes | str) -> dict:
@@ -101,9 +118,15 @@ class PolicyClient:
       self.close()  # a late reply would be taken for the next request's: start afresh
       raise TimeoutError(f"no reply from {self.url} within {self.timeout} s") from None
 
-  def infer(self, observation: dict[str, Any], seed: int | None = None, *,
-            action_prefix: np.ndarray | None = None, prefix_mode: str | None = None,
-            prefix_frozen: int | None = None) -> dict[str, Any]:
+  def infer(
+    self,
+    observation: dict[str, Any],
+    seed: int | None = None,
+    *,
+    action_prefix: np.ndarray | None = None,
+    prefix_mode: str | None = None,
+    prefix_frozen: int | None = None,
+  ) -> dict[str, Any]:
     """Sends one observation and returns the reply.
 
     Args:
@@ -157,8 +180,9 @@ class PolicyClient:
     """True when GET /healthz on the server's port answers 200."""
     parts = urllib.parse.urlsplit(self.url)
     conn_cls = http.client.HTTPSConnection if parts.scheme == "wss" else http.client.HTTPConnection
-    conn = conn_cls(parts.hostname, parts.port or (443 if parts.scheme == "wss" else 80),
-                    timeout=self.timeout)
+    conn = conn_cls(
+      parts.hostname, parts.port or (443 if parts.scheme == "wss" else 80), timeout=self.timeout
+    )
     try:
       conn.request("GET", "/healthz")
       return conn.getresponse().status == 200

@@ -24,7 +24,8 @@ class FrameHistory:
 
   def reset(self) -> None:
     self._frames: collections.deque[dict] = collections.deque(
-        maxlen=(self.obs_horizon - 1) * self.stride + 1)
+      maxlen=(self.obs_horizon - 1) * self.stride + 1
+    )
     self.start: np.ndarray | None = None
 
   def append(self, frame: dict[str, Any]) -> None:
@@ -42,11 +43,14 @@ class FrameHistory:
     `proprio_start` is the episode's first proprio. Masks are stacked; an `object_prompt` of the
     newest frame is forwarded, with `episode_start` true on the episode's `first` request."""
     history = list(self._frames)
-    frames = [history[max(len(history) - 1 - self.stride * k, 0)]
-              for k in reversed(range(self.obs_horizon))]
-    obs = {"image": np.stack([f["image"] for f in frames]),
-           "proprio": np.stack([f["proprio"] for f in frames]),
-           "instruction": frames[-1]["instruction"]}
+    frames = [
+      history[max(len(history) - 1 - self.stride * k, 0)] for k in reversed(range(self.obs_horizon))
+    ]
+    obs = {
+      "image": np.stack([f["image"] for f in frames]),
+      "proprio": np.stack([f["proprio"] for f in frames]),
+      "instruction": frames[-1]["instruction"],
+    }
     if self.needs_start:
       obs["proprio_start"] = self.start
     if "object_masks" in frames[-1]:

@@ -55,24 +55,37 @@ class AsyncChunkBroker:
     delay_window: how many recent delays the rtc delay estimate looks at.
   """
 
-  def __init__(self, client: Any, execution: str = "async", trigger: int = 8, count: int = 8,
-               prefix_mode: str = "soft", seed: int | None = None, executor: Any = None,
-               delay_window: int = 5):
+  def __init__(
+    self,
+    client: Any,
+    execution: str = "async",
+    trigger: int = 8,
+    count: int = 8,
+    prefix_mode: str = "soft",
+    seed: int | None = None,
+    executor: Any = None,
+    delay_window: int = 5,
+  ):
     meta = client.metadata
     self._client, self.execution, self.prefix_mode, self.seed = client, execution, prefix_mode, seed
     self.horizon, self.stride = int(meta["action_horizon"]), int(meta.get("frame_stride", 1))
     self.action_space = meta.get("action_space", "relative_10d")
     if execution not in EXECUTIONS or prefix_mode not in ("soft", "hard"):
-      raise ValueError(f"execution must be one of {EXECUTIONS} and prefix_mode soft or hard; "
-                       f"got {execution!r}, {prefix_mode!r}")
+      raise ValueError(
+        f"execution must be one of {EXECUTIONS} and prefix_mode soft or hard; "
+        f"got {execution!r}, {prefix_mode!r}"
+      )
     if not 1 <= trigger < self.horizon or not 1 <= count <= self.horizon:
-      raise ValueError(f"need 1 <= trigger < {self.horizon} and 1 <= count <= {self.horizon}; "
-                       f"got trigger={trigger}, count={count}")
+      raise ValueError(
+        f"need 1 <= trigger < {self.horizon} and 1 <= count <= {self.horizon}; "
+        f"got trigger={trigger}, count={count}"
+      )
     self.trigger, self.count = trigger, count
     self._own_executor = executor is None
     self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, "policy-request")
-    self._history = FrameHistory(int(meta["obs_horizon"]), self.stride,
-                                 needs_start=meta.get("proprio") == "relative")
+    self._history = FrameHistory(
+      int(meta["obs_horizon"]), self.stride, needs_start=meta.get("proprio") == "relative"
+    )
     self.delays: collections.deque[int] = collections.deque(maxlen=delay_window)
     self._pending: tuple[concurrent.futures.Future, int, bool] | None = None
     self.reset()
@@ -166,14 +179,21 @@ class AsyncChunkBroker:
       return False
     reply = future.result()  # done: does not wait
     self.delays.append(self.step - sent)
-    self._chunk = np.asarray(reply["targets"] if "targets" in reply else reply["actions"],
-                             np.float32)
+    self._chunk = np.asarray(
+      reply["targets"] if "targets" in reply else reply["actions"], np.float32
+    )
     self._origin = self.step if self.execution == "sync" else sent
     return True
 
-  def run(self, get_frame: Callable[[], dict], apply_action: Callable[[np.ndarray], None],
-          num_steps: int, control_hz: float, clock: Callable[[], float] = time.monotonic,
-          sleep: Callable[[float], None] = time.sleep) -> int:
+  def run(
+    self,
+    get_frame: Callable[[], dict],
+    apply_action: Callable[[np.ndarray], None],
+    num_steps: int,
+    control_hz: float,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+  ) -> int:
     """Runs `num_steps` control steps at `control_hz`; returns how many overran their period."""
     return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
 

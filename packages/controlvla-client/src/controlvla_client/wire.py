@@ -34,8 +34,12 @@ def _check_dtype(dtype: np.dtype) -> np.dtype:
 def _encode(obj: Any) -> Any:
   if isinstance(obj, np.ndarray):
     dtype = _check_dtype(obj.dtype)
-    return {"__ndarray__": True, "data": np.ascontiguousarray(obj).tobytes(), "dtype": dtype.str,
-            "shape": list(obj.shape)}
+    return {
+      "__ndarray__": True,
+      "data": np.ascontiguousarray(obj).tobytes(),
+      "dtype": dtype.str,
+      "shape": list(obj.shape),
+    }
   if isinstance(obj, np.generic):  # NumPy scalars travel as plain msgpack numbers
     _check_dtype(obj.dtype)
     return obj.item()
@@ -51,8 +55,10 @@ def _decode_array(m: dict) -> np.ndarray:
     raise WireError(f"array 'data' must be msgpack bin (bytes), got {type(data).__name__}")
   if not isinstance(dtype_str, str):
     raise WireError(f"array 'dtype' must be a str such as '<f4', got {type(dtype_str).__name__}")
-  if not (isinstance(shape, list)
-          and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+  if not (
+    isinstance(shape, list)
+    and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+  ):
     raise WireError(f"array 'shape' must be a list of non-negative ints, got {shape!r}")
   try:
     dtype = np.dtype(dtype_str)
@@ -85,8 +91,9 @@ def unpack(payload: bytes) -> Any:
     WireError: the bytes are not one complete msgpack object, or an array map is malformed.
   """
   try:
-    return msgpack.unpackb(payload, object_hook=_object_hook, ext_hook=_refuse_ext, raw=False,
-                           strict_map_key=True)
+    return msgpack.unpackb(
+      payload, object_hook=_object_hook, ext_hook=_refuse_ext, raw=False, strict_map_key=True
+    )
   except WireError:
     raise
   except Exception as e:  # msgpack raises a zoo of types (ExtraData, FormatError, StackError, ...)
