@@ -76,6 +76,16 @@ ARMS = (
     trained_as="conv_wide_sample_noaug",
   ),
   Arm(
+    "conv_wide_sample_noaug_lr1e-3",
+    "conv_wide_sample_noaug, lr 1e-3 (not 3e-4)",
+    _then(
+      WIDE,
+      _diffusion(prediction="sample"),
+      _data(augment=False, in_memory=True),
+      _optim(lr=1e-3, vision_lr=1e-3),
+    ),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),
