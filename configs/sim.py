@@ -1,6 +1,7 @@
 """Pre-training of the simulation policy (`mc.sim()`: conv encoder, 128-wide denoiser) on a
-DROID-schema dataset of Meta-World demos: `tiny`'s recipe with the policy that learns
-(docs/sim_policy.md). The demo and the study pre-train with it.
+DROID-schema dataset of Meta-World demos: `tiny`'s recipe with the policy that learns and its
+learning rate, 1e-3 for every parameter (the diagnosis, docs/sim_policy.md). The demo and the study
+pre-train with it.
 
 Launch (after `controlvla collect ... --name metaworld_pretrain --out-dir runs/demo/data`):
   controlvla pretrain --config sim --set train.workdir=runs/sim_pretrain
@@ -18,5 +19,6 @@ def get_config() -> c.ExperimentConfig:
     base,
     model=mc.sim(),
     data=experiments.sim_data(base.data),
+    optim=dataclasses.replace(base.optim, lr=1e-3, vision_lr=1e-3),
     train=dataclasses.replace(base.train, workdir="runs/sim_pretrain"),
   )

@@ -86,6 +86,17 @@ ARMS = (
     ),
   ),
   Arm(
+    "conv_wide_sample_noaug_lr1e-3_2500",
+    "conv_wide_sample_noaug_lr1e-3, 2,500 steps (its cosine schedule; 3,000 take 11 min here)",
+    _then(
+      WIDE,
+      _diffusion(prediction="sample"),
+      _data(augment=False, in_memory=True),
+      _optim(lr=1e-3, vision_lr=1e-3),
+      _train(steps=2500),
+    ),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

@@ -1,7 +1,8 @@
 """The simulation policy from scratch on held-out layouts: 3 training seeds x 20 test trials on one
-task (bin-picking by default), wrist camera, 64 px, 10 demos, 3,000 steps at batch 32 (the
-budget of the diagnosis, docs/sim_policy.md): `mc.sim()` (x_0 prediction) without augmentation,
-the demos held in memory. RESULTS.md reports it.
+task (bin-picking by default), wrist camera, 64 px, 10 demos, 2,500 steps at batch 32 (under
+10 minutes of training on 2 CPU cores): `mc.sim()` (x_0 prediction) at lr 1e-3 without
+augmentation, the demos held in memory (configs/sim.py; the diagnosis that chose it:
+docs/sim_policy.md). RESULTS.md reports it.
 
 Launch (resumes per cell):
   controlvla sweep --config sim_scratch
@@ -18,12 +19,12 @@ def get_config() -> SweepConfig:
     base="sim",
     task="bin-picking-v3",
     arms=(
-      Arm("sim", "the simulation policy (mc.sim: x_0 prediction, no augmentation), from scratch"),
+      Arm("sim", "the simulation policy (mc.sim: x_0, lr 1e-3, no augmentation), from scratch"),
     ),
     demos=10,
     seeds=(0, 1, 2),
     trials=20,
-    steps=3000,
+    steps=2500,
     batch_size=32,
     max_steps=350,
     layouts="test",

@@ -178,9 +178,14 @@ def _train_seconds(workdir: str, measured: float) -> float:
   return float(path.read_text())
 
 
-def run(sweep: SweepConfig) -> pathlib.Path:
-  """Runs (or resumes) every (arm, seed) cell; returns the path of the markdown table."""
+def run(sweep: SweepConfig, only: tuple[str, ...] = ()) -> pathlib.Path:
+  """Runs (or resumes) every (arm, seed) cell, or those of the arms named in `only`; returns the
+  path of the markdown table (of every arm's results)."""
   from controlvla_jax.data import rlds
+
+  names = [a.name for a in sweep.arms]
+  if unknown := [n for n in only if n not in names]:
+    raise ValueError(f"no arm {unknown} in this sweep; its arms: {', '.join(names)}")
 
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   out = pathlib.Path(sweep.out_dir)
@@ -189,6 +194,8 @@ def run(sweep: SweepConfig) -> pathlib.Path:
   done = {(r["arm"], r["seed"], r["steps"]) for r in read(results)}
   collect(sweep)
   for arm in sweep.arms:
+    if only and arm.name not in only:
+      continue
     for seed in sweep.seeds:
       if {(arm.name, seed, s) for s in {*arm.curve, _steps(sweep, arm)}} <= done:
         continue
