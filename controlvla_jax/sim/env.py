@@ -34,6 +34,7 @@ from metaworld import policies  # noqa: E402
 from controlvla_jax.sim import (
   camera as camera_lib,  # noqa: E402
   masks as sim_masks,  # noqa: E402
+  perturb as perturb_lib,  # noqa: E402
   pose,  # noqa: E402
   tasks as task_lib,  # noqa: E402
 )
@@ -72,6 +73,9 @@ class MetaWorldEnv:
     max_steps: episode length limit; None is Meta-World's (500).
     render: the observation's images and masks, a subset of RENDERED; an image left out is not
       rendered (rendering is most of a step's cost) and is absent from the observation.
+    perturbation: an appearance change of `sim/perturb.py` (e.g. "object_color"), applied once
+      to the model and kept over resets; None is the unperturbed scene. Masks and physics are
+      unaffected.
   """
 
   RENDERED = ("wrist_image_left", "exterior_image_1_left", "object_masks")
@@ -86,7 +90,9 @@ class MetaWorldEnv:
     exterior_camera: str = camera_lib.DEFAULT_EXTERIOR,
     max_steps: int | None = None,
     render: typing.Sequence[str] = RENDERED,
+    perturbation: str | None = None,
   ):
+    perturb_lib.check(perturbation)
     unknown = set(render) - set(self.RENDERED)
     if unknown:
       raise ValueError(f"cannot render {sorted(unknown)}; choose from {self.RENDERED}")
@@ -95,6 +101,8 @@ class MetaWorldEnv:
     self.object_names = tuple(self.spec.objects if object_bodies is None else object_bodies)
     self._env = _make_env(task)
     self.model, self.data = self._env.model, self._env.data
+    self.perturbation = perturbation
+    perturb_lib.apply(self.model, task, perturbation)
     self.cameras = camera_lib.Cameras(self.model, image_size)
     wrist = camera == camera_lib.WRIST_CAMERA
     self.exterior_camera = exterior_camera if wrist else camera

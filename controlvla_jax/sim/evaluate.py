@@ -145,6 +145,7 @@ def evaluate(
   make_broker: Callable | None = None,
   url: str | None = None,
   step: int | None = None,
+  perturbation: str | None = None,
 ) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
@@ -153,6 +154,7 @@ def evaluate(
   camera for videos), since rendering is most of a trial's cost. `make_broker(client)` builds
   the broker (default: ActionChunkBroker(offset, count); sim/delayed.py injects a delay); `url`
   is a server of the run's policy already running (default: one is started for this call).
+  `perturbation` is an appearance change of `sim/perturb.py` (None: the training scene).
   """
   from tqdm import tqdm
 
@@ -170,7 +172,12 @@ def evaluate(
   with (
     served as url,
     MetaWorldEnv(
-      task, camera=camera, image_size=size, max_steps=max_steps, render=video_render
+      task,
+      camera=camera,
+      image_size=size,
+      max_steps=max_steps,
+      render=video_render,
+      perturbation=perturbation,
     ) as env,
   ):
     if env.mask_image_key != run_cfg.data.image_key:
