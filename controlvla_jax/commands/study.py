@@ -20,6 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     metavar="KEY=VALUE",
     help="overrides, e.g. trials=20 seeds=[0] out_dir=runs/x",
   )
+  parser.add_argument(
+    "--report",
+    action="store_true",
+    help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
+  )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,8 +32,9 @@ def run(args: argparse.Namespace) -> int:
 
   logging.basicConfig(level=logging.WARNING)
   from controlvla_jax import config as config_lib
-  from controlvla_jax.sim import study
+  from controlvla_jax.sim import report, study
 
-  path = study.run(config_lib.override(config_lib.load(args.config), args.set))
+  cfg = config_lib.override(config_lib.load(args.config), args.set)
+  path = report.write(cfg) if getattr(args, "report", False) else study.run(cfg)
   print(f"\nwrote {path}")
   return 0

@@ -36,6 +36,8 @@ def save(fig, out: pathlib.Path) -> pathlib.Path:
 
 
 def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
+  """Success rate of every arm on every (task, demos), with 95% intervals; an arm a column did not
+  run is left out of it."""
   from controlvla_jax.sim.report import LABELS
 
   plt = pyplot()
@@ -43,16 +45,17 @@ def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   width = 0.8 / max(len(study.variants), 1)
   fig, ax = plt.subplots(figsize=(max(6, 2.2 * len(cols) + 2), 4))
   for i, v in enumerate(study.variants):
-    rate, err = [], [[], []]
-    for c in cols:
+    xs, rate, err = [], [], [[], []]
+    for j, c in enumerate(cols):
       k, n = stats.get((*c, v), (0, 0))
+      if not n:
+        continue
       lo, hi = wilson_interval(k, n)
-      p = k / n if n else 0.0
-      rate.append(p)
-      err[0].append(p - lo)
-      err[1].append(hi - p)
-    x = np.arange(len(cols)) + (i - (len(study.variants) - 1) / 2) * width
-    ax.bar(x, rate, width, yerr=err, capsize=3, label=LABELS.get(v, v))
+      xs.append(j + (i - (len(study.variants) - 1) / 2) * width)
+      rate.append(k / n)
+      err[0].append(k / n - lo)
+      err[1].append(hi - k / n)
+    ax.bar(xs, rate, width, yerr=err, capsize=3, label=LABELS.get(v, v))
   ax.set_xticks(np.arange(len(cols)), [f"{t}\n{d} demos" for t, d in cols], fontsize=8)
   ax.set(ylabel="success rate", ylim=(0, 1), title=f"Meta-World few-shot ({study.camera})")
   ax.legend(fontsize=7, ncols=2)
@@ -77,3 +80,58 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   ax.legend(fontsize=8)
   ax.grid(alpha=0.3)
   return save(fig, out)
+
+
+def pilot(study, stats: dict, folder: pathlib.Path) -> pathlib.Path:
+  """The pilot's curve: the from-scratch baseline's validation success against its budget, per
+  candidate task; `stats` maps (task, steps) -> (successes, trials)."""
+  plt = pyplot()
+  fig, ax = plt.subplots(figsize=(5.5, 3.5))
+  steps = sorted(study.pilot_steps)
+  for t in study.pilot_tasks:
+    success_curve(ax, steps, [stats.get((t, s), (0, 0)) for s in steps], t)
+  if study.eval_tasks and study.finetune_steps in steps:
+    ax.axvline(study.finetune_steps, color="gray", ls="--", lw=1, label="B")
+  ax.axhspan(0.15, 0.70, color="green", alpha=0.06)
+  ax.set(
+    xlabel=f"training steps (batch {study.batch_size})",
+    ylabel="validation success",
+    ylim=(0, 1),
+    title=f"pilot: Diffusion Policy from scratch, {study.pilot_demos} demos ({study.camera})",
+  )
+  ax.legend(fontsize=7)
+  ax.grid(alpha=0.3)
+  return save(fig, folder / "pilot.png")
+
+
+def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.Path | None:
+  """Training loss of every arm's runs on one (task, demos), one colour per arm, one line per
+  seed (the runs' metrics.jsonl); None when no run has metrics."""
+  import json
+
+  from controlvla_jax.sim import study as study_lib
+  from controlvla_jax.sim.report import LABELS
+
+  plt = pyplot()
+  fig, ax = plt.subplots(figsize=(6, 3.5))
+  drawn = False
+  for i, v in enumerate(study.variants_for(task)):
+    for j, seed in enumerate(study.seeds):
+      _, run = study_lib.finetune_config(study, task, demos, v, seed)
+      path = run / "metrics.jsonl"
+      if not path.exists():
+        continue
+      rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+      steps = [r["step"] for r in rows if "loss" in r]
+      loss = [r["loss"] for r in rows if "loss" in r]
+      ax.plot(
+        steps, loss, color=f"C{i}", lw=0.8, alpha=0.8, label=LABELS.get(v, v) if not j else None
+      )
+      drawn = True
+  if not drawn:
+    plt.close(fig)
+    return None
+  ax.set(xlabel="step", ylabel="training loss", yscale="log", title=f"{task}, {demos} demos")
+  ax.legend(fontsize=6)
+  ax.grid(alpha=0.3)
+  return save(fig, folder / f"loss_{study_lib._slug(task)}_{demos}.png")

@@ -1,13 +1,19 @@
-"""Study results: one JSON line per evaluated cell, then RESULTS.md with a table and plots."""
+"""The study's report, from its trials file alone: RESULTS.md with the pilot curve, the prior
+check, per task the arms' per-seed counts and pooled rates with 95% Wilson intervals, the
+seed-stratified tests of ControlVLA against every other arm (sim/stats.py), the generalization
+table, the data-scaling curve, training-loss curves, rollout videos and the commands.
+
+`write` regenerates all of it; `controlvla study --config NAME --report` does only that.
+"""
 
 from __future__ import annotations
 
 import collections
-import dataclasses
-import json
 import pathlib
+import re
+import statistics
 
-from controlvla_jax.sim.evaluate import EvalResult, wilson_interval
+from controlvla_jax.sim.evaluate import wilson_interval
 
 LABELS = {
   "controlvla": "ControlVLA (`full` mode)",
@@ -22,80 +28,226 @@ LABELS = {
 }
 
 
-def read(path: pathlib.Path) -> list[dict]:
-  if not path.exists():
-    return []
-  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+def label(variant: str) -> str:
+  return LABELS.get(variant, variant)
 
 
-def append(path: pathlib.Path, cell: tuple, result: EvalResult) -> None:
-  row = {
-    "cell": list(cell),
-    "task": result.task,
-    "camera": result.camera,
-    "successes": result.successes,
-    "trials": len(result.trials),
-    "per_trial": [dataclasses.asdict(t) for t in result.trials],
-  }
-  with path.open("a") as f:
-    f.write(json.dumps(row) + "\n")
+def select(rows: list[dict], stage: str = "main", perturbation=None, **where) -> list[dict]:
+  """The trials of one stage and perturbation (None: in-domain) matching `where`."""
+  return [
+    r
+    for r in rows
+    if r["stage"] == stage
+    and r["perturbation"] == perturbation
+    and all(r[k] == v for k, v in where.items())
+  ]
 
 
-def pooled(rows: list[dict]) -> dict[tuple, tuple[int, int]]:
-  """(task, demos, variant) -> (successes, trials) summed over training seeds."""
+def counts(rows: list[dict], *keys: str) -> dict[tuple, tuple[int, int]]:
+  """(values of `keys`) -> (successes, trials)."""
   acc: dict[tuple, list[int]] = collections.defaultdict(lambda: [0, 0])
   for r in rows:
-    task, demos, variant, _ = r["cell"]
-    acc[(task, demos, variant)][0] += r["successes"]
-    acc[(task, demos, variant)][1] += r["trials"]
+    k = tuple(r[key] for key in keys)
+    acc[k][0] += bool(r["success"])
+    acc[k][1] += 1
   return {k: (v[0], v[1]) for k, v in acc.items()}
 
 
-def table(study, rows: list[dict]) -> str:
-  stats = pooled(rows)
-  cols = [(t, d) for t in study.eval_tasks for d in study.demos]
-  head = "| variant | " + " | ".join(f"{t} ({d} demos)" for t, d in cols) + " | mean |"
-  lines = [head, "|" + " --- |" * (len(cols) + 2)]
-  for v in study.variants:
-    cells, rates = [], []
-    for t, d in cols:
-      if (t, d, v) not in stats:
-        cells.append("-")
-        continue
-      k, n = stats[(t, d, v)]
-      lo, hi = wilson_interval(k, n)
-      rates.append(k / n)
-      cells.append(f"{k / n:.0%} [{lo:.0%}, {hi:.0%}] ({k}/{n})")
-    mean = f"{sum(rates) / len(rates):.0%}" if rates else "-"
-    lines.append(f"| {LABELS.get(v, v)} | " + " | ".join(cells) + f" | {mean} |")
+def rate_cell(k: int, n: int) -> str:
+  if not n:
+    return "-"
+  lo, hi = wilson_interval(k, n)
+  return f"{k}/{n} = {k / n:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def pooled(rows: list[dict]) -> dict[tuple, tuple[int, int]]:
+  """(task, demos, variant) -> (successes, trials) of the in-domain main trials, seeds pooled."""
+  return counts(select(rows), "task", "demos", "variant")
+
+
+def arm_table(study, rows: list[dict], task: str, demos: int) -> str:
+  mine = select(rows, task=task, demos=demos)
+  by_seed = counts(mine, "variant", "seed")
+  total = counts(mine, "variant")
+  seeds = sorted({r["seed"] for r in mine})
+  head = "| arm | " + " | ".join(f"seed {s}" for s in seeds) + " | pooled [95% CI] | train s |"
+  lines = [head, "|" + " --- |" * (len(seeds) + 3)]
+  for v in study.variants_for(task):
+    if (v,) not in total:
+      continue
+    per = [by_seed.get((v, s), (0, 0)) for s in seeds]
+    secs = sorted({r["train_s"] for r in mine if r["variant"] == v and r["train_s"]})
+    train = f"{statistics.mean(secs):.0f}" if secs else "-"
+    lines.append(
+      f"| {label(v)} | "
+      + " | ".join(f"{k}/{n}" if n else "-" for k, n in per)
+      + f" | {rate_cell(*total[(v,)])} | {train} |"
+    )
   return "\n".join(lines)
 
 
-def write(study, results: pathlib.Path, out: pathlib.Path, wall_s: float) -> pathlib.Path:
+def tests_table(rows: list[dict], task: str, demos: int, perturbation=None) -> str:
+  from controlvla_jax.sim import stats
+
+  mine = select(rows, task=task, demos=demos, perturbation=perturbation)
+  if len({r["variant"] for r in mine}) < 2 or "controlvla" not in {r["variant"] for r in mine}:
+    return "(ControlVLA and at least one other arm are needed for a test.)"
+  return stats.comparison_table(stats.compare(mine, task, "controlvla", perturbation))
+
+
+def pilot_table(study, rows: list[dict]) -> str:
+  mine = select(rows, stage="pilot")
+  c = counts(mine, "task", "train_steps")
+  steps = sorted(study.pilot_steps)
+  lines = [
+    "| task | " + " | ".join(f"{s} steps" for s in steps) + " |",
+    "|" + " --- |" * (len(steps) + 1),
+  ]
+  for t in study.pilot_tasks:
+    lines.append(f"| {t} | " + " | ".join(rate_cell(*c.get((t, s), (0, 0))) for s in steps) + " |")
+  return "\n".join(lines)
+
+
+def generalization_table(study, rows: list[dict]) -> str:
+  task, demos = study.eval_tasks[0], study.demos[0]
+  conds = [None, *study.perturbations]
+  c = {p: counts(select(rows, task=task, demos=demos, perturbation=p), "variant") for p in conds}
+  head = "| arm | " + " | ".join(p or "in-domain" for p in conds) + " |"
+  lines = [head, "|" + " --- |" * (len(conds) + 1)]
+  for v in study.variants:
+    if (v,) in c[None]:
+      lines.append(
+        f"| {label(v)} | " + " | ".join(rate_cell(*c[p].get((v,), (0, 0))) for p in conds) + " |"
+      )
+  return "\n".join(lines)
+
+
+def prior_table(rows: list[dict]) -> str:
+  c = counts(select(rows, stage="prior"), "task")
+  lines = ["| pre-training task | pre-trained policy, held-out layouts |", "| --- | --- |"]
+  lines += [f"| {t} | {rate_cell(*kn)} |" for (t,), kn in sorted(c.items())]
+  return "\n".join(lines)
+
+
+def videos(study) -> list[str]:
+  root = study.results / "videos"
+  if not root.exists():
+    return []
+  return [str(p.relative_to(study.results)) for p in sorted(root.glob("*/*.gif"))]
+
+
+def _timing(rows: list[dict]) -> str:
+  if not rows:
+    return ""
+  per_trial = statistics.median(r["eval_s_per_trial"] for r in rows)
+  load = statistics.median(r["load"] for r in rows)
+  return f"median {per_trial:.1f} s per trial, median load {load:.1f} at evaluation"
+
+
+def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") -> str:
+  """The report; image and video links are relative to the results folder, behind `prefix`."""
   from controlvla_jax.sim import plots
 
-  rows = read(results)
-  bars = plots.bars(study, pooled(rows), out / "results.png")
-  curve = plots.scaling(study, pooled(rows), out / "scaling.png") if study.scaling_task else None
+  out = study.results
+  pre = f"{len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos"
   md = [
-    f"# Meta-World few-shot study ({study.camera} camera, {study.image_size} px)",
-    "",
-    f"Pre-training: {len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos, "
-    f"{study.pretrain_steps} steps ({study.pretrain_config}). Fine-tuning: "
-    f"{study.finetune_steps} steps for every arm (B), "
-    f"batch {study.batch_size}, seeds {list(study.seeds)}. Evaluation: {study.trials} "
-    f"trials per seed on held-out layouts, at most {study.eval_max_steps} steps, through the "
-    f"policy server and the chunk broker (actions 0..7 of each chunk: the simulation waits "
-    f"for the policy). Success rates are "
-    f"pooled over seeds with 95% Wilson intervals. Wall time {wall_s / 60:.1f} min.",
-    "",
-    table(study, rows),
-    "",
-    f"![success rates]({bars.name})",
+    f"Study `{study.name}`: {study.camera} camera, {study.image_size} px; fine-tuning mode of "
+    f"every arm as labelled (`full` = the paper's recipe). Pre-training: {pre}, "
+    f"{study.pretrain_steps} steps ({study.pretrain_config}). Every arm: the same budget "
+    f"B = {study.finetune_steps} steps at batch {study.batch_size} "
+    f"(the compute-matched arm: {study.pretrain_steps} + B); training seeds "
+    f"{list(study.seeds)}; {study.trials} held-out test layouts per seed, the same for every arm "
+    f"(paired); final EMA weights; at most {study.eval_max_steps} steps per trial, actions 0..7 "
+    f"of each chunk executed. Rates pool the seeds, with 95% Wilson intervals. Trials: "
+    f"`{prefix}trials.jsonl`.",
   ]
-  if curve:
-    md += ["", f"Data scaling on {study.scaling_task}:", "", f"![data scaling]({curve.name})"]
-  path = out / "RESULTS.md"
-  path.write_text("\n".join(md) + "\n")
-  print("\n".join(md[4:-2]))
+  if wall_s is not None:
+    md[-1] += f" This invocation ran {wall_s / 60:.1f} min."
+  if study.pilot_tasks:
+    fig = plots.pilot(study, counts(select(rows, stage="pilot"), "task", "train_steps"), out)
+    md += [
+      "",
+      "### Pilot: the from-scratch baseline on validation layouts",
+      "",
+      f"{BASELINE_LABEL} trained as the study trains it ({study.pilot_demos} demos, seeds "
+      f"{list(study.pilot_seeds)}), evaluated at each budget on {study.pilot_trials} validation "
+      f"layouts (disjoint from the demos and the test layouts).",
+      "",
+      pilot_table(study, rows),
+      "",
+      f"![pilot]({prefix}{fig.name})",
+    ]
+  if select(rows, stage="prior"):
+    md += ["", "### Prior check", "", prior_table(rows)]
+  for task in study.eval_tasks:
+    for d in study.demos:
+      if not select(rows, task=task, demos=d):
+        continue
+      md += [
+        "",
+        f"### {task}, {d} demos",
+        "",
+        arm_table(study, rows, task, d),
+        "",
+        "ControlVLA against each arm: Cochran-Mantel-Haenszel test stratified by training seed, "
+        "Holm-adjusted over the arms; the difference's interval is a bootstrap over seeds and "
+        "paired layouts.",
+        "",
+        tests_table(rows, task, d),
+      ]
+      loss = plots.loss_curves(study, task, d, out)
+      if loss:
+        md += ["", f"![training loss]({prefix}{loss.name})"]
+  stats = pooled(rows)
+  if stats:
+    bars = plots.bars(study, stats, out / "results.png")
+    md += ["", f"![success rates]({prefix}{bars.name})"]
+  if study.perturbations and select(rows, task=study.eval_tasks[0], demos=study.demos[0]):
+    md += [
+      "",
+      f"### Generalization without retraining ({study.eval_tasks[0]}, {study.demos[0]} demos)",
+      "",
+      "The same test layouts with the task objects recoloured (`object_color`) and the table "
+      "recoloured (`table_color`), sim/perturb.py.",
+      "",
+      generalization_table(study, rows),
+    ]
+  if study.scaling_task and any(k[0] == study.scaling_task for k in stats):
+    curve = plots.scaling(study, stats, out / "scaling.png")
+    md += [
+      "",
+      f"### Data scaling ({study.scaling_task})",
+      "",
+      f"![data scaling]({prefix}{curve.name})",
+    ]
+  if vids := videos(study):
+    md += ["", "Rollout videos (first seed): " + ", ".join(f"[{v}]({prefix}{v})" for v in vids)]
+  md += ["", f"Timing: {_timing(select(rows))}." if select(rows) else ""]
+  return "\n".join(md).rstrip() + "\n"
+
+
+BASELINE_LABEL = LABELS["dp_scratch"]
+
+
+def write(study, wall_s: float | None = None) -> pathlib.Path:
+  """Writes <results>/RESULTS.md (and the study's section of `study.results_md`)."""
+  from controlvla_jax.sim import study as study_lib
+
+  rows = study_lib.read_trials(study_lib.trials_path(study))
+  title = f"# Meta-World few-shot study `{study.name}` ({study.camera} camera)\n\n"
+  path = study.results / "RESULTS.md"
+  path.write_text(title + markdown(study, rows, wall_s))
+  if study.results_md:
+    prefix = str(study.results.relative_to(pathlib.Path(study.results_md).parent)) + "/"
+    replace_section(pathlib.Path(study.results_md), study.name, markdown(study, rows, None, prefix))
   return path
+
+
+def replace_section(path: pathlib.Path, name: str, body: str) -> None:
+  """Replaces the text between `<!-- study:NAME -->` and `<!-- /study:NAME -->` in `path`."""
+  begin, end = f"<!-- study:{name} -->", f"<!-- /study:{name} -->"
+  text = path.read_text()
+  if begin not in text or end not in text:
+    raise ValueError(f"{path} has no {begin} ... {end} section for the study's report")
+  pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
+  path.write_text(pattern.sub(lambda _: f"{begin}\n{body}{end}", text))

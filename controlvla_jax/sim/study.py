@@ -1,16 +1,28 @@
 """The paper's comparison in simulation: pre-train on many tasks, fine-tune each variant on few
-demos of held-out tasks, evaluate closed loop, and report.
+demos of held-out tasks, evaluate closed loop, and report with intervals and tests.
 
-Every stage writes its outputs under `out_dir` and is skipped when they already exist, so a study
-that was stopped resumes where it was: datasets, the pre-training run (one per action head the
-arms use: `runs/pretrain`, and `runs/pretrain_flow` for the flow arms), each fine-tuning run
-(`runs/<task>_<demos>_<variant>_s<seed>`) and each evaluation (a line of `results.jsonl`).
+The stages, in the order `run` takes them (each writes its outputs under `out_dir` and is skipped
+when they exist, so a study that was stopped resumes where it was):
+  1. datasets: the pre-training corpus and one few-shot set per held-out task (`collect_data`);
+  2. the pilot (`pilot_tasks`): the from-scratch baseline, exactly as the study trains it, on
+     validation layouts at several step counts; it decides the budget B and the study's tasks;
+  3. pre-training (one run per action head the arms use: `runs/pretrain`, `runs/pretrain_flow`)
+     and the prior check: the pre-trained policy on some of its own training tasks;
+  4. every cell (task, demos, variant, seed): fine-tuning (`runs/<task>_<demos>_<variant>_s<seed>`)
+     and evaluation on held-out test layouts, the same layouts for every arm of a seed (paired),
+     in-domain and under each appearance perturbation on the first task;
+  5. the report (sim/report.py): tables, tests, plots, from the trials file alone.
+
+Every rollout is one line of `<results_dir>/trials.jsonl` (see `trial_rows`), appended when its
+cell's evaluation ends; a cell is done when its lines are there.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 import pathlib
 import time
 
@@ -44,23 +56,37 @@ VARIANTS: dict[str, Variant] = {
 # The arms a study runs unless it names its own: the flow arms need a second pre-training, so
 # a study takes them by naming them (variants=(..., "controlvla_flow", "flow_no_object_branch")).
 DEFAULT_VARIANTS = tuple(k for k, v in VARIANTS.items() if v.head == "diffusion")
+BASELINE = "dp_scratch"  # the arm the pilot trains
 
 
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
-  out_dir: str = "runs/study"  # everything the study makes
+  out_dir: str = "runs/study"  # datasets and runs (large, not committed)
+  results_dir: str = ""  # trials.jsonl, RESULTS.md, plots, videos ("" = out_dir)
+  results_md: str = ""  # a markdown file whose <!-- study:NAME --> section gets the report
   pretrain_config: str = "sim"  # experiment of the pre-training run
   finetune_config: str = "sim_finetune"  # experiment every fine-tuning run starts from
   pretrain_tasks: tuple[str, ...] = ()  # the pre-training corpus' tasks
   pretrain_episodes: int = 20  # demos per pre-training task
-  eval_tasks: tuple[str, ...] = ()  # held-out tasks: few-shot demos, fine-tuning, evaluation
+  eval_tasks: tuple[str, ...] = ()  # held-out tasks; the first one is the main task
   demos: tuple[int, ...] = (10, 20)  # few-shot set sizes (nested: the 10 are the first of the 20)
-  variants: tuple[str, ...] = DEFAULT_VARIANTS
+  variants: tuple[str, ...] = DEFAULT_VARIANTS  # the arms on the main task
+  secondary_variants: tuple[str, ...] = ()  # the arms on the other tasks (() = `variants`)
   seeds: tuple[int, ...] = (0, 1)  # training seeds per cell
-  trials: int = 50  # evaluation rollouts per cell, on held-out layouts
+  trials: int = 50  # evaluation rollouts per cell, on held-out test layouts
+  perturbations: tuple[str, ...] = ()  # appearance changes (sim/perturb.py) on the main task
   scaling_task: str = ""  # the data-scaling curve's task ("" = none)
   scaling_demos: tuple[int, ...] = (10, 20, 50)
   scaling_variants: tuple[str, ...] = ("controlvla", "dp_scratch")
+  pilot_tasks: tuple[str, ...] = ()  # candidate tasks of the pilot ("" = no pilot)
+  pilot_steps: tuple[int, ...] = ()  # the pilot's evaluated budgets (its run is the longest)
+  pilot_demos: int = 10
+  pilot_seeds: tuple[int, ...] = (0,)
+  pilot_trials: int = 20  # per budget, on validation layouts
+  prior_tasks: tuple[str, ...] = ()  # pre-training tasks the pre-trained policy is tried on
+  prior_trials: int = 10
+  scratch_lr: float = 0.0  # peak lr (every parameter) of from-scratch arms; 0: the config's
+  finetune_lr: float = 0.0  # peak lr (every parameter) of pre-trained arms; 0: the config's
   camera: str = "gripperPOV"  # the policy camera (wrist); e.g. "corner2" for third-person
   image_size: int = 64  # frames and masks, pixels
   pretrain_steps: int = 2000
@@ -69,7 +95,20 @@ class StudyConfig:
   eval_max_steps: int = 200  # rollout length limit
   workers: int = 2  # collection processes
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
-  num_videos: int = 2  # rollout videos per cell (first seed only)
+  num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
+
+  @property
+  def name(self) -> str:
+    return pathlib.Path(self.out_dir).name
+
+  @property
+  def results(self) -> pathlib.Path:
+    return pathlib.Path(self.results_dir or self.out_dir)
+
+  def variants_for(self, task: str) -> tuple[str, ...]:
+    if self.eval_tasks and task != self.eval_tasks[0] and self.secondary_variants:
+      return self.secondary_variants
+    return self.variants
 
 
 def image_key(camera: str) -> str:
@@ -84,7 +123,14 @@ def collect_data(study: StudyConfig) -> None:
     camera=study.camera, image_size=study.image_size, max_steps=max(study.eval_max_steps, 200)
   )
   sets = [("pretrain", study.pretrain_tasks, study.pretrain_episodes)]
-  most = max((*study.demos, *(study.scaling_demos if study.scaling_task else ())), default=0)
+  most = max(
+    (
+      *study.demos,
+      *(study.scaling_demos if study.scaling_task else ()),
+      *((study.pilot_demos,) if study.pilot_tasks else ()),
+    ),
+    default=0,
+  )
   sets += [(f"fewshot_{_slug(t)}", (t,), most) for t in _fewshot_tasks(study)]
   for name, tasks, episodes in sets:
     if tasks and not (data / f"{name}.collection.json").exists():
@@ -102,7 +148,7 @@ def pretrain(study: StudyConfig, head: str = "diffusion"):
   )
   cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
   if not finished(run, cfg.train.steps):
-    trainer.train(cfg, "pretrain")
+    _timed(run, lambda: trainer.train(cfg, "pretrain"))
   return run
 
 
@@ -138,12 +184,22 @@ def _on_data(
   )
 
 
-def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, seed: int):
+def finetune_config(
+  study: StudyConfig,
+  task: str,
+  demos: int,
+  variant: str,
+  seed: int,
+  steps: int | None = None,
+  run: pathlib.Path | None = None,
+):
+  """The experiment of one cell (`steps` and `run` default to the cell's budget and run dir)."""
   from controlvla_jax.sim import tasks as task_lib
 
   v = VARIANTS[variant]
-  run = pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
-  steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
+  run = run or pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
+  if steps is None:
+    steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
   spec = task_lib.get(task)
   cfg = _on_data(
     config_lib.get(study.finetune_config),
@@ -155,12 +211,15 @@ def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, see
     steps,
   )
   objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
+  lr = study.finetune_lr if v.pretrained else study.scratch_lr
+  optim = dataclasses.replace(cfg.optim, lr=lr, vision_lr=lr) if lr else cfg.optim
   cfg = dataclasses.replace(
     cfg,
     model=cfg.model.replace(
       object_branch=v.branch, zero_init_control=v.zero_init, objects=objects, head=v.head
     ),
     finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
+    optim=optim,
     task=spec.instruction,
     object_names=tuple(spec.objects),
   )
@@ -170,78 +229,289 @@ def finetune_config(study: StudyConfig, task: str, demos: int, variant: str, see
 def finetune(
   study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int, variant: str, seed: int
 ) -> pathlib.Path:
+  cfg, run = finetune_config(study, task, demos, variant, seed)
+  _train_cell(cfg, variant, pretrained)
+  return run
+
+
+def _train_cell(cfg, variant: str, pretrained: pathlib.Path | None) -> None:
   from controlvla_jax.training import trainer
 
-  cfg, run = finetune_config(study, task, demos, variant, seed)
+  run = pathlib.Path(cfg.train.workdir)
   if not finished(run, cfg.train.steps):
     # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
     # that scale); from-scratch variants compute the few-shot data's own.
-    trainer.train(
-      cfg, "finetune", pretrained=str(pretrained) if VARIANTS[variant].pretrained else None
-    )
-  return run
+    start = str(pretrained) if VARIANTS[variant].pretrained else None
+    _timed(run, lambda: trainer.train(cfg, "finetune", pretrained=start))
+
+
+def _timed(run: pathlib.Path, train) -> None:
+  """Runs `train` and adds its wall time and the load to run/train_seconds.json (a resumed run
+  adds its second part)."""
+  start, load = time.time(), os.getloadavg()[0]
+  train()
+  path = run / "train_seconds.json"
+  old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "parts": []}
+  took = time.time() - start
+  old["seconds"] = round(old["seconds"] + took, 1)
+  old["parts"].append({"seconds": round(took, 1), "load": round(load, 2)})
+  path.write_text(json.dumps(old))
+
+
+def train_seconds(run: pathlib.Path) -> float | None:
+  path = pathlib.Path(run) / "train_seconds.json"
+  return json.loads(path.read_text())["seconds"] if path.exists() else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Cells, in the order they run: seed by seed (a stopped study has every arm of its first seeds),
+# the main task's arms, the other tasks', then the data-scaling cells not already among them.
 
 
 def cells(study: StudyConfig):
   """(task, demos, variant, seed) of every fine-tune + evaluation the study runs, in order."""
-  out = [
-    (t, d, v, s)
-    for t in study.eval_tasks
-    for d in study.demos
-    for v in study.variants
-    for s in study.seeds
-  ]
+  out = []
+  for s in study.seeds:
+    for t in study.eval_tasks:
+      out += [(t, d, v, s) for d in study.demos for v in study.variants_for(t)]
   if study.scaling_task:
     out += [
       (study.scaling_task, d, v, s)
+      for s in study.seeds
       for d in study.scaling_demos
       for v in study.scaling_variants
-      for s in study.seeds
     ]
   return list(dict.fromkeys(out))
 
 
+def perturbed(study: StudyConfig, task: str, demos: int) -> tuple[str, ...]:
+  """The perturbations a cell is also evaluated under: the main task at the first demo count."""
+  main = study.eval_tasks and task == study.eval_tasks[0] and demos == study.demos[0]
+  return study.perturbations if main else ()
+
+
+# ---------------------------------------------------------------------------------------------
+# The trials file.
+
+
+def trials_path(study: StudyConfig) -> pathlib.Path:
+  return study.results / "trials.jsonl"
+
+
+def read_trials(path: pathlib.Path) -> list[dict]:
+  if not path.exists():
+    return []
+  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def cell_key(row: dict) -> tuple:
+  """What identifies one evaluation: every trial of it shares this."""
+  return (
+    row["stage"],
+    row["task"],
+    row["demos"],
+    row["variant"],
+    row["seed"],
+    row["perturbation"],
+    row["train_steps"],
+  )
+
+
+def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dict) -> list[dict]:
+  """One dict per rollout: study, stage, task, camera, demos, variant, mode, seed, trial,
+  layout seed, success, steps, perturbation (None in-domain), the checkpoint's step, and the
+  cell's timing (`extra`)."""
+  from controlvla_jax.sim import evaluate
+
+  stage, task, demos, variant, seed, perturbation, train_steps = key
+  v = VARIANTS.get(variant)
+  base = {
+    "study": study.name,
+    "stage": stage,
+    "task": task,
+    "camera": study.camera,
+    "demos": demos,
+    "variant": variant,
+    "mode": v.mode if v else "pretrain",
+    "pretrained": v.pretrained if v else None,
+    "seed": seed,
+    "perturbation": perturbation,
+    "train_steps": train_steps,
+  }
+  return [
+    {
+      **base,
+      "trial": i,
+      "layout_seed": evaluate.layout_seed(seed, i, layout_base),
+      "success": t.success,
+      "steps": t.steps,
+      **extra,
+    }
+    for i, t in enumerate(res.trials)
+  ]
+
+
+def _append(path: pathlib.Path, rows: list[dict]) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with path.open("a") as f:
+    f.write("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _evaluate(
+  study: StudyConfig,
+  done: set,
+  key: tuple,
+  run: pathlib.Path,
+  trials: int,
+  layout_base: int,
+  videos: pathlib.Path | None = None,
+  step: int | None = None,
+) -> None:
+  """Evaluates `run` for the evaluation `key` unless it is done; appends its trial lines."""
+  from controlvla_jax.sim import evaluate
+
+  if key in done:
+    return
+  stage, task, demos, variant, seed, perturbation, _ = key
+  start = time.time()
+  res = evaluate.evaluate(
+    str(run),
+    task,
+    trials,
+    camera=study.camera,
+    seed=seed,
+    max_steps=study.eval_max_steps,
+    video_dir=videos and str(videos),
+    num_videos=study.num_videos,
+    layout_base=layout_base,
+    perturbation=perturbation,
+    step=step,
+    progress=False,
+  )
+  took = time.time() - start
+  extra = {
+    "train_s": train_seconds(run),
+    "eval_s_per_trial": round(took / max(trials, 1), 2),
+    "load": round(os.getloadavg()[0], 2),
+  }
+  _append(trials_path(study), trial_rows(study, key, res, layout_base, extra))
+  done.add(key)
+  where = f" ({perturbation})" if perturbation else ""
+  print(
+    f"{stage} {task} {demos} demos {variant} seed {seed} step {key[-1]}{where}: "
+    f"{res.successes}/{len(res.trials)} ({took / max(trials, 1):.1f} s/trial)",
+    flush=True,
+  )
+
+
+# ---------------------------------------------------------------------------------------------
+# The stages.
+
+
+def pilot_run(study: StudyConfig, task: str, seed: int) -> pathlib.Path:
+  name = f"{_slug(task)}_{study.pilot_demos}_{BASELINE}_s{seed}"
+  return pathlib.Path(study.out_dir) / "runs" / "pilot" / name
+
+
+def pilot_config(study: StudyConfig, task: str, seed: int):
+  """The baseline exactly as a study cell trains it, for the pilot's longest budget, with a
+  checkpoint at each of the pilot's budgets."""
+  steps = max(study.pilot_steps)
+  cfg, run = finetune_config(
+    study, task, study.pilot_demos, BASELINE, seed, steps, pilot_run(study, task, seed)
+  )
+  every = math.gcd(*study.pilot_steps)
+  train = dataclasses.replace(cfg.train, checkpoint_every=every, keep_checkpoints=steps // every)
+  return dataclasses.replace(cfg, train=train), run
+
+
+def run_pilot(study: StudyConfig, done: set) -> None:
+  from controlvla_jax.sim import sweep
+
+  for task in study.pilot_tasks:
+    for seed in study.pilot_seeds:
+      cfg, run = pilot_config(study, task, seed)
+      _train_cell(cfg, BASELINE, None)
+      for step in sorted(study.pilot_steps):
+        key = ("pilot", task, study.pilot_demos, BASELINE, seed, None, step)
+        layouts = sweep.VALIDATION_LAYOUTS
+        _evaluate(study, done, key, run, study.pilot_trials, layouts, step=step)
+
+
+def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> None:
+  """The pre-trained policy on some of its own training tasks (held-out layouts of them): if it
+  solves none, pre-training is not a variable of the study."""
+  from controlvla_jax.sim import evaluate
+
+  for task in study.prior_tasks:
+    key = ("prior", task, study.pretrain_episodes, "pretrained", 0, None, study.pretrain_steps)
+    base = evaluate.EVAL_SEED_OFFSET
+    _evaluate(study, done, key, pretrained, study.prior_trials, base)
+
+
 def run(study: StudyConfig) -> pathlib.Path:
-  """Runs (or resumes) the whole study; returns the path of RESULTS.md."""
+  """Runs (or resumes) the whole study; returns the path of its RESULTS.md."""
   from controlvla_jax.data import rlds
   from controlvla_jax.sim import evaluate, report
 
+  check(study)
   # TensorFlow must be loaded before MuJoCo opens a rendering context in this process (Mesa's
   # and TF's LLVM copies clash the other way round); training loads it, evaluation renders.
   rlds.import_tf()
   out = pathlib.Path(study.out_dir)
   out.mkdir(parents=True, exist_ok=True)
-  (out / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
+  study.results.mkdir(parents=True, exist_ok=True)
+  (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
   t0 = time.time()
   collect_data(study)
-  heads = dict.fromkeys(["diffusion", *(VARIANTS[v].head for _, _, v, _ in cells(study))])
+  done = {cell_key(r) for r in read_trials(trials_path(study))}
+  if study.pilot_tasks:
+    run_pilot(study, done)
+  if not study.eval_tasks:  # the pilot decides them: the report shows its curve
+    print("\nno eval_tasks yet: choose B and the tasks from the pilot, then run again")
+    return report.write(study, time.time() - t0)
+  cells_ = cells(study)
+  heads = dict.fromkeys(["diffusion", *(VARIANTS[v].head for _, _, v, _ in cells_)])
   pre = {head: pretrain(study, head) for head in heads}
-  results = out / "results.jsonl"
-  done = {tuple(r["cell"]) for r in report.read(results)}
-  for task, demos, variant, seed in cells(study):
-    if (task, demos, variant, seed) in done:
+  run_prior_check(study, done, pre["diffusion"])
+  for task, demos, variant, seed in cells_:
+    keys = [
+      ("main", task, demos, variant, seed, p, _budget(study, variant))
+      for p in (None, *perturbed(study, task, demos))
+    ]
+    if all(k in done for k in keys):
       continue
     run_dir = finetune(study, pre[VARIANTS[variant].head], task, demos, variant, seed)
-    videos = out / "videos" / f"{_slug(task)}_{demos}_{variant}" if seed == study.seeds[0] else None
-    res = evaluate.evaluate(
-      str(run_dir),
-      task,
-      study.trials,
-      camera=study.camera,
-      seed=seed,
-      max_steps=study.eval_max_steps,
-      video_dir=videos and str(videos),
-      num_videos=study.num_videos,
-    )
-    report.append(results, (task, demos, variant, seed), res)
-    print(f"{task} {demos} demos {variant} seed {seed}: {res.successes}/{len(res.trials)}")
-  return report.write(study, results, out, wall_s=time.time() - t0)
+    for key in keys:
+      first = seed == study.seeds[0] and key[5] is None
+      videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
+      _evaluate(study, done, key, run_dir, study.trials, evaluate.EVAL_SEED_OFFSET, videos)
+  return report.write(study, time.time() - t0)
+
+
+def check(study: StudyConfig) -> None:
+  """The config's mistakes, before anything runs."""
+  from controlvla_jax.errors import UserError
+
+  names = [*study.variants, *study.secondary_variants, *study.scaling_variants]
+  if unknown := sorted(set(names) - set(VARIANTS)):
+    raise UserError(f"unknown variants {unknown}", f"choose from {', '.join(VARIANTS)}")
+  if study.pilot_tasks and not study.pilot_steps:
+    raise UserError("pilot_tasks without pilot_steps", "give the budgets the pilot evaluates")
+  if study.perturbations:
+    from controlvla_jax.sim import perturb
+
+    if bad := sorted(set(study.perturbations) - set(perturb.PERTURBATIONS)):
+      raise UserError(f"unknown perturbations {bad}", f"choose from {perturb.PERTURBATIONS}")
+
+
+def _budget(study: StudyConfig, variant: str) -> int:
+  return study.finetune_steps + (study.pretrain_steps if VARIANTS[variant].extra_steps else 0)
 
 
 def _fewshot_tasks(study: StudyConfig) -> list[str]:
-  return list(
-    dict.fromkeys([*study.eval_tasks, *([study.scaling_task] if study.scaling_task else [])])
-  )
+  scaling = [study.scaling_task] if study.scaling_task else []
+  return list(dict.fromkeys([*study.eval_tasks, *scaling, *study.pilot_tasks]))
 
 
 def _slug(task: str) -> str:

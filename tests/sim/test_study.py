@@ -1,22 +1,25 @@
-"""The study end to end at the smallest scale: collect, pre-train, fine-tune two arms, evaluate
-through the server, write the results lines and RESULTS.md; a rerun resumes without redoing."""
+"""The study end to end at the smallest scale: collect, the pilot, pre-train, the prior check,
+fine-tune two arms, evaluate through the server (in-domain and perturbed), write one line per
+trial and the report; a rerun resumes without redoing. And the study's bookkeeping without
+rollouts: cell order, per-arm learning rates, the trial lines, the report's section."""
 
 import json
 
 import pytest
 
-from controlvla_jax.sim import study as study_lib
+from controlvla_jax.sim import report, study as study_lib
+
+TASK = "button-press-topdown-v3"
 
 
-@pytest.mark.slow
-def test_study_runs_every_stage_and_resumes(tmp_path):
-  cfg = study_lib.StudyConfig(
+def _small(tmp_path, **kw):
+  base = dict(
     out_dir=str(tmp_path / "study"),
     pretrain_config="tiny",
     finetune_config="tiny_finetune",
     pretrain_tasks=("reach-v3",),
     pretrain_episodes=2,
-    eval_tasks=("button-press-topdown-v3",),
+    eval_tasks=(TASK,),
     demos=(2,),
     variants=("controlvla", "dp_scratch"),
     seeds=(0,),
@@ -28,16 +31,127 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     image_size=32,
     num_videos=0,
   )
+  return study_lib.StudyConfig(**{**base, **kw})
+
+
+@pytest.mark.slow
+def test_study_runs_every_stage_and_resumes(tmp_path):
+  md = tmp_path / "RESULTS.md"
+  md.write_text("# top\n\n<!-- study:study -->\nold\n<!-- /study:study -->\n\ntail\n")
+  cfg = _small(
+    tmp_path,
+    results_dir=str(tmp_path / "results"),
+    results_md=str(md),
+    pilot_tasks=(TASK,),
+    pilot_steps=(2, 4),
+    pilot_demos=2,
+    pilot_trials=1,
+    prior_tasks=("reach-v3",),
+    prior_trials=1,
+    perturbations=("object_color",),
+  )
   path = study_lib.run(cfg)
-  rows = [
-    json.loads(line) for line in (tmp_path / "study" / "results.jsonl").read_text().splitlines()
+  rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
+  stages = [(r["stage"], r["variant"], r["train_steps"], r["perturbation"]) for r in rows]
+  assert stages == [
+    ("pilot", "dp_scratch", 2, None),
+    ("pilot", "dp_scratch", 4, None),
+    ("prior", "pretrained", 4, None),
+    ("main", "controlvla", 4, None),
+    ("main", "controlvla", 4, "object_color"),
+    ("main", "dp_scratch", 4, None),
+    ("main", "dp_scratch", 4, "object_color"),
   ]
-  assert [r["cell"][2] for r in rows] == ["controlvla", "dp_scratch"]
-  assert all(r["trials"] == 1 for r in rows)
+  main = [r for r in rows if r["stage"] == "main"]
+  assert {r["layout_seed"] for r in main} == {1_000_000}  # the same layout for every arm
+  for key in ("study", "task", "camera", "demos", "variant", "mode", "seed", "trial", "success"):
+    assert all(key in r for r in rows), key
+  assert main[0]["mode"] == "full" and main[0]["train_s"] > 0
   text = path.read_text()
   assert "ControlVLA (`full` mode)" in text and "Diffusion Policy, scratch" in text
-  ft = study_lib.finetune_config(cfg, "button-press-topdown-v3", 2, "controlvla", 0)[0]
+  assert "Pilot" in text and "object_color" in text and (tmp_path / "results/pilot.png").exists()
+  top = md.read_text()
+  assert "old" not in top and top.endswith("<!-- /study:study -->\n\ntail\n")
+  assert "](results/pilot.png)" in top  # links relative to the top-level file
+  study_lib.run(cfg)  # everything done: nothing is trained or evaluated again
+  assert len(study_lib.read_trials(tmp_path / "results" / "trials.jsonl")) == len(rows)
+
+
+def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
+  cfg = study_lib.StudyConfig(
+    eval_tasks=("a-v3", "b-v3"),
+    demos=(10,),
+    variants=("controlvla", "dp_scratch", "no_zero_init"),
+    secondary_variants=("controlvla", "dp_scratch"),
+    seeds=(0, 1),
+    scaling_task="a-v3",
+    scaling_demos=(5, 10),
+    scaling_variants=("controlvla", "dp_scratch"),
+  )
+  got = study_lib.cells(cfg)
+  assert got[:5] == [
+    ("a-v3", 10, "controlvla", 0),
+    ("a-v3", 10, "dp_scratch", 0),
+    ("a-v3", 10, "no_zero_init", 0),
+    ("b-v3", 10, "controlvla", 0),
+    ("b-v3", 10, "dp_scratch", 0),
+  ]
+  assert got[5][3] == 1 and len(got) == 10 + 4  # the 10-demo scaling cells are already there
+  assert ("a-v3", 5, "dp_scratch", 1) in got
+
+
+def test_scratch_and_pretrained_arms_take_their_own_learning_rate(tmp_path):
+  cfg = _small(tmp_path, scratch_lr=1e-3, finetune_lr=3e-4)
+  ft = study_lib.finetune_config(cfg, TASK, 2, "controlvla", 0)[0]
+  dp = study_lib.finetune_config(cfg, TASK, 2, "dp_scratch", 0)[0]
+  assert (ft.optim.lr, ft.optim.vision_lr) == (3e-4, 3e-4)
+  assert (dp.optim.lr, dp.optim.vision_lr) == (1e-3, 1e-3)
   assert ft.finetune.mode == "full" and ft.model.object_branch and ft.object_names
   assert ft.data.datasets[0].split == "train[:2]" and ft.model.vision.image_size == 32
-  study_lib.run(cfg)  # everything done: nothing is trained or evaluated again
-  assert len((tmp_path / "study" / "results.jsonl").read_text().splitlines()) == 2
+  matched = study_lib.finetune_config(cfg, TASK, 2, "dp_scratch_matched", 0)[0]
+  assert matched.train.steps == cfg.pretrain_steps + cfg.finetune_steps
+  default = study_lib.finetune_config(_small(tmp_path), TASK, 2, "dp_scratch", 0)[0]
+  assert default.optim == study_lib.config_lib.get("tiny_finetune").optim
+
+
+def test_the_pilot_checkpoints_every_budget_it_evaluates(tmp_path):
+  cfg = _small(tmp_path, pilot_tasks=(TASK,), pilot_steps=(1000, 2500, 4000))
+  pc, run = study_lib.pilot_config(cfg, TASK, 0)
+  assert pc.train.steps == 4000 and run.parent.name == "pilot"
+  saved = {s for s in range(1, 4001) if s % pc.train.checkpoint_every == 0}
+  assert {1000, 2500, 4000} <= saved and pc.train.keep_checkpoints >= len(saved)
+  assert not pc.model.object_branch and not pc.finetune.use_pretrained
+
+
+def test_a_bad_config_is_refused_before_anything_runs(tmp_path):
+  from controlvla_jax.errors import UserError
+
+  with pytest.raises(UserError, match="unknown variants"):
+    study_lib.check(_small(tmp_path, variants=("controlvla", "nope")))
+  with pytest.raises(UserError, match="pilot_steps"):
+    study_lib.check(_small(tmp_path, pilot_tasks=(TASK,)))
+
+
+def test_the_report_section_is_replaced_only_between_its_markers(tmp_path):
+  md = tmp_path / "R.md"
+  md.write_text("a\n<!-- study:x -->\nold\n<!-- /study:x -->\nb\n")
+  report.replace_section(md, "x", "new\n")
+  assert md.read_text() == "a\n<!-- study:x -->\nnew\n<!-- /study:x -->\nb\n"
+  with pytest.raises(ValueError, match="study:y"):
+    report.replace_section(md, "y", "z")
+
+
+def test_trial_rows_hold_what_the_analysis_needs(tmp_path):
+  from controlvla_jax.sim import evaluate
+
+  cfg = _small(tmp_path)
+  res = evaluate.EvalResult(
+    TASK, "gripperPOV", (evaluate.TrialResult(5, True, 40), evaluate.TrialResult(6, False, 6))
+  )
+  key = ("main", TASK, 2, "branch_only", 1, "table_color", 4)
+  rows = study_lib.trial_rows(cfg, key, res, evaluate.EVAL_SEED_OFFSET, {"train_s": 3.0})
+  assert [r["trial"] for r in rows] == [0, 1] and [r["success"] for r in rows] == [True, False]
+  assert rows[0]["mode"] == "branch" and rows[0]["perturbation"] == "table_color"
+  assert rows[1]["layout_seed"] == evaluate.layout_seed(1, 1)
+  assert study_lib.cell_key(rows[0]) == key
+  json.dumps(rows)
