@@ -136,6 +136,16 @@ def videos(study) -> list[str]:
   return [str(p.relative_to(study.results)) for p in sorted(root.glob("*/*.gif"))]
 
 
+def _caps(study, rows: list[dict]) -> str:
+  if study.eval_max_steps:
+    return f"at most {study.eval_max_steps} steps"
+  from controlvla_jax.sim import study as study_lib
+
+  tasks = dict.fromkeys(r["task"] for r in rows)
+  caps = ", ".join(f"{t} {study_lib.max_steps(study, t)}" for t in tasks)
+  return f"at most 2.5x the task's longest demo ({caps}) steps"
+
+
 def _timing(rows: list[dict]) -> str:
   if not rows:
     return ""
@@ -157,7 +167,7 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
     f"B = {study.finetune_steps} steps at batch {study.batch_size} "
     f"(the compute-matched arm: {study.pretrain_steps} + B); training seeds "
     f"{list(study.seeds)}; {study.trials} held-out test layouts per seed, the same for every arm "
-    f"(paired); final EMA weights; at most {study.eval_max_steps} steps per trial, actions 0..7 "
+    f"(paired); final EMA weights; {_caps(study, rows)} per trial, actions 0..7 "
     f"of each chunk executed. Rates pool the seeds, with 95% Wilson intervals. Trials: "
     f"`{prefix}trials.jsonl`.",
   ]

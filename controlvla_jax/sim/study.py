@@ -92,7 +92,8 @@ class StudyConfig:
   pretrain_steps: int = 2000
   finetune_steps: int = 1000  # B: every arm's budget (the compute-matched arm adds pretrain_steps)
   batch_size: int = 32
-  eval_max_steps: int = 200  # rollout length limit
+  eval_max_steps: int = 200  # rollout length limit; 0: 2.5 x the task's longest few-shot demo
+  collect_max_steps: int = 0  # the expert's episode limit; 0: max(eval_max_steps, 200)
   workers: int = 2  # collection processes
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
   num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
@@ -119,9 +120,8 @@ def collect_data(study: StudyConfig) -> None:
   from controlvla_jax.sim import collect
 
   data = pathlib.Path(study.out_dir) / "data"
-  settings = collect.Settings(
-    camera=study.camera, image_size=study.image_size, max_steps=max(study.eval_max_steps, 200)
-  )
+  limit = study.collect_max_steps or max(study.eval_max_steps, 200)
+  settings = collect.Settings(camera=study.camera, image_size=study.image_size, max_steps=limit)
   sets = [("pretrain", study.pretrain_tasks, study.pretrain_episodes)]
   most = max(
     (
@@ -133,10 +133,24 @@ def collect_data(study: StudyConfig) -> None:
   )
   sets += [(f"fewshot_{_slug(t)}", (t,), most) for t in _fewshot_tasks(study)]
   for name, tasks, episodes in sets:
-    if tasks and not (data / f"{name}.collection.json").exists():
+    manifest = data / f"{name}.collection.json"
+    have = len(json.loads(manifest.read_text())["episodes"]) if manifest.exists() else 0
+    if tasks and have < len(tasks) * episodes:  # a larger set resumes from the staged demos
       collect.collect(
         tasks, episodes, study.collect_seed, str(data), name, settings, workers=study.workers
       )
+
+
+def max_steps(study: StudyConfig, task: str) -> int:
+  """The rollout cap on `task`: `eval_max_steps`, or where it is 0, 2.5 x the longest expert demo
+  of the task's few-shot set (at most Meta-World's 500)."""
+  if study.eval_max_steps:
+    return study.eval_max_steps
+  manifest = pathlib.Path(study.out_dir) / "data" / f"fewshot_{_slug(task)}.collection.json"
+  if not manifest.exists():  # a pre-training task (the prior check): its corpus' demos
+    manifest = pathlib.Path(study.out_dir) / "data" / "pretrain.collection.json"
+  episodes = [e for e in json.loads(manifest.read_text())["episodes"] if e["task"] == task]
+  return min(500, math.ceil(2.5 * max(e["length"] for e in episodes)))
 
 
 def pretrain(study: StudyConfig, head: str = "diffusion"):
@@ -380,7 +394,7 @@ def _evaluate(
     trials,
     camera=study.camera,
     seed=seed,
-    max_steps=study.eval_max_steps,
+    max_steps=max_steps(study, task),
     video_dir=videos and str(videos),
     num_videos=study.num_videos,
     layout_base=layout_base,
@@ -467,13 +481,14 @@ def run(study: StudyConfig) -> pathlib.Path:
   done = {cell_key(r) for r in read_trials(trials_path(study))}
   if study.pilot_tasks:
     run_pilot(study, done)
-  if not study.eval_tasks:  # the pilot decides them: the report shows its curve
-    print("\nno eval_tasks yet: choose B and the tasks from the pilot, then run again")
-    return report.write(study, time.time() - t0)
+    report.write(study, time.time() - t0)
   cells_ = cells(study)
   heads = dict.fromkeys(["diffusion", *(VARIANTS[v].head for _, _, v, _ in cells_)])
   pre = {head: pretrain(study, head) for head in heads}
   run_prior_check(study, done, pre["diffusion"])
+  if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
+    print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
+    return report.write(study, time.time() - t0)
   for task, demos, variant, seed in cells_:
     keys = [
       ("main", task, demos, variant, seed, p, _budget(study, variant))

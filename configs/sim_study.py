@@ -1,0 +1,93 @@
+"""The powered few-shot study in Meta-World (RESULTS.md section 3): does ControlVLA beat a
+from-scratch baseline trained to its plateau, and do pre-training, the object branch and zero init
+each help? Every number below was fixed before any ControlVLA result was seen.
+
+Protocol:
+- Corpus: 24 ML45 training tasks x 10 scripted demos (layouts 0-9), wrist camera (gripperPOV),
+  64 px, ground-truth masks. Pre-training: the simulation policy (configs/sim.py: lr 1e-3,
+  cosine, x_0 target) for 15,000 steps at batch 32. Prior check: the pre-trained policy on two
+  of its own training tasks (pick-place, door-open), 10 held-out layouts each.
+- Pilot (validation layouts only, seeds from 2,000,000): the from-scratch baseline exactly as a
+  cell trains it (`dp_scratch`, 10 demos, lr 1e-3), one 4,000-step run per ML45 test task,
+  evaluated at 1,000 / 2,000 / 3,000 / 4,000 steps on 20 layouts each. Rules, decided now:
+  B is the smallest budget whose success, pooled over the tasks in range, is within 10 points
+  of the best budget's; the tasks are those whose baseline success at B lies in [15%, 70%],
+  the main task the first of them in this order: bin-picking, hand-insert, box-close,
+  door-lock, door-unlock; the second task the next one. (An intermediate checkpoint of a
+  4,000-step cosine run has not annealed its learning rate, so the curve errs towards a
+  larger B, in the baseline's favour.)
+- Arms, all at budget B, the paper's recipe (`full`) unless labelled: on the main task
+  ControlVLA, w/o object-centric, w/o zero init, w/o pre-training, Diffusion Policy from
+  scratch, the gradient-masked `branch` preset, and scratch with 15,000 + B steps
+  (compute-matched); on the second task ControlVLA, w/o object-centric, w/o pre-training and
+  the scratch baseline. Learning rate: 1e-3 from scratch (the diagnosis' best for the
+  baseline, docs/sim_policy.md), 3e-4 from the pre-trained weights (a third of the
+  pre-training's, the released ratio: 3e-4 pre-training, 1e-4 fine-tuning).
+- 3 training seeds x 30 paired test layouts (seeds from 1,000,000: the same layouts for every
+  arm of a seed), final EMA weights, at most 2.5x the task's longest expert demo per trial.
+- Data scaling on the main task: ControlVLA vs scratch at 5, 10 and 20 demos.
+- Generalization without retraining on the main task: the same test layouts with the task
+  objects recoloured and with the table recoloured (sim/perturb.py), every arm.
+- Analysis (sim/stats.py): per-seed counts, pooled rates with Wilson intervals, ControlVLA
+  against each arm by a Cochran-Mantel-Haenszel test stratified by seed with Holm's
+  correction, and a bootstrap over seeds and paired layouts for the difference.
+
+The pilot's outcome is written into `eval_tasks` and `finetune_steps` below (until then the
+study runs the pilot, pre-trains, checks the prior and stops). Launch (resumes per cell;
+`--report` only regenerates RESULTS.md from docs/results/sim_study/trials.jsonl):
+  controlvla study --config sim_study
+"""
+
+from controlvla_jax.sim import tasks
+from controlvla_jax.sim.study import StudyConfig
+
+# ML45's training tasks without the wall variants (near-copies of their tasks) and disassemble,
+# in ML45's order: the first 24.
+PRETRAIN_TASKS = tuple(t for t in tasks.ML45_TRAIN if "-wall" not in t and t != "disassemble-v3")[
+  :24
+]
+PILOT_TASKS = ("bin-picking-v3", "hand-insert-v3", "box-close-v3", "door-lock-v3", "door-unlock-v3")
+
+
+def get_config() -> StudyConfig:
+  return StudyConfig(
+    out_dir="runs/sim_study",
+    results_dir="docs/results/sim_study",
+    results_md="RESULTS.md",
+    pretrain_tasks=PRETRAIN_TASKS,
+    pretrain_episodes=10,
+    pretrain_steps=15_000,
+    prior_tasks=("pick-place-v3", "door-open-v3"),
+    prior_trials=10,
+    pilot_tasks=PILOT_TASKS,
+    pilot_steps=(1000, 2000, 3000, 4000),
+    pilot_demos=10,
+    pilot_seeds=(0,),
+    pilot_trials=20,
+    eval_tasks=(),  # from the pilot
+    finetune_steps=0,  # B, from the pilot
+    demos=(10,),
+    variants=(
+      "controlvla",
+      "no_object_branch",
+      "no_zero_init",
+      "branch_no_pretrain",
+      "dp_scratch",
+      "branch_only",
+      "dp_scratch_matched",
+    ),
+    secondary_variants=("controlvla", "no_object_branch", "branch_no_pretrain", "dp_scratch"),
+    seeds=(0, 1, 2),
+    trials=30,
+    perturbations=("object_color", "table_color"),
+    scaling_demos=(5, 10, 20),
+    scaling_variants=("controlvla", "dp_scratch"),
+    scratch_lr=1e-3,
+    finetune_lr=3e-4,
+    camera="gripperPOV",
+    image_size=64,
+    batch_size=32,
+    eval_max_steps=0,  # 2.5 x the task's longest demo
+    collect_max_steps=500,
+    num_videos=1,
+  )
