@@ -97,6 +97,29 @@ ARMS = (
     ),
   ),
   Arm(
+    "lr1e-3_2500_dropout0",
+    "conv_wide_sample_noaug_lr1e-3_2500 without dropout in the denoiser (not 0.1)",
+    _then(
+      WIDE,
+      _diffusion(prediction="sample"),
+      _data(augment=False, in_memory=True),
+      _optim(lr=1e-3, vision_lr=1e-3),
+      _train(steps=2500),
+      _denoiser(dropout=0.0),
+    ),
+  ),
+  Arm(
+    "lr2e-3_2500",
+    "conv_wide_sample_noaug_lr1e-3_2500 at lr 2e-3 (not 1e-3)",
+    _then(
+      WIDE,
+      _diffusion(prediction="sample"),
+      _data(augment=False, in_memory=True),
+      _optim(lr=2e-3, vision_lr=2e-3),
+      _train(steps=2500),
+    ),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

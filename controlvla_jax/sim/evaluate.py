@@ -146,6 +146,7 @@ def evaluate(
   url: str | None = None,
   step: int | None = None,
   perturbation: str | None = None,
+  workers: int = 1,
 ) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
@@ -155,62 +156,143 @@ def evaluate(
   the broker (default: ActionChunkBroker(offset, count); sim/delayed.py injects a delay); `url`
   is a server of the run's policy already running (default: one is started for this call).
   `perturbation` is an appearance change of `sim/perturb.py` (None: the training scene).
+  `workers` > 1 runs the trials in that many processes, each with its own environment and
+  client of the one server, which batches their requests; trial i has the same layout either
+  way. A custom `make_broker` runs in this process only.
   """
   from tqdm import tqdm
 
-  from controlvla_client import ActionChunkBroker, PolicyClient
-  from controlvla_jax.sim.env import MetaWorldEnv
   from controlvla_jax.training import checkpoints
 
   run_cfg, _ = checkpoints.read_run_config(run_dir)
-  size = image_size or run_cfg.model.vision.image_size
-  policy_render = (run_cfg.data.image_key,) + (
-    ("object_masks",) if run_cfg.model.object_branch else ()
-  )
-  video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
+  spec = {
+    "task": task,
+    "camera": camera,
+    "size": image_size or run_cfg.model.vision.image_size,
+    "max_steps": max_steps,
+    "image_key": run_cfg.data.image_key,
+    "action_space": run_cfg.data.action_space,
+    "policy_render": (run_cfg.data.image_key,)
+    + (("object_masks",) if run_cfg.model.object_branch else ()),
+    "perturbation": perturbation,
+    "seed": seed,
+    "layout_base": layout_base,
+    "offset": offset,
+    "count": count,
+    "video_dir": video_dir,
+    "num_videos": num_videos,
+  }
+  workers = max(1, min(workers, trials)) if make_broker is None else 1
   served = contextlib.nullcontext(url) if url else _served(run_dir, step)
-  with (
-    served as url,
-    MetaWorldEnv(
-      task,
-      camera=camera,
-      image_size=size,
-      max_steps=max_steps,
-      render=video_render,
-      perturbation=perturbation,
-    ) as env,
-  ):
-    if env.mask_image_key != run_cfg.data.image_key:
+  results: dict[int, TrialResult] = {}
+  with served as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
+
+    def record(i: int, result: TrialResult) -> None:
+      results[i] = result
+      bar.update(1)
+      bar.set_postfix(success=f"{sum(r.success for r in results.values())}/{len(results)}")
+
+    if workers == 1:
+      run_trials(spec, list(range(trials)), url, record, make_broker)
+    else:
+      _run_trial_processes(spec, trials, url, workers, record)
+  return EvalResult(task, camera, tuple(results[i] for i in range(trials)))
+
+
+def run_trials(
+  spec: dict, indices: list[int], url: str, record: Callable, make_broker: Callable | None = None
+) -> None:
+  """Trials `indices` of one evaluation (`spec`, see `evaluate`) in this process, against the
+  policy server at `url`; `record(i, TrialResult)` after each."""
+  from controlvla_client import ActionChunkBroker, PolicyClient
+  from controlvla_jax.sim.env import MetaWorldEnv
+
+  policy_render = tuple(spec["policy_render"])
+  video_render = tuple(dict.fromkeys(("wrist_image_left", "exterior_image_1_left") + policy_render))
+  with MetaWorldEnv(
+    spec["task"],
+    camera=spec["camera"],
+    image_size=spec["size"],
+    max_steps=spec["max_steps"],
+    render=video_render,
+    perturbation=spec["perturbation"],
+  ) as env:
+    if env.mask_image_key != spec["image_key"]:
       raise ValueError(
-        f"the run was trained on {run_cfg.data.image_key!r} but camera {camera!r} "
+        f"the run was trained on {spec['image_key']!r} but camera {spec['camera']!r} "
         f"fills {env.mask_image_key!r}: pass the run's camera"
       )
     client = PolicyClient(url, timeout=120.0)
     with_masks = bool(client.metadata["uses_object_branch"])
     broker = (
-      make_broker(client) if make_broker else ActionChunkBroker(client, offset=offset, count=count)
+      make_broker(client)
+      if make_broker
+      else ActionChunkBroker(client, offset=spec["offset"], count=spec["count"])
     )
-    results = []
-    for i in tqdm(range(trials), desc=f"eval {task}", disable=not progress):
-      video = (
-        pathlib.Path(video_dir) / f"{task}_trial{i:03d}.gif"
-        if video_dir and i < num_videos
-        else None
-      )
-      env.render = video_render if video else policy_render
-      results.append(
-        run_trial(
-          env,
-          broker,
-          layout_seed(seed, i, layout_base),
-          run_cfg.data.image_key,
-          run_cfg.data.action_space,
-          with_masks,
-          video,
+    try:
+      for i in indices:
+        video = (
+          pathlib.Path(spec["video_dir"]) / f"{spec['task']}_trial{i:03d}.gif"
+          if spec["video_dir"] and i < spec["num_videos"]
+          else None
         )
-      )
-    client.close()
-  return EvalResult(task, camera, tuple(results))
+        env.render = video_render if video else policy_render
+        layout = layout_seed(spec["seed"], i, spec["layout_base"])
+        record(
+          i,
+          run_trial(
+            env, broker, layout, spec["image_key"], spec["action_space"], with_masks, video
+          ),
+        )
+    finally:
+      client.close()
+
+
+def _trial_worker(spec: dict, indices: list[int], url: str, queue) -> None:
+  import traceback
+
+  try:
+    run_trials(spec, indices, url, lambda i, r: queue.put(("done", i, r)))
+  except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
+    queue.put(("error", traceback.format_exc(), None))
+
+
+def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record) -> None:
+  """Trials dealt round-robin to `workers` spawned processes (MuJoCo's GL context does not
+  survive a fork); a failure in any of them stops the evaluation with its traceback."""
+  import multiprocessing as mp
+  import queue as queue_lib
+
+  ctx = mp.get_context("spawn")
+  queue = ctx.Queue()
+  procs = [
+    ctx.Process(
+      target=_trial_worker, args=(spec, list(range(k, trials, workers)), url, queue), daemon=True
+    )
+    for k in range(workers)
+  ]
+  for p in procs:
+    p.start()
+  try:
+    for _ in range(trials):
+      while True:
+        try:
+          kind, a, b = queue.get(timeout=2.0)
+          break
+        except queue_lib.Empty:
+          if dead := [p for p in procs if p.exitcode not in (None, 0)]:
+            raise RuntimeError(
+              f"an evaluation worker exited with code {dead[0].exitcode}"
+            ) from None
+      if kind == "error":
+        raise RuntimeError(f"an evaluation worker failed:\n{a}")
+      record(a, b)
+    for p in procs:
+      p.join()
+  finally:
+    for p in procs:
+      if p.is_alive():
+        p.terminate()
 
 
 class _served:

@@ -95,6 +95,7 @@ class StudyConfig:
   eval_max_steps: int = 200  # rollout length limit; 0: 2.5 x the task's longest few-shot demo
   collect_max_steps: int = 0  # the expert's episode limit; 0: max(eval_max_steps, 200)
   workers: int = 2  # collection processes
+  eval_workers: int = 2  # evaluation processes (clients of one batching server)
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
   num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
 
@@ -401,6 +402,7 @@ def _evaluate(
     perturbation=perturbation,
     step=step,
     progress=False,
+    workers=study.eval_workers,
   )
   took = time.time() - start
   extra = {

@@ -66,6 +66,19 @@ def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
   assert 0.0 <= lo <= res.rate <= hi <= 1.0
 
 
+def test_parallel_workers_run_every_trial_on_its_own_layout(run_dir):
+  res = evaluate.evaluate(
+    str(run_dir), "reach-v3", trials=3, max_steps=4, progress=False, workers=2, seed=1
+  )
+  assert [t.seed for t in res.trials] == [evaluate.layout_seed(1, i) for i in range(3)]
+  assert all(t.steps == 4 or t.success for t in res.trials)  # each ran to the cap or succeeded
+
+
+def test_a_failing_worker_stops_the_evaluation_with_its_error(run_dir):
+  with pytest.raises(RuntimeError, match="evaluation worker failed"):
+    evaluate.evaluate(str(run_dir), "reach-v3", trials=2, camera="corner3", workers=2)
+
+
 def test_wilson_interval_known_values():
   lo, hi = evaluate.wilson_interval(10, 20)
   np.testing.assert_allclose([lo, hi], [0.2993, 0.7007], atol=1e-3)

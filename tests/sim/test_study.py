@@ -30,6 +30,7 @@ def _small(tmp_path, **kw):
     eval_max_steps=6,
     image_size=32,
     num_videos=0,
+    eval_workers=1,
   )
   return study_lib.StudyConfig(**{**base, **kw})
 
