@@ -19,7 +19,8 @@ Protocol:
 - Arms, all at budget B, the paper's recipe (`full`) unless labelled: on the main task
   ControlVLA, w/o object-centric, w/o zero init, w/o pre-training, Diffusion Policy from
   scratch, the gradient-masked `branch` preset, and scratch with 15,000 + B steps
-  (compute-matched); on the second task ControlVLA, w/o object-centric, w/o pre-training and
+  (compute-matched), and ControlVLA on a flow-matching head with and without the branch (the
+  paper's ControlVLA@pi0; a second pre-training, the same corpus and steps); on the second task ControlVLA, w/o object-centric, w/o pre-training and
   the scratch baseline. Learning rate: 1e-3 from scratch (the diagnosis' best for the
   baseline, docs/sim_policy.md), 3e-4 from the pre-trained weights (a third of the
   pre-training's, the released ratio: 3e-4 pre-training, 1e-4 fine-tuning).
@@ -75,6 +76,10 @@ def get_config() -> StudyConfig:
       "dp_scratch",
       "branch_only",
       "dp_scratch_matched",
+      # The paper's ControlVLA@pi0 (issue: the flow head): the branch on a flow-matching head,
+      # and that head alone, from their own flow pre-training; they run after every other cell.
+      "controlvla_flow",
+      "flow_no_object_branch",
     ),
     secondary_variants=("controlvla", "no_object_branch", "branch_no_pretrain", "dp_scratch"),
     seeds=(0, 1, 2),

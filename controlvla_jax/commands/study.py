@@ -21,6 +21,12 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     help="overrides, e.g. trials=20 seeds=[0] out_dir=runs/x",
   )
   parser.add_argument(
+    "--shard",
+    default="0/1",
+    metavar="K/N",
+    help="run shard K of N: N processes share the study (shard 0 collects and pre-trains)",
+  )
+  parser.add_argument(
     "--report",
     action="store_true",
     help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
@@ -35,6 +41,21 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax.sim import report, study
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
-  path = report.write(cfg) if getattr(args, "report", False) else study.run(cfg)
+  if getattr(args, "report", False):
+    path = report.write(cfg)
+  else:
+    path = study.run(cfg, parse_shard(getattr(args, "shard", "0/1")))
   print(f"\nwrote {path}")
   return 0
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+  from controlvla_jax.errors import UserError
+
+  try:
+    k, n = (int(x) for x in text.split("/"))
+  except ValueError:
+    raise UserError(f"--shard {text!r}", "give K/N, e.g. 1/2") from None
+  if not 0 <= k < n:
+    raise UserError(f"--shard {text!r}: K must be in 0..N-1", "e.g. --shard 0/2 and --shard 1/2")
+  return k, n

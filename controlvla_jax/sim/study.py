@@ -242,7 +242,12 @@ def finetune_config(
 
 
 def finetune(
-  study: StudyConfig, pretrained: pathlib.Path, task: str, demos: int, variant: str, seed: int
+  study: StudyConfig,
+  pretrained: pathlib.Path | None,
+  task: str,
+  demos: int,
+  variant: str,
+  seed: int,
 ) -> pathlib.Path:
   cfg, run = finetune_config(study, task, demos, variant, seed)
   _train_cell(cfg, variant, pretrained)
@@ -284,7 +289,8 @@ def train_seconds(run: pathlib.Path) -> float | None:
 
 
 def cells(study: StudyConfig):
-  """(task, demos, variant, seed) of every fine-tune + evaluation the study runs, in order."""
+  """(task, demos, variant, seed) of every fine-tune + evaluation the study runs, in order; the
+  arms of another action head than the diffusion head (their own pre-training) come last."""
   out = []
   for s in study.seeds:
     for t in study.eval_tasks:
@@ -296,7 +302,13 @@ def cells(study: StudyConfig):
       for d in study.scaling_demos
       for v in study.scaling_variants
     ]
-  return list(dict.fromkeys(out))
+  out = list(dict.fromkeys(out))
+  return sorted(out, key=lambda c: VARIANTS[c[2]].head != "diffusion")  # stable
+
+
+def shard_cells(study: StudyConfig, shard: tuple[int, int]) -> list[tuple]:
+  """Shard k of n's cells: every n-th of `cells`, from the k-th."""
+  return cells(study)[shard[0] :: shard[1]]
 
 
 def perturbed(study: StudyConfig, task: str, demos: int) -> tuple[str, ...]:
@@ -367,9 +379,14 @@ def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dic
 
 
 def _append(path: pathlib.Path, rows: list[dict]) -> None:
+  """Appends a cell's lines in one write to an O_APPEND file, so the shards' cells never
+  interleave."""
   path.parent.mkdir(parents=True, exist_ok=True)
-  with path.open("a") as f:
-    f.write("".join(json.dumps(r) + "\n" for r in rows))
+  fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+  try:
+    os.write(fd, "".join(json.dumps(r) + "\n" for r in rows).encode())
+  finally:
+    os.close(fd)
 
 
 def _evaluate(
@@ -441,17 +458,19 @@ def pilot_config(study: StudyConfig, task: str, seed: int):
   return dataclasses.replace(cfg, train=train), run
 
 
-def run_pilot(study: StudyConfig, done: set) -> None:
+def run_pilot(study: StudyConfig, done: set, shard: tuple[int, int] = (0, 1)) -> None:
   from controlvla_jax.sim import sweep
 
-  for task in study.pilot_tasks:
-    for seed in study.pilot_seeds:
-      cfg, run = pilot_config(study, task, seed)
-      _train_cell(cfg, BASELINE, None)
-      for step in sorted(study.pilot_steps):
-        key = ("pilot", task, study.pilot_demos, BASELINE, seed, None, step)
-        layouts = sweep.VALIDATION_LAYOUTS
-        _evaluate(study, done, key, run, study.pilot_trials, layouts, step=step)
+  runs = [(t, s) for t in study.pilot_tasks for s in study.pilot_seeds]
+  for task, seed in runs[shard[0] :: shard[1]]:
+    keys = [("pilot", task, study.pilot_demos, BASELINE, seed, None, s) for s in study.pilot_steps]
+    if all(key in done for key in keys):
+      continue
+    cfg, run = pilot_config(study, task, seed)
+    _train_cell(cfg, BASELINE, None)
+    for key in sorted(keys, key=lambda key: key[-1]):
+      layouts = sweep.VALIDATION_LAYOUTS
+      _evaluate(study, done, key, run, study.pilot_trials, layouts, step=key[-1])
 
 
 def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> None:
@@ -465,45 +484,90 @@ def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> 
     _evaluate(study, done, key, pretrained, study.prior_trials, base)
 
 
-def run(study: StudyConfig) -> pathlib.Path:
-  """Runs (or resumes) the whole study; returns the path of its RESULTS.md."""
+def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
+  """Runs (or resumes) the whole study, or shard k of n of it; returns the path of its RESULTS.md.
+
+  Shards are processes that share the study (`controlvla study --shard k/n`; a training process
+  leaves part of a CPU host idle, and each GPU can take one): shard 0 collects the data,
+  pre-trains the diffusion head and checks the prior, shard 1 % n pre-trains another head;
+  pilot runs and cells are dealt round-robin. A cell whose pre-training another shard has not
+  finished waits while the shard takes its other cells (from-scratch arms need none).
+  """
   from controlvla_jax.data import rlds
-  from controlvla_jax.sim import evaluate, report
+  from controlvla_jax.sim import report
 
   check(study)
+  k, n = shard
   # TensorFlow must be loaded before MuJoCo opens a rendering context in this process (Mesa's
   # and TF's LLVM copies clash the other way round); training loads it, evaluation renders.
   rlds.import_tf()
   out = pathlib.Path(study.out_dir)
   out.mkdir(parents=True, exist_ok=True)
   study.results.mkdir(parents=True, exist_ok=True)
-  (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
   t0 = time.time()
-  collect_data(study)
+  if k == 0:
+    (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
+    collect_data(study)
+  else:
+    _wait(lambda: _collected(study), "shard 0's datasets")
   done = {cell_key(r) for r in read_trials(trials_path(study))}
   if study.pilot_tasks:
-    run_pilot(study, done)
+    run_pilot(study, done, shard)
     report.write(study, time.time() - t0)
-  cells_ = cells(study)
-  heads = dict.fromkeys(["diffusion", *(VARIANTS[v].head for _, _, v, _ in cells_)])
-  pre = {head: pretrain(study, head) for head in heads}
-  run_prior_check(study, done, pre["diffusion"])
+  pending = shard_cells(study, shard)
+  owners = {"diffusion": 0, **{h: 1 % n for h in {VARIANTS[v].head for _, _, v, _ in pending}}}
+  if k == 0:
+    run_prior_check(study, done, pretrain(study, "diffusion"))
   if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
     print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
     return report.write(study, time.time() - t0)
-  for task, demos, variant, seed in cells_:
-    keys = [
-      ("main", task, demos, variant, seed, p, _budget(study, variant))
-      for p in (None, *perturbed(study, task, demos))
-    ]
-    if all(k in done for k in keys):
-      continue
-    run_dir = finetune(study, pre[VARIANTS[variant].head], task, demos, variant, seed)
-    for key in keys:
-      first = seed == study.seeds[0] and key[5] is None
-      videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
-      _evaluate(study, done, key, run_dir, study.trials, evaluate.EVAL_SEED_OFFSET, videos)
+  while pending:
+    left = []
+    for cell in pending:
+      variant = cell[2]
+      head = VARIANTS[variant].head
+      if VARIANTS[variant].pretrained and owners.get(head, 0) != k:
+        if not finished(pretrain_dir(study, head), study.pretrain_steps):
+          left.append(cell)  # another shard's pre-training is not there yet
+          continue
+      run_cell(study, done, cell)
+    if len(left) == len(pending):
+      time.sleep(60)
+    pending = left
   return report.write(study, time.time() - t0)
+
+
+def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
+  """Fine-tunes one cell (pre-training its head first where it is missing) and evaluates it,
+  in-domain and under its perturbations, unless its trials are already there."""
+  from controlvla_jax.sim import evaluate
+
+  task, demos, variant, seed = cell
+  keys = [
+    ("main", task, demos, variant, seed, p, _budget(study, variant))
+    for p in (None, *perturbed(study, task, demos))
+  ]
+  if all(key in done for key in keys):
+    return
+  pre = pretrain(study, VARIANTS[variant].head) if VARIANTS[variant].pretrained else None
+  run_dir = finetune(study, pre, task, demos, variant, seed)
+  for key in keys:
+    first = seed == study.seeds[0] and key[5] is None
+    videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
+    _evaluate(study, done, key, run_dir, study.trials, evaluate.EVAL_SEED_OFFSET, videos)
+
+
+def _collected(study: StudyConfig) -> bool:
+  data = pathlib.Path(study.out_dir) / "data"
+  names = ["pretrain", *(f"fewshot_{_slug(t)}" for t in _fewshot_tasks(study))]
+  return all((data / f"{name}.collection.json").exists() for name in names)
+
+
+def _wait(ready, what: str, every_s: float = 30.0) -> None:
+  if not ready():
+    print(f"waiting for {what}", flush=True)
+  while not ready():
+    time.sleep(every_s)
 
 
 def check(study: StudyConfig) -> None:

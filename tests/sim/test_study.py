@@ -101,6 +101,19 @@ def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
   assert ("a-v3", 5, "dp_scratch", 1) in got
 
 
+def test_shards_share_the_cells_without_overlap():
+  cfg = study_lib.StudyConfig(
+    eval_tasks=("a-v3", "b-v3"),
+    demos=(10,),
+    variants=("controlvla", "dp_scratch", "controlvla_flow"),
+    seeds=(0, 1, 2),
+  )
+  shards = [study_lib.shard_cells(cfg, (k, 2)) for k in range(2)]
+  assert sorted(shards[0] + shards[1]) == sorted(study_lib.cells(cfg))
+  assert not set(shards[0]) & set(shards[1])
+  assert all(c[2] == "controlvla_flow" for c in study_lib.cells(cfg)[-6:])  # their head last
+
+
 def test_scratch_and_pretrained_arms_take_their_own_learning_rate(tmp_path):
   cfg = _small(tmp_path, scratch_lr=1e-3, finetune_lr=3e-4)
   ft = study_lib.finetune_config(cfg, TASK, 2, "controlvla", 0)[0]
