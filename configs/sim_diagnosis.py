@@ -97,6 +97,18 @@ ARMS = (
     ),
   ),
   Arm(
+    "lr1e-3_2500_count16",
+    "conv_wide_sample_noaug_lr1e-3_2500, the whole chunk executed (16 actions, not 8)",
+    count=16,
+    trained_as="conv_wide_sample_noaug_lr1e-3_2500",
+  ),
+  Arm(
+    "lr1e-3_2500_count12",
+    "conv_wide_sample_noaug_lr1e-3_2500, 12 actions of each chunk executed (not 8)",
+    count=12,
+    trained_as="conv_wide_sample_noaug_lr1e-3_2500",
+  ),
+  Arm(
     "lr1e-3_2500_dropout0",
     "conv_wide_sample_noaug_lr1e-3_2500 without dropout in the denoiser (not 0.1)",
     _then(
