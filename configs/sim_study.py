@@ -20,8 +20,8 @@ Protocol:
   ControlVLA, w/o object-centric, w/o zero init, w/o pre-training, Diffusion Policy from
   scratch, the gradient-masked `branch` preset, and scratch with 15,000 + B steps
   (compute-matched), and ControlVLA on a flow-matching head with and without the branch (the
-  paper's ControlVLA@pi0; a second pre-training, the same corpus and steps); on the second task ControlVLA, w/o object-centric, w/o pre-training and
-  the scratch baseline. Learning rate: 1e-3 from scratch (the diagnosis' best for the
+  paper's ControlVLA@pi0; a second pre-training, the same corpus and steps); on the second
+  task ControlVLA, w/o object-centric, w/o pre-training and the scratch baseline. Learning rate: 1e-3 from scratch (the diagnosis' best for the
   baseline, docs/sim_policy.md), 3e-4 from the pre-trained weights (a third of the
   pre-training's, the released ratio: 3e-4 pre-training, 1e-4 fine-tuning).
 - 3 training seeds x 30 paired test layouts (seeds from 1,000,000: the same layouts for every
