@@ -22,8 +22,9 @@ Protocol:
   (compute-matched), and ControlVLA on a flow-matching head with and without the branch (the
   paper's ControlVLA@pi0; a second pre-training, the same corpus and steps); on the second
   task ControlVLA, w/o object-centric, w/o pre-training and the scratch baseline. Learning
-  rate: 1e-3 from scratch (the diagnosis' best for the baseline, docs/sim_policy.md), 3e-4 from the pre-trained weights (a third of the
-  pre-training's, the released ratio: 3e-4 pre-training, 1e-4 fine-tuning).
+  rate: 1e-3 from scratch (the diagnosis' best for the baseline, docs/sim_policy.md), 3e-4
+  from the pre-trained weights (a third of the pre-training's, the released ratio: 3e-4
+  pre-training, 1e-4 fine-tuning).
 - 3 training seeds x 30 paired test layouts (seeds from 1,000,000: the same layouts for every
   arm of a seed), final EMA weights, at most 2.5x the task's longest expert demo per trial.
 - Data scaling on the main task: ControlVLA vs scratch at 5, 10 and 20 demos.
