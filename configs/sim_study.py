@@ -10,10 +10,10 @@ Protocol:
 - Pilot (validation layouts only, seeds from 2,000,000): the from-scratch baseline exactly as a
   cell trains it (`dp_scratch`, 10 demos, lr 1e-3), one 4,000-step run per ML45 test task,
   evaluated at 1,000 / 2,000 / 3,000 / 4,000 steps on 20 layouts each. Rules, decided now:
-  B is the smallest budget whose success, pooled over the tasks in range, is within 10 points
-  of the best budget's; the tasks are those whose baseline success at B lies in [15%, 70%],
-  the main task the first of them in this order: bin-picking, hand-insert, box-close,
-  door-lock, door-unlock; the second task the next one. (An intermediate checkpoint of a
+  B is the smallest budget whose success, pooled over the five tasks, is within 10 points of
+  the best budget's (`report.pilot_decision`); the tasks are those whose baseline success at
+  B lies in [15%, 70%], the main task the first of them in this order: bin-picking,
+  hand-insert, box-close, door-lock, door-unlock; the second task the next one. (An intermediate checkpoint of a
   4,000-step cosine run has not annealed its learning rate, so the curve errs towards a
   larger B, in the baseline's favour.)
 - Arms, all at budget B, the paper's recipe (`full`) unless labelled: on the main task

@@ -108,6 +108,29 @@ def pilot_table(study, rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
+def pilot_decision(study, rows: list[dict], window: float = 0.10, band=(0.15, 0.70)):
+  """The protocol's rules applied to the pilot (configs/sim_study.py): B is the smallest budget
+  whose success, pooled over every pilot task, is within `window` of the best budget's (where
+  more steps stop helping the baseline); the tasks are those whose success at B lies in `band`,
+  in the pilot's order. -> (B, tasks), or None while a pilot task or budget has no trials."""
+  c = counts(select(rows, stage="pilot"), "task", "train_steps")
+  steps = sorted(study.pilot_steps)
+  if any((t, s) not in c for t in study.pilot_tasks for s in steps):
+    return None
+
+  def pooled_at(s):
+    return sum(c[(t, s)][0] for t in study.pilot_tasks) / sum(
+      c[(t, s)][1] for t in study.pilot_tasks
+    )
+
+  best = max(pooled_at(s) for s in steps)
+  budget = next(s for s in steps if pooled_at(s) >= best - window)
+  tasks = [
+    t for t in study.pilot_tasks if band[0] <= c[(t, budget)][0] / c[(t, budget)][1] <= band[1]
+  ]
+  return budget, tasks
+
+
 def generalization_table(study, rows: list[dict]) -> str:
   task, demos = study.eval_tasks[0], study.demos[0]
   conds = [None, *study.perturbations]
@@ -187,6 +210,15 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       "",
       f"![pilot]({prefix}{fig.name})",
     ]
+    decision = pilot_decision(study, rows)
+    if decision:
+      budget, tasks = decision
+      md += [
+        "",
+        f"The protocol's rules give B = {budget} steps and the tasks "
+        f"{', '.join(tasks) or '(none in range)'} (baseline success in [15%, 70%] at B, the "
+        "main task first).",
+      ]
   if select(rows, stage="prior"):
     md += ["", "### Prior check", "", prior_table(rows)]
   for task in study.eval_tasks:

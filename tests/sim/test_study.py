@@ -169,3 +169,22 @@ def test_trial_rows_hold_what_the_analysis_needs(tmp_path):
   assert rows[1]["layout_seed"] == evaluate.layout_seed(1, 1)
   assert study_lib.cell_key(rows[0]) == key
   json.dumps(rows)
+
+
+def test_the_pilot_rules_pick_the_plateau_and_the_tasks_in_range(tmp_path):
+  cfg = _small(tmp_path, pilot_tasks=("a-v3", "b-v3", "c-v3"), pilot_steps=(1000, 2000, 3000))
+  rates = {  # successes of 20 per (task, budget)
+    "a-v3": (4, 10, 11),
+    "b-v3": (1, 6, 7),
+    "c-v3": (15, 19, 20),
+  }
+  rows = [
+    {"stage": "pilot", "perturbation": None, "task": t, "train_steps": s, "success": i < k}
+    for t, ks in rates.items()
+    for s, k in zip((1000, 2000, 3000), ks, strict=True)
+    for i in range(20)
+  ]
+  assert report.pilot_decision(cfg, rows[:-20]) is None  # c-v3 at 3,000 steps is missing
+  # pooled: 20/60, 35/60, 38/60: 2,000 steps is within 10 points of the best
+  budget, tasks = report.pilot_decision(cfg, rows)
+  assert budget == 2000 and tasks == ["a-v3", "b-v3"]  # c-v3 at 95% is past the ceiling
