@@ -183,11 +183,16 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
 
   out = study.results
   pre = f"{len(study.pretrain_tasks)} tasks x {study.pretrain_episodes} demos"
+  budget = (
+    f"B = {study.finetune_steps} steps"
+    if study.eval_tasks
+    else "B (from the pilot; not chosen yet)"
+  )
   md = [
     f"Study `{study.name}`: {study.camera} camera, {study.image_size} px; fine-tuning mode of "
     f"every arm as labelled (`full` = the paper's recipe). Pre-training: {pre}, "
     f"{study.pretrain_steps} steps ({study.pretrain_config}). Every arm: the same budget "
-    f"B = {study.finetune_steps} steps at batch {study.batch_size} "
+    f"{budget} at batch {study.batch_size} "
     f"(the compute-matched arm: {study.pretrain_steps} + B); training seeds "
     f"{list(study.seeds)}; {study.trials} held-out test layouts per seed, the same for every arm "
     f"(paired); final EMA weights; {_caps(study, rows)} per trial, actions 0..7 "
@@ -244,7 +249,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
   if stats:
     bars = plots.bars(study, stats, out / "results.png")
     md += ["", f"![success rates]({prefix}{bars.name})"]
-  if study.perturbations and select(rows, task=study.eval_tasks[0], demos=study.demos[0]):
+  main = study.eval_tasks and select(rows, task=study.eval_tasks[0], demos=study.demos[0])
+  if study.perturbations and main:
     md += [
       "",
       f"### Generalization without retraining ({study.eval_tasks[0]}, {study.demos[0]} demos)",
