@@ -55,6 +55,10 @@ WIDE = _then(
   _vision(kind="conv", patch_size=4, width=128), _denoiser(width=128, depth=3, num_heads=4)
 )
 
+# conv_wide_sample_noaug: the arm the later ones change one thing of.
+NOAUG = _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True))
+LR1E3 = _optim(lr=1e-3, vision_lr=1e-3)
+
 # In the order they run: the likeliest fixes first (a sweep that is stopped has those).
 ARMS = (
   Arm("tiny", "nothing: ViT 16 px patches (4 x 4 grid), 64 wide, 2 blocks; denoiser 64 x 2"),
@@ -67,7 +71,7 @@ ARMS = (
   Arm(
     "conv_wide_sample_noaug",
     "conv_wide_sample without augmentation, held in memory",
-    _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True)),
+    NOAUG,
   ),
   Arm(
     "conv_wide_sample_noaug_count4",
@@ -78,23 +82,12 @@ ARMS = (
   Arm(
     "conv_wide_sample_noaug_lr1e-3",
     "conv_wide_sample_noaug, lr 1e-3 (not 3e-4)",
-    _then(
-      WIDE,
-      _diffusion(prediction="sample"),
-      _data(augment=False, in_memory=True),
-      _optim(lr=1e-3, vision_lr=1e-3),
-    ),
+    _then(NOAUG, LR1E3),
   ),
   Arm(
     "conv_wide_sample_noaug_lr1e-3_2500",
     "conv_wide_sample_noaug_lr1e-3, 2,500 steps (its cosine schedule; 3,000 take 11 min here)",
-    _then(
-      WIDE,
-      _diffusion(prediction="sample"),
-      _data(augment=False, in_memory=True),
-      _optim(lr=1e-3, vision_lr=1e-3),
-      _train(steps=2500),
-    ),
+    _then(NOAUG, LR1E3, _train(steps=2500)),
   ),
   Arm(
     "lr1e-3_2500_count16",
@@ -111,25 +104,12 @@ ARMS = (
   Arm(
     "lr1e-3_2500_dropout0",
     "conv_wide_sample_noaug_lr1e-3_2500 without dropout in the denoiser (not 0.1)",
-    _then(
-      WIDE,
-      _diffusion(prediction="sample"),
-      _data(augment=False, in_memory=True),
-      _optim(lr=1e-3, vision_lr=1e-3),
-      _train(steps=2500),
-      _denoiser(dropout=0.0),
-    ),
+    _then(NOAUG, LR1E3, _train(steps=2500), _denoiser(dropout=0.0)),
   ),
   Arm(
     "lr2e-3_2500",
     "conv_wide_sample_noaug_lr1e-3_2500 at lr 2e-3 (not 1e-3)",
-    _then(
-      WIDE,
-      _diffusion(prediction="sample"),
-      _data(augment=False, in_memory=True),
-      _optim(lr=2e-3, vision_lr=2e-3),
-      _train(steps=2500),
-    ),
+    _then(NOAUG, _optim(lr=2e-3, vision_lr=2e-3), _train(steps=2500)),
   ),
   Arm(
     "conv_wide_budget",

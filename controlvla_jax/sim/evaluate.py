@@ -261,7 +261,8 @@ def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record
   """Trials dealt round-robin to `workers` spawned processes (MuJoCo's GL context does not
   survive a fork); a failure in any of them stops the evaluation with its traceback."""
   import multiprocessing as mp
-  import queue as queue_lib
+
+  from controlvla_jax.sim import workers as workers_lib
 
   ctx = mp.get_context("spawn")
   queue = ctx.Queue()
@@ -275,15 +276,7 @@ def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record
     p.start()
   try:
     for _ in range(trials):
-      while True:
-        try:
-          kind, a, b = queue.get(timeout=2.0)
-          break
-        except queue_lib.Empty:
-          if dead := [p for p in procs if p.exitcode not in (None, 0)]:
-            raise RuntimeError(
-              f"an evaluation worker exited with code {dead[0].exitcode}"
-            ) from None
+      kind, a, b = workers_lib.next_report(queue, procs, "an evaluation")
       if kind == "error":
         raise RuntimeError(f"an evaluation worker failed:\n{a}")
       record(a, b)

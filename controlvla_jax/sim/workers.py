@@ -84,7 +84,7 @@ def _run_processes(items, settings, stage, workers: int, record) -> None:
     p.start()
   try:
     for _ in range(len(items)):
-      report = _next_report(queue, procs)
+      report = next_report(queue, procs)
       if report[0] == "error":
         raise RuntimeError(f"a collection worker failed:\n{report[1]}")
       record(report)
@@ -96,13 +96,14 @@ def _run_processes(items, settings, stage, workers: int, record) -> None:
         p.terminate()
 
 
-def _next_report(queue, procs) -> tuple:
+def next_report(queue, procs, what: str = "collection") -> tuple:
+  """The next report on `queue`; raises when a worker died without reporting."""
   while True:
     try:
       return queue.get(timeout=2.0)
     except queue_lib.Empty:
       dead = [p for p in procs if p.exitcode not in (None, 0)]
       if dead:  # killed without reporting (out of memory, a signal)
-        raise RuntimeError(f"collection worker exited with code {dead[0].exitcode}") from None
+        raise RuntimeError(f"{what} worker exited with code {dead[0].exitcode}") from None
       if all(p.exitcode is not None for p in procs):
-        raise RuntimeError("collection workers exited with episodes left unreported") from None
+        raise RuntimeError(f"{what} workers exited with work left unreported") from None
