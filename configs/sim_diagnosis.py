@@ -58,6 +58,14 @@ WIDE = _then(
 # conv_wide_sample_noaug: the arm the later ones change one thing of.
 NOAUG = _then(WIDE, _diffusion(prediction="sample"), _data(augment=False, in_memory=True))
 LR1E3 = _optim(lr=1e-3, vision_lr=1e-3)
+# The released proprio: each frame's pose seen from the current frame (motion, not where the hand
+# stands), its rotation from the episode's first pose, the gripper: one token per key.
+RELATIVE = _then(
+  _data(proprio="relative"),
+  lambda cfg: dataclasses.replace(
+    cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+  ),
+)
 
 # In the order they run: the likeliest fixes first (a sweep that is stopped has those).
 ARMS = (
@@ -112,6 +120,16 @@ ARMS = (
     _then(NOAUG, _optim(lr=2e-3, vision_lr=2e-3), _train(steps=2500)),
   ),
   Arm(
+    "lr1e-3_2500_relative",
+    "conv_wide_sample_noaug_lr1e-3_2500 with the released proprio (relative to the current frame)",
+    _then(NOAUG, LR1E3, _train(steps=2500), RELATIVE),
+  ),
+  Arm(
+    "lr1e-3_3000_relative",
+    "lr1e-3_2500_relative at 3,000 steps (its cosine schedule)",
+    _then(NOAUG, LR1E3, _train(steps=3000), RELATIVE),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),
@@ -133,13 +151,7 @@ ARMS = (
   Arm(
     "conv_wide_relative",
     "conv_wide, the released proprio (relative to the current frame)",
-    _then(
-      WIDE,
-      _data(proprio="relative"),
-      lambda cfg: dataclasses.replace(
-        cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
-      ),
-    ),
+    _then(WIDE, RELATIVE),
   ),
   Arm(
     "conv_wide_observed",
