@@ -130,6 +130,11 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=3000), RELATIVE),
   ),
   Arm(
+    "lr1e-3_2500_keypoints32",
+    "conv_wide_sample_noaug_lr1e-3_2500 with a token of 32 spatial-softmax keypoints per frame",
+    _then(NOAUG, LR1E3, _train(steps=2500), _vision(keypoints=32)),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

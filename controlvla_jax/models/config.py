@@ -38,13 +38,28 @@ class VisionConfig:
     32,
     64,
   )  # conv: patchify to the first, a stride-2 stage per further one
+  # conv: K > 0 adds one token per frame of K spatial-softmax keypoints (each feature map's
+  # expected x, y over the grid: Levine et al. 2016, robomimic's and Diffusion Policy's encoders),
+  # coordinates that move continuously with an object's position in the image; 0: none.
+  keypoints: int = 0
+
+  def __post_init__(self):
+    if self.keypoints < 0 or (self.keypoints and self.kind != "conv"):
+      from controlvla_jax.errors import UserError
+
+      raise UserError(
+        f"bad model.vision.keypoints {self.keypoints} for kind {self.kind!r}",
+        "keypoints >= 0, and only the conv encoder has them",
+      )
 
   @property
   def num_tokens(self) -> int:
     """Tokens per frame: ViT: one class token + (image_size / patch_size)^2 patches (197 for
-    B/16); conv: one per cell of the grid after the patchify and the stride-2 stages."""
+    B/16); conv: one per cell of the grid after the patchify and the stride-2 stages, and the
+    keypoint token if any."""
     if self.kind == "conv":
-      return (self.image_size // (self.patch_size * 2 ** (len(self.conv_channels) - 1))) ** 2
+      grid = self.image_size // (self.patch_size * 2 ** (len(self.conv_channels) - 1))
+      return grid**2 + (1 if self.keypoints else 0)
     return 1 + (self.image_size // self.patch_size) ** 2
 
 

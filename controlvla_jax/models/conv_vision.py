@@ -7,7 +7,11 @@ linear map: XLA:CPU runs strided convolutions on 3-channel full-resolution image
 slower than a matmul), then one stage per further entry of `conv_channels` (a stride-2 conv 3x3
 -> GroupNorm -> GELU, and a residual conv 3x3 -> GroupNorm -> GELU); with the defaults a 64 px
 frame becomes an 8 x 8 grid of tokens. A linear map to `width`, a learned positional embedding
-per grid cell, a LayerNorm. GroupNorm, not BatchNorm, as Diffusion Policy's ResNets use it: no
+per grid cell, a LayerNorm. With `keypoints` K > 0, one more token: a 1x1 conv to K maps, a
+softmax over each map's grid cells, and the expected (x, y) of each (a spatial softmax), the 2K
+coordinates mapped linearly to `width`. A grid token says what is in a cell; the keypoints say
+where, as numbers that change smoothly when an object moves between cells, which a policy from a
+few demos can interpolate (docs/sim_policy.md). GroupNorm, not BatchNorm, as Diffusion Policy's ResNets use it: no
 batch statistics, so training and sampling see the same function.
 
 Names: B frames, H = W = image size, G grid side, C channels, D width.
@@ -67,6 +71,20 @@ class ConvEncoder(nnx.Module):
     self.proj = nnx.Linear(channels[-1], cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
     self.pos_embedding = nnx.Param(normal(rngs.params(), (grid * grid, cfg.width), jnp.float32))
     self.norm = nnx.LayerNorm(cfg.width, rngs=rngs)
+    self.grid = grid
+    if cfg.keypoints:
+      k = cfg.keypoints
+      self.keypoint_maps = nnx.Linear(channels[-1], k, kernel_init=normal, dtype=dtype, rngs=rngs)
+      self.keypoint_proj = nnx.Linear(2 * k, cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
+
+  def keypoints(self, x_BxGxGxC: jax.Array) -> Float32[jax.Array, "B K 2"]:
+    """Spatial softmax: each of the K maps' expected (x, y) over the grid, in [-1, 1]."""
+    b, g = x_BxGxGxC.shape[0], self.grid
+    logits_BxNxK = self.keypoint_maps(x_BxGxGxC.reshape(b, g * g, -1)).astype(jnp.float32)
+    attention_BxNxK = jax.nn.softmax(logits_BxNxK, axis=1)
+    axis = jnp.linspace(-1.0, 1.0, g)
+    xy_Nx2 = jnp.stack(jnp.meshgrid(axis, axis, indexing="xy"), -1).reshape(g * g, 2)
+    return jnp.einsum("bnk,nc->bkc", attention_BxNxK, xy_Nx2)
 
   def __call__(self, image: UInt8[jax.Array, "*lead H W 3"]) -> Float32[jax.Array, "*lead N D"]:
     s, p = self.cfg.image_size, self.cfg.patch_size
@@ -83,5 +101,8 @@ class ConvEncoder(nnx.Module):
     tokens_BxNxD = (
       self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...][None]
     )
+    if self.cfg.keypoints:
+      keypoint_Bx1xD = self.keypoint_proj(self.keypoints(x_BxGxGxC).reshape(b, 1, -1))
+      tokens_BxNxD = jnp.concatenate([tokens_BxNxD, keypoint_Bx1xD.astype(tokens_BxNxD.dtype)], 1)
     tokens_BxNxD = self.norm(tokens_BxNxD.astype(jnp.float32))  # norm statistics in f32
     return tokens_BxNxD.reshape(lead + tokens_BxNxD.shape[1:])
