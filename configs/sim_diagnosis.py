@@ -135,6 +135,11 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=2500), _vision(keypoints=32)),
   ),
   Arm(
+    "lr1e-3_2500_keypoints32_fine",
+    "lr1e-3_2500_keypoints32, the keypoints read from the patchify's 16 x 16 map (not the 8 x 8)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _vision(keypoints=32, keypoint_level=0)),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

@@ -42,14 +42,23 @@ class VisionConfig:
   # expected x, y over the grid: Levine et al. 2016, robomimic's and Diffusion Policy's encoders),
   # coordinates that move continuously with an object's position in the image; 0: none.
   keypoints: int = 0
+  # conv: the feature map the keypoints are read from, an index into [the patchify's map, then
+  # each stage's]: 0 is the finest (image_size / patch_size cells a side), -1 the last stage's.
+  keypoint_level: int = -1
 
   def __post_init__(self):
-    if self.keypoints < 0 or (self.keypoints and self.kind != "conv"):
+    levels = len(self.conv_channels)
+    if (
+      self.keypoints < 0
+      or (self.keypoints and self.kind != "conv")
+      or not -levels <= self.keypoint_level < levels
+    ):
       from controlvla_jax.errors import UserError
 
       raise UserError(
-        f"bad model.vision.keypoints {self.keypoints} for kind {self.kind!r}",
-        "keypoints >= 0, and only the conv encoder has them",
+        f"bad model.vision.keypoints {self.keypoints} (level {self.keypoint_level}) for kind "
+        f"{self.kind!r}",
+        f"keypoints >= 0, only the conv encoder has them, keypoint_level in [-{levels}, {levels})",
       )
 
   @property

@@ -7,12 +7,14 @@ linear map: XLA:CPU runs strided convolutions on 3-channel full-resolution image
 slower than a matmul), then one stage per further entry of `conv_channels` (a stride-2 conv 3x3
 -> GroupNorm -> GELU, and a residual conv 3x3 -> GroupNorm -> GELU); with the defaults a 64 px
 frame becomes an 8 x 8 grid of tokens. A linear map to `width`, a learned positional embedding
-per grid cell, a LayerNorm. With `keypoints` K > 0, one more token: a 1x1 conv to K maps, a
-softmax over each map's grid cells, and the expected (x, y) of each (a spatial softmax), the 2K
-coordinates mapped linearly to `width`. A grid token says what is in a cell; the keypoints say
-where, as numbers that change smoothly when an object moves between cells, which a policy from a
-few demos can interpolate (docs/sim_policy.md). GroupNorm, not BatchNorm, as Diffusion Policy's ResNets use it: no
+per grid cell, a LayerNorm. GroupNorm, not BatchNorm, as Diffusion Policy's ResNets use it: no
 batch statistics, so training and sampling see the same function.
+
+With `keypoints` K > 0, one more token: a 1x1 conv to K maps of one level (`keypoint_level`: the
+patchify's finer map, or a stage's), a softmax over each map's cells and the expected (x, y) of
+each (a spatial softmax), the 2K coordinates mapped linearly to `width`. A grid token says what
+is in a cell; the keypoints say where, as numbers that move smoothly when an object moves between
+cells (docs/sim_policy.md).
 
 Names: B frames, H = W = image size, G grid side, C channels, D width.
 """
@@ -71,16 +73,17 @@ class ConvEncoder(nnx.Module):
     self.proj = nnx.Linear(channels[-1], cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
     self.pos_embedding = nnx.Param(normal(rngs.params(), (grid * grid, cfg.width), jnp.float32))
     self.norm = nnx.LayerNorm(cfg.width, rngs=rngs)
-    self.grid = grid
     if cfg.keypoints:
-      k = cfg.keypoints
-      self.keypoint_maps = nnx.Linear(channels[-1], k, kernel_init=normal, dtype=dtype, rngs=rngs)
+      k, level = cfg.keypoints, cfg.keypoint_level % len(channels)
+      self.keypoint_maps = nnx.Linear(
+        channels[level], k, kernel_init=normal, dtype=dtype, rngs=rngs
+      )
       self.keypoint_proj = nnx.Linear(2 * k, cfg.width, kernel_init=normal, dtype=dtype, rngs=rngs)
 
-  def keypoints(self, x_BxGxGxC: jax.Array) -> Float32[jax.Array, "B K 2"]:
-    """Spatial softmax: each of the K maps' expected (x, y) over the grid, in [-1, 1]."""
-    b, g = x_BxGxGxC.shape[0], self.grid
-    logits_BxNxK = self.keypoint_maps(x_BxGxGxC.reshape(b, g * g, -1)).astype(jnp.float32)
+  def keypoints(self, x_BxSxSxC: jax.Array) -> Float32[jax.Array, "B K 2"]:
+    """Spatial softmax: each of the K maps' expected (x, y) over an S x S map, in [-1, 1]."""
+    b, g = x_BxSxSxC.shape[0], x_BxSxSxC.shape[1]
+    logits_BxNxK = self.keypoint_maps(x_BxSxSxC.reshape(b, g * g, -1)).astype(jnp.float32)
     attention_BxNxK = jax.nn.softmax(logits_BxNxK, axis=1)
     axis = jnp.linspace(-1.0, 1.0, g)
     xy_Nx2 = jnp.stack(jnp.meshgrid(axis, axis, indexing="xy"), -1).reshape(g * g, 2)
@@ -95,14 +98,17 @@ class ConvEncoder(nnx.Module):
     x_BxGxGxC = jax.nn.gelu(
       self.patchify(jnp.einsum("bgphqc->bghpqc", x).reshape((-1, g, g, p * p * 3)))
     )
+    levels = [x_BxGxGxC]
     for stage in self.stages:
       x_BxGxGxC = stage(x_BxGxGxC)
+      levels.append(x_BxGxGxC)
     b = x_BxGxGxC.shape[0]
     tokens_BxNxD = (
       self.proj(x_BxGxGxC.reshape(b, -1, x_BxGxGxC.shape[-1])) + self.pos_embedding[...][None]
     )
     if self.cfg.keypoints:
-      keypoint_Bx1xD = self.keypoint_proj(self.keypoints(x_BxGxGxC).reshape(b, 1, -1))
+      xy_BxKx2 = self.keypoints(levels[self.cfg.keypoint_level])
+      keypoint_Bx1xD = self.keypoint_proj(xy_BxKx2.reshape(b, 1, -1))
       tokens_BxNxD = jnp.concatenate([tokens_BxNxD, keypoint_Bx1xD.astype(tokens_BxNxD.dtype)], 1)
     tokens_BxNxD = self.norm(tokens_BxNxD.astype(jnp.float32))  # norm statistics in f32
     return tokens_BxNxD.reshape(lead + tokens_BxNxD.shape[1:])

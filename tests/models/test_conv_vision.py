@@ -48,11 +48,25 @@ def test_spatial_softmax_finds_a_peak_and_follows_it():
     np.testing.assert_allclose(xy, [axis[col], axis[row]], atol=1e-6)
 
 
+def test_keypoints_from_the_finer_map():
+  cfg = dataclasses.replace(SMALL, keypoints=1, keypoint_level=0)  # the patchify's 8 x 8 map
+  enc = conv_vision.ConvEncoder(cfg, rngs=nnx.Rngs(0))
+  assert enc.keypoint_maps.kernel.shape == (8, 1)
+  enc.keypoint_maps.kernel[...] = jnp.zeros((8, 1)).at[3, 0].set(50.0)
+  enc.keypoint_maps.bias[...] = jnp.zeros((1,))
+  fmap = jnp.zeros((1, 8, 8, 8)).at[0, 6, 1, 3].set(1.0)
+  axis = np.linspace(-1.0, 1.0, 8)
+  np.testing.assert_allclose(np.asarray(enc.keypoints(fmap))[0, 0], [axis[1], axis[6]], atol=1e-6)
+  assert enc(jnp.asarray(_image())).shape == (2, 3, 17, 32)
+
+
 def test_keypoints_only_for_the_conv_encoder():
   with pytest.raises(UserError, match="keypoints"):
     VisionConfig(kind="vit", keypoints=4)
   with pytest.raises(UserError, match="keypoints"):
     dataclasses.replace(SMALL, keypoints=-1)
+  with pytest.raises(UserError, match="keypoints"):
+    dataclasses.replace(SMALL, keypoints=4, keypoint_level=2)
 
 
 def test_keypoint_policy_builds_and_its_loss_is_finite():
