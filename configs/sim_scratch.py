@@ -10,7 +10,14 @@ Launch (resumes per cell):
   controlvla sweep --config sim_scratch --set task=pick-place-v3 out_dir=runs/sim_scratch_pick_place
 """
 
+import dataclasses
+
 from controlvla_jax.sim.sweep import Arm, SweepConfig
+
+
+def _keypoints(cfg):
+  vision = dataclasses.replace(cfg.model.vision, keypoints=32)
+  return dataclasses.replace(cfg, model=cfg.model.replace(vision=vision))
 
 
 def get_config() -> SweepConfig:
@@ -20,6 +27,12 @@ def get_config() -> SweepConfig:
     task="bin-picking-v3",
     arms=(
       Arm("sim", "the simulation policy (mc.sim: x_0, lr 1e-3, no augmentation), from scratch"),
+      Arm(
+        "sim_keypoints32",
+        "the simulation policy with a token of 32 spatial-softmax keypoints per frame "
+        "(sim_diagnosis: lr1e-3_2500_keypoints32)",
+        _keypoints,
+      ),
     ),
     demos=10,
     seeds=(0, 1, 2),
