@@ -15,7 +15,9 @@ and the measured finger closure. Each trial is then one of:
 
 Also printed per trial: where the object stood, and how far (xy) it stood from the nearest of
 the demos' layouts (seeds 0..demos-1), since a policy from 10 demos may fail where they do not
-reach. Writes one JSON line per trial with `--out`.
+reach. Writes one JSON line per trial with `--out`; `--views PNG` also saves the policy's own
+frames (the camera it reads, 3x enlarged) at steps 0, 8, ..., 40 of the first `--view-trials`
+trials, one row per trial labelled with its class.
 
   .venv/bin/python scripts/grasp_failures.py runs/sim_scratch_bin_picking/runs/sim_s0 \
       --task bin-picking-v3 --trials 20 --out docs/results/grasp_failures.jsonl
@@ -53,16 +55,35 @@ def _xy_mm(step: dict) -> float:
   return round(1000 * float(np.linalg.norm(np.subtract(step["hand"][:2], step["obj"][:2]))), 1)
 
 
+def _save_views(path: str, rows: list) -> None:
+  import cv2
+
+  strips = []
+  for frames, label in rows:
+    big = [cv2.resize(f, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST) for f in frames]
+    strip = np.concatenate(big + [np.zeros_like(big[0])] * (6 - len(big)), 1)
+    cv2.putText(strip, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+    strips.append(strip)
+  pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+  cv2.imwrite(path, cv2.cvtColor(np.concatenate(strips, 0), cv2.COLOR_RGB2BGR))
+  print("wrote", path)
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("run", help="a training run's directory")
   parser.add_argument("--task", default="bin-picking-v3")
   parser.add_argument("--trials", type=int, default=20)
+  parser.add_argument(
+    "--trial-list", default=None, help="only these trial indices (their layouts unchanged)"
+  )
   parser.add_argument("--layouts", choices=("test", "validation"), default="test")
   parser.add_argument("--seed", type=int, default=0, help="the evaluation seed (layouts)")
   parser.add_argument("--demos", type=int, default=10, help="the run's demos: seeds 0..demos-1")
   parser.add_argument("--max-steps", type=int, default=350)
   parser.add_argument("--out", default=None, help="JSON lines, one per trial")
+  parser.add_argument("--views", default=None, help="a PNG of the policy's frames per trial")
+  parser.add_argument("--view-trials", default="0,1,2,3", help="trials in --views, in order")
   args = parser.parse_args()
 
   from controlvla_client import ActionChunkBroker, PolicyClient
@@ -74,7 +95,8 @@ def main() -> None:
   image_key, space = run_cfg.data.image_key, run_cfg.data.action_space
   base = sweep.VALIDATION_LAYOUTS if args.layouts == "validation" else evaluate.EVAL_SEED_OFFSET
   size = run_cfg.model.vision.image_size
-  rows, counts = [], collections.Counter()
+  rows, counts, views = [], collections.Counter(), {}
+  view_trials = [int(t) for t in args.view_trials.split(",")] if args.views else []
   with (
     evaluate._served(args.run) as url,
     MetaWorldEnv(args.task, image_size=size, max_steps=args.max_steps, render=(image_key,)) as env,
@@ -86,13 +108,19 @@ def main() -> None:
     demo_xy = np.stack(demo_xy)
     client = PolicyClient(url, timeout=120.0)
     broker = ActionChunkBroker(client, offset=evaluate.OFFSET, count=evaluate.COUNT)
-    for i in range(args.trials):
+    indices = (
+      [int(t) for t in args.trial_list.split(",")] if args.trial_list else range(args.trials)
+    )
+    for i in indices:
       layout = evaluate.layout_seed(args.seed, i, base)
       obs = env.reset(layout)
       broker.reset()
       start = env._state[4:7].copy()
       trace, success = [], False
+      frames = []
       while env.steps < env.max_steps:
+        if i in view_trials and env.steps <= 40 and env.steps % 8 == 0:
+          frames.append(obs[image_key])
         frame = evaluate.frame_for_policy(obs, image_key, space, env.instruction, False)
         action = broker.act(frame)
         trace.append(
@@ -110,6 +138,8 @@ def main() -> None:
           break
       kind = classify(success, trace)
       counts[kind] += 1
+      if frames:
+        views[i] = (frames, f"trial {i}: {kind}, object x {start[0]:+.3f}")
       nearest = float(np.min(np.linalg.norm(demo_xy - start[:2], axis=1)))
       closes = [t for t, s in enumerate(trace) if s["grip_cmd"] > CLOSE_COMMAND]
       row = {
@@ -131,6 +161,8 @@ def main() -> None:
       )
   print(dict(counts))
   print("demo layouts (x, y):", " ".join(f"({x:+.3f}, {y:.3f})" for x, y in demo_xy))
+  if args.views:
+    _save_views(args.views, [views[t] for t in view_trials if t in views])
   if args.out:
     path = pathlib.Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
