@@ -34,6 +34,12 @@ Protocol:
   against each arm by a Cochran-Mantel-Haenszel test stratified by seed with Holm's
   correction, and a bootstrap over seeds and paired layouts for the difference.
 
+Compute estimate, written before the main run from the pilot's timings (about 3.7 steps/s per
+shard with two side by side, about 8 s per trial under that load): two pre-trainings of about
+70 min each; at B = 2,000 about 18 min per main-task cell with its perturbed evaluations and
+about 12 min elsewhere; the compute-matched arm about 80 min per seed: about 10 h of wall time on
+two shards.
+
 The pilot's outcome is written into `eval_tasks` and `finetune_steps` below (until then the
 study runs the pilot, pre-trains, checks the prior and stops). Launch (resumes per cell;
 `--report` only regenerates RESULTS.md from docs/results/sim_study/trials.jsonl):
@@ -66,8 +72,12 @@ def get_config() -> StudyConfig:
     pilot_demos=10,
     pilot_seeds=(0,),
     pilot_trials=20,
-    eval_tasks=(),  # from the pilot
-    finetune_steps=0,  # B, from the pilot
+    # The pilot's outcome under the rules above (report.pilot_decision; docs/results/sim_study):
+    # pooled over the five tasks 54, 63, 68, 65 of 100 at 1k-4k steps, so B = 2,000 (within 10
+    # points of 3,000's); at B bin-picking 11/20, hand-insert 3/20, box-close 11/20 lie in
+    # [15%, 70%], door-lock 19/20 and door-unlock 19/20 do not.
+    eval_tasks=("bin-picking-v3", "hand-insert-v3"),
+    finetune_steps=2000,
     demos=(10,),
     variants=(
       "controlvla",
@@ -86,6 +96,7 @@ def get_config() -> StudyConfig:
     seeds=(0, 1, 2),
     trials=30,
     perturbations=("object_color", "table_color"),
+    scaling_task="bin-picking-v3",
     scaling_demos=(5, 10, 20),
     scaling_variants=("controlvla", "dp_scratch"),
     scratch_lr=1e-3,
