@@ -113,29 +113,24 @@ def main() -> None:
     )
     for i in indices:
       layout = evaluate.layout_seed(args.seed, i, base)
-      obs = env.reset(layout)
-      broker.reset()
-      start = env._state[4:7].copy()
-      trace, success = [], False
-      frames = []
-      while env.steps < env.max_steps:
-        if i in view_trials and env.steps <= 40 and env.steps % 8 == 0:
+      trace, frames = [], []
+
+      def record(obs, action, i=i, trace=trace, frames=frames):
+        if i in view_trials and len(trace) <= 40 and len(trace) % 8 == 0:
           frames.append(obs[image_key])
-        frame = evaluate.frame_for_policy(obs, image_key, space, env.instruction, False)
-        action = broker.act(frame)
         trace.append(
           {
-            "hand": env._state[:3].round(4).tolist(),
+            "hand": env._state[:3].round(4).tolist(),  # Meta-World's state: hand, then object
             "obj": env._state[4:7].round(4).tolist(),
             "grip_cmd": float(action[-1]),
             "closure": float(obs["gripper_position"][0]),
           }
         )
-        result = env.step_target(evaluate.to_target(action, space))
-        obs = result.obs
-        if result.success:
-          success = True
-          break
+
+      success = evaluate.run_trial(
+        env, broker, layout, image_key, space, False, on_step=record
+      ).success
+      start = np.asarray(trace[0]["obj"])
       kind = classify(success, trace)
       counts[kind] += 1
       if frames:

@@ -95,7 +95,10 @@ def run_trial(
   action_space: str,
   with_masks: bool,
   video_path: pathlib.Path | None = None,
+  on_step: Callable[[dict, np.ndarray], None] | None = None,
 ) -> TrialResult:
+  """One rollout from layout `seed`; `on_step(obs, action)` sees each step's observation and the
+  action taken from it, before the env steps (scripts/grasp_failures.py traces trials with it)."""
   obs = env.reset(seed)
   broker.reset()
   frames, success, steps = [], False, 0
@@ -108,6 +111,8 @@ def run_trial(
         )
       )
     action = broker.act(frame_for_policy(obs, image_key, action_space, env.instruction, with_masks))
+    if on_step is not None:
+      on_step(obs, action)
     result = env.step_target(to_target(action, action_space))
     obs = result.obs
     if result.success:
