@@ -140,6 +140,23 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=2500), _vision(keypoints=32, keypoint_level=0)),
   ),
   Arm(
+    "lr1e-3_2500_repeat",
+    "conv_wide_sample_noaug_lr1e-3_2500 with the released repeat-frame augmentation (p = 0.5: "
+    "before the first grasp a window's history frames become its current one)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _data(repeat_frame_prob=0.5)),
+  ),
+  Arm(
+    "lr1e-3_2500_obs1",
+    "conv_wide_sample_noaug_lr1e-3_2500 with one observation frame (T_o = 1, not 2): no history "
+    "to copy the motion from",
+    _then(
+      NOAUG,
+      LR1E3,
+      _train(steps=2500),
+      lambda cfg: dataclasses.replace(cfg, model=cfg.model.replace(obs_horizon=1)),
+    ),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),
