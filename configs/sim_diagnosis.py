@@ -157,6 +157,17 @@ ARMS = (
     ),
   ),
   Arm(
+    "lr1e-3_2500_dropout0.25",
+    "conv_wide_sample_noaug_lr1e-3_2500 with dropout 0.25 in the denoiser (not 0.1)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _denoiser(dropout=0.25)),
+  ),
+  Arm(
+    "lr1e-3_2500_embdrop0.1",
+    "conv_wide_sample_noaug_lr1e-3_2500 with dropout 0.1 on the denoiser's input and memory "
+    "embeddings (not 0)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _denoiser(embedding_dropout=0.1)),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),
