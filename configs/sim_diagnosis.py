@@ -168,6 +168,12 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=2500), _denoiser(embedding_dropout=0.1)),
   ),
   Arm(
+    "lr1e-3_2500_perstep",
+    "conv_wide_sample_noaug_lr1e-3_2500 with action statistics per chunk position "
+    "(data.action_stats='per_step', not one range pooled over the chunk)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _data(action_stats="per_step")),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

@@ -38,6 +38,10 @@ class DataConfig:
   normalization: str = (
     "minmax"  # "minmax" (released: pos/gripper to [-1, 1], rotation as is) or "quantile"
   )
+  # "pooled" (released): one range per action dimension over every chunk position; "per_step":
+  # one per position k of the chunk, so the next actions (a few mm from the query pose) are not
+  # scaled by the range of the chunk's far end (docs/sim_policy.md measures it)
+  action_stats: str = "pooled"
   proprio: str = (
     "absolute"  # "absolute" pose, or "relative": the released keys (data/actions.py PROPRIO)
   )

@@ -58,6 +58,13 @@ class Stats:
       )
     return cls(**arrays, count=int(d.get("count", 0)))
 
+  def reshaped(self, shape: tuple[int, ...]) -> Stats:
+    """The same statistics with every array reshaped (flat per-step rows -> [T_a, D])."""
+    r = lambda a: None if a is None else np.reshape(a, shape)
+    return Stats(
+      r(self.mean), r(self.std), r(self.q01), r(self.q99), self.count, r(self.min), r(self.max)
+    )
+
   def bounds(self, scheme: str) -> tuple[np.ndarray, np.ndarray]:
     """(low, high) that map to -1 and 1."""
     if scheme == "quantile":
@@ -71,7 +78,8 @@ class Stats:
 
 
 def _affine(stats: Stats, scheme: str, keep) -> tuple[np.ndarray, np.ndarray]:
-  """(mid, half-span) per dimension; `keep` [D] bool dims pass through (mid 0, half 1)."""
+  """(mid, half-span) per dimension ([D], or [T_a, D] per chunk position); `keep` [D] bool dims
+  pass through (mid 0, half 1)."""
   lo, hi = stats.bounds(scheme)
   flat = (hi - lo) <= _EPS
   mid = np.where(keep, 0.0, (hi + lo) / 2)
@@ -103,13 +111,34 @@ class NormStats:
       keep[3 : 15 if d == 16 else 9] = True
     return keep
 
+  @property
+  def per_step(self) -> bool:
+    """Action statistics per chunk position ([T_a, D], `data.action_stats="per_step"`)."""
+    return np.ndim(self.actions.mean) == 2
+
+  def _action_affine(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mid, half) for actions `a` [..., D], or [..., t, D] with per-step statistics: positions
+    0..t-1 of the chunk (a prefix of t < T_a actions takes the first t)."""
+    mid, half = _affine(
+      self.actions, self.scheme, self._rotation_dims(np.shape(self.actions.mean)[-1])
+    )
+    if self.per_step:
+      t = np.shape(a)[-2] if np.ndim(a) >= 2 else 0
+      if not 0 < t <= len(mid):
+        raise ValueError(
+          f"per-step action statistics cover {len(mid)} chunk positions; got actions of shape "
+          f"{np.shape(a)}"
+        )
+      mid, half = mid[:t], half[:t]
+    return mid, half
+
   def normalize_actions(self, a: np.ndarray) -> np.ndarray:
-    mid, half = _affine(self.actions, self.scheme, self._rotation_dims(len(self.actions.mean)))
+    mid, half = self._action_affine(a)
     out = (np.asarray(a, np.float64) - mid) / half
     return (np.clip(out, -1.0, 1.0) if self.scheme == "quantile" else out).astype(np.float32)
 
   def unnormalize_actions(self, a: np.ndarray) -> np.ndarray:
-    mid, half = _affine(self.actions, self.scheme, self._rotation_dims(len(self.actions.mean)))
+    mid, half = self._action_affine(a)
     return (np.asarray(a, np.float64) * half + mid).astype(np.float32)
 
   def normalize_proprio(self, p: np.ndarray) -> np.ndarray:

@@ -80,11 +80,12 @@ def check_config(cfg, stats=None) -> None:
     raise ValueError("data.datasets is empty: name at least one DatasetSpec(name, data_dir)")
   if stats is not None:
     shapes = (stats.actions.mean.shape, stats.proprio.mean.shape)
-    if stats.action_space != space or shapes != ((d,), (sum(keys),)):
+    want = (m.action_horizon, d) if cfg.data.action_stats == "per_step" else (d,)
+    if stats.action_space != space or shapes != (want, (sum(keys),)):
       raise ValueError(
         f"norm statistics are for {stats.action_space!r} with shapes {shapes}; "
-        f"the config needs {space!r} with ({d},), ({sum(keys)},): recompute them with "
-        "`controlvla stats`"
+        f"the config needs {space!r} with {want}, ({sum(keys)},) "
+        f"(data.action_stats={cfg.data.action_stats!r}): recompute them with `controlvla stats`"
       )
 
 

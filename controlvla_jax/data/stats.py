@@ -124,7 +124,9 @@ def compute_stats(
   datasets = [
     _open(cfg, spec, process_index, process_count) for spec in map(host.as_spec, cfg.data.datasets)
   ]
-  dims = (cfg.model.action_dim, cfg.model.proprio_dim)
+  per_step = action_stats_per_step(cfg)
+  horizon = cfg.model.action_horizon
+  dims = (cfg.model.action_dim * (horizon if per_step else 1), cfg.model.proprio_dim)
   total = [Accumulator(d, seed=cfg.data.seed + i) for i, d in enumerate(dims)]
   workers = workers or cfg.data.workers or os.cpu_count() or 1
   with tqdm(
@@ -138,14 +140,27 @@ def compute_stats(
       parse = rlds.parser(builder, LOW_DIM)
       for start in range(0, len(files), WAVE):
         for part in _wave(
-          builder, parse, stage, files[start : start + WAVE], start, workers, dims, bar
+          builder, parse, stage, files[start : start + WAVE], start, workers, dims, bar, per_step
         ):
           for acc, more in zip(total, part, strict=True):
             acc.merge(more)
       counts.end_pass(0)
+  actions = total[0].stats()
+  if per_step:
+    actions = actions.reshaped((horizon, cfg.model.action_dim))
   return normalize.NormStats(
-    total[0].stats(), total[1].stats(), cfg.data.action_space, cfg.data.normalization
+    actions, total[1].stats(), cfg.data.action_space, cfg.data.normalization
   )
+
+
+ACTION_STATS = ("pooled", "per_step")
+
+
+def action_stats_per_step(cfg) -> bool:
+  """Whether cfg.data.action_stats asks for one range per chunk position."""
+  if cfg.data.action_stats not in ACTION_STATS:
+    raise ValueError(f"data.action_stats={cfg.data.action_stats!r}: expected one of {ACTION_STATS}")
+  return cfg.data.action_stats == "per_step"
 
 
 def _open(cfg, spec, process_index: int, process_count: int):
@@ -156,10 +171,14 @@ def _open(cfg, spec, process_index: int, process_count: int):
   return builder, files, summary.Summary(spec.name, n)
 
 
-def _wave(builder, parse, stage, wave: list, start: int, workers: int, dims, bar) -> list:
+def _wave(
+  builder, parse, stage, wave: list, start: int, workers: int, dims, bar, per_step=False
+) -> list:
   """[(action, proprio) Accumulators] of the files of a wave (the first one is file `start`),
   opened at once and read by `workers` threads, in file order: each file's rows in record
-  order, seeded by its name, so neither the waves nor the thread schedule change the result."""
+  order, seeded by its name, so neither the waves nor the thread schedule change the result.
+  `per_step`: one action row per window, its whole chunk (padded positions repeat the last real
+  action, a value the policy is trained toward there), for statistics per chunk position."""
   parts = {
     k: [Accumulator(d, seed=_seed(f.filename) + i) for i, d in enumerate(dims)]
     for k, f in enumerate(wave, start)
@@ -171,7 +190,10 @@ def _wave(builder, parse, stage, wave: list, start: int, workers: int, dims, bar
   for _, k, _, ep in records.as_numpy_iterator():
     w = stage(rlds.Location(0, 0, 0), ep)
     acts, prop = parts[int(k)]
-    acts.add(w["actions"][~w["action_is_pad"]])
+    if per_step:
+      acts.add(w["actions"].reshape(len(w["actions"]), acts.mean.shape[0]))
+    else:
+      acts.add(w["actions"][~w["action_is_pad"]])
     prop.add(w["proprio"][:, -1])
     bar.update(min(1, bar.total - bar.n))
   return [parts[k] for k in sorted(parts)]
@@ -186,6 +208,7 @@ def degenerate_dims(stats: normalize.NormStats, eps: float = DEGENERATE) -> list
   out = []
   for name, s in (("actions", stats.actions), ("proprio", stats.proprio)):
     lo, hi = s.bounds("minmax") if s.min is not None else (s.q01, s.q99)
+    lo, hi = np.ravel(lo), np.ravel(hi)  # per-step statistics: flat index k * D + d
     for i in np.flatnonzero(np.asarray(hi) - np.asarray(lo) <= eps):
       out.append(f"{name}[{i}]: range {hi[i] - lo[i]:.3g} (min {lo[i]:.6g}, max {hi[i]:.6g})")
   return out

@@ -65,3 +65,42 @@ def test_accumulator_streams_exact_moments_and_samples_percentiles():
   np.testing.assert_allclose(below, 0.99, atol=0.005)  # ~3.5 standard errors at 5000 samples
   late = np.isin(small.sample[:, 0], x[10_000:, 0]).mean()  # early and late rows drawn alike
   assert 0.45 < late < 0.55
+
+
+def test_per_step_action_stats_hold_one_range_per_chunk_position(make_cfg, episodes, tmp_path):
+  import dataclasses
+
+  cfg = make_cfg("relative_10d")
+  cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="per_step"))
+  got = stats.compute_stats(cfg, progress=False)
+  T_a = cfg.model.action_horizon
+  # Every window's whole chunk by loops: padded positions repeat the last real action.
+  chunks = []
+  for ep in episodes.values():
+    pose = ep["steps"]["observation"]["cartesian_position"]
+    goal = ep["steps"]["action_dict"]["cartesian_position"]
+    grip = ep["steps"]["action"][:, 6:7]
+    last = len(pose) - 1
+    for t in range(last + 1):
+      j = np.minimum(t + np.arange(T_a), last)
+      chunks.append(actions.relative_10d(pose[t], goal[j], grip[j]))
+  chunks = np.stack(chunks)  # [W, T_a, 10]
+  assert got.per_step and got.actions.mean.shape == (T_a, 10)
+  np.testing.assert_allclose(got.actions.min, chunks.min(0), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(got.actions.max, chunks.max(0), rtol=1e-5, atol=1e-6)
+  # The first position spans less than the last: the point of the option.
+  assert np.ptp(chunks[:, 0, :3], 0).sum() < np.ptp(chunks[:, -1, :3], 0).sum()
+  # Exact round trip, a prefix takes the first positions' ranges, the file keeps the shape.
+  np.testing.assert_allclose(
+    got.unnormalize_actions(got.normalize_actions(chunks)), chunks, rtol=1e-5, atol=1e-6
+  )
+  prefix = chunks[0, :3]
+  np.testing.assert_array_equal(got.normalize_actions(prefix), got.normalize_actions(chunks[0])[:3])
+  n = got.normalize_actions(chunks)
+  assert np.abs(n[..., :3]).max() <= 1.0 + 1e-5
+  got.save(tmp_path / "norm_stats.json")
+  back = normalize.NormStats.load(tmp_path / "norm_stats.json")
+  assert back.per_step
+  np.testing.assert_array_equal(back.normalize_actions(chunks), n)
+  with pytest.raises(ValueError, match="chunk positions"):
+    got.normalize_actions(np.zeros((T_a + 1, 10)))
