@@ -174,6 +174,12 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=2500), _data(action_stats="per_step")),
   ),
   Arm(
+    "lr1e-3_2500_vpred",
+    "conv_wide_sample_noaug_lr1e-3_2500 predicting the velocity sqrt(a_t) eps - sqrt(1 - a_t) x_0 "
+    "(diffusion.prediction='v_prediction', not x_0)",
+    _then(NOAUG, LR1E3, _train(steps=2500), _diffusion(prediction="v_prediction")),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),

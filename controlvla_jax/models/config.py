@@ -104,7 +104,8 @@ class DiffusionConfig:
   input_perturbation: float = 0.1  # extra noise on the training noise (Ning et al. 2023)
   # What the denoiser predicts (diffusers' prediction_type): "epsilon" = the noise (the released
   # recipe), "sample" = the clean chunk x_0. With the time step reaching the decoder only as one
-  # memory token, a small denoiser fits x_0 far better than the noise (docs/sim_policy.md).
+  # memory token, a small denoiser fits x_0 far better than the noise (docs/sim_policy.md);
+  # "v_prediction" = sqrt(a_t) noise - sqrt(1 - a_t) x_0 (Salimans & Ho 2022), between the two.
   prediction: str = "epsilon"
 
 

@@ -50,17 +50,27 @@ def training_example(cfg: DiffusionConfig, x0_BxAxE, r_noise, r_perturb, r_t):
 
   Returns:
     (x_t [B, A, E]: x0 noised to the step t, t [B] int32 in [0, train_steps), the target: the
-    noise [B, A, E] itself (x_t holds it plus `input_perturbation` times a second draw), or x0
-    with `prediction="sample"`).
+    noise [B, A, E] itself (x_t holds it plus `input_perturbation` times a second draw), x0
+    with `prediction="sample"`, or the velocity sqrt(a_t) noise - sqrt(1 - a_t) x0 with
+    "v_prediction", which is x0 itself at full noise and still lets x0 = sqrt(a_t) x_t -
+    sqrt(1 - a_t) v copy x_t's content near t = 0).
   """
   noise = keys.normal(r_noise, x0_BxAxE.shape)
   perturbed = noise + cfg.input_perturbation * keys.normal(r_perturb, x0_BxAxE.shape)
   t = keys.randint(r_t, x0_BxAxE.shape[0], 0, cfg.train_steps)
-  target = x0_BxAxE if check_prediction(cfg) == "sample" else noise
-  return Schedule.create(cfg).add_noise(x0_BxAxE, perturbed, t), t, target
+  schedule = Schedule.create(cfg)
+  prediction = check_prediction(cfg)
+  if prediction == "sample":
+    target = x0_BxAxE
+  elif prediction == "v_prediction":  # diffusers' velocity: sqrt(a_t) noise - sqrt(1 - a_t) x0
+    a = jnp.asarray(schedule.alphas_cumprod, jnp.float32)[t][:, None, None]
+    target = jnp.sqrt(a) * noise - jnp.sqrt(1.0 - a) * x0_BxAxE
+  else:
+    target = noise
+  return schedule.add_noise(x0_BxAxE, perturbed, t), t, target
 
 
-PREDICTIONS = ("epsilon", "sample")
+PREDICTIONS = ("epsilon", "sample", "v_prediction")
 
 
 def check_prediction(cfg: DiffusionConfig) -> str:
@@ -122,7 +132,8 @@ def ddim_sample(
 
   Args:
     eps_fn: (x_t [B, T_a, D_a], t [] int32, i [] int32) -> predicted noise of the same shape
-      (the predicted x_0 with `cfg.prediction="sample"`);
+      (the predicted x_0 with `cfg.prediction="sample"`, the velocity sqrt(a_t) eps -
+      sqrt(1 - a_t) x_0 with "v_prediction");
       i is the step's index in `ddim_timesteps` (the scan carries it, so a caller indexes its
       per-step tables, e.g. the time token's keys/values, without searching for t).
     noise: the initial sample x_T.
@@ -143,12 +154,18 @@ def ddim_sample(
   a_t = acp[ts].astype(np.float32)
   a_prev = np.where(ts - ratio >= 0, acp[np.maximum(ts - ratio, 0)], 1.0).astype(np.float32)
 
-  sample = check_prediction(cfg) == "sample"
+  prediction = check_prediction(cfg)
 
-  def predict(x, t, i, at):  # -> (x0_hat, eps_hat), whichever of the two the denoiser gives
+  def predict(x, t, i, at):  # -> (x0_hat, eps_hat), from whichever the denoiser gives
     out = eps_fn(x, t, i)
-    if sample:
+    if prediction == "sample":
       return out, (x - jnp.sqrt(at) * out) / jnp.sqrt(1.0 - at)
+    if (
+      prediction == "v_prediction"
+    ):  # x0 = sqrt(a) x - sqrt(1 - a) v, eps = sqrt(1 - a) x + sqrt(a) v
+      return jnp.sqrt(at) * x - jnp.sqrt(1.0 - at) * out, jnp.sqrt(1.0 - at) * x + jnp.sqrt(
+        at
+      ) * out
     return (x - jnp.sqrt(1.0 - at) * out) / jnp.sqrt(at), out
 
   def guided(x, t, i, at):

@@ -69,3 +69,33 @@ def test_training_target_follows_the_prediction():
   assert float(jnp.abs(target_eps - x0).max()) > 0.5
   with pytest.raises(ValueError, match="prediction"):
     diffusion.training_example(dataclasses.replace(CFG, prediction="v"), x0, k, k, k)
+
+
+VPRED = dataclasses.replace(CFG, prediction="v_prediction")
+
+
+def test_v_prediction_target_and_oracle_sampler_agree():
+  # The training target is the velocity of the same noised input; a denoiser that returns the
+  # true velocity of x_t at every step makes deterministic DDIM land on x0.
+  rng = np.random.default_rng(2)
+  x0 = jnp.asarray(rng.uniform(-0.9, 0.9, (3, 16, 10)), jnp.float32)
+  k = jax.random.split(jax.random.key(0), 3)
+  x_t, t, target = diffusion.training_example(
+    dataclasses.replace(VPRED, input_perturbation=0.0), x0, k, k, k
+  )
+  a = jnp.asarray(diffusion.Schedule.create(CFG).alphas_cumprod, jnp.float32)[t][:, None, None]
+  eps = (x_t - jnp.sqrt(a) * x0) / jnp.sqrt(1 - a)
+  np.testing.assert_allclose(target, jnp.sqrt(a) * eps - jnp.sqrt(1 - a) * x0, atol=1e-5)
+  # x0 = sqrt(a) x_t - sqrt(1 - a) v recovers the clean chunk from the target.
+  np.testing.assert_allclose(jnp.sqrt(a) * x_t - jnp.sqrt(1 - a) * target, x0, atol=1e-5)
+
+  acp = jnp.asarray(diffusion.Schedule.create(CFG).alphas_cumprod, jnp.float32)
+  noise = jnp.asarray(rng.standard_normal((3, 16, 10)), jnp.float32)
+
+  def oracle(x, t, i):  # the velocity that x_t implies for this x0
+    at = acp[t]
+    e = (x - jnp.sqrt(at) * x0) / jnp.sqrt(1 - at)
+    return jnp.sqrt(at) * e - jnp.sqrt(1 - at) * x0
+
+  out = jax.jit(lambda n: diffusion.ddim_sample(oracle, n, VPRED))(noise)
+  np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
