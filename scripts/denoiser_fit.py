@@ -2,8 +2,8 @@
 
 A policy that cannot reproduce its own training chunks cannot succeed closed loop, whatever the
 data. This trains a fresh policy (a sweep arm's model, dropout off) on one fixed batch of a
-sweep's demos (no augmentation) and reports, for each target (`diffusion.prediction` epsilon or
-sample, or the flow head), the loss and the error of the sampled chunk against the batch's own
+sweep's demos (no augmentation) and reports, for each target (`diffusion.prediction` epsilon,
+sample or v_prediction, or the flow head), the loss and the error of the sampled chunk against the batch's own
 chunk (first 8 actions, position, mm), plus the one-step x_0 estimate's error at several noise
 levels. Printed as a table, one JSON line per arm appended to `--out`.
 
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-TARGETS = ("epsilon", "sample", "flow")
+TARGETS = ("epsilon", "sample", "v_prediction", "flow")
 LEVELS = (3, 18, 30, 45)  # DDPM steps of the one-step x_0 estimate (of 50)
 
 
@@ -102,11 +102,13 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
       t_B = jnp.full((x0.shape[0],), t, jnp.int32)
       x_t = diffusion.Schedule.create(mcfg.diffusion).add_noise(x0, noise, t_B)
       out = np.asarray(one_step(model, batch.observation, x_t, t_B))
-      est = (
-        out
-        if mcfg.diffusion.prediction == "sample"
-        else ((np.asarray(x_t) - np.sqrt(1 - acp[t]) * out) / np.sqrt(acp[t]))
-      )
+      prediction, x_t = mcfg.diffusion.prediction, np.asarray(x_t)
+      if prediction == "sample":
+        est = out
+      elif prediction == "v_prediction":
+        est = np.sqrt(acp[t]) * x_t - np.sqrt(1 - acp[t]) * out
+      else:
+        est = (x_t - np.sqrt(1 - acp[t]) * out) / np.sqrt(acp[t])
       row[f"x0_mm_t{t}"] = error_mm(np.clip(est, -1, 1))
   return row
 
