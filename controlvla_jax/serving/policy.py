@@ -108,12 +108,16 @@ class ServingPolicy:
       cfg = model.cfg
     self.proprio, self.frame_stride = proprio, int(frame_stride)
     self.pose_dim = SPACES[norm_stats.action_space]  # what the robot sends per frame
-    for name, stats, dim in (
-      ("actions", norm_stats.actions, cfg.action_dim),
-      ("proprio", norm_stats.proprio, cfg.proprio_dim),
+    per_step = (cfg.action_horizon, cfg.action_dim)  # data.action_stats="per_step"
+    for name, stats, shapes in (
+      ("actions", norm_stats.actions, [(cfg.action_dim,), per_step]),
+      ("proprio", norm_stats.proprio, [(cfg.proprio_dim,)]),
     ):
-      if np.shape(stats.mean) != (dim,):
-        raise ValueError(f"{name} statistics have shape {np.shape(stats.mean)}, the config {dim}")
+      if np.shape(stats.mean) not in shapes:
+        raise ValueError(
+          f"{name} statistics have shape {np.shape(stats.mean)}, the config "
+          + " or ".join(map(str, shapes))
+        )
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
