@@ -180,6 +180,17 @@ ARMS = (
     _then(NOAUG, LR1E3, _train(steps=2500), _diffusion(prediction="v_prediction")),
   ),
   Arm(
+    "lr1e-3_2500_perstep_vpred",
+    "lr1e-3_2500_perstep predicting the velocity (diffusion.prediction='v_prediction')",
+    _then(
+      NOAUG,
+      LR1E3,
+      _train(steps=2500),
+      _data(action_stats="per_step"),
+      _diffusion(prediction="v_prediction"),
+    ),
+  ),
+  Arm(
     "conv_wide_budget",
     "conv_wide, 7,500 steps (its cosine schedule), evaluated every 1,500",
     _then(WIDE, _train(steps=7500)),
