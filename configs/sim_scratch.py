@@ -20,6 +20,16 @@ def _keypoints(cfg):
   return dataclasses.replace(cfg, model=cfg.model.replace(vision=vision))
 
 
+def _per_step(cfg):
+  return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="per_step"))
+
+
+def _per_step_vpred(cfg):
+  cfg = _per_step(cfg)
+  diffusion = dataclasses.replace(cfg.model.diffusion, prediction="v_prediction")
+  return dataclasses.replace(cfg, model=cfg.model.replace(diffusion=diffusion))
+
+
 def get_config() -> SweepConfig:
   return SweepConfig(
     out_dir="runs/sim_scratch_bin_picking",
@@ -32,6 +42,17 @@ def get_config() -> SweepConfig:
         "the simulation policy with a token of 32 spatial-softmax keypoints per frame "
         "(sim_diagnosis: lr1e-3_2500_keypoints32)",
         _keypoints,
+      ),
+      Arm(
+        "sim_perstep",
+        "the simulation policy with action statistics per chunk position "
+        "(sim_diagnosis: lr1e-3_2500_perstep)",
+        _per_step,
+      ),
+      Arm(
+        "sim_perstep_vpred",
+        "sim_perstep predicting the velocity (sim_diagnosis: lr1e-3_2500_perstep_vpred)",
+        _per_step_vpred,
       ),
     ),
     demos=10,
