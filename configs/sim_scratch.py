@@ -1,13 +1,16 @@
 """The simulation policy from scratch on held-out layouts: 3 training seeds x 20 test trials on one
 task (bin-picking by default), wrist camera, 64 px, 10 demos, 2,500 steps at batch 32 (under
 10 minutes of training on 2 CPU cores): `mc.sim()` (x_0 prediction) at lr 1e-3 without
-augmentation, the demos held in memory (configs/sim.py; the diagnosis that chose it:
-docs/sim_policy.md). RESULTS.md reports it.
+augmentation, action statistics per chunk position, the demos held in memory (configs/sim.py;
+the diagnosis that chose it: docs/sim_policy.md). RESULTS.md reports it; `sim_pooled` and
+`sim_keypoints32` are the earlier recipe and a variant of it, kept so their rows rerun.
 
 Launch (resumes per cell):
-  controlvla sweep --config sim_scratch
-  controlvla sweep --config sim_scratch --set task=hand-insert-v3 out_dir=runs/sim_scratch_hand_insert
-  controlvla sweep --config sim_scratch --set task=pick-place-v3 out_dir=runs/sim_scratch_pick_place
+  controlvla sweep --config sim_scratch --arms sim_perstep
+  controlvla sweep --config sim_scratch --arms sim_perstep --set task=hand-insert-v3 \
+      out_dir=runs/sim_scratch_hand_insert 'seeds=[0]' max_steps=400
+  controlvla sweep --config sim_scratch --arms sim_perstep --set task=pick-place-v3 \
+      out_dir=runs/sim_scratch_pick_place 'seeds=[0]'
 """
 
 import dataclasses
@@ -15,9 +18,14 @@ import dataclasses
 from controlvla_jax.sim.sweep import Arm, SweepConfig
 
 
+def _pooled(cfg):
+  """The released single min-max range over the whole chunk (the recipe before per-step)."""
+  return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="pooled"))
+
+
 def _keypoints(cfg):
   vision = dataclasses.replace(cfg.model.vision, keypoints=32)
-  return dataclasses.replace(cfg, model=cfg.model.replace(vision=vision))
+  return _pooled(dataclasses.replace(cfg, model=cfg.model.replace(vision=vision)))
 
 
 def _per_step(cfg):
@@ -36,18 +44,23 @@ def get_config() -> SweepConfig:
     base="sim",
     task="bin-picking-v3",
     arms=(
-      Arm("sim", "the simulation policy (mc.sim: x_0, lr 1e-3, no augmentation), from scratch"),
-      Arm(
-        "sim_keypoints32",
-        "the simulation policy with a token of 32 spatial-softmax keypoints per frame "
-        "(sim_diagnosis: lr1e-3_2500_keypoints32)",
-        _keypoints,
-      ),
       Arm(
         "sim_perstep",
-        "the simulation policy with action statistics per chunk position "
-        "(sim_diagnosis: lr1e-3_2500_perstep)",
+        "the simulation policy (mc.sim: x_0, lr 1e-3, no augmentation, action statistics per "
+        "chunk position), from scratch (sim_diagnosis: lr1e-3_2500_perstep)",
         _per_step,
+      ),
+      Arm(
+        "sim_pooled",
+        "the simulation policy with the released single action range over the chunk (its "
+        "recipe before per-step statistics)",
+        _pooled,
+      ),
+      Arm(
+        "sim_keypoints32",
+        "sim_pooled with a token of 32 spatial-softmax keypoints per frame "
+        "(sim_diagnosis: lr1e-3_2500_keypoints32)",
+        _keypoints,
       ),
       Arm(
         "sim_perstep_vpred",

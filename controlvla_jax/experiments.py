@@ -29,9 +29,10 @@ WINDOWS_PER_DEMO = 300
 def sim_data(data: c.DataConfig) -> c.DataConfig:
   """The simulation policy's input (configs/sim.py, sim_finetune.py): no augmentation (at 64 px
   from the wrist camera, with 10 demos and a 10-minute budget, the released crop, rotation and
-  colour jitter cost it most of its success: docs/sim_policy.md), the demos held in memory
-  (data/memory.py)."""
-  return dataclasses.replace(data, augment=False, in_memory=True)
+  colour jitter cost it most of its success), min-max action statistics per chunk position (the
+  released single range over the chunk cost it centimetres on the next actions), the demos held
+  in memory (data/memory.py). docs/sim_policy.md measures both."""
+  return dataclasses.replace(data, augment=False, in_memory=True, action_stats="per_step")
 
 
 @dataclasses.dataclass(frozen=True)
