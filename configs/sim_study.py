@@ -5,8 +5,8 @@ each help? Every number below was fixed before any ControlVLA result was seen.
 Protocol:
 - Corpus: 24 ML45 training tasks x 10 scripted demos (layouts 0-9), wrist camera (gripperPOV),
   64 px, ground-truth masks. Pre-training: the simulation policy (configs/sim.py: lr 1e-3,
-  cosine, x_0 target) for 15,000 steps at batch 32. Prior check: the pre-trained policy on two
-  of its own training tasks (pick-place, door-open), 10 held-out layouts each.
+  cosine, x_0 target, per-step action statistics) for 15,000 steps at batch 32. Prior check:
+  the pre-trained policy on two of its own training tasks (pick-place, door-open), 10 held-out layouts each.
 - Pilot (validation layouts only, seeds from 2,000,000): the from-scratch baseline exactly as a
   cell trains it (`dp_scratch`, 10 demos, lr 1e-3), one 4,000-step run per ML45 test task,
   evaluated at 1,000 / 2,000 / 3,000 / 4,000 steps on 20 layouts each. Rules, decided now:
@@ -34,11 +34,11 @@ Protocol:
   against each arm by a Cochran-Mantel-Haenszel test stratified by seed with Holm's
   correction, and a bootstrap over seeds and paired layouts for the difference.
 
-Compute estimate, written before the main run from the pilot's timings (about 3.7 steps/s per
-shard with two side by side, about 8 s per trial under that load): two pre-trainings of about
-70 min each; at B = 2,000 about 18 min per main-task cell with its perturbed evaluations and
-about 12 min elsewhere; the compute-matched arm about 80 min per seed: about 10 h of wall time on
-two shards.
+Compute estimate, from the first pilot's timings (about 3.7 steps/s per shard with two side by
+side, about 8 s per trial under that load; the new pilot rewrites it): two pre-trainings of
+about 70 min each; at B = 2,000 about 18 min per main-task cell with its perturbed evaluations
+and about 12 min elsewhere; the compute-matched arm about 80 min per seed: about 10 h of wall
+time on two shards.
 
 The pilot's outcome is written into `eval_tasks` and `finetune_steps` below (until then the
 study runs the pilot, pre-trains, checks the prior and stops). Launch (resumes per cell;
@@ -72,12 +72,11 @@ def get_config() -> StudyConfig:
     pilot_demos=10,
     pilot_seeds=(0,),
     pilot_trials=20,
-    # The pilot's outcome under the rules above (report.pilot_decision; docs/results/sim_study):
-    # pooled over the five tasks 54, 63, 68, 65 of 100 at 1k-4k steps, so B = 2,000 (within 10
-    # points of 3,000's); at B bin-picking 11/20, hand-insert 3/20, box-close 11/20 lie in
-    # [15%, 70%], door-lock 19/20 and door-unlock 19/20 do not.
-    eval_tasks=("bin-picking-v3", "hand-insert-v3"),
-    finetune_steps=2000,
+    # The pilot decides eval_tasks and finetune_steps (B) under the rules above; until they are
+    # written here the study runs the pilot, pre-trains, checks the prior and stops. A first
+    # pilot ran on the simulation policy before per-step action statistics (B = 2,000;
+    # bin-picking, hand-insert: docs/results/sim_study/pilot_pooled_stats.jsonl); the recipe
+    # changed before any main-run cell, so the pilot runs again on the new one.
     demos=(10,),
     variants=(
       "controlvla",
