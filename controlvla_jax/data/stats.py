@@ -24,13 +24,15 @@ from controlvla_jax.data import droid, host, normalize, pipeline, rlds, stages, 
 
 LOW_DIM = rlds.Fields(camera=None, num_objects=0)
 WAVE = 32  # files opened at once (one tf.data iterator per wave)
+RESERVOIR = 2_000_000  # rows kept for the percentiles (a uniform sample beyond that)
 DEGENERATE = 1e-6  # a dimension whose range is this small is passed through, not normalized
 
 
 class Accumulator:
   """Streaming per-dimension mean / std (Chan et al.'s merge) and a reservoir for percentiles."""
 
-  def __init__(self, dim: int, reservoir: int = 2_000_000, seed: int = 0):
+  def __init__(self, dim: int, reservoir: int | None = None, seed: int = 0):
+    reservoir = RESERVOIR if reservoir is None else reservoir
     self.count, self.mean, self.m2 = 0, np.zeros(dim), np.zeros(dim)
     self.low, self.high = np.full(dim, np.inf), np.full(dim, -np.inf)
     self.cap, self.rng = reservoir, np.random.default_rng(seed)
@@ -127,7 +129,12 @@ def compute_stats(
   per_step = action_stats_per_step(cfg)
   horizon = cfg.model.action_horizon
   dims = (cfg.model.action_dim * (horizon if per_step else 1), cfg.model.proprio_dim)
-  total = [Accumulator(d, seed=cfg.data.seed + i) for i, d in enumerate(dims)]
+  # Per-step rows are T_a times wider: the same number of values kept for the percentiles.
+  rows = [RESERVOIR // (horizon if per_step else 1), RESERVOIR]
+  total = [
+    Accumulator(d, r, seed=cfg.data.seed + i)
+    for i, (d, r) in enumerate(zip(dims, rows, strict=True))
+  ]
   workers = workers or cfg.data.workers or os.cpu_count() or 1
   with tqdm(
     total=sum(counts.expected for *_, counts in datasets),
