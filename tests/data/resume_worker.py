@@ -61,8 +61,12 @@ def main():
   jax.config.update("jax_compilation_cache_dir", os.environ.get("CONTROLVLA_TEST_JAX_CACHE", ""))
   if args.processes > 1:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # As tests/training/mesh_worker.py: the shutdown barrier waits as long as the test does.
     jax.distributed.initialize(
-      f"127.0.0.1:{args.port}", num_processes=args.processes, process_id=args.process_id
+      f"127.0.0.1:{args.port}",
+      num_processes=args.processes,
+      process_id=args.process_id,
+      shutdown_timeout_seconds=600,
     )
   from controlvla_jax.data.normalize import NormStats
   from controlvla_jax.errors import UserError

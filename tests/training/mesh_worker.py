@@ -22,8 +22,13 @@ def main():
   jax.config.update("jax_compilation_cache_dir", os.environ.get("CONTROLVLA_TEST_JAX_CACHE", ""))
   if args.processes > 1:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # The shutdown barrier waits as long as the test waits for a process (600 s), not JAX's 300:
+    # on an oversubscribed CI machine one process may finish minutes after the other.
     jax.distributed.initialize(
-      f"127.0.0.1:{args.port}", num_processes=args.processes, process_id=args.process_id
+      f"127.0.0.1:{args.port}",
+      num_processes=args.processes,
+      process_id=args.process_id,
+      shutdown_timeout_seconds=600,
     )
   from controlvla_jax import config as config_lib
   from controlvla_jax.serving.policy import identity_norm_stats
