@@ -6,48 +6,17 @@ Launch (resumes per cell):
   controlvla sweep --config sim_diagnosis
 """
 
-import dataclasses
+import functools
 
-from controlvla_jax.sim.sweep import Arm, SweepConfig
+from controlvla_jax.sim.sweep import Arm, SweepConfig, chain, edit
 
-
-def _vision(**kw):
-  return lambda cfg: dataclasses.replace(
-    cfg, model=cfg.model.replace(vision=dataclasses.replace(cfg.model.vision, **kw))
-  )
-
-
-def _denoiser(**kw):
-  return lambda cfg: dataclasses.replace(
-    cfg, model=cfg.model.replace(denoiser=dataclasses.replace(cfg.model.denoiser, **kw))
-  )
-
-
-def _data(**kw):
-  return lambda cfg: dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **kw))
-
-
-def _optim(**kw):
-  return lambda cfg: dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, **kw))
-
-
-def _train(**kw):
-  return lambda cfg: dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
-
-
-def _diffusion(**kw):
-  return lambda cfg: dataclasses.replace(
-    cfg, model=cfg.model.replace(diffusion=dataclasses.replace(cfg.model.diffusion, **kw))
-  )
-
-
-def _then(*fns):
-  def apply(cfg):
-    for fn in fns:
-      cfg = fn(cfg)
-    return cfg
-
-  return apply
+_vision = functools.partial(edit, "model.vision")
+_denoiser = functools.partial(edit, "model.denoiser")
+_diffusion = functools.partial(edit, "model.diffusion")
+_data = functools.partial(edit, "data")
+_optim = functools.partial(edit, "optim")
+_train = functools.partial(edit, "train")
+_then = chain
 
 
 CONV = _vision(kind="conv", patch_size=4, width=64)
@@ -62,9 +31,7 @@ LR1E3 = _optim(lr=1e-3, vision_lr=1e-3)
 # stands), its rotation from the episode's first pose, the gripper: one token per key.
 RELATIVE = _then(
   _data(proprio="relative"),
-  lambda cfg: dataclasses.replace(
-    cfg, model=cfg.model.replace(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
-  ),
+  edit("model", proprio_dim=16, proprio_keys=(3, 6, 6, 1)),
 )
 
 # In the order they run: the likeliest fixes first (a sweep that is stopped has those).
@@ -153,7 +120,7 @@ ARMS = (
       NOAUG,
       LR1E3,
       _train(steps=2500),
-      lambda cfg: dataclasses.replace(cfg, model=cfg.model.replace(obs_horizon=1)),
+      edit("model", obs_horizon=1),
     ),
   ),
   Arm(

@@ -13,29 +13,12 @@ Launch (resumes per cell):
       out_dir=runs/sim_scratch_pick_place 'seeds=[0]'
 """
 
-import dataclasses
+from controlvla_jax.sim.sweep import Arm, SweepConfig, chain, edit
 
-from controlvla_jax.sim.sweep import Arm, SweepConfig
-
-
-def _pooled(cfg):
-  """The released single min-max range over the whole chunk (the recipe before per-step)."""
-  return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="pooled"))
-
-
-def _keypoints(cfg):
-  vision = dataclasses.replace(cfg.model.vision, keypoints=32)
-  return _pooled(dataclasses.replace(cfg, model=cfg.model.replace(vision=vision)))
-
-
-def _per_step(cfg):
-  return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="per_step"))
-
-
-def _per_step_vpred(cfg):
-  cfg = _per_step(cfg)
-  diffusion = dataclasses.replace(cfg.model.diffusion, prediction="v_prediction")
-  return dataclasses.replace(cfg, model=cfg.model.replace(diffusion=diffusion))
+_pooled = edit("data", action_stats="pooled")  # the released single min-max range over the chunk
+_keypoints = chain(edit("model.vision", keypoints=32), _pooled)
+_per_step = edit("data", action_stats="per_step")
+_per_step_vpred = chain(_per_step, edit("model.diffusion", prediction="v_prediction"))
 
 
 def get_config() -> SweepConfig:

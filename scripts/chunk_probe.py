@@ -63,7 +63,7 @@ def main() -> None:
   horizon = args.every * (args.queries - 1) + args.position + 1
   rows = []
   with (
-    evaluate._served(args.run) as url,
+    evaluate.ServedRun(args.run) as url,
     MetaWorldEnv(
       args.task, image_size=run_cfg.model.vision.image_size, max_steps=horizon + 1, render=(key,)
     ) as env,
@@ -73,7 +73,7 @@ def main() -> None:
     for kind, index, seed in layouts:
       obs = env.reset(seed)
       broker.reset()
-      start = env._state[4:6].copy()  # Meta-World's state: the object's x, y
+      start = env.state[4:6].copy()  # Meta-World's state: the object's x, y
       commanded, chunks = [], {}
       for t in range(horizon):
         broker.act(evaluate.frame_for_policy(obs, key, space, env.instruction, False))

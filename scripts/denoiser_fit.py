@@ -102,13 +102,7 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
       t_B = jnp.full((x0.shape[0],), t, jnp.int32)
       x_t = diffusion.Schedule.create(mcfg.diffusion).add_noise(x0, noise, t_B)
       out = np.asarray(one_step(model, batch.observation, x_t, t_B))
-      prediction, x_t = mcfg.diffusion.prediction, np.asarray(x_t)
-      if prediction == "sample":
-        est = out
-      elif prediction == "v_prediction":
-        est = np.sqrt(acp[t]) * x_t - np.sqrt(1 - acp[t]) * out
-      else:
-        est = (x_t - np.sqrt(1 - acp[t]) * out) / np.sqrt(acp[t])
+      est, _ = diffusion.x0_and_eps(mcfg.diffusion.prediction, out, np.asarray(x_t), acp[t])
       row[f"x0_mm_t{t}"] = error_mm(np.clip(est, -1, 1))
   return row
 

@@ -98,13 +98,13 @@ def main() -> None:
   rows, counts, views = [], collections.Counter(), {}
   view_trials = [int(t) for t in args.view_trials.split(",")] if args.views else []
   with (
-    evaluate._served(args.run) as url,
+    evaluate.ServedRun(args.run) as url,
     MetaWorldEnv(args.task, image_size=size, max_steps=args.max_steps, render=(image_key,)) as env,
   ):
     demo_xy = []
     for s in range(args.demos):
       env.reset(s)
-      demo_xy.append(env._state[4:6].copy())
+      demo_xy.append(env.state[4:6].copy())
     demo_xy = np.stack(demo_xy)
     client = PolicyClient(url, timeout=120.0)
     broker = ActionChunkBroker(client, offset=evaluate.OFFSET, count=evaluate.COUNT)
@@ -120,8 +120,8 @@ def main() -> None:
           frames.append(obs[image_key])
         trace.append(
           {
-            "hand": env._state[:3].round(4).tolist(),  # Meta-World's state: hand, then object
-            "obj": env._state[4:7].round(4).tolist(),
+            "hand": env.state[:3].round(4).tolist(),  # Meta-World's state: hand, then object
+            "obj": env.state[4:7].round(4).tolist(),
             "grip_cmd": float(action[-1]),
             "closure": float(obs["gripper_position"][0]),
           }

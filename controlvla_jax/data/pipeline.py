@@ -61,11 +61,22 @@ def make_dataset(
   return batches
 
 
+ACTION_STATS = ("pooled", "per_step")
+
+
+def action_stats_per_step(cfg) -> bool:
+  """Whether cfg.data.action_stats asks for one range per chunk position."""
+  if cfg.data.action_stats not in ACTION_STATS:
+    raise ValueError(f"data.action_stats={cfg.data.action_stats!r}: expected one of {ACTION_STATS}")
+  return cfg.data.action_stats == "per_step"
+
+
 def check_config(cfg, stats=None) -> None:
   """One clear error where the model's dimensions disagree with the action space or the stats."""
   space, m = cfg.data.action_space, cfg.model
   d = actions.dims(space)
   keys = actions.proprio_keys(cfg.data.proprio, space)
+  per_step = action_stats_per_step(cfg)
   if (m.action_dim, m.proprio_dim) != (d, sum(keys)):
     raise ValueError(
       f"data.action_space={space!r} and data.proprio={cfg.data.proprio!r} give "
@@ -80,7 +91,7 @@ def check_config(cfg, stats=None) -> None:
     raise ValueError("data.datasets is empty: name at least one DatasetSpec(name, data_dir)")
   if stats is not None:
     shapes = (stats.actions.mean.shape, stats.proprio.mean.shape)
-    want = (m.action_horizon, d) if cfg.data.action_stats == "per_step" else (d,)
+    want = (m.action_horizon, d) if per_step else (d,)
     if stats.action_space != space or shapes != (want, (sum(keys),)):
       raise ValueError(
         f"norm statistics are for {stats.action_space!r} with shapes {shapes}; "

@@ -126,7 +126,7 @@ def compute_stats(
   datasets = [
     _open(cfg, spec, process_index, process_count) for spec in map(host.as_spec, cfg.data.datasets)
   ]
-  per_step = action_stats_per_step(cfg)
+  per_step = pipeline.action_stats_per_step(cfg)
   horizon = cfg.model.action_horizon
   dims = (cfg.model.action_dim * (horizon if per_step else 1), cfg.model.proprio_dim)
   # Per-step rows are T_a times wider: the same number of values kept for the percentiles.
@@ -158,16 +158,6 @@ def compute_stats(
   return normalize.NormStats(
     actions, total[1].stats(), cfg.data.action_space, cfg.data.normalization
   )
-
-
-ACTION_STATS = ("pooled", "per_step")
-
-
-def action_stats_per_step(cfg) -> bool:
-  """Whether cfg.data.action_stats asks for one range per chunk position."""
-  if cfg.data.action_stats not in ACTION_STATS:
-    raise ValueError(f"data.action_stats={cfg.data.action_stats!r}: expected one of {ACTION_STATS}")
-  return cfg.data.action_stats == "per_step"
 
 
 def _open(cfg, spec, process_index: int, process_count: int):

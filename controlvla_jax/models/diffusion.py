@@ -79,6 +79,23 @@ def check_prediction(cfg: DiffusionConfig) -> str:
   return cfg.prediction
 
 
+def x0_and_eps(prediction: str, out, x_t, a_t):
+  """(x_0, eps) implied by the denoiser's output `out` at x_t, for cumulative alpha a_t.
+
+  "epsilon": out is eps; "sample": out is x_0; "v_prediction": out is the velocity
+  sqrt(a_t) eps - sqrt(1 - a_t) x_0, so x_0 = sqrt(a_t) x_t - sqrt(1 - a_t) v and
+  eps = sqrt(1 - a_t) x_t + sqrt(a_t) v. Returns jax arrays.
+  """
+  sa, s1a = jnp.sqrt(a_t), jnp.sqrt(1.0 - a_t)
+  if prediction == "sample":
+    return out, (x_t - sa * out) / s1a
+  if prediction == "v_prediction":
+    return sa * x_t - s1a * out, s1a * x_t + sa * out
+  if prediction == "epsilon":
+    return (x_t - s1a * out) / sa, out
+  raise ValueError(f"diffusion.prediction={prediction!r}; use one of {PREDICTIONS}")
+
+
 def ddim_timesteps(cfg: DiffusionConfig) -> np.ndarray:
   """int32 [inference_steps], decreasing ("leading" spacing, as diffusers' DDIMScheduler)."""
   ratio = cfg.train_steps // cfg.inference_steps
@@ -157,16 +174,7 @@ def ddim_sample(
   prediction = check_prediction(cfg)
 
   def predict(x, t, i, at):  # -> (x0_hat, eps_hat), from whichever the denoiser gives
-    out = eps_fn(x, t, i)
-    if prediction == "sample":
-      return out, (x - jnp.sqrt(at) * out) / jnp.sqrt(1.0 - at)
-    if (
-      prediction == "v_prediction"
-    ):  # x0 = sqrt(a) x - sqrt(1 - a) v, eps = sqrt(1 - a) x + sqrt(a) v
-      return jnp.sqrt(at) * x - jnp.sqrt(1.0 - at) * out, jnp.sqrt(1.0 - at) * x + jnp.sqrt(
-        at
-      ) * out
-    return (x - jnp.sqrt(1.0 - at) * out) / jnp.sqrt(at), out
+    return x0_and_eps(prediction, eps_fn(x, t, i), x, at)
 
   def guided(x, t, i, at):
     _, grad, eps = pull_toward(prefix, lambda x: predict(x, t, i, at), x)

@@ -45,7 +45,7 @@ def run(
     if (label({"execution": e, "prefix_mode": prefix_mode}), d, s) not in done
   ]
   if todo:
-    with evaluate._served(run_dir) as url:
+    with evaluate.ServedRun(run_dir) as url:
       for execution, delay, seed in todo:
         res, stats = delayed.evaluate_delayed(
           run_dir,

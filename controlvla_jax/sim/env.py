@@ -120,6 +120,14 @@ class MetaWorldEnv:
     self._state = None
 
   @property
+  def state(self) -> np.ndarray:
+    """A copy of Meta-World's state vector float [39] (hand xyz, gripper, then the objects' poses,
+    e.g. the first object's xyz at [4:7]): for analysis scripts; the policy never sees it."""
+    if self._state is None:
+      raise RuntimeError("call reset() first")
+    return np.array(self._state, np.float64)
+
+  @property
   def instruction(self) -> str:
     return self.spec.instruction
 

@@ -188,9 +188,9 @@ def evaluate(
     "num_videos": num_videos,
   }
   workers = max(1, min(workers, trials)) if make_broker is None else 1
-  served = contextlib.nullcontext(url) if url else _served(run_dir, step)
+  serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step)
   results: dict[int, TrialResult] = {}
-  with served as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
+  with serving as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
 
     def record(i: int, result: TrialResult) -> None:
       results[i] = result
@@ -293,7 +293,7 @@ def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record
         p.terminate()
 
 
-class _served:
+class ServedRun:
   """Context manager: the run's policy served on a free loopback port; yields its URL."""
 
   def __init__(self, run_dir: str, step: int | None = None):

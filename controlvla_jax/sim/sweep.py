@@ -23,11 +23,41 @@ from controlvla_jax.config import ExperimentConfig
 VALIDATION_LAYOUTS = 2_000_000  # validation trials' layout seeds start here (tests: 1,000,000)
 
 
+Change = Callable[[ExperimentConfig], ExperimentConfig]
+
+
+def edit(section: str, **values) -> Change:
+  """An arm's change that sets fields of one config section: `edit("model.vision", keypoints=32)`,
+  `edit("data", action_stats="per_step")`. Unknown sections or fields fail when it is applied."""
+  names = section.split(".")
+
+  def change(cfg: ExperimentConfig) -> ExperimentConfig:
+    def set_in(node, rest):
+      if not rest:
+        return dataclasses.replace(node, **values)
+      return dataclasses.replace(node, **{rest[0]: set_in(getattr(node, rest[0]), rest[1:])})
+
+    return set_in(cfg, names)
+
+  return change
+
+
+def chain(*changes: Change) -> Change:
+  """The changes applied in order."""
+
+  def change(cfg: ExperimentConfig) -> ExperimentConfig:
+    for fn in changes:
+      cfg = fn(cfg)
+    return cfg
+
+  return change
+
+
 @dataclasses.dataclass(frozen=True)
 class Arm:
   name: str
   what: str  # the one thing this arm changes, for the table
-  change: Callable[[ExperimentConfig], ExperimentConfig] = lambda cfg: cfg
+  change: Change = lambda cfg: cfg
   count: int | None = None  # actions executed per chunk (None: evaluate.COUNT)
   trained_as: str | None = None  # evaluate another arm's runs (an execution-only change)
   curve: tuple[int, ...] = ()  # also evaluate the checkpoints of these steps (a budget curve)

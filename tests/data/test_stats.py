@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controlvla_jax.data import actions, normalize, stats
+from controlvla_jax.data import actions, normalize, pipeline, stats
 
 
 def _expected(episodes, space, T_a=4):
@@ -104,3 +104,11 @@ def test_per_step_action_stats_hold_one_range_per_chunk_position(make_cfg, episo
   np.testing.assert_array_equal(back.normalize_actions(chunks), n)
   with pytest.raises(ValueError, match="chunk positions"):
     got.normalize_actions(np.zeros((T_a + 1, 10)))
+  # The pipeline's config check: pooled stats for a per-step config, and an unknown mode.
+  pooled = stats.compute_stats(make_cfg("relative_10d"), progress=False)
+  with pytest.raises(ValueError, match="recompute them"):
+    pipeline.check_config(cfg, pooled)
+  pipeline.check_config(cfg, got)
+  bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="perstep"))
+  with pytest.raises(ValueError, match="expected one of"):
+    pipeline.check_config(bad)

@@ -99,3 +99,17 @@ def test_v_prediction_target_and_oracle_sampler_agree():
 
   out = jax.jit(lambda n: diffusion.ddim_sample(oracle, n, VPRED))(noise)
   np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
+
+
+@pytest.mark.parametrize("prediction", diffusion.PREDICTIONS)
+def test_x0_and_eps_inverts_each_target(prediction):
+  r = np.random.default_rng(0)
+  x0, eps = r.normal(size=(2, 16, 7)), r.normal(size=(2, 16, 7))
+  a = 0.37
+  x_t = np.sqrt(a) * x0 + np.sqrt(1 - a) * eps
+  out = {"epsilon": eps, "sample": x0, "v_prediction": np.sqrt(a) * eps - np.sqrt(1 - a) * x0}
+  got_x0, got_eps = diffusion.x0_and_eps(prediction, out[prediction], x_t, a)
+  np.testing.assert_allclose(got_x0, x0, atol=1e-5)
+  np.testing.assert_allclose(got_eps, eps, atol=1e-5)
+  with pytest.raises(ValueError, match="prediction"):
+    diffusion.x0_and_eps("x_start", out[prediction], x_t, a)

@@ -59,6 +59,11 @@ def test_reset_seed_fixes_the_layout(env):
   env.reset(5)
   np.testing.assert_array_equal(layout(), first)
   assert np.abs(other - first).max() > 1e-3
+  # The state vector's first object sits where the body is; it is a copy.
+  state = env.state
+  np.testing.assert_allclose(state[4:7], env.data.body("obj").xpos, atol=1e-6)
+  state[:] = 0
+  assert np.abs(env.state[:3]).max() > 0
 
 
 @pytest.mark.parametrize("camera", ["gripperPOV", "corner3"])

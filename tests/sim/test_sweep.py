@@ -75,3 +75,18 @@ def test_a_sweep_runs_only_the_named_arms_and_resumes(tmp_path):
   assert "| fast | lr 1e-2 | 1 |" in table and "| base |" not in table
   sweep_lib.run(sweep, only=("fast", "count4"))  # done: nothing trains or evaluates again
   assert len(sweep_lib.read(tmp_path / "sweep" / "results.jsonl")) == 3
+
+
+def test_edit_and_chain_change_one_section_each():
+  from controlvla_jax import config as config_lib
+
+  base = config_lib.get("sim")
+  change = sweep_lib.chain(
+    sweep_lib.edit("model.vision", keypoints=32), sweep_lib.edit("data", action_stats="pooled")
+  )
+  got = change(base)
+  assert got.model.vision.keypoints == 32 and got.data.action_stats == "pooled"
+  assert got.model.denoiser == base.model.denoiser and got.train == base.train
+  assert base.model.vision.keypoints != 32  # the base is untouched
+  with pytest.raises(TypeError):
+    sweep_lib.edit("model.vision", key_points=32)(base)
