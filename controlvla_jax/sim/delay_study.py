@@ -67,6 +67,7 @@ def run(
           "delay_steps": delay,
           "seed": seed,
           "prefix_mode": prefix_mode,
+          "noise": "per_trial",  # trial j, query k: seed delayed.NOISE_BASE * seed + 1000 j + k
           "successes": res.successes,
           "trials": len(res.trials),
           "success": [t.success for t in res.trials],

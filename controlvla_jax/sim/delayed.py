@@ -69,10 +69,17 @@ class TrialStats:
   held_steps: int  # steps without an action of the running chunk (waiting for a reply)
 
 
+NOISE_BASE = 1_000_000  # evaluation seed s's trials draw noise from seeds NOISE_BASE * s + ...
+TRIAL_NOISE_STRIDE = 1000  # noise seeds per trial: query k of trial j uses seed + 1000 j + k
+
+
 class DelayedBroker:
   """An `AsyncChunkBroker` whose replies arrive `delay_steps` steps late; keeps `TrialStats`.
 
   It has the synchronous broker's interface (`reset`, `act`), so `evaluate.run_trial` drives it.
+  With an int `seed`, the j-th trial (j-th `reset`) draws query k's noise from seed
+  `seed + TRIAL_NOISE_STRIDE * j + k`: the same for every mode and delay (paired), and different
+  from trial to trial, so that the trials of a cell are independent draws.
   """
 
   def __init__(
@@ -100,11 +107,16 @@ class DelayedBroker:
       seed=seed,
       executor=self.executor,
     )
+    self.seed = seed
     self.trials: list[TrialStats] = []
     self._actions: list[np.ndarray] = []
+    self._resets = 0
 
   def reset(self) -> None:
     self.finish()
+    if self.seed is not None:
+      self.broker.seed = self.seed + TRIAL_NOISE_STRIDE * self._resets
+    self._resets += 1
     self.broker.reset()
 
   def act(self, frame: dict) -> np.ndarray:
@@ -146,8 +158,8 @@ def evaluate_delayed(
   url: str | None = None,
   **kwargs,
 ) -> tuple[evaluate_lib.EvalResult, list[TrialStats]]:
-  """`evaluate.evaluate` with the delay and execution mode injected; query k of every trial uses
-  noise seed 1000 * seed + k. -> (the result, one TrialStats per trial)."""
+  """`evaluate.evaluate` with the delay and execution mode injected; query k of trial j uses noise
+  seed NOISE_BASE * seed + 1000 j + k. -> (the result, one TrialStats per trial)."""
   made: list[DelayedBroker] = []
 
   def make(client):
@@ -156,7 +168,7 @@ def evaluate_delayed(
         client,
         execution,
         delay_steps,
-        seed=1000 * seed,
+        seed=NOISE_BASE * seed,
         prefix_mode=prefix_mode,
         count=kwargs.get("count", evaluate_lib.COUNT),
       )

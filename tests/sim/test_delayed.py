@@ -13,10 +13,11 @@ class FakeClient:
   metadata = {"obs_horizon": 2, "action_horizon": 16, "action_space": "droid_7d"}
 
   def __init__(self):
-    self.kwargs = []
+    self.kwargs, self.seeds = [], []
 
   def infer(self, observation, seed=None, **prefix):
     self.kwargs.append(prefix)
+    self.seeds.append(seed)
     q = len(self.kwargs) - 1
     a = np.zeros((16, 7), np.float32)
     a[:, 0] = 0.001 * (100 * q + np.arange(16))
@@ -51,6 +52,22 @@ def _episode(execution, delay, steps=40):
   actions = [broker.act(_frame()) for _ in range(steps)]
   broker.finish()
   return broker, np.stack(actions)
+
+
+@pytest.mark.parametrize("execution", delayed.EXECUTIONS)
+def test_each_trial_draws_its_own_noise_seeds(execution):
+  client = FakeClient()
+  broker = delayed.DelayedBroker(client, execution, 2, seed=3_000_000)
+  per_trial = []
+  for _ in range(2):
+    broker.reset()
+    for _ in range(20):
+      broker.act(_frame())
+    per_trial.append(list(client.seeds))
+    client.seeds.clear()
+  stride = delayed.TRIAL_NOISE_STRIDE
+  assert per_trial[0] == [3_000_000 + k for k in range(len(per_trial[0]))]
+  assert per_trial[1] == [3_000_000 + stride + k for k in range(len(per_trial[1]))]
 
 
 def test_without_delay_sync_and_async_are_the_same_episode():
