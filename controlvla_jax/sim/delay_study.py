@@ -138,6 +138,46 @@ def table(rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
+def comparisons(rows: list[dict], against: str = "rtc") -> str:
+  """`against` vs each other mode over the delays > 0 that both ran: success by a CMH test
+  stratified by (delay, seed), and the paired difference of the per-trial mean seam jump (the
+  trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with trial i
+  of the other), with a normal 95% interval."""
+  from controlvla_jax.sim import stats
+
+  by = {(label(r), r["delay_steps"], r["seed"]): r for r in rows}
+  modes = [m for m in dict.fromkeys(label(r) for r in rows) if m != against]
+  lines = [
+    f"| {against} vs | strata (delay, seed) | success | CMH p | seam jump difference (mm) |",
+    "| --- | --- | --- | --- | --- |",
+  ]
+  for mode in modes:
+    keys = sorted((d, s) for (m, d, s) in by if m == mode and d > 0 and (against, d, s) in by)
+    if not keys:
+      continue
+    tables, diffs, ka, kb, n = {}, [], 0, 0, 0
+    for d, s in keys:
+      a, b = by[(against, d, s)], by[(mode, d, s)]
+      tables[(d, s)] = [
+        [a["successes"], a["trials"] - a["successes"]],
+        [b["successes"], b["trials"] - b["successes"]],
+      ]
+      ka, kb, n = ka + a["successes"], kb + b["successes"], n + a["trials"]
+      diffs += [
+        x - y
+        for x, y in zip(a["seam_jump_mm"], b["seam_jump_mm"], strict=True)
+        if x is not None and y is not None
+      ]
+    test = stats.cmh_test(tables)
+    mean = float(np.mean(diffs)) if diffs else float("nan")
+    half = 1.96 * float(np.std(diffs, ddof=1)) / np.sqrt(len(diffs)) if len(diffs) > 1 else np.nan
+    lines.append(
+      f"| {mode} | {len(keys)} | {ka}/{n} vs {kb}/{n} | {test.p_value:.3g} "
+      f"| {mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}] (n={len(diffs)}) |"
+    )
+  return "\n".join(lines)
+
+
 def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
   """Success rate (with 95% intervals) and seam jump against the delay, one line per mode."""
   from controlvla_jax.sim import plots
@@ -186,6 +226,8 @@ def main(argv=None) -> int:
     prefix_mode=args.prefix_mode,
   )
   print(table(rows))
+  print()
+  print(comparisons(rows))
   if args.plot:
     print(f"wrote {plot(rows, args.plot)}")
   return 0

@@ -36,3 +36,20 @@ def test_cells_pool_the_seeds_and_the_table_lists_every_mode_and_delay(tmp_path)
   text = delay_study.table(rows)
   assert "| sync | 0 | 3/4 (75%) |" in text and "| rtc_hard | 4 | 1/2 (50%) |" in text
   assert delay_study.plot(rows, tmp_path / "fig.png").stat().st_size > 1000
+
+
+def test_comparisons_pair_the_strata_both_modes_ran():
+  rows = [
+    _row("rtc", 2, 0, [True, True, False], [10.0, 20.0, None]),
+    _row("async", 2, 0, [False, False, False], [30.0, 25.0, 40.0]),
+    _row("rtc", 4, 1, [True, True], [5.0, 5.0]),
+    _row("async", 4, 1, [True, False], [15.0, 9.0]),
+    _row("async", 6, 1, [True], [1.0]),  # rtc did not run it: left out
+    _row("rtc", 0, 0, [True], [1.0]),  # delay 0: left out
+    _row("async", 0, 0, [False], [1.0]),
+  ]
+  text = delay_study.comparisons(rows)
+  line = next(x for x in text.splitlines() if x.startswith("| async |"))
+  assert "| 2 | 4/5 vs 1/5 |" in line
+  # Paired seam differences: -20, -5, -10, -4 (the None trial drops its pair): mean -9.8.
+  assert "| -9.8 [" in line and "(n=4)" in line
