@@ -163,7 +163,7 @@ def pretrain(study: StudyConfig, head: str = "diffusion"):
   )
   cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
   if not finished(run, cfg.train.steps):
-    _timed(run, lambda: trainer.train(cfg, "pretrain"))
+    _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "pretrain"))
   return run
 
 
@@ -262,25 +262,44 @@ def _train_cell(cfg, variant: str, pretrained: pathlib.Path | None) -> None:
     # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
     # that scale); from-scratch variants compute the few-shot data's own.
     start = str(pretrained) if VARIANTS[variant].pretrained else None
-    _timed(run, lambda: trainer.train(cfg, "finetune", pretrained=start))
+    _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "finetune", pretrained=start))
 
 
-def _timed(run: pathlib.Path, train) -> None:
-  """Runs `train` and adds its wall time and the load to run/train_seconds.json (a resumed run
-  adds its second part)."""
-  start, load = time.time(), os.getloadavg()[0]
+def _newest_step(run: pathlib.Path) -> int:
+  ckpts = run / "checkpoints"
+  steps = [int(p.name) for p in ckpts.iterdir() if p.name.isdigit()] if ckpts.exists() else []
+  return max(steps, default=0)
+
+
+def _timed(run: pathlib.Path, steps: int, train) -> None:
+  """Runs `train` (to step `steps`) and adds its wall time, the load and the steps it covered to
+  run/train_seconds.json. A run resumed from a checkpoint adds its part; a part that was stopped
+  before it finished is not there (it left no record), which `train_seconds` accounts for."""
+  start, load, first = time.time(), os.getloadavg()[0], _newest_step(run)
   train()
   path = run / "train_seconds.json"
   old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "parts": []}
   took = time.time() - start
   old["seconds"] = round(old["seconds"] + took, 1)
-  old["parts"].append({"seconds": round(took, 1), "load": round(load, 2)})
+  old["parts"].append({"seconds": round(took, 1), "load": round(load, 2), "steps": [first, steps]})
+  old["total_steps"] = steps
   path.write_text(json.dumps(old))
 
 
 def train_seconds(run: pathlib.Path) -> float | None:
+  """The run's training wall time: the measured parts, scaled to every step when a stopped part
+  left steps unmeasured (seconds per measured step x steps). Older records without step ranges
+  give their measured seconds."""
   path = pathlib.Path(run) / "train_seconds.json"
-  return json.loads(path.read_text())["seconds"] if path.exists() else None
+  if not path.exists():
+    return None
+  record = json.loads(path.read_text())
+  ranges = [p["steps"] for p in record["parts"] if "steps" in p]
+  if len(ranges) != len(record["parts"]) or not ranges:
+    return record["seconds"]
+  measured = sum(b - a for a, b in ranges)
+  total = record.get("total_steps", max(b for _, b in ranges))
+  return round(record["seconds"] * total / measured, 1) if measured else record["seconds"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -188,3 +188,20 @@ def test_the_pilot_rules_pick_the_plateau_and_the_tasks_in_range(tmp_path):
   # pooled: 20/60, 35/60, 38/60: 2,000 steps is within 10 points of the best
   budget, tasks = report.pilot_decision(cfg, rows)
   assert budget == 2000 and tasks == ["a-v3", "b-v3"]  # c-v3 at 95% is past the ceiling
+
+
+def test_train_seconds_scale_a_run_whose_first_part_was_stopped(tmp_path):
+  run = tmp_path / "run"
+  (run / "checkpoints" / "1000").mkdir(parents=True)  # a stopped part left this checkpoint only
+  study_lib._timed(run, 4000, lambda: (run / "checkpoints" / "4000").mkdir())
+  record = json.loads((run / "train_seconds.json").read_text())
+  assert record["parts"][0]["steps"] == [1000, 4000] and record["total_steps"] == 4000
+  record["seconds"] = record["parts"][0]["seconds"] = 300.0  # 3,000 steps measured in 300 s
+  (run / "train_seconds.json").write_text(json.dumps(record))
+  assert study_lib.train_seconds(run) == 400.0
+  # A record of before step ranges: its seconds as they are.
+  (run / "train_seconds.json").write_text(
+    json.dumps({"seconds": 12.0, "parts": [{"seconds": 12.0}]})
+  )
+  assert study_lib.train_seconds(run) == 12.0
+  assert study_lib.train_seconds(tmp_path / "none") is None
