@@ -34,16 +34,24 @@ Protocol:
   against each arm by a Cochran-Mantel-Haenszel test stratified by seed with Holm's
   correction, and a bootstrap over seeds and paired layouts for the difference.
 
-Compute estimate, from the first pilot's timings (about 3.7 steps/s per shard with two side by
-side, about 8 s per trial under that load; the new pilot rewrites it): two pre-trainings of
-about 70 min each; at B = 2,000 about 18 min per main-task cell with its perturbed evaluations
-and about 12 min elsewhere; the compute-matched arm about 80 min per seed: about 10 h of wall
-time on two shards.
+Pilot outcome (docs/results/sim_study/trials.jsonl, stage "pilot"; validation, 20 layouts per
+budget): success pooled over the five tasks 59, 70, 67 and 74 of 100 at 1k / 2k / 3k / 4k steps,
+so B = 2,000 (70 is within 10 points of 74). At B: bin-picking 13/20, hand-insert 14/20,
+box-close 7/20, door-lock 17/20, door-unlock 19/20; in [15%, 70%]: bin-picking, hand-insert,
+box-close. Main task bin-picking, second hand-insert (box-close, also eligible, is not run).
+A first pilot on the recipe before per-step action statistics had chosen the same
+(docs/results/sim_study/pilot_pooled_stats.jsonl).
 
-The pilot's outcome is written into `eval_tasks` and `finetune_steps` below (until then the
-study runs the pilot, pre-trains, checks the prior and stops). Launch (resumes per cell;
-`--report` only regenerates RESULTS.md from docs/results/sim_study/trials.jsonl):
-  controlvla study --config sim_study
+Compute estimate, from the new pilot's timings (three training or evaluation processes on the
+2 cores, load about 5: 2.9 steps/s per process; 6.3 s per bin-picking trial, 3.2 s per
+hand-insert trial): the two pre-trainings about 85 min each; per bin-picking cell about 12 min
+of training and 10 min for its 90 trials (in-domain and the two perturbations); the
+compute-matched arm about 100 min of training per seed; per hand-insert or scaling cell about
+14 min. In all about 22 h of process time: about 11 h of wall time on two shards.
+
+Launch (resumes per cell; `--report` only regenerates RESULTS.md from
+docs/results/sim_study/trials.jsonl):
+  controlvla study --config sim_study --shard 0/2 &  controlvla study --config sim_study --shard 1/2
 """
 
 from controlvla_jax.sim import tasks
@@ -72,11 +80,10 @@ def get_config() -> StudyConfig:
     pilot_demos=10,
     pilot_seeds=(0,),
     pilot_trials=20,
-    # The pilot decides eval_tasks and finetune_steps (B) under the rules above; until they are
-    # written here the study runs the pilot, pre-trains, checks the prior and stops. A first
-    # pilot ran on the simulation policy before per-step action statistics (B = 2,000;
-    # bin-picking, hand-insert: docs/results/sim_study/pilot_pooled_stats.jsonl); the recipe
-    # changed before any main-run cell, so the pilot runs again on the new one.
+    # Written from the pilot under the rules above (see the docstring), before any ControlVLA
+    # number: B and the two tasks, the main one first.
+    eval_tasks=("bin-picking-v3", "hand-insert-v3"),
+    finetune_steps=2000,
     demos=(10,),
     variants=(
       "controlvla",
