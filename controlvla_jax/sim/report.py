@@ -222,7 +222,12 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
         "",
         f"The protocol's rules give B = {budget} steps and the tasks "
         f"{', '.join(tasks) or '(none in range)'} (baseline success in [15%, 70%] at B, the "
-        "main task first).",
+        "main task first)."
+        + (
+          f" The study runs B = {study.finetune_steps} on {', '.join(study.eval_tasks)}."
+          if study.eval_tasks
+          else ""
+        ),
       ]
   if select(rows, stage="prior"):
     md += ["", "### Prior check", "", prior_table(rows)]
