@@ -146,6 +146,10 @@ class ServingPolicy:
       "model": self.model_name,
       "action_space": self.norm_stats.action_space,
       "compute_dtype": self.cfg.compute_dtype,
+      "action_head": self.cfg.head,
+      "sampling_steps": (
+        self.cfg.flow.euler_steps if self.cfg.head == "flow" else self.cfg.diffusion.inference_steps
+      ),
     }
 
   def prepare(

@@ -48,6 +48,8 @@ def test_flow_hard_prefix_is_kept_within_1e_4(flow_policy, make_obs):
   actions = _served(flow_policy, make_obs(), 4, prefix_lib.PrefixRequest(want, "hard", D))
   np.testing.assert_allclose(actions[:D], want, atol=1e-4, rtol=0)
   assert np.abs(_served(flow_policy, make_obs(), 4)[:D] - want).max() > 0.1  # not its own choice
+  meta = flow_policy.metadata  # the server names the head and its step count
+  assert (meta["action_head"], meta["sampling_steps"]) == ("flow", flow_policy.cfg.flow.euler_steps)
 
 
 def test_flow_soft_prefix_pulls_the_overlap(flow_policy, make_obs):

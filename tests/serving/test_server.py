@@ -24,6 +24,8 @@ def test_metadata_matches_the_config(server, cfg):
       "model": "tiny",
       "action_space": "relative_10d",
       "compute_dtype": "float32",
+      "action_head": "diffusion",
+      "sampling_steps": cfg.diffusion.inference_steps,
     }
 
 
