@@ -19,7 +19,9 @@ cell's evaluation ends; a cell is done when its lines are there.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -162,8 +164,9 @@ def pretrain(study: StudyConfig, head: str = "diffusion"):
     config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run, study.pretrain_steps
   )
   cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
-  if not finished(run, cfg.train.steps):
-    _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "pretrain"))
+  with exclusive(run):
+    if not finished(run, cfg.train.steps):
+      _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "pretrain"))
   return run
 
 
@@ -258,11 +261,29 @@ def _train_cell(cfg, variant: str, pretrained: pathlib.Path | None) -> None:
   from controlvla_jax.training import trainer
 
   run = pathlib.Path(cfg.train.workdir)
-  if not finished(run, cfg.train.steps):
-    # Pre-trained variants keep the pre-training's norm statistics (their actions are learned in
-    # that scale); from-scratch variants compute the few-shot data's own.
-    start = str(pretrained) if VARIANTS[variant].pretrained else None
-    _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "finetune", pretrained=start))
+  with exclusive(run):
+    if not finished(run, cfg.train.steps):
+      # Pre-trained variants keep the pre-training's norm statistics (their actions are learned
+      # in that scale); from-scratch variants compute the few-shot data's own.
+      start = str(pretrained) if VARIANTS[variant].pretrained else None
+      _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "finetune", pretrained=start))
+
+
+@contextlib.contextmanager
+def exclusive(run: pathlib.Path):
+  """Holds run/.train.lock (an flock, released when the process ends, however it ends): two
+  shards never train one run at once; the second waits, then finds it finished."""
+  run.mkdir(parents=True, exist_ok=True)
+  with open(run / ".train.lock", "w") as f:
+    try:
+      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      print(f"waiting for another process that trains {run}", flush=True)
+      fcntl.flock(f, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _newest_step(run: pathlib.Path) -> int:
@@ -534,7 +555,6 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
     run_pilot(study, done, shard)
     report.write(study, time.time() - t0)
   pending = shard_cells(study, shard)
-  owners = {"diffusion": 0, **{h: 1 % n for h in {VARIANTS[v].head for _, _, v, _ in pending}}}
   if k == 0:
     run_prior_check(study, done, pretrain(study, "diffusion"))
   if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
@@ -545,7 +565,7 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
     for cell in pending:
       variant = cell[2]
       head = VARIANTS[variant].head
-      if VARIANTS[variant].pretrained and owners.get(head, 0) != k:
+      if VARIANTS[variant].pretrained and pretrain_owner(head, n) != k:
         if not finished(pretrain_dir(study, head), study.pretrain_steps):
           left.append(cell)  # another shard's pre-training is not there yet
           continue
@@ -554,6 +574,12 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
       time.sleep(60)
     pending = left
   return report.write(study, time.time() - t0)
+
+
+def pretrain_owner(head: str, n: int) -> int:
+  """The shard that pre-trains `head` of n shards: shard 0 the diffusion head, shard 1 % n any
+  other; the rest wait for it (`exclusive` guards a run against a second trainer anyway)."""
+  return 0 if head == "diffusion" else 1 % n
 
 
 def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:

@@ -205,3 +205,33 @@ def test_train_seconds_scale_a_run_whose_first_part_was_stopped(tmp_path):
   )
   assert study_lib.train_seconds(run) == 12.0
   assert study_lib.train_seconds(tmp_path / "none") is None
+
+
+def test_one_shard_pre_trains_each_head_and_a_second_trainer_waits(tmp_path):
+  import subprocess
+  import sys
+
+  assert [study_lib.pretrain_owner("diffusion", n) for n in (1, 2, 3)] == [0, 0, 0]
+  assert [study_lib.pretrain_owner("flow", n) for n in (1, 2, 3)] == [0, 1, 1]
+  run = tmp_path / "run"
+  with study_lib.exclusive(run):
+    # Another process cannot take the lock while this one holds it ...
+    probe = (
+      "import fcntl, sys; f = open(sys.argv[1], 'w')\n"
+      "try:\n  fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB); print('took')\n"
+      "except BlockingIOError:\n  print('busy')"
+    )
+    lock = str(run / ".train.lock")
+    assert (
+      subprocess.run(
+        [sys.executable, "-c", probe, lock], capture_output=True, text=True
+      ).stdout.strip()
+      == "busy"
+    )
+  # ... and can once it is released.
+  assert (
+    subprocess.run(
+      [sys.executable, "-c", probe, lock], capture_output=True, text=True
+    ).stdout.strip()
+    == "took"
+  )
