@@ -280,13 +280,11 @@ def exclusive(run: pathlib.Path):
     except BlockingIOError:
       print(f"waiting for another process that trains {run}", flush=True)
       fcntl.flock(f, fcntl.LOCK_EX)
-    try:
-      yield
-    finally:
-      fcntl.flock(f, fcntl.LOCK_UN)
+    yield  # closing the file releases the lock
 
 
 def _newest_step(run: pathlib.Path) -> int:
+  """The step of the run's newest finished checkpoint (0 without one)."""
   ckpts = run / "checkpoints"
   steps = [int(p.name) for p in ckpts.iterdir() if p.name.isdigit()] if ckpts.exists() else []
   return max(steps, default=0)
@@ -646,5 +644,4 @@ def _slug(task: str) -> str:
 
 def finished(run: pathlib.Path, steps: int) -> bool:
   """A run is done when its newest checkpoint is at its last step."""
-  ckpts = run / "checkpoints"
-  return ckpts.exists() and any(p.name == str(steps) for p in ckpts.iterdir())
+  return _newest_step(run) >= steps
