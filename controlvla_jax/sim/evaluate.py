@@ -21,14 +21,22 @@ EVAL_SEED_OFFSET = 1_000_000  # demo seeds are small; evaluation layouts start h
 # Chunk execution in simulation: the env waits for the policy, so no action is skipped for latency
 # (offset 0); COUNT actions of each chunk run before the next query (docs/action_targets.md).
 OFFSET, COUNT = 0, 8
+NOISE_STRIDE = 1000  # noise seeds per trial: query k of a trial draws noise_seed(layout) + k
 
 
 @dataclasses.dataclass(frozen=True)
 class TrialResult:
-  seed: int
+  seed: int  # the layout seed
   success: bool  # the env's own success flag, at any step of the trial
   steps: int
   video: str | None = None
+  noise_seed: int | None = None  # the first query's noise seed; None: the server drew it
+
+
+def noise_seed(layout: int) -> int:
+  """The sampler noise seed of a trial's first query, from its layout seed (query k adds k), so
+  a trial replays exactly: the same layout and the same noise give the same rollout."""
+  return (int(layout) * NOISE_STRIDE) % 2**32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +82,7 @@ def frame_for_policy(
     ).astype(np.float32),
     "instruction": instruction,
   }
-  if with_masks:
+  if with_masks and "object_masks" in obs:  # absent from a frame the broker will not send
     frame["object_masks"] = obs["object_masks"]
   return frame
 
@@ -98,28 +106,40 @@ def run_trial(
   on_step: Callable[[dict, np.ndarray], None] | None = None,
 ) -> TrialResult:
   """One rollout from layout `seed`; `on_step(obs, action)` sees each step's observation and the
-  action taken from it, before the env steps (scripts/grasp_failures.py traces trials with it)."""
-  obs = env.reset(seed)
-  broker.reset()
+  action taken from it, before the env steps (scripts/grasp_failures.py traces trials with it).
+
+  Without a video or `on_step`, a step whose frame the broker will not send (its `reads_frame`;
+  a broker without one reads every frame) renders nothing: with a query every 8 steps and
+  T_o = 2 that is 6 steps in 8, and the frames the policy sees are the same ones either way."""
+  full = tuple(env.render)
+  sparse = video_path is None and on_step is None and hasattr(broker, "reads_frame")
   frames, success, steps = [], False, 0
-  while steps < env.max_steps:
-    steps += 1
-    if video_path is not None:
-      frames.append(
-        np.concatenate(
-          [obs[k] for k in ("wrist_image_left", "exterior_image_1_left") if k in obs], 1
+  try:
+    obs = env.reset(seed)
+    broker.reset()
+    while steps < env.max_steps:
+      steps += 1
+      if video_path is not None:
+        frames.append(
+          np.concatenate(
+            [obs[k] for k in ("wrist_image_left", "exterior_image_1_left") if k in obs], 1
+          )
         )
-      )
-    action = broker.act(frame_for_policy(obs, image_key, action_space, env.instruction, with_masks))
-    if on_step is not None:
-      on_step(obs, action)
-    result = env.step_target(to_target(action, action_space))
-    obs = result.obs
-    if result.success:
-      success = True
-      break
-    if result.truncated:
-      break
+      frame = frame_for_policy(obs, image_key, action_space, env.instruction, with_masks)
+      action = broker.act(frame)
+      if on_step is not None:
+        on_step(obs, action)
+      if sparse:  # what the next observation renders
+        env.render = full if broker.reads_frame() else ()
+      result = env.step_target(to_target(action, action_space))
+      obs = result.obs
+      if result.success:
+        success = True
+        break
+      if result.truncated:
+        break
+  finally:
+    env.render = full
   if video_path is not None:
     from controlvla_jax.sim import video
 
@@ -152,6 +172,7 @@ def evaluate(
   step: int | None = None,
   perturbation: str | None = None,
   workers: int = 1,
+  seed_noise: bool = True,
 ) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
@@ -163,7 +184,9 @@ def evaluate(
   `perturbation` is an appearance change of `sim/perturb.py` (None: the training scene).
   `workers` > 1 runs the trials in that many processes, each with its own environment and
   client of the one server, which batches their requests; trial i has the same layout either
-  way. A custom `make_broker` runs in this process only.
+  way. A custom `make_broker` runs in this process only. With `seed_noise` (the default
+  broker only) query k of a trial draws noise seed `noise_seed(layout) + k`, so a trial replays
+  exactly; without it the server draws the noise.
   """
   from tqdm import tqdm
 
@@ -186,6 +209,7 @@ def evaluate(
     "count": count,
     "video_dir": video_dir,
     "num_videos": num_videos,
+    "seed_noise": seed_noise and make_broker is None,
   }
   workers = max(1, min(workers, trials)) if make_broker is None else 1
   serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step)
@@ -243,12 +267,13 @@ def run_trials(
         )
         env.render = video_render if video else policy_render
         layout = layout_seed(spec["seed"], i, spec["layout_base"])
-        record(
-          i,
-          run_trial(
-            env, broker, layout, spec["image_key"], spec["action_space"], with_masks, video
-          ),
+        noise = None
+        if spec.get("seed_noise"):  # a custom broker keeps its own seeds
+          noise = broker.seed = noise_seed(layout)
+        result = run_trial(
+          env, broker, layout, spec["image_key"], spec["action_space"], with_masks, video
         )
+        record(i, dataclasses.replace(result, noise_seed=noise))
     finally:
       client.close()
 

@@ -384,8 +384,8 @@ def cell_key(row: dict) -> tuple:
 
 def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dict) -> list[dict]:
   """One dict per rollout: study, stage, task, camera, demos, variant, mode, seed, trial,
-  layout seed, success, steps, perturbation (None in-domain), the checkpoint's step, and the
-  cell's timing (`extra`)."""
+  layout seed, the noise seed of its first query (None: drawn by the server), success, steps,
+  perturbation (None in-domain), the checkpoint's step, and the cell's timing (`extra`)."""
   from controlvla_jax.sim import evaluate
 
   stage, task, demos, variant, seed, perturbation, train_steps = key
@@ -408,6 +408,7 @@ def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dic
       **base,
       "trial": i,
       "layout_seed": evaluate.layout_seed(seed, i, layout_base),
+      "noise_seed": t.noise_seed,
       "success": t.success,
       "steps": t.steps,
       **extra,

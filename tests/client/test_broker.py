@@ -129,3 +129,24 @@ def test_object_prompts_are_forwarded_with_episode_start_on_each_episodes_first_
   broker.act({**_frame(0), "object_prompt": prompt})
   assert [s["object_prompt"] for s in client.sent] == [prompt] * 3
   assert [s["episode_start"] for s in client.sent] == [True, False, True]
+
+
+@pytest.mark.parametrize(
+  "obs_horizon,stride,count", [(2, 1, 8), (2, 1, 5), (3, 2, 3), (1, 1, 4), (4, 1, 2)]
+)
+def test_reads_frame_names_exactly_the_frames_that_go_into_requests(obs_horizon, stride, count):
+  class Client(FakeClient):
+    metadata = {"obs_horizon": obs_horizon, "action_horizon": 16, "frame_stride": stride}
+
+  client = Client()
+  broker = ActionChunkBroker(client, offset=0, count=count)
+  predicted = []
+  for i in range(40):
+    predicted.append(broker.reads_frame())
+    assert broker.reads_frame(i) == predicted[-1]
+    broker.act(_frame(i))
+  sent = {int(v) for o in client.sent for v in o["image"][:, 0, 0, 0]}
+  last_query = (len(client.sent) - 1) * count * stride  # later frames wait for a later query
+  assert {i for i, r in enumerate(predicted) if r and i <= last_query} == sent
+  if (obs_horizon, stride, count) == (2, 1, 8):  # the evaluation's setting: two frames in eight
+    assert sorted(sent) == [0, 7, 8, 15, 16, 23, 24, 31, 32]

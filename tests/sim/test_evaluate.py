@@ -83,3 +83,92 @@ def test_wilson_interval_known_values():
   lo, hi = evaluate.wilson_interval(10, 20)
   np.testing.assert_allclose([lo, hi], [0.2993, 0.7007], atol=1e-3)
   assert evaluate.wilson_interval(0, 10)[0] == 0.0 and evaluate.wilson_interval(10, 10)[1] == 1.0
+
+
+class _ImageSteeredClient:
+  """A policy whose targets depend on the images and masks it is sent (droid_7d targets: the
+  latest pose moved by an amount read from the frames), so a trial diverges if a frame changes."""
+
+  metadata = {"obs_horizon": 2, "action_horizon": 16, "uses_object_branch": True}
+
+  def __init__(self):
+    self.sent = []
+
+  def infer(self, observation, seed=None):
+    self.sent.append(observation)
+    pose = np.asarray(observation["proprio"][-1], np.float64)
+    steer = observation["image"].mean((0, 1, 2)) / 255.0 - 0.4  # [3]
+    steer[2] += observation["object_masks"].mean() - 0.05
+    targets = np.repeat(pose[None], 16, 0)
+    targets[:, :3] += 0.01 * np.arange(1, 17)[:, None] * steer
+    targets[:, 6] = float(len(self.sent) % 3 == 0)
+    return {"actions": targets.astype(np.float32)}
+
+
+class _EveryFrameBroker:
+  """The same broker without `reads_frame`: run_trial then renders every step."""
+
+  def __init__(self, broker):
+    self._broker = broker
+
+  def reset(self):
+    self._broker.reset()
+
+  def act(self, frame):
+    return self._broker.act(frame)
+
+
+def test_rendering_only_the_frames_the_broker_sends_gives_the_same_trial(monkeypatch):
+  from controlvla_client import ActionChunkBroker
+
+  rendered = []
+  with env_lib.MetaWorldEnv(
+    "pick-place-v3", image_size=32, max_steps=40, render=("wrist_image_left", "object_masks")
+  ) as env:
+    rgb, seg = env.cameras.rgb, env.cameras.segmentation
+    monkeypatch.setattr(env.cameras, "rgb", lambda *a: rendered.append("rgb") or rgb(*a))
+    monkeypatch.setattr(env.cameras, "segmentation", lambda *a: rendered.append("seg") or seg(*a))
+    runs = {}
+    for name in ("every", "sparse"):
+      client = _ImageSteeredClient()
+      broker = ActionChunkBroker(client, offset=0, count=8)
+      broker = _EveryFrameBroker(broker) if name == "every" else broker
+      rendered.clear()
+      trial = evaluate.run_trial(env, broker, 1_000_003, "wrist_image_left", "droid_7d", True)
+      runs[name] = (trial, client.sent, rendered.count("rgb"), rendered.count("seg"))
+      assert env.render == ("wrist_image_left", "object_masks")  # restored after the trial
+  (t_every, sent_every, rgb_every, seg_every), (t_sparse, sent_sparse, rgb_sparse, seg_sparse) = (
+    runs["every"],
+    runs["sparse"],
+  )
+  assert (t_every.steps, t_every.success) == (t_sparse.steps, t_sparse.success)
+  assert len(sent_every) == len(sent_sparse) == 5  # 40 steps, a query every 8
+  for a, b in zip(sent_every, sent_sparse, strict=True):
+    assert a.keys() == b.keys()
+    for key in ("image", "proprio", "object_masks"):
+      np.testing.assert_array_equal(a[key], b[key])
+  assert rgb_every == seg_every == 41  # the reset's observation and one per step
+  # The observations of steps 0, 7, 8, 15, 16, ..., 39, 40: the last two for a query never made.
+  assert rgb_sparse == seg_sparse == 11
+
+
+def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, monkeypatch):
+  targets: list[np.ndarray] = []
+  step_target = env_lib.MetaWorldEnv.step_target
+
+  def spy(self, target):
+    targets.append(np.asarray(target).copy())
+    return step_target(self, target)
+
+  monkeypatch.setattr(env_lib.MetaWorldEnv, "step_target", spy)
+  runs = []
+  for seed_noise in (True, True, False, False):
+    targets.clear()
+    res = evaluate.evaluate(
+      str(run_dir), "reach-v3", trials=2, max_steps=9, progress=False, seed_noise=seed_noise
+    )
+    runs.append((np.stack(targets), [t.noise_seed for t in res.trials]))
+  assert runs[0][1] == [evaluate.noise_seed(evaluate.layout_seed(0, i)) for i in range(2)]
+  np.testing.assert_array_equal(runs[0][0], runs[1][0])  # the same noise, the same rollout
+  assert runs[2][1] == [None, None]
+  assert not np.array_equal(runs[2][0], runs[3][0])  # the server's own noise differs per call

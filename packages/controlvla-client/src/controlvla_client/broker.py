@@ -106,6 +106,16 @@ class ActionChunkBroker:
     ]
     return action
 
+  def reads_frame(self, step: int | None = None) -> bool:
+    """Whether the frame `act` takes at episode step `step` (default: the next call's) will be
+    part of a request; a caller whose frames are expensive (a renderer) may send, for the others,
+    a frame with only its proprio. A query at step q reads the frames q, q - stride, ...,
+    (T_o - 1) * stride back, clamped to the episode's first, so with T_o = 2 and a query every
+    8 steps two frames in eight are read."""
+    t = self.step if step is None else int(step)
+    period = self.count * self.stride
+    return t == 0 or any((t + self.stride * k) % period == 0 for k in range(self.obs_horizon))
+
   def _action_at(self, t: int) -> np.ndarray:
     if self.ensemble_decay is None:
       s, actions = self._chunks[-1]
