@@ -20,3 +20,27 @@ def env():
 
   with env_lib.MetaWorldEnv("pick-place-v3", image_size=48, seed=0) as e:
     yield e
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory, fake_batches):
+  """A one-step tiny run (real orbax checkpoint, identity statistics) to serve and evaluate."""
+  from controlvla_jax import config as config_lib
+  from controlvla_jax.serving.policy import identity_norm_stats
+  from controlvla_jax.training import trainer
+
+  workdir = tmp_path_factory.mktemp("run")
+  cfg = config_lib.get(
+    "tiny",
+    [
+      f"train.workdir={workdir}",
+      "train.steps=1",
+      "data.batch_size=2",
+      "train.checkpoint_every=1",
+      "optim.warmup_steps=0",
+    ],
+  )
+  trainer.train(
+    cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
+  )
+  return workdir

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from controlvla_jax import config as config_lib
 from controlvla_jax.sim import delayed
 
 
@@ -93,28 +92,6 @@ def test_rtc_sends_the_running_chunk_with_the_delay_frozen():
   second = client.kwargs[1]  # sent at position 8 of chunk 0: its positions 8..15
   np.testing.assert_allclose(second["action_prefix"][:, 0], 0.001 * np.arange(8, 16), atol=1e-7)
   assert second["prefix_frozen"] == 3 and second["prefix_mode"] == "soft"
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, fake_batches):
-  from controlvla_jax.serving.policy import identity_norm_stats
-  from controlvla_jax.training import trainer
-
-  workdir = tmp_path_factory.mktemp("run")
-  cfg = config_lib.get(
-    "tiny",
-    [
-      f"train.workdir={workdir}",
-      "train.steps=1",
-      "data.batch_size=2",
-      "train.checkpoint_every=1",
-      "optim.warmup_steps=0",
-    ],
-  )
-  trainer.train(
-    cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
-  )
-  return workdir
 
 
 def test_delayed_rtc_evaluation_end_to_end(run_dir):

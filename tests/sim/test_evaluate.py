@@ -4,30 +4,7 @@ success flag says, trial by trial."""
 import numpy as np
 import pytest
 
-from controlvla_jax import config as config_lib
 from controlvla_jax.sim import env as env_lib, evaluate
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, fake_batches):
-  from controlvla_jax.serving.policy import identity_norm_stats
-  from controlvla_jax.training import trainer
-
-  workdir = tmp_path_factory.mktemp("run")
-  cfg = config_lib.get(
-    "tiny",
-    [
-      f"train.workdir={workdir}",
-      "train.steps=1",
-      "data.batch_size=2",
-      "train.checkpoint_every=1",
-      "optim.warmup_steps=0",
-    ],
-  )
-  trainer.train(
-    cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
-  )
-  return workdir
 
 
 def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
