@@ -58,6 +58,10 @@ class DataConfig:
   shuffle_buffer: int = 10_000
   augment: bool = True  # random crop / rotation / colour jitter at training time
   crop_scale: float = 0.95  # random crop side as a fraction of the frame
+  # The server's JPEG round trip of every frame it is sent (0: none): the training frames went
+  # through the dataset's JPEG codec, so set it to the quality the dataset was written at (tfds'
+  # default: 95) and the policy sees the artifacts it trained on (RESULTS.md measures the skew)
+  serve_jpeg_quality: int = 0
   rotation_deg: float = 5.0  # random rotation range, +- degrees
   color_jitter: tuple[float, float, float, float] = (
     0.3,
@@ -246,6 +250,11 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     )
   if not 0 < cfg.data.crop_scale <= 1:
     raise UserError(f"data.crop_scale must be in (0, 1], got {cfg.data.crop_scale}")
+  if not 0 <= cfg.data.serve_jpeg_quality <= 100:
+    raise UserError(
+      f"data.serve_jpeg_quality must be 0 (off) or a JPEG quality 1-100, "
+      f"got {cfg.data.serve_jpeg_quality}"
+    )
   for i, d in enumerate(cfg.data.datasets):
     if d.weight <= 0:
       raise UserError(f"data.datasets[{i}].weight must be > 0, got {d.weight} ({d.name})")

@@ -86,6 +86,22 @@ def decode(jpeg: bytes, size: int) -> np.ndarray:
   return image
 
 
+def jpeg_round_trip(images: np.ndarray, quality: int) -> np.ndarray:
+  """uint8 [..., H, W, 3] RGB frames encoded as JPEG at `quality` and decoded by `decode`, as the
+  frames of a dataset written at that quality come out of the pipeline (libjpeg's 4:2:0 chroma
+  subsampling included: at 64 px it moves colour edges by tens of levels)."""
+  images = np.asarray(images, np.uint8)
+  flat = images.reshape(-1, *images.shape[-3:])
+  out = np.empty_like(flat)
+  params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+  for i, frame in enumerate(flat):
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]), params)  # BGR in
+    if not ok:
+      raise ValueError(f"cannot JPEG-encode a frame of shape {frame.shape}")
+    out[i] = decode(buf.tobytes(), min(frame.shape[:2]))
+  return out.reshape(images.shape)
+
+
 def _jpeg_size(buf: np.ndarray) -> tuple[int, int]:
   """(H, W) from the JPEG's SOF marker, without decoding."""
   i = 2

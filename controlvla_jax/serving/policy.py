@@ -84,6 +84,9 @@ class ServingPolicy:
     batch_sizes: the batch sizes compiled at warm-up; `infer_many` pads a group to the next one.
     compute_dtype: serve in this compute dtype ("float32" or "bfloat16") instead of the one the
       policy trained in (same parameters; the metadata says which is served).
+    jpeg_quality: the training data's `serve_jpeg_quality`: 1-100 JPEG-round-trips every frame at
+      that quality before the transform (`frames.jpeg_round_trip`), as the pipeline's frames
+      were; 0 serves the frames as sent.
   """
 
   def __init__(
@@ -100,6 +103,7 @@ class ServingPolicy:
     frame_stride: int = 1,
     compute_dtype: str | None = None,
     batch_sizes: Sequence[int] = (1,),
+    jpeg_quality: int = 0,
   ):
     if compute_dtype and compute_dtype != cfg.compute_dtype:
       from controlvla_jax.models.policy import with_compute_dtype
@@ -120,6 +124,7 @@ class ServingPolicy:
         )
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
+    self.jpeg_quality = int(jpeg_quality)
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
     self._sampler = sampler.BatchSampler(model, batch_sizes)
     self.batch_sizes = self._sampler.batch_sizes
@@ -150,6 +155,7 @@ class ServingPolicy:
       "sampling_steps": (
         self.cfg.flow.euler_steps if self.cfg.head == "flow" else self.cfg.diffusion.inference_steps
       ),
+      "jpeg_quality": self.jpeg_quality,
     }
 
   def prepare(
@@ -176,10 +182,13 @@ class ServingPolicy:
         "object_prompt": obs["object_prompt"],
         "episode_start": obs["episode_start"],
       }
-    image, masks = frames.eval_transform(
-      obs["image"], obs.get("object_masks"), self.cfg.vision.image_size, self.crop_scale
-    )
+    image, masks = self._transform(obs["image"], obs.get("object_masks"))
     return {**out, "image": image, "object_masks": masks}
+
+  def _transform(self, images: np.ndarray, masks: np.ndarray | None):
+    if self.jpeg_quality:
+      images = frames.jpeg_round_trip(images, self.jpeg_quality)
+    return frames.eval_transform(images, masks, self.cfg.vision.image_size, self.crop_scale)
 
   def _prefix(self, spec: prefix_lib.PrefixRequest | None) -> dict[str, Any]:
     """The sampler's prefix inputs: normalized, padded to T_a, weighted (serving/prefix.py)."""
@@ -198,7 +207,7 @@ class ServingPolicy:
     want = (len(image), self.cfg.objects.num_objects, *image.shape[1:3])
     if np.shape(masks) != want:
       raise RuntimeError(f"the tracker gave masks of shape {np.shape(masks)}, expected {want}")
-    image, masks = frames.eval_transform(image, masks, self.cfg.vision.image_size, self.crop_scale)
+    image, masks = self._transform(image, masks)
     kept = {
       k: v for k, v in prepared.items() if k not in ("raw_image", "object_prompt", "episode_start")
     }
@@ -307,5 +316,6 @@ def from_run(
     frame_stride=run.data.frame_stride,
     compute_dtype=compute_dtype,
     batch_sizes=batch_sizes,
+    jpeg_quality=run.data.serve_jpeg_quality,
   )
   return policy, run.task

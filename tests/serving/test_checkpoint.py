@@ -15,6 +15,7 @@ from controlvla_jax.training import checkpoints
 def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path, cfg):
   assert cfg == mc.tiny().with_object_branch()  # the session's config: its compilation is cached
   exp = config_lib.ExperimentConfig(model=cfg, task="put the cube in the bowl")
+  exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, serve_jpeg_quality=90))
   model = exp.model.create(jax.random.key(3))
   stats = serving_policy.identity_norm_stats(exp.model)
   # Positions and gripper mapped to [0, 10], so the reply shows that the run's statistics were
@@ -30,6 +31,7 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
 
   policy, task = serving_policy.from_run(str(tmp_path))
   assert task == exp.task and policy.metadata["model"] == "tiny@7"
+  assert policy.metadata["jpeg_quality"] == 90  # the run's own codec setting
   saved = jax.tree.leaves(nnx.state(model))  # load_policy builds from key(0): these must win
   for a, b in zip(jax.tree.leaves(policy.state), saved, strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

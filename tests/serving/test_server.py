@@ -26,6 +26,7 @@ def test_metadata_matches_the_config(server, cfg):
       "compute_dtype": "float32",
       "action_head": "diffusion",
       "sampling_steps": cfg.diffusion.inference_steps,
+      "jpeg_quality": 0,
     }
 
 
