@@ -49,6 +49,13 @@ of training and 10 min for its 90 trials (in-domain and the two perturbations); 
 compute-matched arm about 100 min of training per seed; per hand-insert or scaling cell about
 14 min. In all about 22 h of process time: about 11 h of wall time on two shards.
 
+Changed during the main run, without changing any trial's rollout: from the perturbed
+evaluations of w/o object-centric and w/o zero init (seed 0) on, evaluation renders only the
+frames the policy is sent (1.7x faster per trial at load 5.5; tests/sim/test_evaluate.py checks
+that the requests are identical) and seeds each trial's sampler noise from its layout, so a trial
+replays exactly (`noise_seed` in trials.jsonl; the earlier rows have none: the server drew their
+noise).
+
 Launch (resumes per cell; `--report` only regenerates RESULTS.md from
 docs/results/sim_study/trials.jsonl):
   controlvla study --config sim_study --shard 0/2 &  controlvla study --config sim_study --shard 1/2
