@@ -2,10 +2,15 @@
 
   controlvla eval --run runs/x --task bin-picking-v3 --trials 20
   controlvla eval --run runs/x --task bin-picking-v3 --delay-steps 4 --execution rtc
+  controlvla eval --run runs/x --task bin-picking-v3 --layout 1000005 --video-dir out
 
-With --delay-steps or --execution the reply to each request arrives that many control steps
-late and the simulation does not wait (sim/delayed.py); without them the environment waits for
-the policy, as before.
+--layout replays one trial of a study's trials.jsonl (its `layout_seed`; the sampler noise
+follows from it), with the row's perturbation passed as --perturbation and the study's rollout
+cap as --max-steps.
+
+With --delay-steps or --execution the reply to each request arrives that many control steps late
+and the simulation does not wait (sim/delayed.py); without them the environment waits for the
+policy, as before.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   from controlvla_jax.sim.delayed import EXECUTIONS
+  from controlvla_jax.sim.perturb import PERTURBATIONS
 
   parser.add_argument("--run", required=True, help="training run directory to evaluate")
   parser.add_argument("--task", required=True, help="Meta-World task, e.g. pick-place-v3")
@@ -25,6 +31,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--video-dir", help="write rollout videos here")
   parser.add_argument("--videos", type=int, default=2, help="how many trials get a video")
   parser.add_argument("--out", help="append the result as a JSON line to this file")
+  parser.add_argument(
+    "--layout",
+    type=int,
+    default=None,
+    help="replay the one trial on this layout seed (a trials.jsonl row's layout_seed); "
+    "replaces --trials and --seed",
+  )
+  parser.add_argument(
+    "--perturbation",
+    choices=PERTURBATIONS,
+    default=None,
+    help="evaluate in a changed scene (sim/perturb.py; default: the training scene)",
+  )
   parser.add_argument(
     "--delay-steps",
     type=int,
@@ -59,10 +78,25 @@ def run(args: argparse.Namespace) -> int:
     max_steps=args.max_steps,
     video_dir=args.video_dir,
     num_videos=args.videos,
+    perturbation=args.perturbation,
   )
   record = {}
-  if args.delay_steps is None and args.execution is None:
+  delayed_run = args.delay_steps is not None or args.execution is not None
+  if args.layout is not None:
+    if delayed_run:
+      raise UserError("--layout replays an undelayed trial; drop --delay-steps and --execution")
+    if args.layout < 0:
+      raise UserError(f"--layout must be a layout seed >= 0, got {args.layout}")
+    args.trials = 1
+    common.update(seed=0, layout_base=args.layout)  # trial 0 of base L is layout L
+  if not delayed_run:
     res = evaluate.evaluate(args.run, args.task, args.trials, **common)
+    if args.layout is not None:
+      t = res.trials[0]
+      print(
+        f"layout {t.seed}, noise seed {t.noise_seed}: "
+        f"{'success' if t.success else 'failure'} after {t.steps} steps"
+      )
   else:
     if (args.delay_steps or 0) < 0:
       raise UserError(f"--delay-steps must be >= 0, got {args.delay_steps}")
@@ -97,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
             "seeds": [t.seed for t in res.trials],
             "success": [t.success for t in res.trials],
             "trial_steps": [t.steps for t in res.trials],
+            "noise_seeds": [t.noise_seed for t in res.trials],
+            "perturbation": args.perturbation,
             **record,
           }
         )

@@ -149,3 +149,30 @@ def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, mon
   np.testing.assert_array_equal(runs[0][0], runs[1][0])  # the same noise, the same rollout
   assert runs[2][1] == [None, None]
   assert not np.array_equal(runs[2][0], runs[3][0])  # the server's own noise differs per call
+
+
+def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, monkeypatch, tmp_path):
+  import json
+
+  from controlvla_jax import cli
+
+  targets: list[np.ndarray] = []
+  step_target = env_lib.MetaWorldEnv.step_target
+
+  def spy(self, target):
+    targets.append(np.asarray(target).copy())
+    return step_target(self, target)
+
+  monkeypatch.setattr(env_lib.MetaWorldEnv, "step_target", spy)
+  res = evaluate.evaluate(str(run_dir), "reach-v3", trials=3, max_steps=9, progress=False, seed=2)
+  assert [t.steps for t in res.trials] == [9, 9, 9]
+  third = np.stack(targets[18:27])
+  targets.clear()
+  out = tmp_path / "replay.jsonl"
+  layout = str(res.trials[2].seed)
+  argv = ["eval", "--run", str(run_dir), "--task", "reach-v3", "--layout", layout]
+  assert cli.main(argv + ["--max-steps", "9", "--out", str(out)]) == 0
+  np.testing.assert_array_equal(np.stack(targets), third)  # the same rollout, step for step
+  row = json.loads(out.read_text())
+  assert row["seeds"] == [res.trials[2].seed] and row["noise_seeds"] == [res.trials[2].noise_seed]
+  assert cli.main(argv + ["--delay-steps", "2"]) != 0  # a clear error: replays are undelayed
