@@ -275,11 +275,29 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
     ]
   if vids := videos(study):
     md += ["", "Rollout videos (first seed): " + ", ".join(f"[{v}]({prefix}{v})" for v in vids)]
+  if study.eval_tasks:
+    md += ["", replay_line(study)]
   md += ["", f"Timing: {_timing(select(rows))}." if select(rows) else ""]
   return "\n".join(md).rstrip() + "\n"
 
 
 BASELINE_LABEL = LABELS["dp_scratch"]
+
+
+def replay_line(study) -> str:
+  """How to replay one trial of the trials file with a video (rows with a `noise_seed`)."""
+  from controlvla_jax.sim import study as study_lib
+
+  task = study.eval_tasks[0]
+  run = study_lib.cell_run(study, task, study.demos[0], "controlvla", 0)
+  caps = ", ".join(f"{t} {study_lib.max_steps(study, t)}" for t in study.eval_tasks)
+  return (
+    "Replay any trial whose row has a `noise_seed` (the same rollout, with a video): "
+    f"`controlvla eval --run {run} --task {task} --layout <layout_seed> "
+    f"--max-steps {study_lib.max_steps(study, task)} --video-dir <dir>`, adding "
+    "`--perturbation <perturbation>` for a perturbed row; the run directory is "
+    f"`<task>_<demos>_<variant>_s<seed>`, the rollout cap per task: {caps}."
+  )
 
 
 def write(study, wall_s: float | None = None) -> pathlib.Path:

@@ -202,6 +202,11 @@ def _on_data(
   )
 
 
+def cell_run(study: StudyConfig, task: str, demos: int, variant: str, seed: int) -> pathlib.Path:
+  """The run folder of one cell: <out_dir>/runs/<task>_<demos>_<variant>_s<seed>."""
+  return pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
+
+
 def finetune_config(
   study: StudyConfig,
   task: str,
@@ -215,7 +220,7 @@ def finetune_config(
   from controlvla_jax.sim import tasks as task_lib
 
   v = VARIANTS[variant]
-  run = run or pathlib.Path(study.out_dir) / "runs" / f"{_slug(task)}_{demos}_{variant}_s{seed}"
+  run = run or cell_run(study, task, demos, variant, seed)
   if steps is None:
     steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
   spec = task_lib.get(task)

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from controlvla_jax.sim import report, study as study_lib
+from controlvla_jax.sim import evaluate, report, study as study_lib
 
 TASK = "button-press-topdown-v3"
 
@@ -68,9 +68,11 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   for key in ("study", "task", "camera", "demos", "variant", "mode", "seed", "trial", "success"):
     assert all(key in r for r in rows), key
   assert main[0]["mode"] == "full" and main[0]["train_s"] > 0
+  assert all(r["noise_seed"] == evaluate.noise_seed(r["layout_seed"]) for r in main)  # replayable
   text = path.read_text()
   assert "ControlVLA (`full` mode)" in text and "Diffusion Policy, scratch" in text
   assert "Pilot" in text and "object_color" in text and (tmp_path / "results/pilot.png").exists()
+  assert "--layout <layout_seed>" in text  # how to replay a trial
   top = md.read_text()
   assert "old" not in top and top.endswith("<!-- /study:study -->\n\ntail\n")
   assert "](results/pilot.png)" in top  # links relative to the top-level file
