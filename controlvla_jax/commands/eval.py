@@ -39,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "replaces --trials and --seed",
   )
   parser.add_argument(
+    "--serve-jpeg-quality",
+    type=int,
+    default=None,
+    help="JPEG round trip of every served frame at this quality, 0 for none "
+    "(default: the run's data.serve_jpeg_quality)",
+  )
+  parser.add_argument(
     "--perturbation",
     choices=PERTURBATIONS,
     default=None,
@@ -80,6 +87,10 @@ def run(args: argparse.Namespace) -> int:
     num_videos=args.videos,
     perturbation=args.perturbation,
   )
+  if args.serve_jpeg_quality is not None:
+    if not 0 <= args.serve_jpeg_quality <= 100:
+      raise UserError(f"--serve-jpeg-quality must be 0-100, got {args.serve_jpeg_quality}")
+    common["serve_jpeg_quality"] = args.serve_jpeg_quality
   record = {}
   delayed_run = args.delay_steps is not None or args.execution is not None
   if args.layout is not None:
@@ -133,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
             "trial_steps": [t.steps for t in res.trials],
             "noise_seeds": [t.noise_seed for t in res.trials],
             "perturbation": args.perturbation,
+            "serve_jpeg_quality": args.serve_jpeg_quality,
             **record,
           }
         )

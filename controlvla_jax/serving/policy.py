@@ -292,9 +292,11 @@ def from_run(
   compute_dtype: str | None = None,
   batch_sizes: Sequence[int] = (1,),
   step: int | None = None,
+  jpeg_quality: int | None = None,
 ) -> tuple[ServingPolicy, str]:
   """The newest (or `step`'s) policy of a training run, with its statistics, text encoder and
-  crop (served in `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`).
+  crop (served in `compute_dtype`, or in the one it trained in; compiled for `batch_sizes`;
+  frames JPEG round-tripped at `jpeg_quality`, or at the run's `data.serve_jpeg_quality`).
 
   Returns:
     (the ServingPolicy, not yet warmed up; the run's task instruction, to warm up with).
@@ -316,6 +318,6 @@ def from_run(
     frame_stride=run.data.frame_stride,
     compute_dtype=compute_dtype,
     batch_sizes=batch_sizes,
-    jpeg_quality=run.data.serve_jpeg_quality,
+    jpeg_quality=run.data.serve_jpeg_quality if jpeg_quality is None else jpeg_quality,
   )
   return policy, run.task

@@ -173,6 +173,7 @@ def evaluate(
   perturbation: str | None = None,
   workers: int = 1,
   seed_noise: bool = True,
+  serve_jpeg_quality: int | None = None,
 ) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
@@ -186,7 +187,8 @@ def evaluate(
   client of the one server, which batches their requests; trial i has the same layout either
   way. A custom `make_broker` runs in this process only. With `seed_noise` (the default
   broker only) query k of a trial draws noise seed `noise_seed(layout) + k`, so a trial replays
-  exactly; without it the server draws the noise.
+  exactly; without it the server draws the noise. `serve_jpeg_quality` overrides the run's
+  `data.serve_jpeg_quality` for the server started here.
   """
   from tqdm import tqdm
 
@@ -212,7 +214,7 @@ def evaluate(
     "seed_noise": seed_noise and make_broker is None,
   }
   workers = max(1, min(workers, trials)) if make_broker is None else 1
-  serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step)
+  serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step, serve_jpeg_quality)
   results: dict[int, TrialResult] = {}
   with serving as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
 
@@ -319,15 +321,18 @@ def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record
 
 
 class ServedRun:
-  """Context manager: the run's policy served on a free loopback port; yields its URL."""
+  """Context manager: the run's policy served on a free loopback port; yields its URL.
+  `jpeg_quality` overrides the run's `data.serve_jpeg_quality` (None keeps it)."""
 
-  def __init__(self, run_dir: str, step: int | None = None):
-    self.run_dir, self.step = run_dir, step
+  def __init__(self, run_dir: str, step: int | None = None, jpeg_quality: int | None = None):
+    self.run_dir, self.step, self.jpeg_quality = run_dir, step, jpeg_quality
 
   def __enter__(self) -> str:
     from controlvla_jax.serving import policy as serving_policy, server as server_lib
 
-    policy, task = serving_policy.from_run(self.run_dir, step=self.step)
+    policy, task = serving_policy.from_run(
+      self.run_dir, step=self.step, jpeg_quality=self.jpeg_quality
+    )
     policy.warmup(task)
     config = server_lib.ServerConfig(host="127.0.0.1", port=0)
     self.thread = server_lib.ServerThread(server_lib.PolicyServer(policy, config))

@@ -32,6 +32,7 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   policy, task = serving_policy.from_run(str(tmp_path))
   assert task == exp.task and policy.metadata["model"] == "tiny@7"
   assert policy.metadata["jpeg_quality"] == 90  # the run's own codec setting
+  assert serving_policy.from_run(str(tmp_path), jpeg_quality=0)[0].metadata["jpeg_quality"] == 0
   saved = jax.tree.leaves(nnx.state(model))  # load_policy builds from key(0): these must win
   for a, b in zip(jax.tree.leaves(policy.state), saved, strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
