@@ -57,7 +57,8 @@ replays exactly (`noise_seed` in trials.jsonl; the earlier rows have none: the s
 noise).
 
 Launch (resumes per cell; `--report` only regenerates RESULTS.md from
-docs/results/sim_study/trials.jsonl):
+docs/results/sim_study/trials.jsonl; `--status --shard 0/2` prints where each cell stands and
+an estimate of the time left per shard):
   controlvla study --config sim_study --shard 0/2 &  controlvla study --config sim_study --shard 1/2
 """
 

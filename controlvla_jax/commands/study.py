@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     help="run shard K of N: N processes share the study (shard 0 collects and pre-trains)",
   )
   parser.add_argument(
+    "--status",
+    action="store_true",
+    help="only print where each cell stands (with --shard K/N: dealt to N shards) and the "
+    "time left",
+  )
+  parser.add_argument(
     "--report",
     action="store_true",
     help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
@@ -41,6 +47,9 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax.sim import report, study
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
+  if getattr(args, "status", False):
+    print(study.describe_status(cfg, parse_shard(getattr(args, "shard", "0/1"))[1]))
+    return 0
   if getattr(args, "report", False):
     path = report.write(cfg)
   else:

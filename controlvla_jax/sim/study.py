@@ -580,6 +580,101 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
   return report.write(study, time.time() - t0)
 
 
+def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
+  """The evaluations of one cell (in-domain, then each perturbation), as `cell_key`s."""
+  task, demos, variant, seed = cell
+  return [
+    ("main", task, demos, variant, seed, p, _budget(study, variant))
+    for p in (None, *perturbed(study, task, demos))
+  ]
+
+
+def status(study: StudyConfig, shards: int = 1) -> list[dict]:
+  """Where every cell stands, in `cells` order, for `controlvla study --status`: its shard of
+  `shards`, its state ("done"; "evaluating": trained, evaluations missing; "training": a
+  checkpoint short of the budget; "pending"), its newest checkpoint, the evaluations done, and
+  an estimate of the seconds it still needs from the cells already measured (None until one
+  has been): the median training time of finished cells of the same variant and demo count
+  (of any, scaled by the budget, where there is none), scaled by the steps left, plus the
+  median evaluation time per trial on its task times the trials left."""
+  rows = [r for r in read_trials(trials_path(study)) if r["stage"] == "main"]
+  done = {cell_key(r) for r in rows}
+  train_s = {}  # (variant, demos) -> seconds of each finished cell
+  for r in {cell_key(r): r for r in rows if r["perturbation"] is None}.values():
+    if r.get("train_s"):
+      train_s.setdefault((r["variant"], r["demos"]), []).append(r["train_s"] / r["train_steps"])
+  per_step_any = [x for v in train_s.values() for x in v]
+  trial_s = {}
+  for r in {cell_key(r): r for r in rows}.values():
+    if r.get("eval_s_per_trial"):
+      trial_s.setdefault(r["task"], []).append(r["eval_s_per_trial"])
+  trial_any = [x for v in trial_s.values() for x in v]
+
+  def median(xs):
+    return sorted(xs)[len(xs) // 2] if xs else None
+
+  out = []
+  for i, cell in enumerate(cells(study)):
+    task, demos, variant, seed = cell
+    keys = cell_keys(study, cell)
+    evals = sum(k in done for k in keys)
+    budget = _budget(study, variant)
+    step = _newest_step(cell_run(study, *cell))
+    if evals == len(keys):
+      state = "done"
+    else:
+      state = "evaluating" if step >= budget else "training" if step else "pending"
+    per_step = median(train_s.get((variant, demos), per_step_any))
+    per_trial = median(trial_s.get(task, trial_any))
+    left = None
+    if per_step is not None and per_trial is not None:
+      left = max(budget - step, 0) * per_step + (len(keys) - evals) * study.trials * per_trial
+    out.append(
+      {
+        "cell": cell,
+        "shard": i % shards,
+        "state": state,
+        "step": min(step, budget),
+        "budget": budget,
+        "evaluations": f"{evals}/{len(keys)}",
+        "seconds_left": None if state == "done" else left,
+      }
+    )
+  return out
+
+
+def describe_status(study: StudyConfig, shards: int = 1) -> str:
+  """`status` as a table of the unfinished cells and a line per shard."""
+  cells_ = status(study, shards)
+  lines = [
+    "| shard | task | demos | variant | seed | state | step | evaluations | left, min |",
+    "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+  ]
+  for c in cells_:
+    if c["state"] == "done":
+      continue
+    task, demos, variant, seed = c["cell"]
+    left = "-" if c["seconds_left"] is None else f"{c['seconds_left'] / 60:.0f}"
+    lines.append(
+      f"| {c['shard']} | {task} | {demos} | {variant} | {seed} | {c['state']} "
+      f"| {c['step']}/{c['budget']} | {c['evaluations']} | {left} |"
+    )
+  finished = sum(c["state"] == "done" for c in cells_)
+  lines += ["", f"{finished} of {len(cells_)} cells done."]
+  for k in range(shards):
+    mine = [c for c in cells_ if c["shard"] == k and c["state"] != "done"]
+    known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
+    estimate = f", about {sum(known) / 3600:.1f} h" if known else ""
+    unknown = len(mine) - len(known)
+    extra = f" ({unknown} without an estimate yet)" if known and unknown else ""
+    lines.append(f"shard {k}/{shards}: {len(mine)} cells left{estimate}{extra}")
+  lines.append(
+    "(estimates: medians of the finished cells' training and evaluation times, at the loads "
+    "they ran under)"
+  )
+  return "\n".join(lines)
+
+
 def pretrain_owner(head: str, n: int) -> int:
   """The shard that pre-trains `head` of n shards: shard 0 the diffusion head, shard 1 % n any
   other; the rest wait for it (`exclusive` guards a run against a second trainer anyway)."""
@@ -592,10 +687,7 @@ def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
   from controlvla_jax.sim import evaluate
 
   task, demos, variant, seed = cell
-  keys = [
-    ("main", task, demos, variant, seed, p, _budget(study, variant))
-    for p in (None, *perturbed(study, task, demos))
-  ]
+  keys = cell_keys(study, cell)
   if all(key in done for key in keys):
     return
   pre = pretrain(study, VARIANTS[variant].head) if VARIANTS[variant].pretrained else None

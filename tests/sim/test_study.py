@@ -51,7 +51,16 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     prior_trials=1,
     perturbations=("object_color",),
   )
+  before = study_lib.status(cfg, shards=2)
+  assert [(c["state"], c["shard"], c["evaluations"]) for c in before] == [
+    ("pending", 0, "0/2"),
+    ("pending", 1, "0/2"),
+  ]
+  assert all(c["seconds_left"] is None for c in before)  # nothing measured yet
   path = study_lib.run(cfg)
+  after = study_lib.status(cfg)
+  assert [(c["state"], c["step"], c["seconds_left"]) for c in after] == [("done", 4, None)] * 2
+  assert "2 of 2 cells done." in study_lib.describe_status(cfg)
   rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
   stages = [(r["stage"], r["variant"], r["train_steps"], r["perturbation"]) for r in rows]
   assert stages == [
@@ -237,3 +246,23 @@ def test_one_shard_pre_trains_each_head_and_a_second_trainer_waits(tmp_path):
     ).stdout.strip()
     == "took"
   )
+
+
+def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
+  cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1), trials=3)
+  cfg.results.mkdir(parents=True)
+  # controlvla seed 0 is finished: 400 s for its 4 steps, 2 s per trial.
+  row = {"stage": "main", "task": TASK, "demos": 2, "variant": "controlvla", "seed": 0}
+  row |= {"perturbation": None, "train_steps": 4, "train_s": 400.0, "eval_s_per_trial": 2.0}
+  (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
+  # controlvla seed 1 has a checkpoint at step 1 of 4.
+  (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
+  by_cell = {c["cell"]: c for c in study_lib.status(cfg, shards=2)}
+  assert by_cell[(TASK, 2, "controlvla", 0)]["state"] == "done"
+  partial = by_cell[(TASK, 2, "controlvla", 1)]
+  assert (partial["state"], partial["step"]) == ("training", 1)
+  assert partial["seconds_left"] == 3 * 100.0 + 3 * 2.0  # 3 steps and 3 trials left
+  # dp_scratch has no finished cell of its own: the median per step of any (100 s) stands in.
+  assert by_cell[(TASK, 2, "dp_scratch", 0)]["seconds_left"] == 4 * 100.0 + 3 * 2.0
+  text = study_lib.describe_status(cfg, shards=2)
+  assert "1 of 4 cells done." in text and "| training | 1/4 | 0/1 | 5 |" in text
