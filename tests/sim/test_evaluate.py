@@ -139,16 +139,23 @@ def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, mon
 
   monkeypatch.setattr(env_lib.MetaWorldEnv, "step_target", spy)
   runs = []
-  for seed_noise in (True, True, False, False):
-    targets.clear()
-    res = evaluate.evaluate(
-      str(run_dir), "reach-v3", trials=2, max_steps=9, progress=False, seed_noise=seed_noise
-    )
-    runs.append((np.stack(targets), [t.noise_seed for t in res.trials]))
+  with evaluate.ServedRun(str(run_dir)) as url:  # one server for the four evaluations
+    for seed_noise in (True, True, False, False):
+      targets.clear()
+      res = evaluate.evaluate(
+        str(run_dir),
+        "reach-v3",
+        trials=2,
+        max_steps=9,
+        progress=False,
+        seed_noise=seed_noise,
+        url=url,
+      )
+      runs.append((np.stack(targets), [t.noise_seed for t in res.trials]))
   assert runs[0][1] == [evaluate.noise_seed(evaluate.layout_seed(0, i)) for i in range(2)]
   np.testing.assert_array_equal(runs[0][0], runs[1][0])  # the same noise, the same rollout
   assert runs[2][1] == [None, None]
-  assert not np.array_equal(runs[2][0], runs[3][0])  # the server's own noise differs per call
+  assert not np.array_equal(runs[2][0], runs[3][0])  # the server draws fresh noise per request
 
 
 def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, monkeypatch, tmp_path):
