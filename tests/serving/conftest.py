@@ -78,13 +78,19 @@ def make_observation(cfg, seed: int = 0, size: tuple[int, int] | None = None) ->
 
 
 @pytest.fixture(scope="session")
-def batched_policy(cfg):
-  """The session policy's weights served with batch sizes 1, 2 and 4 (compiled when first used)."""
-  return serving_policy.ServingPolicy(
+def make_policy(cfg):
+  """kwargs -> a ServingPolicy of the session policy's weights (compiled when first used)."""
+  return lambda **kw: serving_policy.ServingPolicy(
     cfg,
     cfg.create(jax.random.key(0)),
     serving_policy.identity_norm_stats(cfg),
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,
-    batch_sizes=(1, 2, 4),
+    **kw,
   )
+
+
+@pytest.fixture(scope="session")
+def batched_policy(make_policy):
+  """The session policy's weights served with batch sizes 1, 2 and 4 (compiled when first used)."""
+  return make_policy(batch_sizes=(1, 2, 4))

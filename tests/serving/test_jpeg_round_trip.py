@@ -1,13 +1,11 @@
 """The server's JPEG round trip (`data.serve_jpeg_quality`): a served frame becomes the frame the
 training pipeline would have read from a dataset written at that quality."""
 
-import jax
 import numpy as np
 import pytest
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.data import frames, rlds
-from controlvla_jax.serving import policy as serving_policy
 
 
 def _scene(seed: int, size: int = 64) -> np.ndarray:
@@ -37,20 +35,10 @@ def test_round_trip_is_the_pipelines_frame_of_a_tfds_jpeg():
   np.testing.assert_array_equal(out[0, 1], frames.jpeg_round_trip(_scene(1), 95))
 
 
-def test_a_policy_with_a_quality_sees_round_tripped_frames_and_says_so(cfg, make_obs):
-  def policy(quality):
-    return serving_policy.ServingPolicy(
-      cfg,
-      cfg.create(jax.random.key(0)),
-      serving_policy.identity_norm_stats(cfg),
-      serving_policy.hash_embedder(cfg.text_dim),
-      crop_scale=0.95,
-      jpeg_quality=quality,
-    )
-
+def test_a_policy_with_a_quality_sees_round_tripped_frames_and_says_so(cfg, make_obs, make_policy):
   obs = make_obs(size=(48, 64))
   obs["image"] = np.stack([_scene(s)[:48] for s in range(len(obs["image"]))])
-  raw, jpeg = policy(0), policy(95)
+  raw, jpeg = make_policy(jpeg_quality=0), make_policy(jpeg_quality=95)
   want, want_masks = frames.eval_transform(
     frames.jpeg_round_trip(obs["image"], 95), obs["object_masks"], cfg.vision.image_size, 0.95
   )

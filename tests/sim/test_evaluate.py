@@ -129,15 +129,21 @@ def test_rendering_only_the_frames_the_broker_sends_gives_the_same_trial(monkeyp
   assert rgb_sparse == seg_sparse == 11
 
 
-def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, monkeypatch):
-  targets: list[np.ndarray] = []
+@pytest.fixture
+def targets(monkeypatch) -> list[np.ndarray]:
+  """Every target the env is stepped with, in order (MetaWorldEnv.step_target spied on)."""
+  seen: list[np.ndarray] = []
   step_target = env_lib.MetaWorldEnv.step_target
 
   def spy(self, target):
-    targets.append(np.asarray(target).copy())
+    seen.append(np.asarray(target).copy())
     return step_target(self, target)
 
   monkeypatch.setattr(env_lib.MetaWorldEnv, "step_target", spy)
+  return seen
+
+
+def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, targets):
   runs = []
   with evaluate.ServedRun(str(run_dir)) as url:  # one server for the four evaluations
     for seed_noise in (True, True, False, False):
@@ -158,19 +164,11 @@ def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, mon
   assert not np.array_equal(runs[2][0], runs[3][0])  # the server draws fresh noise per request
 
 
-def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, monkeypatch, tmp_path):
+def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, targets, tmp_path):
   import json
 
   from controlvla_jax import cli
 
-  targets: list[np.ndarray] = []
-  step_target = env_lib.MetaWorldEnv.step_target
-
-  def spy(self, target):
-    targets.append(np.asarray(target).copy())
-    return step_target(self, target)
-
-  monkeypatch.setattr(env_lib.MetaWorldEnv, "step_target", spy)
   res = evaluate.evaluate(str(run_dir), "reach-v3", trials=3, max_steps=9, progress=False, seed=2)
   assert [t.steps for t in res.trials] == [9, 9, 9]
   third = np.stack(targets[18:27])
