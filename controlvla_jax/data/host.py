@@ -103,10 +103,10 @@ class Host:
       depth=max(2 * local, 4 * workers),
       ordered=d.deterministic,
     )
-    rows = []
+    rows, furthest = [], (None if d.deterministic else {})
     for window, frames in decoded:
       if self.train:
-        position_lib.advance(position, self.ids, window)
+        position_lib.advance(position, self.ids, window, furthest)
       if frames is not None:
         rows.append({**frames, **{k: window[k] for k in BATCH_FIELDS}})
       if len(rows) == local:

@@ -39,9 +39,20 @@ def start(ids: list[str], process_index: int, process_count: int) -> dict:
   }
 
 
-def advance(position: dict, ids: list[str], window: dict) -> None:
-  """Moves `position` (in place) past one window of the stream (stages.pooled's fields)."""
-  position["index"] = int(window["index"]) + 1
+def advance(position: dict, ids: list[str], window: dict, furthest: dict | None = None) -> None:
+  """Moves `position` (in place) past one window of the stream (stages.pooled's fields).
+
+  In order, every window is past the last. Out of order (`data.deterministic=False`), pass a
+  dict that `advance` keeps of each source's furthest index: a window that finishes after a
+  later one then leaves the position alone, so it never moves back (a resume skips the windows
+  still in flight rather than drawing the ones handed out again).
+  """
+  index = int(window["index"])
+  position["index"] = max(position["index"], index + 1)
+  if furthest is not None:
+    if index < furthest.get(window["source"], -1):
+      return
+    furthest[window["source"]] = index
   src = position["sources"][ids[window["source"]]]
   if window["offset"] + 1 < window["pool_size"]:
     loc, offset = window["pool"], window["offset"] + 1

@@ -76,6 +76,28 @@ def test_the_fast_switch_still_gives_whole_batches(helpers, droidlike_dir):
   assert b.observation.image.shape == (6, 2, 16, 16, 3) and it.position()["index"] >= 6
 
 
+def test_an_out_of_order_window_never_moves_the_position_back():
+  from controlvla_jax.data import position as position_lib, rlds
+
+  ids = ["a[train]", "b[train]"]
+  pool = rlds.Location(0, 0, 0)
+
+  def window(index, source, offset):
+    return {"index": index, "source": source, "offset": offset, "pool_size": 10, "pool": pool}
+
+  # the stream's windows 0..4: a a b a b; they finish as 1 3 0 4 2
+  stream = [window(0, 0, 0), window(1, 0, 1), window(2, 1, 0), window(3, 0, 2), window(4, 1, 1)]
+  in_order = position_lib.start(ids, 0, 1)
+  for w in stream:
+    position_lib.advance(in_order, ids, w)
+  out_of_order, furthest = position_lib.start(ids, 0, 1), {}
+  for i in (1, 3, 0, 4, 2):
+    position_lib.advance(out_of_order, ids, stream[i], furthest)
+  assert out_of_order == in_order  # the furthest window of each source decides
+  position_lib.advance(out_of_order, ids, stream[0], furthest)  # a straggler changes nothing
+  assert out_of_order == in_order and in_order["index"] == 5
+
+
 def test_generators_and_mixture_draws_are_pure_functions():
   a = randomness.generator(3, randomness.POOL, 0, 1, 2, 3, 4).random(4)
   np.testing.assert_array_equal(
