@@ -54,11 +54,13 @@ evaluations of w/o object-centric and w/o zero init (seed 0) on, evaluation rend
 frames the policy is sent (1.7x faster per trial at load 5.5; tests/sim/test_evaluate.py checks
 that the requests are identical) and seeds each trial's sampler noise from its layout, so a trial
 replays exactly (`noise_seed` in trials.jsonl; the earlier rows have none: the server drew their
-noise).
+noise). From the main run's 12th cell on, the two shards take cells from one queue (the next
+cell nobody holds, in cell order) instead of a fixed round-robin deal, which had given one shard
+two of the three compute-matched cells; the cells and their trials are the same.
 
 Launch (resumes per cell; `--report` only regenerates RESULTS.md from
-docs/results/sim_study/trials.jsonl; `--status --shard 0/2` prints where each cell stands and
-an estimate of the time left per shard):
+docs/results/sim_study/trials.jsonl; `--status --shard 0/2` prints where each cell stands,
+which shard holds it, and an estimate of the time left on two shards):
   controlvla study --config sim_study --shard 0/2 &  controlvla study --config sim_study --shard 1/2
 """
 

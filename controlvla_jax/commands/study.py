@@ -24,13 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     "--shard",
     default="0/1",
     metavar="K/N",
-    help="run shard K of N: N processes share the study (shard 0 collects and pre-trains)",
+    help="run shard K of N: N processes share the study (shard 0 collects and pre-trains; "
+    "each takes the next cell nobody holds)",
   )
   parser.add_argument(
     "--status",
     action="store_true",
-    help="only print where each cell stands (with --shard K/N: dealt to N shards) and the "
-    "time left",
+    help="only print where each cell stands, which shard holds it, and the time left "
+    "(with --shard K/N: on N shards)",
   )
   parser.add_argument(
     "--report",

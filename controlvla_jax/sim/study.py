@@ -349,11 +349,6 @@ def cells(study: StudyConfig):
   return sorted(out, key=lambda c: VARIANTS[c[2]].head != "diffusion")  # stable
 
 
-def shard_cells(study: StudyConfig, shard: tuple[int, int]) -> list[tuple]:
-  """Shard k of n's cells: every n-th of `cells`, from the k-th."""
-  return cells(study)[shard[0] :: shard[1]]
-
-
 def perturbed(study: StudyConfig, task: str, demos: int) -> tuple[str, ...]:
   """The perturbations a cell is also evaluated under: the main task at the first demo count."""
   main = study.eval_tasks and task == study.eval_tasks[0] and demos == study.demos[0]
@@ -534,8 +529,9 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
   Shards are processes that share the study (`controlvla study --shard k/n`; a training process
   leaves part of a CPU host idle, and each GPU can take one): shard 0 collects the data,
   pre-trains the diffusion head and checks the prior, shard 1 % n pre-trains another head;
-  pilot runs and cells are dealt round-robin. A cell whose pre-training another shard has not
-  finished waits while the shard takes its other cells (from-scratch arms need none).
+  pilot runs are dealt round-robin. The cells are one queue (`queue`): each shard takes the
+  first cell in `cells` order that is neither done nor held by another, so the shards finish
+  together and seeds finish in order; a shard that stops releases its cell to the others.
   """
   from controlvla_jax.data import rlds
   from controlvla_jax.sim import report
@@ -558,26 +554,95 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
   if study.pilot_tasks:
     run_pilot(study, done, shard)
     report.write(study, time.time() - t0)
-  pending = shard_cells(study, shard)
   if k == 0:
     run_prior_check(study, done, pretrain(study, "diffusion"))
   if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
     print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
     return report.write(study, time.time() - t0)
-  while pending:
-    left = []
-    for cell in pending:
-      variant = cell[2]
-      head = VARIANTS[variant].head
-      if VARIANTS[variant].pretrained and pretrain_owner(head, n) != k:
-        if not finished(pretrain_dir(study, head), study.pretrain_steps):
-          left.append(cell)  # another shard's pre-training is not there yet
-          continue
-      run_cell(study, done, cell)
-    if len(left) == len(pending):
-      time.sleep(60)
-    pending = left
+  for cell, done in queue(study, shard):
+    run_cell(study, done, cell)
   return report.write(study, time.time() - t0)
+
+
+def queue(study: StudyConfig, shard: tuple[int, int] = (0, 1), every_s: float = 60.0):
+  """(cell, the evaluations done) for each cell this shard takes, until every cell is done.
+
+  A cell is taken by holding `claim`'s lock while the caller runs it (until the next item is
+  asked for): the first cell in `cells` order that is not done, that no other process holds, and
+  whose pre-training is there or is this shard's to do (`pretrain_owner`). While every cell left
+  is held elsewhere, it waits: a cell whose holder stops is taken over (it resumes from its
+  checkpoint), so no cell is left behind."""
+  k, n = shard
+  while True:
+    done = {cell_key(r) for r in read_trials(trials_path(study))}
+    left = [c for c in cells(study) if not all(key in done for key in cell_keys(study, c))]
+    if not left:
+      return
+    for cell in left:
+      head = VARIANTS[cell[2]].head
+      if VARIANTS[cell[2]].pretrained and pretrain_owner(head, n) != k:
+        if not finished(pretrain_dir(study, head), study.pretrain_steps):
+          continue  # another shard's pre-training is not there yet
+      with claim(study, cell, k) as mine:
+        if not mine:
+          continue
+        # Re-read under the lock: another shard may have finished it since.
+        done = {cell_key(r) for r in read_trials(trials_path(study))}
+        yield cell, done
+        break
+    else:
+      time.sleep(every_s)  # the cells left are held elsewhere (or wait for a pre-training)
+
+
+def claim_path(study: StudyConfig, cell: tuple) -> pathlib.Path:
+  return pathlib.Path(study.out_dir) / "claims" / f"{cell_run(study, *cell).name}.lock"
+
+
+@contextlib.contextmanager
+def claim(study: StudyConfig, cell: tuple, shard: int):
+  """Yields True while this process holds the cell's flock (out_dir/claims/<run>.lock; the
+  system releases it when the process ends, however it ends), False when another holds it. The
+  file records the holder (shard, host, pid) for `status`."""
+  import socket
+
+  path = claim_path(study, cell)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with open(path, "a+") as f:
+    try:
+      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      yield False
+      return
+    try:
+      f.seek(0)
+      f.truncate()
+      f.write(json.dumps({"shard": shard, "host": socket.gethostname(), "pid": os.getpid()}))
+      f.flush()
+      yield True
+    finally:
+      f.seek(0)
+      f.truncate()  # released: nobody holds it
+
+
+def holder(study: StudyConfig, cell: tuple) -> int | None:
+  """The shard that holds `cell` now, from its claim file (a holder on another host is taken at
+  its word; one on this host must be a live process), or None."""
+  import socket
+
+  try:
+    info = json.loads(claim_path(study, cell).read_text() or "null")
+  except (OSError, ValueError):
+    return None
+  if not isinstance(info, dict):
+    return None
+  if info.get("host") == socket.gethostname():
+    try:
+      os.kill(int(info["pid"]), 0)
+    except ProcessLookupError:
+      return None  # it stopped without a word (killed)
+    except PermissionError:
+      pass
+  return info.get("shard")
 
 
 def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
@@ -589,10 +654,11 @@ def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
   ]
 
 
-def status(study: StudyConfig, shards: int = 1) -> list[dict]:
-  """Where every cell stands, in `cells` order, for `controlvla study --status`: its shard of
-  `shards`, its state ("done"; "evaluating": trained, evaluations missing; "training": a
-  checkpoint short of the budget; "pending"), its newest checkpoint, the evaluations done, and
+def status(study: StudyConfig) -> list[dict]:
+  """Where every cell stands, in `cells` order, for `controlvla study --status`: the shard that
+  holds it now (`holder`; None), its state ("done"; "evaluating": trained, evaluations missing;
+  "training": a checkpoint short of the budget; "pending"), its newest checkpoint, the
+  evaluations done, and
   an estimate of the seconds it still needs from the cells already measured (None until one
   has been): the median training time of finished cells of the same variant and demo count
   (of any, scaled by the budget, where there is none), scaled by the steps left, plus the
@@ -614,7 +680,7 @@ def status(study: StudyConfig, shards: int = 1) -> list[dict]:
     return sorted(xs)[len(xs) // 2] if xs else None
 
   out = []
-  for i, cell in enumerate(cells(study)):
+  for cell in cells(study):
     task, demos, variant, seed = cell
     keys = cell_keys(study, cell)
     evals = sum(k in done for k in keys)
@@ -632,7 +698,7 @@ def status(study: StudyConfig, shards: int = 1) -> list[dict]:
     out.append(
       {
         "cell": cell,
-        "shard": i % shards,
+        "held_by": None if state == "done" else holder(study, cell),
         "state": state,
         "step": min(step, budget),
         "budget": budget,
@@ -644,10 +710,11 @@ def status(study: StudyConfig, shards: int = 1) -> list[dict]:
 
 
 def describe_status(study: StudyConfig, shards: int = 1) -> str:
-  """`status` as a table of the unfinished cells and a line per shard."""
-  cells_ = status(study, shards)
+  """`status` as a table of the unfinished cells, the work left and the wall time it takes
+  `shards` processes that share the queue."""
+  cells_ = status(study)
   lines = [
-    "| shard | task | demos | variant | seed | state | step | evaluations | left, min |",
+    "| held by | task | demos | variant | seed | state | step | evaluations | left, min |",
     "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
   for c in cells_:
@@ -655,19 +722,24 @@ def describe_status(study: StudyConfig, shards: int = 1) -> str:
       continue
     task, demos, variant, seed = c["cell"]
     left = "-" if c["seconds_left"] is None else f"{c['seconds_left'] / 60:.0f}"
+    held = "-" if c["held_by"] is None else f"shard {c['held_by']}"
     lines.append(
-      f"| {c['shard']} | {task} | {demos} | {variant} | {seed} | {c['state']} "
+      f"| {held} | {task} | {demos} | {variant} | {seed} | {c['state']} "
       f"| {c['step']}/{c['budget']} | {c['evaluations']} | {left} |"
     )
-  finished = sum(c["state"] == "done" for c in cells_)
-  lines += ["", f"{finished} of {len(cells_)} cells done."]
-  for k in range(shards):
-    mine = [c for c in cells_ if c["shard"] == k and c["state"] != "done"]
-    known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
-    estimate = f", about {sum(known) / 3600:.1f} h" if known else ""
+  mine = [c for c in cells_ if c["state"] != "done"]
+  finished_ = len(cells_) - len(mine)
+  lines += ["", f"{finished_} of {len(cells_)} cells done, {len(mine)} left."]
+  known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
+  if known:
+    # The shards share one queue: the work divides, but no faster than its longest cell.
+    wall = max(sum(known) / shards, max(known))
     unknown = len(mine) - len(known)
-    extra = f" ({unknown} without an estimate yet)" if known and unknown else ""
-    lines.append(f"shard {k}/{shards}: {len(mine)} cells left{estimate}{extra}")
+    extra = f" ({unknown} cells without an estimate yet)" if unknown else ""
+    lines.append(
+      f"about {sum(known) / 3600:.1f} h of work left{extra}: about {wall / 3600:.1f} h on "
+      f"{shards} shard{'s' if shards > 1 else ''}"
+    )
   lines.append(
     "(estimates: medians of the finished cells' training and evaluation times, at the loads "
     "they ran under)"

@@ -4,6 +4,7 @@ trial and the report; a rerun resumes without redoing. And the study's bookkeepi
 rollouts: cell order, per-arm learning rates, the trial lines, the report's section."""
 
 import json
+import socket
 
 import pytest
 
@@ -51,16 +52,16 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     prior_trials=1,
     perturbations=("object_color",),
   )
-  before = study_lib.status(cfg, shards=2)
-  assert [(c["state"], c["shard"], c["evaluations"]) for c in before] == [
-    ("pending", 0, "0/2"),
-    ("pending", 1, "0/2"),
+  before = study_lib.status(cfg)
+  assert [(c["state"], c["held_by"], c["evaluations"]) for c in before] == [
+    ("pending", None, "0/2"),
+    ("pending", None, "0/2"),
   ]
   assert all(c["seconds_left"] is None for c in before)  # nothing measured yet
   path = study_lib.run(cfg)
   after = study_lib.status(cfg)
   assert [(c["state"], c["step"], c["seconds_left"]) for c in after] == [("done", 4, None)] * 2
-  assert "2 of 2 cells done." in study_lib.describe_status(cfg)
+  assert "2 of 2 cells done, 0 left." in study_lib.describe_status(cfg)
   rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
   stages = [(r["stage"], r["variant"], r["train_steps"], r["perturbation"]) for r in rows]
   assert stages == [
@@ -112,17 +113,65 @@ def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
   assert ("a-v3", 5, "dp_scratch", 1) in got
 
 
-def test_shards_share_the_cells_without_overlap():
+def test_flow_head_arms_come_last():
   cfg = study_lib.StudyConfig(
     eval_tasks=("a-v3", "b-v3"),
     demos=(10,),
-    variants=("controlvla", "dp_scratch", "controlvla_flow"),
+    variants=("controlvla", "controlvla_flow", "dp_scratch"),
     seeds=(0, 1, 2),
   )
-  shards = [study_lib.shard_cells(cfg, (k, 2)) for k in range(2)]
-  assert sorted(shards[0] + shards[1]) == sorted(study_lib.cells(cfg))
-  assert not set(shards[0]) & set(shards[1])
   assert all(c[2] == "controlvla_flow" for c in study_lib.cells(cfg)[-6:])  # their head last
+
+
+def _finish(cfg, cell):
+  """Writes the trial lines that make `cell` done."""
+  rows = []
+  for stage, task, demos, variant, seed, perturbation, steps in study_lib.cell_keys(cfg, cell):
+    rows.append(
+      dict(stage=stage, task=task, demos=demos, variant=variant, seed=seed, trial=0)
+      | dict(perturbation=perturbation, train_steps=steps, success=True)
+    )
+  study_lib._append(study_lib.trials_path(cfg), rows)
+
+
+def test_shards_take_cells_from_one_queue_and_take_over_a_stopped_shards_cell(tmp_path):
+  import subprocess
+  import sys
+  import threading
+
+  variants = ("dp_scratch", "branch_no_pretrain")  # from scratch: no pre-training to wait for
+  cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), variants=variants, seeds=(0, 1))
+  c = study_lib.cells(cfg)
+  a = study_lib.queue(cfg, (0, 2), every_s=0.01)
+  b = study_lib.queue(cfg, (1, 2), every_s=0.01)
+  assert next(a)[0] == c[0] and next(b)[0] == c[1]  # each takes the first cell nobody holds
+  assert [s["held_by"] for s in study_lib.status(cfg)] == [0, 1, None, None]
+  _finish(cfg, c[0])
+  assert next(a)[0] == c[2]  # c[1] is b's
+  b.close()  # shard 1 stops in the middle of c[1] ...
+  _finish(cfg, c[2])
+  cell, done = next(a)
+  assert cell == c[1] and done == {
+    study_lib.cell_key(r) for r in study_lib.read_trials(study_lib.trials_path(cfg))
+  }  # ... and shard 0 takes it over
+  _finish(cfg, c[1])
+  assert next(a)[0] == c[3]
+  # With the last cell held, another shard waits for it rather than ending early.
+  late = []
+  waiter = threading.Thread(target=lambda: late.extend(study_lib.queue(cfg, (1, 2), 0.01)))
+  waiter.start()
+  waiter.join(0.3)
+  assert waiter.is_alive()
+  _finish(cfg, c[3])
+  waiter.join(10)
+  assert not waiter.is_alive() and late == []
+  assert list(a) == [] and all(s["state"] == "done" for s in study_lib.status(cfg))
+  # A claim left by a process that was killed holds nothing.
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  path = study_lib.claim_path(cfg, c[0])
+  path.write_text(json.dumps({"shard": 1, "host": socket.gethostname(), "pid": dead.pid}))
+  assert study_lib.holder(cfg, c[0]) is None
 
 
 def test_scratch_and_pretrained_arms_take_their_own_learning_rate(tmp_path):
@@ -257,7 +306,7 @@ def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
   # controlvla seed 1 has a checkpoint at step 1 of 4.
   (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
-  by_cell = {c["cell"]: c for c in study_lib.status(cfg, shards=2)}
+  by_cell = {c["cell"]: c for c in study_lib.status(cfg)}
   assert by_cell[(TASK, 2, "controlvla", 0)]["state"] == "done"
   partial = by_cell[(TASK, 2, "controlvla", 1)]
   assert (partial["state"], partial["step"]) == ("training", 1)
@@ -265,4 +314,5 @@ def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   # dp_scratch has no finished cell of its own: the median per step of any (100 s) stands in.
   assert by_cell[(TASK, 2, "dp_scratch", 0)]["seconds_left"] == 4 * 100.0 + 3 * 2.0
   text = study_lib.describe_status(cfg, shards=2)
-  assert "1 of 4 cells done." in text and "| training | 1/4 | 0/1 | 5 |" in text
+  assert "1 of 4 cells done, 3 left." in text and "| training | 1/4 | 0/1 | 5 |" in text
+  assert "about 0.3 h of work left: about 0.2 h on 2 shards" in text  # 1,118 s, shared by two
