@@ -29,6 +29,12 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+def pytest_xdist_auto_num_workers(config):
+  """`-n auto`: a worker per core, at most 4 (each holds TensorFlow, JAX and MuJoCo, about 2 GB,
+  and several tests start processes of their own)."""
+  return max(1, min(len(os.sched_getaffinity(0)), 4))
+
+
 @pytest.fixture(scope="session")
 def fake_batches():
   """cfg -> the trainer's `batches(start)`: fake batches that depend only on the step, so a

@@ -537,7 +537,7 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
   from controlvla_jax.sim import report
 
   check(study)
-  k, n = shard
+  k = shard[0]
   # TensorFlow must be loaded before MuJoCo opens a rendering context in this process (Mesa's
   # and TF's LLVM copies clash the other way round); training loads it, evaluation renders.
   rlds.import_tf()

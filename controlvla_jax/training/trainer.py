@@ -284,6 +284,17 @@ def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: l
   return step, restored["state"], checkpoints.restore_data(mngr, step)
 
 
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+  """Every process waits here for the others (the coordination service's barrier, not a
+  collective: it needs no compiled program, and it waits as long as `timeout_s`). `name` must
+  be the same on every process and new to the run."""
+  if jax.process_count() == 1:
+    return
+  from jax._src import distributed  # the client jax.distributed.initialize made
+
+  distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
+
+
 def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None):
   step_fn = step_lib.jit_train_step(cfg, setup)
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
@@ -295,6 +306,7 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
     dynamic_ncols=True,
   )
   t0, last = time.perf_counter(), start
+  compiled = None
   try:
     for step in bar:
       local = next(batch_iter, None)
@@ -302,7 +314,14 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
         raise UserError(
           f"the data ran out at step {step}", "check the dataset and its split (data.datasets)"
         )
-      state, m = step_fn(state, global_batch(local, setup.mesh))
+      batch = global_batch(local, setup.mesh)
+      if compiled is None:
+        # Compiled ahead, then every process waits for the others: the first step's
+        # collectives start together, however long each host's compile took (CPU collectives
+        # give up on a peer after 30 s).
+        compiled = step_fn.lower(state, batch).compile()
+        barrier(f"controlvla-train-step-compiled-{start}")
+      state, m = compiled(state, batch)
       done = step + 1
       log_now = done % cfg.train.log_every == 0 or done == cfg.train.steps
       save_now = done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps

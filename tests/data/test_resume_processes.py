@@ -1,8 +1,9 @@
-"""Resume without replay through the trainer's checkpoints, as 1 process and as 2 processes
-(jax.distributed on localhost): each process restores its own data position, the batches after
-the resume are the uninterrupted stream's (bitwise), and what the resumed pipeline hands to the
-frame stage is what its remaining steps need, not the steps before the checkpoint. A resume
-with another number of processes is refused with a clear error."""
+"""Resume without replay through the trainer's checkpoints as 2 processes (jax.distributed on
+localhost): each process restores its own data position, the batches after the resume are the
+uninterrupted stream's (bitwise), and what the resumed pipeline hands to the frame stage is what
+its remaining steps need, not the steps before the checkpoint. A resume with another number of
+processes is refused with a clear error. (The same for one process, in the test's own process:
+tests/data/test_training_resume.py.)"""
 
 import itertools
 import json
@@ -79,8 +80,8 @@ def _uninterrupted(cfg, stats, pi: int, pc: int) -> dict[str, str]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("processes", [1, 2])
-def test_no_replay_resume_through_checkpoints(processes, droidlike_dir, tmp_path):
+def test_no_replay_resume_through_checkpoints(droidlike_dir, tmp_path):
+  processes = 2
   cfg = resume_worker.config(str(tmp_path / "run"), str(droidlike_dir), STEPS)
   stats = stats_lib.compute_stats(cfg, progress=False)
   stats.save(tmp_path / "stats.json")
@@ -93,7 +94,6 @@ def test_no_replay_resume_through_checkpoints(processes, droidlike_dir, tmp_path
     assert resumed[pi]["digests"] == {k: v for k, v in want.items() if int(k) > STOP}
     ahead = (pipeline.PREFETCH + 1) * local + max(2 * local, 4 * 2)
     assert resumed[pi]["windows_to_frames"] <= (STEPS - STOP) * local + ahead < STEPS * local
-  if processes == 2:
-    (other,) = _launch(1, tmp_path / "run", droidlike_dir, tmp_path / "stats.json")
-    assert "data positions are for 2 processes, this run has 1" in other["error"]
-    assert not other["digests"]
+  (other,) = _launch(1, tmp_path / "run", droidlike_dir, tmp_path / "stats.json")
+  assert "data positions are for 2 processes, this run has 1" in other["error"]
+  assert not other["digests"]

@@ -4,6 +4,7 @@ and prints one JSON line: losses per step and parameter bytes. Used by test_mult
 import argparse
 import json
 import os
+import time
 
 
 def main():
@@ -14,6 +15,7 @@ def main():
   p.add_argument("--process-id", type=int, default=0)
   p.add_argument("--port", type=int, default=0)
   p.add_argument("--workdir", required=True)
+  p.add_argument("--first-batch-delay", type=float, default=0.0)  # seconds, before batch 1
   args = p.parse_args()
   os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
   os.environ["JAX_PLATFORMS"] = "cpu"
@@ -52,6 +54,7 @@ def main():
   per_host = cfg.data.batch_size // jax.process_count()
 
   def batches(start):  # the same global batch in every layout; each host takes its rows
+    time.sleep(args.first_batch_delay)  # a host that reaches its first step late
     step = start
     while True:
       full = cfg.model.fake_batch(cfg.data.batch_size, seed=step)

@@ -22,7 +22,7 @@ def _env():
   return env
 
 
-def _launch(workdir, devices, fsdp, processes=1, process_id=0, port=0):
+def _launch(workdir, devices, fsdp, processes=1, process_id=0, port=0, delay=0.0):
   cmd = [
     sys.executable,
     str(WORKER),
@@ -38,6 +38,8 @@ def _launch(workdir, devices, fsdp, processes=1, process_id=0, port=0):
     str(process_id),
     "--port",
     str(port),
+    "--first-batch-delay",
+    str(delay),
   ]
   return subprocess.Popen(
     cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
@@ -68,8 +70,11 @@ def test_two_processes_four_devices_each(single, tmp_path):
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
+  # Process 1 reaches its first step 35 s after process 0: longer than CPU collectives wait for a
+  # peer (30 s), so the trainer must hold process 0 back until process 1 has compiled too.
   procs = [
-    _launch(tmp_path, devices=4, fsdp=2, processes=2, process_id=i, port=port) for i in range(2)
+    _launch(tmp_path, devices=4, fsdp=2, processes=2, process_id=i, port=port, delay=35.0 * i)
+    for i in range(2)
   ]
   results = [_result(p) for p in procs]
   assert all(r["devices"] == 8 and r["processes"] == 2 for r in results)
