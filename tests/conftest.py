@@ -35,6 +35,13 @@ def pytest_xdist_auto_num_workers(config):
   return max(1, min(len(os.sched_getaffinity(0)), 4))
 
 
+def pytest_collection_modifyitems(config, items):
+  """The files that hold `slow` tests first (each keeps its order): on several workers the
+  longest files start early instead of finishing alone at the end."""
+  slow = {item.path for item in items if item.get_closest_marker("slow")}
+  items.sort(key=lambda item: item.path not in slow)  # stable
+
+
 @pytest.fixture(scope="session")
 def fake_batches():
   """cfg -> the trainer's `batches(start)`: fake batches that depend only on the step, so a

@@ -73,8 +73,11 @@ def test_keypoint_policy_builds_and_its_loss_is_finite():
   from controlvla_jax.models import config as mc
 
   cfg = mc.sim(vision=dataclasses.replace(SMALL, keypoints=4))
-  model = cfg.create(jax.random.key(0))
-  loss = model.compute_loss(cfg.fake_batch(2), jax.random.key(1))
+  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
+  # jitted: op by op, the sim model's convolutions take far longer than their compile
+  loss = jax.jit(lambda s, b: nnx.merge(graphdef, s).compute_loss(b, jax.random.key(1)))(
+    state, cfg.fake_batch(2)
+  )
   loss = loss[0] if isinstance(loss, tuple) else loss
   assert cfg.memory_length == 2 * (17 + 1) + 2
   assert bool(jnp.isfinite(loss))

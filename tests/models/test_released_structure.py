@@ -38,11 +38,14 @@ def test_only_the_current_frames_masks_reach_the_model():
 def _first_token_grad_wrt_last_action(cfg):
   model = cfg.create(jax.random.key(0))
   obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch_size=1, seed=2))
-  memory, control = model.encode_observation(obs)
-  cache = model.denoiser.encode_memory(memory, control)
   x = jax.random.normal(jax.random.key(1), (1, cfg.action_horizon, cfg.action_dim))
-  eps0 = lambda x: model.denoiser(x, jnp.array([10]), cache)[0, 0].sum()
-  return np.asarray(jax.grad(eps0)(x))[0, -1]
+
+  def eps0(x):
+    memory, control = model.encode_observation(obs)
+    cache = model.denoiser.encode_memory(memory, control)
+    return model.denoiser(x, jnp.array([10]), cache)[0, 0].sum()
+
+  return np.asarray(jax.jit(jax.grad(eps0))(x))[0, -1]  # jitted: op by op takes ten times longer
 
 
 def test_self_attention_is_not_causal_in_the_paper_and_tiny_configs():

@@ -66,6 +66,7 @@ def test_eight_devices_fsdp_matches_one_device(single, tmp_path):
   assert single["param_bytes_per_device"] == single["param_bytes_total"]
 
 
+@pytest.mark.slow
 def test_two_processes_four_devices_each(single, tmp_path):
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
