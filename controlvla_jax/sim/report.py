@@ -201,6 +201,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
   ]
   if wall_s is not None:
     md[-1] += f" This invocation ran {wall_s / 60:.1f} min."
+  if study.eval_tasks:
+    md += ["", progress_line(study, rows)]
   if study.pilot_tasks:
     fig = plots.pilot(study, counts(select(rows, stage="pilot"), "task", "train_steps"), out)
     md += [
@@ -282,6 +284,22 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
 
 
 BASELINE_LABEL = LABELS["dp_scratch"]
+
+
+def progress_line(study, rows: list[dict]) -> str:
+  """Whether every cell of the study has its trials, and if not, how many have."""
+  from controlvla_jax.sim import study as study_lib
+
+  done = {study_lib.cell_key(r) for r in rows}
+  cells = study_lib.cells(study)
+  finished = sum(all(k in done for k in study_lib.cell_keys(study, c)) for c in cells)
+  if finished == len(cells):
+    return f"All {len(cells)} cells (task, demos, arm, seed) are done."
+  return (
+    f"**Partial: {finished} of {len(cells)} cells (task, demos, arm, seed) are done.** The run "
+    "goes on; every table below pools the seeds finished so far (a missing seed shows as `-`), "
+    "so read it as a state, not a result."
+  )
 
 
 def replay_line(study) -> str:

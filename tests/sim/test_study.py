@@ -80,6 +80,7 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   assert main[0]["mode"] == "full" and main[0]["train_s"] > 0
   assert all(r["noise_seed"] == evaluate.noise_seed(r["layout_seed"]) for r in main)  # replayable
   text = path.read_text()
+  assert "All 2 cells (task, demos, arm, seed) are done." in text
   assert "ControlVLA (`full` mode)" in text and "Diffusion Policy, scratch" in text
   assert "Pilot" in text and "object_color" in text and (tmp_path / "results/pilot.png").exists()
   assert "--layout <layout_seed>" in text  # how to replay a trial
@@ -132,6 +133,19 @@ def _finish(cfg, cell):
       | dict(perturbation=perturbation, train_steps=steps, success=True)
     )
   study_lib._append(study_lib.trials_path(cfg), rows)
+
+
+def test_the_report_says_how_many_cells_are_done(tmp_path):
+  cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1))
+  c = study_lib.cells(cfg)
+  assert "**Partial: 0 of 4 cells" in report.progress_line(cfg, [])
+  for cell in c[:3]:
+    _finish(cfg, cell)
+  rows = study_lib.read_trials(study_lib.trials_path(cfg))
+  assert "**Partial: 3 of 4 cells" in report.progress_line(cfg, rows)
+  _finish(cfg, c[3])
+  rows = study_lib.read_trials(study_lib.trials_path(cfg))
+  assert report.progress_line(cfg, rows) == "All 4 cells (task, demos, arm, seed) are done."
 
 
 def test_shards_take_cells_from_one_queue_and_take_over_a_stopped_shards_cell(tmp_path):
