@@ -292,7 +292,7 @@ def progress_line(study, rows: list[dict]) -> str:
 
   done = {study_lib.cell_key(r) for r in rows}
   cells = study_lib.cells(study)
-  finished = sum(all(k in done for k in study_lib.cell_keys(study, c)) for c in cells)
+  finished = sum(study_lib.cell_done(study, c, done) for c in cells)
   if finished == len(cells):
     return f"All {len(cells)} cells (task, demos, arm, seed) are done."
   return (

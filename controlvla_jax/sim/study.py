@@ -26,6 +26,7 @@ import json
 import math
 import os
 import pathlib
+import socket
 import time
 
 from controlvla_jax import config as config_lib
@@ -575,7 +576,7 @@ def queue(study: StudyConfig, shard: tuple[int, int] = (0, 1), every_s: float = 
   k, n = shard
   while True:
     done = {cell_key(r) for r in read_trials(trials_path(study))}
-    left = [c for c in cells(study) if not all(key in done for key in cell_keys(study, c))]
+    left = [c for c in cells(study) if not cell_done(study, c, done)]
     if not left:
       return
     for cell in left:
@@ -603,8 +604,6 @@ def claim(study: StudyConfig, cell: tuple, shard: int):
   """Yields True while this process holds the cell's flock (out_dir/claims/<run>.lock; the
   system releases it when the process ends, however it ends), False when another holds it. The
   file records the holder (shard, host, pid) for `status`."""
-  import socket
-
   path = claim_path(study, cell)
   path.parent.mkdir(parents=True, exist_ok=True)
   with open(path, "a+") as f:
@@ -627,8 +626,6 @@ def claim(study: StudyConfig, cell: tuple, shard: int):
 def holder(study: StudyConfig, cell: tuple) -> int | None:
   """The shard that holds `cell` now, from its claim file (a holder on another host is taken at
   its word; one on this host must be a live process), or None."""
-  import socket
-
   try:
     info = json.loads(claim_path(study, cell).read_text() or "null")
   except (OSError, ValueError):
@@ -652,6 +649,11 @@ def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
     ("main", task, demos, variant, seed, p, _budget(study, variant))
     for p in (None, *perturbed(study, task, demos))
   ]
+
+
+def cell_done(study: StudyConfig, cell: tuple, done: set) -> bool:
+  """Whether every evaluation of `cell` is among `done` (`cell_key`s of the trials file)."""
+  return all(key in done for key in cell_keys(study, cell))
 
 
 def status(study: StudyConfig) -> list[dict]:
@@ -759,9 +761,9 @@ def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
   from controlvla_jax.sim import evaluate
 
   task, demos, variant, seed = cell
-  keys = cell_keys(study, cell)
-  if all(key in done for key in keys):
+  if cell_done(study, cell, done):
     return
+  keys = cell_keys(study, cell)
   pre = pretrain(study, VARIANTS[variant].head) if VARIANTS[variant].pretrained else None
   run_dir = finetune(study, pre, task, demos, variant, seed)
   for key in keys:
