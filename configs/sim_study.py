@@ -58,6 +58,14 @@ noise). From the main run's 12th cell on, the two shards take cells from one que
 cell nobody holds, in cell order) instead of a fixed round-robin deal, which had given one shard
 two of the three compute-matched cells; the cells and their trials are the same.
 
+The pre-trained policies are kept with the results (docs/results/sim_study/priors/<head>/, the
+final EMA weights, about 4 MB each; sim/priors.py): a rerun fine-tunes from them instead of
+pre-training again. They were kept from the main run's 21st cell on: the first pre-training runs
+(the pilot's prior check and the first 20 cells) were lost with the machine they ran on, and the
+same command pre-trained them again; each trial line names the fingerprint of its arm's prior
+(`prior`, absent on the lines before). `--rerun TASK/DEMOS/ARM/SEED` trains a done cell again and
+compares its trials one by one with the committed ones (sim/rerun.py).
+
 Launch (resumes per cell; `--report` only regenerates RESULTS.md from
 docs/results/sim_study/trials.jsonl; `--status --shard 0/2` prints where each cell stands,
 which shard holds it, and an estimate of the time left on two shards):
@@ -123,4 +131,7 @@ def get_config() -> StudyConfig:
     eval_max_steps=0,  # 2.5 x the task's longest demo
     collect_max_steps=500,
     num_videos=1,
+    # Kept with the results from the main run's 21st cell on (the first pre-training runs were
+    # lost with the machine they ran on): every later cell, on any machine, starts from these.
+    publish_priors=True,
   )

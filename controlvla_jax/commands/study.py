@@ -34,6 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     "(with --shard K/N: on N shards)",
   )
   parser.add_argument(
+    "--rerun",
+    metavar="TASK/DEMOS/ARM/SEED",
+    help="train one done cell again beside the study's runs (from the kept prior, collecting "
+    "the data where it is missing), evaluate it in-domain on the same layouts and noise, and "
+    "compare every trial with the committed one",
+  )
+  parser.add_argument(
     "--report",
     action="store_true",
     help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
@@ -51,6 +58,12 @@ def run(args: argparse.Namespace) -> int:
   if getattr(args, "status", False):
     print(study.describe_status(cfg, parse_shard(getattr(args, "shard", "0/1"))[1]))
     return 0
+  if getattr(args, "rerun", None):
+    from controlvla_jax.sim import rerun
+
+    result = rerun.rerun(cfg, rerun.parse_cell(cfg, args.rerun))
+    print(rerun.describe(result))
+    return 0 if not result["exact"] or not result["differ"] else 1
   if getattr(args, "report", False):
     path = report.write(cfg)
   else:

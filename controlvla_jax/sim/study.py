@@ -30,6 +30,7 @@ import socket
 import time
 
 from controlvla_jax import config as config_lib
+from controlvla_jax.sim import priors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +101,9 @@ class StudyConfig:
   workers: int = 2  # collection processes
   eval_workers: int = 2  # evaluation processes (clients of one batching server)
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
+  # Keep each finished pre-training with the results (sim/priors.py), and fine-tune from the kept
+  # one wherever it exists: a rerun on an empty runs/ does not pre-train again.
+  publish_priors: bool = False
   num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
 
   @property
@@ -157,18 +161,44 @@ def max_steps(study: StudyConfig, task: str) -> int:
   return min(500, math.ceil(2.5 * max(e["length"] for e in episodes)))
 
 
-def pretrain(study: StudyConfig, head: str = "diffusion"):
+def pretrain(study: StudyConfig, head: str = "diffusion") -> pathlib.Path:
+  """The pre-trained policy of `head`: the study's kept prior where it has one (sim/priors.py),
+  else its pre-training run, trained (or resumed) here first and then kept if the study keeps
+  its priors."""
   from controlvla_jax.training import trainer
 
+  cfg = pretrain_config(study, head)
+  if kept := priors.find(study.results, head, cfg):
+    return kept
+  run = pathlib.Path(cfg.train.workdir)
+  with exclusive(run):
+    if not finished(run, cfg.train.steps):
+      _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "pretrain"))
+  if study.publish_priors:
+    extra = {"train_s": train_seconds(run), "recipe": _recipe(study)}
+    return priors.publish(study.results, head, run, extra)
+  return run
+
+
+def pretrain_config(study: StudyConfig, head: str):
   run = pretrain_dir(study, head)
   cfg = _on_data(
     config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run, study.pretrain_steps
   )
-  cfg = dataclasses.replace(cfg, model=cfg.model.replace(head=head))
-  with exclusive(run):
-    if not finished(run, cfg.train.steps):
-      _timed(run, cfg.train.steps, lambda: trainer.train(cfg, "pretrain"))
-  return run
+  return dataclasses.replace(cfg, model=cfg.model.replace(head=head))
+
+
+def prior_ready(study: StudyConfig, head: str) -> bool:
+  """Whether `head`'s pre-trained policy is there (kept, or its run finished)."""
+  if (priors.kept_dir(study.results, head) / priors.RECORD).exists():
+    return True
+  return finished(pretrain_dir(study, head), study.pretrain_steps)
+
+
+def _recipe(study: StudyConfig) -> dict:
+  """The study settings a prior's data came from (its config.json has the training's)."""
+  names = ("pretrain_tasks", "pretrain_episodes", "collect_seed", "collect_max_steps", "camera")
+  return {name: getattr(study, name) for name in names}
 
 
 def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
@@ -289,18 +319,11 @@ def exclusive(run: pathlib.Path):
     yield  # closing the file releases the lock
 
 
-def _newest_step(run: pathlib.Path) -> int:
-  """The step of the run's newest finished checkpoint (0 without one)."""
-  ckpts = run / "checkpoints"
-  steps = [int(p.name) for p in ckpts.iterdir() if p.name.isdigit()] if ckpts.exists() else []
-  return max(steps, default=0)
-
-
 def _timed(run: pathlib.Path, steps: int, train) -> None:
   """Runs `train` (to step `steps`) and adds its wall time, the load and the steps it covered to
   run/train_seconds.json. A run resumed from a checkpoint adds its part; a part that was stopped
   before it finished is not there (it left no record), which `train_seconds` accounts for."""
-  start, load, first = time.time(), os.getloadavg()[0], _newest_step(run)
+  start, load, first = time.time(), os.getloadavg()[0], priors.newest_step(run)
   train()
   path = run / "train_seconds.json"
   old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "parts": []}
@@ -438,8 +461,10 @@ def _evaluate(
   layout_base: int,
   videos: pathlib.Path | None = None,
   step: int | None = None,
+  extra: dict | None = None,
 ) -> None:
-  """Evaluates `run` for the evaluation `key` unless it is done; appends its trial lines."""
+  """Evaluates `run` for the evaluation `key` unless it is done; appends its trial lines (with
+  `extra`'s fields)."""
   from controlvla_jax.sim import evaluate
 
   if key in done:
@@ -463,6 +488,7 @@ def _evaluate(
   )
   took = time.time() - start
   extra = {
+    **(extra or {}),
     "train_s": train_seconds(run),
     "eval_s_per_trial": round(took / max(trials, 1), 2),
     "load": round(os.getloadavg()[0], 2),
@@ -521,7 +547,8 @@ def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> 
   for task in study.prior_tasks:
     key = ("prior", task, study.pretrain_episodes, "pretrained", 0, None, study.pretrain_steps)
     base = evaluate.EVAL_SEED_OFFSET
-    _evaluate(study, done, key, pretrained, study.prior_trials, base)
+    extra = {"prior": priors.fingerprint(pretrained)}
+    _evaluate(study, done, key, pretrained, study.prior_trials, base, extra=extra)
 
 
 def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
@@ -582,7 +609,7 @@ def queue(study: StudyConfig, shard: tuple[int, int] = (0, 1), every_s: float = 
     for cell in left:
       head = VARIANTS[cell[2]].head
       if VARIANTS[cell[2]].pretrained and pretrain_owner(head, n) != k:
-        if not finished(pretrain_dir(study, head), study.pretrain_steps):
+        if not prior_ready(study, head):
           continue  # another shard's pre-training is not there yet
       with claim(study, cell, k) as mine:
         if not mine:
@@ -687,7 +714,7 @@ def status(study: StudyConfig) -> list[dict]:
     keys = cell_keys(study, cell)
     evals = sum(k in done for k in keys)
     budget = _budget(study, variant)
-    step = _newest_step(cell_run(study, *cell))
+    step = priors.newest_step(cell_run(study, *cell))
     if evals == len(keys):
       state = "done"
     else:
@@ -766,10 +793,12 @@ def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
   keys = cell_keys(study, cell)
   pre = pretrain(study, VARIANTS[variant].head) if VARIANTS[variant].pretrained else None
   run_dir = finetune(study, pre, task, demos, variant, seed)
+  prior = {"prior": priors.fingerprint(pre) if pre else None}
   for key in keys:
     first = seed == study.seeds[0] and key[5] is None
     videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
-    _evaluate(study, done, key, run_dir, study.trials, evaluate.EVAL_SEED_OFFSET, videos)
+    base = evaluate.EVAL_SEED_OFFSET
+    _evaluate(study, done, key, run_dir, study.trials, base, videos, extra=prior)
 
 
 def _collected(study: StudyConfig) -> bool:
@@ -816,4 +845,4 @@ def _slug(task: str) -> str:
 
 def finished(run: pathlib.Path, steps: int) -> bool:
   """A run is done when its newest checkpoint is at its last step."""
-  return _newest_step(run) >= steps
+  return priors.newest_step(run) >= steps

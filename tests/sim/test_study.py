@@ -3,12 +3,15 @@ fine-tune two arms, evaluate through the server (in-domain and perturbed), write
 trial and the report; a rerun resumes without redoing. And the study's bookkeeping without
 rollouts: cell order, per-arm learning rates, the trial lines, the report's section."""
 
+import dataclasses
 import json
+import shutil
 import socket
 
 import pytest
 
-from controlvla_jax.sim import evaluate, report, study as study_lib
+from controlvla_jax.errors import UserError
+from controlvla_jax.sim import evaluate, priors, report, rerun, study as study_lib
 
 TASK = "button-press-topdown-v3"
 
@@ -51,6 +54,7 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     prior_tasks=("reach-v3",),
     prior_trials=1,
     perturbations=("object_color",),
+    publish_priors=True,
   )
   before = study_lib.status(cfg)
   assert [(c["state"], c["held_by"], c["evaluations"]) for c in before] == [
@@ -89,6 +93,34 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   assert "](results/pilot.png)" in top  # links relative to the top-level file
   study_lib.run(cfg)  # everything done: nothing is trained or evaluated again
   assert len(study_lib.read_trials(tmp_path / "results" / "trials.jsonl")) == len(rows)
+
+  # The prior is kept with the results, without the optimizer state, and every pre-trained
+  # arm's trial names its fingerprint.
+  kept = tmp_path / "results" / "priors" / "diffusion"
+  record = json.loads((kept / "prior.json").read_text())
+  assert record["step"] == 4 and not (kept / "checkpoints" / "4" / "state").exists()
+  assert priors._hash_policy(kept, 4) == record["fingerprint"]
+  assert {r["variant"]: r["prior"] for r in rows if r["stage"] != "pilot"} == {
+    "pretrained": record["fingerprint"],
+    "controlvla": record["fingerprint"],
+    "dp_scratch": None,
+  }
+  # On a machine without the study's runs and data, a cell trains again from the kept prior
+  # (nothing is pre-trained again) and its trials come back equal, trial by trial.
+  shutil.rmtree(tmp_path / "study")
+  result = rerun.rerun(cfg, rerun.parse_cell(cfg, f"{TASK}/2/controlvla/0"))
+  assert (result["exact"], result["same"], result["differ"]) == (True, 1, [])
+  assert result["prior"] == {
+    "committed": [record["fingerprint"]],
+    "replayed": record["fingerprint"],
+  }
+  assert not (tmp_path / "study" / "runs" / "pretrain").exists()
+  assert "1 of 1 trials equal the committed ones" in rerun.describe(result)
+  # A study whose pre-training changed does not take the kept prior.
+  with pytest.raises(UserError, match="pre-trained with another config.*train.steps"):
+    study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
+  with pytest.raises(UserError, match="not a cell"):
+    rerun.parse_cell(cfg, f"{TASK}/3/controlvla/0")
 
 
 def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
@@ -330,3 +362,31 @@ def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   text = study_lib.describe_status(cfg, shards=2)
   assert "1 of 4 cells done, 3 left." in text and "| training | 1/4 | 0/1 | 5 |" in text
   assert "about 0.3 h of work left: about 0.2 h on 2 shards" in text  # 1,118 s, shared by two
+
+
+def test_a_rerun_names_the_trials_that_differ():
+  committed = [
+    {"trial": i, "layout_seed": 10 + i, "noise_seed": 7, "success": s, "steps": n}
+    for i, (s, n) in enumerate([(True, 40), (False, 185), (True, 60)])
+  ]
+  rerun_rows = [dict(r) for r in committed]
+  rerun_rows[2].update(success=False, steps=185)
+  got = rerun.compare(committed, rerun_rows)
+  assert (got["exact"], got["same"], got["committed_successes"], got["replayed_successes"]) == (
+    True,
+    2,
+    2,
+    1,
+  )
+  assert got["differ"] == [
+    {"trial": 2, "layout_seed": 12, "committed": [True, 60], "replayed": [False, 185]}
+  ]
+  # Trials whose noise the server drew cannot match exactly: only the counts are compared.
+  older = [{**r, "noise_seed": None} for r in committed]
+  assert rerun.compare(older, committed)["exact"] is False
+  text = rerun.describe(
+    {"cell": ["t", 10, "controlvla", 1], **got, "prior": {"committed": ["a"], "replayed": "a"}}
+  )
+  assert "2 of 3 trials equal" in text and "trial 2 (layout 12)" in text
+  with pytest.raises(ValueError, match="layout 99"):
+    rerun.compare(committed, [{**committed[0], "layout_seed": 99}])

@@ -1,0 +1,148 @@
+"""Rerunning one cell of a study: train it again from nothing but the study's command (its data
+collected again where it is missing, its prior kept or pre-trained again), evaluate it on the same
+test layouts with the same sampler noise, and compare every trial with the committed one.
+
+A cell whose trials all come back equal (success and episode length) shows that the committed
+numbers follow from the code and the config alone on this machine: the data, the training and
+the rollouts are deterministic. A difference names the trials that differ; the committed trials
+stay as they are. Only trials with a `noise_seed` can match exactly (older ones drew their noise in
+the server): for them the rerun compares the success counts only.
+
+  controlvla study --config sim_study --rerun hand-insert-v3/10/controlvla/1
+writes <out_dir>/rerun/<cell>/ (the run) and <out_dir>/rerun/<cell>.json (the comparison).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from controlvla_jax.errors import UserError
+
+
+def parse_cell(study, text: str) -> tuple:
+  """TASK/DEMOS/VARIANT/SEED, one of the study's cells."""
+  from controlvla_jax.sim import study as study_lib
+
+  parts = text.split("/")
+  try:
+    cell = (parts[0], int(parts[1]), parts[2], int(parts[3]))
+    if len(parts) != 4:
+      raise ValueError
+  except (IndexError, ValueError):
+    raise UserError(
+      f"--rerun {text!r}", "give TASK/DEMOS/VARIANT/SEED, e.g. hand-insert-v3/10/controlvla/1"
+    ) from None
+  known = list(study_lib.cells(study))
+  if cell not in known:
+    raise UserError(
+      f"--rerun {text!r} is not a cell of study {study.name}",
+      "`controlvla study --config NAME --status` lists them",
+    )
+  return cell
+
+
+def compare(committed: list[dict], replayed: list[dict]) -> dict:
+  """Trial by trial (matched on the layout seed): how many replayed trials equal the committed
+  ones in success and length, which differ, and the success counts of both."""
+  old = {r["layout_seed"]: r for r in committed}
+  same, differ = 0, []
+  exact = all(r.get("noise_seed") is not None for r in committed) and bool(committed)
+  for r in replayed:
+    o = old.get(r["layout_seed"])
+    if o is None:
+      raise ValueError(f"layout {r['layout_seed']} has no committed trial")
+    if (o["success"], o["steps"]) == (r["success"], r["steps"]):
+      same += 1
+    else:
+      differ.append(
+        {
+          "trial": r["trial"],
+          "layout_seed": r["layout_seed"],
+          "committed": [o["success"], o["steps"]],
+          "replayed": [r["success"], r["steps"]],
+        }
+      )
+  return {
+    "trials": len(replayed),
+    "exact": exact,
+    "same": same,
+    "differ": differ,
+    "committed_successes": sum(bool(o["success"]) for o in committed),
+    "replayed_successes": sum(bool(r["success"]) for r in replayed),
+  }
+
+
+def rerun(study, cell: tuple) -> dict:
+  """Trains and evaluates `cell` again (in-domain) beside the study's runs; returns (and writes)
+  the comparison with its committed trials."""
+  from controlvla_jax.data import rlds
+  from controlvla_jax.sim import evaluate, priors, study as study_lib
+
+  task, demos, variant, seed = cell
+  key = ("main", task, demos, variant, seed, None, study_lib._budget(study, variant))
+  committed = [
+    r for r in study_lib.read_trials(study_lib.trials_path(study)) if study_lib.cell_key(r) == key
+  ]
+  if not committed:
+    raise UserError(
+      f"cell {'/'.join(map(str, cell))} has no committed trials to compare with",
+      "run the study first (or pick a done cell: --status)",
+    )
+  rlds.import_tf()
+  study_lib.collect_data(study)
+  out = pathlib.Path(study.out_dir) / "rerun"
+  name = study_lib.cell_run(study, *cell).name
+  v = study_lib.VARIANTS[variant]
+  pre = study_lib.pretrain(study, v.head) if v.pretrained else None
+  cfg, run = study_lib.finetune_config(study, task, demos, variant, seed, run=out / name)
+  study_lib._train_cell(cfg, variant, pre)
+  res = evaluate.evaluate(
+    str(run),
+    task,
+    len(committed),
+    camera=study.camera,
+    seed=seed,
+    max_steps=study_lib.max_steps(study, task),
+    layout_base=evaluate.EVAL_SEED_OFFSET,
+    progress=True,
+    workers=study.eval_workers,
+  )
+  rows = study_lib.trial_rows(study, key, res, evaluate.EVAL_SEED_OFFSET, {})
+  result = {
+    "cell": list(cell),
+    "prior": {
+      "committed": sorted({str(r.get("prior")) for r in committed}),
+      "replayed": priors.fingerprint(pre) if pre else None,
+    },
+    **compare(committed, rows),
+    "rows": rows,
+  }
+  (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+  return result
+
+
+def describe(result: dict) -> str:
+  cell = "/".join(map(str, result["cell"]))
+  lines = [
+    f"rerun of {cell}: {result['replayed_successes']}/{result['trials']} successes "
+    f"(committed {result['committed_successes']}/{result['trials']})",
+  ]
+  if result["exact"]:
+    lines.append(
+      f"{result['same']} of {result['trials']} trials equal the committed ones "
+      "(success and length, the same layout and sampler noise)"
+    )
+    for d in result["differ"]:
+      lines.append(
+        f"  trial {d['trial']} (layout {d['layout_seed']}): committed {d['committed']}, "
+        f"replayed {d['replayed']}"
+      )
+  else:
+    lines.append(
+      "the committed trials drew their sampler noise in the server: only the counts compare"
+    )
+  lines.append(
+    f"prior: committed {result['prior']['committed']}, replayed {result['prior']['replayed']}"
+  )
+  return "\n".join(lines)
