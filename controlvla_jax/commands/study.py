@@ -4,6 +4,7 @@ variant, evaluate, report); `controlvla demo` is the same on the built-in toy co
 from __future__ import annotations
 
 import argparse
+import time
 
 
 def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -32,6 +33,14 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     action="store_true",
     help="only print where each cell stands, which shard holds it, and the time left "
     "(with --shard K/N: on N shards)",
+  )
+  parser.add_argument(
+    "--hours",
+    type=float,
+    default=None,
+    help="a wall-clock limit: take only cells whose estimated time left (--status) fits in "
+    "what is left of HOURS from now, and stop when none does (for machines whose disk does "
+    "not outlive the job)",
   )
   parser.add_argument(
     "--rerun",
@@ -67,7 +76,13 @@ def run(args: argparse.Namespace) -> int:
   if getattr(args, "report", False):
     path = report.write(cfg)
   else:
-    path = study.run(cfg, parse_shard(getattr(args, "shard", "0/1")))
+    hours = getattr(args, "hours", None)
+    if hours is not None and hours <= 0:
+      from controlvla_jax.errors import UserError
+
+      raise UserError(f"--hours {hours}", "give the hours the shard may run, e.g. --hours 2.5")
+    deadline = time.time() + 3600 * hours if hours is not None else None
+    path = study.run(cfg, parse_shard(getattr(args, "shard", "0/1")), deadline)
   print(f"\nwrote {path}")
   return 0
 

@@ -551,8 +551,11 @@ def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> 
     _evaluate(study, done, key, pretrained, study.prior_trials, base, extra=extra)
 
 
-def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
+def run(
+  study: StudyConfig, shard: tuple[int, int] = (0, 1), deadline: float | None = None
+) -> pathlib.Path:
   """Runs (or resumes) the whole study, or shard k of n of it; returns the path of its RESULTS.md.
+  With a `deadline` (a time.time()), the shard takes only cells that fit before it (`queue`).
 
   Shards are processes that share the study (`controlvla study --shard k/n`; a training process
   leaves part of a CPU host idle, and each GPU can take one): shard 0 collects the data,
@@ -587,23 +590,37 @@ def run(study: StudyConfig, shard: tuple[int, int] = (0, 1)) -> pathlib.Path:
   if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
     print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
     return report.write(study, time.time() - t0)
-  for cell, done in queue(study, shard):
+  for cell, done in queue(study, shard, deadline=deadline):
     run_cell(study, done, cell)
   return report.write(study, time.time() - t0)
 
 
-def queue(study: StudyConfig, shard: tuple[int, int] = (0, 1), every_s: float = 60.0):
-  """(cell, the evaluations done) for each cell this shard takes, until every cell is done.
+def queue(
+  study: StudyConfig,
+  shard: tuple[int, int] = (0, 1),
+  every_s: float = 60.0,
+  deadline: float | None = None,
+):
+  """(cell, the evaluations done) for each cell this shard takes, until every cell is done (or,
+  with a `deadline`, a time.time(), until no cell left fits before it).
 
   A cell is taken by holding `claim`'s lock while the caller runs it (until the next item is
   asked for): the first cell in `cells` order that is not done, that no other process holds, and
   whose pre-training is there or is this shard's to do (`pretrain_owner`). While every cell left
   is held elsewhere, it waits: a cell whose holder stops is taken over (it resumes from its
-  checkpoint), so no cell is left behind."""
+  checkpoint), so no cell is left behind. A deadline skips the cells whose estimated time left
+  (`status`) does not fit before it: a process with a wall-clock limit, whose disk does not
+  outlive it, starts only cells it can finish. A cell without an estimate yet always fits."""
   k, n = shard
   while True:
     done = {cell_key(r) for r in read_trials(trials_path(study))}
     left = [c for c in cells(study) if not cell_done(study, c, done)]
+    if deadline is not None:
+      need = {c["cell"]: c["seconds_left"] for c in status(study)}
+      fits = [c for c in left if need.get(c) is None or time.time() + need[c] <= deadline]
+      if left and not fits:
+        print(f"shard {k}: none of the {len(left)} cells left fits before the deadline", flush=True)
+      left = fits
     if not left:
       return
     for cell in left:

@@ -390,3 +390,23 @@ def test_a_rerun_names_the_trials_that_differ():
   assert "2 of 3 trials equal" in text and "trial 2 (layout 12)" in text
   with pytest.raises(ValueError, match="layout 99"):
     rerun.compare(committed, [{**committed[0], "layout_seed": 99}])
+
+
+def test_a_deadline_takes_only_the_cells_that_fit_before_it(tmp_path):
+  import time
+
+  cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1), trials=3)
+  cfg.results.mkdir(parents=True)
+  row = {"stage": "main", "task": TASK, "demos": 2, "variant": "controlvla", "seed": 0}
+  row |= {"perturbation": None, "train_steps": 4, "train_s": 400.0, "eval_s_per_trial": 2.0}
+  (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
+  (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
+  # Left: controlvla seed 1 (306 s: it is at step 1), dp_scratch seeds 0 and 1.
+  q = study_lib.queue(cfg, deadline=time.time() + 350, every_s=0.01)
+  cell, _ = next(q)
+  assert cell == (TASK, 2, "controlvla", 1)  # the first cell in order that fits
+  _finish(cfg, cell)
+  # dp_scratch needs 4 x 100 s + 3 x 2 s: the shard stops instead of starting it.
+  assert next(q, None) is None
+  q = study_lib.queue(cfg, deadline=time.time() + 500, every_s=0.01)
+  assert next(q)[0] == (TASK, 2, "dp_scratch", 0)
