@@ -9,6 +9,7 @@ table, the data-scaling curve, training-loss curves, rollout videos and the comm
 from __future__ import annotations
 
 import collections
+import json
 import pathlib
 import re
 import statistics
@@ -233,6 +234,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       ]
   if select(rows, stage="prior"):
     md += ["", "### Prior check", "", prior_table(rows)]
+  if line := prior_line(study, rows, prefix):
+    md += ["", line]
   for task in study.eval_tasks:
     for d in study.demos:
       if not select(rows, task=task, demos=d):
@@ -279,6 +282,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
     md += ["", "Rollout videos (first seed): " + ", ".join(f"[{v}]({prefix}{v})" for v in vids)]
   if study.eval_tasks:
     md += ["", replay_line(study)]
+  if table := rerun_table(study):
+    md += ["", "### Reruns", "", table]
   md += ["", f"Timing: {_timing(select(rows))}." if select(rows) else ""]
   return "\n".join(md).rstrip() + "\n"
 
@@ -300,6 +305,67 @@ def progress_line(study, rows: list[dict]) -> str:
     "goes on; every table below pools the seeds finished so far (a missing seed shows as `-`), "
     "so read it as a state, not a result."
   )
+
+
+def prior_line(study, rows: list[dict], prefix: str = "") -> str:
+  """Which pre-trained weights the pre-trained arms started from (the `prior` of their lines)."""
+  from controlvla_jax.sim import priors, study as study_lib
+
+  pre = [r for r in rows if r.get("pretrained") or r["stage"] == "prior"]
+  if not pre:
+    return ""
+  by_prior = {}
+  for r in pre:
+    by_prior.setdefault(r.get("prior"), set()).add(study_lib.cell_key(r)[:5])
+  kept = {}
+  for head in ("diffusion", "flow"):
+    record = priors.kept_dir(study.results, head) / priors.RECORD
+    if record.exists():
+      kept[json.loads(record.read_text())["fingerprint"]] = head
+  parts = []
+  for fp, cells in sorted(by_prior.items(), key=lambda kv: (kv[0] is None, str(kv[0]))):
+    n = len({c[1:] for c in cells if c[0] != "prior"})
+    what = f"{n} cell{'s' if n != 1 else ''}" + (
+      " and the prior check" if any(c[0] == "prior" for c in cells) else ""
+    )
+    if fp is None:
+      parts.append(
+        f"{what} started from an earlier run of the same pre-training, not kept (their lines "
+        "have no `prior`)"
+      )
+    elif fp in kept:
+      parts.append(
+        f"{what} from the kept {kept[fp]} prior `{fp}` "
+        f"(`{prefix}priors/{kept[fp]}/`, sim/priors.py)"
+      )
+    else:
+      parts.append(f"{what} from the prior `{fp}`, not kept")
+  return "Pre-trained weights: " + "; ".join(parts) + "."
+
+
+def rerun_table(study) -> str:
+  """The cells trained again by `--rerun`, trial by trial against the committed trials."""
+  from controlvla_jax.sim import rerun
+
+  records = rerun.read(study)
+  if not records:
+    return ""
+  lines = [
+    "`controlvla study --config NAME --rerun TASK/DEMOS/ARM/SEED` trains a done cell again "
+    "from the command alone and evaluates it on the same layouts and sampler noise.",
+    "",
+    "| cell | trials equal (success and length) | successes, committed | successes, rerun "
+    "| prior, committed -> rerun | load |",
+    "| --- | --- | --- | --- | --- | --- |",
+  ]
+  for r in records:
+    equal = f"{r['same']}/{r['trials']}" if r["exact"] else "- (the noise was not seeded)"
+    prior = f"{', '.join(r['prior']['committed'])} -> {r['prior']['replayed']}"
+    lines.append(
+      f"| {'/'.join(map(str, r['cell']))} | {equal} | {r['committed_successes']}/{r['trials']} "
+      f"| {r['replayed_successes']}/{r['trials']} | {prior} | {r.get('load', '-')} |"
+    )
+  return "\n".join(lines)
 
 
 def replay_line(study) -> str:

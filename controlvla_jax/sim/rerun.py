@@ -9,13 +9,17 @@ stay as they are. Only trials with a `noise_seed` can match exactly (older ones 
 the server): for them the rerun compares the success counts only.
 
   controlvla study --config sim_study --rerun hand-insert-v3/10/controlvla/1
-writes <out_dir>/rerun/<cell>/ (the run) and <out_dir>/rerun/<cell>.json (the comparison).
+writes <out_dir>/rerun/<cell>/ (the run) and <out_dir>/rerun/<cell>.json (the comparison, with
+the rerun's trials), and adds the comparison to <results_dir>/reruns.jsonl, which the report
+shows.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import pathlib
+import socket
 
 from controlvla_jax.errors import UserError
 
@@ -119,7 +123,22 @@ def rerun(study, cell: tuple) -> dict:
     "rows": rows,
   }
   (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+  record = {k: v for k, v in result.items() if k != "rows"}
+  record |= {"load": round(os.getloadavg()[0], 2), "host": socket.gethostname()}
+  with open(reruns_path(study), "a") as f:  # the report's table of reruns
+    f.write(json.dumps(record) + "\n")
   return result
+
+
+def reruns_path(study) -> pathlib.Path:
+  return study.results / "reruns.jsonl"
+
+
+def read(study) -> list[dict]:
+  path = reruns_path(study)
+  if not path.exists():
+    return []
+  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def describe(result: dict) -> str:

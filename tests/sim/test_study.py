@@ -116,6 +116,12 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   }
   assert not (tmp_path / "study" / "runs" / "pretrain").exists()
   assert "1 of 1 trials equal the committed ones" in rerun.describe(result)
+  text = report.write(cfg).read_text()
+  assert (
+    f"Pre-trained weights: 1 cell and the prior check from the kept diffusion prior "
+    f"`{record['fingerprint']}`" in text
+  )
+  assert f"| {TASK}/2/controlvla/0 | 1/1 |" in text  # the reruns' table
   # A study whose pre-training changed does not take the kept prior.
   with pytest.raises(UserError, match="pre-trained with another config.*train.steps"):
     study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
