@@ -349,15 +349,20 @@ def test_one_shard_pre_trains_each_head_and_a_second_trainer_waits(tmp_path):
   )
 
 
-def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
+def _one_done_one_training(tmp_path):
+  """A study of 4 cells: controlvla seed 0 is finished (400 s for its 4 steps, 2 s per trial),
+  controlvla seed 1 has a checkpoint at step 1 of 4, dp_scratch seeds 0 and 1 are pending."""
   cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1), trials=3)
   cfg.results.mkdir(parents=True)
-  # controlvla seed 0 is finished: 400 s for its 4 steps, 2 s per trial.
   row = {"stage": "main", "task": TASK, "demos": 2, "variant": "controlvla", "seed": 0}
   row |= {"perturbation": None, "train_steps": 4, "train_s": 400.0, "eval_s_per_trial": 2.0}
   (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
-  # controlvla seed 1 has a checkpoint at step 1 of 4.
   (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
+  return cfg
+
+
+def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
+  cfg = _one_done_one_training(tmp_path)
   by_cell = {c["cell"]: c for c in study_lib.status(cfg)}
   assert by_cell[(TASK, 2, "controlvla", 0)]["state"] == "done"
   partial = by_cell[(TASK, 2, "controlvla", 1)]
@@ -401,12 +406,7 @@ def test_a_rerun_names_the_trials_that_differ():
 def test_a_deadline_takes_only_the_cells_that_fit_before_it(tmp_path):
   import time
 
-  cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1), trials=3)
-  cfg.results.mkdir(parents=True)
-  row = {"stage": "main", "task": TASK, "demos": 2, "variant": "controlvla", "seed": 0}
-  row |= {"perturbation": None, "train_steps": 4, "train_s": 400.0, "eval_s_per_trial": 2.0}
-  (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
-  (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
+  cfg = _one_done_one_training(tmp_path)
   # Left: controlvla seed 1 (306 s: it is at step 1), dp_scratch seeds 0 and 1.
   q = study_lib.queue(cfg, deadline=time.time() + 350, every_s=0.01)
   cell, _ = next(q)
