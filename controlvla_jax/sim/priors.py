@@ -128,10 +128,16 @@ def publish(results: pathlib.Path, head: str, run: pathlib.Path, extra: dict | N
   src = run / "checkpoints" / str(step)
   dst = tmp / "checkpoints" / str(step)
   dst.mkdir(parents=True)
+  # Not the optimizer's moments and raw weights (`state`), and not orbax's commit markers, which
+  # name the folder the step was written to; a local restore does not read them.
+  skip = shutil.ignore_patterns("commit_success.txt")
   for item in src.iterdir():
-    if item.name == "state":  # the optimizer's moments and the raw weights: not needed
+    if item.name == "state" or item.name == "commit_success.txt":
       continue
-    (shutil.copytree if item.is_dir() else shutil.copy2)(item, dst / item.name)
+    if item.is_dir():
+      shutil.copytree(item, dst / item.name, ignore=skip)
+    else:
+      shutil.copy2(item, dst / item.name)
   for name in ("config.json", "norm_stats.json", "loss.png", "train_seconds.json"):
     if (run / name).exists():
       shutil.copy2(run / name, tmp / name)
