@@ -43,6 +43,14 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     "not outlive the job)",
   )
   parser.add_argument(
+    "--only",
+    nargs="+",
+    default=(),
+    metavar="PATTERN",
+    help="take only the cells whose task/demos/variant/seed matches one of these glob "
+    "patterns, e.g. '*/*/controlvla_flow/*' (the others stay for shards without --only)",
+  )
+  parser.add_argument(
     "--rerun",
     metavar="TASK/DEMOS/ARM/SEED",
     help="train one done cell again beside the study's runs (from the kept prior, collecting "
@@ -82,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
 
       raise UserError(f"--hours {hours}", "give the hours the shard may run, e.g. --hours 2.5")
     deadline = time.time() + 3600 * hours if hours is not None else None
-    path = study.run(cfg, parse_shard(getattr(args, "shard", "0/1")), deadline)
+    shard = parse_shard(getattr(args, "shard", "0/1"))
+    path = study.run(cfg, shard, deadline, tuple(getattr(args, "only", ())))
   print(f"\nwrote {path}")
   return 0
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import fnmatch
 import json
 import math
 import os
@@ -552,10 +553,14 @@ def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> 
 
 
 def run(
-  study: StudyConfig, shard: tuple[int, int] = (0, 1), deadline: float | None = None
+  study: StudyConfig,
+  shard: tuple[int, int] = (0, 1),
+  deadline: float | None = None,
+  only: tuple[str, ...] = (),
 ) -> pathlib.Path:
   """Runs (or resumes) the whole study, or shard k of n of it; returns the path of its RESULTS.md.
-  With a `deadline` (a time.time()), the shard takes only cells that fit before it (`queue`).
+  With a `deadline` (a time.time()), the shard takes only cells that fit before it; with `only`
+  (glob patterns over "task/demos/variant/seed"), only the cells that match one (`queue`).
 
   Shards are processes that share the study (`controlvla study --shard k/n`; a training process
   leaves part of a CPU host idle, and each GPU can take one): shard 0 collects the data,
@@ -568,6 +573,7 @@ def run(
   from controlvla_jax.sim import report
 
   check(study)
+  select(study, only)  # a pattern that matches no cell is an error before any work
   k = shard[0]
   # TensorFlow must be loaded before MuJoCo opens a rendering context in this process (Mesa's
   # and TF's LLVM copies clash the other way round); training loads it, evaluation renders.
@@ -590,7 +596,7 @@ def run(
   if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
     print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
     return report.write(study, time.time() - t0)
-  for cell, done in queue(study, shard, deadline=deadline):
+  for cell, done in queue(study, shard, deadline=deadline, only=only):
     run_cell(study, done, cell)
   return report.write(study, time.time() - t0)
 
@@ -600,9 +606,11 @@ def queue(
   shard: tuple[int, int] = (0, 1),
   every_s: float = 60.0,
   deadline: float | None = None,
+  only: tuple[str, ...] = (),
 ):
   """(cell, the evaluations done) for each cell this shard takes, until every cell is done (or,
-  with a `deadline`, a time.time(), until no cell left fits before it).
+  with a `deadline`, a time.time(), until no cell left fits before it; with `only`, glob
+  patterns, every cell that `select` keeps).
 
   A cell is taken by holding `claim`'s lock while the caller runs it (until the next item is
   asked for): the first cell in `cells` order that is not done, that no other process holds, and
@@ -612,9 +620,10 @@ def queue(
   (`status`) does not fit before it: a process with a wall-clock limit, whose disk does not
   outlive it, starts only cells it can finish. A cell without an estimate yet always fits."""
   k, n = shard
+  chosen = select(study, only)
   while True:
     done = {cell_key(r) for r in read_trials(trials_path(study))}
-    left = [c for c in cells(study) if not cell_done(study, c, done)]
+    left = [c for c in chosen if not cell_done(study, c, done)]
     if deadline is not None:
       need = {c["cell"]: c["seconds_left"] for c in status(study)}
       fits = [c for c in left if need.get(c) is None or time.time() + need[c] <= deadline]
@@ -637,6 +646,31 @@ def queue(
         break
     else:
       time.sleep(every_s)  # the cells left are held elsewhere (or wait for a pre-training)
+
+
+def cell_name(cell: tuple) -> str:
+  """A cell as `--only` and `--rerun` spell it: task/demos/variant/seed."""
+  return "/".join(str(x) for x in cell)
+
+
+def select(study: StudyConfig, only: tuple[str, ...] = ()) -> list[tuple]:
+  """The cells, in `cells` order, whose `cell_name` matches one of the glob patterns `only` (all
+  of them without any), e.g. "*/*/controlvla_flow/*": a shard that runs some arms first. A
+  pattern that matches no cell is an error that lists the cells."""
+  from controlvla_jax.errors import UserError
+
+  every = cells(study)
+  if not only:
+    return every
+  unmatched = [p for p in only if not any(fnmatch.fnmatchcase(cell_name(c), p) for c in every)]
+  if unmatched:
+    names = "\n  ".join(cell_name(c) for c in every)
+    raise UserError(
+      f"--only {' '.join(unmatched)} matches none of the study's cells",
+      f"give glob patterns over task/demos/variant/seed, e.g. '*/*/controlvla_flow/*'; the "
+      f"cells are:\n  {names}",
+    )
+  return [c for c in every if any(fnmatch.fnmatchcase(cell_name(c), p) for p in only)]
 
 
 def claim_path(study: StudyConfig, cell: tuple) -> pathlib.Path:

@@ -417,3 +417,23 @@ def test_a_deadline_takes_only_the_cells_that_fit_before_it(tmp_path):
   assert next(q, None) is None
   q = study_lib.queue(cfg, deadline=time.time() + 500, every_s=0.01)
   assert next(q)[0] == (TASK, 2, "dp_scratch", 0)
+
+
+def test_only_takes_the_cells_its_patterns_match_and_refuses_one_that_matches_none(tmp_path):
+  from controlvla_jax.errors import UserError
+
+  cfg = _one_done_one_training(tmp_path)
+  q = study_lib.queue(cfg, every_s=0.01, only=("*/*/dp_scratch/1",))
+  cell, _ = next(q)
+  assert cell == (TASK, 2, "dp_scratch", 1)  # not controlvla seed 1, first in order
+  _finish(cfg, cell)
+  assert next(q, None) is None  # the others are left to shards without --only
+  both = study_lib.select(cfg, ("*/*/controlvla/*", f"{TASK}/2/dp_scratch/0"))
+  assert both == [
+    (TASK, 2, "controlvla", 0),
+    (TASK, 2, "dp_scratch", 0),
+    (TASK, 2, "controlvla", 1),
+  ]
+  with pytest.raises(UserError, match="matches none") as err:
+    study_lib.select(cfg, ("*/*/controlvla_flow/*",))
+  assert f"{TASK}/2/dp_scratch/1" in str(err.value)  # the hint lists the cells
