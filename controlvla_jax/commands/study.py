@@ -58,6 +58,12 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     "compare every trial with the committed one",
   )
   parser.add_argument(
+    "--retrain",
+    action="store_true",
+    help="with --rerun: delete an earlier rerun of the cell and train it from the start "
+    "(without: an earlier rerun is resumed, a finished one only evaluated again)",
+  )
+  parser.add_argument(
     "--report",
     action="store_true",
     help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
@@ -78,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
   if getattr(args, "rerun", None):
     from controlvla_jax.sim import rerun
 
-    result = rerun.rerun(cfg, rerun.parse_cell(cfg, args.rerun))
+    result = rerun.rerun(cfg, rerun.parse_cell(cfg, args.rerun), getattr(args, "retrain", False))
     print(rerun.describe(result))
     return 0 if not result["exact"] or not result["differ"] else 1
   if getattr(args, "report", False):

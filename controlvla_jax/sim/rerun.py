@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import socket
 
 from controlvla_jax.errors import UserError
@@ -77,9 +78,10 @@ def compare(committed: list[dict], replayed: list[dict]) -> dict:
   }
 
 
-def rerun(study, cell: tuple) -> dict:
+def rerun(study, cell: tuple, retrain: bool = False) -> dict:
   """Trains and evaluates `cell` again (in-domain) beside the study's runs; returns (and writes)
-  the comparison with its committed trials."""
+  the comparison with its committed trials. An earlier rerun's run directory is resumed (a
+  finished one is only evaluated again) unless `retrain`, which deletes it first."""
   from controlvla_jax.data import rlds
   from controlvla_jax.sim import evaluate, priors, study as study_lib
 
@@ -97,20 +99,14 @@ def rerun(study, cell: tuple) -> dict:
   study_lib.collect_data(study)
   out = pathlib.Path(study.out_dir) / "rerun"
   name = study_lib.cell_run(study, *cell).name
+  if retrain and (out / name).exists():
+    shutil.rmtree(out / name)
   v = study_lib.VARIANTS[variant]
   pre = study_lib.pretrain(study, v.head) if v.pretrained else None
   cfg, run = study_lib.finetune_config(study, task, demos, variant, seed, run=out / name)
   study_lib._train_cell(cfg, variant, pre)
-  res = evaluate.evaluate(
-    str(run),
-    task,
-    len(committed),
-    camera=study.camera,
-    seed=seed,
-    max_steps=study_lib.max_steps(study, task),
-    layout_base=evaluate.EVAL_SEED_OFFSET,
-    progress=True,
-    workers=study.eval_workers,
+  res = study_lib.evaluate_run(
+    study, key, run, len(committed), evaluate.EVAL_SEED_OFFSET, progress=True
   )
   rows = study_lib.trial_rows(study, key, res, evaluate.EVAL_SEED_OFFSET, {})
   result = {

@@ -453,6 +453,39 @@ def _append(path: pathlib.Path, rows: list[dict]) -> None:
     os.close(fd)
 
 
+def evaluate_run(
+  study: StudyConfig,
+  key: tuple,
+  run: pathlib.Path,
+  trials: int,
+  layout_base: int,
+  videos: pathlib.Path | None = None,
+  step: int | None = None,
+  progress: bool = False,
+):
+  """`trials` rollouts of `run` (its EMA weights at `step`, the last by default) as the
+  evaluation `key` runs them: its task, seed and perturbation, the study's camera, rollout cap and
+  workers, layouts from `layout_base` on; returns `evaluate.evaluate`'s result."""
+  from controlvla_jax.sim import evaluate
+
+  _, task, _, _, seed, perturbation, _ = key
+  return evaluate.evaluate(
+    str(run),
+    task,
+    trials,
+    camera=study.camera,
+    seed=seed,
+    max_steps=max_steps(study, task),
+    video_dir=videos and str(videos),
+    num_videos=study.num_videos,
+    layout_base=layout_base,
+    perturbation=perturbation,
+    step=step,
+    progress=progress,
+    workers=study.eval_workers,
+  )
+
+
 def _evaluate(
   study: StudyConfig,
   done: set,
@@ -466,27 +499,11 @@ def _evaluate(
 ) -> None:
   """Evaluates `run` for the evaluation `key` unless it is done; appends its trial lines (with
   `extra`'s fields)."""
-  from controlvla_jax.sim import evaluate
-
   if key in done:
     return
   stage, task, demos, variant, seed, perturbation, _ = key
   start = time.time()
-  res = evaluate.evaluate(
-    str(run),
-    task,
-    trials,
-    camera=study.camera,
-    seed=seed,
-    max_steps=max_steps(study, task),
-    video_dir=videos and str(videos),
-    num_videos=study.num_videos,
-    layout_base=layout_base,
-    perturbation=perturbation,
-    step=step,
-    progress=False,
-    workers=study.eval_workers,
-  )
+  res = evaluate_run(study, key, run, trials, layout_base, videos=videos, step=step)
   took = time.time() - start
   extra = {
     **(extra or {}),

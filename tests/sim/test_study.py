@@ -117,12 +117,18 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   }
   assert not (tmp_path / "study" / "runs" / "pretrain").exists()
   assert "1 of 1 trials equal the committed ones" in rerun.describe(result)
+  # --retrain deletes the earlier rerun (without it, a finished rerun is only evaluated again).
+  marker = tmp_path / "study" / "rerun" / study_lib.cell_run(cfg, TASK, 2, "controlvla", 0).name
+  (marker / "earlier").write_text("")
+  again = rerun.rerun(cfg, rerun.parse_cell(cfg, f"{TASK}/2/controlvla/0"), retrain=True)
+  assert not (marker / "earlier").exists() and (marker / "checkpoints").exists()
+  assert (again["exact"], again["same"]) == (True, 1)
   text = report.write(cfg).read_text()
   assert (
     f"Pre-trained weights: 1 cell and the prior check from the kept diffusion prior "
     f"`{record['fingerprint']}`" in text
   )
-  assert f"| {TASK}/2/controlvla/0 | 1/1 |" in text  # the reruns' table
+  assert text.count(f"| {TASK}/2/controlvla/0 | 1/1 |") == 2  # the reruns' table
   # A study whose pre-training changed does not take the kept prior.
   with pytest.raises(UserError, match="pre-trained with another config.*train.steps"):
     study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
