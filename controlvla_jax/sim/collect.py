@@ -4,6 +4,7 @@ Outputs, all under `out_dir`:
   <name>/<version>/              the TFDS dataset (`data/writer.py`), read by `data/rlds.py`
   <name>.collection.json         the manifest: settings, cameras, per-task instruction and mask
                                  objects, and per episode its task, layout seed, success, length
+                                 and the digest of its arrays
   <name>.staging/                one .npz per episode (`staging.py`): what makes runs resumable
 
 Episode k of a task is laid out by seed `seed + k` (`MetaWorldEnv.reset`), so `--seed 1000` gives
@@ -123,7 +124,8 @@ def episode_folder(task: str, seed: int, success: bool) -> str:
 def _manifest(items, stage: pathlib.Path, settings: Settings, name: str, version: str) -> dict:
   episodes = []
   for index, (task, seed) in enumerate(items):
-    with np.load(staging.episode_path(stage, task, seed)) as f:
+    path = staging.episode_path(stage, task, seed)
+    with np.load(path) as f:
       success, length = bool(f["success"]), int(f["action"].shape[0])
     episodes.append(
       {
@@ -133,6 +135,7 @@ def _manifest(items, stage: pathlib.Path, settings: Settings, name: str, version
         "success": success,
         "length": length,
         "file_path": f"{episode_folder(task, seed, success)}/trajectory.npz",
+        "digest": staging.digest(path),  # the episode's arrays (staging.digest)
       }
     )
   specs = {t: task_lib.get(t) for t, _ in items}

@@ -236,6 +236,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
     md += ["", "### Prior check", "", prior_table(rows)]
   if line := prior_line(study, rows, prefix):
     md += ["", line]
+  if line := data_line(study, rows, prefix):
+    md += ["", line]
   for task in study.eval_tasks:
     for d in study.demos:
       if not select(rows, task=task, demos=d):
@@ -343,6 +345,28 @@ def prior_line(study, rows: list[dict], prefix: str = "") -> str:
   return "Pre-trained weights: " + "; ".join(parts) + "."
 
 
+def data_line(study, rows: list[dict], prefix: str = "") -> str:
+  """Which recorded data the cells trained on (the `data` of their lines, `study.check_data`)."""
+  from controlvla_jax.sim import study as study_lib
+
+  if not study_lib.data_path(study).exists():
+    return ""
+  cells = {}
+  for r in rows:
+    if r["stage"] == "main":
+      cells.setdefault(study_lib.cell_key(r)[1:5], set()).add(r.get("data"))
+  named = sum(None not in v for v in cells.values())
+  sets = json.loads(study_lib.data_path(study).read_text())
+  episodes = sum(len(v) for v in sets.values())
+  line = (
+    f"Data: `{prefix}data.json` records the digest of each of the {episodes} collected episodes "
+    f"({len(sets)} sets; sim/staging.py), and a study that collects again warns where its data "
+    f"differs. {named} of {len(cells)} cells' lines name the fingerprint of their training set "
+    "(`data`)"
+  )
+  return line + (", the earlier ones have none." if named < len(cells) else ".")
+
+
 def rerun_table(study) -> str:
   """The cells trained again by `--rerun`, trial by trial against the committed trials."""
   from controlvla_jax.sim import rerun
@@ -355,12 +379,14 @@ def rerun_table(study) -> str:
     "from the command alone and evaluates it on the same layouts and sampler noise.",
     "",
     "| cell | trials equal (success and length) | successes, committed | successes, rerun "
-    "| prior, committed -> rerun | load |",
+    "| prior (data), committed -> rerun | load |",
     "| --- | --- | --- | --- | --- | --- |",
   ]
   for r in records:
     equal = f"{r['same']}/{r['trials']}" if r["exact"] else "- (the noise was not seeded)"
     prior = f"{', '.join(r['prior']['committed'])} -> {r['prior']['replayed']}"
+    if "data" in r:  # reruns before the data was recorded have none
+      prior += f"; data {', '.join(r['data']['committed'])} -> {r['data']['replayed']}"
     lines.append(
       f"| {'/'.join(map(str, r['cell']))} | {equal} | {r['committed_successes']}/{r['trials']} "
       f"| {r['replayed_successes']}/{r['trials']} | {prior} | {r.get('load', '-')} |"

@@ -97,6 +97,7 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
     )
   rlds.import_tf()
   study_lib.collect_data(study)
+  study_lib.check_data(study)  # warns where this machine's data is not the committed data
   out = pathlib.Path(study.out_dir) / "rerun"
   name = study_lib.cell_run(study, *cell).name
   if retrain and (out / name).exists():
@@ -114,6 +115,10 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
     "prior": {
       "committed": sorted({str(r.get("prior")) for r in committed}),
       "replayed": priors.fingerprint(pre) if pre else None,
+    },
+    "data": {
+      "committed": sorted({str(r.get("data")) for r in committed}),
+      "replayed": study_lib.task_data(study, task),
     },
     **compare(committed, rows),
     "rows": rows,
@@ -157,7 +162,9 @@ def describe(result: dict) -> str:
     lines.append(
       "the committed trials drew their sampler noise in the server: only the counts compare"
     )
-  lines.append(
-    f"prior: committed {result['prior']['committed']}, replayed {result['prior']['replayed']}"
-  )
+  for what in ("prior", "data"):
+    if what in result:
+      lines.append(
+        f"{what}: committed {result[what]['committed']}, replayed {result[what]['replayed']}"
+      )
   return "\n".join(lines)

@@ -15,6 +15,7 @@ stops with an error.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pathlib
@@ -73,3 +74,16 @@ def load(path: pathlib.Path) -> expert.Demo:
       f["delta"],
       f["reward"],
     )
+
+
+def digest(path: pathlib.Path) -> str:
+  """A fingerprint of a staged episode's contents (every array's name, dtype, shape and bytes;
+  not the file's, whose compression may differ): two machines that record the same demo give
+  the same digest, so a study can tell whether its data is the data its results were made on."""
+  h = hashlib.sha256()
+  with np.load(path) as f:
+    for name in sorted(f.files):
+      a = np.ascontiguousarray(f[name])
+      h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+      h.update(a.tobytes())
+  return h.hexdigest()[:16]

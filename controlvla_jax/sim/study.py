@@ -150,6 +150,89 @@ def collect_data(study: StudyConfig) -> None:
       )
 
 
+def data_path(study: StudyConfig) -> pathlib.Path:
+  """The committed record of the study's data (`check_data`)."""
+  return study.results / "data.json"
+
+
+def data_digests(study: StudyConfig) -> dict:
+  """{dataset: [[task, layout seed, digest], ...]} of every collected set (`set_digests`)."""
+  data = pathlib.Path(study.out_dir) / "data"
+  return {p.name.split(".")[0]: set_digests(p) for p in sorted(data.glob("*.collection.json"))}
+
+
+def set_digests(manifest: pathlib.Path) -> list:
+  """[[task, layout seed, digest], ...] of one set, from its manifest (an episode collected before
+  manifests carried digests is digested from its staged file, and the manifest updated)."""
+  from controlvla_jax.sim import staging
+
+  m = json.loads(manifest.read_text())
+  missing = [e for e in m["episodes"] if "digest" not in e]
+  for e in missing:
+    e["digest"] = staging.digest(
+      staging.episode_path(manifest.parent / f"{m['name']}.staging", e["task"], e["seed"])
+    )
+  if missing:  # atomically: other shards read the manifest (`max_steps`)
+    tmp = manifest.with_name(f"{manifest.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(m, indent=2))
+    os.replace(tmp, manifest)
+  return [[e["task"], e["seed"], e["digest"]] for e in m["episodes"]]
+
+
+def data_fingerprint(episodes: list) -> str:
+  import hashlib
+
+  return hashlib.sha256(json.dumps(episodes).encode()).hexdigest()[:16]
+
+
+def check_data(study: StudyConfig) -> list[str]:
+  """Compares the data collected here with the data the committed results were made on
+  (`data_path`, written by the first collection): returns (and prints) one line per dataset
+  whose episodes differ, naming the first of them. Rendering and physics are deterministic, so
+  a difference means another MuJoCo, Meta-World or renderer build, and cells trained on it are
+  not replays of the committed ones (the trial lines' `data` says which data each cell saw)."""
+  now = data_digests(study)
+  path = data_path(study)
+  if not path.exists():
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(_data_json(now))
+    return []
+  before = json.loads(path.read_text())
+  problems = []
+  for name, episodes in now.items():
+    old = {(t, s): d for t, s, d in before.get(name, [])}
+    differ = [(t, s) for t, s, d in episodes if (t, s) in old and old[(t, s)] != d]
+    if differ:
+      first = ", ".join(f"{t} seed {s}" for t, s in differ[:3])
+      problems.append(
+        f"data {name}: {len(differ)} of {len(episodes)} episodes differ from the committed "
+        f"record {path} ({first}{', ...' if len(differ) > 3 else ''})"
+      )
+  added = {n: e for n, e in now.items() if n not in before}
+  if added:  # a study that grew (another task): record the new sets
+    path.write_text(_data_json({**before, **added}))
+  for line in problems:
+    print(f"warning: {line}", flush=True)
+  return problems
+
+
+def _data_json(sets: dict) -> str:
+  """`data_path`'s text: one line per episode, so that a diff names the episodes."""
+  body = [
+    f"{json.dumps(name)}: [\n" + ",\n".join(f" {json.dumps(e)}" for e in eps) + "\n]"
+    for name, eps in sets.items()
+  ]
+  return "{\n" + ",\n".join(body) + "\n}\n"
+
+
+def task_data(study: StudyConfig, task: str) -> str | None:
+  """The fingerprint of the set a cell on `task` trains on (its few-shot set; a pre-training
+  task's: the corpus), for the trial lines."""
+  name = f"fewshot_{_slug(task)}" if task in _fewshot_tasks(study) else "pretrain"
+  manifest = pathlib.Path(study.out_dir) / "data" / f"{name}.collection.json"
+  return data_fingerprint(set_digests(manifest)) if manifest.exists() else None
+
+
 def max_steps(study: StudyConfig, task: str) -> int:
   """The rollout cap on `task`: `eval_max_steps`, or where it is 0, 2.5 x the longest expert demo
   of the task's few-shot set (at most Meta-World's 500)."""
@@ -507,6 +590,7 @@ def _evaluate(
   took = time.time() - start
   extra = {
     **(extra or {}),
+    "data": task_data(study, task),
     "train_s": train_seconds(run),
     "eval_s_per_trial": round(took / max(trials, 1), 2),
     "load": round(os.getloadavg()[0], 2),
@@ -602,6 +686,7 @@ def run(
   if k == 0:
     (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
     collect_data(study)
+    check_data(study)
   else:
     _wait(lambda: _collected(study), "shard 0's datasets")
   done = {cell_key(r) for r in read_trials(trials_path(study))}

@@ -90,3 +90,38 @@ def test_worker_processes_stage_episodes_and_report_failures(tmp_path):
   assert staging.load(staging.episode_path(tmp_path, TASK, 8)).length == 6
   with pytest.raises(RuntimeError, match="Unknown Meta-World task"):
     workers.run([("no-such-task-v3", 0), (TASK, 9)], settings, tmp_path, workers=2)
+
+
+def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
+  collected, tmp_path, capsys
+):
+  import shutil
+
+  from controlvla_jax.sim import study as study_lib
+
+  out, _ = collected
+  path = staging.episode_path(out / "pp.staging", TASK, 0)
+  recorded = json.loads((out / "pp.collection.json").read_text())["episodes"]
+  assert recorded[0]["digest"] == staging.digest(path)
+  with np.load(path) as f:
+    arrays = dict(f)
+  plain = tmp_path / "plain.npz"
+  np.savez(plain, **arrays)  # another file (no compression), the same arrays
+  assert staging.digest(plain) == staging.digest(path)
+
+  # A study records its data on the first collection and compares later ones with the record.
+  cfg = study_lib.StudyConfig(out_dir=str(tmp_path / "study"), results_dir=str(tmp_path / "res"))
+  shutil.copytree(out, tmp_path / "study" / "data")
+  assert study_lib.check_data(cfg) == [] and study_lib.data_path(cfg).exists()
+  assert study_lib.check_data(cfg) == []
+  # The same episode recorded one pixel apart (another renderer), in a manifest without digests.
+  arrays["observation/wrist_image_left"][3, 5, 5, 0] ^= 1
+  np.savez_compressed(staging.episode_path(tmp_path / "study/data/pp.staging", TASK, 0), **arrays)
+  manifest = tmp_path / "study/data/pp.collection.json"
+  m = json.loads(manifest.read_text())
+  m["episodes"] = [{k: v for k, v in e.items() if k != "digest"} for e in m["episodes"]]
+  manifest.write_text(json.dumps(m))
+  problems = study_lib.check_data(cfg)
+  assert len(problems) == 1 and f"1 of {len(recorded)} episodes differ" in problems[0]
+  assert f"({TASK} seed 0)" in problems[0] and "warning: data pp" in capsys.readouterr().out
+  assert json.loads(manifest.read_text())["episodes"][0]["digest"] != recorded[0]["digest"]

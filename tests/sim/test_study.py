@@ -82,6 +82,11 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   for key in ("study", "task", "camera", "demos", "variant", "mode", "seed", "trial", "success"):
     assert all(key in r for r in rows), key
   assert main[0]["mode"] == "full" and main[0]["train_s"] > 0
+  # The data is recorded with the results, and every trial line names its training set's.
+  recorded = json.loads(study_lib.data_path(cfg).read_text())
+  assert sorted(recorded) == [f"fewshot_{TASK.replace('-v3', '').replace('-', '_')}", "pretrain"]
+  fewshot = study_lib.task_data(cfg, TASK)
+  assert {r["data"] for r in main} == {fewshot} and fewshot is not None
   assert all(r["noise_seed"] == evaluate.noise_seed(r["layout_seed"]) for r in main)  # replayable
   text = path.read_text()
   assert "All 2 cells (task, demos, arm, seed) are done." in text
@@ -116,6 +121,8 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     "replayed": record["fingerprint"],
   }
   assert not (tmp_path / "study" / "runs" / "pretrain").exists()
+  assert result["data"] == {"committed": [fewshot], "replayed": fewshot}  # collected the same
+  assert study_lib.check_data(cfg) == []
   assert "1 of 1 trials equal the committed ones" in rerun.describe(result)
   # --retrain deletes the earlier rerun (without it, a finished rerun is only evaluated again).
   marker = tmp_path / "study" / "rerun" / study_lib.cell_run(cfg, TASK, 2, "controlvla", 0).name
@@ -129,6 +136,9 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     f"`{record['fingerprint']}`" in text
   )
   assert text.count(f"| {TASK}/2/controlvla/0 | 1/1 |") == 2  # the reruns' table
+  assert f"data {fewshot} -> {fewshot} |" in text
+  assert "digest of each of the 4 collected episodes (2 sets" in text
+  assert "2 of 2 cells' lines name the fingerprint of their training set (`data`)." in text
   # A study whose pre-training changed does not take the kept prior.
   with pytest.raises(UserError, match="pre-trained with another config.*train.steps"):
     study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))

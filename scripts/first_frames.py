@@ -1,0 +1,73 @@
+"""Does this machine render what the machine that made a study's videos rendered?
+
+Frame 0 of a rollout video is the layout's reset observation, before the policy has acted, so it
+depends on the renderer, MuJoCo and Meta-World alone. For each committed video of a study
+(`<results>/videos/<run>/<task>_trial<i>.gif`, trial i of the first training seed), this renders that
+layout's first frame here, writes it through the same GIF encoder, and compares the pixels.
+Equal frames on every video are evidence that data collected here is the data the study
+collected (the study's `data.json` digests are the exact check, for data collected since they
+were recorded); the GIF palette hides differences smaller than its quantization.
+
+  .venv/bin/python scripts/first_frames.py --config sim_study
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import re
+import sys
+import tempfile
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+  from PIL import Image
+
+  from controlvla_jax import config as config_lib
+  from controlvla_jax.data import rlds
+  from controlvla_jax.sim import evaluate, video
+  from controlvla_jax.sim.env import MetaWorldEnv
+
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+  p.add_argument("--config", default="sim_study", help="the study whose videos to check")
+  p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="study overrides")
+  p.add_argument("--out", help="write the per-video result as JSON lines here")
+  args = p.parse_args(argv)
+  study = config_lib.override(config_lib.load(args.config), args.set)
+  rlds.import_tf()  # before any rendering (sim/camera.py)
+  keys = ("wrist_image_left", "exterior_image_1_left")
+  gifs = sorted((study.results / "videos").glob("*/*_trial*.gif"))
+  if not gifs:
+    print(f"no videos under {study.results / 'videos'}", file=sys.stderr)
+    return 2
+  rows = []
+  for gif in gifs:
+    task, trial = re.fullmatch(r"(.+)_trial(\d+)", gif.stem).groups()
+    layout = evaluate.layout_seed(study.seeds[0], int(trial))  # in-domain, the first seed
+    with MetaWorldEnv(task, camera=study.camera, image_size=study.image_size, render=keys) as env:
+      obs = env.reset(layout)
+    frame = np.concatenate([obs[k] for k in keys if k in obs], 1)
+    with tempfile.TemporaryDirectory() as d:
+      here = np.asarray(Image.open(video.write(pathlib.Path(d) / "f.gif", [frame])).convert("RGB"))
+    there = np.asarray(Image.open(gif).convert("RGB"))  # frame 0
+    same_shape = here.shape == there.shape
+    differ = int(np.count_nonzero(np.abs(here.astype(int) - there).max(-1))) if same_shape else -1
+    rows.append(
+      {"video": str(gif.relative_to(study.results)), "layout_seed": layout, "pixels_differ": differ}
+    )
+    print(
+      f"{rows[-1]['video']}: layout {layout}, "
+      + ("equal" if differ == 0 else f"{differ} px differ")
+    )
+  equal = sum(r["pixels_differ"] == 0 for r in rows)
+  print(f"\n{equal} of {len(rows)} first frames equal the committed videos'")
+  if args.out:
+    pathlib.Path(args.out).write_text("".join(json.dumps(r) + "\n" for r in rows))
+  return 0 if equal == len(rows) else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())
