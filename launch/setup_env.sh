@@ -4,6 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+# The versions the committed results were made with; CONSTRAINTS= (empty) takes the newest.
+CONSTRAINTS=${CONSTRAINTS-launch/constraints.txt}
+PIN=()
+[ -n "$CONSTRAINTS" ] && PIN=(-c "$CONSTRAINTS")
 
 # Offscreen MuJoCo rendering on CPU (EGL through Mesa); skipped where it is already installed.
 if command -v apt-get >/dev/null && ! dpkg -s libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null 2>&1; then
@@ -22,4 +26,4 @@ fi
 .venv/bin/pip install -q 'torch==2.13.0'
 # The same extras a user names: sim (Meta-World), text (the default text encoder's weights),
 # segment (GroundingDINO + SAM2 for `controlvla masks`), test (pytest, ruff).
-.venv/bin/pip install -q -e '.[sim,text,segment,test]'
+.venv/bin/pip install -q "${PIN[@]}" -e '.[sim,text,segment,test]'

@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import pathlib
-import platform
 import subprocess
 import sys
 import tempfile
@@ -65,20 +64,6 @@ def params(run: pathlib.Path) -> dict:
   _, module, _, _ = checkpoints.load_policy(run, priors._final_step(run))
   leaves = jax.tree_util.tree_leaves_with_path(nnx.state(module, nnx.Param))
   return {jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
-
-
-def host() -> str:
-  """The CPU's model name and its widest vector instruction set (Linux: /proc/cpuinfo)."""
-  try:
-    info = pathlib.Path("/proc/cpuinfo").read_text()
-  except OSError:
-    return platform.machine()
-  model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if "model name" in ln), "")
-  flags = set(
-    next((ln.split(":", 1)[1] for ln in info.splitlines() if ln.startswith("flags")), "").split()
-  )
-  isa = next((i for i in ("avx512f", "avx2", "avx", "sse4_2") if i in flags), "?")
-  return f"{model or platform.machine()} ({isa}), {os.cpu_count()} cores"
 
 
 def main(argv=None) -> int:
@@ -127,7 +112,13 @@ def main(argv=None) -> int:
           "last_loss": loss,
         }
       )
-  print(f"\nhost: {host()}, load {os.getloadavg()[0]:.1f}")
+  from controlvla_jax.bench import suite
+
+  host = suite.machine()
+  print(
+    f"\nhost: {host['cpu']}, {host['cores']} cores, {host.get('lscpu_flags')}, jax {host['jax']}"
+  )
+  print(f"load {os.getloadavg()[0]:.1f}")
   print(
     "| variant | steps | fingerprint | parameters differing from the first | max abs diff | loss |"
   )
@@ -138,7 +129,7 @@ def main(argv=None) -> int:
       f"{r['params']:,} | {r['max_abs_diff']:.3g} | {r['last_loss']:.6f} |"
     )
   if args.out:
-    info = {"host": host(), "load": round(os.getloadavg()[0], 2)}
+    info = {"machine": host, "versions": suite.versions(), "load": round(os.getloadavg()[0], 2)}
     pathlib.Path(args.out).write_text(json.dumps({**info, "rows": rows}, indent=1) + "\n")
   return 0
 

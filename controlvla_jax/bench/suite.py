@@ -60,8 +60,40 @@ def lscpu() -> dict:
   flags = fields.get("Flags", "").split()
   return {
     "lscpu_model": fields.get("Model name", "").strip(),
-    "lscpu_flags": [f for f in ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags],
+    "lscpu_flags": [
+      f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags
+    ],
   }
+
+
+NUMERICS = (
+  "jax",
+  "jaxlib",
+  "flax",
+  "optax",
+  "orbax-checkpoint",
+  "numpy",
+  "tensorflow-cpu",
+  "tensorflow-datasets",
+  "mujoco",
+  "metaworld",
+  "opencv-python-headless",
+  "pillow",
+)
+
+
+def versions(names: tuple[str, ...] = NUMERICS) -> dict:
+  """The installed versions of the packages that decide a run's numbers (None: not installed):
+  with `machine()`, what a result that is to be repeated elsewhere must record."""
+  from importlib import metadata
+
+  out = {}
+  for name in names:
+    try:
+      out[name] = metadata.version(name)
+    except metadata.PackageNotFoundError:
+      out[name] = None
+  return out
 
 
 def _wants(opts: Options, group: str) -> bool:

@@ -141,7 +141,12 @@ def publish(results: pathlib.Path, head: str, run: pathlib.Path, extra: dict | N
   for name in ("config.json", "norm_stats.json", "loss.png", "train_seconds.json"):
     if (run / name).exists():
       shutil.copy2(run / name, tmp / name)
+  from controlvla_jax.bench import suite
+
+  # The weights are repeatable on one host and software, not across them (scripts/
+  # cpu_determinism.py): record both, so that a later pre-training can be told apart.
   record = {"head": head, "step": step, "fingerprint": fingerprint(run), **(extra or {})}
+  record |= {"machine": suite.machine(), "versions": suite.versions()}
   (tmp / RECORD).write_text(json.dumps(record, indent=1) + "\n")
   if _hash_policy(tmp, step) != record["fingerprint"]:
     raise RuntimeError(f"the copy of {run} in {tmp} does not restore the same weights")

@@ -104,6 +104,9 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   kept = tmp_path / "results" / "priors" / "diffusion"
   record = json.loads((kept / "prior.json").read_text())
   assert record["step"] == 4 and not (kept / "checkpoints" / "4" / "state").exists()
+  import jax
+
+  assert record["versions"]["jax"] == jax.__version__ and record["machine"]["cores"] >= 1
   assert not list(kept.rglob("commit_success.txt"))  # orbax markers name the folder
   assert priors._hash_policy(kept, 4) == record["fingerprint"]
   assert {r["variant"]: r["prior"] for r in rows if r["stage"] != "pilot"} == {
