@@ -52,10 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
   )
   parser.add_argument(
     "--rerun",
+    nargs="+",
     metavar="TASK/DEMOS/ARM/SEED",
-    help="train one done cell again beside the study's runs (from the kept prior, collecting "
-    "the data where it is missing), evaluate it in-domain on the same layouts and noise, and "
-    "compare every trial with the committed one",
+    help="train done cells again beside the study's runs (from the kept prior, collecting the "
+    "data where it is missing), evaluate them in-domain on the same layouts and noise, and "
+    "compare every trial with the committed one; glob patterns rerun several cells, e.g. "
+    "'bin-picking-v3/10/*/*' a whole table",
   )
   parser.add_argument(
     "--retrain",
@@ -84,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
   if getattr(args, "rerun", None):
     from controlvla_jax.sim import rerun
 
-    result = rerun.rerun(cfg, rerun.parse_cell(cfg, args.rerun), getattr(args, "retrain", False))
-    print(rerun.describe(result))
-    return 0 if not result["exact"] or not result["differ"] else 1
+    differ = 0
+    for cell in rerun.select_done(cfg, tuple(args.rerun)):
+      result = rerun.rerun(cfg, cell, getattr(args, "retrain", False))
+      print(rerun.describe(result), flush=True)
+      differ += bool(result["exact"] and result["differ"])
+    return 1 if differ else 0
   if getattr(args, "report", False):
     path = report.write(cfg)
   else:

@@ -253,6 +253,8 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
         "paired layouts.",
         "",
         tests_table(rows, task, d),
+        "",
+        rerun_hint(study, [f"{task}/{d}/*/*"]),
       ]
       loss = plots.loss_curves(study, task, d, out)
       if loss:
@@ -279,6 +281,11 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       f"### Data scaling ({study.scaling_task})",
       "",
       f"![data scaling]({prefix}{curve.name})",
+      "",
+      rerun_hint(
+        study,
+        [f"{study.scaling_task}/{d}/*/*" for d in study.scaling_demos if d not in study.demos],
+      ),
     ]
   if vids := videos(study):
     md += ["", "Rollout videos (first seed): " + ", ".join(f"[{v}]({prefix}{v})" for v in vids)]
@@ -365,6 +372,16 @@ def data_line(study, rows: list[dict], prefix: str = "") -> str:
     "(`data`)"
   )
   return line + (", the earlier ones have none." if named < len(cells) else ".")
+
+
+def rerun_hint(study, patterns: list[str]) -> str:
+  """The command that trains a section's cells again and compares their trials with these."""
+  quoted = " ".join(f"'{p}'" for p in patterns)
+  return (
+    f"Reproduce: `controlvla study --config {study.name} --rerun {quoted}` trains each of "
+    "these cells again (a pre-trained arm from the kept prior) and compares every in-domain "
+    "trial with the one above (the table of reruns below)."
+  )
 
 
 def rerun_table(study) -> str:

@@ -47,6 +47,30 @@ def parse_cell(study, text: str) -> tuple:
   return cell
 
 
+def select_done(study, patterns: tuple[str, ...]) -> list[tuple]:
+  """The done cells (in-domain trials committed) that match the glob patterns over
+  task/demos/variant/seed (`study.select`), in cell order: `--rerun 'bin-picking-v3/10/*/*'`
+  reruns a whole table. A pattern without a glob character must name a cell (`parse_cell`)."""
+  from controlvla_jax.sim import study as study_lib
+
+  for p in patterns:
+    if not any(ch in p for ch in "*?["):
+      parse_cell(study, p)
+  rows = study_lib.read_trials(study_lib.trials_path(study))
+  done = {study_lib.cell_key(r) for r in rows}
+  cells = [
+    c
+    for c in study_lib.select(study, tuple(patterns), flag="--rerun")
+    if ("main", *c[:4], None, study_lib._budget(study, c[2])) in done
+  ]
+  if not cells:
+    raise UserError(
+      f"--rerun {' '.join(patterns)}: no done cell matches",
+      "`controlvla study --config NAME --status` says which cells are done",
+    )
+  return cells
+
+
 def compare(committed: list[dict], replayed: list[dict]) -> dict:
   """Trial by trial (matched on the layout seed): how many replayed trials equal the committed
   ones in success and length, which differ, and the success counts of both."""

@@ -755,7 +755,7 @@ def cell_name(cell: tuple) -> str:
   return "/".join(str(x) for x in cell)
 
 
-def select(study: StudyConfig, only: tuple[str, ...] = ()) -> list[tuple]:
+def select(study: StudyConfig, only: tuple[str, ...] = (), flag: str = "--only") -> list[tuple]:
   """The cells, in `cells` order, whose `cell_name` matches one of the glob patterns `only` (all
   of them without any), e.g. "*/*/controlvla_flow/*": a shard that runs some arms first. A
   pattern that matches no cell is an error that lists the cells."""
@@ -768,7 +768,7 @@ def select(study: StudyConfig, only: tuple[str, ...] = ()) -> list[tuple]:
   if unmatched:
     names = "\n  ".join(cell_name(c) for c in every)
     raise UserError(
-      f"--only {' '.join(unmatched)} matches none of the study's cells",
+      f"{flag} {' '.join(unmatched)} matches none of the study's cells",
       f"give glob patterns over task/demos/variant/seed, e.g. '*/*/controlvla_flow/*'; the "
       f"cells are:\n  {names}",
     )

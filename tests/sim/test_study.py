@@ -147,6 +147,16 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
   with pytest.raises(UserError, match="not a cell"):
     rerun.parse_cell(cfg, f"{TASK}/3/controlvla/0")
+  # A table's cells at once: the done cells a glob matches, in cell order.
+  assert rerun.select_done(cfg, (f"{TASK}/2/*/*",)) == [
+    (TASK, 2, "controlvla", 0),
+    (TASK, 2, "dp_scratch", 0),
+  ]
+  assert f"--rerun '{TASK}/2/*/*'` trains each of these cells again" in text
+  with pytest.raises(UserError, match="--rerun .*/2/\\*/1 matches none of the study's cells"):
+    rerun.select_done(cfg, (f"{TASK}/2/*/1",))
+  with pytest.raises(UserError, match="not a cell"):
+    rerun.select_done(cfg, (f"{TASK}/2/controlvla/7",))
 
 
 def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
@@ -456,3 +466,5 @@ def test_only_takes_the_cells_its_patterns_match_and_refuses_one_that_matches_no
   with pytest.raises(UserError, match="matches none") as err:
     study_lib.select(cfg, ("*/*/controlvla_flow/*",))
   assert f"{TASK}/2/dp_scratch/1" in str(err.value)  # the hint lists the cells
+  with pytest.raises(UserError, match="no done cell matches"):
+    rerun.select_done(cfg, ("*/*/dp_scratch/0",))  # a cell of the study, not done
