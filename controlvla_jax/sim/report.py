@@ -96,6 +96,28 @@ def tests_table(rows: list[dict], task: str, demos: int, perturbation=None) -> s
   return stats.comparison_table(stats.compare(mine, task, "controlvla", perturbation))
 
 
+FLOW_PAIR = ("controlvla_flow", "flow_no_object_branch")
+
+
+def flow_lines(rows: list[dict], task: str, demos: int) -> list[str]:
+  """The flow head's own question, beside the protocol's tests: does the object branch help on
+  the flow-matching head (the paper's ControlVLA@pi0 against pi0)? One comparison, not part of
+  the Holm family above; [] until both flow arms have trials."""
+  from controlvla_jax.sim import stats
+
+  mine = [r for r in select(rows, task=task, demos=demos) if r["variant"] in FLOW_PAIR]
+  if {r["variant"] for r in mine} != set(FLOW_PAIR):
+    return []
+  return [
+    "",
+    f"On the flow-matching head: {LABELS[FLOW_PAIR[0]]} against {LABELS[FLOW_PAIR[1]]}, the "
+    "same test on the seeds both have (a secondary comparison, outside the Holm family above; "
+    "with one comparison its Holm p is the CMH p).",
+    "",
+    stats.comparison_table(stats.compare(mine, task, FLOW_PAIR[0])),
+  ]
+
+
 def pilot_table(study, rows: list[dict]) -> str:
   mine = select(rows, stage="pilot")
   c = counts(mine, "task", "train_steps")
@@ -253,6 +275,7 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
         "paired layouts.",
         "",
         tests_table(rows, task, d),
+        *flow_lines(rows, task, d),
         "",
         rerun_hint(study, [f"{task}/{d}/*/*"]),
       ]

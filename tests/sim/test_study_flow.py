@@ -27,3 +27,30 @@ def test_flow_arms_are_flow_models_from_a_flow_pretraining(tmp_path):
 def test_a_study_runs_the_flow_arms_only_when_it_names_them():
   assert not {"controlvla_flow", "flow_no_object_branch"} & set(study_lib.StudyConfig().variants)
   assert {v.head for v in study_lib.VARIANTS.values()} == {"diffusion", "flow"}
+
+
+def _trials(variant, seed, successes, n=10):
+  return [
+    {
+      "stage": "main",
+      "task": TASK,
+      "demos": 2,
+      "variant": variant,
+      "seed": seed,
+      "trial": i,
+      "success": i < successes,
+      "perturbation": None,
+    }
+    for i in range(n)
+  ]
+
+
+def test_the_flow_heads_own_comparison_waits_for_both_flow_arms():
+  rows = _trials("controlvla", 0, 7) + _trials("controlvla_flow", 0, 9)
+  assert report.flow_lines(rows, TASK, 2) == []
+  rows += _trials("flow_no_object_branch", 0, 2) + _trials("controlvla_flow", 1, 8)
+  text = "\n".join(report.flow_lines(rows, TASK, 2))
+  assert "outside the Holm family" in text
+  # Only the seed both flow arms have is compared: 9/10 against 2/10 (seed 1 is unpaired).
+  assert "| flow_no_object_branch | 9/10 [" in text and "2/10 [" in text
+  assert "controlvla k/n" not in text  # the diffusion arm is not part of it
