@@ -5,10 +5,14 @@ test layouts with the same sampler noise, and compare every trial with the commi
 A cell whose trials all come back equal (success and episode length) shows that the committed
 numbers follow from the code and the config alone on this machine: the data, the training and
 the rollouts are deterministic. A difference names the trials that differ; the committed trials
-stay as they are. Only trials with a `noise_seed` can match exactly (older ones drew their noise in
-the server): for them the rerun compares the success counts only.
+stay as they are. Another host trains other weights from the same command (XLA compiles for its
+CPU: scripts/cpu_determinism.py), so across machines the rerun measures how far that goes; the
+comparison names the prior and the data of both sides. Only trials with a `noise_seed` can match
+exactly (older ones drew their noise in the server): for them the rerun compares the success
+counts only.
 
   controlvla study --config sim_study --rerun hand-insert-v3/10/controlvla/1
+  controlvla study --config sim_study --rerun 'bin-picking-v3/10/*/*'     # a whole table
 writes <out_dir>/rerun/<cell>/ (the run) and <out_dir>/rerun/<cell>.json (the comparison, with
 the rerun's trials), and adds the comparison to <results_dir>/reruns.jsonl, which the report
 shows.
