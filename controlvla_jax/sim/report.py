@@ -403,7 +403,7 @@ def rerun_hint(study, patterns: list[str]) -> str:
   return (
     f"Reproduce: `controlvla study --config {study.name} --rerun {quoted}` trains each of "
     "these cells again (a pre-trained arm from the kept prior) and compares every in-domain "
-    "trial with the one above (the table of reruns below)."
+    "trial with the committed one (the table of reruns below)."
   )
 
 
