@@ -570,23 +570,15 @@ def evaluate_run(
 
 
 def _evaluate(
-  study: StudyConfig,
-  done: set,
-  key: tuple,
-  run: pathlib.Path,
-  trials: int,
-  layout_base: int,
-  videos: pathlib.Path | None = None,
-  step: int | None = None,
-  extra: dict | None = None,
+  study: StudyConfig, done: set, key: tuple, run, trials: int, layout_base: int, extra=None, **how
 ) -> None:
-  """Evaluates `run` for the evaluation `key` unless it is done; appends its trial lines (with
-  `extra`'s fields)."""
+  """`evaluate_run` (`how`: its videos and step) unless the evaluation `key` is done; appends its
+  trial lines (with `extra`'s fields)."""
   if key in done:
     return
   stage, task, demos, variant, seed, perturbation, _ = key
   start = time.time()
-  res = evaluate_run(study, key, run, trials, layout_base, videos=videos, step=step)
+  res = evaluate_run(study, key, run, trials, layout_base, **how)
   took = time.time() - start
   extra = {
     **(extra or {}),
@@ -951,7 +943,7 @@ def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
     first = seed == study.seeds[0] and key[5] is None
     videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
     base = evaluate.EVAL_SEED_OFFSET
-    _evaluate(study, done, key, run_dir, study.trials, base, videos, extra=prior)
+    _evaluate(study, done, key, run_dir, study.trials, base, extra=prior, videos=videos)
 
 
 def _collected(study: StudyConfig) -> bool:
