@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     "--status",
     action="store_true",
     help="only print where each cell stands, which shard holds it, and the time left "
-    "(with --shard K/N: on N shards)",
+    "(with --shard K/N: on N shards; with --only: of the cells it selects)",
   )
   parser.add_argument(
     "--hours",
@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
   if getattr(args, "status", False):
-    print(study.describe_status(cfg, parse_shard(getattr(args, "shard", "0/1"))[1]))
+    shards = parse_shard(getattr(args, "shard", "0/1"))[1]
+    print(study.describe_status(cfg, shards, tuple(getattr(args, "only", ()))))
     return 0
   if getattr(args, "rerun", None):
     from controlvla_jax.sim import rerun

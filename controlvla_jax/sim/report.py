@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import pathlib
 import re
 import statistics
@@ -187,9 +188,15 @@ def _caps(study, rows: list[dict]) -> str:
     return f"at most {study.eval_max_steps} steps"
   from controlvla_jax.sim import study as study_lib
 
-  tasks = dict.fromkeys(r["task"] for r in rows)
-  caps = ", ".join(f"{t} {study_lib.max_steps(study, t)}" for t in tasks)
-  return f"at most 2.5x the task's longest demo ({caps}) steps"
+  caps = []
+  for task in dict.fromkeys(r["task"] for r in rows):
+    cap = study_lib.max_steps(study, task)
+    want = math.ceil(2.5 * study_lib.longest_demo(study, task))
+    caps.append(f"{task} {cap}" + (f" (2.5x: {want})" if want > cap else ""))
+  return (
+    f"at most 2.5x the longest episode of the task's few-shot collection and at most "
+    f"Meta-World's episode limit of {study_lib.EPISODE_LIMIT} ({', '.join(caps)}) steps"
+  )
 
 
 def _timing(rows: list[dict]) -> str:
@@ -305,10 +312,7 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       "",
       f"![data scaling]({prefix}{curve.name})",
       "",
-      rerun_hint(
-        study,
-        [f"{study.scaling_task}/{d}/*/*" for d in study.scaling_demos if d not in study.demos],
-      ),
+      rerun_hint(study, scaling_patterns(study)),
     ]
   if vids := videos(study):
     md += ["", "Rollout videos (first seed): " + ", ".join(f"[{v}]({prefix}{v})" for v in vids)]
@@ -395,6 +399,21 @@ def data_line(study, rows: list[dict], prefix: str = "") -> str:
     "(`data`)"
   )
   return line + (", the earlier ones have none." if named < len(cells) else ".")
+
+
+def scaling_patterns(study) -> list[str]:
+  """The `--rerun` patterns of the data-scaling cells: a whole demo count where the main table
+  does not have it (its cells are the scaling arms'), else the scaling arms at that count."""
+  task = study.scaling_task
+  return [
+    p
+    for d in study.scaling_demos
+    for p in (
+      [f"{task}/{d}/{v}/*" for v in study.scaling_variants]
+      if d in study.demos
+      else [f"{task}/{d}/*/*"]
+    )
+  ]
 
 
 def rerun_hint(study, patterns: list[str]) -> str:

@@ -233,16 +233,27 @@ def task_data(study: StudyConfig, task: str) -> str | None:
   return data_fingerprint(set_digests(manifest)) if manifest.exists() else None
 
 
-def max_steps(study: StudyConfig, task: str) -> int:
-  """The rollout cap on `task`: `eval_max_steps`, or where it is 0, 2.5 x the longest expert demo
-  of the task's few-shot set (at most Meta-World's 500)."""
-  if study.eval_max_steps:
-    return study.eval_max_steps
+# Meta-World's episode limit (`max_path_length`): its environments refuse a step past it.
+EPISODE_LIMIT = 500
+
+
+def longest_demo(study: StudyConfig, task: str) -> int:
+  """The longest expert episode of `task`'s few-shot collection (of the corpus, for a pre-training
+  task). A failed expert run counts too (the collection keeps it; training drops it): the
+  rule the study's trials ran under."""
   manifest = pathlib.Path(study.out_dir) / "data" / f"fewshot_{_slug(task)}.collection.json"
   if not manifest.exists():  # a pre-training task (the prior check): its corpus' demos
     manifest = pathlib.Path(study.out_dir) / "data" / "pretrain.collection.json"
   episodes = [e for e in json.loads(manifest.read_text())["episodes"] if e["task"] == task]
-  return min(500, math.ceil(2.5 * max(e["length"] for e in episodes)))
+  return max(e["length"] for e in episodes)
+
+
+def max_steps(study: StudyConfig, task: str) -> int:
+  """The rollout cap on `task`: `eval_max_steps`, or where it is 0, 2.5 x the longest expert demo
+  of the task's few-shot set, at most Meta-World's `EPISODE_LIMIT`."""
+  if study.eval_max_steps:
+    return study.eval_max_steps
+  return min(EPISODE_LIMIT, math.ceil(2.5 * longest_demo(study, task)))
 
 
 def pretrain(study: StudyConfig, head: str = "diffusion") -> pathlib.Path:
@@ -828,15 +839,15 @@ def cell_done(study: StudyConfig, cell: tuple, done: set) -> bool:
   return all(key in done for key in cell_keys(study, cell))
 
 
-def status(study: StudyConfig) -> list[dict]:
-  """Where every cell stands, in `cells` order, for `controlvla study --status`: the shard that
-  holds it now (`holder`; None), its state ("done"; "evaluating": trained, evaluations missing;
-  "training": a checkpoint short of the budget; "pending"), its newest checkpoint, the
-  evaluations done, and
-  an estimate of the seconds it still needs from the cells already measured (None until one
-  has been): the median training time of finished cells of the same variant and demo count
-  (of any, scaled by the budget, where there is none), scaled by the steps left, plus the
-  median evaluation time per trial on its task times the trials left."""
+def status(study: StudyConfig, only: tuple[str, ...] = ()) -> list[dict]:
+  """Where every cell (of those `select`ed by `only`) stands, in `cells` order, for `controlvla
+  study --status`: the shard that holds it now (`holder`; None), its state ("done";
+  "evaluating": trained, evaluations missing; "training": a checkpoint short of the budget;
+  "pending"), its newest checkpoint, the evaluations done, and an estimate of the seconds it
+  still needs from the cells already measured (None until one has been): the median training
+  time of finished cells of the same variant and demo count (of any, scaled by the budget,
+  where there is none), scaled by the steps left, plus the median evaluation time per trial on
+  its task times the trials left."""
   rows = [r for r in read_trials(trials_path(study)) if r["stage"] == "main"]
   done = {cell_key(r) for r in rows}
   train_s = {}  # (variant, demos) -> seconds of each finished cell
@@ -854,7 +865,7 @@ def status(study: StudyConfig) -> list[dict]:
     return sorted(xs)[len(xs) // 2] if xs else None
 
   out = []
-  for cell in cells(study):
+  for cell in select(study, only):
     task, demos, variant, seed = cell
     keys = cell_keys(study, cell)
     evals = sum(k in done for k in keys)
@@ -883,10 +894,10 @@ def status(study: StudyConfig) -> list[dict]:
   return out
 
 
-def describe_status(study: StudyConfig, shards: int = 1) -> str:
-  """`status` as a table of the unfinished cells, the work left and the wall time it takes
-  `shards` processes that share the queue."""
-  cells_ = status(study)
+def describe_status(study: StudyConfig, shards: int = 1, only: tuple[str, ...] = ()) -> str:
+  """`status` as a table of the unfinished cells (of those `only` selects), the work left and the
+  wall time it takes `shards` processes that share the queue."""
+  cells_ = status(study, only)
   lines = [
     "| held by | task | demos | variant | seed | state | step | evaluations | left, min |",
     "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -903,7 +914,8 @@ def describe_status(study: StudyConfig, shards: int = 1) -> str:
     )
   mine = [c for c in cells_ if c["state"] != "done"]
   finished_ = len(cells_) - len(mine)
-  lines += ["", f"{finished_} of {len(cells_)} cells done, {len(mine)} left."]
+  which = f" matching {' '.join(only)}" if only else ""
+  lines += ["", f"{finished_} of {len(cells_)} cells{which} done, {len(mine)} left."]
   known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
   if known:
     # The shards share one queue: the work divides, but no faster than its longest cell.

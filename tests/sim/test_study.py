@@ -180,6 +180,12 @@ def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
   ]
   assert got[5][3] == 1 and len(got) == 10 + 4  # the 10-demo scaling cells are already there
   assert ("a-v3", 5, "dp_scratch", 1) in got
+  # Each pattern of the scaling section's rerun hint selects scaling cells, and together they
+  # select all of them: the 5-demo count whole, the scaling arms at the main table's 10.
+  patterns = report.scaling_patterns(cfg)
+  assert patterns == ["a-v3/5/*/*", "a-v3/10/controlvla/*", "a-v3/10/dp_scratch/*"]
+  scaling = {c for c in got if c[0] == "a-v3" and c[2] in cfg.scaling_variants}
+  assert set(study_lib.select(cfg, tuple(patterns))) == scaling
 
 
 def test_flow_head_arms_come_last():
@@ -403,6 +409,10 @@ def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   text = study_lib.describe_status(cfg, shards=2)
   assert "1 of 4 cells done, 3 left." in text and "| training | 1/4 | 0/1 | 5 |" in text
   assert "about 0.3 h of work left: about 0.2 h on 2 shards" in text  # 1,118 s, shared by two
+  # --only: the estimate counts the selected cells alone (the dp_scratch cells: 812 s).
+  text = study_lib.describe_status(cfg, shards=2, only=("*/*/dp_scratch/*",))
+  assert "0 of 2 cells matching */*/dp_scratch/* done, 2 left." in text
+  assert "controlvla" not in text and "about 0.2 h of work left: about 0.1 h" in text
 
 
 def test_a_rerun_names_the_trials_that_differ():
@@ -468,3 +478,21 @@ def test_only_takes_the_cells_its_patterns_match_and_refuses_one_that_matches_no
   assert f"{TASK}/2/dp_scratch/1" in str(err.value)  # the hint lists the cells
   with pytest.raises(UserError, match="no done cell matches"):
     rerun.select_done(cfg, ("*/*/dp_scratch/0",))  # a cell of the study, not done
+
+
+def test_the_rollout_cap_is_two_and_a_half_demos_within_the_episode_limit(tmp_path):
+  cfg = study_lib.StudyConfig(out_dir=str(tmp_path), eval_tasks=("a-v3", "b-v3"), eval_max_steps=0)
+  data = tmp_path / "data"
+  data.mkdir()
+  for task, lengths in (("a-v3", [40, 74, 61]), ("b-v3", [147, 269])):
+    episodes = [{"task": task, "length": n} for n in lengths]
+    name = f"fewshot_{task.removesuffix('-v3')}.collection.json"
+    (data / name).write_text(json.dumps({"episodes": episodes}))
+  assert study_lib.max_steps(cfg, "a-v3") == 185  # ceil(2.5 x 74)
+  assert study_lib.max_steps(cfg, "b-v3") == study_lib.EPISODE_LIMIT == 500  # not 673
+  rows = [{"task": "a-v3"}, {"task": "b-v3"}]
+  assert report._caps(cfg, rows) == (
+    "at most 2.5x the longest episode of the task's few-shot collection and at most "
+    "Meta-World's episode limit of 500 (a-v3 185, b-v3 500 (2.5x: 673)) steps"
+  )
+  assert report._caps(dataclasses.replace(cfg, eval_max_steps=300), rows) == "at most 300 steps"
