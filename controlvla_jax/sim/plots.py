@@ -21,10 +21,13 @@ def pyplot():
 
 
 def success_curve(ax, x, counts, label: str) -> None:
-  """Success rates of (successes, trials) pairs against x, with 95% Wilson intervals."""
-  p = np.array([k / n if n else 0.0 for k, n in counts])
-  ci = np.array([wilson_interval(k, n) for k, n in counts])
-  ax.errorbar(x, p, yerr=[p - ci[:, 0], ci[:, 1] - p], marker="o", capsize=3, label=label)
+  """Success rates of (successes, trials) pairs against x, with 95% Wilson intervals; a point
+  without trials (not run yet) is left out, not drawn as a zero."""
+  kept = [(xi, k, n) for xi, (k, n) in zip(x, counts, strict=True) if n]
+  xs = [xi for xi, _, _ in kept]
+  p = np.array([k / n for _, k, n in kept])
+  ci = np.array([wilson_interval(k, n) for _, k, n in kept]).reshape(-1, 2)
+  ax.errorbar(xs, p, yerr=[p - ci[:, 0], ci[:, 1] - p], marker="o", capsize=3, label=label)
 
 
 def save(fig, out: pathlib.Path) -> pathlib.Path:
@@ -75,7 +78,17 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
     xlabel="demonstrations",
     ylabel="success rate",
     ylim=(0, 1),
-    title=f"{study.scaling_task} ({study.camera})",
+    title=f"{study.scaling_task} ({study.camera}), B = {study.finetune_steps} steps",
+  )
+  seeds = ", ".join(str(s) for s in study.seeds)
+  ax.text(
+    0.99,
+    0.02,
+    f"seeds {seeds} x {study.trials} trials (pooled); an unfinished point is left out",
+    transform=ax.transAxes,
+    ha="right",
+    fontsize=6,
+    color="gray",
   )
   ax.legend(fontsize=8)
   ax.grid(alpha=0.3)
