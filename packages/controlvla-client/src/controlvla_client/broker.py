@@ -29,7 +29,27 @@ import numpy as np
 from controlvla_client.history import FrameHistory
 
 
-class ActionChunkBroker:
+class Broker:
+  """What every broker shares: `act(frame) -> action`, and `run`, the control loop over it."""
+
+  def act(self, frame: dict) -> np.ndarray:
+    raise NotImplementedError
+
+  def run(
+    self,
+    get_frame: Callable[[], dict],
+    apply_action: Callable[[np.ndarray], None],
+    num_steps: int,
+    control_hz: float,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+  ) -> int:
+    """Runs `num_steps` control steps at `control_hz` (`control_loop`); returns how many overran
+    their period."""
+    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
+
+
+class ActionChunkBroker(Broker):
   """Keeps the observation history and the received chunks of one episode.
 
   Args:
@@ -126,18 +146,6 @@ class ActionChunkBroker:
 
   def _lookup(self, actions: np.ndarray, dt: int) -> np.ndarray:
     return chunk_at(actions, self.offset + dt / self.stride)
-
-  def run(
-    self,
-    get_frame: Callable[[], dict],
-    apply_action: Callable[[np.ndarray], None],
-    num_steps: int,
-    control_hz: float,
-    clock: Callable[[], float] = time.monotonic,
-    sleep: Callable[[float], None] = time.sleep,
-  ) -> int:
-    """Runs `num_steps` control steps at `control_hz` (`control_loop`); returns the overruns."""
-    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
 
 
 def chunk_at(actions: np.ndarray, u: float) -> np.ndarray:

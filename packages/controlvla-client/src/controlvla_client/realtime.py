@@ -28,19 +28,18 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import math
-import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from controlvla_client import poses
-from controlvla_client.broker import chunk_at, control_loop
+from controlvla_client.broker import Broker, chunk_at
 from controlvla_client.history import FrameHistory
 
 EXECUTIONS = ("async", "rtc", "sync")
 
 
-class AsyncChunkBroker:
+class AsyncChunkBroker(Broker):
   """Keeps the history, the running chunk and at most one request in flight.
 
   Args:
@@ -184,18 +183,6 @@ class AsyncChunkBroker:
     )
     self._origin = self.step if self.execution == "sync" else sent
     return True
-
-  def run(
-    self,
-    get_frame: Callable[[], dict],
-    apply_action: Callable[[np.ndarray], None],
-    num_steps: int,
-    control_hz: float,
-    clock: Callable[[], float] = time.monotonic,
-    sleep: Callable[[float], None] = time.sleep,
-  ) -> int:
-    """Runs `num_steps` control steps at `control_hz`; returns how many overran their period."""
-    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
 
   def close(self) -> None:
     """Stops the request thread (after the request in flight, if any)."""
