@@ -169,6 +169,46 @@ def generalization_table(study, rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
+def scaling_table(study, rows: list[dict]) -> str:
+  """The data-scaling cells as numbers: per demo count, each scaling arm's per-seed and pooled
+  counts, and the first arm (ControlVLA) against the second on the seeds both have: the paired
+  difference, the seed-stratified CMH p and Holm's p over the demo counts (a family of its own,
+  beside the main table's). A demo count without both arms shows its counts only."""
+  from controlvla_jax.sim import stats
+
+  task, (ref, *others) = study.scaling_task, study.scaling_variants
+  seeds = list(study.seeds)
+  arms = [ref, *others]
+  head = "| demos | " + " | ".join(f"{label(v)}: per seed, pooled" for v in arms)
+  head += f" | {label(ref)} - {label(others[0])} [95% CI] | CMH p | Holm p |"
+  lines = [head, "|" + " --- |" * (len(arms) + 4)]
+  tests, cells = {}, {}
+  for d in study.scaling_demos:
+    mine = [r for r in select(rows, task=task, demos=d) if r["variant"] in arms]
+    by_seed, total = counts(mine, "variant", "seed"), counts(mine, "variant")
+    cells[d] = [
+      ", ".join(f"{k}" if n else "-" for k, n in (by_seed.get((v, s), (0, 0)) for s in seeds))
+      + f"; {rate_cell(*total.get((v,), (0, 0)))}"
+      for v in arms
+    ]
+    pair = [r for r in mine if r["variant"] in (ref, others[0])]
+    if {r["variant"] for r in pair} == {ref, others[0]}:
+      tests[d] = stats.compare(pair, task, ref)[0]
+  adjusted = stats.holm({str(d): t.p_value for d, t in tests.items()})
+  for d in study.scaling_demos:
+    if not any(c.split("; ")[1] != "-" for c in cells[d]):
+      continue
+    t = tests.get(d)
+    test = (
+      f"{100 * t.difference:+.1f} pp [{100 * t.diff_low:+.1f}, {100 * t.diff_high:+.1f}] "
+      f"| {stats.p_text(t.p_value)} | {stats.p_text(adjusted[str(d)])}"
+      if t
+      else "- | - | -"
+    )
+    lines.append(f"| {d} | " + " | ".join(cells[d]) + f" | {test} |")
+  return "\n".join(lines)
+
+
 def prior_table(rows: list[dict]) -> str:
   c = counts(select(rows, stage="prior"), "task")
   lines = ["| pre-training task | pre-trained policy, held-out layouts |", "| --- | --- |"]
@@ -311,6 +351,13 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       f"### Data scaling ({study.scaling_task})",
       "",
       f"![data scaling]({prefix}{curve.name})",
+      "",
+      f"In-domain, {study.trials} paired test layouts per seed; per-seed successes of "
+      f"{study.trials}, then pooled with 95% intervals. The test is ControlVLA against the "
+      "scratch baseline at each demo count, on the seeds both have (Holm over the demo counts, a "
+      "family of its own).",
+      "",
+      scaling_table(study, rows),
       "",
       rerun_hint(study, scaling_patterns(study)),
     ]

@@ -379,7 +379,8 @@ def _pct(x: float) -> str:
   return f"{100 * x:.0f}%"
 
 
-def _p(p: float) -> str:
+def p_text(p: float) -> str:
+  """A p-value as the tables print it."""
   return "<0.0001" if p < 1e-4 else f"{p:.4f}" if p < 0.01 else f"{p:.3f}"
 
 
@@ -405,6 +406,6 @@ def comparison_table(rows: Sequence[ComparisonRow]) -> str:
       f"| {r.ref_successes}/{r.trials} [{_pct(lo_r)}, {_pct(hi_r)}] "
       f"| {r.successes}/{r.trials} [{_pct(lo)}, {_pct(hi)}] "
       f"| {100 * r.difference:+.1f} pp [{100 * r.diff_low:+.1f}, {100 * r.diff_high:+.1f}] "
-      f"| {_odds(r.odds_ratio)} | {_p(r.p_value)} | {_p(r.holm_p)} |"
+      f"| {_odds(r.odds_ratio)} | {p_text(r.p_value)} | {p_text(r.holm_p)} |"
     )
   return "\n".join(lines)

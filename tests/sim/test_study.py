@@ -496,3 +496,32 @@ def test_the_rollout_cap_is_two_and_a_half_demos_within_the_episode_limit(tmp_pa
     "Meta-World's episode limit of 500 (a-v3 185, b-v3 500 (2.5x: 673)) steps"
   )
   assert report._caps(dataclasses.replace(cfg, eval_max_steps=300), rows) == "at most 300 steps"
+
+
+def test_the_scaling_table_tests_controlvla_against_scratch_at_each_demo_count():
+  from controlvla_jax.sim import stats
+
+  cfg = study_lib.StudyConfig(
+    eval_tasks=("a-v3",), scaling_task="a-v3", scaling_demos=(5, 10, 20), seeds=(0, 1), trials=10
+  )
+  wins = {(5, "controlvla"): (6, 7), (5, "dp_scratch"): (2, 3), (10, "controlvla"): (9, 9)}
+  wins |= {(10, "dp_scratch"): (4, 2), (20, "controlvla"): (8, None)}  # 20: one arm, seed 0 only
+  rows = []
+  for (demos, variant), per_seed in wins.items():
+    for seed, k in enumerate(per_seed):
+      for trial in range(10 if k is not None else 0):
+        rows.append(
+          dict(stage="main", task="a-v3", demos=demos, variant=variant, seed=seed, trial=trial)
+          | dict(perturbation=None, success=trial < k)
+        )
+  lines = report.scaling_table(cfg, rows).splitlines()
+  assert len(lines) == 2 + 3
+  row5, row10, row20 = (line.split(" | ") for line in lines[2:])
+  assert row5[1:3] == ["6, 7; 13/20 = 65% [43%, 82%]", "2, 3; 5/20 = 25% [11%, 47%]"]
+  assert row20[1:] == ["8, -; 8/10 = 80% [49%, 94%]", "-, -; -", "-", "-", "- |"]
+  # Each demo count's CMH p, and Holm's over the two counts that have both arms.
+  p = {d: stats.compare([r for r in rows if r["demos"] == d], "a-v3")[0].p_value for d in (5, 10)}
+  holm = stats.holm({"5": p[5], "10": p[10]})
+  assert row5[4:] == [stats.p_text(p[5]), stats.p_text(holm["5"]) + " |"]
+  assert row10[4:] == [stats.p_text(p[10]), stats.p_text(holm["10"]) + " |"]
+  assert row5[3].startswith("+40.0 pp [") and holm["5"] >= p[5]
