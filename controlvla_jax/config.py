@@ -115,6 +115,7 @@ class TrainConfig:
   log_every: int = 50  # steps between metric records
   checkpoint_every: int = 5000  # steps between (async) checkpoints
   keep_checkpoints: int = 3  # newest checkpoints kept on disk
+  keep_period: int = 0  # checkpoints at multiples of this step are never deleted (0: none)
   workdir: str = "runs/default"  # checkpoints, metrics.jsonl, TensorBoard events, plots
   seed: int = 0  # parameter init and diffusion noise
   fsdp: int = 1  # size of the mesh's fsdp axis; the data axis takes the remaining devices
@@ -243,6 +244,12 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
   for key in POSITIVE:
     if key in flat and flat[key] < 1:
       raise UserError(f"{key} must be at least 1, got {flat[key]}")
+  if cfg.train.keep_period < 0 or cfg.train.keep_period % cfg.train.checkpoint_every:
+    raise UserError(
+      f"train.keep_period {cfg.train.keep_period} is not 0 or a multiple of "
+      f"train.checkpoint_every {cfg.train.checkpoint_every}",
+      "a kept checkpoint must be one that is written",
+    )
   if cfg.data.batch_size % cfg.train.grad_accum:
     raise UserError(
       f"data.batch_size {cfg.data.batch_size} is not divisible by train.grad_accum "

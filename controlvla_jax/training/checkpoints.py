@@ -41,9 +41,13 @@ class CheckpointMismatchError(UserError):
 
 
 def manager(workdir: pathlib.Path, cfg=None) -> ocp.CheckpointManager:
-  """The run's CheckpointManager; `cfg` (a TrainConfig) sets how many steps are kept."""
+  """The run's CheckpointManager; `cfg` (a TrainConfig) sets which steps are kept: the newest
+  `keep_checkpoints`, and every multiple of `keep_period` (a curve to evaluate later)."""
   options = ocp.CheckpointManagerOptions(
-    max_to_keep=cfg.keep_checkpoints if cfg else None, enable_async_checkpointing=True, create=True
+    max_to_keep=cfg.keep_checkpoints if cfg else None,
+    keep_period=(cfg.keep_period or None) if cfg else None,
+    enable_async_checkpointing=True,
+    create=True,
   )
   handlers = {name: ocp.StandardCheckpointHandler() for name in ("state", "policy")}
   handlers["data"] = ocp.JsonCheckpointHandler()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from controlvla_jax import cli, config as config_lib
+from controlvla_jax.errors import UserError
 from controlvla_jax.serving.policy import identity_norm_stats
 from controlvla_jax.training import metrics as metrics_lib, trainer
 
@@ -226,3 +227,19 @@ def test_a_resume_whose_state_no_longer_fits_names_the_changed_keys(tmp_path):
     )
   assert "does not match" in e.value.message and "finetune.mode: 'branch' -> 'full'" in e.value.hint
   assert tree(tmp_path) == before
+
+
+def test_keep_period_keeps_its_multiples_beside_the_newest(tmp_path):
+  cfg = tiny_cfg(
+    tmp_path,
+    "train.steps=10",
+    "train.keep_checkpoints=1",
+    "train.keep_period=4",
+  )
+  run(cfg)
+  assert steps(tmp_path) == [4, 8, 10]  # 2 and 6 go; the multiples of 4 stay beside the newest
+
+
+def test_a_keep_period_that_is_never_written_is_refused(tmp_path):
+  with pytest.raises(UserError, match="keep_period 3 is not 0 or a multiple"):
+    config_lib.validate(tiny_cfg(tmp_path, "train.keep_period=3"))
