@@ -58,6 +58,11 @@ noise). From the main run's 12th cell on, the two shards take cells from one que
 cell nobody holds, in cell order) instead of a fixed round-robin deal, which had given one shard
 two of the three compute-matched cells; the cells and their trials are the same.
 
+The compute-matched arm's own curve (a diagnostic added when seeds 0 and 1 of that arm had come
+out level with ControlVLA, outside the protocol's tests): seed 2's run keeps its checkpoints at
+4,000-16,000 steps (`matched_curve_steps`, train.keep_period), and each is evaluated on the
+seed's 30 test layouts (stage "curve" in trials.jsonl).
+
 The pre-trained policies are kept with the results (docs/results/sim_study/priors/<head>/, the
 final EMA weights, about 4 MB each; sim/priors.py): a rerun fine-tunes from them instead of
 pre-training again. They were kept from the main run's 21st cell on: the first pre-training runs
@@ -131,6 +136,11 @@ def get_config() -> StudyConfig:
     eval_max_steps=0,  # 2.5 x the task's longest demo
     collect_max_steps=500,
     num_videos=1,
+    # Added after the compute-matched seeds 0 and 1 had finished, with their results seen (a
+    # diagnostic, outside the protocol's tests): seed 2's run keeps these checkpoints, and each
+    # is evaluated on the seed's 30 test layouts. Its 2,000-step checkpoint was gone by then.
+    matched_curve_steps=(4000, 6000, 8000, 10000, 12000, 14000, 16000),
+    matched_curve_seeds=(2,),
     # Kept with the results from the main run's 21st cell on (the first pre-training runs were
     # lost with the machine they ran on): every later cell, on any machine, starts from these.
     publish_priors=True,

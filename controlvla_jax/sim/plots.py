@@ -20,14 +20,14 @@ def pyplot():
   return plt
 
 
-def success_curve(ax, x, counts, label: str) -> None:
+def success_curve(ax, x, counts, label: str, **style) -> None:
   """Success rates of (successes, trials) pairs against x, with 95% Wilson intervals; a point
   without trials (not run yet) is left out, not drawn as a zero."""
   kept = [(xi, k, n) for xi, (k, n) in zip(x, counts, strict=True) if n]
   xs = [xi for xi, _, _ in kept]
   p = np.array([k / n for _, k, n in kept])
   ci = np.array([wilson_interval(k, n) for _, k, n in kept]).reshape(-1, 2)
-  ax.errorbar(xs, p, yerr=[p - ci[:, 0], ci[:, 1] - p], marker="o", capsize=3, label=label)
+  ax.errorbar(xs, p, yerr=[p - ci[:, 0], ci[:, 1] - p], marker="o", capsize=3, label=label, **style)
 
 
 def save(fig, out: pathlib.Path) -> pathlib.Path:
@@ -91,6 +91,45 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
     color="gray",
   )
   ax.legend(fontsize=8)
+  ax.grid(alpha=0.3)
+  return save(fig, out)
+
+
+def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
+  """`report.matched_curve`: the compute-matched arm's success against its training steps, one
+  line per seed, with ControlVLA and the scratch arm at B of the same seed as markers at B."""
+  from controlvla_jax.sim.report import LABELS
+
+  plt = pyplot()
+  fig, ax = plt.subplots(figsize=(5.5, 3.5))
+  for i, (seed, c) in enumerate(curve.items()):
+    steps = list(c["curve"])
+    success_curve(
+      ax,
+      steps,
+      list(c["curve"].values()),
+      f"{LABELS['dp_scratch_matched']}, seed {seed}",
+      color=f"C{3 * i}",
+    )
+    for v, marker in (("controlvla", "*"), ("dp_scratch", "s")):
+      if v in c:
+        k, n = c[v]
+        ax.plot(
+          [study.finetune_steps],
+          [k / n],
+          marker,
+          ms=9,
+          color=f"C{3 * i + (1 if v == 'controlvla' else 2)}",
+          label=f"{LABELS[v]} at B, seed {seed}",
+        )
+  ax.axvline(study.finetune_steps, color="gray", ls="--", lw=1)
+  ax.set(
+    xlabel=f"training steps (batch {study.batch_size})",
+    ylabel="test success",
+    ylim=(0, 1),
+    title=f"{study.eval_tasks[0]}, {study.demos[0]} demos ({study.camera}): scratch vs steps",
+  )
+  ax.legend(fontsize=6)
   ax.grid(alpha=0.3)
   return save(fig, out)
 

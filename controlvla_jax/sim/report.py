@@ -209,6 +209,59 @@ def scaling_table(study, rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
+def matched_curve(study, rows: list[dict]) -> dict:
+  """The compute-matched arm's own curve on the main task's test layouts, per curve seed: its
+  kept checkpoints (stage "curve") and its final weights, with ControlVLA and the scratch arm
+  at B on the same seed and layouts beside it. seed -> {"curve": {step: (k, n)}, arm: (k, n)};
+  {} without curve trials."""
+  from controlvla_jax.sim import study as study_lib
+
+  if not study.eval_tasks:
+    return {}
+  task, demos = study.eval_tasks[0], study.demos[0]
+  out = {}
+  for seed in study.matched_curve_seeds:
+    mine = select(rows, stage="curve", task=task, demos=demos, seed=seed)
+    if not mine:
+      continue
+    curve = {s: kn for (s,), kn in counts(mine, "train_steps").items()}
+    final = counts(select(rows, task=task, demos=demos, seed=seed), "variant")
+    if (study_lib.MATCHED,) in final:
+      curve[study_lib._budget(study, study_lib.MATCHED)] = final[(study_lib.MATCHED,)]
+    out[seed] = {"curve": dict(sorted(curve.items()))}
+    out[seed] |= {v: final[(v,)] for v in ("controlvla", study_lib.BASELINE) if (v,) in final}
+  return out
+
+
+def curve_lines(study, curve: dict) -> list[str]:
+  """`matched_curve` as a section: one row per step, a column per curve seed."""
+  from controlvla_jax.sim import study as study_lib
+
+  task, demos = study.eval_tasks[0], study.demos[0]
+  seeds = list(curve)
+  steps = sorted({s for c in curve.values() for s in c["curve"]})
+  total = study_lib._budget(study, study_lib.MATCHED)
+  lines = [
+    f"### The compute-matched baseline's own curve ({task}, {demos} demos, test layouts)",
+    "",
+    f"{label(study_lib.MATCHED)}: the checkpoints its run keeps (`matched_curve_steps`; one "
+    f"cosine schedule over {total} steps, so an earlier checkpoint has not annealed its "
+    f"learning rate) evaluated in-domain on the same {study.trials} test layouts as its final "
+    f"weights, beside ControlVLA and {BASELINE_LABEL} at B = {study.finetune_steps} (its own "
+    "schedule) on the same seed. Not part of the tests above.",
+    "",
+    "| steps | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+    "|" + " --- |" * (len(seeds) + 1),
+  ]
+  for step in steps:
+    cells = [rate_cell(*curve[s]["curve"].get(step, (0, 0))) for s in seeds]
+    lines.append(f"| {step}{' (final)' if step == total else ''} | " + " | ".join(cells) + " |")
+  for v in ("controlvla", study_lib.BASELINE):
+    cells = [rate_cell(*curve[s].get(v, (0, 0))) for s in seeds]
+    lines.append(f"| {label(v)} at B | " + " | ".join(cells) + " |")
+  return lines
+
+
 def prior_table(rows: list[dict]) -> str:
   c = counts(select(rows, stage="prior"), "task")
   lines = ["| pre-training task | pre-trained policy, held-out layouts |", "| --- | --- |"]
@@ -329,6 +382,9 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       loss = plots.loss_curves(study, task, d, out)
       if loss:
         md += ["", f"![training loss]({prefix}{loss.name})"]
+  if curve := matched_curve(study, rows):
+    fig = plots.matched_curve(study, curve, out / "matched_curve.png")
+    md += ["", *curve_lines(study, curve), "", f"![compute-matched curve]({prefix}{fig.name})"]
   stats = pooled(rows)
   if stats:
     bars = plots.bars(study, stats, out / "results.png")

@@ -62,6 +62,7 @@ VARIANTS: dict[str, Variant] = {
 # a study takes them by naming them (variants=(..., "controlvla_flow", "flow_no_object_branch")).
 DEFAULT_VARIANTS = tuple(k for k, v in VARIANTS.items() if v.head == "diffusion")
 BASELINE = "dp_scratch"  # the arm the pilot trains
+MATCHED = "dp_scratch_matched"  # the compute-matched arm (pre-training's steps + B)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +107,11 @@ class StudyConfig:
   # one wherever it exists: a rerun on an empty runs/ does not pre-train again.
   publish_priors: bool = False
   num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
+  # The compute-matched arm's own curve on the test layouts: its runs of these seeds keep their
+  # checkpoints at these steps (train.keep_period), and each is evaluated in-domain as the final
+  # one is (stage "curve"), on the main task.
+  matched_curve_steps: tuple[int, ...] = ()
+  matched_curve_seeds: tuple[int, ...] = ()
 
   @property
   def name(self) -> str:
@@ -372,7 +378,21 @@ def finetune_config(
     task=spec.instruction,
     object_names=tuple(spec.objects),
   )
+  if curve_steps(study, (task, demos, variant, seed)):
+    keep = math.gcd(*study.matched_curve_steps)
+    every = math.gcd(cfg.train.checkpoint_every, keep)  # a kept step must be a written one
+    train = dataclasses.replace(cfg.train, keep_period=keep, checkpoint_every=every)
+    cfg = dataclasses.replace(cfg, train=train)
   return config_lib.validate(cfg), run
+
+
+def curve_steps(study: StudyConfig, cell: tuple) -> tuple[int, ...]:
+  """The steps at which `cell` is evaluated besides its last: the compute-matched arm's curve on
+  the main task for `matched_curve_seeds`, () for any other cell."""
+  task, demos, variant, seed = cell
+  main = bool(study.eval_tasks) and task == study.eval_tasks[0] and demos in study.demos
+  ours = variant == MATCHED and seed in study.matched_curve_seeds and main
+  return tuple(study.matched_curve_steps) if ours else ()
 
 
 def finetune(
@@ -826,12 +846,13 @@ def holder(study: StudyConfig, cell: tuple) -> int | None:
 
 
 def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
-  """The evaluations of one cell (in-domain, then each perturbation), as `cell_key`s."""
+  """The evaluations of one cell (in-domain, then each perturbation, then its curve's steps), as
+  `cell_key`s."""
   task, demos, variant, seed = cell
   return [
     ("main", task, demos, variant, seed, p, _budget(study, variant))
     for p in (None, *perturbed(study, task, demos))
-  ]
+  ] + [("curve", task, demos, variant, seed, None, s) for s in curve_steps(study, cell)]
 
 
 def cell_done(study: StudyConfig, cell: tuple, done: set) -> bool:
@@ -848,8 +869,9 @@ def status(study: StudyConfig, only: tuple[str, ...] = ()) -> list[dict]:
   time of finished cells of the same variant and demo count (of any, scaled by the budget,
   where there is none), scaled by the steps left, plus the median evaluation time per trial on
   its task times the trials left."""
-  rows = [r for r in read_trials(trials_path(study)) if r["stage"] == "main"]
-  done = {cell_key(r) for r in rows}
+  every = read_trials(trials_path(study))
+  done = {cell_key(r) for r in every}
+  rows = [r for r in every if r["stage"] == "main"]
   train_s = {}  # (variant, demos) -> seconds of each finished cell
   for r in {cell_key(r): r for r in rows if r["perturbation"] is None}.values():
     if r.get("train_s"):
@@ -952,9 +974,12 @@ def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
   run_dir = finetune(study, pre, task, demos, variant, seed)
   prior = {"prior": priors.fingerprint(pre) if pre else None}
   for key in keys:
+    base = evaluate.EVAL_SEED_OFFSET
+    if key[0] == "curve":  # an earlier checkpoint of the run, on the same layouts
+      _evaluate(study, done, key, run_dir, study.trials, base, extra=prior, step=key[-1])
+      continue
     first = seed == study.seeds[0] and key[5] is None
     videos = study.results / "videos" / f"{_slug(task)}_{demos}_{variant}" if first else None
-    base = evaluate.EVAL_SEED_OFFSET
     _evaluate(study, done, key, run_dir, study.trials, base, extra=prior, videos=videos)
 
 

@@ -525,3 +525,34 @@ def test_the_scaling_table_tests_controlvla_against_scratch_at_each_demo_count()
   assert row5[4:] == [stats.p_text(p[5]), stats.p_text(holm["5"]) + " |"]
   assert row10[4:] == [stats.p_text(p[10]), stats.p_text(holm["10"]) + " |"]
   assert row5[3].startswith("+40.0 pp [") and holm["5"] >= p[5]
+
+
+@pytest.mark.slow
+def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
+  cfg = _small(
+    tmp_path,
+    results_dir=str(tmp_path / "results"),
+    variants=("dp_scratch", "dp_scratch_matched"),
+    matched_curve_steps=(4,),
+    matched_curve_seeds=(0,),
+    pretrain_steps=4,  # the matched budget: 4 + B = 8
+  )
+  assert study_lib.cell_keys(cfg, (TASK, 2, "dp_scratch", 0))[-1][0] == "main"  # no curve
+  path = study_lib.run(cfg)
+  run = study_lib.cell_run(cfg, TASK, 2, "dp_scratch_matched", 0)
+  kept = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+  assert kept == [4, 8]  # written every 4 steps (checkpoint_every, down to the curve step)
+  rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
+  got = [(r["stage"], r["variant"], r["train_steps"]) for r in rows]
+  assert got == [
+    ("main", "dp_scratch", 4),
+    ("main", "dp_scratch_matched", 8),
+    ("curve", "dp_scratch_matched", 4),
+  ]
+  curve, final = rows[2], rows[1]
+  assert (curve["layout_seed"], curve["noise_seed"]) == (final["layout_seed"], final["noise_seed"])
+  assert all(c["state"] == "done" for c in study_lib.status(cfg))
+  text = path.read_text()
+  assert "### The compute-matched baseline's own curve" in text
+  assert "| 8 (final) |" in text and "| Diffusion Policy, scratch at B |" in text
+  assert (tmp_path / "results" / "matched_curve.png").exists()
