@@ -227,7 +227,7 @@ def matched_curve(study, rows: list[dict]) -> dict:
     curve = {s: kn for (s,), kn in counts(mine, "train_steps").items()}
     final = counts(select(rows, task=task, demos=demos, seed=seed), "variant")
     if (study_lib.MATCHED,) in final:
-      curve[study_lib._budget(study, study_lib.MATCHED)] = final[(study_lib.MATCHED,)]
+      curve[study_lib.budget(study, study_lib.MATCHED)] = final[(study_lib.MATCHED,)]
     out[seed] = {"curve": dict(sorted(curve.items()))}
     out[seed] |= {v: final[(v,)] for v in ("controlvla", study_lib.BASELINE) if (v,) in final}
   return out
@@ -240,7 +240,7 @@ def curve_lines(study, curve: dict) -> list[str]:
   task, demos = study.eval_tasks[0], study.demos[0]
   seeds = list(curve)
   steps = sorted({s for c in curve.values() for s in c["curve"]})
-  total = study_lib._budget(study, study_lib.MATCHED)
+  total = study_lib.budget(study, study_lib.MATCHED)
   lines = [
     f"### The compute-matched baseline's own curve ({task}, {demos} demos, test layouts)",
     "",

@@ -65,7 +65,7 @@ def select_done(study, patterns: tuple[str, ...]) -> list[tuple]:
   cells = [
     c
     for c in study_lib.select(study, tuple(patterns), flag="--rerun")
-    if ("main", *c[:4], None, study_lib._budget(study, c[2])) in done
+    if ("main", *c[:4], None, study_lib.budget(study, c[2])) in done
   ]
   if not cells:
     raise UserError(
@@ -114,7 +114,7 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
   from controlvla_jax.sim import evaluate, priors, study as study_lib
 
   task, demos, variant, seed = cell
-  key = ("main", task, demos, variant, seed, None, study_lib._budget(study, variant))
+  key = ("main", task, demos, variant, seed, None, study_lib.budget(study, variant))
   committed = [
     r for r in study_lib.read_trials(study_lib.trials_path(study)) if study_lib.cell_key(r) == key
   ]

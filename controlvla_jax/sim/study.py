@@ -354,7 +354,7 @@ def finetune_config(
   v = VARIANTS[variant]
   run = run or cell_run(study, task, demos, variant, seed)
   if steps is None:
-    steps = study.finetune_steps + (study.pretrain_steps if v.extra_steps else 0)
+    steps = budget(study, variant)
   spec = task_lib.get(task)
   cfg = _on_data(
     config_lib.get(study.finetune_config),
@@ -850,7 +850,7 @@ def cell_keys(study: StudyConfig, cell: tuple) -> list[tuple]:
   `cell_key`s."""
   task, demos, variant, seed = cell
   return [
-    ("main", task, demos, variant, seed, p, _budget(study, variant))
+    ("main", task, demos, variant, seed, p, budget(study, variant))
     for p in (None, *perturbed(study, task, demos))
   ] + [("curve", task, demos, variant, seed, None, s) for s in curve_steps(study, cell)]
 
@@ -891,24 +891,24 @@ def status(study: StudyConfig, only: tuple[str, ...] = ()) -> list[dict]:
     task, demos, variant, seed = cell
     keys = cell_keys(study, cell)
     evals = sum(k in done for k in keys)
-    budget = _budget(study, variant)
+    steps = budget(study, variant)
     step = priors.newest_step(cell_run(study, *cell))
     if evals == len(keys):
       state = "done"
     else:
-      state = "evaluating" if step >= budget else "training" if step else "pending"
+      state = "evaluating" if step >= steps else "training" if step else "pending"
     per_step = median(train_s.get((variant, demos), per_step_any))
     per_trial = median(trial_s.get(task, trial_any))
     left = None
     if per_step is not None and per_trial is not None:
-      left = max(budget - step, 0) * per_step + (len(keys) - evals) * study.trials * per_trial
+      left = max(steps - step, 0) * per_step + (len(keys) - evals) * study.trials * per_trial
     out.append(
       {
         "cell": cell,
         "held_by": None if state == "done" else holder(study, cell),
         "state": state,
-        "step": min(step, budget),
-        "budget": budget,
+        "step": min(step, steps),
+        "budget": steps,
         "evaluations": f"{evals}/{len(keys)}",
         "seconds_left": None if state == "done" else left,
       }
@@ -1012,7 +1012,9 @@ def check(study: StudyConfig) -> None:
       raise UserError(f"unknown perturbations {bad}", f"choose from {perturb.PERTURBATIONS}")
 
 
-def _budget(study: StudyConfig, variant: str) -> int:
+def budget(study: StudyConfig, variant: str) -> int:
+  """The training steps of `variant`'s cells: B, plus the pre-training's for the compute-matched
+  arm."""
   return study.finetune_steps + (study.pretrain_steps if VARIANTS[variant].extra_steps else 0)
 
 
