@@ -38,6 +38,12 @@ def save(fig, out: pathlib.Path) -> pathlib.Path:
   return out
 
 
+def _run(study) -> str:
+  """The budget, seeds and trials behind a study figure, for its title."""
+  seeds = ", ".join(str(s) for s in study.seeds)
+  return f"B = {study.finetune_steps} steps, seeds {seeds} x {study.trials} trials"
+
+
 def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   """Success rate of every arm on every (task, demos), with 95% intervals; an arm a column did not
   run is left out of it."""
@@ -60,7 +66,9 @@ def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
       err[1].append(hi - k / n)
     ax.bar(xs, rate, width, yerr=err, capsize=3, label=LABELS.get(v, v))
   ax.set_xticks(np.arange(len(cols)), [f"{t}\n{d} demos" for t, d in cols], fontsize=8)
-  ax.set(ylabel="success rate", ylim=(0, 1), title=f"Meta-World few-shot ({study.camera})")
+  ax.set(
+    ylabel="success rate", ylim=(0, 1), title=f"Meta-World few-shot ({study.camera}), {_run(study)}"
+  )
   ax.legend(fontsize=7, ncols=2)
   ax.grid(axis="y", alpha=0.3)
   return save(fig, out)
@@ -156,11 +164,29 @@ def pilot(study, stats: dict, folder: pathlib.Path) -> pathlib.Path:
   return save(fig, folder / "pilot.png")
 
 
-def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.Path | None:
-  """Training loss of every arm's runs on one (task, demos), one colour per arm, one line per
-  seed (the runs' metrics.jsonl); None when no run has metrics."""
+def kept_loss(study, run: pathlib.Path) -> list[tuple[int, float]]:
+  """(step, training loss) of a cell's run. While the run folder has its metrics.jsonl, they are
+  read and copied (step and loss only, small) to `<results>/loss/<run>.jsonl`; without the run
+  folder (another machine), the copy is read: the curve outlives the run. [] where neither
+  exists."""
   import json
 
+  kept = study.results / "loss" / f"{run.name}.jsonl"
+  metrics = run / "metrics.jsonl"
+  if metrics.exists():
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    lines = [json.dumps({"step": r["step"], "loss": r["loss"]}) for r in rows if "loss" in r]
+    kept.write_text("".join(line + "\n" for line in lines))
+  elif not kept.exists():
+    return []
+  rows = [json.loads(line) for line in kept.read_text().splitlines() if line.strip()]
+  return [(r["step"], r["loss"]) for r in rows]
+
+
+def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.Path | None:
+  """Training loss of every arm's runs on one (task, demos), one colour per arm, one line per
+  seed (`kept_loss`; each arm's label names the seeds drawn); None when no run has a curve."""
   from controlvla_jax.sim import study as study_lib
   from controlvla_jax.sim.report import LABELS
 
@@ -168,22 +194,25 @@ def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.P
   fig, ax = plt.subplots(figsize=(6, 3.5))
   drawn = False
   for i, v in enumerate(study.variants_for(task)):
-    for j, seed in enumerate(study.seeds):
-      _, run = study_lib.finetune_config(study, task, demos, v, seed)
-      path = run / "metrics.jsonl"
-      if not path.exists():
-        continue
-      rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-      steps = [r["step"] for r in rows if "loss" in r]
-      loss = [r["loss"] for r in rows if "loss" in r]
-      ax.plot(
-        steps, loss, color=f"C{i}", lw=0.8, alpha=0.8, label=LABELS.get(v, v) if not j else None
-      )
+    curves = {}
+    for seed in study.seeds:
+      if curve := kept_loss(study, study_lib.cell_run(study, task, demos, v, seed)):
+        curves[seed] = curve
+    seeds = ", ".join(str(s) for s in curves)
+    label = f"{LABELS.get(v, v)}, seed{'s' if len(curves) > 1 else ''} {seeds}"
+    for j, curve in enumerate(curves.values()):
+      steps, loss = zip(*curve, strict=True)
+      ax.plot(steps, loss, color=f"C{i}", lw=0.8, alpha=0.8, label=None if j else label)
       drawn = True
   if not drawn:
     plt.close(fig)
     return None
-  ax.set(xlabel="step", ylabel="training loss", yscale="log", title=f"{task}, {demos} demos")
-  ax.legend(fontsize=6)
+  ax.set(
+    xlabel="step",
+    ylabel="training loss",
+    yscale="log",
+    title=f"{task}, {demos} demos ({study.camera}): training loss",
+  )
+  ax.legend(fontsize=5)
   ax.grid(alpha=0.3)
   return save(fig, folder / f"loss_{study_lib._slug(task)}_{demos}.png")

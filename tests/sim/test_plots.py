@@ -40,3 +40,44 @@ def test_the_study_figures_are_written(tmp_path, figure):
   stats = {("reach-v3", 5, "controlvla"): (2, 4), ("reach-v3", 10, "controlvla"): (4, 4)}
   out = getattr(plots, figure)(study, stats, tmp_path / f"{figure}.png")
   assert out.stat().st_size > 1000
+
+
+def test_a_cells_loss_curve_is_kept_with_the_results_and_outlives_its_run(tmp_path, monkeypatch):
+  import json
+  import shutil
+
+  from controlvla_jax.sim import study as study_lib
+
+  cfg = study_lib.StudyConfig(
+    out_dir=str(tmp_path / "study"),
+    results_dir=str(tmp_path / "results"),
+    eval_tasks=("a-v3",),
+    demos=(10,),
+    variants=("controlvla", "dp_scratch"),
+    seeds=(0, 1),
+  )
+  run = study_lib.cell_run(cfg, "a-v3", 10, "dp_scratch", 1)
+  run.mkdir(parents=True)
+  metrics = [{"step": 10, "loss": 0.5, "lr": 1e-3}, {"step": 20, "grad_norm": 1.0}]
+  metrics.append({"step": 20, "loss": 0.25, "lr": 1e-3})
+  (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+  assert plots.kept_loss(cfg, run) == [(10, 0.5), (20, 0.25)]
+  metrics.append({"step": 30, "loss": 0.125})  # the run goes on: the copy follows it
+  (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+  assert plots.kept_loss(cfg, run)[-1] == (30, 0.125)
+  shutil.rmtree(run)  # the run folder is gone (another machine); the kept copy stays
+  assert plots.kept_loss(cfg, run) == [(10, 0.5), (20, 0.25), (30, 0.125)]
+  assert (cfg.results / "loss" / f"{run.name}.jsonl").exists()
+  legends = []
+  save = plots.save
+  monkeypatch.setattr(
+    plots,
+    "save",
+    lambda fig, out: (
+      legends.append([t.get_text() for t in fig.axes[0].get_legend().texts]) or save(fig, out)
+    ),
+  )
+  out = plots.loss_curves(cfg, "a-v3", 10, tmp_path)
+  assert out.name == "loss_a_10.png" and out.exists()
+  assert legends == [["Diffusion Policy, scratch, seed 1"]]  # the arm, with the seeds drawn
+  assert plots.loss_curves(cfg, "a-v3", 20, tmp_path) is None  # no run of 20 demos
