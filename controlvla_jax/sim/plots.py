@@ -33,7 +33,7 @@ def success_curve(ax, x, counts, label: str, **style) -> None:
 def save(fig, out: pathlib.Path) -> pathlib.Path:
   """Lays `fig` out, writes it at 110 dpi and closes it. -> out"""
   fig.tight_layout()
-  fig.savefig(out, dpi=110)
+  fig.savefig(out, dpi=110, bbox_inches="tight")  # a legend outside the axes stays in
   pyplot().close(fig)
   return out
 
@@ -69,7 +69,8 @@ def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   ax.set(
     ylabel="success rate", ylim=(0, 1), title=f"Meta-World few-shot ({study.camera}), {_run(study)}"
   )
-  ax.legend(fontsize=7, ncols=2)
+  # Below the axes: inside, the legend of many arms hides their bars.
+  ax.legend(fontsize=7, ncols=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
   ax.grid(axis="y", alpha=0.3)
   return save(fig, out)
 
@@ -83,21 +84,12 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
     ks = [stats.get((study.scaling_task, d, v), (0, 0)) for d in study.scaling_demos]
     success_curve(ax, study.scaling_demos, ks, LABELS.get(v, v))
   ax.set(
-    xlabel="demonstrations",
-    ylabel="success rate",
+    xlabel="demonstrations (an unfinished point is left out)",
+    ylabel="success rate, pooled",
     ylim=(0, 1),
-    title=f"{study.scaling_task} ({study.camera}), B = {study.finetune_steps} steps",
+    title=f"{study.scaling_task} ({study.camera}), {_run(study)}",
   )
-  seeds = ", ".join(str(s) for s in study.seeds)
-  ax.text(
-    0.99,
-    0.02,
-    f"seeds {seeds} x {study.trials} trials (pooled); an unfinished point is left out",
-    transform=ax.transAxes,
-    ha="right",
-    fontsize=6,
-    color="gray",
-  )
+  ax.set_xticks(list(study.scaling_demos))
   ax.legend(fontsize=8)
   ax.grid(alpha=0.3)
   return save(fig, out)
