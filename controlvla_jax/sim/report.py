@@ -382,9 +382,9 @@ def markdown(study, rows: list[dict], wall_s: float | None, prefix: str = "") ->
       loss = plots.loss_curves(study, task, d, out)
       if loss:
         md += ["", f"![training loss]({prefix}{loss.name})"]
-  if curve := matched_curve(study, rows):
-    fig = plots.matched_curve(study, curve, out / "matched_curve.png")
-    md += ["", *curve_lines(study, curve), "", f"![compute-matched curve]({prefix}{fig.name})"]
+  if own := matched_curve(study, rows):
+    fig = plots.matched_curve(study, own, out / "matched_curve.png")
+    md += ["", *curve_lines(study, own), "", f"![compute-matched curve]({prefix}{fig.name})"]
   stats = pooled(rows)
   if stats:
     bars = plots.bars(study, stats, out / "results.png")
