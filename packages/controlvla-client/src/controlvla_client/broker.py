@@ -30,23 +30,16 @@ from controlvla_client.history import FrameHistory
 
 
 class Broker:
-  """What every broker shares: `act(frame) -> action`, and `run`, the control loop over it."""
+  """What both brokers share: `run`, the control loop (`control_loop`) over their `act(frame) ->
+  action`, which each defines."""
 
-  def act(self, frame: dict) -> np.ndarray:
-    raise NotImplementedError
+  act: Callable[[dict], np.ndarray]
 
-  def run(
-    self,
-    get_frame: Callable[[], dict],
-    apply_action: Callable[[np.ndarray], None],
-    num_steps: int,
-    control_hz: float,
-    clock: Callable[[], float] = time.monotonic,
-    sleep: Callable[[float], None] = time.sleep,
-  ) -> int:
-    """Runs `num_steps` control steps at `control_hz` (`control_loop`); returns how many overran
-    their period."""
-    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock, sleep)
+  def run(self, get_frame, apply_action, num_steps: int, control_hz: float, **timing) -> int:
+    """`control_loop(self.act, get_frame, apply_action, num_steps, control_hz, clock=...,
+    sleep=...)`: runs `num_steps` control steps at `control_hz`; returns how many overran their
+    period."""
+    return control_loop(self.act, get_frame, apply_action, num_steps, control_hz, **timing)
 
 
 class ActionChunkBroker(Broker):
