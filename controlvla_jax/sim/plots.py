@@ -98,6 +98,7 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
 def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
   """`report.matched_curve`: the compute-matched arm's success against its training steps, one
   line per seed, with ControlVLA and the scratch arm at B of the same seed as markers at B."""
+  from controlvla_jax.sim import study as study_lib
   from controlvla_jax.sim.report import LABELS
 
   plt = pyplot()
@@ -108,10 +109,10 @@ def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
       ax,
       steps,
       list(c["curve"].values()),
-      f"{LABELS['dp_scratch_matched']}, seed {seed}",
+      f"{LABELS[study_lib.MATCHED]}, seed {seed}",
       color=f"C{3 * i}",
     )
-    for v, marker in (("controlvla", "*"), ("dp_scratch", "s")):
+    for v, marker in (("controlvla", "*"), (study_lib.BASELINE, "s")):
       if v in c:
         k, n = c[v]
         ax.plot(

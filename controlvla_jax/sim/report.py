@@ -185,6 +185,8 @@ def scaling_table(study, rows: list[dict]) -> str:
   tests, cells = {}, {}
   for d in study.scaling_demos:
     mine = [r for r in select(rows, task=task, demos=d) if r["variant"] in arms]
+    if not mine:  # a demo count not run yet has no row
+      continue
     by_seed, total = counts(mine, "variant", "seed"), counts(mine, "variant")
     cells[d] = [
       ", ".join(f"{k}" if n else "-" for k, n in (by_seed.get((v, s), (0, 0)) for s in seeds))
@@ -195,9 +197,7 @@ def scaling_table(study, rows: list[dict]) -> str:
     if {r["variant"] for r in pair} == {ref, others[0]}:
       tests[d] = stats.compare(pair, task, ref)[0]
   adjusted = stats.holm({str(d): t.p_value for d, t in tests.items()})
-  for d in study.scaling_demos:
-    if not any(c.split("; ")[1] != "-" for c in cells[d]):
-      continue
+  for d in cells:
     t = tests.get(d)
     test = (
       f"{100 * t.difference:+.1f} pp [{100 * t.diff_low:+.1f}, {100 * t.diff_high:+.1f}] "
