@@ -2,7 +2,12 @@
 
 DROID stores `cartesian_position` as [x, y, z, roll, pitch, yaw] with extrinsic XYZ Euler angles
 (scipy's "xyz"): R = Rz(yaw) @ Ry(pitch) @ Rx(roll). The 6-D rotation (Zhou et al. 2019) is the
-first two columns of R, column after column: [R[:, 0], R[:, 1]].
+first two ROWS of R, row after row: [R[0, :], R[1, :]], as the released code has it
+(umi/common/pose_util.py `mat_to_rot6d` / `rot6d_to_mat`), for proprio and actions alike, so an
+imported released policy reads and writes rotations exactly as it was trained to. (The first two
+columns would be the same numbers for R^T: a relative +10 degree yaw would decode as -10.)
+UMI-style data records orientations as axis-angle vectors: `rotvec_to_matrix` /
+`matrix_to_rotvec` convert them (Rodrigues, as scipy's Rotation.from_rotvec / as_rotvec).
 
 relative_10d, for the current pose T_c = (R_c, p_c) and a target pose T_g = (R_g, p_g):
   [R_c^T (p_g - p_c) (3), rot6d(R_c^T R_g) (6), gripper (1)],
@@ -51,13 +56,14 @@ def matrix_to_euler_xyz(R_Nx3x3: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_rot6d(R_Nx3x3: np.ndarray) -> np.ndarray:
-  """[..., 3, 3] -> [..., 6]: the first two columns, concatenated."""
+  """[..., 3, 3] -> [..., 6]: the first two rows, concatenated (the released convention)."""
   R = np.asarray(R_Nx3x3)
-  return np.concatenate([R[..., :, 0], R[..., :, 1]], -1)
+  return np.concatenate([R[..., 0, :], R[..., 1, :]], -1)
 
 
 def rot6d_to_matrix(r6_Nx6: np.ndarray) -> np.ndarray:
-  """[..., 6] -> [..., 3, 3] by Gram-Schmidt, so a predicted (not orthonormal) 6-D is valid.
+  """[..., 6] -> [..., 3, 3] by Gram-Schmidt, so a predicted (not orthonormal) 6-D is valid; the
+  two orthonormalized vectors and their cross product are the matrix's rows.
 
   A degenerate input (a zero column, or two parallel ones: e.g. an all-zero pose from a client
   that sends placeholders) is completed with the identity's columns instead of dividing by zero.
@@ -76,7 +82,57 @@ def rot6d_to_matrix(r6_Nx6: np.ndarray) -> np.ndarray:
   )
   b = np.where(np.linalg.norm(b, axis=-1, keepdims=True) < _EPS, fallback, b)
   y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-  return np.stack([x, y, np.cross(x, y)], -1)
+  return np.stack([x, y, np.cross(x, y)], -2)
+
+
+def rotvec_to_matrix(rotvec_Nx3: np.ndarray) -> np.ndarray:
+  """[..., 3] axis-angle (radians, the axis scaled by the angle) -> [..., 3, 3] (Rodrigues)."""
+  v = np.asarray(rotvec_Nx3, np.float64)
+  theta = np.linalg.norm(v, axis=-1)[..., None, None]
+  K = np.zeros((*v.shape[:-1], 3, 3))
+  K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+  K = K - np.swapaxes(K, -1, -2)
+  small = theta < 1e-8  # the series of sin(t)/t and (1 - cos(t))/t^2 about 0
+  safe = np.where(small, 1.0, theta)
+  a = np.where(small, 1.0 - theta**2 / 6, np.sin(safe) / safe)
+  b = np.where(small, 0.5 - theta**2 / 24, (1.0 - np.cos(safe)) / safe**2)
+  return np.eye(3) + a * K + b * (K @ K)
+
+
+def matrix_to_rotvec(R_Nx3x3: np.ndarray) -> np.ndarray:
+  """[..., 3, 3] -> [..., 3] axis-angle with the angle in [0, pi] (the inverse of
+  `rotvec_to_matrix`), through the unit quaternion by Shepperd's method (the largest of
+  w, x, y, z computed first), which is stable at every angle, pi included."""
+  R = np.asarray(R_Nx3x3, np.float64)
+  r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+  # 4 q_k^2 for k = w, x, y, z, and the off-diagonal sums and differences that give the rest.
+  sq = np.stack(
+    [1 + r00 + r11 + r22, 1 + r00 - r11 - r22, 1 - r00 + r11 - r22, 1 - r00 - r11 + r22]
+  )
+  d21, d02, d10 = (
+    R[..., 2, 1] - R[..., 1, 2],
+    R[..., 0, 2] - R[..., 2, 0],
+    R[..., 1, 0] - R[..., 0, 1],
+  )
+  s01, s02, s12 = (
+    R[..., 0, 1] + R[..., 1, 0],
+    R[..., 0, 2] + R[..., 2, 0],
+    R[..., 1, 2] + R[..., 2, 1],
+  )
+  rows = [  # 4 q_k q (w, x, y, z), for each choice of the largest k
+    [sq[0], d21, d02, d10],
+    [d21, sq[1], s01, s02],
+    [d02, s01, sq[2], s12],
+    [d10, s02, s12, sq[3]],
+  ]
+  k = np.argmax(sq, axis=0)
+  q = np.stack([np.stack(r, -1) for r in rows])  # [4, ..., 4]
+  q = np.take_along_axis(q, k[None, ..., None], 0)[0]
+  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+  q = np.where(q[..., :1] < 0, -q, q)  # w >= 0: the angle in [0, pi]
+  norm = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+  angle = 2 * np.arctan2(norm, q[..., :1])
+  return np.where(norm > 1e-12, q[..., 1:] / np.maximum(norm, 1e-300) * angle, 0.0)
 
 
 def proprio(cartesian_Nx6: np.ndarray, gripper_Nx1: np.ndarray, action_space: str) -> np.ndarray:

@@ -57,7 +57,7 @@ def test_relative_10d_is_inverse_current_times_target():
   rel = actions.relative_10d(cur, tgt, grip)
   for k in range(5):
     D = np.linalg.inv(_homogeneous(cur)) @ _homogeneous(tgt[k])
-    expected = np.concatenate([D[:3, 3], D[:3, 0], D[:3, 1], grip[k]])
+    expected = np.concatenate([D[:3, 3], D[0, :3], D[1, :3], grip[k]])  # rot6d: two rows
     np.testing.assert_allclose(rel[k], expected, atol=1e-12)
 
 
@@ -103,7 +103,7 @@ def test_proprio_layouts():
   assert actions.proprio(p, g, "droid_7d").tolist() == np.concatenate([p, g], 1).tolist()
   p10 = actions.proprio(p, g, "relative_10d")
   R = actions.euler_xyz_to_matrix(p[:, 3:])
-  np.testing.assert_allclose(p10, np.concatenate([p[:, :3], R[:, :, 0], R[:, :, 1], g], 1))
+  np.testing.assert_allclose(p10, np.concatenate([p[:, :3], R[:, 0, :], R[:, 1, :], g], 1))
 
 
 def test_degenerate_6d_rotations_become_valid_rotations():
@@ -113,3 +113,34 @@ def test_degenerate_6d_rotations_become_valid_rotations():
     assert np.linalg.det(R) == pytest.approx(1.0)
   targets = actions.absolute_targets(np.zeros(10), np.full((3, 10), 0.1), "relative_10d")
   assert np.isfinite(targets).all()  # a placeholder all-zero pose gives finite targets
+
+
+def test_rot6d_is_the_first_two_rows_as_released():
+  """The released pose_util's mat_to_rot6d is `mat[..., :2, :]` flattened, and its rot6d_to_mat
+  stacks the orthonormalized vectors as rows: a +10 degree yaw reads as +10 degrees, not -10."""
+  a = np.deg2rad(10.0)
+  r6 = actions.matrix_to_rot6d(_rz(a))
+  np.testing.assert_allclose(r6, [np.cos(a), -np.sin(a), 0, np.sin(a), np.cos(a), 0], atol=1e-15)
+  back = actions.rot6d_to_matrix(r6)
+  np.testing.assert_allclose(back, _rz(a), atol=1e-15)
+  assert np.degrees(actions.matrix_to_euler_xyz(back)[2]) == pytest.approx(10.0)
+
+
+def test_rotvec_round_trip_and_rodrigues():
+  r = np.random.default_rng(9)
+  v = np.concatenate(
+    [r.normal(size=(200, 3)), [[np.pi, 0, 0], [0, -np.pi, 0], [2.2, -2.2, 0], [0, 0, 0]]]
+  )
+  v[-2] *= np.pi / np.linalg.norm(v[-2])  # exactly pi about a diagonal axis
+  M = actions.rotvec_to_matrix(v)
+  axis = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+  for k in (0, 1, -2):  # against the rotation about the axis written out
+    c, s_, (x, y, z) = np.cos(np.linalg.norm(v[k])), np.sin(np.linalg.norm(v[k])), axis[k]
+    K = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    np.testing.assert_allclose(M[k], np.eye(3) + s_ * K + (1 - c) * K @ K, atol=1e-12)
+  np.testing.assert_allclose(
+    M @ np.swapaxes(M, -1, -2), np.broadcast_to(np.eye(3), M.shape), atol=1e-12
+  )
+  back = actions.rotvec_to_matrix(actions.matrix_to_rotvec(M))
+  np.testing.assert_allclose(back, M, atol=1e-12)
+  assert np.linalg.norm(actions.matrix_to_rotvec(M), axis=-1).max() <= np.pi + 1e-12
