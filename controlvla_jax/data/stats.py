@@ -1,9 +1,10 @@
 """Normalization statistics of a dataset mixture (`controlvla stats`), from its low-dim features.
 
 Actions are taken exactly as the model is trained on them (every non-padded action of every
-window, in cfg.data.action_space, after the same episode checks and idle trimming) and proprio as
-the model sees the current frame (the last of each window's T_o frames, so each decision step
-counts once). Only poses, grippers, actions and metadata are parsed: no camera feature is read
+window, in cfg.data.action_space, after the same episode checks and idle trimming) and proprio
+pooled over all T_o frames of every window, as the released normalizer pools B x T_o (the
+current frame alone would give the relative proprio a zero range: its current pose is the
+identity by construction, and the history frames' offsets would pass through unscaled). Only poses, grippers, actions and metadata are parsed: no camera feature is read
 from a record, let alone decoded. Files are read in parallel (`workers` of TensorFlow's threads
 over up to WAVE open files), and each file's rows are merged in file order, so the result depends neither on the thread
 schedule nor on the number of workers. Mean and std are exact over any
@@ -191,7 +192,7 @@ def _wave(
       acts.add(w["actions"].reshape(len(w["actions"]), acts.mean.shape[0]))
     else:
       acts.add(w["actions"][~w["action_is_pad"]])
-    prop.add(w["proprio"][:, -1])
+    prop.add(w["proprio"].reshape(-1, w["proprio"].shape[-1]))  # every frame of every window
     bar.update(min(1, bar.total - bar.n))
   return [parts[k] for k in sorted(parts)]
 

@@ -140,7 +140,7 @@ def demo_stats(
       action_target=action_target,
     )
     acts.append(w["actions"][~w["action_is_pad"]])
-    props.append(w["proprio"][:, -1])
+    props.append(w["proprio"].reshape(-1, w["proprio"].shape[-1]))  # all T_o frames, pooled
   return normalize.NormStats(
     normalize.Stats.from_samples(np.concatenate(acts)),
     normalize.Stats.from_samples(np.concatenate(props)),

@@ -5,9 +5,12 @@ import pytest
 
 from controlvla_jax.data import actions, normalize, pipeline, stats
 
+T_O = 2  # the fixture configs' observation horizon (tests/data/conftest.py)
+
 
 def _expected(episodes, space, T_a=4):
-  """Every non-padded action of every window, and each decision step's proprio, by loops."""
+  """Every non-padded action of every window, and every proprio frame of every window (T_o
+  frames, the first repeated at the episode's start), by loops."""
   acts, prop = [], []
   for ep in episodes.values():
     o = ep["steps"]["observation"]
@@ -15,7 +18,9 @@ def _expected(episodes, space, T_a=4):
     T = len(pose)
     last = T - 1  # commanded targets: every step is a decision step
     for t in range(last + 1):
-      prop.append(actions.proprio(pose[t], grip[t], space))
+      for i in range(T_O):
+        f = max(t - (T_O - 1 - i), 0)
+        prop.append(actions.proprio(pose[f], grip[f], space))
       for k in range(T_a):
         j = t + k
         if j > last:
@@ -112,3 +117,51 @@ def test_per_step_action_stats_hold_one_range_per_chunk_position(make_cfg, episo
   bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_stats="perstep"))
   with pytest.raises(ValueError, match="expected one of"):
     pipeline.check_config(bad)
+
+
+def test_proprio_stats_pool_frames(make_cfg, episodes):
+  """The relative proprio (the released keys) of a moving episode normalizes into [-1, 1] on
+  every frame of every window, as the released normalizer's B x T_o pooling gives: with the
+  current frame alone the current relative position has a zero range and the previous frame's
+  offset passes through unscaled."""
+  import dataclasses
+
+  cfg = make_cfg("relative_10d", proprio="relative")
+  cfg = dataclasses.replace(
+    cfg, model=dataclasses.replace(cfg.model, proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+  )
+  got = stats.compute_stats(cfg, progress=False)
+  assert got.proprio.count % T_O == 0
+  frames = pipeline_windows(episodes, cfg.model.action_horizon)
+  assert got.proprio.count == frames.shape[0] * T_O
+  x = got.normalize_proprio(frames.reshape(-1, 16))
+  assert np.abs(x).max() <= 1.0 + 1e-6, np.abs(x).max(0)
+  lo, hi = got.proprio.bounds("minmax")
+  assert (hi[:3] - lo[:3] > 1e-3).all()  # the history frames' offsets give the position a range
+  # The previous frame's offset is scaled into [-1, 1], where the current frame's range alone
+  # (zero) would have passed it through: here it reaches |x| = 1 on some coordinate.
+  assert np.isclose(np.abs(x[:, :3]).max(), 1.0, atol=1e-6)
+
+
+def pipeline_windows(episodes, action_horizon: int) -> np.ndarray:
+  """[W, T_o, 16] relative proprio of the fixture's usable episodes, by make_windows."""
+  from controlvla_jax.data import windows
+
+  out = []
+  for ep in episodes.values():
+    steps = ep["steps"]
+    o = steps["observation"]
+    w = windows.make_windows(
+      {
+        "pose": o["cartesian_position"],
+        "target": steps["action_dict"]["cartesian_position"],
+        "gripper": o["gripper_position"],
+        "action": steps["action"],
+      },
+      obs_horizon=T_O,
+      action_horizon=action_horizon,
+      action_space="relative_10d",
+      proprio="relative",
+    )
+    out.append(w["proprio"])
+  return np.concatenate(out)
