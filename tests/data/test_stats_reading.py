@@ -67,8 +67,8 @@ def test_stats_in_parallel_match_one_worker_and_the_training_windows(helpers, dr
   acts, prop = [], []
   for w in windows:
     acts.append(w["actions"][~w["action_is_pad"]])
-    prop.append(w["proprio"][-1])
-  acts, prop = np.concatenate(acts).astype(np.float64), np.stack(prop).astype(np.float64)
+    prop.append(w["proprio"])  # every frame of the window, pooled (the released normalizer)
+  acts, prop = np.concatenate(acts).astype(np.float64), np.concatenate(prop).astype(np.float64)
   for s, x in ((one.actions, acts), (one.proprio, prop)):
     assert s.count == len(x)
     np.testing.assert_allclose(s.mean, x.mean(0), rtol=1e-9, atol=1e-12)
