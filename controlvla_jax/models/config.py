@@ -23,7 +23,11 @@ class VisionConfig:
   depth: int = 12  # transformer blocks
   num_heads: int = 12
   mlp_ratio: int = 4
-  quick_gelu: bool = True  # CLIP's x * sigmoid(1.702 x); False gives the exact GELU
+  # The MLP activation: True = QuickGELU, x * sigmoid(1.702 x), OpenAI CLIP's own; False = the
+  # exact GELU, which is what the released code runs its CLIP weights with (timm 0.9.7 builds
+  # `vit_base_patch16_clip_224.openai` with nn.GELU; the QuickGELU variants came later), so the
+  # paper config and every imported released ViT use False.
+  quick_gelu: bool = True
   # Pixels into the ViT: "unit" = x / 255, as the released encoder feeds its timm CLIP ViT (its
   # image normalizer is the identity; timm models do not normalize); "clip" = CLIP's own
   # per-channel mean/std preprocessing.
@@ -155,6 +159,9 @@ class PolicyConfig:
   proprio_keys: tuple[int, ...] = ()
   text_dim: int = 384  # D_t: 384 for MiniLM-L6, 512 for CLIP's text tower
   vision: VisionConfig = VisionConfig()
+  # Vision tokens into the model width: "linear" (a trainable projection) or "identity" (none:
+  # the released encoder's nn.Identity when the ViT is as wide as the model; widths must match).
+  vision_proj: str = "linear"
   denoiser: DenoiserConfig = DenoiserConfig()
   objects: ObjectEncoderConfig = ObjectEncoderConfig()
   # The action head around the shared denoiser: "diffusion" (DDPM training, DDIM sampling, the
@@ -178,6 +185,16 @@ class PolicyConfig:
       from controlvla_jax.errors import UserError
 
       raise UserError(f"unknown model.head {self.head!r}", f"one of {', '.join(HEADS)}")
+    if self.vision_proj not in ("linear", "identity") or (
+      self.vision_proj == "identity" and self.vision.width != self.denoiser.width
+    ):
+      from controlvla_jax.errors import UserError
+
+      raise UserError(
+        f"model.vision_proj={self.vision_proj!r} with a {self.vision.width}-wide encoder and a "
+        f"{self.denoiser.width}-wide model",
+        "use linear, or identity where the widths are equal",
+      )
 
   @property
   def memory_length(self) -> int:
@@ -296,9 +313,17 @@ def tiny(**kw) -> PolicyConfig:
 
 
 def paper(**kw) -> PolicyConfig:
-  """The paper's policy: CLIP ViT-B/16, a 768-wide 3-layer denoiser with 4 heads (~28M), and the
-  released proprio encoding (one linear token per key: data.proprio="relative")."""
-  base = PolicyConfig(name="paper", proprio_dim=16, proprio_keys=(3, 6, 6, 1))
+  """The paper's policy as released: CLIP ViT-B/16 with the exact GELU (timm 0.9.7's build of the
+  OpenAI weights), no projection after it (768 wide, as the model), a 768-wide 3-layer denoiser
+  with 4 heads (~28M), and the released proprio encoding (one linear token per key:
+  data.proprio="relative")."""
+  base = PolicyConfig(
+    name="paper",
+    proprio_dim=16,
+    proprio_keys=(3, 6, 6, 1),
+    vision=VisionConfig(quick_gelu=False),
+    vision_proj="identity",
+  )
   return dataclasses.replace(base, **kw)
 
 

@@ -39,7 +39,8 @@ class ControlVLAPolicy(nnx.Module):
     self.cfg = cfg
     self.vision = vision.build(cfg.vision, rngs=rngs, compute=cfg.compute, remat_policy=cfg.remat)
     linear = lambda n_in, n_out: nnx.Linear(n_in, n_out, kernel_init=init, dtype=dt, rngs=rngs)
-    self.vision_proj = linear(cfg.vision.width, d)
+    if cfg.vision_proj == "linear":
+      self.vision_proj = linear(cfg.vision.width, d)
     if cfg.proprio_keys:
       self.proprio_keys = nnx.List([linear(n, d) for n in cfg.proprio_keys])
     else:
@@ -55,7 +56,9 @@ class ControlVLAPolicy(nnx.Module):
   ) -> tuple[Float[jax.Array, "B M D"], Float[jax.Array, "B C D"] | None]:
     """-> memory [B, M, D] without the time token, control [B, C, D] (or None)."""
     b, t = obs.image.shape[:2]
-    tokens = self.vision_proj(self.vision(obs.image))  # [B, T_o, V, D]
+    tokens = self.vision(obs.image)  # [B, T_o, V, D_v]
+    if self.cfg.vision_proj == "linear":
+      tokens = self.vision_proj(tokens)  # [B, T_o, V, D]
     tokens = tokens.reshape(b, -1, tokens.shape[-1])
     proprio = self.encode_proprio(obs.proprio)
     text = self.text_proj(obs.text_embedding)[:, None, :]

@@ -7,8 +7,9 @@ LinearNormalizer's per-key scale and offset (normalized = x * scale + offset).
 
 What the released policy has and ours holds as a switch: one linear proprio token per low-dim key
 and frame, keys in sorted order (`proprio_keys`); pixels / 255 into the ViT (`pixel_norm="unit"`);
-no projection after the ViT when its width is the model's (our `vision_proj` is set to the
-identity); the shape CNN's BatchNorm folded into the conv (`objects.norm="none"`).
+the exact GELU in the ViT (timm 0.9.7 builds its CLIP ViTs with nn.GELU: `quick_gelu=False`);
+no projection after the ViT when its width is the model's (`vision_proj="identity"`); the shape
+CNN's BatchNorm folded into the conv (`objects.norm="none"`).
 """
 
 from __future__ import annotations
@@ -65,9 +66,10 @@ def infer_config(state, *, num_heads: int = 4, vision_heads: int | None = None) 
     depth=_count(state, re.escape(vit) + r"blocks\.(\d+)\."),
     num_heads=vision_heads or max(dv // 64, 1),
     mlp_ratio=state[vit + "blocks.0.mlp.fc1.weight"].shape[0] // dv,
-    quick_gelu=True,
+    quick_gelu=False,  # the released pin's activation (see models/config.VisionConfig)
     pixel_norm="unit",
   )
+  proj = f"obs_encoder.key_projection_map.{RGB_KEY}.weight"
   return mc.PolicyConfig(
     name="released",
     obs_horizon=horizon,
@@ -77,6 +79,7 @@ def infer_config(state, *, num_heads: int = 4, vision_heads: int | None = None) 
     proprio_keys=sizes,
     text_dim=state["text_encoder.out_projection.weight"].shape[1],
     vision=vision,
+    vision_proj="linear" if proj in state else "identity",
     denoiser=mc.DenoiserConfig(
       width=d,
       depth=_count(state, r"model\.decoder\.layers\.(\d+)\."),
@@ -99,12 +102,9 @@ def _vision(m: released.Mapping, cfg: mc.PolicyConfig) -> None:
   m.used.update(pre + k for k in sub)
   d, dv = cfg.denoiser.width, cfg.vision.width
   proj = f"obs_encoder.key_projection_map.{RGB_KEY}"
-  if f"{proj}.weight" in m.state:
+  if cfg.vision_proj == "linear":
     released.linear(m, proj, "vision_proj", dv, d)
-  elif dv == d:  # the released encoder's nn.Identity
-    m.put("vision_proj/kernel", np.eye(d, dtype=np.float32))
-    m.put("vision_proj/bias", np.zeros(d, np.float32))
-  else:
+  elif dv != d:  # the released encoder's nn.Identity needs equal widths
     raise ValueError(f"the released ViT is {dv} wide and has no projection to the width {d}")
 
 

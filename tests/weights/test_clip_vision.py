@@ -5,6 +5,7 @@ outputs (scripts/make_clip_reference.py); the OpenAI and timm files are made fro
 renaming, as open_clip's and timm's own converters do (q, k, v stacked into one in-projection).
 """
 
+import dataclasses
 import pathlib
 
 import jax
@@ -182,18 +183,17 @@ def test_convert_weights_command_writes_our_format(tmp_path, capsys):
   assert "openai" in capsys.readouterr().out
   converted = tmp_path / "out" / clip_vision.VISION_FILE
   assert META_KEY in read_tensors(converted)
-  direct = clip_vision.load_vision_weights(src, CFG)
-  converted_state = clip_vision.load_vision_weights(tmp_path / "out", CFG)
+  # The paper variant runs the OpenAI weights with the exact GELU, as the released timm pin does.
+  exact = dataclasses.replace(CFG, quick_gelu=False)
+  direct = clip_vision.load_vision_weights(src, exact)
+  converted_state = clip_vision.load_vision_weights(tmp_path / "out", exact)
   for (p, a), (q, b) in zip(
     nnx.to_flat_state(direct), nnx.to_flat_state(converted_state), strict=True
   ):
     assert p == q
     np.testing.assert_array_equal(np.asarray(a[...]), np.asarray(b[...]))
   with pytest.raises(ValueError, match="was converted for"):
-    clip_vision.load_vision_weights(
-      converted,
-      VisionConfig(image_size=16, patch_size=8, width=16, depth=2, num_heads=2, quick_gelu=False),
-    )
+    clip_vision.load_vision_weights(converted, CFG)  # QuickGELU: another model
 
 
 def test_our_format_is_checked_against_the_abstract_state(tmp_path):

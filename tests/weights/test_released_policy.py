@@ -48,6 +48,12 @@ def test_config_from_the_shapes(state):
 
 def test_predict_action_matches(fx, state):
   cfg = released_policy.infer_config(state, num_heads=4, vision_heads=2)
+  err = _action_error(fx, state, cfg)
+  assert err < 1e-5, err
+
+
+def _action_error(fx, state, cfg) -> float:
+  """Max error of our sampled chunk against the released predict_action, relative to its max."""
   params, mapping = released_policy.policy_params(state, cfg)
   assert any(k.startswith("normalizer.") for k in mapping.ignored)
   model = cfg.create(jax.random.key(0))
@@ -68,8 +74,7 @@ def test_predict_action_matches(fx, state):
   scale, offset = norm["action"]
   action = (np.asarray(x0) - offset) / scale
   want = fx["policy/out/action"]
-  err = np.abs(action - want).max() / np.abs(want).max()
-  assert err < 1e-5, err
+  return float(np.abs(action - want).max() / np.abs(want).max())
 
 
 def test_a_tensor_too_many_or_too_few_is_refused_by_name(state):
@@ -81,3 +86,22 @@ def test_a_tensor_too_many_or_too_few_is_refused_by_name(state):
     ValueError, match=r"missing \['model.head.bias'\].*model.decoder.layers.0.extra.weight"
   ):
     released_policy.policy_params(broken, cfg)
+
+
+def test_released_vit_activation(fx, state):
+  """Imported released ViTs run the exact GELU (the released timm 0.9.7 pin builds
+  vit_base_patch16_clip_224.openai with nn.GELU), the paper config gives the OpenAI weights the
+  same, and the fixture (made with timm's own VisionTransformer) tells the two apart: the same
+  weights with QuickGELU miss the released actions."""
+  import dataclasses
+
+  from controlvla_jax.models import config as mc
+
+  cfg = released_policy.infer_config(state, num_heads=4, vision_heads=2)
+  assert cfg.vision.quick_gelu is False and mc.paper().vision.quick_gelu is False
+  errors = {}
+  for quick in (False, True):
+    c = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, quick_gelu=quick))
+    errors[quick] = _action_error(fx, state, c)
+  assert errors[False] < 1e-5, errors
+  assert errors[True] > 100 * errors[False], errors
