@@ -10,7 +10,7 @@ TPU pod / SLURM: launch/tpu_pod.sh pretrain_droid, sbatch launch/slurm.sbatch pr
 """
 
 from controlvla_jax import config as c
-from controlvla_jax.experiments import RELEASED_DATA
+from controlvla_jax.experiments import RELEASED_PRETRAIN_DATA
 from controlvla_jax.models import config as mc
 
 
@@ -22,7 +22,7 @@ def get_config() -> c.ExperimentConfig:
       image_key="wrist_image_left",
       success_only=True,
       filter_idle=True,  # the still steps at the start and end of each teleoperated episode
-      **RELEASED_DATA,
+      **RELEASED_PRETRAIN_DATA,
       batch_size=256,
       shuffle_buffer=100_000,
     ),

@@ -46,6 +46,23 @@ class DataConfig:
     "absolute"  # "absolute" pose, or "relative": the released keys (data/actions.py PROPRIO)
   )
   frame_stride: int = 1  # steps between frames and between actions (2 on DROID as released)
+  # The demos' recorded rate and the rate the policy runs at, in Hz: when both are set, the frame
+  # stride follows from them, round(source / target) (released: DROID 15 -> 7.5 Hz, stride 2;
+  # UMI-like fine-tuning demos ~60 -> 20 Hz, stride 3), and a ratio far from an integer is refused.
+  source_rate_hz: float = 0.0
+  target_rate_hz: float = 0.0
+  # The pose the proprio's "rotation w.r.t. start" is taken from (data.proprio="relative"):
+  # "episode" (the episode's first pose; the released fine-tuning and serving) or "window" (the
+  # window's first frame; the released DROID pre-training), plus N(0, start_pose_noise) on its
+  # position and axis-angle, drawn per window at training time (released: 0.05; serving: none).
+  start_pose: str = "episode"
+  start_pose_noise: float = 0.0
+  # The fraction of every frame's width dropped at its left before the resize (the released DROID
+  # pre-training keeps columns 90-319 of the 180x320 frames, 90 / 320 = 0.28125, then resizes
+  # 180x230 to 224x224; a fraction, so frames decoded at a reduced scale crop alike) and the
+  # resize's interpolation ("area" or "cubic", the released one)
+  image_crop_left: float = 0.0
+  resize_interpolation: str = "area"
   repeat_frame_prob: float = (
     0.0  # before the first grasp, history frames -> the current one (released: 0.5)
   )
@@ -84,6 +101,34 @@ class DataConfig:
     8 * 2**30
   )  # frames up to this size live on the accelerator, else on the host
 
+  def __post_init__(self):
+    if self.start_pose not in START_POSES:
+      raise UserError(f"data.start_pose={self.start_pose!r}", f"one of {', '.join(START_POSES)}")
+    if self.resize_interpolation not in INTERPOLATIONS:
+      raise UserError(
+        f"data.resize_interpolation={self.resize_interpolation!r}",
+        f"one of {', '.join(INTERPOLATIONS)}",
+      )
+    if self.source_rate_hz > 0 and self.target_rate_hz > 0:
+      object.__setattr__(self, "frame_stride", stride_for(self.source_rate_hz, self.target_rate_hz))
+
+
+START_POSES = ("episode", "window")
+INTERPOLATIONS = ("area", "cubic")
+
+
+def stride_for(source_hz: float, target_hz: float) -> int:
+  """The frame stride that takes `source_hz` demos to about `target_hz` (within 10%)."""
+  ratio = source_hz / target_hz
+  stride = max(round(ratio), 1)
+  if abs(source_hz / stride - target_hz) > 0.1 * target_hz:
+    raise UserError(
+      f"demos at {source_hz:g} Hz cannot run at {target_hz:g} Hz with a whole frame stride "
+      f"(the nearest, {stride}, gives {source_hz / stride:.3g} Hz)",
+      "set data.target_rate_hz to the demos' rate divided by a whole number",
+    )
+  return stride
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerConfig:
@@ -121,6 +166,11 @@ class TrainConfig:
   fsdp: int = 1  # size of the mesh's fsdp axis; the data axis takes the remaining devices
   fsdp_min_size: int = 2**16  # tensors with fewer elements stay replicated under FSDP
   grad_accum: int = 1  # micro-batches per step: data.batch_size / grad_accum samples at a time
+  # > 0: the run's length in passes over the training windows instead of `steps`: steps =
+  # ceil(epochs x windows / data.batch_size), the windows counted in the dataset when the run
+  # starts (data/budget.py; one window per recorded step, as the released sampler starts one at
+  # every raw step; the released fine-tuning runs 801 epochs)
+  epochs: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,15 +195,36 @@ CONFIG_DIR = _config_dir()
 
 
 def available() -> list[str]:
-  """Names of the experiments in configs/."""
-  return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
+  """Names of the experiments in configs/; a parameterized file (one with `ARGS`, a tuple of the
+  arguments its `get_config(arg)` takes) is listed as `<file>_<arg>` for each argument."""
+  names = []
+  for path in sorted(CONFIG_DIR.glob("*.py")):
+    if path.stem.startswith("_"):
+      continue
+    args = _arguments(path)
+    names += [f"{path.stem}_{a}" for a in args] if args else [path.stem]
+  return sorted(names)
+
+
+def _arguments(path: pathlib.Path) -> tuple[str, ...]:
+  """The `ARGS` a config file declares (read without running it), or ()."""
+  import ast
+
+  for node in ast.parse(path.read_text()).body:
+    if isinstance(node, ast.Assign) and any(
+      isinstance(t, ast.Name) and t.id == "ARGS" for t in node.targets
+    ):
+      return tuple(ast.literal_eval(node.value))
+  return ()
 
 
 def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
   """Loads an experiment and applies typed `key=value` overrides.
 
   Args:
-    name: a name in configs/ (`tiny`) or the path of a Python file with a `get_config()`.
+    name: a name in configs/ (`tiny`), a parameterized one as `<file>:<arg>` or `<file>_<arg>`
+      (`finetune:organize_toy`, `finetune_organize_toy`), or the path of a Python file with a
+      `get_config()`.
     overrides: dotted `key=value` strings, each checked against its field's type.
   Raises:
     UserError naming an unknown config (with a "did you mean"), key, type or value.
@@ -167,8 +238,9 @@ def get(name: str, overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
 
 
 def load(name: str):
-  """What `get_config()` of a config file returns (an ExperimentConfig, a study, a sweep)."""
-  path = config_path(name)
+  """What `get_config()` (or `get_config(arg)`) of a config file returns (an ExperimentConfig, a
+  study, a sweep)."""
+  path, arg = _resolve(name)
   spec = importlib.util.spec_from_file_location(f"controlvla_configs.{path.stem}", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
@@ -177,15 +249,32 @@ def load(name: str):
       f"{path} has no get_config()",
       "an experiment file defines get_config() returning an ExperimentConfig (see configs/tiny.py)",
     )
-  return module.get_config()
+  args = tuple(getattr(module, "ARGS", ()))
+  if args and arg is None:
+    raise UserError(
+      f"{path.stem} is a family of experiments",
+      f"name one: {', '.join(f'{path.stem}_{a}' for a in args)}",
+    )
+  if arg is not None and arg not in args:
+    close = difflib.get_close_matches(arg, args, n=1)
+    raise UserError(
+      f"{path.stem} has no experiment {arg!r}",
+      f"did you mean {path.stem}_{close[0]}?" if close else f"one of {', '.join(args)}",
+    )
+  return module.get_config(arg) if args else module.get_config()
 
 
 def config_path(name: str) -> pathlib.Path:
   """The file of an experiment given by name or by path."""
+  return _resolve(name)[0]
+
+
+def _resolve(name: str) -> tuple[pathlib.Path, str | None]:
+  """(config file, its argument or None) of a name or path."""
   if name.endswith(".py") or "/" in name or "\\" in name:
     path = pathlib.Path(name).expanduser()
     if path.is_file():
-      return path
+      return path, None
     stem = path.name.removesuffix(".py")
     hint = (
       f"the named experiment {stem!r} is `--config {stem}`"
@@ -193,9 +282,14 @@ def config_path(name: str) -> pathlib.Path:
       else "give an existing .py file with a get_config(), or a name in configs/"
     )
     raise UserError(f"config file {name} does not exist", hint)
-  path = CONFIG_DIR / f"{name}.py"
+  stem, _, arg = name.partition(":")
+  path = CONFIG_DIR / f"{stem}.py"
   if path.exists():
-    return path
+    return path, arg or None
+  for family in sorted(CONFIG_DIR.glob("*.py"), key=lambda p: -len(p.stem)):
+    rest = name.removeprefix(f"{family.stem}_")
+    if rest != name and rest in _arguments(family):
+      return family, rest
   raise UserError(f"unknown config {name!r}", unknown_config_hint(name))
 
 

@@ -21,9 +21,15 @@ PAPER_MEAN_SUCCESS_RATE = 0.767  # ControlVLA over the six short tasks, 20 trial
 PAPER_LONG_HORIZON_SUCCESS = (0.567, 0.633)  # the two long-horizon tasks' overall rates
 EPOCHS = 801  # the released fine-tuning budget: passes over every window of the demos
 BATCH_SIZE = 64
-# Windows (training samples) per demonstration: one per recorded step, as the released sampler
-# starts a window at every step. The paper gives no episode lengths: ~20 s at 15 Hz is assumed.
-WINDOWS_PER_DEMO = 300
+# The released fine-tuning demos (UMI-style, GoPro video) are recorded at ~60 Hz (59.94) and the
+# policy runs at 20 Hz (obs_down_sample_steps 3); DROID is recorded at 15 Hz and pre-trained at
+# 7.5 Hz (stride 2).
+FINETUNE_SOURCE_HZ, FINETUNE_TARGET_HZ = 60.0, 20.0
+DROID_SOURCE_HZ, DROID_TARGET_HZ = 15.0, 7.5
+# A run's windows are counted in its data when it starts (data/budget.py: one per recorded step).
+# For a budget shown before the demos exist, the paper gives no episode lengths: ~20 s is assumed,
+# ~1,200 windows per demo at 60 Hz.
+ASSUMED_DEMO_SECONDS = 20.0
 
 
 def sim_data(data: c.DataConfig) -> c.DataConfig:
@@ -47,9 +53,15 @@ class PaperTask:
   success_note: str = ""  # what the rate measures
 
   @property
-  def steps(self) -> int:
-    """The released budget in optimizer steps: 801 epochs x demos x windows / batch 64."""
-    return math.ceil(EPOCHS * self.demos * WINDOWS_PER_DEMO / BATCH_SIZE)
+  def assumed_windows(self) -> int:
+    """Windows of the paper's demos at the assumed length (one per recorded step at 60 Hz)."""
+    return round(self.demos * ASSUMED_DEMO_SECONDS * FINETUNE_SOURCE_HZ)
+
+  @property
+  def estimated_steps(self) -> int:
+    """The released budget at the assumed demo length: 801 epochs x windows / batch 64 (a run
+    counts its own demos' windows instead: train.epochs)."""
+    return math.ceil(EPOCHS * self.assumed_windows / BATCH_SIZE)
 
 
 PAPER_TASKS = {
@@ -130,15 +142,35 @@ def paper_task(config_name: str) -> PaperTask | None:
   return PAPER_TASKS.get(config_name.removeprefix("finetune_"))
 
 
-# The released data recipe: commanded targets, the min-max normalizer without clipping, the
-# relative proprio keys, DROID sub-sampled by 2, and repeat-frame augmentation before the grasp.
+# The released data recipe, shared by both phases: commanded targets, the min-max normalizer
+# without clipping, the relative proprio keys with the start pose + N(0, 0.05) noise.
 RELEASED_DATA = dict(
   action_space="relative_10d",
   action_target="commanded",
   normalization="minmax",
   proprio="relative",
-  frame_stride=2,
+  start_pose_noise=0.05,
+)
+# The released fine-tuning: ~60 Hz demos run at 20 Hz (stride 3), the rotation w.r.t. the
+# episode's start, repeat-frame augmentation before the grasp (runs/controlvla_pnptoy.sh: 0.5).
+RELEASED_FINETUNE_DATA = dict(
+  RELEASED_DATA,
+  source_rate_hz=FINETUNE_SOURCE_HZ,
+  target_rate_hz=FINETUNE_TARGET_HZ,
+  start_pose="episode",
   repeat_frame_prob=0.5,
+)
+# The released DROID pre-training: 15 Hz at 7.5 Hz (stride 2), the rotation w.r.t. the window's
+# first frame, no repeat-frame augmentation (droid_pretrain.yaml: 0.0), and each 180x320 frame's
+# columns 0-89 dropped before a cubic resize to 224 (droid_dataset.py).
+RELEASED_PRETRAIN_DATA = dict(
+  RELEASED_DATA,
+  source_rate_hz=DROID_SOURCE_HZ,
+  target_rate_hz=DROID_TARGET_HZ,
+  start_pose="window",
+  repeat_frame_prob=0.0,
+  image_crop_left=90 / 320,
+  resize_interpolation="cubic",
 )
 
 
@@ -153,12 +185,13 @@ def paper_finetune(name: str) -> c.ExperimentConfig:
     data=c.DataConfig(
       datasets=(c.DatasetSpec(name=f"{name}_demos", data_dir=f"data/{name}"),),
       batch_size=BATCH_SIZE,
-      **RELEASED_DATA,
+      **RELEASED_FINETUNE_DATA,
     ),
     optim=c.OptimizerConfig(lr=1e-4, vision_lr=3e-5, warmup_steps=1000, grad_clip=0.0),
     finetune=c.FinetuneConfig(mode="full"),
     train=c.TrainConfig(
-      steps=task.steps,
+      epochs=EPOCHS,  # steps from the demos' windows when the run starts (data/budget.py)
+      steps=task.estimated_steps,
       log_every=50,
       checkpoint_every=5000,
       keep_checkpoints=3,

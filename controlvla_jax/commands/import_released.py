@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
   )
   # The released low-dim keys are the relative proprio's (data/actions.PROPRIO): the run then
   # reads (and its server computes) proprio the released way, from absolute poses.
-  released = experiments.RELEASED_DATA if cfg.proprio_keys == (3, 6, 6, 1) else {}
+  released = experiments.RELEASED_FINETUNE_DATA if cfg.proprio_keys == (3, 6, 6, 1) else {}
   exp = config_lib.ExperimentConfig(
     model=cfg,
     data=config_lib.DataConfig(text_encoder="clip", **released),

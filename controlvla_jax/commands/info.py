@@ -89,17 +89,45 @@ def _print_experiment(name: str, exp) -> None:
     )
     print(f"  paper task    {task.title}, {task.kind}; {task.demos} demos; success {rate}")
   print(f"  finetune mode {exp.finetune.mode}")
-  budget = f"{exp.train.steps:,d} steps at batch {exp.data.batch_size}"
-  if task is not None:
-    budget += (
-      f" (the released {experiments.EPOCHS} epochs x {task.demos} demos x "
-      f"~{experiments.WINDOWS_PER_DEMO} windows / {experiments.BATCH_SIZE})"
-    )
-  print(f"  step budget   {budget}")
+  print(f"  step budget   {_budget(exp, task)}")
+  d = exp.data
+  rates = (
+    f" (demos at {d.source_rate_hz:g} Hz run at {d.target_rate_hz:g} Hz)"
+    if d.source_rate_hz > 0 and d.target_rate_hz > 0
+    else ""
+  )
+  print(f"  frame stride  {d.frame_stride}{rates}")
   print(
     f"  optimizer     lr {exp.optim.lr:g}, vision + object encoder lr {exp.optim.vision_lr:g}, "
     f"warm-up {exp.optim.warmup_steps}, grad clip {exp.optim.grad_clip or 'off'}"
   )
+
+
+def _budget(exp, task) -> str:
+  """How many steps the run takes and how that was computed: from the data's windows when it
+  is there (train.epochs), else the configured or estimated steps."""
+  from controlvla_jax import experiments
+  from controlvla_jax.data import budget
+
+  if exp.train.epochs <= 0:
+    return f"{exp.train.steps:,d} steps at batch {exp.data.batch_size}"
+  where = ", ".join(f"{s.data_dir}/{s.name}" for s in exp.data.datasets)
+  try:
+    plan = budget.budget(exp)
+  except Exception as e:  # noqa: BLE001 - the data is not there (yet): say so and estimate
+    reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+    text = (
+      f"{exp.train.epochs:g} epochs x the windows of {where} (one per recorded step) / batch "
+      f"{exp.data.batch_size}, counted when the run starts; the data cannot be read now ({reason})"
+    )
+    if task is not None:
+      text += (
+        f"; at ~{experiments.ASSUMED_DEMO_SECONDS:g} s a demo and "
+        f"{experiments.FINETUNE_SOURCE_HZ:g} Hz the paper's {task.demos} demos hold "
+        f"~{task.assumed_windows:,d} windows: ~{task.estimated_steps:,d} steps"
+      )
+    return text
+  return f"{plan.describe()}, counted in {where}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -113,7 +113,18 @@ def _jpeg_size(buf: np.ndarray) -> tuple[int, int]:
   return 0, 0
 
 
-def transform(images: np.ndarray, masks: np.ndarray | None, size: int, p: Params):
+INTERPOLATION = {"area": cv2.INTER_AREA, "cubic": cv2.INTER_CUBIC}
+
+
+def transform(
+  images: np.ndarray,
+  masks: np.ndarray | None,
+  size: int,
+  p: Params,
+  *,
+  crop_left: float = 0.0,
+  interpolation: str = "area",
+):
   """Resize + crop + rotate + colour, the same geometry for every frame.
 
   Args:
@@ -121,9 +132,17 @@ def transform(images: np.ndarray, masks: np.ndarray | None, size: int, p: Params
     masks: uint8 [T, N, h, w] or None; any resolution, they are mapped to the same view.
     size: output side S.
     p: the window's parameters.
+    crop_left: the fraction of each frame's width dropped at its left before the resize
+      (data.image_crop_left; masks lose the same fraction of theirs).
+    interpolation: the resize's, "area" or "cubic" (data.resize_interpolation).
   Returns:
     (uint8 [T, S, S, 3], uint8 [T, N, S, S] or None)
   """
+  if crop_left:
+    images = [left_cropped(image, crop_left) for image in images]
+    if masks is not None:
+      masks = masks[..., round(crop_left * masks.shape[-1]) :]
+  resize = INTERPOLATION[interpolation]
   M = _affine(size, p)
   warp = lambda x, interp: cv2.warpAffine(
     x, M, (size, size), flags=interp | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
@@ -131,7 +150,7 @@ def transform(images: np.ndarray, masks: np.ndarray | None, size: int, p: Params
   colour = _colour_map(p)
   out = []
   for image in images:
-    x = warp(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA), cv2.INTER_LINEAR)
+    x = warp(cv2.resize(image, (size, size), interpolation=resize), cv2.INTER_LINEAR)
     if colour is not None:
       gain, blend = colour  # the offset blends towards this frame's own mean grey (contrast)
       x = cv2.transform(
@@ -148,9 +167,22 @@ def transform(images: np.ndarray, masks: np.ndarray | None, size: int, p: Params
   return np.stack(out) if out else np.zeros((0, size, size, 3), np.uint8), out_masks
 
 
-def eval_transform(images: np.ndarray, masks: np.ndarray | None, size: int, crop_scale: float):
-  """The serving-time transform of raw frames (uint8 [T, H, W, 3], masks [T, N, h, w])."""
-  return transform(images, masks, size, eval_params(crop_scale))
+def eval_transform(
+  images: np.ndarray, masks: np.ndarray | None, size: int, crop_scale: float, **geometry
+):
+  """The serving-time transform of raw frames (uint8 [T, H, W, 3], masks [T, N, h, w]);
+  `geometry`: transform's crop_left and interpolation."""
+  return transform(images, masks, size, eval_params(crop_scale), **geometry)
+
+
+def left_cropped(image_HxWx3: np.ndarray, fraction: float) -> np.ndarray:
+  """The image without the `fraction` of its width at the left."""
+  return image_HxWx3[:, round(fraction * image_HxWx3.shape[1]) :]
+
+
+def geometry(data_cfg) -> dict:
+  """transform's keyword arguments from a DataConfig."""
+  return {"crop_left": data_cfg.image_crop_left, "interpolation": data_cfg.resize_interpolation}
 
 
 def _masks(masks_NxHxW: np.ndarray, size: int, M: np.ndarray) -> np.ndarray:

@@ -134,7 +134,9 @@ class _Accumulator:
       np.stack(
         [
           cv2.resize(
-            frames.decode(j, self.size), (self.size, self.size), interpolation=cv2.INTER_AREA
+            frames.left_cropped(frames.decode(j, self.size), d.image_crop_left),
+            (self.size, self.size),
+            interpolation=frames.INTERPOLATION[d.resize_interpolation],
           )
           for j in ep["image"]
         ]
@@ -157,7 +159,15 @@ class _Accumulator:
       action_target=d.action_target,
       proprio=d.proprio,
       frame_stride=d.frame_stride,
+      start_pose=d.start_pose,
     )
+    if d.start_pose_noise > 0 and d.proprio == "relative":
+      # The proprio of a held set is computed once; a fresh start-pose draw per sample is the
+      # streaming pipeline's (data/stages.py).
+      raise ValueError(
+        "data.start_pose_noise > 0 needs the streaming pipeline: set data.in_memory=False "
+        "(or data.start_pose_noise=0)"
+      )
     w = windows.make_windows(ids, **kw)
     n = len(w["step"])
     rep = windows.make_windows(ids, **kw, repeat=np.ones(n, bool))

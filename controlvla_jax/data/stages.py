@@ -48,10 +48,12 @@ class EpisodeStage:
       ep = {k: v if k in ("file_path", "instructions") else v[:0] for k, v in ep.items()}
     seed, host, source = self.key
     rng = randomness.generator(seed, randomness.EPISODE, host, source, *loc) if self.train else None
-    repeat = None
+    repeat = noise = None
+    n_windows = max(len(ep["pose"]) - windows.target_offset(d.action_space, d.action_target), 0)
     if rng is not None and d.repeat_frame_prob > 0:
-      n_windows = max(len(ep["pose"]) - windows.target_offset(d.action_space, d.action_target), 0)
       repeat = windows.repeat_draws(ep, n_windows, d.repeat_frame_prob, rng)
+    if rng is not None and d.start_pose_noise > 0 and d.proprio == "relative":
+      noise = windows.start_noise_draws(n_windows, d.start_pose_noise, rng)
     width = None
     if "masks" in ep:
       packed = packing.pack_masks(ep["masks"])
@@ -65,6 +67,8 @@ class EpisodeStage:
       proprio=d.proprio,
       frame_stride=d.frame_stride,
       repeat=repeat,
+      start_pose=d.start_pose,
+      start_noise=noise,
     )
     n = len(w["step"])
     self.counts.episode(reason, n, idle)
@@ -142,7 +146,9 @@ class FrameStage:
     with self._lock:
       self.windows_decoded += 1
     try:
-      image, masks = frames.transform([frames.decode(j, size) for j in w["image"]], masks, size, p)
+      image, masks = frames.transform(
+        [frames.decode(j, size) for j in w["image"]], masks, size, p, **frames.geometry(d)
+      )
     except ValueError:  # a corrupt frame loses its window, never the run; counted
       self.summaries[w["source"]].bad_frames()
       return None

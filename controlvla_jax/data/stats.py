@@ -4,12 +4,13 @@ Actions are taken exactly as the model is trained on them (every non-padded acti
 window, in cfg.data.action_space, after the same episode checks and idle trimming) and proprio
 pooled over all T_o frames of every window, as the released normalizer pools B x T_o (the
 current frame alone would give the relative proprio a zero range: its current pose is the
-identity by construction, and the history frames' offsets would pass through unscaled). Only poses, grippers, actions and metadata are parsed: no camera feature is read
-from a record, let alone decoded. Files are read in parallel (`workers` of TensorFlow's threads
-over up to WAVE open files), and each file's rows are merged in file order, so the result depends neither on the thread
-schedule nor on the number of workers. Mean and std are exact over any
-amount of data; the 1st/99th percentiles are exact up to `reservoir` rows and come from a
-uniform sample beyond that (DROID has ~27M steps x 16 actions).
+identity by construction, and the history frames' offsets would pass through unscaled). Only
+poses, grippers, actions and metadata are parsed: no camera feature is read from a record, let
+alone decoded. Files are read in parallel (`workers` of TensorFlow's threads over up to WAVE open
+files), and each file's rows are merged in file order, so the result depends neither on the
+thread schedule nor on the number of workers. Mean and std are exact over any amount of data;
+the 1st/99th percentiles are exact up to `reservoir` rows and come from a uniform sample beyond
+that (DROID has ~27M steps x 16 actions).
 """
 
 from __future__ import annotations

@@ -60,6 +60,8 @@ def make_windows(
   proprio: str = "absolute",
   frame_stride: int = 1,
   repeat: np.ndarray | None = None,
+  start_pose: str = "episode",
+  start_noise: np.ndarray | None = None,
 ) -> dict:
   """All windows of one episode in the model's representation (unnormalized, images encoded).
 
@@ -72,6 +74,10 @@ def make_windows(
       released code sub-samples DROID's 15 Hz by 2, so a 16-action chunk spans ~2 s).
     repeat: bool [W] or None: windows whose history frames are all replaced by the current frame
       (image, proprio and each object's own mask alike; see `repeat_draws`).
+    start_pose: the relative proprio's start: "episode" (the episode's first pose) or "window"
+      (each window's first frame, after `repeat`), as data.start_pose.
+    start_noise: float [W, 6] or None: added to each window's start pose, position and
+      axis-angle (`start_noise_draws`; the released N(0, 0.05) on all six components).
   Returns:
     proprio f32 [W, T_o, D], actions f32 [W, T_a, D], action_is_pad bool [W, T_a], step int32
     [W], and image [W, T_o] bytes and masks [W, T_o, ...] where the episode has them.
@@ -82,7 +88,12 @@ def make_windows(
   if repeat is not None and len(t):
     obs_idx = np.where(np.asarray(repeat)[:, None], t[:, None], obs_idx)
   absolute = actions.proprio(ep["pose"], ep["gripper"], action_space)
-  start = absolute[0] if T else None
+  start = None
+  if T:
+    start = absolute[obs_idx[:, 0]] if start_pose == "window" else absolute[:1]
+    if start_noise is not None:
+      start = perturbed_start(np.broadcast_to(start, (len(t), start.shape[-1])), start_noise)
+    start = start[:, None] if start_pose == "window" or start_noise is not None else start[0]
   frames = (
     actions.model_proprio(absolute[obs_idx], start, proprio)
     if T
@@ -105,6 +116,23 @@ def make_windows(
     if key in ep:
       out[key] = ep[key][obs_idx]
   return out
+
+
+def perturbed_start(start_Wx10: np.ndarray, noise_Wx6: np.ndarray) -> np.ndarray:
+  """[W, 10] absolute start poses (xyz, rot6d, gripper) + noise on the position and on the
+  rotation's axis-angle vector, as the released datasets perturb [pos, rotvec] (a pose in
+  axis-angle + N(0, s) per component, then back to a matrix)."""
+  s = np.array(start_Wx10, np.float64)
+  n = np.asarray(noise_Wx6, np.float64)
+  rotvec = actions.matrix_to_rotvec(actions.rot6d_to_matrix(s[:, 3:9])) + n[:, 3:]
+  s[:, :3] += n[:, :3]
+  s[:, 3:9] = actions.matrix_to_rot6d(actions.rotvec_to_matrix(rotvec))
+  return s
+
+
+def start_noise_draws(num_windows: int, std: float, rng: np.random.Generator) -> np.ndarray:
+  """float [num_windows, 6] ~ N(0, std): one start-pose perturbation per window."""
+  return rng.normal(0.0, std, (num_windows, 6))
 
 
 def target_poses(ep: dict, action_target: str) -> np.ndarray:

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from controlvla_jax import nnx_utils, types
 from controlvla_jax.config import ExperimentConfig
-from controlvla_jax.data import stats as stats_lib
+from controlvla_jax.data import budget, stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
 from controlvla_jax.errors import UserError
@@ -209,6 +209,10 @@ def train(
   then the statistics, then the state; the run directory is written only once the config has
   been accepted against what it holds.
   """
+  if batches is None and cfg.train.epochs > 0:  # train.steps from the data's windows
+    preflight.check_datasets(cfg)
+    cfg, plan = budget.resolve(cfg)
+    say(f"budget: {plan.describe()}")
   changed = (
     checked
     if checked is not None
