@@ -1,35 +1,102 @@
 """Writes tests/fixtures/released_parity.npz: the released ControlVLA PyTorch modules on fixed inputs.
 
-The released code (github ControlVLA/ControlVLA) is imported module by module from an extracted
-tree (its root goes on sys.path; its hydra/zarr stack is never imported): the dual-attention
-decoder layer (model/transformer/kvcontrol_transformer.py with modules.py), the denoiser
-(model/diffusion/transformer_for_action_kvcontrol_diffusion.py) and the object encoder
+The released code (github ControlVLA/ControlVLA at 31b2ad8) is imported module by module from an
+extracted tree (its root goes on sys.path; its hydra/zarr stack is never imported): the
+dual-attention decoder layer (model/transformer/kvcontrol_transformer.py with modules.py), the
+denoiser (model/diffusion/transformer_for_action_kvcontrol_diffusion.py) and the object encoder
 (model/vision/oc_obs_encoder.py) at a small width, with seeded weights, the control branch at
 zero and at non-zero weights, in evaluation mode; and diffusers' DDIMScheduler with the released
 settings (one DDIM chunk and the DDPM forward process). Weights (by their released names),
 inputs and outputs go to one small fixture that tests/models/test_released_parity.py reads.
-The whole released policy (DiffusionTransformerTimmKVControlPolicy, with a small timm-named ViT
-and a stand-in for CLIP's text features) runs `predict_action`, and is saved the way the
-released workspace saves it (tests/fixtures/released_checkpoint.ckpt), for
-tests/weights/test_released_policy.py and `controlvla import-released`.
+The whole released policy (DiffusionTransformerTimmKVControlPolicy) runs `predict_action` with
+the real timm 0.9.7 CLIP ViT (`small_clip_vit`: `vit_base_patch16_clip_224`'s own arguments,
+so exact GELU, at width 32, depth 1, 2 heads, 32 px) and a stand-in for CLIP's text features,
+and is saved the way the released workspace saves it (tests/fixtures/released_checkpoint.ckpt:
+`state_dicts` holds `model` only), for tests/weights/test_released_policy.py and
+`controlvla import-released`. The pose-level fixture (raw robot poses -> absolute targets) and
+the checkpoints with an EMA, an optimizer and the pre-training class are written by
+scripts/make_released_pose_parity.py, which reuses this script's helpers.
 
-oc_obs_encoder.py imports timm and torchvision at the top and uses only
-`torchvision.transforms.Resize`; both are stubbed here. The stub resizes as torchvision 0.16
-does for tensors (the version the released pins imply: triton 2.1 goes with torch 2.1):
+torchvision cannot be installed beside this torch: `import timm` reads a few of its names (see
+TORCHVISION_STUBS; none is called to build or run a ViT), and oc_obs_encoder.py uses only
+`torchvision.transforms.Resize`. The Resize stub resizes as torchvision 0.16 does for tensors
+(the version the released pins imply: triton 2.1 goes with torch 2.1):
 `F.interpolate(mode="bilinear", align_corners=False, antialias=False)`.
 
 Run it once, in a throwaway venv outside the repository:
 
   python -m venv /tmp/released_venv
-  /tmp/released_venv/bin/pip install torch==2.13.0 numpy diffusers einops dill hydra-core \
-      omegaconf "zarr<3" loguru
+  /tmp/released_venv/bin/pip install torch==2.13.0 numpy scipy diffusers einops dill \
+      hydra-core omegaconf "zarr<3" loguru huggingface_hub safetensors pyyaml \
+      opencv-python-headless   # cv2: for make_released_pose_parity.py's umi imports
+  /tmp/released_venv/bin/pip install --no-deps timm==0.9.7
   git clone https://github.com/ControlVLA/ControlVLA /tmp/ControlVLA   # or any extracted tree
   /tmp/released_venv/bin/python scripts/make_released_parity.py /tmp/ControlVLA
+  /tmp/released_venv/bin/python scripts/make_released_pose_parity.py /tmp/ControlVLA
+
+released_parity.npz (float32 unless named; B = 2 except objects/*; weights are seeded
+N(0, 0.2^2), norm weights 1 + N(0, 0.1^2), BatchNorm running_var in [0.5, 1.5)):
+
+layer_{zero,live}/w/<name>: per tensor
+    KVControlTransformerDecoderLayer state dict by released name (width 32, 4 heads, FFN 128,
+    pre-LN, GELU); `zero`: control_in_proj_* all 0
+layer_*/in/tgt: [2, 16, 32]
+    the layer's input tokens
+layer_*/in/memory: [2, 14, 32]
+    cross-attention memory (13 + the time token's slot)
+layer_*/in/control: [2, 5, 32]
+    control memory (4 object tokens + the time token's slot)
+layer_*/out: [2, 16, 32]
+    the layer's output (eval mode)
+denoiser_{zero,live}/w/<name>: per tensor
+    TransformerForActionKVControlDiffusion state dict (2 layers, width 32, 4 heads)
+denoiser_*/in/sample: [2, 16, 10]
+    noisy action chunk
+denoiser_*/in/timestep: [2] int64
+    3 and 41
+denoiser_*/in/cond: [2, 13, 32]
+    obs tokens; the denoiser appends its time token last
+denoiser_*/in/control: [2, 4, 32]
+    object tokens; the same time token is appended last
+denoiser_*/out: [2, 16, 10]
+    predicted epsilon
+objects/w/<name>: per tensor
+    OCObsEncoder (2 objects, 64 px, sine position + graycnn shape; BatchNorm in eval)
+objects/in/masks: [3, 2, 64, 64]
+    0/1 masks [B, object, H, W]: big box, ellipse; one row, corner pixel; empty, full
+objects/out: [3, 4, 32]
+    tokens per object in order: position, shape (o0 pos, o0 shape, o1 pos, o1 shape)
+ddim/alphas_cumprod: [50]
+    squaredcos_cap_v2 schedule
+ddim/timesteps: [16] int64
+    the 16 DDIM timesteps: 45, 42, ..., 3, 0
+ddim/in/x0, ddim/in/noise, ddim/in/t_noise: [2, 16, 10], [2, 16, 10], [2] int64
+    add_noise inputs (t = 0, 37)
+ddim/out/noisy: [2, 16, 10]
+    add_noise(x0, noise, t_noise)
+ddim/in/x_T, ddim/out/x_0: [2, 16, 10]
+    one 16-step DDIM chunk from x_T with eps = tanh(0.7 x + 0.01 t)
+policy/in/pixels: [2, 2, 32, 32, 3] uint8
+    frames [B, T_o, H, W, C], oldest first; the policy sees x / 255 as [B, T_o, C, H, W]
+policy/in/robot0_eef_pos, .../robot0_eef_rot_axis_angle, .../robot0_eef_rot_axis_angle_wrt_start,
+    .../robot0_gripper_width: [2, 2, D], D = 3, 6, 6, 1
+    predict_action's low-dim inputs before its normalizer: random numbers, not poses
+policy/in/masks: [2, 2, 32, 32]
+    current-frame object masks [B, object, H, W] (0/1)
+policy/in/text_feature: [24]
+    the stand-in text feature (StandInTextEncoder)
+policy/in/noise: [2, 16, 10]
+    the initial DDIM sample (predict_action's first draw)
+policy/out/action: [2, 16, 10]
+    predict_action()["action"], unnormalized; the normalizer (random statistics) is only in the
+    checkpoint
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import pathlib
 import sys
 import types
@@ -45,11 +112,22 @@ MEMORY_TOKENS = 13  # = our tiny-parity config's memory_length - 1 (2 x (5 + 1) 
 NUM_OBJECTS, MASK_SIDE = 2, 64
 CONTROL_TOKENS = 2 * NUM_OBJECTS
 BATCH = 2
+# What `import timm` (0.9.7) reads from torchvision: module -> names (layers/norm_act.py,
+# data/dataset_factory.py, data/transforms*.py); InterpolationMode is left out on purpose (timm
+# falls back when it cannot import it).
+TORCHVISION_STUBS = {
+  "torchvision": (),
+  "torchvision.ops": (),
+  "torchvision.ops.misc": ("FrozenBatchNorm2d",),
+  "torchvision.datasets": ("CIFAR10", "CIFAR100", "FashionMNIST", "ImageFolder", "KMNIST", "MNIST"),
+  "torchvision.transforms": (),
+  "torchvision.transforms.functional": (),
+}
 
 
-def stub_vision_packages() -> None:
-  """timm is imported but unused by the modules used here; torchvision only for Resize."""
-  sys.modules.setdefault("timm", types.ModuleType("timm"))
+def stub_unavailable_packages() -> None:
+  """torchvision cannot be installed beside this torch: stub the names that `import timm` 0.9.7
+  touches (none is called when a ViT is built or run) and the Resize oc_obs_encoder.py uses."""
 
   class Resize(torch.nn.Module):
     def __init__(self, size):
@@ -61,10 +139,26 @@ def stub_vision_packages() -> None:
         img[None], size=self.size, mode="bilinear", align_corners=False, antialias=False
       )[0]
 
-  tv = types.ModuleType("torchvision")
-  tv.transforms = types.ModuleType("torchvision.transforms")
-  tv.transforms.Resize = Resize
-  sys.modules["torchvision"], sys.modules["torchvision.transforms"] = tv, tv.transforms
+  def unavailable(name):
+    def fail(*args, **kwargs):
+      raise NotImplementedError(f"torchvision.{name} is a stub here")
+
+    return type(name, (), {"__init__": fail})
+
+  mods = {n: types.ModuleType(n) for n in TORCHVISION_STUBS}
+  for name, mod in mods.items():
+    mod.__path__ = []  # a package, so that its submodules import
+    parent, _, child = name.rpartition(".")
+    if parent:
+      setattr(mods[parent], child, mod)
+    for attr in TORCHVISION_STUBS[name]:
+      setattr(mod, attr, unavailable(attr))
+  mods["torchvision.transforms"].Resize = Resize
+  sys.modules.update(mods)
+  # transformer_text_encoder.py imports CLIP from transformers; StandInTextEncoder replaces it
+  tr = types.ModuleType("transformers")
+  tr.CLIPTokenizer = tr.CLIPModel = None
+  sys.modules.setdefault("transformers", tr)
 
 
 def randomize(module: torch.nn.Module, seed: int, scale: float = 0.2) -> None:
@@ -221,16 +315,7 @@ def object_encoder_case() -> dict:
 def scheduler_case() -> dict:
   """diffusers' DDIMScheduler as the released config builds it: the schedule, the 16 timesteps,
   add_noise, and one whole chunk with a fixed elementwise stand-in for the denoiser."""
-  sched = DDIMScheduler(
-    num_train_timesteps=50,
-    beta_start=0.0001,
-    beta_end=0.02,
-    beta_schedule="squaredcos_cap_v2",
-    clip_sample=True,
-    set_alpha_to_one=True,
-    steps_offset=0,
-    prediction_type="epsilon",
-  )
+  sched = released_ddim()
   sched.set_timesteps(16)
   g = torch.Generator().manual_seed(4)
   x0 = torch.rand(BATCH, ACTION_HORIZON, ACTION_DIM, generator=g) * 2 - 1
@@ -254,7 +339,7 @@ def scheduler_case() -> dict:
   }
 
 
-IMAGE, PATCH = 32, 16  # the whole-policy case: a 32 px frame, 5 ViT tokens
+IMAGE, PATCH, VIT_DEPTH = 32, 16, 1  # the whole-policy case: a 32 px frame, 5 ViT tokens
 LOW_DIM = {
   "robot0_eef_pos": 3,
   "robot0_eef_rot_axis_angle": 6,
@@ -267,51 +352,52 @@ CHECKPOINT = (
 )
 
 
-class TinyTimmClipViT(torch.nn.Module):
-  """What `timm.create_model("vit_base_patch16_clip_224.openai", global_pool="", num_classes=0)`
-  builds, at a small size and with timm's parameter names: bias-free patch conv, class token,
-  position embedding, norm_pre, pre-LN blocks (fused qkv, QuickGELU MLP), final norm; every
-  token out."""
+def small_clip_vit(create_model, **kwargs) -> torch.nn.Module:
+  """timm 0.9.7's own `vit_base_patch16_clip_224` at a small size: what TransformerObsEncoder's
+  `timm.create_model(model_name=..., pretrained=False, global_pool="", num_classes=0)` builds,
+  with only the width, depth, heads and image size overridden (timm merges these over the
+  variant's arguments, so pre_norm=True, nn.LayerNorm and the default activation stay).
 
-  def __init__(self, width=WIDTH, depth=1, heads=2):
-    super().__init__()
-    nn = torch.nn
-    self.heads = heads
-    self.patch_embed = nn.Module()
-    self.patch_embed.proj = nn.Conv2d(3, width, PATCH, PATCH, bias=False)
-    self.cls_token = nn.Parameter(torch.zeros(1, 1, width))
-    self.pos_embed = nn.Parameter(torch.zeros(1, 1 + (IMAGE // PATCH) ** 2, width))
-    self.norm_pre = nn.LayerNorm(width)
-    self.blocks = nn.Sequential(*[self._block(width) for _ in range(depth)])
-    self.norm = nn.LayerNorm(width)
+  In timm 0.9.7 (models/vision_transformer.py) the variant passes patch_size=16, embed_dim=768,
+  depth=12, num_heads=12, pre_norm=True, norm_layer=nn.LayerNorm and no act_layer, so
+  VisionTransformer takes `act_layer or nn.GELU`: exact (erf) GELU; timm 0.9.7 has no QuickGELU
+  anywhere. pre_norm also drops the patch conv's bias and adds norm_pre; qkv has a bias; the
+  class token is on; global_pool="" keeps every token through the final norm.
+  """
+  kwargs = {**kwargs, "pretrained": False}  # the released config loads OpenAI weights over it
+  vit = create_model(**kwargs, img_size=IMAGE, embed_dim=WIDTH, depth=VIT_DEPTH, num_heads=2)
+  block = vit.blocks[0]
+  assert type(block.mlp.act) is torch.nn.GELU and block.mlp.act.approximate == "none"
+  assert vit.norm_pre.eps == block.norm1.eps == vit.norm.eps == 1e-5
+  assert vit.patch_embed.proj.bias is None and vit.cls_token is not None
+  return vit
 
-  @staticmethod
-  def _block(width):
-    nn = torch.nn
-    b = nn.Module()
-    b.norm1, b.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
-    b.attn = nn.Module()
-    b.attn.qkv, b.attn.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
-    b.mlp = nn.Module()
-    b.mlp.fc1, b.mlp.fc2 = nn.Linear(width, 4 * width), nn.Linear(4 * width, width)
-    return b
 
-  def forward(self, x):
-    x = self.patch_embed.proj(x).flatten(2).transpose(1, 2)
-    x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], 1) + self.pos_embed
-    x = self.norm_pre(x)
-    for b in self.blocks:
-      n, d = x.shape[1], x.shape[2]
-      q, k, v = (
-        b.attn.qkv(b.norm1(x))
-        .reshape(x.shape[0], n, 3, self.heads, d // self.heads)
-        .permute(2, 0, 3, 1, 4)
-      )
-      a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(x.shape[0], n, d)
-      x = x + b.attn.proj(a)
-      h = b.mlp.fc1(b.norm2(x))
-      x = x + b.mlp.fc2(h * torch.sigmoid(1.702 * h))
-    return self.norm(x)
+@contextlib.contextmanager
+def small_timm_vits():
+  """While open, TransformerObsEncoder's `timm.create_model` call builds `small_clip_vit`."""
+  import timm
+
+  real = timm.create_model
+  timm.create_model = functools.partial(small_clip_vit, real)
+  try:
+    yield
+  finally:
+    timm.create_model = real
+
+
+def released_ddim() -> DDIMScheduler:
+  """diffusers' DDIMScheduler with the released policy config's arguments."""
+  return DDIMScheduler(
+    num_train_timesteps=50,
+    beta_start=0.0001,
+    beta_end=0.02,
+    beta_schedule="squaredcos_cap_v2",
+    clip_sample=True,
+    set_alpha_to_one=True,
+    steps_offset=0,
+    prediction_type="epsilon",
+  )
 
 
 class StandInTextEncoder(torch.nn.Module):
@@ -322,9 +408,24 @@ class StandInTextEncoder(torch.nn.Module):
     super().__init__()
     self.feature = feature  # [TEXT_DIM], not a parameter (as CLIP's cached default text)
     self.out_projection = torch.nn.Linear(TEXT_DIM, WIDTH)
+    self.frozen = True  # read by the released get_optimizer (the CLIP tower is frozen)
 
   def forward(self, text):
     return self.out_projection(self.feature)[None].repeat(len(text), 1)
+
+
+def obs_encoder(meta: dict) -> torch.nn.Module:
+  """The released TransformerObsEncoder over `small_clip_vit`, without augmentation (eval)."""
+  from diffusion_policy.model.vision.transformer_obs_encoder import TransformerObsEncoder
+
+  with small_timm_vits():
+    return TransformerObsEncoder(
+      shape_meta=meta,
+      model_name="vit_base_patch16_clip_224.openai",
+      n_emb=WIDTH,
+      pretrained=False,
+      transforms=None,
+    )
 
 
 def _normalizer(g):
@@ -355,12 +456,7 @@ def policy_case() -> dict:
   """The released DiffusionTransformerTimmKVControlPolicy end to end (predict_action: the
   normalizer, the observation, text and object encoders, the memory layout and 16 DDIM steps),
   with the ViT from timm and CLIP's text features stood in for."""
-  sys.modules["timm"].create_model = lambda **kw: TinyTimmClipViT()
-  tr = types.ModuleType("transformers")
-  tr.CLIPTokenizer = tr.CLIPModel = None
-  sys.modules.setdefault("transformers", tr)
   from diffusion_policy.model.vision.oc_obs_encoder import OCObsEncoder
-  from diffusion_policy.model.vision.transformer_obs_encoder import TransformerObsEncoder
   from diffusion_policy.policy.diffusion_transformer_timm_kvcontrol_policy import (
     DiffusionTransformerTimmKVControlPolicy,
   )
@@ -382,26 +478,10 @@ def policy_case() -> dict:
     },
   }
   g = torch.Generator().manual_seed(5)
-  sched = DDIMScheduler(
-    num_train_timesteps=50,
-    beta_start=0.0001,
-    beta_end=0.02,
-    beta_schedule="squaredcos_cap_v2",
-    clip_sample=True,
-    set_alpha_to_one=True,
-    steps_offset=0,
-    prediction_type="epsilon",
-  )
   policy = DiffusionTransformerTimmKVControlPolicy(
     shape_meta=meta,
-    noise_scheduler=sched,
-    obs_encoder=TransformerObsEncoder(
-      shape_meta=meta,
-      model_name="vit_base_patch16_clip_224.openai",
-      n_emb=WIDTH,
-      pretrained=False,
-      transforms=None,
-    ),
+    noise_scheduler=released_ddim(),
+    obs_encoder=obs_encoder(meta),
     control_obs_encoder=OCObsEncoder(shape_meta=meta, n_emb=WIDTH),
     text_encoder=StandInTextEncoder(torch.randn(TEXT_DIM, generator=g)),
     num_inference_steps=16,
@@ -439,11 +519,21 @@ def policy_case() -> dict:
   return out
 
 
-def save_like_the_workspace(policy, path: pathlib.Path) -> None:
+def save_like_the_workspace(
+  policy,
+  path: pathlib.Path,
+  *,
+  ema_model=None,
+  optimizer=None,
+  name: str = "kvcontrol_finetune_umi_diffusion_transformer_timm",
+  global_step: int = 801,
+  epoch: int = 3,
+  n_layer: int = LAYERS,
+) -> None:
   """The released BaseWorkspace.save_checkpoint (torch.save with dill: cfg, state_dicts,
-  pickles), without EMA (use_ema=False) to keep the fixture small."""
-  import tempfile
-
+  pickles). Its state_dicts follow the workspace's attribute order: `model`, then `ema_model`
+  and `optimizer` when given (a workspace with use_ema=False has ema_model None, and one with
+  resume=False excludes its optimizer). `_output_dir` is pickled too: a relative run folder."""
   from diffusion_policy.workspace.base_workspace import BaseWorkspace
   from omegaconf import OmegaConf
 
@@ -452,15 +542,15 @@ def save_like_the_workspace(policy, path: pathlib.Path) -> None:
 
   cfg = OmegaConf.create(
     {
-      "name": "kvcontrol_finetune_umi_diffusion_transformer_timm",
-      "policy": {"n_layer": LAYERS, "n_head": HEADS, "n_emb": WIDTH},
+      "name": name,
+      "policy": {"n_layer": n_layer, "n_head": HEADS, "n_emb": WIDTH},
       "task": {"dataset": {"language_condition": "the task"}},
     }
   )
-  with tempfile.TemporaryDirectory() as tmp:
-    ws = Workspace(cfg, output_dir=tmp)
-    ws.model, ws.ema_model, ws.global_step, ws.epoch = policy, None, 801, 3
-    ws.save_checkpoint(path=path, use_thread=False)
+  ws = Workspace(cfg, output_dir=f"data/outputs/{name}")
+  ws.model, ws.ema_model, ws.optimizer = policy, ema_model, optimizer
+  ws.global_step, ws.epoch = global_step, epoch
+  ws.save_checkpoint(path=path, use_thread=False)
 
 
 def main() -> None:
@@ -476,7 +566,7 @@ def main() -> None:
   parser.add_argument("--out", type=pathlib.Path, default=default_out)
   args = parser.parse_args()
   sys.path.insert(0, str(args.released_root.resolve()))
-  stub_vision_packages()
+  stub_unavailable_packages()
   torch.manual_seed(0)
   arrays = {
     **decoder_layer_cases(),
