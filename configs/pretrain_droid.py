@@ -35,5 +35,6 @@ def get_config() -> c.ExperimentConfig:
       keep_checkpoints=3,
       workdir="runs/pretrain_droid",
       fsdp=8,
+      policy_weights="raw",  # the released fine-tuning starts from the raw model
     ),
   )

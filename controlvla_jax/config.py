@@ -171,6 +171,15 @@ class TrainConfig:
   # starts (data/budget.py; one window per recorded step, as the released sampler starts one at
   # every raw step; the released fine-tuning runs 801 epochs)
   epochs: float = 0.0
+  # The weights a checkpoint's policy item holds, which serving and a fine-tune from it read:
+  # "ema" (the moving average) or "raw" (the optimizer's own; the released code deploys and
+  # fine-tunes from its raw `model`, keeping the EMA beside it). The EMA is kept in the train
+  # state for resuming either way.
+  policy_weights: str = "ema"
+
+  def __post_init__(self):
+    if self.policy_weights not in ("ema", "raw"):
+      raise UserError(f"train.policy_weights={self.policy_weights!r}", "ema or raw")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -191,6 +191,7 @@ def paper_finetune(name: str) -> c.ExperimentConfig:
     finetune=c.FinetuneConfig(mode="full"),
     train=c.TrainConfig(
       epochs=EPOCHS,  # steps from the demos' windows when the run starts (data/budget.py)
+      policy_weights="raw",  # the released code deploys its raw model
       steps=task.estimated_steps,
       log_every=50,
       checkpoint_every=5000,

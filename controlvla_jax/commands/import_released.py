@@ -2,7 +2,9 @@
 
 Reads a checkpoint saved by the released workspace (torch.save with dill: cfg, state_dicts,
 pickles; torch is needed by this command only, and neither omegaconf nor the released code:
-their pickled classes are read as plain records), takes the EMA policy when there is one, reads
+their pickled classes are read as plain records), takes the raw `model` policy (what the
+released eval_controlvla.py deploys and its fine-tuning resumes from; `--state ema_model` takes
+the EMA copy the workspace also keeps), reads
 our model config from the tensor shapes (weights/released_policy.py; attention heads from the
 checkpoint's cfg, else --num-heads), maps every tensor strictly (a missing or unexpected tensor
 is refused, by name), turns the released normalizer into our min-max statistics, and writes a
@@ -45,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--state",
     choices=["ema_model", "model"],
     default=None,
-    help="which policy of the checkpoint (default: ema_model when saved)",
+    help="which policy of the checkpoint (default: model, the one the released code deploys)",
   )
   parser.add_argument(
     "--task", default=None, help="the instruction (default: the cfg's language_condition)"
@@ -117,7 +119,7 @@ def read_checkpoint(path, which: str | None = None) -> ReleasedCheckpoint:
     pathlib.Path(path), map_location="cpu", pickle_module=_PICKLE, weights_only=False
   )
   dicts = payload.get("state_dicts", {})
-  which = which or ("ema_model" if "ema_model" in dicts else "model")
+  which = which or "model"  # the released eval and fine-tuning both load state_dicts['model']
   if which not in dicts:
     raise UserError(
       f"{path} holds no {which!r} state dict (it has {sorted(dicts)})",

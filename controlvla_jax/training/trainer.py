@@ -340,9 +340,8 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
         if not progress:
           say(metrics_lib.loss_line(done, cfg.train.steps, scalars, rate))
       if save_now:
-        checkpoints.save(
-          mngr, done, state, state_lib.policy_params(state), data_item(stats_hash, batch_iter)
-        )
+        policy = state_lib.policy_params(state, use_ema=cfg.train.policy_weights == "ema")
+        checkpoints.save(mngr, done, state, policy, data_item(stats_hash, batch_iter))
   finally:
     writer.close()
     bar.close()

@@ -189,3 +189,19 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
     )
   steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
   assert steps == [2]
+
+
+def test_policy_weights_raw_saves_the_optimizers_weights(tmp_path, fake_batches):
+  """train.policy_weights="raw" (the released deployment) puts the raw weights, not the EMA, in
+  the policy item that serving and fine-tuning read; the train state keeps both."""
+  from controlvla_jax.training import checkpoints
+
+  cfg = tiny_cfg(tmp_path, steps=2, policy_weights="raw")
+  cfg = config_lib.override(cfg, ["finetune.use_pretrained=False"])
+  stats = identity_norm_stats(cfg.model)
+  final = trainer.train(cfg, "finetune", batches=fake_batches(cfg), stats=stats, progress=False)
+  _, model, _, step = checkpoints.load_policy(tmp_path)
+  final = jax.device_get(final)
+  policy = _bytes(nnx.state(model, nnx.Param))
+  assert step == 2 and policy == _bytes(state_lib.policy_params(final, use_ema=False))
+  assert policy != _bytes(state_lib.policy_params(final, use_ema=True))
