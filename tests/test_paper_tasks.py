@@ -19,6 +19,8 @@ NAMES = (
 
 def test_the_eight_tasks_and_no_placeholders():
   assert tuple(experiments.PAPER_TASKS) == NAMES
+  assert config_lib._arguments(config_lib.CONFIG_DIR / "finetune.py") == NAMES  # one family
+  assert config_lib.get("finetune:organize_toy") == config_lib.get("finetune_organize_toy")
   assert {n for n in config_lib.available() if n.startswith("finetune_")} == {
     f"finetune_{n}" for n in NAMES
   }
@@ -36,7 +38,16 @@ def test_config_is_the_released_recipe(name):
   assert cfg.finetune.mode == "full" and cfg.optim.grad_clip == 0
   assert (cfg.optim.lr, cfg.optim.vision_lr, cfg.optim.warmup_steps) == (1e-4, 3e-5, 1000)
   assert cfg.data.batch_size == 64
-  assert cfg.train.steps == -(-801 * task.demos * experiments.WINDOWS_PER_DEMO // 64)
+  assert cfg.train.epochs == 801 and cfg.train.policy_weights == "raw"
+  assert cfg.train.steps == -(-801 * task.demos * 20 * 60 // 64)  # the estimate before the data
+  d = cfg.data
+  assert (d.frame_stride, d.start_pose, d.start_pose_noise, d.repeat_frame_prob) == (
+    3,
+    "episode",
+    0.05,
+    0.5,
+  )
+  assert cfg.model.vision.quick_gelu is False and cfg.model.vision_proj == "identity"
   assert not cfg.model.denoiser.causal_self_attention
 
 
@@ -48,9 +59,17 @@ def test_info_prints_the_task(capsys):
     "green toy, blue bowl",
     "20 demos",
     "finetune mode full",
-    f"{experiments.PAPER_TASKS['organize_toy'].steps:,d} steps",
-    "801 epochs",
+    f"~{experiments.PAPER_TASKS['organize_toy'].estimated_steps:,d} steps",
+    "801 epochs x the windows of data/organize_toy/organize_toy_demos",
+    "frame stride  3 (demos at 60 Hz run at 20 Hz)",
     "3,543,552",
     "5,315,328",
   ):
     assert text in out, text
+
+
+def test_a_task_name_typo_is_named_with_the_family():
+  with pytest.raises(config_lib.UserError, match="did you mean finetune_organize_toy"):
+    config_lib.get("finetune:organise_toy")
+  with pytest.raises(config_lib.UserError, match="family of experiments"):
+    config_lib.get("finetune")
