@@ -93,7 +93,7 @@ def make_windows(
     start = absolute[obs_idx[:, 0]] if start_pose == "window" else absolute[:1]
     if start_noise is not None:
       start = perturbed_start(np.broadcast_to(start, (len(t), start.shape[-1])), start_noise)
-    start = start[:, None] if start_pose == "window" or start_noise is not None else start[0]
+    start = start if start_pose == "window" or start_noise is not None else start[0]  # [W|1, D]
   frames = (
     actions.model_proprio(absolute[obs_idx], start, proprio)
     if T

@@ -186,6 +186,26 @@ def test_relative_proprio_is_the_identity_for_the_current_frame(episodes):
   np.testing.assert_allclose(p[t, 0, :9], rel[:9], rtol=1e-5, atol=1e-6)
 
 
+def test_start_pose_of_the_window_and_its_noise(episodes):
+  """data.start_pose="window" (the released DROID pre-training) measures the rotation from each
+  window's first frame; start_noise perturbs each window's start by its own draw, and the same
+  draws give the same windows."""
+  ep = _internal(episodes["moving"])
+  kw = dict(obs_horizon=2, action_horizon=4, action_space="relative_10d", proprio="relative")
+  identity6 = np.array([1, 0, 0, 0, 1, 0], np.float32)
+  w = windows.make_windows(ep, start_pose="window", **kw)["proprio"]
+  np.testing.assert_allclose(w[:, 0, 9:15], np.broadcast_to(identity6, (7, 6)), atol=1e-6)
+  episode = windows.make_windows(ep, **kw)["proprio"]
+  assert np.abs(w[3:, 1, 9:15] - episode[3:, 1, 9:15]).max() > 1e-2  # another start
+  draws = windows.start_noise_draws(7, 0.05, np.random.default_rng(0))
+  noisy = windows.make_windows(ep, start_noise=draws, **kw)["proprio"]
+  np.testing.assert_array_equal(noisy[:, :, :9], episode[:, :, :9])  # only w.r.t. start moves
+  moved = np.abs(noisy[:, :, 9:15] - episode[:, :, 9:15]).max(axis=(1, 2))
+  assert (moved > 1e-3).all() and len(set(np.round(moved, 6))) == 7  # a draw per window
+  again = windows.make_windows(ep, start_noise=draws, **kw)["proprio"]
+  np.testing.assert_array_equal(again, noisy)
+
+
 def _internal(ep):
   """A writer-layout episode (conftest) as the pipeline's internal layout (rlds.py)."""
   steps, obs = ep["steps"], ep["steps"]["observation"]
