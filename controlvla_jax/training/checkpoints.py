@@ -1,5 +1,6 @@
 """orbax checkpoints of a run: the train state (for resuming) and the policy's parameters (for
-serving and fine-tuning: the EMA or the raw weights, train.policy_weights). The JSON files beside them are in `rundir.py`.
+serving and fine-tuning: the EMA or the raw weights, train.policy_weights). The JSON files
+beside them are in `rundir.py`.
 
 Layout: <run>/checkpoints/<step>/{state,policy,data}/ (orbax items). `data` is JSON:
 {"stats_hash": the fingerprint of the norm statistics the step was trained with (data/stats.py),
