@@ -70,11 +70,22 @@ class Cameras:
     self.names = tuple(model.camera(i).name for i in range(model.ncam))
     self.size = size
     self.option = mujoco.MjvOption()
+    self.model = model
     _bind_mesa_to_its_own_llvm()
-    self._renderer = mujoco.Renderer(model, size, size)
+    self._start()
+
+  def _start(self) -> None:
+    self._renderer = mujoco.Renderer(self.model, self.size, self.size)
     # Frees the GL context when this object goes, or at exit at the latest: EGL torn down by the
     # interpreter before the renderer's own __del__ runs prints errors.
     self._finalizer = weakref.finalize(self, self._renderer.close)
+
+  def reload(self) -> None:
+    """A new renderer for the model as it is now: textures are uploaded when a renderer starts,
+    so a texture written since (sim/appearance.py) needs one (a few ms; colours and lights do
+    not)."""
+    self._finalizer()
+    self._start()
 
   def check(self, camera: str) -> None:
     """Raises ValueError naming the model's cameras when `camera` is not one of them."""

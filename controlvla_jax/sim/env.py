@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 from metaworld import policies  # noqa: E402
 
 from controlvla_jax.sim import (
+  appearance as appearance_lib,  # noqa: E402
   camera as camera_lib,  # noqa: E402
   masks as sim_masks,  # noqa: E402
   perturb as perturb_lib,  # noqa: E402
@@ -103,6 +104,8 @@ class MetaWorldEnv:
     self.model, self.data = self._env.model, self._env.data
     self.perturbation = perturbation
     perturb_lib.apply(self.model, task, perturbation)
+    self.painter = appearance_lib.Painter(self.model, task) if perturbation is None else None
+    self.appearance = appearance_lib.CANONICAL
     self.cameras = camera_lib.Cameras(self.model, image_size)
     wrist = camera == camera_lib.WRIST_CAMERA
     self.exterior_camera = exterior_camera if wrist else camera
@@ -142,6 +145,16 @@ class MetaWorldEnv:
     self._state, _ = u.reset()
     self.episode_seed, self.steps = seed, 0
     return self.observe()
+
+  def set_appearance(self, appearance: appearance_lib.Appearance) -> None:
+    """How the scene looks from now on (sim/appearance.py: a corpus draw, a graded test
+    condition or CANONICAL); physics and masks stay the canonical scene's. Not combined with a
+    `perturbation`."""
+    if self.painter is None:
+      raise ValueError("set_appearance is not combined with a perturbation")
+    if self.painter.apply(appearance):
+      self.cameras.reload()
+    self.appearance = appearance
 
   def observe(self) -> dict[str, np.ndarray]:
     """The observation of the current state (see the module docstring)."""
