@@ -33,6 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--image-size", type=int, default=64, help="side of images and masks")
   parser.add_argument("--max-steps", type=int, default=500, help="episode length limit")
   parser.add_argument("--workers", type=int, default=2, help="parallel processes (1: in-process)")
+  parser.add_argument(
+    "--appearance",
+    choices=["canonical", "random"],
+    default="canonical",
+    help="random: each episode's own object hues, table texture and lights (sim/appearance.py), "
+    "recorded in the manifest; never a graded test condition",
+  )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
     image_size=args.image_size,
     exterior_camera=args.exterior_camera,
     max_steps=args.max_steps,
+    appearance=args.appearance,
   )
   start = time.time()
   manifest = collect.collect(

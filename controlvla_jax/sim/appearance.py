@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import colorsys
 import dataclasses
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
@@ -53,7 +54,8 @@ class Appearance:
   ambient: float = 0.0
 
   def to_json(self) -> dict:
-    return dataclasses.asdict(self)
+    """Plain JSON values (lists, not tuples): equal to what a manifest reads back."""
+    return json.loads(json.dumps(dataclasses.asdict(self)))
 
   @classmethod
   def from_json(cls, d: dict) -> Appearance:
@@ -86,6 +88,20 @@ def draw(rng: np.random.Generator, num_objects: int) -> Appearance:
   table = Table(family, colors, float(rng.uniform(4.0, 16.0)))
   (g0, g1), (a0, a1) = LIGHT_RANGE
   return Appearance(hues, table, float(rng.uniform(g0, g1)), float(rng.uniform(a0, a1)))
+
+
+APPEARANCES = ("canonical", "random")  # collection settings (sim/collect.py Settings.appearance)
+
+
+def episode_appearance(settings: dict, seed: int, num_objects: int) -> Appearance:
+  """The appearance a collection records episode `seed` with: CANONICAL, or its own draw, a
+  pure function of the layout seed (so a resumed or repeated collection draws the same)."""
+  mode = settings.get("appearance", "canonical")
+  if mode not in APPEARANCES:
+    raise ValueError(f"unknown appearance setting {mode!r}; choose from {', '.join(APPEARANCES)}")
+  if mode == "canonical":
+    return CANONICAL
+  return draw(np.random.default_rng([seed, 0xA99E]), num_objects)
 
 
 CONDITIONS = tuple(f"object_hue_{h}" for h in TEST_HUES) + tuple(

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from controlvla_jax.sim import (
+  appearance,
   camera as camera_lib,
   expert,
   staging,
@@ -40,6 +41,10 @@ class Settings:
   exterior_camera: str = camera_lib.DEFAULT_EXTERIOR  # third-person view if `camera` is the wrist
   max_steps: int = 500  # episode length limit (Meta-World's own)
   extra_steps: int = 5  # steps recorded after the first success
+  # "canonical" (the scene as Meta-World draws it) or "random": each episode's own draw of
+  # object hues, table texture and lights (sim/appearance.py), a function of its layout seed and
+  # recorded with it in the manifest; the graded test conditions are never drawn
+  appearance: str = "canonical"
 
 
 def collect(
@@ -136,6 +141,9 @@ def _manifest(items, stage: pathlib.Path, settings: Settings, name: str, version
         "length": length,
         "file_path": f"{episode_folder(task, seed, success)}/trajectory.npz",
         "digest": staging.digest(path),  # the episode's arrays (staging.digest)
+        "appearance": appearance.episode_appearance(
+          dataclasses.asdict(settings), seed, len(task_lib.get(task).objects)
+        ).to_json(),
       }
     )
   specs = {t: task_lib.get(t) for t, _ in items}

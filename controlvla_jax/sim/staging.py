@@ -29,11 +29,14 @@ def episode_path(staging: pathlib.Path, task: str, seed: int) -> pathlib.Path:
   return staging / task / f"seed_{seed:06d}.npz"
 
 
+DEFAULTS = {"appearance": "canonical"}  # settings newer than some staged folders, as they were
+
+
 def check_settings(staging: pathlib.Path, settings: dict) -> None:
   """Records the settings of a new staging folder, or checks them against an existing one."""
   path = staging / "settings.json"
   if path.exists():
-    old = json.loads(path.read_text())
+    old = {**DEFAULTS, **json.loads(path.read_text())}  # settings added since count as default
     diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
     if diff:
       raise ValueError(

@@ -24,7 +24,7 @@ def collect_items(
   items: Sequence[Item], settings: dict, stage: pathlib.Path, report: Callable[[tuple], None]
 ) -> None:
   """Records and stages each (task, seed) in order, reusing one environment per run of a task."""
-  from controlvla_jax.sim import env as env_lib, expert, staging
+  from controlvla_jax.sim import appearance, env as env_lib, expert, staging
 
   for task, group in itertools.groupby(items, key=lambda item: item[0]):
     with env_lib.MetaWorldEnv(
@@ -35,6 +35,8 @@ def collect_items(
       max_steps=settings["max_steps"],
     ) as env:
       for _, seed in group:
+        if settings.get("appearance", "canonical") != "canonical":
+          env.set_appearance(appearance.episode_appearance(settings, seed, len(env.object_names)))
         demo = expert.run_expert(env, seed, settings["extra_steps"])
         staging.save(staging.episode_path(stage, task, seed), demo)
         report(("done", task, seed, demo.success, demo.length))

@@ -125,3 +125,27 @@ def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
   assert len(problems) == 1 and f"1 of {len(recorded)} episodes differ" in problems[0]
   assert f"({TASK} seed 0)" in problems[0] and "warning: data pp" in capsys.readouterr().out
   assert json.loads(manifest.read_text())["episodes"][0]["digest"] != recorded[0]["digest"]
+
+
+def test_random_appearance_is_recorded_per_episode_and_drawn_again_alike(tmp_path):
+  """A corpus with `appearance="random"`: each episode its own draw (object hues, table texture,
+  lights) recorded in the manifest, a function of its layout seed; the frames change, the
+  trajectory does not."""
+  import dataclasses
+
+  from controlvla_jax.sim import appearance
+
+  short = dict(image_size=16, max_steps=6)
+  canonical = collect.collect(
+    [TASK], 2, 0, str(tmp_path), "c", collect.Settings(**short), workers=1
+  )
+  settings = collect.Settings(**short, appearance="random")
+  manifest = collect.collect([TASK], 2, 0, str(tmp_path), "r", settings, workers=1)
+  drawn = [appearance.Appearance.from_json(e["appearance"]) for e in manifest["episodes"]]
+  assert drawn[0] != drawn[1] and all(d.table.family in appearance.TRAIN_TABLES for d in drawn)
+  assert all(e["appearance"] == appearance.CANONICAL.to_json() for e in canonical["episodes"])
+  again = appearance.episode_appearance(dataclasses.asdict(settings), 1, len(drawn[1].object_hues))
+  assert again == drawn[1]
+  for c, r in zip(read_back(tmp_path, "c"), read_back(tmp_path, "r"), strict=True):
+    np.testing.assert_array_equal(c["cartesian_position"], r["cartesian_position"])
+    assert not np.array_equal(c["wrist_image_left"], r["wrist_image_left"])
