@@ -50,3 +50,12 @@ def test_only_looks_change_and_canonical_restores():
     back = env.reset(seed=3)
     np.testing.assert_array_equal(back["wrist_image_left"], base_wrist)
     np.testing.assert_array_equal(back["exterior_image_1_left"], base_ext)
+
+
+def test_preview_draws_a_column_per_appearance(tmp_path):
+  from controlvla_jax.sim import appearance_preview
+
+  grid = appearance_preview.preview("bin-picking-v3", tmp_path / "p.png", size=32, draws=1)
+  columns = 1 + len(appearance.CONDITIONS) + 1
+  assert grid.shape == (2 * 32 + appearance_preview.LABEL_H, columns * 32, 3)
+  assert (tmp_path / "p.png").stat().st_size > 0
