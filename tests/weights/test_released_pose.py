@@ -200,3 +200,56 @@ def test_released_windows_and_normalizer(fx):
   np.testing.assert_allclose(stats.normalize_proprio(x_p), want_p, atol=1e-5)
   want_a = x_a * fx[s + "normalizer/action/scale"] + fx[s + "normalizer/action/offset"]
   np.testing.assert_allclose(stats.normalize_actions(x_a), want_a, atol=1e-5)
+
+
+def test_released_pretraining_policy_imports_and_starts_a_finetune(tmp_path, fx):
+  """The released pre-training class (DiffusionTransformerTimmPolicy, no object branch) imports
+  as a pre-training run that reproduces its predict_action; the model `finetune --pretrained`
+  builds from that run (its weights merged in, the object branch from init at zero) acts the
+  same at step 0, masks or not."""
+  import dataclasses
+
+  import jax
+  from flax import nnx
+
+  from controlvla_jax import config as config_lib
+  from controlvla_jax.models import config as mc
+  from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
+  from controlvla_jax.training import checkpoints, merge, preflight
+
+  ckpt = FIXTURES / "released_pretrain_checkpoint.ckpt"
+  assert main(["import-released", str(ckpt), "--out", str(tmp_path), "--vision-heads", "2"]) == 0
+  cfg, model, stats, _ = checkpoints.load_policy(tmp_path)
+  exp, phase = checkpoints.read_run_config(tmp_path)
+  assert phase == "pretrain" and not cfg.object_branch and str(fx["pretrain/weights"]) == "model"
+  want = fx["pretrain/out/action_pred"]
+  ft = preflight.finetune_model(
+    config_lib.ExperimentConfig(
+      model=dataclasses.replace(cfg, object_branch=True, objects=mc.ObjectEncoderConfig(1))
+    ),
+    str(tmp_path),
+  )
+  branch = ft.model.with_object_branch(True).create(jax.random.key(1))
+  merged, from_init = merge.merge_pretrained(
+    nnx.state(branch, nnx.Param), nnx.state(model, nnx.Param), OBJECT_BRANCH_PATTERN
+  )
+  nnx.update(branch, merged)
+  assert from_init and all(OBJECT_BRANCH_PATTERN.search(p) for p in from_init)
+  for b in range(len(want)):
+    o = observation(fx, b)
+    proprio = stats.normalize_proprio(
+      actions.model_proprio(o["proprio"], o["proprio_start"], "relative")
+    )
+    for net, masks in ((model, None), (branch, o["object_masks"])):
+      obs = types.Observation(
+        image=jnp.asarray(o["image"])[None],
+        proprio=jnp.asarray(proprio, jnp.float32)[None],
+        text_embedding=jnp.asarray(fx["pose/in/text_feature"])[None],
+        object_masks=None if masks is None else jnp.asarray(masks)[None],
+      )
+      memory, control = net.encode_observation(obs)
+      x0 = policy_lib.sample_chunk(
+        net.denoiser, memory, control, jnp.asarray(fx["pose/in/noise"][b : b + 1])
+      )
+      chunk = stats.unnormalize_actions(np.asarray(x0)[0])
+      assert np.abs(chunk - want[b]).max() <= 1e-4 * np.abs(want[b]).max()
