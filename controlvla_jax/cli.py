@@ -27,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "controlvla_jax.commands.collect",
     "scripted-expert Meta-World demos as a DROID-schema dataset",
   ),
+  "convert": (
+    "controlvla_jax.commands.convert",
+    "LeRobot v3, robomimic HDF5 or per-episode npz demos as a DROID-schema dataset",
+  ),
   "convert-weights": (
     "controlvla_jax.commands.convert_weights",
     "convert CLIP ViT weights into our format",
