@@ -5,9 +5,12 @@
   controlvla masks --data-dir D --dataset NAME --out NAME_masks --provider files --masks-dir M
 
 Masks are made from `--image-key` (default wrist_image_left) and aligned with it. Episodes are
-staged in D/NAME_masks.masks/ as they are done, so an interrupted run resumes where it stopped;
-the end prints the episodes with empty or lost masks (all of it is in report.json there).
-Simulation data needs neither: `controlvla collect` renders ground-truth masks itself.
+staged in D/NAME_masks.masks/ as they are done, with a digest of their frames and mask files, so
+an interrupted run resumes where it stopped and `--overwrite` makes again exactly the episodes
+whose sources changed; the end prints the episodes with empty or lost masks (all of it is in
+report.json there). The new dataset records the object names, the provider and each episode's
+digest in masks.json, and `controlvla finetune` refuses `object_names` that are not those names
+in that order. Simulation data needs neither: `controlvla collect` renders ground-truth masks.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from controlvla_jax.errors import UserError
 
 EPILOG = """\
 --provider files reads one file or PNG folder per episode (episode i = the dataset's i-th
-episode of its train split), under --masks-dir M:
+episode of its split, counted from the split's start: --split train[10:20] reads episodes 10-19),
+under --masks-dir M:
   M/objects.json             optional {"names": ["cube", "bowl"]}: the channels, in order
   M/episode_000000.npz       uint8 [T, N, H, W] under the key "masks" (non-zero = object)
   M/episode_000001.npy       the same array as .npy
@@ -34,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--dataset", required=True, help="dataset name (or name:version)")
   parser.add_argument("--out", required=True, help="name of the new dataset")
   parser.add_argument("--out-data-dir", help="where to write it (default: --data-dir)")
+  parser.add_argument(
+    "--split", default="train", help="the input's episodes, a TFDS slice allowed: train[:10]"
+  )
   parser.add_argument("--objects", help="comma-separated object names, one per mask channel")
   parser.add_argument("--image-key", default="wrist_image_left", help="camera to segment")
   parser.add_argument(
@@ -52,12 +59,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   )
   parser.add_argument("--device", help="grounded_sam2: torch device (default: cuda if available)")
   parser.add_argument("--masks-dir", help="files: one mask file or PNG folder per episode")
-  parser.add_argument("--overwrite", action="store_true", help="replace an existing --out dataset")
+  parser.add_argument(
+    "--overwrite",
+    action="store_true",
+    help="replace an existing --out dataset, making again every episode whose frames or mask "
+    "files changed (and all of them after a change of options)",
+  )
   parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _provider(args: argparse.Namespace, names: list[str] | None):
-  """-> (episode index -> MaskProvider, the prompt, the channel names, a description)."""
+  """-> (episode index -> MaskProvider, the prompt, the channel names, a description,
+  episode index -> the files its masks come from, or None)."""
   if args.provider == "grounded_sam2":
     if not (args.detector and args.segmenter and names):
       raise UserError("--provider grounded_sam2 needs --objects, --detector DIR, --segmenter DIR")
@@ -66,7 +79,8 @@ def _provider(args: argparse.Namespace, names: list[str] | None):
     provider = grounded_sam2.GroundedSam2Provider.from_dirs(
       args.detector, args.segmenter, box_threshold=args.box_threshold, device=args.device
     )
-    return (lambda i: provider), names, names, f"grounded_sam2 box_threshold={args.box_threshold}"
+    options = f"grounded_sam2 {args.detector} {args.segmenter} box_threshold={args.box_threshold}"
+    return (lambda i: provider), names, names, options, None
   if not args.masks_dir:
     raise UserError("--provider files needs --masks-dir")
   from controlvla_jax.objects import files
@@ -87,7 +101,24 @@ def _provider(args: argparse.Namespace, names: list[str] | None):
     prompt,
     names,
     f"files {args.masks_dir}",
+    lambda i: files.episode_sources(args.masks_dir, i),
   )
+
+
+def check_mask_files(masks_dir: str, indices: list[int]) -> None:
+  """Every episode has a mask file or PNG folder: all the missing ones in one message."""
+  from controlvla_jax.objects import files
+
+  missing = files.missing_episodes(masks_dir, indices)
+  if missing:
+    shown = ", ".join(f"episode_{i:06d}" for i in missing[:20])
+    more = f" and {len(missing) - 20} more" if len(missing) > 20 else ""
+    raise UserError(
+      f"--masks-dir {masks_dir} has no masks for {len(missing)} of {len(indices)} episodes: "
+      f"{shown}{more}",
+      "each needs episode_<i>.npz, .npy or a folder of PNGs episode_<i>/ (controlvla masks "
+      "--help); --split picks fewer episodes",
+    )
 
 
 def _note(obj: dict) -> str:
@@ -110,7 +141,14 @@ def run(args: argparse.Namespace) -> int:
 
   output.load_tensorflow(getattr(args, "verbose", False))
   names = [s.strip() for s in args.objects.split(",")] if args.objects else None
-  make_provider, prompt, names, source = _provider(args, names)
+  if args.provider == "files" and args.masks_dir:
+    from controlvla_jax.data import rlds
+
+    check_mask_files(
+      args.masks_dir,
+      extract.split_indices(rlds.open_builder(args.dataset, args.data_dir), args.split),
+    )
+  make_provider, prompt, names, source, source_files = _provider(args, names)
   report = extract.extract_masks(
     args.data_dir,
     args.dataset,
@@ -121,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
     image_key=args.image_key,
     out_data_dir=args.out_data_dir,
     source=source,
+    source_files=source_files,
+    split=args.split,
     overwrite=args.overwrite,
     progress=not args.quiet,
   )
@@ -131,9 +171,12 @@ def run(args: argparse.Namespace) -> int:
     if notes:
       problems += 1
       print(f"episode {ep['episode']} ({ep['steps']} steps): " + "; ".join(notes))
+  changed = sum(e["changed"] for e in eps)
+  again = f", {changed} made again (their frames or mask files changed)" if changed else ""
   print(
     f"wrote {report['out']}: {len(eps)} episodes ({sum(e['reused'] for e in eps)} from "
-    f"staged masks), {problems} with empty or lost masks; report in "
+    f"staged masks{again}), {problems} with empty or lost masks; objects "
+    f"{report['objects']} (masks.json); report in "
     f"{extract.stage_dir(args.out_data_dir or args.data_dir, args.out) / 'report.json'}"
   )
   return 0

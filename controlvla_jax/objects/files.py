@@ -34,6 +34,24 @@ def object_names(root: str | pathlib.Path) -> list[str] | None:
   return list(json.loads(path.read_text())["names"]) if path.exists() else None
 
 
+def episode_sources(root: str | pathlib.Path, episode: int) -> list[pathlib.Path]:
+  """The file(s) episode `episode`'s masks are read from (objects.json included); [] if none."""
+  stem = episode_stem(root, episode)
+  names = [pathlib.Path(root) / "objects.json"]
+  for path in (stem.with_suffix(".npz"), stem.with_suffix(".npy")):
+    if path.exists():
+      return [p for p in names if p.exists()] + [path]
+  pngs = sorted(stem.glob("*.png")) if stem.is_dir() else []
+  return [p for p in names if p.exists()] + pngs if pngs else []
+
+
+def missing_episodes(root: str | pathlib.Path, episodes) -> list[int]:
+  """The episodes of `episodes` that have no mask file or PNG folder under `root`."""
+  return [
+    i for i in episodes if not any(p.name != "objects.json" for p in episode_sources(root, i))
+  ]
+
+
 def load_episode(root: str | pathlib.Path, episode: int) -> np.ndarray:
   """uint8 [T, N, H, W] in {0, 1} of one episode, from whichever of the three forms exists."""
   stem = episode_stem(root, episode)

@@ -7,7 +7,7 @@ import pytest
 
 from controlvla_jax import cli
 from controlvla_jax.data import droid, frames, rlds, writer
-from controlvla_jax.objects import extract, masks as masks_lib
+from controlvla_jax.objects import extract, files, masks as masks_lib, provenance
 
 H, W = 24, 32
 NAMES = ["white cube", "grey box"]
@@ -122,16 +122,26 @@ def test_a_stopped_run_resumes_with_the_episodes_already_done(data_dir):
   assert second == [2]  # only episode 1 (the empty episode needs no provider)
   assert [e["reused"] for e in report["episodes"]] == [True, False, False]
   assert len(_read(data_dir, "toy_masks", 2)) == 3
-  with pytest.raises(ValueError, match="delete that folder"):
-    extract.extract_masks(
-      str(data_dir),
-      "toy",
-      "toy_masks",
-      NAMES[::-1],
-      lambda i: Threshold([]),
-      progress=False,
-      overwrite=True,
-    )
+  again = lambda overwrite: extract.extract_masks(
+    str(data_dir),
+    "toy",
+    "toy_masks",
+    NAMES[::-1],  # other options than the stage's
+    lambda i: Threshold([]),
+    prompt=NAMES,
+    progress=False,
+    overwrite=overwrite,
+  )
+  with pytest.raises(ValueError, match="already exists.*--overwrite"):
+    again(False)
+  import shutil
+
+  shutil.rmtree(data_dir / "toy_masks")  # the stage alone: a resume with other options
+  with pytest.raises(ValueError, match="--overwrite to make them afresh"):
+    again(False)
+  report = again(True)
+  assert [e["reused"] for e in report["episodes"]] == [False] * 3
+  assert report["objects"] == NAMES[::-1]
 
 
 def test_the_command_with_mask_files_reuses_a_stage(data_dir, capsys):
@@ -205,3 +215,50 @@ def test_the_command_with_grounded_sam2_from_model_dirs(data_dir, tmp_path):
   eps = _read(data_dir, "gs", 2)
   assert [ep["masks"].shape for ep in eps] == [(T, 2, H, W) for T in LENGTHS]
   assert any(ep["masks"].any() for ep in eps)
+
+
+def _masks_cli(data_dir, masks_dir, *extra) -> list[str]:
+  argv = ["masks", "--data-dir", str(data_dir), "--dataset", "toy", "--provider", "files"]
+  return [*argv, "--masks-dir", str(masks_dir), "--quiet", *extra]
+
+
+def test_masks_overwrite_recomputes_changed(data_dir, tmp_path, capsys):
+  made = tmp_path / "made"
+  source = _read(data_dir, "toy", 0)
+  for i, T in enumerate(LENGTHS):
+    masks = np.zeros((T, 2, H, W), np.uint8)
+    masks[:, 0, :4, :4] = 1
+    masks[:, 1, -4:, -4:] = 1
+    files.save_episode(made, i, masks, names=NAMES)
+  assert cli.main(_masks_cli(data_dir, made, "--out", "toy_m")) == 0
+  capsys.readouterr()
+  assert cli.main(_masks_cli(data_dir, made, "--out", "toy_m")) == 2  # exists: names the flag
+  assert "already exists (hint: --overwrite replaces it" in capsys.readouterr().err
+  fixed = np.zeros((LENGTHS[1], 2, H, W), np.uint8)
+  fixed[:, 0, 10:14, 10:14] = 1  # the user fixes episode 1's masks
+  files.save_episode(made, 1, fixed, names=NAMES)
+  assert cli.main(_masks_cli(data_dir, made, "--out", "toy_m", "--overwrite")) == 0
+  out = capsys.readouterr().out
+  assert (
+    "3 episodes (2 from staged masks, 1 made again (their frames or mask files changed))" in out
+  )
+  eps = _read(data_dir, "toy_m", 2)
+  np.testing.assert_array_equal(eps[1]["masks"], fixed)  # the fixed masks, not the staged ones
+  assert eps[0]["masks"][:, 0, :4, :4].all() and len(eps) == len(source)
+  record = provenance.read(data_dir / "toy_m" / "1.0.1")
+  assert record["objects"] == NAMES and record["provider"] == f"files {made}"
+  assert [e["episode"] for e in record["episodes"]] == [0, 1, 2]
+  assert len({e["digest"] for e in record["episodes"]}) == 3
+
+
+def test_masks_names_every_missing_file_and_reads_a_split(data_dir, tmp_path, capsys):
+  made = tmp_path / "made"
+  masks = np.ones((LENGTHS[1], 2, H, W), np.uint8)
+  files.save_episode(made, 1, masks, names=NAMES)
+  assert cli.main(_masks_cli(data_dir, made, "--out", "m")) == 2
+  err = capsys.readouterr().err
+  assert "has no masks for 2 of 3 episodes: episode_000000, episode_000002" in err
+  assert cli.main(_masks_cli(data_dir, made, "--out", "m", "--split", "train[1:2]")) == 0
+  (ep,) = _read(data_dir, "m", 2)
+  assert ep["masks"].shape == (LENGTHS[1], 2, H, W) and ep["masks"].all()
+  assert provenance.read(data_dir / "m" / "1.0.1")["split"] == "train[1:2]"
