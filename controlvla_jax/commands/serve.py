@@ -157,8 +157,10 @@ def check_sources(args: argparse.Namespace) -> None:
   if args.checkpoint and (args.random_init or args.object_branch):
     raise UserError("--random-init and --object-branch go with --config, not --checkpoint")
   if args.checkpoint:
+    from controlvla_jax.commands.train import check_run_json
     from controlvla_jax.training import rundir
 
+    check_run_json(args.checkpoint, "--checkpoint")
     rundir.read_config(args.checkpoint, "--checkpoint")  # a run directory, or one line now
     if not any(p.name.isdigit() for p in (pathlib.Path(args.checkpoint) / "checkpoints").glob("*")):
       raise UserError(

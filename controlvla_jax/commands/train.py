@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from controlvla_jax.commands import data_args
+from controlvla_jax.errors import UserError
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
@@ -75,8 +76,37 @@ def stats_file(given: str) -> str:
   return str(path / "norm_stats.json") if path.is_dir() else given
 
 
-def run_phase(args: argparse.Namespace, phase: str, pretrained: str | None = None) -> int:
+def check_run_json(run_dir: str | None, flag: str = "run directory") -> None:
+  """A run directory's JSON files parse: one line naming the file that does not (a run stopped
+  while writing it, an edit) instead of a JSON decoder's position alone."""
+  import json
+  import pathlib
+
+  if not run_dir:
+    return
+  for name in ("config.json", "norm_stats.json"):
+    path = pathlib.Path(run_dir) / name
+    if not path.is_file():
+      continue
+    try:
+      json.loads(path.read_text())
+    except ValueError as e:
+      raise UserError(
+        f"{flag} {run_dir}: {path} is not valid JSON ({e}): cut short or edited?",
+        "restore the file, or start the run again in a new directory",
+      ) from None
+
+
+def run_phase(
+  args: argparse.Namespace, phase: str, pretrained: str | None = None, checks=()
+) -> int:
+  """Resolves and checks the config (`checks`: more fast checks of it, before anything loads or
+  is written), then trains."""
+  check_run_json(pretrained, "--pretrained")
   cfg = resolve_config(args, phase, pretrained)
+  check_run_json(cfg.train.workdir)
+  for check in checks:
+    check(cfg)
   import jax
 
   if args.distributed:

@@ -91,7 +91,15 @@ def check_schema(features, where: str, image_key: str, num_objects: int) -> None
     image_key: the observation camera that feeds the policy.
     num_objects: N masks the policy needs per frame (0: masks are not read).
   """
-  flat = _flat_shapes(features)
+  problems = schema_problems(_flat_shapes(features), image_key, num_objects)
+  if problems:
+    raise ValueError(
+      f"dataset at {where} is not in DROID's schema as this config needs it: " + "; ".join(problems)
+    )
+
+
+def schema_problems(flat: dict[str, tuple], image_key: str, num_objects: int) -> list[str]:
+  """What `check_schema` refuses, from flat shapes ({"steps/action": (7,), ...})."""
   need = dict(REQUIRED, **{f"steps/observation/{image_key}": None})
   if num_objects:
     need["steps/observation/object_masks"] = None
@@ -106,10 +114,33 @@ def check_schema(features, where: str, image_key: str, num_objects: int) -> None
     problems.append(
       f"steps/observation/object_masks (shape {masks}, expected ({num_objects}, H, W))"
     )
-  if problems:
-    raise ValueError(
-      f"dataset at {where} is not in DROID's schema as this config needs it: " + "; ".join(problems)
-    )
+  return problems
+
+
+def flat_shapes_json(version_dir) -> dict[str, tuple] | None:
+  """The flat shapes of a written dataset from its features.json, without TensorFlow (None when
+  the file is absent): what fast checks read before anything loads."""
+  import json
+  import pathlib
+
+  path = pathlib.Path(version_dir) / "features.json"
+  if not path.is_file():
+    return None
+  out: dict[str, tuple] = {}
+
+  def walk(node: dict, prefix: str) -> None:
+    if "featuresDict" in node:
+      for key, child in node["featuresDict"]["features"].items():
+        walk(child, f"{prefix}{key}/")
+    elif "sequence" in node:  # a Dataset / Sequence wraps its step dict
+      walk(node["sequence"]["feature"], prefix)
+    else:
+      leaf = next((v for v in node.values() if isinstance(v, dict)), {})
+      dims = leaf.get("shape", {}).get("dimensions", [])
+      out[prefix[:-1]] = tuple(int(d) for d in dims)
+
+  walk(json.loads(path.read_text()), "")
+  return out
 
 
 def _flat_shapes(features, prefix: str = "") -> dict[str, tuple]:
