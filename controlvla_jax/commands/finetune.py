@@ -69,5 +69,30 @@ def check_datasets(cfg) -> None:
       provenance.check_names(record, cfg.object_names, where)
 
 
+def check_data_config(cfg, pretrained: str | None) -> None:
+  """The fine-tune's data keys give the pre-trained model's inputs (its proprio representation
+  and action space), with the keys to set when the pre-training ran with others."""
+  from controlvla_jax.data import pipeline
+  from controlvla_jax.training import rundir
+
+  try:
+    pipeline.check_config(cfg)
+  except ValueError as e:
+    pre = rundir.read_config(pretrained, "--pretrained")[0] if pretrained else None
+    keys = ("proprio", "action_space")
+    differ = [f"data.{k}={getattr(pre.data, k)}" for k in keys if pre and _differs(pre, cfg, k)]
+    raise UserError(
+      str(e),
+      f"the pre-training ran with {' '.join(differ)}: add --set {' '.join(differ)}"
+      if differ
+      else "fine-tuning takes the model from --pretrained: give data keys that fit it",
+    ) from None
+
+
+def _differs(pre, cfg, key: str) -> bool:
+  return getattr(pre.data, key) != getattr(cfg.data, key)
+
+
 def run(args):
-  return train.run_phase(args, "finetune", pretrained=args.pretrained, checks=[check_datasets])
+  checks = [lambda cfg: check_data_config(cfg, args.pretrained), check_datasets]
+  return train.run_phase(args, "finetune", pretrained=args.pretrained, checks=checks)

@@ -122,3 +122,18 @@ def test_a_cut_short_config_json_is_named(setup, capsys, tmp_path, no_training):
   argv[argv.index("--pretrained") + 1] = str(pre)
   err = refusal(capsys, argv)
   assert f"{pre / 'config.json'} is not valid JSON" in err and "cut short" in err
+
+
+def test_finetune_names_the_pretrainings_data_keys(setup, capsys, tmp_path, no_training):
+  pre = tmp_path / "relative"
+  (pre / "checkpoints" / "2").mkdir(parents=True)
+  cfg = config_lib.get(
+    "tiny", ["data.proprio=relative", "model.proprio_dim=16", "model.proprio_keys=[3,6,6,1]"]
+  )
+  record = {"phase": "pretrain", "config": config_lib.to_dict(cfg), "pretrained": None}
+  (pre / "config.json").write_text(json.dumps(record))
+  argv = finetune(setup, "masked", "object_names=['object 0', 'object 1']")
+  argv[argv.index("--pretrained") + 1] = str(pre)
+  err = refusal(capsys, argv)
+  assert "proprio_dim=10, but the model has action_dim=10, proprio_dim=16" in err
+  assert "the pre-training ran with data.proprio=relative: add --set data.proprio=relative" in err
