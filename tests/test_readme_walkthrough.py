@@ -1,8 +1,11 @@
 """The README's own-data walk-through, run as written in an empty folder: example episodes ->
-DROID-schema dataset -> masks from files -> statistics -> pre-training -> fine-tuning -> serving,
-then the README's dependency-free client snippet against that server. The only change: the two
-training commands get a few steps (an extra --set) instead of the configs' hundreds."""
+DROID-schema dataset -> masks from files -> pre-training -> fine-tuning (the
+paper's recipe, the released proprio) -> serving, then the README's dependency-free client
+snippet against that server: it must get absolute targets, the reply's actions composed with the
+pose it sent. The only change: the two training commands get a few steps (an extra --set)
+instead of the configs' hundreds, and `.venv/bin/` is this interpreter's environment."""
 
+import json
 import os
 import pathlib
 import re
@@ -11,7 +14,10 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
 import pytest
+
+from controlvla_jax.data import actions
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FEW_STEPS = [
@@ -38,26 +44,22 @@ def commands(block: str) -> list[list[str]]:
 
 
 def local(argv: list[str]) -> list[str]:
-  """`python ...` and `controlvla ...` with this interpreter (the test's environment)."""
-  if argv[0] == "python":
-    return [sys.executable, *argv[1:]]
-  assert argv[0] == "controlvla", argv
+  """`.venv/bin/controlvla ...` (what the set-up command installs) with this interpreter."""
+  assert argv[0] == ".venv/bin/controlvla", argv
   return [sys.executable, "-m", "controlvla_jax.cli", *argv[1:]]
 
 
 @pytest.mark.slow
-def test_the_own_data_walkthrough_runs_as_written(tmp_path, monkeypatch, cli_server):
+def test_readme_own_data_block(tmp_path, monkeypatch, cli_server):
   steps = commands(block_after("### Your own data, end to end", "bash"))
-  assert [s[1] if s[0] == "controlvla" else s[0] for s in steps] == [
-    "python",
-    "python",
+  assert [s[1] for s in steps] == [
+    "convert",
+    "convert",
     "masks",
-    "stats",
     "pretrain",
     "finetune",
     "serve",
   ]
-  (tmp_path / "scripts").symlink_to(ROOT / "scripts")
   monkeypatch.chdir(tmp_path)
   env = {
     **os.environ,
@@ -74,11 +76,18 @@ def test_the_own_data_walkthrough_runs_as_written(tmp_path, monkeypatch, cli_ser
   url = server.url()
   snippet = block_after("### A client without this package", "python")
   assert "ws://127.0.0.1:8000/" in snippet and 'if "error" in reply' in snippet
-  check = (
-    snippet.replace("ws://127.0.0.1:8000/", url)
-    + "\nprint(actions.shape, meta['uses_object_branch'], meta['num_objects'])\n"
+  shown = "{k: v.tolist() for k, v in dict(pose=pose, targets=targets, actions=actions).items()}"
+  check = snippet.replace("ws://127.0.0.1:8000/", url) + (
+    f"\nimport json; print(json.dumps(dict(meta=meta, **{shown})))\n"
   )
   p = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=300)
   assert p.returncode == 0, p.stderr[-3000:]
-  assert p.stdout.split() == ["(16,", "10)", "True", "2"], p.stdout
+  got = json.loads(p.stdout.strip().splitlines()[-1])
+  meta = got["meta"]
+  assert meta["proprio"] == "relative" and meta["uses_object_branch"] and meta["num_objects"] == 2
+  targets, acts = np.array(got["targets"]), np.array(got["actions"])
+  assert targets.shape == acts.shape == (16, 10)
+  want = actions.absolute_targets(np.array(got["pose"]), acts, meta["action_space"])
+  np.testing.assert_allclose(targets, want, atol=1e-5)  # executable: composed with the sent pose
+  assert not np.allclose(targets, acts, atol=1e-3)  # and not the relative actions themselves
   assert server.stop() == 0, server.output()
