@@ -9,6 +9,7 @@ order; `controlvla masks`, `stats`, `pretrain` and `finetune` then read it by na
 from __future__ import annotations
 
 import argparse
+import pathlib
 import time
 
 from controlvla_jax.errors import UserError
@@ -130,24 +131,61 @@ def print_mapping(ds, mapping: dict, opts, where: str) -> None:
       note = f"  rotation {opts.rotation}"
     if field in opts.ranges:
       note = f"  open {opts.ranges[field][0]:g} -> 0, closed {opts.ranges[field][1]:g} -> 1"
-    default = {"target_pose": "the next observed pose", "gripper_command": "= gripper"}
+    default = {"target_pose": "the next observed pose", "gripper_command": "gripper (default)"}
     shown = source or ("MISSING" if field in convert.REQUIRED else default.get(field, "none"))
     print(f"  {field:<16} <- {shown}{note}")
+
+
+def write_example(out: str | pathlib.Path, episodes: int = 6, size: int = 32) -> pathlib.Path:
+  """Made-up episodes (a square that moves toward a second one) and their masks in out/masks/,
+  two objects ("cube", "bowl"): the layout `controlvla masks --provider files` reads."""
+  import numpy as np
+
+  from controlvla_jax.objects import files as mask_files
+
+  out = pathlib.Path(out)
+  out.mkdir(parents=True, exist_ok=True)
+  r = np.random.default_rng(0)
+  for i in range(episodes):
+    T = 14 + i
+    t = np.arange(T, dtype=np.float64)[:, None]
+    pose = np.concatenate(
+      [0.4 + 0.01 * t, 0.02 * t, 0.2 - 0.005 * t, np.pi + 0 * t, 0 * t, 0.05 * t], 1
+    )
+    masks = np.zeros((T, 2, size, size), np.uint8)
+    for k in range(T):
+      x = 2 + k
+      masks[k, 0, 4:10, x : x + 6] = 1  # the cube, moving
+      masks[k, 1, 20:28, 18:28] = 1  # the bowl, still
+    image = r.integers(0, 60, (T, size, size, 3), dtype=np.uint8)
+    image[masks[:, 0] == 1] = (200, 40, 40)
+    image[masks[:, 1] == 1] = (40, 40, 200)
+    np.savez(
+      out / f"episode_{i:03d}.npz",
+      image=image,
+      cartesian_position=pose,
+      gripper_position=(t > T / 2).astype(np.float64),
+      instruction="put the cube in the bowl",
+    )
+    mask_files.save_episode(out / "masks", i, masks, names=["cube", "bowl"])
+  return out
 
 
 def run(args: argparse.Namespace) -> int:
   from controlvla_jax.data import convert
 
   if args.format == "example":
-    from controlvla_jax.data import episode_files
-
-    out = episode_files.write_example(args.src)
+    out = write_example(args.src)
     print(f"wrote 6 example episodes to {out} and their masks to {out / 'masks'}")
     return 0
   if not args.dry_run and not (args.data_dir and args.name):
     raise UserError(
       "give --data-dir and --name (or --dry-run)", "e.g. --data-dir data --name my_demos"
     )
+  if not args.dry_run:
+    target = pathlib.Path(args.data_dir) / args.name / "1.0.1"  # the writer's version
+    if target.exists() and not args.overwrite:
+      raise UserError(f"dataset {target} already exists", "--overwrite replaces it")
   ds, mapping, rotation, ranges = open_source(args)
   mapping = {**mapping, **convert.parse_map(args.map)}
   opts = convert.Options(

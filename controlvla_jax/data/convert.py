@@ -176,6 +176,14 @@ def _frames(x: np.ndarray, T: int, where: str, size=None) -> np.ndarray:
   return x
 
 
+def _nearest(masks: np.ndarray, size) -> np.ndarray:
+  """uint8 [..., h, w] -> [..., H, W] by nearest neighbour (the frames' size)."""
+  h, w = masks.shape[-2:]
+  rows = np.arange(size[0]) * h // size[0]
+  cols = np.arange(size[1]) * w // size[1]
+  return masks[..., rows[:, None], cols[None, :]]
+
+
 def to_droid(ep: Episode, mapping: Mapping[str, str], opts: Options) -> dict:
   """One reader episode -> DROID's nested layout (what data/writer.py writes)."""
   where = lambda f: f"{ep.source}: {f} ({mapping[f]})"
@@ -202,10 +210,8 @@ def to_droid(ep: Episode, mapping: Mapping[str, str], opts: Options) -> dict:
       get("exterior_image"), T, where("exterior_image"), image.shape[1:3]
     )
   if "object_masks" in mapping:
-    from controlvla_jax.objects import masks as masks_lib
-
     masks = (np.asarray(get("object_masks")) != 0).astype(np.uint8)
-    obs["object_masks"] = masks_lib.resize_masks(masks, image.shape[1:3])
+    obs["object_masks"] = _nearest(masks, image.shape[1:3])
   steps = {
     "observation": obs,
     "action": np.concatenate([target, command], 1),

@@ -1,5 +1,4 @@
-"""A folder of episode files (one .npz or .h5 per episode) as episodes for `convert.py`, and a
-made-up example of that layout.
+"""A folder of episode files (one .npz or .h5 per episode) as episodes for `convert.py`.
 
 Each file holds arrays over the episode's T steps, under these names (the default mapping):
   image               uint8 [T, H, W, 3]   the policy's camera, RGB
@@ -74,36 +73,3 @@ class EpisodeFiles:
       if missing:
         raise UserError(f"{path}: no {', '.join(missing)}; it has {', '.join(sorted(arrays))}")
       yield Episode(path.name, {k: arrays[k] for k in keys}, text)
-
-
-def write_example(out: str | pathlib.Path, episodes: int = 6, size: int = 32) -> pathlib.Path:
-  """Made-up episodes (a square that moves toward a second one) and their masks in out/masks/,
-  two objects ("cube", "bowl"): the layout `controlvla masks --provider files` reads."""
-  from controlvla_jax.objects import files as mask_files
-
-  out = pathlib.Path(out)
-  out.mkdir(parents=True, exist_ok=True)
-  r = np.random.default_rng(0)
-  for i in range(episodes):
-    T = 14 + i
-    t = np.arange(T, dtype=np.float64)[:, None]
-    pose = np.concatenate(
-      [0.4 + 0.01 * t, 0.02 * t, 0.2 - 0.005 * t, np.pi + 0 * t, 0 * t, 0.05 * t], 1
-    )
-    masks = np.zeros((T, 2, size, size), np.uint8)
-    for k in range(T):
-      x = 2 + k
-      masks[k, 0, 4:10, x : x + 6] = 1  # the cube, moving
-      masks[k, 1, 20:28, 18:28] = 1  # the bowl, still
-    image = r.integers(0, 60, (T, size, size, 3), dtype=np.uint8)
-    image[masks[:, 0] == 1] = (200, 40, 40)
-    image[masks[:, 1] == 1] = (40, 40, 200)
-    np.savez(
-      out / f"episode_{i:03d}.npz",
-      image=image,
-      cartesian_position=pose,
-      gripper_position=(t > T / 2).astype(np.float64),
-      instruction="put the cube in the bowl",
-    )
-    mask_files.save_episode(out / "masks", i, masks, names=["cube", "bowl"])
-  return out

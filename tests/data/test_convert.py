@@ -282,7 +282,7 @@ def test_convert_npz_episodes_and_the_example(tmp_path, capsys):
   np.testing.assert_allclose(eps[1]["pose"], src["cartesian_position"], atol=1e-6)
   assert eps[1]["text"] == "put the cube in the bowl"
   assert cli.main(argv) == 2  # the dataset exists: refused without --overwrite
-  assert "overwrite" in capsys.readouterr().err
+  assert "already exists (hint: --overwrite replaces it)" in capsys.readouterr().err
 
 
 def test_rotations_convert_to_droid_euler():
