@@ -3,6 +3,7 @@ folder (meta/info.json, episodes and tasks parquet, data parquet, one MP4 per ca
 robomimic HDF5 file and a folder of npz episodes; each read back from the DROID-schema dataset."""
 
 import json
+import pathlib
 
 import cv2
 import h5py
@@ -12,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from controlvla_jax import cli
-from controlvla_jax.data import actions, convert, rlds
+from controlvla_jax.data import actions, convert, lerobot, rlds
 
 H, W, FPS = 24, 32, 10
 LENGTHS = (5, 7, 6)  # three episodes; the wrist video puts the third in a second file
@@ -312,3 +313,16 @@ def test_convert_help_lists_every_format_with_an_example(capsys):
   out = capsys.readouterr().out
   for fmt in ("lerobot", "hdf5", "npz", "example"):
     assert f"controlvla convert {fmt} " in out
+
+
+def test_lerobot_av1_videos_decode(tmp_path):
+  """LeRobot encodes with SVT-AV1 by default; the fixture is such a file (12 frames, 32x24,
+  10 fps, frame k a flat grey 20 + 10 k): the wrist frames of episodes 0 and 1."""
+  write_lerobot_v3(tmp_path / "ds")
+  fixture = pathlib.Path(__file__).parents[1] / "fixtures" / "lerobot_av1_12frames.mp4"
+  video = tmp_path / "ds/videos/observation.images.wrist/chunk-000/file-000.mp4"
+  video.write_bytes(fixture.read_bytes())
+  ds = lerobot.LeRobotV3(tmp_path / "ds")
+  eps = list(ds.episodes({"observation.images.wrist"}, slice(0, 2)))
+  grey = np.concatenate([e.arrays["observation.images.wrist"] for e in eps]).mean(axis=(1, 2, 3))
+  np.testing.assert_allclose(grey, 20 + 10 * np.arange(sum(LENGTHS[:2])), atol=3)
