@@ -125,7 +125,7 @@ def pose_to_droid(pose_TxD: np.ndarray, rotation: str, where: str = "pose") -> n
   if rotation == "euler_xyz":
     return pose
   if rotation == "axis_angle":
-    R = axis_angle_to_matrix(rot)
+    R = actions.rotvec_to_matrix(rot)
   else:
     R = quaternion_to_matrix(rot if rotation == "quat_xyzw" else np.roll(rot, -1, axis=-1))
   return np.concatenate([xyz, actions.matrix_to_euler_xyz(R)], -1)
@@ -141,15 +141,6 @@ def quaternion_to_matrix(q_Nx4: np.ndarray) -> np.ndarray:
     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
   ]
   return np.stack([np.stack(r, -1) for r in rows], -2)
-
-
-def axis_angle_to_matrix(v_Nx3: np.ndarray) -> np.ndarray:
-  """[..., 3] rotation vectors (axis * angle, rad) -> [..., 3, 3] (Rodrigues)."""
-  v = np.asarray(v_Nx3, np.float64)
-  angle = np.linalg.norm(v, axis=-1, keepdims=True)
-  half = angle / 2
-  axis = np.divide(v, angle, out=np.zeros_like(v), where=angle > 1e-12)
-  return quaternion_to_matrix(np.concatenate([axis * np.sin(half), np.cos(half)], -1))
 
 
 def _gripper(x: np.ndarray, T: int, rng: tuple[float, float] | None, where: str) -> np.ndarray:
