@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import re
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
@@ -167,6 +167,14 @@ def _frames(x: np.ndarray, T: int, where: str, size=None) -> np.ndarray:
   return x
 
 
+@dataclasses.dataclass(frozen=True)
+class Options:
+  rotation: str = "euler_xyz"  # how `pose` and `target_pose` hold their rotation (ROTATIONS)
+  ranges: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+  instruction: str = ""  # for episodes that carry none
+  image_size: tuple[int, int] | None = None  # (H, W) to resize every camera to; None keeps them
+
+
 def _nearest(masks: np.ndarray, size) -> np.ndarray:
   """uint8 [..., h, w] -> [..., H, W] by nearest neighbour (the frames' size)."""
   h, w = masks.shape[-2:]
@@ -212,14 +220,6 @@ def to_droid(ep: Episode, mapping: Mapping[str, str], opts: Options) -> dict:
   return {"steps": steps, "episode_metadata": {"file_path": ep.source}}
 
 
-@dataclasses.dataclass(frozen=True)
-class Options:
-  rotation: str = "euler_xyz"  # how `pose` and `target_pose` hold their rotation (ROTATIONS)
-  ranges: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
-  instruction: str = ""  # for episodes that carry none
-  image_size: tuple[int, int] | None = None  # (H, W) to resize every camera to; None keeps them
-
-
 def write(
   episodes: Iterable[Episode],
   mapping: Mapping[str, str],
@@ -244,9 +244,15 @@ def write(
     raise UserError("the source holds no episode")
   obs = first["steps"]["observation"]
   masks = obs.get("object_masks")
-  count = itertools.count(1)
+  count = [0]
+
+  def counted():
+    for ep in itertools.chain([first], converted):
+      count[0] += 1
+      yield ep
+
   out = writer.write_dataset(
-    _counted(itertools.chain([first], converted), count),
+    counted(),
     data_dir,
     name,
     image_shape=obs["wrist_image_left"].shape[1:],
@@ -255,10 +261,4 @@ def write(
     description=description,
     overwrite=overwrite,
   )
-  return out, next(count) - 1
-
-
-def _counted(items: Iterable[dict], count: Iterator[int]) -> Iterator[dict]:
-  for item in items:
-    yield item
-    next(count)
+  return out, count[0]
