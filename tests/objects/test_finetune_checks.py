@@ -122,6 +122,8 @@ def test_a_cut_short_config_json_is_named(setup, capsys, tmp_path, no_training):
   argv[argv.index("--pretrained") + 1] = str(pre)
   err = refusal(capsys, argv)
   assert f"{pre / 'config.json'} is not valid JSON" in err and "cut short" in err
+  err = refusal(capsys, ["serve", "--checkpoint", str(pre)])
+  assert f"--checkpoint {pre}: {pre / 'config.json'} is not valid JSON" in err
 
 
 def test_finetune_names_the_pretrainings_data_keys(setup, capsys, tmp_path, no_training):
