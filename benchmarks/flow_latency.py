@@ -13,7 +13,8 @@ import argparse
 import json
 import os
 
-from controlvla_jax.bench import heads, suite, timing
+from controlvla_jax import provenance
+from controlvla_jax.bench import heads, timing
 from controlvla_jax.models import config as mc
 
 
@@ -29,7 +30,7 @@ def main() -> int:
   parser.add_argument("--json", default="benchmarks/flow_latency.json")
   args = parser.parse_args()
   base = mc.VARIANTS[args.config]().with_object_branch()
-  machine = {**suite.machine(), "load_start": os.getloadavg()}
+  machine = {**provenance.machine(), "load_start": os.getloadavg()}
   print(
     f"{args.config} with the object branch; {machine['backend']} ({machine['cores']} CPUs: "
     f"{machine['cpu']}); load average {_loads(machine['load_start'])}",

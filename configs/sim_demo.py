@@ -11,7 +11,7 @@ Launch:
   controlvla demo                      # = controlvla study --config sim_demo
 """
 
-from controlvla_jax.sim.study import StudyConfig
+from controlvla_jax.studies.study_config import StudyConfig
 
 
 def get_config() -> StudyConfig:

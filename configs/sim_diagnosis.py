@@ -8,7 +8,7 @@ Launch (resumes per cell):
 
 import functools
 
-from controlvla_jax.sim.sweep import Arm, SweepConfig, chain, edit
+from controlvla_jax.studies.sweep import Arm, SweepConfig, chain, edit
 
 _vision = functools.partial(edit, "model.vision")
 _denoiser = functools.partial(edit, "model.denoiser")

@@ -8,7 +8,7 @@ Launch (every stage resumes):
   controlvla study --config sim_ml45_small --set camera=corner3 out_dir=runs/ml45_small_corner3
 """
 
-from controlvla_jax.sim.study import StudyConfig
+from controlvla_jax.studies.study_config import StudyConfig
 
 PRETRAIN_TASKS = (
   "button-press-v3",

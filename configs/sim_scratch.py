@@ -13,7 +13,7 @@ Launch (resumes per cell):
       out_dir=runs/sim_scratch_pick_place 'seeds=[0]'
 """
 
-from controlvla_jax.sim.sweep import Arm, SweepConfig, chain, edit
+from controlvla_jax.studies.sweep import Arm, SweepConfig, chain, edit
 
 _pooled = edit("data", action_stats="pooled")  # the released single min-max range over the chunk
 _keypoints = chain(edit("model.vision", keypoints=32), _pooled)

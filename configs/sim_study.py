@@ -11,7 +11,7 @@ Protocol:
   cell trains it (`dp_scratch`, 10 demos, lr 1e-3), one 4,000-step run per ML45 test task,
   evaluated at 1,000 / 2,000 / 3,000 / 4,000 steps on 20 layouts each. Rules, decided now:
   B is the smallest budget whose success, pooled over the five tasks, is within 10 points of
-  the best budget's (`report.pilot_decision`); the tasks are those whose baseline success at
+  the best budget's (`tables.pilot_decision`); the tasks are those whose baseline success at
   B lies in [15%, 70%], the main task the first of them in this order: bin-picking,
   hand-insert, box-close, door-lock, door-unlock; the second task the next one. (An intermediate checkpoint of a
   4,000-step cosine run has not annealed its learning rate, so the curve errs towards a
@@ -30,7 +30,7 @@ Protocol:
 - Data scaling on the main task: ControlVLA vs scratch at 5, 10 and 20 demos.
 - Generalization without retraining on the main task: the same test layouts with the task
   objects recoloured and with the table recoloured (sim/perturb.py), every arm.
-- Analysis (sim/stats.py): per-seed counts, pooled rates with Wilson intervals, ControlVLA
+- Analysis (studies/significance.py): per-seed counts, pooled rates with Wilson intervals, ControlVLA
   against each arm by a Cochran-Mantel-Haenszel test stratified by seed with Holm's
   correction, and a bootstrap over seeds and paired layouts for the difference.
 
@@ -64,12 +64,12 @@ out level with ControlVLA, outside the protocol's tests): seed 2's run keeps its
 seed's 30 test layouts (stage "curve" in trials.jsonl).
 
 The pre-trained policies are kept with the results (docs/results/sim_study/priors/<head>/, the
-final EMA weights, about 4 MB each; sim/priors.py): a rerun fine-tunes from them instead of
+final EMA weights, about 4 MB each; studies/priors.py): a rerun fine-tunes from them instead of
 pre-training again. They were kept from the main run's 21st cell on: the first pre-training runs
 (the pilot's prior check and the first 20 cells) were lost with the machine they ran on, and the
 same command pre-trained them again; each trial line names the fingerprint of its arm's prior
 (`prior`, absent on the lines before). `--rerun TASK/DEMOS/ARM/SEED` trains a done cell again and
-compares its trials one by one with the committed ones (sim/rerun.py).
+compares its trials one by one with the committed ones (studies/rerun.py).
 
 Launch (resumes per cell; `--report` only regenerates RESULTS.md from
 docs/results/sim_study/trials.jsonl; `--status --shard 0/2` prints where each cell stands,
@@ -78,7 +78,7 @@ which shard holds it, and an estimate of the time left on two shards):
 """
 
 from controlvla_jax.sim import tasks
-from controlvla_jax.sim.study import StudyConfig
+from controlvla_jax.studies.study_config import StudyConfig
 
 # ML45's training tasks without the wall variants (near-copies of their tasks) and disassemble,
 # in ML45's order: the first 24.

@@ -48,7 +48,8 @@ def main() -> None:
   parser.add_argument("--out", default=None)
   args = parser.parse_args()
   from controlvla_client import ActionChunkBroker, PolicyClient
-  from controlvla_jax.sim import evaluate, sweep
+  from controlvla_jax.sim import evaluate
+  from controlvla_jax.studies import sweep
   from controlvla_jax.sim.env import MetaWorldEnv
   from controlvla_jax.training import checkpoints
 

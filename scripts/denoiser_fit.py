@@ -28,7 +28,7 @@ LEVELS = (3, 18, 30, 45)  # DDPM steps of the one-step x_0 estimate (of 50)
 def batch_and_stats(sweep_name: str, arm_name: str, batch_size: int):
   from controlvla_jax import config as config_lib
   from controlvla_jax.data import pipeline, stats as stats_lib
-  from controlvla_jax.sim import sweep as sweep_lib
+  from controlvla_jax.studies import sweep as sweep_lib
   from controlvla_jax.text.embedder import TextEmbedder
 
   sweep = config_lib.load(sweep_name)

@@ -30,7 +30,7 @@ import time
 import jax
 from flax import nnx
 
-from controlvla_jax import config as config_lib
+from controlvla_jax import config as config_lib, provenance
 from controlvla_jax.bench import timing
 from controlvla_jax.models import config as mc, keys
 from controlvla_jax.training import sharding, state as state_lib, step as step_lib
@@ -211,10 +211,9 @@ def main(argv=None) -> int:
     help="variants (mode,dtype,remat,accum) also compiled for XLA's own count",
   )
   args = parser.parse_args(argv)
-  from controlvla_jax.bench import suite  # imports every figure's module
 
   rows, compiled, layers = [], [], {}
-  machine = {**suite.machine(), "load_start": timing.load_average()}
+  machine = {**provenance.machine(), "load_start": timing.load_average()}
   save = lambda: pathlib.Path(args.json).write_text(
     json.dumps(
       {"machine": machine, "batch": args.batch, "rows": rows, "compiled": compiled}, indent=1

@@ -23,7 +23,8 @@ import pathlib
 import statistics
 import sys
 
-from controlvla_jax.bench import suite, tasks, timing
+from controlvla_jax import provenance
+from controlvla_jax.bench import tasks, timing
 from controlvla_jax.models import config as mc
 
 DTYPES = ("float32", "bfloat16")
@@ -129,7 +130,7 @@ def main(argv=None) -> int:
   parser.add_argument("--json", default="benchmarks/precision_cpu.json")
   args = parser.parse_args(argv)
   log = lambda m: print(m, file=sys.stderr, flush=True)
-  out = {"machine": {**suite.machine(), "load_start": timing.load_average()}, "figures": []}
+  out = {"machine": {**provenance.machine(), "load_start": timing.load_average()}, "figures": []}
   for name in args.figures:
     out["figures"].append(measure(name, args.rounds, log))
     pathlib.Path(args.json).write_text(json.dumps(out, indent=1) + "\n")

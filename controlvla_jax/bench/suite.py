@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
-import jax
-
 from controlvla_jax.bench import memory, sampling, timing, training
 from controlvla_jax.models import config as mc
+from controlvla_jax.provenance import machine
 
 PAPER_BATCH = 64  # the reference's batch
 POLICY_BATCH = 8  # the whole policy with ViT-B/16 is ~1 minute a step at 64 on 2 cores
@@ -27,73 +25,6 @@ class Options:
   only: tuple[str, ...] = ()  # figure groups to run (train, sampling, pipeline, serving, memory;
   # heads, the flow-vs-DDIM chunk latency, only when named)
   log: Callable[[str], None] = print
-
-
-def machine() -> dict:
-  cpu = platform.processor() or platform.machine()
-  try:
-    with open("/proc/cpuinfo") as f:
-      cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-  except (OSError, StopIteration):
-    pass
-  import os
-
-  return {
-    "cpu": cpu,
-    "cores": os.cpu_count(),
-    "jax": jax.__version__,
-    "backend": jax.default_backend(),
-    "devices": len(jax.devices()),
-    **lscpu(),
-  }
-
-
-def lscpu() -> dict:
-  """`lscpu`'s model name and the flags that decide bf16 speed (avx512_bf16, amx_bf16)."""
-  import subprocess
-
-  try:
-    text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-  except (OSError, subprocess.SubprocessError):
-    return {}
-  fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
-  flags = fields.get("Flags", "").split()
-  return {
-    "lscpu_model": fields.get("Model name", "").strip(),
-    "lscpu_flags": [
-      f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags
-    ],
-  }
-
-
-NUMERICS = (
-  "jax",
-  "jaxlib",
-  "flax",
-  "optax",
-  "orbax-checkpoint",
-  "numpy",
-  "tensorflow-cpu",
-  "tensorflow-datasets",
-  "mujoco",
-  "metaworld",
-  "opencv-python-headless",
-  "pillow",
-)
-
-
-def versions(names: tuple[str, ...] = NUMERICS) -> dict:
-  """The installed versions of the packages that decide a run's numbers (None: not installed):
-  with `machine()`, what a result that is to be repeated elsewhere must record."""
-  from importlib import metadata
-
-  out = {}
-  for name in names:
-    try:
-      out[name] = metadata.version(name)
-    except metadata.PackageNotFoundError:
-      out[name] = None
-  return out
 
 
 def _wants(opts: Options, group: str) -> bool:

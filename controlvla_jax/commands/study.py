@@ -6,13 +6,15 @@ from __future__ import annotations
 import argparse
 import time
 
+from controlvla_jax.errors import UserError
+
 
 def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -> None:
   parser.add_argument(
     "--config",
     default=default,
     required=default is None,
-    help="a study in configs/ (sim_demo, sim_ml45, ...)",
+    help="a study in configs/ (sim_demo, sim_study, ...)",
   )
   parser.add_argument(
     "--set",
@@ -68,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
   parser.add_argument(
     "--report",
     action="store_true",
-    help="only regenerate the report (RESULTS.md, plots) from the study's trials file",
+    help="only regenerate the report (the figures, then RESULTS.md) from the study's results",
   )
 
 
@@ -77,40 +79,52 @@ def run(args: argparse.Namespace) -> int:
 
   logging.basicConfig(level=logging.WARNING)
   from controlvla_jax import config as config_lib
-  from controlvla_jax.sim import report, study
+  from controlvla_jax.studies import status
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
   if getattr(args, "status", False):
     shards = parse_shard(getattr(args, "shard", "0/1"))[1]
-    print(study.describe_status(cfg, shards, tuple(getattr(args, "only", ()))))
+    print(status.describe_status(cfg, shards, tuple(getattr(args, "only", ()))))
     return 0
   if getattr(args, "rerun", None):
-    from controlvla_jax.sim import rerun
+    return _rerun(cfg, tuple(args.rerun), getattr(args, "retrain", False))
+  wall_s = None
+  if not getattr(args, "report", False):
+    # The runner trains and renders: imported only where the study runs.
+    from controlvla_jax.studies import runner
 
-    differ = 0
-    for cell in rerun.select_done(cfg, tuple(args.rerun)):
-      result = rerun.rerun(cfg, cell, getattr(args, "retrain", False))
-      print(rerun.describe(result), flush=True)
-      differ += bool(result["exact"] and result["differ"])
-    return 1 if differ else 0
-  if getattr(args, "report", False):
-    path = report.write(cfg)
-  else:
     hours = getattr(args, "hours", None)
     if hours is not None and hours <= 0:
-      from controlvla_jax.errors import UserError
-
       raise UserError(f"--hours {hours}", "give the hours the shard may run, e.g. --hours 2.5")
     deadline = time.time() + 3600 * hours if hours is not None else None
     shard = parse_shard(getattr(args, "shard", "0/1"))
-    path = study.run(cfg, shard, deadline, tuple(getattr(args, "only", ())))
-  print(f"\nwrote {path}")
+    wall_s = runner.run(cfg, shard, deadline, tuple(getattr(args, "only", ())))
+  print(f"\nwrote {write_report(cfg, wall_s)}")
   return 0
 
 
-def parse_shard(text: str) -> tuple[int, int]:
-  from controlvla_jax.errors import UserError
+def write_report(cfg, wall_s: float | None = None):
+  """The report's steps over the results: keep the loss curves of the runs that are here, draw
+  the figures, write the Markdown. -> the path of RESULTS.md"""
+  from controlvla_jax.studies import losses, plots, report, trials
 
+  losses.keep_all(cfg)
+  plots.write(cfg, trials.read_trials(cfg))
+  return report.write(cfg, wall_s)
+
+
+def _rerun(cfg, patterns: tuple[str, ...], retrain: bool) -> int:
+  from controlvla_jax.studies import rerun  # trains and renders (see `run`)
+
+  differ = 0
+  for cell in rerun.select_done(cfg, patterns):
+    result = rerun.rerun(cfg, cell, retrain)
+    print(rerun.describe(result), flush=True)
+    differ += bool(result["exact"] and result["differ"])
+  return 1 if differ else 0
+
+
+def parse_shard(text: str) -> tuple[int, int]:
   try:
     k, n = (int(x) for x in text.split("/"))
   except ValueError:

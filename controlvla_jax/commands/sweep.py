@@ -1,5 +1,5 @@
 """`controlvla sweep --config NAME`: one-factor arms of a from-scratch policy on one task, trained
-and evaluated on validation layouts (sim/sweep.py); resumes per cell."""
+and evaluated on validation layouts (studies/sweep.py); resumes per cell."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
   from controlvla_jax import config as config_lib
   from controlvla_jax.errors import UserError
-  from controlvla_jax.sim import sweep
+  from controlvla_jax.studies import sweep
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
   names = [a.name for a in cfg.arms]

@@ -1,4 +1,6 @@
-"""Meta-World simulation: the environment wrapper, scripted demos and their collection.
+"""Meta-World simulation: the environment wrapper, scripted demos, their collection, replay and
+closed-loop evaluation. The study, sweeps and delay study built on it live in studies/; nothing
+here imports them.
 
   tasks.py     task registry: instruction and mask objects per task (no heavy imports)
   camera.py    offscreen RGB and segmentation rendering of Meta-World cameras
@@ -8,7 +10,12 @@
   staging.py   per-episode files that make collection resumable
   workers.py   parallel collection processes
   collect.py   demos -> DROID-schema RLDS dataset + manifest (`controlvla collect`)
-  evaluate.py, video.py, study.py, report.py, plots.py: closed-loop evaluation and the study
+  perturb.py   appearance perturbations (object and table colours)
+  masks.py     ground-truth object masks from MuJoCo segmentation
+  replay.py    a demo's actions replayed in the environment
+  evaluate.py  closed-loop evaluation through the policy server (`controlvla eval`)
+  delayed.py   evaluation with inference delay: sync, async and real-time chunking
+  video.py     rollout videos
 
 Modules that import MuJoCo default MUJOCO_GL to "egl" (headless) first.
 """

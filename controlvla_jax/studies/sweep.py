@@ -11,7 +11,6 @@ their checkpoints. `report` turns the lines into a markdown table with intervals
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import pathlib
 import time
@@ -19,6 +18,11 @@ from collections.abc import Callable
 
 from controlvla_jax import config as config_lib
 from controlvla_jax.config import ExperimentConfig
+from controlvla_jax.data import rlds
+from controlvla_jax.sim import evaluate
+from controlvla_jax.studies.grid import Grid
+from controlvla_jax.studies.runs import finished
+from controlvla_jax.studies.study_config import image_key
 
 VALIDATION_LAYOUTS = 2_000_000  # validation trials' layout seeds start here (tests: 1,000,000)
 
@@ -89,8 +93,6 @@ def dataset_name(sweep: SweepConfig) -> str:
 
 def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
   """The base experiment on the sweep's data, seed and budget, then the arm's change."""
-  from controlvla_jax.sim import study
-
   cfg = config_lib.get(sweep.base)
   data = _data_dir(sweep)
   spec = config_lib.DatasetSpec(dataset_name(sweep), str(data), split=f"train[:{sweep.demos}]")
@@ -103,7 +105,7 @@ def arm_config(sweep: SweepConfig, arm: Arm, seed: int) -> ExperimentConfig:
       cfg.data,
       datasets=(spec,),
       batch_size=sweep.batch_size,
-      image_key=study.image_key(sweep.camera),
+      image_key=image_key(sweep.camera),
       seed=seed,
     ),
     train=dataclasses.replace(
@@ -125,8 +127,6 @@ def _data_dir(sweep: SweepConfig) -> pathlib.Path:
 
 
 def layout_base(sweep: SweepConfig) -> int:
-  from controlvla_jax.sim import evaluate
-
   bases = {"validation": VALIDATION_LAYOUTS, "test": evaluate.EVAL_SEED_OFFSET}
   if sweep.layouts not in bases:
     raise ValueError(f"layouts={sweep.layouts!r}; use one of {sorted(bases)}")
@@ -134,6 +134,7 @@ def layout_base(sweep: SweepConfig) -> int:
 
 
 def collect(sweep: SweepConfig) -> None:
+  # sim.collect imports MuJoCo, which must come after TensorFlow (`run`): not at module level.
   from controlvla_jax.sim import collect as collect_lib
 
   data = _data_dir(sweep)
@@ -145,12 +146,12 @@ def collect(sweep: SweepConfig) -> None:
 def run_cell(sweep: SweepConfig, arm: Arm, seed: int, done: set) -> list[dict]:
   """Trains (or resumes) one arm's run and evaluates it (at each step of its curve, and at the
   end); returns the results lines not in `done`."""
-  from controlvla_jax.sim import study
+  # The trainer imports TensorFlow's data stack and the whole model: only where a run trains.
   from controlvla_jax.training import trainer
 
   cfg = arm_config(sweep, arm, seed)
   start = time.time()
-  if not study.finished(pathlib.Path(cfg.train.workdir), cfg.train.steps):
+  if not finished(pathlib.Path(cfg.train.workdir), cfg.train.steps):
     trainer.train(cfg, "pretrain")
   train_s = _train_seconds(cfg.train.workdir, time.time() - start)
   steps = sorted({*arm.curve, cfg.train.steps})
@@ -163,8 +164,6 @@ def run_cell(sweep: SweepConfig, arm: Arm, seed: int, done: set) -> list[dict]:
 
 def evaluate_cell(sweep: SweepConfig, arm: Arm, seed: int, cfg, step: int, train_s: float) -> dict:
   """One results line: checkpoint `step` of the arm's run on the sweep's layouts."""
-  from controlvla_jax.sim import evaluate
-
   start = time.time()
   res = evaluate.evaluate(
     cfg.train.workdir,
@@ -208,11 +207,16 @@ def _train_seconds(workdir: str, measured: float) -> float:
   return float(path.read_text())
 
 
+def results(sweep: SweepConfig) -> Grid:
+  """The sweep's results file: one line per (arm, seed, evaluated step)."""
+  return Grid(
+    pathlib.Path(sweep.out_dir) / "results.jsonl", lambda r: (r["arm"], r["seed"], r["steps"])
+  )
+
+
 def run(sweep: SweepConfig, only: tuple[str, ...] = ()) -> pathlib.Path:
   """Runs (or resumes) every (arm, seed) cell, or those of the arms named in `only`; returns the
   path of the markdown table (of every arm's results)."""
-  from controlvla_jax.data import rlds
-
   names = [a.name for a in sweep.arms]
   if unknown := [n for n in only if n not in names]:
     raise ValueError(f"no arm {unknown} in this sweep; its arms: {', '.join(names)}")
@@ -220,8 +224,8 @@ def run(sweep: SweepConfig, only: tuple[str, ...] = ()) -> pathlib.Path:
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   out = pathlib.Path(sweep.out_dir)
   out.mkdir(parents=True, exist_ok=True)
-  results = out / "results.jsonl"
-  done = {(r["arm"], r["seed"], r["steps"]) for r in read(results)}
+  grid = results(sweep)
+  done = grid.done()
   collect(sweep)
   for arm in sweep.arms:
     if only and arm.name not in only:
@@ -230,8 +234,7 @@ def run(sweep: SweepConfig, only: tuple[str, ...] = ()) -> pathlib.Path:
       if {(arm.name, seed, s) for s in {*arm.curve, _steps(sweep, arm)}} <= done:
         continue
       for row in run_cell(sweep, arm, seed, done):
-        with results.open("a") as f:
-          f.write(json.dumps(row) + "\n")
+        grid.add([row])
         print(
           f"{arm.name} seed {seed} step {row['steps']}: {row['successes']}/{row['trials']} "
           f"(train {row['train_s']:.0f} s, {row['eval_s_per_trial']:.1f} s/trial, "
@@ -239,14 +242,8 @@ def run(sweep: SweepConfig, only: tuple[str, ...] = ()) -> pathlib.Path:
           flush=True,
         )
   path = out / "table.md"
-  path.write_text(report(sweep, read(results)))
+  path.write_text(report(sweep, grid.rows()))
   return path
-
-
-def read(path: pathlib.Path) -> list[dict]:
-  if not path.exists():
-    return []
-  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _steps(sweep: SweepConfig, arm: Arm) -> int:
@@ -271,10 +268,8 @@ def report(sweep: SweepConfig, rows: list[dict]) -> str:
 
 
 def _row(arm: Arm, step: int, mine: list[dict]) -> str:
-  from controlvla_jax.sim.evaluate import wilson_interval
-
   k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
-  lo, hi = wilson_interval(k, n)
+  lo, hi = evaluate.wilson_interval(k, n)
   per_seed = ", ".join(f"{r['successes']}/{r['trials']}" for r in mine)
   train_s, per_trial, load = (
     sum(r[key] for r in mine) / len(mine) for key in ("train_s", "eval_s_per_trial", "load")

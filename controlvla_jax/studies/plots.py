@@ -1,5 +1,7 @@
-"""Bar plot of success rates with 95% intervals, the data-scaling curve, and the two helpers the
-delay study's plot shares with them (a success curve with its intervals, saving a figure)."""
+"""The study's figures: success rates with 95% intervals, the data-scaling curve, the pilot's and
+the compute-matched arm's curves, training losses; `write` draws every figure the report links
+(studies/tables.py `figures`). And the two helpers the delay study's plot shares with them (a
+success curve with its intervals, saving a figure)."""
 
 from __future__ import annotations
 
@@ -8,11 +10,13 @@ import pathlib
 import numpy as np
 
 from controlvla_jax.sim.evaluate import wilson_interval
+from controlvla_jax.studies.tables import Figure, figures
+from controlvla_jax.studies.variants import BASELINE, LABELS, MATCHED
 
 
 def pyplot():
   """matplotlib.pyplot on the file-only backend (no display on a server or in CI)."""
-  import matplotlib
+  import matplotlib  # about a second to import: only where a figure is drawn
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -47,7 +51,6 @@ def _run(study) -> str:
 def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   """Success rate of every arm on every (task, demos), with 95% intervals; an arm a column did not
   run is left out of it."""
-  from controlvla_jax.sim.report import LABELS
 
   plt = pyplot()
   cols = [(t, d) for t in study.eval_tasks for d in study.demos]
@@ -76,7 +79,6 @@ def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
 
 
 def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
-  from controlvla_jax.sim.report import LABELS
 
   plt = pyplot()
   fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -96,10 +98,8 @@ def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
 
 
 def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
-  """`report.matched_curve`: the compute-matched arm's success against its training steps, one
+  """`tables.matched_curve`: the compute-matched arm's success against its training steps, one
   line per seed, with ControlVLA and the scratch arm at B of the same seed as markers at B."""
-  from controlvla_jax.sim import study as study_lib
-  from controlvla_jax.sim.report import LABELS
 
   plt = pyplot()
   fig, ax = plt.subplots(figsize=(5.5, 3.5))
@@ -109,10 +109,10 @@ def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
       ax,
       steps,
       list(c["curve"].values()),
-      f"{LABELS[study_lib.MATCHED]}, seed {seed}",
+      f"{LABELS[MATCHED]}, seed {seed}",
       color=f"C{3 * i}",
     )
-    for v, marker in (("controlvla", "*"), (study_lib.BASELINE, "s")):
+    for v, marker in (("controlvla", "*"), (BASELINE, "s")):
       if v in c:
         k, n = c[v]
         ax.plot(
@@ -135,7 +135,7 @@ def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
   return save(fig, out)
 
 
-def pilot(study, stats: dict, folder: pathlib.Path) -> pathlib.Path:
+def pilot(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   """The pilot's curve: the from-scratch baseline's validation success against its budget, per
   candidate task; `stats` maps (task, steps) -> (successes, trials)."""
   plt = pyplot()
@@ -154,52 +154,21 @@ def pilot(study, stats: dict, folder: pathlib.Path) -> pathlib.Path:
   )
   ax.legend(fontsize=7)
   ax.grid(alpha=0.3)
-  return save(fig, folder / "pilot.png")
+  return save(fig, out)
 
 
-def kept_loss(study, run: pathlib.Path) -> list[tuple[int, float]]:
-  """(step, training loss) of a cell's run. While the run folder has its metrics.jsonl, they are
-  read and copied (step and loss only, small) to `<results>/loss/<run>.jsonl`; without the run
-  folder (another machine), the copy is read: the curve outlives the run. [] where neither
-  exists."""
-  import json
-
-  kept = study.results / "loss" / f"{run.name}.jsonl"
-  metrics = run / "metrics.jsonl"
-  if metrics.exists():
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
-    kept.parent.mkdir(parents=True, exist_ok=True)
-    lines = [json.dumps({"step": r["step"], "loss": r["loss"]}) for r in rows if "loss" in r]
-    kept.write_text("".join(line + "\n" for line in lines))
-  elif not kept.exists():
-    return []
-  rows = [json.loads(line) for line in kept.read_text().splitlines() if line.strip()]
-  return [(r["step"], r["loss"]) for r in rows]
-
-
-def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.Path | None:
+def loss_curves(study, task: str, demos: int, curves: dict, out: pathlib.Path) -> pathlib.Path:
   """Training loss of every arm's runs on one (task, demos), one colour per arm, one line per
-  seed (`kept_loss`; each arm's label names the seeds drawn); None when no run has a curve."""
-  from controlvla_jax.sim import study as study_lib
-  from controlvla_jax.sim.report import LABELS
-
+  seed; `curves` maps variant -> {seed: [(step, loss), ...]} (`tables.loss_seeds`), and each
+  arm's label names the seeds drawn."""
   plt = pyplot()
   fig, ax = plt.subplots(figsize=(6, 3.5))
-  drawn = False
-  for i, v in enumerate(study.variants_for(task)):
-    curves = {}
-    for seed in study.seeds:
-      if curve := kept_loss(study, study_lib.cell_run(study, task, demos, v, seed)):
-        curves[seed] = curve
-    seeds = ", ".join(str(s) for s in curves)
-    label = f"{LABELS.get(v, v)}, seed{'s' if len(curves) > 1 else ''} {seeds}"
-    for j, curve in enumerate(curves.values()):
+  for i, (v, by_seed) in enumerate(curves.items()):
+    seeds = ", ".join(str(s) for s in by_seed)
+    label = f"{LABELS.get(v, v)}, seed{'s' if len(by_seed) > 1 else ''} {seeds}"
+    for j, curve in enumerate(by_seed.values()):
       steps, loss = zip(*curve, strict=True)
       ax.plot(steps, loss, color=f"C{i}", lw=0.8, alpha=0.8, label=None if j else label)
-      drawn = True
-  if not drawn:
-    plt.close(fig)
-    return None
   ax.set(
     xlabel="step",
     ylabel="training loss",
@@ -208,4 +177,18 @@ def loss_curves(study, task: str, demos: int, folder: pathlib.Path) -> pathlib.P
   )
   ax.legend(fontsize=5)
   ax.grid(alpha=0.3)
-  return save(fig, folder / f"loss_{study_lib._slug(task)}_{demos}.png")
+  return save(fig, out)
+
+
+def draw(study, fig: Figure, folder: pathlib.Path) -> pathlib.Path:
+  """One of the report's figures, at `folder / fig.name`."""
+  out = pathlib.Path(folder) / fig.name
+  if fig.kind == "loss":
+    return loss_curves(study, *fig.key, fig.data, out)
+  drawing = {"pilot": pilot, "matched_curve": matched_curve, "bars": bars, "scaling": scaling}
+  return drawing[fig.kind](study, fig.data, out)
+
+
+def write(study, rows: list[dict]) -> list[pathlib.Path]:
+  """Draws every figure the report of `rows` links, into the study's results folder."""
+  return [draw(study, fig, study.results) for fig in figures(study, rows).values()]

@@ -6,7 +6,7 @@ A cell whose trials all come back equal (success and episode length) shows that 
 numbers follow from the code and the config alone on this machine: the data, the training and
 the rollouts are deterministic. A difference names the trials that differ; the committed trials
 stay as they are. Another host trains other weights from the same command (XLA compiles for its
-CPU: scripts/cpu_determinism.py), so across machines the rerun measures how far that goes; the
+CPU: studies/determinism.py), so across machines the rerun measures how far that goes; the
 comparison names the prior and the data of both sides. Only trials with a `noise_seed` can match
 exactly (older ones drew their noise in the server): for them the rerun compares the success
 counts only.
@@ -26,13 +26,18 @@ import pathlib
 import shutil
 import socket
 
+from controlvla_jax.data import rlds
 from controlvla_jax.errors import UserError
+from controlvla_jax.sim import evaluate
+from controlvla_jax.studies import datasets, grid, priors, runner, runs
+from controlvla_jax.studies.cells import cell_run, cells, select
+from controlvla_jax.studies.study_config import budget
+from controlvla_jax.studies.trials import cell_key, read_trials, reruns_path, trial_rows
+from controlvla_jax.studies.variants import VARIANTS
 
 
 def parse_cell(study, text: str) -> tuple:
   """TASK/DEMOS/VARIANT/SEED, one of the study's cells."""
-  from controlvla_jax.sim import study as study_lib
-
   parts = text.split("/")
   try:
     cell = (parts[0], int(parts[1]), parts[2], int(parts[3]))
@@ -42,7 +47,7 @@ def parse_cell(study, text: str) -> tuple:
     raise UserError(
       f"--rerun {text!r}", "give TASK/DEMOS/VARIANT/SEED, e.g. hand-insert-v3/10/controlvla/1"
     ) from None
-  known = list(study_lib.cells(study))
+  known = list(cells(study))
   if cell not in known:
     raise UserError(
       f"--rerun {text!r} is not a cell of study {study.name}",
@@ -53,26 +58,23 @@ def parse_cell(study, text: str) -> tuple:
 
 def select_done(study, patterns: tuple[str, ...]) -> list[tuple]:
   """The done cells (in-domain trials committed) that match the glob patterns over
-  task/demos/variant/seed (`study.select`), in cell order: `--rerun 'bin-picking-v3/10/*/*'`
+  task/demos/variant/seed (`cells.select`), in cell order: `--rerun 'bin-picking-v3/10/*/*'`
   reruns a whole table. A pattern without a glob character must name a cell (`parse_cell`)."""
-  from controlvla_jax.sim import study as study_lib
-
   for p in patterns:
     if not any(ch in p for ch in "*?["):
       parse_cell(study, p)
-  rows = study_lib.read_trials(study_lib.trials_path(study))
-  done = {study_lib.cell_key(r) for r in rows}
-  cells = [
+  done = {cell_key(r) for r in read_trials(study)}
+  chosen = [
     c
-    for c in study_lib.select(study, tuple(patterns), flag="--rerun")
-    if ("main", *c[:4], None, study_lib.budget(study, c[2])) in done
+    for c in select(study, tuple(patterns), flag="--rerun")
+    if ("main", *c[:4], None, budget(study, c[2])) in done
   ]
-  if not cells:
+  if not chosen:
     raise UserError(
       f"--rerun {' '.join(patterns)}: no done cell matches",
       "`controlvla study --config NAME --status` says which cells are done",
     )
-  return cells
+  return chosen
 
 
 def compare(committed: list[dict], replayed: list[dict]) -> dict:
@@ -110,34 +112,29 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
   """Trains and evaluates `cell` again (in-domain) beside the study's runs; returns (and writes)
   the comparison with its committed trials. An earlier rerun's run directory is resumed (a
   finished one is only evaluated again) unless `retrain`, which deletes it first."""
-  from controlvla_jax.data import rlds
-  from controlvla_jax.sim import evaluate, priors, study as study_lib
-
   task, demos, variant, seed = cell
-  key = ("main", task, demos, variant, seed, None, study_lib.budget(study, variant))
-  committed = [
-    r for r in study_lib.read_trials(study_lib.trials_path(study)) if study_lib.cell_key(r) == key
-  ]
+  key = ("main", task, demos, variant, seed, None, budget(study, variant))
+  committed = [r for r in read_trials(study) if cell_key(r) == key]
   if not committed:
     raise UserError(
       f"cell {'/'.join(map(str, cell))} has no committed trials to compare with",
       "run the study first (or pick a done cell: --status)",
     )
   rlds.import_tf()
-  study_lib.collect_data(study)
-  study_lib.check_data(study)  # warns where this machine's data is not the committed data
+  datasets.collect_data(study)
+  datasets.check_data(study)  # warns where this machine's data is not the committed data
   out = pathlib.Path(study.out_dir) / "rerun"
-  name = study_lib.cell_run(study, *cell).name
+  name = cell_run(study, *cell).name
   if retrain and (out / name).exists():
     shutil.rmtree(out / name)
-  v = study_lib.VARIANTS[variant]
-  pre = study_lib.pretrain(study, v.head) if v.pretrained else None
-  cfg, run = study_lib.finetune_config(study, task, demos, variant, seed, run=out / name)
-  study_lib._train_cell(cfg, variant, pre)
-  res = study_lib.evaluate_run(
+  v = VARIANTS[variant]
+  pre = runs.pretrain(study, v.head) if v.pretrained else None
+  cfg, run = runs.finetune_config(study, task, demos, variant, seed, run=out / name)
+  runs.train_cell(cfg, variant, pre)
+  res = runner.evaluate_run(
     study, key, run, len(committed), evaluate.EVAL_SEED_OFFSET, progress=True
   )
-  rows = study_lib.trial_rows(study, key, res, evaluate.EVAL_SEED_OFFSET, {})
+  rows = trial_rows(study, key, res, evaluate.EVAL_SEED_OFFSET, {})
   result = {
     "cell": list(cell),
     "prior": {
@@ -146,7 +143,7 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
     },
     "data": {
       "committed": sorted({str(r.get("data")) for r in committed}),
-      "replayed": study_lib.task_data(study, task),
+      "replayed": datasets.task_data(study, task),
     },
     **compare(committed, rows),
     "rows": rows,
@@ -154,20 +151,8 @@ def rerun(study, cell: tuple, retrain: bool = False) -> dict:
   (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
   record = {k: v for k, v in result.items() if k != "rows"}
   record |= {"load": round(os.getloadavg()[0], 2), "host": socket.gethostname()}
-  with open(reruns_path(study), "a") as f:  # the report's table of reruns
-    f.write(json.dumps(record) + "\n")
+  grid.append(reruns_path(study), [record])  # the report's table of reruns
   return result
-
-
-def reruns_path(study) -> pathlib.Path:
-  return study.results / "reruns.jsonl"
-
-
-def read(study) -> list[dict]:
-  path = reruns_path(study)
-  if not path.exists():
-    return []
-  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def describe(result: dict) -> str:

@@ -1,6 +1,6 @@
 """The delay study: success, episode length and seam smoothness per execution mode and delay.
 
-  python -m controlvla_jax.sim.delay_study --run RUN_DIR --task button-press-topdown-v3 \\
+  python -m controlvla_jax.studies.delay_study --run RUN_DIR --task button-press-topdown-v3 \\
       --out docs/results/delay_study.jsonl --plot docs/results/delay_study.png
 
 One server of the run's policy serves the whole grid (execution mode x delay x seed, each cell
@@ -11,12 +11,14 @@ JSONL file, written when it finishes, so a stopped study resumes at the next cel
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 
 import numpy as np
 
+from controlvla_jax.data import rlds
 from controlvla_jax.sim import delayed, evaluate
+from controlvla_jax.studies import plots, significance
+from controlvla_jax.studies.grid import Grid
 
 
 def run(
@@ -33,10 +35,9 @@ def run(
   prefix_mode: str = "soft",
 ) -> list[dict]:
   """Runs (or resumes) every cell; returns all rows of `out`."""
-  from controlvla_jax.data import rlds
-
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
-  done = {(label(r), r["delay_steps"], r["seed"]) for r in read(out)}
+  grid = results(out)
+  done = grid.done()
   todo = [
     (e, d, s)
     for d in delays
@@ -74,14 +75,13 @@ def run(
           "trial_steps": [t.steps for t in res.trials],
           **delayed.stats_record(stats),
         }
-        with out.open("a") as f:
-          f.write(json.dumps(row) + "\n")
+        grid.add([row])
         print(
           f"{execution} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
           f"{delayed.describe(stats)}",
           flush=True,
         )
-  return read(out)
+  return grid.rows()
 
 
 def label(row: dict) -> str:
@@ -91,8 +91,9 @@ def label(row: dict) -> str:
   )
 
 
-def read(path: pathlib.Path) -> list[dict]:
-  return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+def results(path: pathlib.Path) -> Grid:
+  """The study's JSONL file: one line per (mode, delay, seed)."""
+  return Grid(path, lambda r: (label(r), r["delay_steps"], r["seed"]))
 
 
 def cells(rows: list[dict]) -> dict[tuple[str, int], dict]:
@@ -143,8 +144,6 @@ def comparisons(rows: list[dict], against: str = "rtc") -> str:
   stratified by (delay, seed), and the paired difference of the per-trial mean seam jump (the
   trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with trial i
   of the other), with a normal 95% interval."""
-  from controlvla_jax.sim import stats
-
   by = {(label(r), r["delay_steps"], r["seed"]): r for r in rows}
   modes = [m for m in dict.fromkeys(label(r) for r in rows) if m != against]
   lines = [
@@ -168,7 +167,7 @@ def comparisons(rows: list[dict], against: str = "rtc") -> str:
         for x, y in zip(a["seam_jump_mm"], b["seam_jump_mm"], strict=True)
         if x is not None and y is not None
       ]
-    test = stats.cmh_test(tables)
+    test = significance.cmh_test(tables)
     mean = float(np.mean(diffs)) if diffs else float("nan")
     half = 1.96 * float(np.std(diffs, ddof=1)) / np.sqrt(len(diffs)) if len(diffs) > 1 else np.nan
     lines.append(
@@ -180,8 +179,6 @@ def comparisons(rows: list[dict], against: str = "rtc") -> str:
 
 def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
   """Success rate (with 95% intervals) and seam jump against the delay, one line per mode."""
-  from controlvla_jax.sim import plots
-
   fig, (ax1, ax2) = plots.pyplot().subplots(1, 2, figsize=(9, 3.5))
   by = cells(rows)
   for execution in dict.fromkeys(e for e, _ in by):

@@ -10,8 +10,27 @@ import socket
 
 import pytest
 
+from controlvla_jax import config as config_lib
+from controlvla_jax.commands.study import write_report
 from controlvla_jax.errors import UserError
-from controlvla_jax.sim import evaluate, priors, report, rerun, study as study_lib
+from controlvla_jax.sim import evaluate
+from controlvla_jax.studies import (
+  cells as cells_lib,
+  claims,
+  datasets,
+  grid,
+  priors,
+  report,
+  rerun,
+  runner,
+  runs,
+  shard_queue,
+  significance,
+  status as status_lib,
+  study_config,
+  tables,
+  trials,
+)
 
 TASK = "button-press-topdown-v3"
 
@@ -36,7 +55,12 @@ def _small(tmp_path, **kw):
     num_videos=0,
     eval_workers=1,
   )
-  return study_lib.StudyConfig(**{**base, **kw})
+  return study_config.StudyConfig(**{**base, **kw})
+
+
+def _run(cfg):
+  """The study as `controlvla study` runs it: the runner, then the report's steps."""
+  return write_report(cfg, runner.run(cfg))
 
 
 @pytest.mark.slow
@@ -56,17 +80,17 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     perturbations=("object_color",),
     publish_priors=True,
   )
-  before = study_lib.status(cfg)
+  before = status_lib.status(cfg)
   assert [(c["state"], c["held_by"], c["evaluations"]) for c in before] == [
     ("pending", None, "0/2"),
     ("pending", None, "0/2"),
   ]
   assert all(c["seconds_left"] is None for c in before)  # nothing measured yet
-  path = study_lib.run(cfg)
-  after = study_lib.status(cfg)
+  path = _run(cfg)
+  after = status_lib.status(cfg)
   assert [(c["state"], c["step"], c["seconds_left"]) for c in after] == [("done", 4, None)] * 2
-  assert "2 of 2 cells done, 0 left." in study_lib.describe_status(cfg)
-  rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
+  assert "2 of 2 cells done, 0 left." in status_lib.describe_status(cfg)
+  rows = grid.read(tmp_path / "results" / "trials.jsonl")
   stages = [(r["stage"], r["variant"], r["train_steps"], r["perturbation"]) for r in rows]
   assert stages == [
     ("pilot", "dp_scratch", 2, None),
@@ -83,9 +107,9 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     assert all(key in r for r in rows), key
   assert main[0]["mode"] == "full" and main[0]["train_s"] > 0
   # The data is recorded with the results, and every trial line names its training set's.
-  recorded = json.loads(study_lib.data_path(cfg).read_text())
+  recorded = json.loads(datasets.data_path(cfg).read_text())
   assert sorted(recorded) == [f"fewshot_{TASK.replace('-v3', '').replace('-', '_')}", "pretrain"]
-  fewshot = study_lib.task_data(cfg, TASK)
+  fewshot = datasets.task_data(cfg, TASK)
   assert {r["data"] for r in main} == {fewshot} and fewshot is not None
   assert all(r["noise_seed"] == evaluate.noise_seed(r["layout_seed"]) for r in main)  # replayable
   text = path.read_text()
@@ -96,8 +120,8 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   top = md.read_text()
   assert "old" not in top and top.endswith("<!-- /study:study -->\n\ntail\n")
   assert "](results/pilot.png)" in top  # links relative to the top-level file
-  study_lib.run(cfg)  # everything done: nothing is trained or evaluated again
-  assert len(study_lib.read_trials(tmp_path / "results" / "trials.jsonl")) == len(rows)
+  _run(cfg)  # everything done: nothing is trained or evaluated again
+  assert len(grid.read(tmp_path / "results" / "trials.jsonl")) == len(rows)
 
   # The prior is kept with the results, without the optimizer state, and every pre-trained
   # arm's trial names its fingerprint.
@@ -125,10 +149,10 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   }
   assert not (tmp_path / "study" / "runs" / "pretrain").exists()
   assert result["data"] == {"committed": [fewshot], "replayed": fewshot}  # collected the same
-  assert study_lib.check_data(cfg) == []
+  assert datasets.check_data(cfg) == []
   assert "1 of 1 trials equal the committed ones" in rerun.describe(result)
   # --retrain deletes the earlier rerun (without it, a finished rerun is only evaluated again).
-  marker = tmp_path / "study" / "rerun" / study_lib.cell_run(cfg, TASK, 2, "controlvla", 0).name
+  marker = tmp_path / "study" / "rerun" / cells_lib.cell_run(cfg, TASK, 2, "controlvla", 0).name
   (marker / "earlier").write_text("")
   again = rerun.rerun(cfg, rerun.parse_cell(cfg, f"{TASK}/2/controlvla/0"), retrain=True)
   assert not (marker / "earlier").exists() and (marker / "checkpoints").exists()
@@ -144,7 +168,7 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
   assert "2 of 2 cells' lines name the fingerprint of their training set (`data`)." in text
   # A study whose pre-training changed does not take the kept prior.
   with pytest.raises(UserError, match="pre-trained with another config.*train.steps"):
-    study_lib.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
+    runs.pretrain(dataclasses.replace(cfg, pretrain_steps=5))
   with pytest.raises(UserError, match="not a cell"):
     rerun.parse_cell(cfg, f"{TASK}/3/controlvla/0")
   # A table's cells at once: the done cells a glob matches, in cell order.
@@ -160,7 +184,7 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
 
 
 def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
-  cfg = study_lib.StudyConfig(
+  cfg = study_config.StudyConfig(
     eval_tasks=("a-v3", "b-v3"),
     demos=(10,),
     variants=("controlvla", "dp_scratch", "no_zero_init"),
@@ -170,7 +194,7 @@ def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
     scaling_demos=(5, 10),
     scaling_variants=("controlvla", "dp_scratch"),
   )
-  got = study_lib.cells(cfg)
+  got = cells_lib.cells(cfg)
   assert got[:5] == [
     ("a-v3", 10, "controlvla", 0),
     ("a-v3", 10, "dp_scratch", 0),
@@ -185,40 +209,40 @@ def test_cells_run_seed_by_seed_with_the_other_tasks_arms():
   patterns = report.scaling_patterns(cfg)
   assert patterns == ["a-v3/5/*/*", "a-v3/10/controlvla/*", "a-v3/10/dp_scratch/*"]
   scaling = {c for c in got if c[0] == "a-v3" and c[2] in cfg.scaling_variants}
-  assert set(study_lib.select(cfg, tuple(patterns))) == scaling
+  assert set(cells_lib.select(cfg, tuple(patterns))) == scaling
 
 
 def test_flow_head_arms_come_last():
-  cfg = study_lib.StudyConfig(
+  cfg = study_config.StudyConfig(
     eval_tasks=("a-v3", "b-v3"),
     demos=(10,),
     variants=("controlvla", "controlvla_flow", "dp_scratch"),
     seeds=(0, 1, 2),
   )
-  assert all(c[2] == "controlvla_flow" for c in study_lib.cells(cfg)[-6:])  # their head last
+  assert all(c[2] == "controlvla_flow" for c in cells_lib.cells(cfg)[-6:])  # their head last
 
 
 def _finish(cfg, cell):
   """Writes the trial lines that make `cell` done."""
   rows = []
-  for stage, task, demos, variant, seed, perturbation, steps in study_lib.cell_keys(cfg, cell):
+  for stage, task, demos, variant, seed, perturbation, steps in cells_lib.cell_keys(cfg, cell):
     rows.append(
       dict(stage=stage, task=task, demos=demos, variant=variant, seed=seed, trial=0)
       | dict(perturbation=perturbation, train_steps=steps, success=True)
     )
-  study_lib._append(study_lib.trials_path(cfg), rows)
+  grid.append(trials.trials_path(cfg), rows)
 
 
 def test_the_report_says_how_many_cells_are_done(tmp_path):
   cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), seeds=(0, 1))
-  c = study_lib.cells(cfg)
+  c = cells_lib.cells(cfg)
   assert "**Partial: 0 of 4 cells" in report.progress_line(cfg, [])
   for cell in c[:3]:
     _finish(cfg, cell)
-  rows = study_lib.read_trials(study_lib.trials_path(cfg))
+  rows = grid.read(trials.trials_path(cfg))
   assert "**Partial: 3 of 4 cells" in report.progress_line(cfg, rows)
   _finish(cfg, c[3])
-  rows = study_lib.read_trials(study_lib.trials_path(cfg))
+  rows = grid.read(trials.trials_path(cfg))
   assert report.progress_line(cfg, rows) == "All 4 cells (task, demos, arm, seed) are done."
 
 
@@ -229,56 +253,56 @@ def test_shards_take_cells_from_one_queue_and_take_over_a_stopped_shards_cell(tm
 
   variants = ("dp_scratch", "branch_no_pretrain")  # from scratch: no pre-training to wait for
   cfg = _small(tmp_path, results_dir=str(tmp_path / "results"), variants=variants, seeds=(0, 1))
-  c = study_lib.cells(cfg)
-  a = study_lib.queue(cfg, (0, 2), every_s=0.01)
-  b = study_lib.queue(cfg, (1, 2), every_s=0.01)
+  c = cells_lib.cells(cfg)
+  a = shard_queue.queue(cfg, (0, 2), every_s=0.01)
+  b = shard_queue.queue(cfg, (1, 2), every_s=0.01)
   assert next(a)[0] == c[0] and next(b)[0] == c[1]  # each takes the first cell nobody holds
-  assert [s["held_by"] for s in study_lib.status(cfg)] == [0, 1, None, None]
+  assert [s["held_by"] for s in status_lib.status(cfg)] == [0, 1, None, None]
   _finish(cfg, c[0])
   assert next(a)[0] == c[2]  # c[1] is b's
   b.close()  # shard 1 stops in the middle of c[1] ...
   _finish(cfg, c[2])
   cell, done = next(a)
   assert cell == c[1] and done == {
-    study_lib.cell_key(r) for r in study_lib.read_trials(study_lib.trials_path(cfg))
+    trials.cell_key(r) for r in grid.read(trials.trials_path(cfg))
   }  # ... and shard 0 takes it over
   _finish(cfg, c[1])
   assert next(a)[0] == c[3]
   # With the last cell held, another shard waits for it rather than ending early.
   late = []
-  waiter = threading.Thread(target=lambda: late.extend(study_lib.queue(cfg, (1, 2), 0.01)))
+  waiter = threading.Thread(target=lambda: late.extend(shard_queue.queue(cfg, (1, 2), 0.01)))
   waiter.start()
   waiter.join(0.3)
   assert waiter.is_alive()
   _finish(cfg, c[3])
   waiter.join(10)
   assert not waiter.is_alive() and late == []
-  assert list(a) == [] and all(s["state"] == "done" for s in study_lib.status(cfg))
+  assert list(a) == [] and all(s["state"] == "done" for s in status_lib.status(cfg))
   # A claim left by a process that was killed holds nothing.
   dead = subprocess.Popen([sys.executable, "-c", "pass"])
   dead.wait()
-  path = study_lib.claim_path(cfg, c[0])
+  path = claims.claim_path(cfg, c[0])
   path.write_text(json.dumps({"shard": 1, "host": socket.gethostname(), "pid": dead.pid}))
-  assert study_lib.holder(cfg, c[0]) is None
+  assert claims.holder(cfg, c[0]) is None
 
 
 def test_scratch_and_pretrained_arms_take_their_own_learning_rate(tmp_path):
   cfg = _small(tmp_path, scratch_lr=1e-3, finetune_lr=3e-4)
-  ft = study_lib.finetune_config(cfg, TASK, 2, "controlvla", 0)[0]
-  dp = study_lib.finetune_config(cfg, TASK, 2, "dp_scratch", 0)[0]
+  ft = runs.finetune_config(cfg, TASK, 2, "controlvla", 0)[0]
+  dp = runs.finetune_config(cfg, TASK, 2, "dp_scratch", 0)[0]
   assert (ft.optim.lr, ft.optim.vision_lr) == (3e-4, 3e-4)
   assert (dp.optim.lr, dp.optim.vision_lr) == (1e-3, 1e-3)
   assert ft.finetune.mode == "full" and ft.model.object_branch and ft.object_names
   assert ft.data.datasets[0].split == "train[:2]" and ft.model.vision.image_size == 32
-  matched = study_lib.finetune_config(cfg, TASK, 2, "dp_scratch_matched", 0)[0]
+  matched = runs.finetune_config(cfg, TASK, 2, "dp_scratch_matched", 0)[0]
   assert matched.train.steps == cfg.pretrain_steps + cfg.finetune_steps
-  default = study_lib.finetune_config(_small(tmp_path), TASK, 2, "dp_scratch", 0)[0]
-  assert default.optim == study_lib.config_lib.get("tiny_finetune").optim
+  default = runs.finetune_config(_small(tmp_path), TASK, 2, "dp_scratch", 0)[0]
+  assert default.optim == config_lib.get("tiny_finetune").optim
 
 
 def test_the_pilot_checkpoints_every_budget_it_evaluates(tmp_path):
   cfg = _small(tmp_path, pilot_tasks=(TASK,), pilot_steps=(1000, 2500, 4000))
-  pc, run = study_lib.pilot_config(cfg, TASK, 0)
+  pc, run = runs.pilot_config(cfg, TASK, 0)
   assert pc.train.steps == 4000 and run.parent.name == "pilot"
   saved = {s for s in range(1, 4001) if s % pc.train.checkpoint_every == 0}
   assert {1000, 2500, 4000} <= saved and pc.train.keep_checkpoints >= len(saved)
@@ -289,9 +313,9 @@ def test_a_bad_config_is_refused_before_anything_runs(tmp_path):
   from controlvla_jax.errors import UserError
 
   with pytest.raises(UserError, match="unknown variants"):
-    study_lib.check(_small(tmp_path, variants=("controlvla", "nope")))
+    study_config.check(_small(tmp_path, variants=("controlvla", "nope")))
   with pytest.raises(UserError, match="pilot_steps"):
-    study_lib.check(_small(tmp_path, pilot_tasks=(TASK,)))
+    study_config.check(_small(tmp_path, pilot_tasks=(TASK,)))
 
 
 def test_the_report_section_is_replaced_only_between_its_markers(tmp_path):
@@ -311,11 +335,11 @@ def test_trial_rows_hold_what_the_analysis_needs(tmp_path):
     TASK, "gripperPOV", (evaluate.TrialResult(5, True, 40), evaluate.TrialResult(6, False, 6))
   )
   key = ("main", TASK, 2, "branch_only", 1, "table_color", 4)
-  rows = study_lib.trial_rows(cfg, key, res, evaluate.EVAL_SEED_OFFSET, {"train_s": 3.0})
+  rows = trials.trial_rows(cfg, key, res, evaluate.EVAL_SEED_OFFSET, {"train_s": 3.0})
   assert [r["trial"] for r in rows] == [0, 1] and [r["success"] for r in rows] == [True, False]
   assert rows[0]["mode"] == "branch" and rows[0]["perturbation"] == "table_color"
   assert rows[1]["layout_seed"] == evaluate.layout_seed(1, 1)
-  assert study_lib.cell_key(rows[0]) == key
+  assert trials.cell_key(rows[0]) == key
   json.dumps(rows)
 
 
@@ -332,37 +356,37 @@ def test_the_pilot_rules_pick_the_plateau_and_the_tasks_in_range(tmp_path):
     for s, k in zip((1000, 2000, 3000), ks, strict=True)
     for i in range(20)
   ]
-  assert report.pilot_decision(cfg, rows[:-20]) is None  # c-v3 at 3,000 steps is missing
+  assert tables.pilot_decision(cfg, rows[:-20]) is None  # c-v3 at 3,000 steps is missing
   # pooled: 20/60, 35/60, 38/60: 2,000 steps is within 10 points of the best
-  budget, tasks = report.pilot_decision(cfg, rows)
+  budget, tasks = tables.pilot_decision(cfg, rows)
   assert budget == 2000 and tasks == ["a-v3", "b-v3"]  # c-v3 at 95% is past the ceiling
 
 
 def test_train_seconds_scale_a_run_whose_first_part_was_stopped(tmp_path):
   run = tmp_path / "run"
   (run / "checkpoints" / "1000").mkdir(parents=True)  # a stopped part left this checkpoint only
-  study_lib._timed(run, 4000, lambda: (run / "checkpoints" / "4000").mkdir())
+  runs.timed(run, 4000, lambda: (run / "checkpoints" / "4000").mkdir())
   record = json.loads((run / "train_seconds.json").read_text())
   assert record["parts"][0]["steps"] == [1000, 4000] and record["total_steps"] == 4000
   record["seconds"] = record["parts"][0]["seconds"] = 300.0  # 3,000 steps measured in 300 s
   (run / "train_seconds.json").write_text(json.dumps(record))
-  assert study_lib.train_seconds(run) == 400.0
+  assert runs.train_seconds(run) == 400.0
   # A record of before step ranges: its seconds as they are.
   (run / "train_seconds.json").write_text(
     json.dumps({"seconds": 12.0, "parts": [{"seconds": 12.0}]})
   )
-  assert study_lib.train_seconds(run) == 12.0
-  assert study_lib.train_seconds(tmp_path / "none") is None
+  assert runs.train_seconds(run) == 12.0
+  assert runs.train_seconds(tmp_path / "none") is None
 
 
 def test_one_shard_pre_trains_each_head_and_a_second_trainer_waits(tmp_path):
   import subprocess
   import sys
 
-  assert [study_lib.pretrain_owner("diffusion", n) for n in (1, 2, 3)] == [0, 0, 0]
-  assert [study_lib.pretrain_owner("flow", n) for n in (1, 2, 3)] == [0, 1, 1]
+  assert [shard_queue.pretrain_owner("diffusion", n) for n in (1, 2, 3)] == [0, 0, 0]
+  assert [shard_queue.pretrain_owner("flow", n) for n in (1, 2, 3)] == [0, 1, 1]
   run = tmp_path / "run"
-  with study_lib.exclusive(run):
+  with claims.exclusive(run):
     # Another process cannot take the lock while this one holds it ...
     probe = (
       "import fcntl, sys; f = open(sys.argv[1], 'w')\n"
@@ -393,24 +417,24 @@ def _one_done_one_training(tmp_path):
   row = {"stage": "main", "task": TASK, "demos": 2, "variant": "controlvla", "seed": 0}
   row |= {"perturbation": None, "train_steps": 4, "train_s": 400.0, "eval_s_per_trial": 2.0}
   (cfg.results / "trials.jsonl").write_text(json.dumps(row) + "\n")
-  (study_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
+  (cells_lib.cell_run(cfg, TASK, 2, "controlvla", 1) / "checkpoints" / "1").mkdir(parents=True)
   return cfg
 
 
 def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   cfg = _one_done_one_training(tmp_path)
-  by_cell = {c["cell"]: c for c in study_lib.status(cfg)}
+  by_cell = {c["cell"]: c for c in status_lib.status(cfg)}
   assert by_cell[(TASK, 2, "controlvla", 0)]["state"] == "done"
   partial = by_cell[(TASK, 2, "controlvla", 1)]
   assert (partial["state"], partial["step"]) == ("training", 1)
   assert partial["seconds_left"] == 3 * 100.0 + 3 * 2.0  # 3 steps and 3 trials left
   # dp_scratch has no finished cell of its own: the median per step of any (100 s) stands in.
   assert by_cell[(TASK, 2, "dp_scratch", 0)]["seconds_left"] == 4 * 100.0 + 3 * 2.0
-  text = study_lib.describe_status(cfg, shards=2)
+  text = status_lib.describe_status(cfg, shards=2)
   assert "1 of 4 cells done, 3 left." in text and "| training | 1/4 | 0/1 | 5 |" in text
   assert "about 0.3 h of work left: about 0.2 h on 2 shards" in text  # 1,118 s, shared by two
   # --only: the estimate counts the selected cells alone (the dp_scratch cells: 812 s).
-  text = study_lib.describe_status(cfg, shards=2, only=("*/*/dp_scratch/*",))
+  text = status_lib.describe_status(cfg, shards=2, only=("*/*/dp_scratch/*",))
   assert "0 of 2 cells matching */*/dp_scratch/* done, 2 left." in text
   assert "controlvla" not in text and "about 0.2 h of work left: about 0.1 h" in text
 
@@ -448,13 +472,13 @@ def test_a_deadline_takes_only_the_cells_that_fit_before_it(tmp_path):
 
   cfg = _one_done_one_training(tmp_path)
   # Left: controlvla seed 1 (306 s: it is at step 1), dp_scratch seeds 0 and 1.
-  q = study_lib.queue(cfg, deadline=time.time() + 350, every_s=0.01)
+  q = shard_queue.queue(cfg, deadline=time.time() + 350, every_s=0.01)
   cell, _ = next(q)
   assert cell == (TASK, 2, "controlvla", 1)  # the first cell in order that fits
   _finish(cfg, cell)
   # dp_scratch needs 4 x 100 s + 3 x 2 s: the shard stops instead of starting it.
   assert next(q, None) is None
-  q = study_lib.queue(cfg, deadline=time.time() + 500, every_s=0.01)
+  q = shard_queue.queue(cfg, deadline=time.time() + 500, every_s=0.01)
   assert next(q)[0] == (TASK, 2, "dp_scratch", 0)
 
 
@@ -462,34 +486,37 @@ def test_only_takes_the_cells_its_patterns_match_and_refuses_one_that_matches_no
   from controlvla_jax.errors import UserError
 
   cfg = _one_done_one_training(tmp_path)
-  q = study_lib.queue(cfg, every_s=0.01, only=("*/*/dp_scratch/1",))
+  q = shard_queue.queue(cfg, every_s=0.01, only=("*/*/dp_scratch/1",))
   cell, _ = next(q)
   assert cell == (TASK, 2, "dp_scratch", 1)  # not controlvla seed 1, first in order
   _finish(cfg, cell)
   assert next(q, None) is None  # the others are left to shards without --only
-  both = study_lib.select(cfg, ("*/*/controlvla/*", f"{TASK}/2/dp_scratch/0"))
+  both = cells_lib.select(cfg, ("*/*/controlvla/*", f"{TASK}/2/dp_scratch/0"))
   assert both == [
     (TASK, 2, "controlvla", 0),
     (TASK, 2, "dp_scratch", 0),
     (TASK, 2, "controlvla", 1),
   ]
   with pytest.raises(UserError, match="matches none") as err:
-    study_lib.select(cfg, ("*/*/controlvla_flow/*",))
+    cells_lib.select(cfg, ("*/*/controlvla_flow/*",))
   assert f"{TASK}/2/dp_scratch/1" in str(err.value)  # the hint lists the cells
   with pytest.raises(UserError, match="no done cell matches"):
     rerun.select_done(cfg, ("*/*/dp_scratch/0",))  # a cell of the study, not done
 
 
 def test_the_rollout_cap_is_two_and_a_half_demos_within_the_episode_limit(tmp_path):
-  cfg = study_lib.StudyConfig(out_dir=str(tmp_path), eval_tasks=("a-v3", "b-v3"), eval_max_steps=0)
+  cfg = study_config.StudyConfig(
+    out_dir=str(tmp_path), eval_tasks=("a-v3", "b-v3"), eval_max_steps=0
+  )
   data = tmp_path / "data"
   data.mkdir()
   for task, lengths in (("a-v3", [40, 74, 61]), ("b-v3", [147, 269])):
     episodes = [{"task": task, "length": n} for n in lengths]
     name = f"fewshot_{task.removesuffix('-v3')}.collection.json"
     (data / name).write_text(json.dumps({"episodes": episodes}))
-  assert study_lib.max_steps(cfg, "a-v3") == 185  # ceil(2.5 x 74)
-  assert study_lib.max_steps(cfg, "b-v3") == study_lib.EPISODE_LIMIT == 500  # not 673
+  assert datasets.record_demo_lengths(cfg) == {"a-v3": 74, "b-v3": 269}  # what the report reads
+  assert datasets.max_steps(cfg, "a-v3") == 185  # ceil(2.5 x 74)
+  assert datasets.max_steps(cfg, "b-v3") == datasets.EPISODE_LIMIT == 500  # not 673
   rows = [{"task": "a-v3"}, {"task": "b-v3"}]
   assert report._caps(cfg, rows) == (
     "at most 2.5x the longest episode of the task's few-shot collection and at most "
@@ -499,9 +526,7 @@ def test_the_rollout_cap_is_two_and_a_half_demos_within_the_episode_limit(tmp_pa
 
 
 def test_the_scaling_table_tests_controlvla_against_scratch_at_each_demo_count():
-  from controlvla_jax.sim import stats
-
-  cfg = study_lib.StudyConfig(
+  cfg = study_config.StudyConfig(
     eval_tasks=("a-v3",), scaling_task="a-v3", scaling_demos=(5, 10, 20), seeds=(0, 1), trials=10
   )
   wins = {(5, "controlvla"): (6, 7), (5, "dp_scratch"): (2, 3), (10, "controlvla"): (9, 9)}
@@ -514,16 +539,19 @@ def test_the_scaling_table_tests_controlvla_against_scratch_at_each_demo_count()
           dict(stage="main", task="a-v3", demos=demos, variant=variant, seed=seed, trial=trial)
           | dict(perturbation=None, success=trial < k)
         )
-  lines = report.scaling_table(cfg, rows).splitlines()
+  lines = tables.scaling_table(cfg, rows).splitlines()
   assert len(lines) == 2 + 3
   row5, row10, row20 = (line.split(" | ") for line in lines[2:])
   assert row5[1:3] == ["6, 7; 13/20 = 65% [43%, 82%]", "2, 3; 5/20 = 25% [11%, 47%]"]
   assert row20[1:] == ["8, -; 8/10 = 80% [49%, 94%]", "-, -; -", "-", "-", "- |"]
   # Each demo count's CMH p, and Holm's over the two counts that have both arms.
-  p = {d: stats.compare([r for r in rows if r["demos"] == d], "a-v3")[0].p_value for d in (5, 10)}
-  holm = stats.holm({"5": p[5], "10": p[10]})
-  assert row5[4:] == [stats.p_text(p[5]), stats.p_text(holm["5"]) + " |"]
-  assert row10[4:] == [stats.p_text(p[10]), stats.p_text(holm["10"]) + " |"]
+  p = {
+    d: significance.compare([r for r in rows if r["demos"] == d], "a-v3")[0].p_value
+    for d in (5, 10)
+  }
+  holm = significance.holm({"5": p[5], "10": p[10]})
+  assert row5[4:] == [significance.p_text(p[5]), significance.p_text(holm["5"]) + " |"]
+  assert row10[4:] == [significance.p_text(p[10]), significance.p_text(holm["10"]) + " |"]
   assert row5[3].startswith("+40.0 pp [") and holm["5"] >= p[5]
 
 
@@ -537,12 +565,12 @@ def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
     matched_curve_seeds=(0,),
     pretrain_steps=4,  # the matched budget: 4 + B = 8
   )
-  assert study_lib.cell_keys(cfg, (TASK, 2, "dp_scratch", 0))[-1][0] == "main"  # no curve
-  path = study_lib.run(cfg)
-  run = study_lib.cell_run(cfg, TASK, 2, "dp_scratch_matched", 0)
+  assert cells_lib.cell_keys(cfg, (TASK, 2, "dp_scratch", 0))[-1][0] == "main"  # no curve
+  path = _run(cfg)
+  run = cells_lib.cell_run(cfg, TASK, 2, "dp_scratch_matched", 0)
   kept = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
   assert kept == [4, 8]  # written every 4 steps (checkpoint_every, down to the curve step)
-  rows = study_lib.read_trials(tmp_path / "results" / "trials.jsonl")
+  rows = grid.read(tmp_path / "results" / "trials.jsonl")
   got = [(r["stage"], r["variant"], r["train_steps"]) for r in rows]
   assert got == [
     ("main", "dp_scratch", 4),
@@ -551,7 +579,7 @@ def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
   ]
   curve, final = rows[2], rows[1]
   assert (curve["layout_seed"], curve["noise_seed"]) == (final["layout_seed"], final["noise_seed"])
-  assert all(c["state"] == "done" for c in study_lib.status(cfg))
+  assert all(c["state"] == "done" for c in status_lib.status(cfg))
   text = path.read_text()
   assert "### The compute-matched baseline's own curve" in text
   assert "| 8 (final) |" in text and "| Diffusion Policy, scratch at B |" in text

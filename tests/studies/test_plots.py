@@ -1,13 +1,14 @@
 """The study's figures from counts (no rollouts): the success curve's error bars are the Wilson
 intervals, and both figures are written."""
 
+import dataclasses
 import types
 
 import numpy as np
 import pytest
 
-from controlvla_jax.sim import plots
 from controlvla_jax.sim.evaluate import wilson_interval
+from controlvla_jax.studies import cells as cells_lib, losses, plots, study_config, tables
 
 
 def test_success_curve_draws_the_rate_and_its_wilson_interval():
@@ -46,9 +47,7 @@ def test_a_cells_loss_curve_is_kept_with_the_results_and_outlives_its_run(tmp_pa
   import json
   import shutil
 
-  from controlvla_jax.sim import study as study_lib
-
-  cfg = study_lib.StudyConfig(
+  cfg = study_config.StudyConfig(
     out_dir=str(tmp_path / "study"),
     results_dir=str(tmp_path / "results"),
     eval_tasks=("a-v3",),
@@ -56,17 +55,20 @@ def test_a_cells_loss_curve_is_kept_with_the_results_and_outlives_its_run(tmp_pa
     variants=("controlvla", "dp_scratch"),
     seeds=(0, 1),
   )
-  run = study_lib.cell_run(cfg, "a-v3", 10, "dp_scratch", 1)
+  run = cells_lib.cell_run(cfg, "a-v3", 10, "dp_scratch", 1)
   run.mkdir(parents=True)
   metrics = [{"step": 10, "loss": 0.5, "lr": 1e-3}, {"step": 20, "grad_norm": 1.0}]
   metrics.append({"step": 20, "loss": 0.25, "lr": 1e-3})
   (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
-  assert plots.kept_loss(cfg, run) == [(10, 0.5), (20, 0.25)]
+  losses.keep_all(cfg)
+  assert losses.kept(cfg, run.name) == [(10, 0.5), (20, 0.25)]
   metrics.append({"step": 30, "loss": 0.125})  # the run goes on: the copy follows it
   (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
-  assert plots.kept_loss(cfg, run)[-1] == (30, 0.125)
+  losses.keep_all(cfg)
+  assert losses.kept(cfg, run.name)[-1] == (30, 0.125)
   shutil.rmtree(run)  # the run folder is gone (another machine); the kept copy stays
-  assert plots.kept_loss(cfg, run) == [(10, 0.5), (20, 0.25), (30, 0.125)]
+  losses.keep_all(cfg)
+  assert losses.kept(cfg, run.name) == [(10, 0.5), (20, 0.25), (30, 0.125)]
   assert (cfg.results / "loss" / f"{run.name}.jsonl").exists()
   legends = []
   save = plots.save
@@ -77,7 +79,13 @@ def test_a_cells_loss_curve_is_kept_with_the_results_and_outlives_its_run(tmp_pa
       legends.append([t.get_text() for t in fig.axes[0].get_legend().texts]) or save(fig, out)
     ),
   )
-  out = plots.loss_curves(cfg, "a-v3", 10, tmp_path)
+  rows = [
+    {"stage": "main", "task": "a-v3", "demos": d, "variant": "dp_scratch", "seed": 1}
+    | {"perturbation": None, "success": True}
+    for d in (10, 20)
+  ]
+  figs = tables.figures(dataclasses.replace(cfg, demos=(10, 20)), rows)
+  assert ("loss", ("a-v3", 20)) not in figs  # no run of 20 demos
+  out = plots.draw(cfg, figs[("loss", ("a-v3", 10))], tmp_path)
   assert out.name == "loss_a_10.png" and out.exists()
   assert legends == [["Diffusion Policy, scratch, seed 1"]]  # the arm, with the seeds drawn
-  assert plots.loss_curves(cfg, "a-v3", 20, tmp_path) is None  # no run of 20 demos

@@ -22,7 +22,7 @@ import json
 import pathlib
 import shutil
 
-from controlvla_jax import config as config_lib
+from controlvla_jax import config as config_lib, provenance
 from controlvla_jax.errors import UserError
 
 RECORD = "prior.json"
@@ -49,6 +49,7 @@ def fingerprint(run: str | pathlib.Path) -> str:
 
 
 def _hash_policy(run: pathlib.Path, step: int) -> str:
+  # JAX, Flax and the checkpoint stack: only where a policy is hashed (the status reads no prior).
   import jax
   import numpy as np
   from flax import nnx
@@ -102,7 +103,7 @@ def find(results: pathlib.Path, head: str, cfg) -> pathlib.Path | None:
   kept = kept_dir(results, head)
   if not (kept / RECORD).exists():
     return None
-  from controlvla_jax.training import rundir
+  from controlvla_jax.training import rundir  # imports JAX (see `_hash_policy`)
 
   stored, _ = rundir.read_config(kept)
   diff = _differences(_comparable(stored), _comparable(cfg))
@@ -141,12 +142,10 @@ def publish(results: pathlib.Path, head: str, run: pathlib.Path, extra: dict | N
   for name in ("config.json", "norm_stats.json", "loss.png", "train_seconds.json"):
     if (run / name).exists():
       shutil.copy2(run / name, tmp / name)
-  from controlvla_jax.bench import suite
-
-  # The weights are repeatable on one host and software, not across them (scripts/
-  # cpu_determinism.py): record both, so that a later pre-training can be told apart.
+  # The weights are repeatable on one host and software, not across them (studies/
+  # determinism.py): record both, so that a later pre-training can be told apart.
   record = {"head": head, "step": step, "fingerprint": fingerprint(run), **(extra or {})}
-  record |= {"machine": suite.machine(), "versions": suite.versions()}
+  record |= {"machine": provenance.machine(), "versions": provenance.versions()}
   (tmp / RECORD).write_text(json.dumps(record, indent=1) + "\n")
   if _hash_policy(tmp, step) != record["fingerprint"]:
     raise RuntimeError(f"the copy of {run} in {tmp} does not restore the same weights")

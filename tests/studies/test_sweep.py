@@ -8,7 +8,8 @@ import dataclasses
 import pytest
 
 from controlvla_jax.errors import UserError
-from controlvla_jax.sim import evaluate, sweep as sweep_lib
+from controlvla_jax.sim import evaluate
+from controlvla_jax.studies import sweep as sweep_lib
 
 
 def _lr(lr):
@@ -64,7 +65,7 @@ def test_an_unknown_arm_is_refused_with_the_sweeps_arms(monkeypatch):
 def test_a_sweep_runs_only_the_named_arms_and_resumes(tmp_path):
   sweep = _sweep(tmp_path)
   sweep_lib.run(sweep, only=("fast", "count4"))
-  rows = sweep_lib.read(tmp_path / "sweep" / "results.jsonl")
+  rows = sweep_lib.results(sweep).rows()
   assert sorted((r["arm"], r["steps"]) for r in rows) == [
     ("count4", 2),
     ("fast", 1),
@@ -74,7 +75,7 @@ def test_a_sweep_runs_only_the_named_arms_and_resumes(tmp_path):
   table = (tmp_path / "sweep" / "table.md").read_text()
   assert "| fast | lr 1e-2 | 1 |" in table and "| base |" not in table
   sweep_lib.run(sweep, only=("fast", "count4"))  # done: nothing trains or evaluates again
-  assert len(sweep_lib.read(tmp_path / "sweep" / "results.jsonl")) == 3
+  assert len(sweep_lib.results(sweep).rows()) == 3
 
 
 def test_edit_and_chain_change_one_section_each():

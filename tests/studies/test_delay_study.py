@@ -1,6 +1,6 @@
 """The delay study's table and figure from result lines (no rollouts)."""
 
-from controlvla_jax.sim import delay_study
+from controlvla_jax.studies import delay_study
 
 
 def _row(execution, delay, seed, success, seams, prefix_mode="soft"):

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from controlvla_jax.sim import stats
+from controlvla_jax.studies import significance
 
 # R's `mantelhaen.test` example (Rabbits: penicillin level strata; rows: delay none / 1.5 h,
 # columns: cured / died). R reports Mantel-Haenszel X-squared = 3.9286, p-value = 0.04747.
@@ -31,7 +31,7 @@ def _mh_terms(table):
 
 
 def test_cmh_published_example():
-  r = stats.cmh_test(RABBITS)
+  r = significance.cmh_test(RABBITS)
   assert r.statistic == pytest.approx(3.9286, abs=1e-4)
   assert r.p_value == pytest.approx(0.04747, abs=1e-5)
   # By hand: sum ad/n = 3*6/12 + 6*4/12 = 3.5; sum bc/n = 1*6/12 = 0.5.
@@ -46,11 +46,11 @@ def test_cmh_hand_computed_two_strata():
   dev = (8 - 5.5) + (6 - 5)
   var = 9900 / 7600 + 10000 / 7600
   expected = (abs(dev) - 0.5) ** 2 / var
-  r = stats.cmh_test(tables)
+  r = significance.cmh_test(tables)
   assert r.statistic == pytest.approx(expected)
   assert r.p_value == pytest.approx(math.erfc(math.sqrt(expected / 2)))
   assert r.odds_ratio == pytest.approx((8 * 7 / 20 + 6 * 6 / 20) / (2 * 3 / 20 + 4 * 4 / 20))
-  raw = stats.cmh_test(tables, correction=False)
+  raw = significance.cmh_test(tables, correction=False)
   assert raw.statistic == pytest.approx(dev**2 / var)
   assert raw.p_value < r.p_value
 
@@ -58,29 +58,29 @@ def test_cmh_hand_computed_two_strata():
 def test_chi2_tail_matches_scipy():
   scipy_stats = pytest.importorskip("scipy.stats")
   for x in (0.01, 0.5, 1.0, 3.84, 10.0, 40.0):
-    assert stats.chi2_1df_sf(x) == pytest.approx(scipy_stats.chi2.sf(x, 1), rel=1e-9)
-  assert stats.chi2_1df_sf(0.0) == 1.0
+    assert significance.chi2_1df_sf(x) == pytest.approx(scipy_stats.chi2.sf(x, 1), rel=1e-9)
+  assert significance.chi2_1df_sf(0.0) == 1.0
 
 
 def test_cmh_symmetric_in_arms_and_outcomes():
   tables = [[[7, 3], [2, 8]], [[5, 5], [3, 7]], [[9, 1], [6, 4]]]
-  r = stats.cmh_test(tables)
-  swapped_arms = stats.cmh_test([[t[1], t[0]] for t in tables])
-  swapped_outcomes = stats.cmh_test([[t[0][::-1], t[1][::-1]] for t in tables])
+  r = significance.cmh_test(tables)
+  swapped_arms = significance.cmh_test([[t[1], t[0]] for t in tables])
+  swapped_outcomes = significance.cmh_test([[t[0][::-1], t[1][::-1]] for t in tables])
   for s in (swapped_arms, swapped_outcomes):
     assert s.statistic == pytest.approx(r.statistic)
     assert s.p_value == pytest.approx(r.p_value)
     assert s.odds_ratio == pytest.approx(1 / r.odds_ratio)
   # The stratum labels and order do not matter.
-  assert stats.cmh_test(dict(zip((7, 3, 5), tables[::-1], strict=True))).p_value == pytest.approx(
-    r.p_value
-  )
+  assert significance.cmh_test(
+    dict(zip((7, 3, 5), tables[::-1], strict=True))
+  ).p_value == pytest.approx(r.p_value)
 
 
 @pytest.mark.parametrize("table", [[[12, 3], [5, 10]], [[2, 8], [9, 1]], [[4, 4], [1, 6]]])
 def test_cmh_single_stratum_is_the_corrected_mh_chi_square(table):
   dev, var = _mh_terms(table)
-  r = stats.cmh_test([table])
+  r = significance.cmh_test([table])
   assert r.statistic == pytest.approx((abs(dev) - 0.5) ** 2 / var)
   (a, b), (c, d) = table
   assert r.odds_ratio == pytest.approx(a * d / (b * c))
@@ -90,20 +90,22 @@ def test_cmh_single_stratum_is_the_corrected_mh_chi_square(table):
   yates = scipy_stats.chi2_contingency(table, correction=True).statistic
   pearson = scipy_stats.chi2_contingency(table, correction=False).statistic
   assert r.statistic == pytest.approx(yates * (n - 1) / n)
-  assert stats.cmh_test([table], correction=False).statistic == pytest.approx(pearson * (n - 1) / n)
+  assert significance.cmh_test([table], correction=False).statistic == pytest.approx(
+    pearson * (n - 1) / n
+  )
 
 
 def test_cmh_correction_floors_at_zero():
   # [[3, 2], [3, 3]]: E = 5 * 6 / 11, so a - E = 0.27, under the 0.5 of the correction.
   dev, _ = _mh_terms([[3, 2], [3, 3]])
   assert 0 < abs(dev) < 0.5
-  r = stats.cmh_test([[[3, 2], [3, 3]]])
+  r = significance.cmh_test([[[3, 2], [3, 3]]])
   assert r.statistic == 0.0 and r.p_value == 1.0
 
 
 def test_cmh_degenerate_strata():
   informative = [[[8, 2], [3, 7]]]
-  base = stats.cmh_test(informative)
+  base = significance.cmh_test(informative)
   # All-success, all-failure, one-arm-empty, single-trial and empty strata change nothing.
   padded = informative + [
     [[10, 0], [10, 0]],
@@ -112,43 +114,43 @@ def test_cmh_degenerate_strata():
     [[1, 0], [0, 0]],
     [[0, 0], [0, 0]],
   ]
-  r = stats.cmh_test(padded)
+  r = significance.cmh_test(padded)
   assert r.statistic == pytest.approx(base.statistic)
   assert r.p_value == pytest.approx(base.p_value)
   assert r.informative_strata == 1
   # Every stratum degenerate: statistic 0, p 1 (documented).
-  allx = stats.cmh_test({0: [[10, 0], [10, 0]], 1: [[0, 10], [0, 10]]})
+  allx = significance.cmh_test({0: [[10, 0], [10, 0]], 1: [[0, 10], [0, 10]]})
   assert (allx.statistic, allx.p_value, allx.informative_strata) == (0.0, 1.0, 0)
   assert math.isnan(allx.odds_ratio)  # no discordant cell anywhere
-  assert stats.cmh_test([]).p_value == 1.0
+  assert significance.cmh_test([]).p_value == 1.0
 
 
 def test_cmh_zero_cells_odds_ratio():
-  assert stats.cmh_test([[[10, 0], [4, 6]]]).odds_ratio == math.inf  # A never fails
-  assert stats.cmh_test([[[4, 6], [10, 0]]]).odds_ratio == 0.0  # B never fails
+  assert significance.cmh_test([[[10, 0], [4, 6]]]).odds_ratio == math.inf  # A never fails
+  assert significance.cmh_test([[[4, 6], [10, 0]]]).odds_ratio == 0.0  # B never fails
   with pytest.raises(ValueError):
-    stats.cmh_test([[[1, 2, 3], [4, 5, 6]]])
+    significance.cmh_test([[[1, 2, 3], [4, 5, 6]]])
   with pytest.raises(ValueError):
-    stats.cmh_test([[[1, -1], [4, 5]]])
+    significance.cmh_test([[[1, -1], [4, 5]]])
 
 
 def test_holm_known_example():
-  adj = stats.holm({"a": 0.01, "b": 0.04, "c": 0.03})
+  adj = significance.holm({"a": 0.01, "b": 0.04, "c": 0.03})
   assert list(adj) == ["a", "b", "c"]
   assert adj == pytest.approx({"a": 0.03, "b": 0.06, "c": 0.06})
-  assert stats.holm({"x": 0.5, "y": 0.6, "z": 0.01}) == pytest.approx(
+  assert significance.holm({"x": 0.5, "y": 0.6, "z": 0.01}) == pytest.approx(
     {"x": 1.0, "y": 1.0, "z": 0.03}
   )
-  assert stats.holm({}) == {}
-  assert stats.holm({"only": 0.02}) == {"only": 0.02}
+  assert significance.holm({}) == {}
+  assert significance.holm({"only": 0.02}) == {"only": 0.02}
   with pytest.raises(ValueError):
-    stats.holm({"bad": 1.5})
+    significance.holm({"bad": 1.5})
 
 
 def test_holm_monotone_and_at_least_raw():
   rng = np.random.default_rng(1)
   p = {f"v{i}": float(x) for i, x in enumerate(rng.random(12) ** 3)}
-  adj = stats.holm(p)
+  adj = significance.holm(p)
   order = sorted(p, key=p.get)
   assert all(adj[a] <= adj[b] for a, b in zip(order, order[1:], strict=False))
   assert all(p[k] <= adj[k] <= 1.0 for k in p)
@@ -176,12 +178,12 @@ def _trials(variant, rates_by_seed, n_trials, task="pick-place-v3", perturbation
 def test_bootstrap_deterministic_and_contains_observed():
   a = _trials("a", {0: 0.7, 1: 0.5, 2: 0.8}, 20, rng=np.random.default_rng(1))
   b = _trials("b", {0: 0.4, 1: 0.3, 2: 0.6}, 20, rng=np.random.default_rng(2))
-  r1 = stats.cluster_bootstrap_diff(a, b, n_boot=2000, seed=3)
-  r2 = stats.cluster_bootstrap_diff(a, b, n_boot=2000, seed=3)
+  r1 = significance.cluster_bootstrap_diff(a, b, n_boot=2000, seed=3)
+  r2 = significance.cluster_bootstrap_diff(a, b, n_boot=2000, seed=3)
   assert r1 == r2
   # The replicates depend on the seed (few of them, so the interpolated quantiles differ; with
   # many the quantiles of this discrete statistic land on the same multiple of 1/60).
-  few = [stats.cluster_bootstrap_diff(a, b, n_boot=30, seed=s) for s in (3, 4)]
+  few = [significance.cluster_bootstrap_diff(a, b, n_boot=30, seed=s) for s in (3, 4)]
   assert few[0].difference == few[1].difference == r1.difference
   assert (few[0].low, few[0].high) != (few[1].low, few[1].high)
   observed = (sum(t["success"] for t in a) - sum(t["success"] for t in b)) / 60
@@ -189,14 +191,14 @@ def test_bootstrap_deterministic_and_contains_observed():
   assert r1.low <= observed <= r1.high
   assert (r1.seeds, r1.pairs, r1.unpaired_a, r1.unpaired_b) == (3, 60, 0, 0)
   # Order of the trials does not matter.
-  assert stats.cluster_bootstrap_diff(a[::-1], b, n_boot=2000, seed=3) == r1
+  assert significance.cluster_bootstrap_diff(a[::-1], b, n_boot=2000, seed=3) == r1
 
 
 def test_bootstrap_shrinks_with_more_trials():
   def width(n):
     a = _trials("a", {0: 0.6, 1: 0.6, 2: 0.6}, n, rng=np.random.default_rng(5))
     b = _trials("b", {0: 0.4, 1: 0.4, 2: 0.4}, n, rng=np.random.default_rng(6))
-    r = stats.cluster_bootstrap_diff(a, b, n_boot=2000, seed=0)
+    r = significance.cluster_bootstrap_diff(a, b, n_boot=2000, seed=0)
     return r.high - r.low
 
   small, large = width(10), width(200)
@@ -207,15 +209,15 @@ def test_bootstrap_is_paired():
   # Identical outcomes layout by layout: every replicate's difference is exactly 0.
   a = _trials("a", {0: 0.5, 1: 0.5}, 15, rng=np.random.default_rng(7))
   b = [dict(t, variant="b") for t in a]
-  r = stats.cluster_bootstrap_diff(a, b, n_boot=500)
+  r = significance.cluster_bootstrap_diff(a, b, n_boot=500)
   assert (r.difference, r.low, r.high) == (0.0, 0.0, 0.0)
   # Unpaired trials are left out and counted; duplicates are refused.
-  r = stats.cluster_bootstrap_diff(a + [dict(a[0], trial=99)], b, n_boot=100)
+  r = significance.cluster_bootstrap_diff(a + [dict(a[0], trial=99)], b, n_boot=100)
   assert (r.pairs, r.unpaired_a, r.unpaired_b) == (30, 1, 0)
   with pytest.raises(ValueError, match="two trials"):
-    stats.cluster_bootstrap_diff(a + [a[0]], b, n_boot=100)
+    significance.cluster_bootstrap_diff(a + [a[0]], b, n_boot=100)
   with pytest.raises(ValueError):
-    stats.cluster_bootstrap_diff(a, [dict(t, seed=9) for t in b], n_boot=100)
+    significance.cluster_bootstrap_diff(a, [dict(t, seed=9) for t in b], n_boot=100)
 
 
 def test_bootstrap_seed_clusters_widen_the_interval():
@@ -227,8 +229,8 @@ def test_bootstrap_seed_clusters_widen_the_interval():
   ]
   even = [dict(t, variant="b", success=t["trial"] % 3 != 0) for t in ref]
   clustered = [dict(t, variant="b", success=t["seed"] != 0) for t in ref]
-  r_even = stats.cluster_bootstrap_diff(ref, even, n_boot=2000)
-  r_clus = stats.cluster_bootstrap_diff(ref, clustered, n_boot=2000)
+  r_even = significance.cluster_bootstrap_diff(ref, even, n_boot=2000)
+  r_clus = significance.cluster_bootstrap_diff(ref, clustered, n_boot=2000)
   assert r_even.difference == pytest.approx(r_clus.difference)
   assert r_clus.high - r_clus.low > 2 * (r_even.high - r_even.low)
 
@@ -248,7 +250,7 @@ def _study():
 
 def test_compare_dominating_arm():
   trials = _study()
-  rows = stats.compare(trials, "pick-place-v3", n_boot=2000)
+  rows = significance.compare(trials, "pick-place-v3", n_boot=2000)
   assert [r.variant for r in rows] == ["dp_scratch", "no_zero_init"]
   dp, nz = rows
   assert dp.trials == 60 and nz.trials == 60
@@ -270,7 +272,7 @@ def test_compare_dominating_arm():
   assert all(c.trials == 20 for c in dp.per_seed)
   assert dp.ref_interval[0] <= dp.ref_rate <= dp.ref_interval[1]
   # The CMH of the row is that of its per-seed tables.
-  cmh = stats.cmh_test(
+  cmh = significance.cmh_test(
     [
       [[c.ref_successes, c.trials - c.ref_successes], [c.successes, c.trials - c.successes]]
       for c in dp.per_seed
@@ -281,19 +283,19 @@ def test_compare_dominating_arm():
 
 def test_compare_perturbation_and_errors():
   trials = _study()
-  rows = stats.compare(trials, "pick-place-v3", perturbation="lighting", n_boot=500)
+  rows = significance.compare(trials, "pick-place-v3", perturbation="lighting", n_boot=500)
   assert [r.variant for r in rows] == ["dp_scratch"]
   (r,) = rows
   assert r.difference < 0 and r.diff_high < 0 and r.odds_ratio < 0.1
   assert r.holm_p == pytest.approx(r.p_value)  # one comparison: no adjustment
-  assert stats.compare(trials, "other-v3", n_boot=100) == []
+  assert significance.compare(trials, "other-v3", n_boot=100) == []
   with pytest.raises(ValueError, match="reference"):
-    stats.compare(trials, "missing-v3")
+    significance.compare(trials, "missing-v3")
 
 
 def test_comparison_table():
-  rows = stats.compare(_study(), "pick-place-v3", n_boot=500)
-  table = stats.comparison_table(rows).splitlines()
+  rows = significance.compare(_study(), "pick-place-v3", n_boot=500)
+  table = significance.comparison_table(rows).splitlines()
   assert len(table) == 2 + len(rows)
   assert table[0].startswith("| arm | controlvla k/n")
   for col in ("MH odds ratio", "CMH p", "Holm p", "[95% CI]"):

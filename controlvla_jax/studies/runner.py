@@ -1,0 +1,198 @@
+"""The paper's comparison in simulation: pre-train on many tasks, fine-tune each variant on few
+demos of held-out tasks, evaluate closed loop, and write every rollout to the trials file.
+
+The stages, in the order `run` takes them (each writes its outputs under `out_dir` and is skipped
+when they exist, so a study that was stopped resumes where it was):
+  1. datasets: the pre-training corpus and one few-shot set per held-out task
+     (studies/datasets.py);
+  2. the pilot (`pilot_tasks`): the from-scratch baseline, exactly as the study trains it, on
+     validation layouts at several step counts; it decides the budget B and the study's tasks;
+  3. pre-training (one run per action head the arms use: `runs/pretrain`, `runs/pretrain_flow`)
+     and the prior check: the pre-trained policy on some of its own training tasks;
+  4. every cell (task, demos, variant, seed): fine-tuning (studies/runs.py) and evaluation on
+     held-out test layouts, the same layouts for every arm of a seed (paired), in-domain and
+     under each appearance perturbation on the first task.
+The report (studies/report.py) and its figures (studies/plots.py) are separate steps over the
+trials file: the runner does not write them (`controlvla study` runs them after it).
+
+Every rollout is one line of `<results_dir>/trials.jsonl` (studies/trials.py), appended when its
+cell's evaluation ends; a cell is done when its lines are there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+
+from controlvla_jax.data import rlds
+from controlvla_jax.sim import evaluate
+from controlvla_jax.studies import datasets, losses, priors, runs
+from controlvla_jax.studies.cells import cell_done, cell_keys, select
+from controlvla_jax.studies.shard_queue import queue
+from controlvla_jax.studies.study_config import StudyConfig, check, slug
+from controlvla_jax.studies.sweep import VALIDATION_LAYOUTS
+from controlvla_jax.studies.trials import trial_rows, trials
+from controlvla_jax.studies.variants import BASELINE, VARIANTS
+
+
+def run(
+  study: StudyConfig,
+  shard: tuple[int, int] = (0, 1),
+  deadline: float | None = None,
+  only: tuple[str, ...] = (),
+) -> float:
+  """Runs (or resumes) the whole study, or shard k of n of it; returns its wall time in seconds.
+  With a `deadline` (a time.time()), the shard takes only cells that fit before it; with `only`
+  (glob patterns over "task/demos/variant/seed"), only the cells that match one (`queue`).
+
+  Shards are processes that share the study (`controlvla study --shard k/n`; a training process
+  leaves part of a CPU host idle, and each GPU can take one): shard 0 collects the data,
+  pre-trains the diffusion head and checks the prior, shard 1 % n pre-trains another head;
+  pilot runs are dealt round-robin. The cells are one queue (studies/shard_queue.py).
+  """
+  check(study)
+  select(study, only)  # a pattern that matches no cell is an error before any work
+  k = shard[0]
+  # TensorFlow must be loaded before MuJoCo opens a rendering context in this process (Mesa's
+  # and TF's LLVM copies clash the other way round); training loads it, evaluation renders.
+  rlds.import_tf()
+  pathlib.Path(study.out_dir).mkdir(parents=True, exist_ok=True)
+  study.results.mkdir(parents=True, exist_ok=True)
+  t0 = time.time()
+  if k == 0:
+    (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
+    datasets.collect_data(study)
+    datasets.check_data(study)
+  else:
+    _wait(lambda: datasets.collected(study), "shard 0's datasets")
+  done = trials(study).done()
+  if study.pilot_tasks:
+    run_pilot(study, done, shard)
+  if k == 0:
+    run_prior_check(study, done, runs.pretrain(study, "diffusion"))
+  if not study.eval_tasks:  # the pilot decides them (and B): its curve is in the report
+    print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
+    return time.time() - t0
+  for cell, done in queue(study, shard, deadline=deadline, only=only):
+    run_cell(study, done, cell)
+  losses.keep_all(study)
+  return time.time() - t0
+
+
+def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
+  """Fine-tunes one cell (pre-training its head first where it is missing) and evaluates it,
+  in-domain and under its perturbations, unless its trials are already there."""
+  task, demos, variant, seed = cell
+  if cell_done(study, cell, done):
+    return
+  v = VARIANTS[variant]
+  pre = runs.pretrain(study, v.head) if v.pretrained else None
+  cfg, run_dir = runs.finetune_config(study, task, demos, variant, seed)
+  runs.train_cell(cfg, variant, pre)
+  prior = {"prior": priors.fingerprint(pre) if pre else None}
+  for key in cell_keys(study, cell):
+    base = evaluate.EVAL_SEED_OFFSET
+    if key[0] == "curve":  # an earlier checkpoint of the run, on the same layouts
+      _evaluate(study, done, key, run_dir, study.trials, base, extra=prior, step=key[-1])
+      continue
+    first = seed == study.seeds[0] and key[5] is None
+    videos = study.results / "videos" / f"{slug(task)}_{demos}_{variant}" if first else None
+    _evaluate(study, done, key, run_dir, study.trials, base, extra=prior, videos=videos)
+
+
+def run_pilot(study: StudyConfig, done: set, shard: tuple[int, int] = (0, 1)) -> None:
+  todo = [(t, s) for t in study.pilot_tasks for s in study.pilot_seeds]
+  for task, seed in todo[shard[0] :: shard[1]]:
+    keys = [("pilot", task, study.pilot_demos, BASELINE, seed, None, s) for s in study.pilot_steps]
+    if all(key in done for key in keys):
+      continue
+    cfg, run_dir = runs.pilot_config(study, task, seed)
+    runs.train_cell(cfg, BASELINE, None)
+    for key in sorted(keys, key=lambda key: key[-1]):
+      _evaluate(study, done, key, run_dir, study.pilot_trials, VALIDATION_LAYOUTS, step=key[-1])
+
+
+def run_prior_check(study: StudyConfig, done: set, pretrained: pathlib.Path) -> None:
+  """The pre-trained policy on some of its own training tasks (held-out layouts of them): if it
+  solves none, pre-training is not a variable of the study."""
+  for task in study.prior_tasks:
+    key = ("prior", task, study.pretrain_episodes, "pretrained", 0, None, study.pretrain_steps)
+    base = evaluate.EVAL_SEED_OFFSET
+    extra = {"prior": priors.fingerprint(pretrained)}
+    _evaluate(study, done, key, pretrained, study.prior_trials, base, extra=extra)
+
+
+def evaluate_run(
+  study: StudyConfig,
+  key: tuple,
+  run_dir: pathlib.Path,
+  trials_: int,
+  layout_base: int,
+  videos: pathlib.Path | None = None,
+  step: int | None = None,
+  progress: bool = False,
+):
+  """`trials_` rollouts of `run_dir` (its EMA weights at `step`, the last by default) as the
+  evaluation `key` runs them: its task, seed and perturbation, the study's camera, rollout cap and
+  workers, layouts from `layout_base` on; returns `evaluate.evaluate`'s result."""
+  _, task, _, _, seed, perturbation, _ = key
+  return evaluate.evaluate(
+    str(run_dir),
+    task,
+    trials_,
+    camera=study.camera,
+    seed=seed,
+    max_steps=datasets.max_steps(study, task),
+    video_dir=videos and str(videos),
+    num_videos=study.num_videos,
+    layout_base=layout_base,
+    perturbation=perturbation,
+    step=step,
+    progress=progress,
+    workers=study.eval_workers,
+  )
+
+
+def _evaluate(
+  study: StudyConfig,
+  done: set,
+  key: tuple,
+  run_dir,
+  trials_: int,
+  layout_base: int,
+  extra=None,
+  **how,
+) -> None:
+  """`evaluate_run` (`how`: its videos and step) unless the evaluation `key` is done; appends its
+  trial lines (with `extra`'s fields)."""
+  if key in done:
+    return
+  stage, task, demos, variant, seed, perturbation, _ = key
+  start = time.time()
+  res = evaluate_run(study, key, run_dir, trials_, layout_base, **how)
+  took = time.time() - start
+  extra = {
+    **(extra or {}),
+    "data": datasets.task_data(study, task),
+    "train_s": runs.train_seconds(run_dir),
+    "eval_s_per_trial": round(took / max(trials_, 1), 2),
+    "load": round(os.getloadavg()[0], 2),
+  }
+  trials(study).add(trial_rows(study, key, res, layout_base, extra))
+  done.add(key)
+  where = f" ({perturbation})" if perturbation else ""
+  print(
+    f"{stage} {task} {demos} demos {variant} seed {seed} step {key[-1]}{where}: "
+    f"{res.successes}/{len(res.trials)} ({took / max(trials_, 1):.1f} s/trial)",
+    flush=True,
+  )
+
+
+def _wait(ready, what: str, every_s: float = 30.0) -> None:
+  if not ready():
+    print(f"waiting for {what}", flush=True)
+  while not ready():
+    time.sleep(every_s)

@@ -1,0 +1,211 @@
+"""The study's training runs: the experiment config of every run it trains (pre-training per
+action head, each cell's fine-tuning, the pilot's baseline), derived from the study's base
+configs, and training them with their wall time recorded.
+
+Run folders: `<out_dir>/runs/pretrain` (the diffusion head's), `runs/pretrain_<head>`,
+`runs/<task>_<demos>_<variant>_s<seed>` (studies/cells.py), `runs/pilot/...`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import time
+
+from controlvla_jax import config as config_lib
+from controlvla_jax.sim import tasks as task_lib
+from controlvla_jax.studies import priors
+from controlvla_jax.studies.cells import cell_run, curve_steps
+from controlvla_jax.studies.claims import exclusive
+from controlvla_jax.studies.study_config import StudyConfig, budget, image_key, slug
+from controlvla_jax.studies.variants import BASELINE, VARIANTS
+
+
+def pretrain(study: StudyConfig, head: str = "diffusion") -> pathlib.Path:
+  """The pre-trained policy of `head`: the study's kept prior where it has one (studies/
+  priors.py), else its pre-training run, trained (or resumed) here first and then kept if the
+  study keeps its priors."""
+  cfg = pretrain_config(study, head)
+  if kept := priors.find(study.results, head, cfg):
+    return kept
+  run = pathlib.Path(cfg.train.workdir)
+  train(cfg, "pretrain")
+  if study.publish_priors:
+    extra = {"train_s": train_seconds(run), "recipe": _recipe(study)}
+    return priors.publish(study.results, head, run, extra)
+  return run
+
+
+def pretrain_config(study: StudyConfig, head: str):
+  run = pretrain_dir(study, head)
+  cfg = _on_data(
+    config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run, study.pretrain_steps
+  )
+  return dataclasses.replace(cfg, model=cfg.model.replace(head=head))
+
+
+def prior_ready(study: StudyConfig, head: str) -> bool:
+  """Whether `head`'s pre-trained policy is there (kept, or its run finished)."""
+  if (priors.kept_dir(study.results, head) / priors.RECORD).exists():
+    return True
+  return finished(pretrain_dir(study, head), study.pretrain_steps)
+
+
+def _recipe(study: StudyConfig) -> dict:
+  """The study settings a prior's data came from (its config.json has the training's)."""
+  names = ("pretrain_tasks", "pretrain_episodes", "collect_seed", "collect_max_steps", "camera")
+  return {name: getattr(study, name) for name in names}
+
+
+def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
+  """runs/pretrain (the diffusion head's, where it always was), runs/pretrain_<head> else."""
+  name = "pretrain" if head == "diffusion" else f"pretrain_{head}"
+  return pathlib.Path(study.out_dir) / "runs" / name
+
+
+def _on_data(
+  cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path, steps: int
+):
+  """`cfg` on one of the study's datasets, camera, image size, seed, budget and run directory."""
+  data_dir = str(pathlib.Path(study.out_dir) / "data")
+  vision = dataclasses.replace(cfg.model.vision, image_size=study.image_size)
+  return dataclasses.replace(
+    cfg,
+    model=cfg.model.replace(vision=vision),
+    data=dataclasses.replace(
+      cfg.data,
+      datasets=(config_lib.DatasetSpec(dataset, data_dir, split=split),),
+      batch_size=study.batch_size,
+      image_key=image_key(study.camera),
+      seed=seed,
+    ),
+    train=dataclasses.replace(
+      cfg.train,
+      workdir=str(run),
+      steps=steps,
+      seed=seed,
+      checkpoint_every=min(cfg.train.checkpoint_every, steps),
+    ),
+  )
+
+
+def finetune_config(
+  study: StudyConfig,
+  task: str,
+  demos: int,
+  variant: str,
+  seed: int,
+  steps: int | None = None,
+  run: pathlib.Path | None = None,
+):
+  """The experiment of one cell (`steps` and `run` default to the cell's budget and run dir)."""
+  v = VARIANTS[variant]
+  run = run or cell_run(study, task, demos, variant, seed)
+  if steps is None:
+    steps = budget(study, variant)
+  spec = task_lib.get(task)
+  cfg = _on_data(
+    config_lib.get(study.finetune_config),
+    study,
+    f"fewshot_{slug(task)}",
+    f"train[:{demos}]",
+    seed,
+    run,
+    steps,
+  )
+  objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
+  lr = study.finetune_lr if v.pretrained else study.scratch_lr
+  optim = dataclasses.replace(cfg.optim, lr=lr, vision_lr=lr) if lr else cfg.optim
+  cfg = dataclasses.replace(
+    cfg,
+    model=cfg.model.replace(
+      object_branch=v.branch, zero_init_control=v.zero_init, objects=objects, head=v.head
+    ),
+    finetune=dataclasses.replace(cfg.finetune, mode=v.mode, use_pretrained=v.pretrained),
+    optim=optim,
+    task=spec.instruction,
+    object_names=tuple(spec.objects),
+  )
+  if curve_steps(study, (task, demos, variant, seed)):
+    keep = math.gcd(*study.matched_curve_steps)
+    every = math.gcd(cfg.train.checkpoint_every, keep)  # a kept step must be a written one
+    train_ = dataclasses.replace(cfg.train, keep_period=keep, checkpoint_every=every)
+    cfg = dataclasses.replace(cfg, train=train_)
+  return config_lib.validate(cfg), run
+
+
+def pilot_run(study: StudyConfig, task: str, seed: int) -> pathlib.Path:
+  name = f"{slug(task)}_{study.pilot_demos}_{BASELINE}_s{seed}"
+  return pathlib.Path(study.out_dir) / "runs" / "pilot" / name
+
+
+def pilot_config(study: StudyConfig, task: str, seed: int):
+  """The baseline exactly as a study cell trains it, for the pilot's longest budget, with a
+  checkpoint at each of the pilot's budgets."""
+  steps = max(study.pilot_steps)
+  cfg, run = finetune_config(
+    study, task, study.pilot_demos, BASELINE, seed, steps, pilot_run(study, task, seed)
+  )
+  every = math.gcd(*study.pilot_steps)
+  train_ = dataclasses.replace(cfg.train, checkpoint_every=every, keep_checkpoints=steps // every)
+  return dataclasses.replace(cfg, train=train_), run
+
+
+def train_cell(cfg, variant: str, pretrained: pathlib.Path | None) -> None:
+  """Fine-tunes (or resumes) one cell's run. Pre-trained variants keep the pre-training's norm
+  statistics (their actions are learned in that scale); from-scratch variants compute the
+  few-shot data's own."""
+  start = str(pretrained) if VARIANTS[variant].pretrained else None
+  train(cfg, "finetune", pretrained=start)
+
+
+def train(cfg, stage: str, **how) -> None:
+  """Trains `cfg`'s run to its last step under its training lock, unless it is there already,
+  and records the wall time (`timed`)."""
+  # The trainer imports TensorFlow's data stack and the whole model: only where a run trains.
+  from controlvla_jax.training import trainer
+
+  run = pathlib.Path(cfg.train.workdir)
+  with exclusive(run):
+    if not finished(run, cfg.train.steps):
+      timed(run, cfg.train.steps, lambda: trainer.train(cfg, stage, **how))
+
+
+def timed(run: pathlib.Path, steps: int, train_fn) -> None:
+  """Runs `train_fn` (to step `steps`) and adds its wall time, the load and the steps it covered
+  to run/train_seconds.json. A run resumed from a checkpoint adds its part; a part that was
+  stopped before it finished is not there (it left no record), which `train_seconds` accounts
+  for."""
+  start, load, first = time.time(), os.getloadavg()[0], priors.newest_step(run)
+  train_fn()
+  path = run / "train_seconds.json"
+  old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "parts": []}
+  took = time.time() - start
+  old["seconds"] = round(old["seconds"] + took, 1)
+  old["parts"].append({"seconds": round(took, 1), "load": round(load, 2), "steps": [first, steps]})
+  old["total_steps"] = steps
+  path.write_text(json.dumps(old))
+
+
+def train_seconds(run: pathlib.Path) -> float | None:
+  """The run's training wall time: the measured parts, scaled to every step when a stopped part
+  left steps unmeasured (seconds per measured step x steps). Older records without step ranges
+  give their measured seconds."""
+  path = pathlib.Path(run) / "train_seconds.json"
+  if not path.exists():
+    return None
+  record = json.loads(path.read_text())
+  ranges = [p["steps"] for p in record["parts"] if "steps" in p]
+  if len(ranges) != len(record["parts"]) or not ranges:
+    return record["seconds"]
+  measured = sum(b - a for a, b in ranges)
+  total = record.get("total_steps", max(b for _, b in ranges))
+  return round(record["seconds"] * total / measured, 1) if measured else record["seconds"]
+
+
+def finished(run: pathlib.Path, steps: int) -> bool:
+  """A run is done when its newest checkpoint is at its last step."""
+  return priors.newest_step(run) >= steps
