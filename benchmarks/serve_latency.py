@@ -14,69 +14,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
-import numpy as np
-from serve_load import observation, start_server, stop_server
-
-from controlvla_client import PolicyClient, wire
-
-
-def _timed(fn, *args) -> tuple[object, float]:
-  start = time.perf_counter()
-  out = fn(*args)
-  return out, (time.perf_counter() - start) * 1e3
-
-
-def measure(
-  config: str,
-  requests: int,
-  camera: tuple[int, int] | None,
-  object_branch: bool,
-  serve_args: tuple[str, ...] = (),
-) -> dict:
-  serve_args = (
-    ["--config", config, "--random-init"] + ["--object-branch"] * object_branch + list(serve_args)
-  )
-  proc, url = start_server(serve_args)
-  try:
-    with PolicyClient(url, timeout=300) as client:
-      meta = dict(client.metadata)
-      if camera is not None:  # send camera-sized frames and let the server resize them
-        meta["image_size"] = list(camera)
-      obs = observation(meta, seed=0)
-      for i in range(3):
-        client.infer(obs, seed=i)
-      rows = []
-      for i in range(requests):
-        reply, round_trip = _timed(client.infer, obs, i)
-        request = {"observation": obs, "seed": i}
-        payload, pack_req = _timed(wire.pack, request)
-        _, unpack_req = _timed(wire.unpack, payload)
-        reply_bytes, pack_rep = _timed(wire.pack, reply)
-        _, unpack_rep = _timed(wire.unpack, reply_bytes)
-        rows.append(
-          (
-            round_trip,
-            reply["timing"]["infer_ms"],
-            reply["timing"]["server_ms"],
-            pack_req + unpack_req + pack_rep + unpack_rep,
-            len(payload),
-          )
-        )
-  finally:
-    stop_server(proc)
-  rt, infer, server, ser, size = np.median(np.array(rows), axis=0)
-  return {
-    "config": config + ("+objects" if object_branch else ""),
-    "round_trip": rt,
-    "infer": infer,
-    "server": server,
-    "serialization": ser,
-    "share": ser / rt,
-    "request_kb": size / 1024,
-    "image": "x".join(map(str, meta["image_size"])),
-  }
+from controlvla_jax.bench.serving import measure
 
 
 def main() -> int:

@@ -15,58 +15,14 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import os
-import queue
-import re
 import shlex
-import signal
-import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 
 from controlvla_client import PolicyClient
-
-
-def start_server(serve_args: list[str], timeout_s: float = 600) -> tuple[subprocess.Popen, str]:
-  """Runs `controlvla serve ... --port 0` and returns it with its URL once the port is open."""
-  env = {"JAX_PLATFORMS": "cpu", **os.environ}
-  proc = subprocess.Popen(
-    [sys.executable, "-m", "controlvla_jax.cli", "serve", *serve_args, "--port", "0"],
-    stdout=subprocess.PIPE,
-    stderr=subprocess.STDOUT,
-    text=True,
-    env=env,
-  )
-  lines: queue.Queue = queue.Queue()
-  # Drain the server's output all along, so its pipe never fills up.
-  drain = lambda: [*map(lines.put, proc.stdout), lines.put(None)]
-  threading.Thread(target=drain, daemon=True).start()
-  while (line := lines.get(timeout=timeout_s)) is not None:
-    sys.stderr.write(f"  [server] {line}")
-    if m := re.search(r"serving \S+ on (ws://\S+)", line):
-      return proc, m.group(1)
-  raise RuntimeError(f"the server did not come up (exit code {proc.wait()})")
-
-
-def stop_server(proc: subprocess.Popen) -> int:
-  proc.send_signal(signal.SIGTERM)
-  return proc.wait(timeout=60)
-
-
-def observation(metadata: dict, seed: int) -> dict:
-  """A random observation of the shapes the server announced."""
-  r = np.random.default_rng(seed)
-  t, (h, w) = metadata["obs_horizon"], metadata["image_size"]
-  obs = {
-    "image": r.integers(0, 256, (t, h, w, 3), dtype=np.uint8),
-    "proprio": r.standard_normal((t, metadata["proprio_dim"])).astype(np.float32),
-    "instruction": "put the marker in the cup",
-  }
-  if metadata["uses_object_branch"]:
-    obs["object_masks"] = (r.random((t, metadata["num_objects"], h, w)) < 0.2).astype(np.uint8)
-  return obs
+from controlvla_jax.bench.serving import observation, start_server, stop_server
 
 
 def client_run(

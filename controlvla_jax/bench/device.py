@@ -185,9 +185,7 @@ def chunk_figure(dtype: str, size: str = "paper", calls: int = 30) -> dict:
 def server_figure(dtype: str, size: str = "paper", requests: int = 30) -> dict:
   from controlvla_jax.bench import serving
 
-  r = serving.serve_latency().measure(
-    size, requests, None, True, serve_args=("--compute-dtype", dtype)
-  )
+  r = serving.measure(size, requests, None, True, serve_args=("--compute-dtype", dtype))
   return {"dtype": dtype, "size": size, **r}
 
 

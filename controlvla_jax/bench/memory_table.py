@@ -20,19 +20,24 @@ Two measures of the paper policy's fine-tuning step (object branch; nothing is a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import itertools
 import json
+import math
 import pathlib
+import re
 import sys
 import time
 
 import jax
 from flax import nnx
+from jax.ad_checkpoint import print_saved_residuals
 
-from controlvla_jax import config as config_lib, provenance
+from controlvla_jax import config as config_lib, keys, provenance
 from controlvla_jax.bench import timing
-from controlvla_jax.models import config as mc, keys
+from controlvla_jax.models import config as mc
 from controlvla_jax.training import sharding, state as state_lib, step as step_lib
 
 MODES = ("full", "branch_denoiser", "branch")
@@ -74,24 +79,41 @@ def _bytes(tree) -> int:
   return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
 
 
+# Bytes per element of the dtypes `print_saved_residuals` names (jax's short names).
+_SHORT_DTYPE_BYTES = {"bool": 1, "bf16": 2, "key<fry>": 8}
+
+
+def _short_bytes(dtype: str) -> int:
+  """'f32' -> 4, 'bf16' -> 2, 'i8' -> 1, 'key<fry>' -> 8 (a threefry key is two uint32 words)."""
+  if dtype in _SHORT_DTYPE_BYTES:
+    return _SHORT_DTYPE_BYTES[dtype]
+  return int(re.fullmatch(r"[fiuc](\d+)", dtype).group(1)) // 8
+
+
 def residual_bytes(cfg, setup, state, micro: int) -> int:
   """Bytes of the activations the backward pass of one micro-batch keeps (operation outputs;
-  the trainable parameters, frozen parameters and batch they also keep are counted elsewhere)."""
-  from jax._src.ad_checkpoint import saved_residuals  # jax.ad_checkpoint prints it only
-
+  the trainable parameters, frozen parameters and batch they also keep are counted elsewhere).
+  Read from `print_saved_residuals` (jax.ad_checkpoint), JAX's public view of them: one line per
+  residual, its shape and dtype, then why it is kept ("output of ..." or "from the argument")."""
   batch = jax.tree.map(
     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cfg.model.fake_batch(micro)
   )
-  found = []
+  printed = io.StringIO()
 
   def outer(frozen, trainable, batch):
     k = keys.per_sample(jax.random.key(0), micro)
     loss = lambda tr: nnx.merge(setup.graphdef, tr, frozen).compute_loss(batch, k)
-    found.extend(saved_residuals(loss, trainable))
+    with contextlib.redirect_stdout(printed):
+      print_saved_residuals(loss, trainable)
     return 0
 
   jax.eval_shape(outer, state.frozen, state.trainable, batch)
-  return sum(a.size * a.dtype.itemsize for a, why in found if why.startswith("output of"))
+  total = 0
+  for line in printed.getvalue().splitlines():
+    dtype, dims, why = re.fullmatch(r"(\S+?)\[([\d,]*)\] (.*)", line).groups()
+    if why.startswith("output of"):
+      total += math.prod(int(d) for d in dims.split(",") if d) * _short_bytes(dtype)
+  return total
 
 
 def layer_bytes(v: Variant, batch: int, model: mc.PolicyConfig | None = None) -> int:

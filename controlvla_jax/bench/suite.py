@@ -7,7 +7,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-from controlvla_jax.bench import memory, sampling, timing, training
+from controlvla_jax.bench import sampling, state_bytes, timing, training
 from controlvla_jax.models import config as mc
 from controlvla_jax.provenance import machine
 
@@ -140,9 +140,9 @@ def run(opts: Options) -> dict:
     log(heads.table(results["heads"]))
   if _wants(opts, "memory"):
     log("optimizer state and FSDP bytes ...")
-    results["optimizer"] = memory.optimizer_state_bytes(mc.tiny() if opts.quick else mc.paper())
+    results["optimizer"] = state_bytes.optimizer_state_bytes(mc.tiny() if opts.quick else mc.paper())
     if not opts.quick:
-      results["fsdp"] = memory.fsdp_bytes("paper")
+      results["fsdp"] = state_bytes.fsdp_bytes("paper")
   rates.append(timing.matmul_rate())
   results["machine"].update(
     matmul={

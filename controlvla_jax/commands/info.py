@@ -58,12 +58,12 @@ def _row(width: int, name: str, n: int) -> str:
 
 
 def _print_branch(cfg, counts: dict[str, int], width: int) -> None:
-  from controlvla_jax.models import summary
+  from controlvla_jax.models import param_counts
 
   d, depth = cfg.denoiser.width, cfg.denoiser.depth
-  live = counts[summary.CONTROL_KV]
+  live = counts[param_counts.CONTROL_KV]
   packed = depth * 3 * (d * d + d)
-  branch = summary.branch_params(cfg)
+  branch = param_counts.branch_params(cfg)
   print(_row(width, "fine-tuning adds (the object branch)", branch))
   print(
     f"  of which the live control K_z, V_z: {live:,d} ({live / 1e6:.2f}M) = {depth} layers x 2 x "
@@ -131,11 +131,11 @@ def _budget(exp, task) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-  from controlvla_jax.models import summary
+  from controlvla_jax.models import param_counts
 
   exp, cfg = _experiment(args.config, args.set)
   with_branch = cfg.with_object_branch(cfg.zero_init_control)
-  counts = summary.count_by_component(with_branch)
+  counts = param_counts.count_by_component(with_branch)
   width = max(len(k) for k in counts) + 2
   print(
     f"policy {cfg.name!r}: T_o={cfg.obs_horizon} T_a={cfg.action_horizon} "
@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
   print(f"{'component':<{width}}{'parameters':>14}")
   for name, n in counts.items():
     print(_row(width, name, n))
-  branch = summary.branch_params(with_branch)
+  branch = param_counts.branch_params(with_branch)
   total = sum(counts.values())
   print(_row(width, "total with object branch", total))
   print(_row(width, "pre-training policy", total - branch))

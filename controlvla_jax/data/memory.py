@@ -32,7 +32,7 @@ import cv2
 import jax
 import numpy as np
 
-from controlvla_jax import config, types
+from controlvla_jax import config, keys, types
 from controlvla_jax.data import (
   augment_jax,
   droid,
@@ -322,8 +322,6 @@ def _assemble(opts: _AugmentOptions, mask_width, frames_FxSxSx3, bits, ids_BxT, 
   images = frames_FxSxSx3[ids_BxT]
   mask_bits = None if bits is None else bits[ids_BxT]
   if opts.augment:
-    from controlvla_jax.models import keys
-
     rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(opts.seed), AUGMENT), step)
     p = augment_jax.sample_params(
       keys.per_sample(rng, b), opts.crop_scale, opts.rotation_deg, opts.color_jitter

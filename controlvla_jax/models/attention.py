@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from controlvla_jax.models import keys
+from controlvla_jax import keys
 
 default_init = nnx.initializers.normal(0.02)  # Diffusion Policy / CLIP convention
 zeros = nnx.initializers.zeros
@@ -82,7 +82,7 @@ def dropout(x: jax.Array, rate: float, rng: jax.Array | None) -> jax.Array:
   mask is uniform and a different key gives an unrelated mask), not `jax.random.bernoulli`:
   XLA:CPU runs threefry over every element as a rolled loop, which cost 40x more than this one
   fused pass and 8% of a paper-size train step (BENCHMARKS.md). Same `rng`, same mask.
-  With per-sample keys ([B], models/keys.py; x [B, ...]) sample b's mask hashes its own
+  With per-sample keys ([B], keys.py; x [B, ...]) sample b's mask hashes its own
   elements' indices with key b's words, so it does not depend on the rest of the batch.
   """
   if rng is None or rate == 0.0:

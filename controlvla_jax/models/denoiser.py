@@ -18,7 +18,7 @@ matching's t in [0, 1] times `flow.time_scale`).
 
 Precision: matmuls and attention in `cfg.compute_dtype`, the residual stream, LayerNorms and
 the predicted noise in float32 (so the loss and the DDIM update are float32). Randomness: one
-key per sample (models/keys.py), so a batch split into micro-batches draws the same numbers.
+key per sample (keys.py), so a batch split into micro-batches draws the same numbers.
 Each layer can be rematerialized (`cfg.remat`, models/remat.py).
 
 Names: B batch, A action tokens (T_a), M memory tokens without time, C control tokens without
@@ -38,7 +38,8 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Bool, Float, Float32, Key, Real
 
-from controlvla_jax.models import attention, diffusion, flow, keys, remat
+from controlvla_jax import keys
+from controlvla_jax.models import attention, diffusion, flow, remat
 from controlvla_jax.models.attention import KV, Memory
 from controlvla_jax.models.config import PolicyConfig
 
@@ -236,7 +237,7 @@ class Denoiser(nnx.Module):
       x0_BxAxE: clean (normalized) actions.
       is_pad_BxA: True where an action is padding (left out of the mean).
       memory_BxMxD, control_BxCxD: memory tokens without the time token (control may be None).
-      rng: noise, timesteps and dropout: one key per sample [B] (models/keys.py), or one key,
+      rng: noise, timesteps and dropout: one key per sample [B] (keys.py), or one key,
         which stands for keys.per_sample(rng, B).
     Returns:
       The scalar loss (float32).

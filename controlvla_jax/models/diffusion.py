@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from controlvla_jax.models import keys
+from controlvla_jax import keys
 from controlvla_jax.models.config import DiffusionConfig
 
 
@@ -46,7 +46,7 @@ class Schedule:
 
 
 def training_example(cfg: DiffusionConfig, x0_BxAxE, r_noise, r_perturb, r_t):
-  """A DDPM training input from clean actions, with per-sample keys [B] (models/keys.py).
+  """A DDPM training input from clean actions, with per-sample keys [B] (keys.py).
 
   Returns:
     (x_t [B, A, E]: x0 noised to the step t, t [B] int32 in [0, train_steps), the target: the

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from controlvla_jax.models import keys
+from controlvla_jax import keys
 from controlvla_jax.models.config import FlowConfig
 from controlvla_jax.models.diffusion import GUIDANCE_MAX, Prefix, inpaint, pull_toward
 

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 from tqdm import tqdm
 
 from controlvla_jax import nnx_utils, types
@@ -294,9 +295,9 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
   be the same on every process and new to the run."""
   if jax.process_count() == 1:
     return
-  from jax._src import distributed  # the client jax.distributed.initialize made
-
-  distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
+  # orbax's public handle on the coordination service's barrier (jax.distributed.initialize's
+  # client), a no-op with one process.
+  ocp.multihost.get_barrier_sync_fn()(key=name, timeout_ms=int(timeout_s * 1000))
 
 
 def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None):

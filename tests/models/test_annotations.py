@@ -8,7 +8,8 @@ import pytest
 from beartype import beartype
 from jaxtyping import TypeCheckError, jaxtyped
 
-from controlvla_jax.models import config as mc, keys, policy as policy_lib
+from controlvla_jax import keys
+from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.models.denoiser import Denoiser
 
 Policy = policy_lib.ControlVLAPolicy

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from controlvla_jax.models import config as mc, summary
+from controlvla_jax.models import config as mc, param_counts
 
 
 def _forward(cfg: mc.PolicyConfig, b: int, key):
@@ -57,12 +57,12 @@ def test_paper_memory_layout():
 
 
 def test_paper_parameter_counts():
-  counts = summary.count_by_component(mc.paper().with_object_branch())
+  counts = param_counts.count_by_component(mc.paper().with_object_branch())
   assert abs(counts["denoiser"] - 28.3e6) / 28.3e6 < 0.10
   assert abs(counts["vision encoder"] - 86e6) / 86e6 < 0.10
   # Live K_z, V_z: 3 layers x 2 x (768 x 768 + 768) = 3.54M (the released packed projection
   # holds a dead Q third more: 5.31M, the paper's "~5M").
-  assert counts[summary.CONTROL_KV] == 3 * 2 * (768 * 768 + 768)
-  assert summary.branch_params(mc.paper().with_object_branch()) == sum(
+  assert counts[param_counts.CONTROL_KV] == 3 * 2 * (768 * 768 + 768)
+  assert param_counts.branch_params(mc.paper().with_object_branch()) == sum(
     n for k, n in counts.items() if k.startswith("object")
   )

@@ -80,8 +80,8 @@ def fsdp_bytes(variant: str = "paper", devices: int = 8) -> dict:
     "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
   }
   code = (
-    f"import json; from controlvla_jax.bench import memory; "
-    f"print('RESULT', json.dumps(memory._fsdp_worker({variant!r})))"
+    f"import json; from controlvla_jax.bench import state_bytes; "
+    f"print('RESULT', json.dumps(state_bytes._fsdp_worker({variant!r})))"
   )
   proc = subprocess.run(
     [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
