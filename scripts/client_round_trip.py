@@ -10,9 +10,9 @@ shape and dtype, /healthz, and whether a broker's first step equals the reply to
 observation and seed.
 """
 
+import argparse
 import importlib.util
 import json
-import sys
 
 import numpy as np
 
@@ -52,4 +52,6 @@ def main(url: str) -> dict:
 
 
 if __name__ == "__main__":
-  print(json.dumps(main(sys.argv[1])))
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("url", help="the server, e.g. ws://127.0.0.1:8000/")
+  print(json.dumps(main(parser.parse_args().url)))

@@ -140,7 +140,9 @@ def run(opts: Options) -> dict:
     log(heads.table(results["heads"]))
   if _wants(opts, "memory"):
     log("optimizer state and FSDP bytes ...")
-    results["optimizer"] = state_bytes.optimizer_state_bytes(mc.tiny() if opts.quick else mc.paper())
+    results["optimizer"] = state_bytes.optimizer_state_bytes(
+      mc.tiny() if opts.quick else mc.paper()
+    )
     if not opts.quick:
       results["fsdp"] = state_bytes.fsdp_bytes("paper")
   rates.append(timing.matmul_rate())

@@ -106,7 +106,8 @@ def run_trial(
   on_step: Callable[[dict, np.ndarray], None] | None = None,
 ) -> TrialResult:
   """One rollout from layout `seed`; `on_step(obs, action)` sees each step's observation and the
-  action taken from it, before the env steps (scripts/grasp_failures.py traces trials with it).
+  action taken from it, before the env steps (studies/probes/grasp_failures.py traces trials
+  with it).
 
   Without a video or `on_step`, a step whose frame the broker will not send (its `reads_frame`;
   a broker without one reads every frame) renders nothing: with a query every 8 steps and

@@ -39,7 +39,7 @@ def fingerprint(run: str | pathlib.Path) -> str:
   run = pathlib.Path(run)
   if (run / RECORD).exists():
     return json.loads((run / RECORD).read_text())["fingerprint"]
-  step = _final_step(run)
+  step = final_step(run)
   cache = run / _CACHE
   known = json.loads(cache.read_text()) if cache.exists() else {}
   if str(step) not in known:
@@ -73,7 +73,8 @@ def newest_step(run: pathlib.Path) -> int:
   return max(steps, default=0)
 
 
-def _final_step(run: pathlib.Path) -> int:
+def final_step(run: pathlib.Path) -> int:
+  """The step of the run's newest checkpoint; refused (UserError) without one."""
   if not (step := newest_step(run)):
     raise UserError(f"{run} holds no checkpoint", "pre-train it first")
   return step
@@ -123,7 +124,7 @@ def publish(results: pathlib.Path, head: str, run: pathlib.Path, extra: dict | N
   kept = kept_dir(results, head)
   if (kept / RECORD).exists():
     return kept
-  step = _final_step(run)
+  step = final_step(run)
   tmp = kept.with_name(kept.name + ".tmp")
   shutil.rmtree(tmp, ignore_errors=True)
   src = run / "checkpoints" / str(step)
@@ -142,8 +143,8 @@ def publish(results: pathlib.Path, head: str, run: pathlib.Path, extra: dict | N
   for name in ("config.json", "norm_stats.json", "loss.png", "train_seconds.json"):
     if (run / name).exists():
       shutil.copy2(run / name, tmp / name)
-  # The weights are repeatable on one host and software, not across them (studies/
-  # determinism.py): record both, so that a later pre-training can be told apart.
+  # The weights are repeatable on one host and software, not across them
+  # (studies/probes/determinism.py): record both, so that a later pre-training can be told apart.
   record = {"head": head, "step": step, "fingerprint": fingerprint(run), **(extra or {})}
   record |= {"machine": provenance.machine(), "versions": provenance.versions()}
   (tmp / RECORD).write_text(json.dumps(record, indent=1) + "\n")

@@ -6,7 +6,7 @@ A cell whose trials all come back equal (success and episode length) shows that 
 numbers follow from the code and the config alone on this machine: the data, the training and
 the rollouts are deterministic. A difference names the trials that differ; the committed trials
 stay as they are. Another host trains other weights from the same command (XLA compiles for its
-CPU: studies/determinism.py), so across machines the rerun measures how far that goes; the
+CPU: studies/probes/determinism.py), so across machines the rerun measures how far that goes; the
 comparison names the prior and the data of both sides. Only trials with a `noise_seed` can match
 exactly (older ones drew their noise in the server): for them the rerun compares the success
 counts only.

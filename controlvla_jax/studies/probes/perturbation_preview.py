@@ -1,7 +1,7 @@
 """A picture of the appearance perturbations (sim/perturb.py): one layout of a task, in-domain and
 under each perturbation side by side, wrist camera above and exterior camera below, as a PNG.
 
-  python scripts/perturbation_preview.py --task bin-picking-v3 \
+  python -m controlvla_jax.studies.probes.perturbation_preview --task bin-picking-v3 \
       --out docs/results/perturbations_bin_picking.png
 """
 
@@ -25,13 +25,13 @@ def render(task: str, perturbation: str | None, seed: int, size: int):
   return obs["wrist_image_left"], obs["exterior_image_1_left"]
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--task", default="bin-picking-v3")
   parser.add_argument("--seed", type=int, default=0, help="the layout seed")
   parser.add_argument("--size", type=int, default=224, help="image side in pixels")
   parser.add_argument("--out", default="docs/results/perturbations_bin_picking.png")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
 
   import matplotlib
 

@@ -13,7 +13,7 @@ of cores, so the same program rounds differently on another host. The variants:
 Prints a table (steps, fingerprint, parameters that differ from the first run, the largest
 difference, the last logged loss) and writes it as JSON with --out.
 
-  .venv/bin/python scripts/cpu_determinism.py --steps 60 --out docs/results/cpu_determinism.json
+  python -m controlvla_jax.studies.probes.determinism --steps 60 --out docs/results/cpu_determinism.json
 """
 
 from __future__ import annotations
@@ -40,17 +40,19 @@ def train(run: str, steps: int, config: str, task: str) -> None:
 
   if "CONTROLVLA_PIN_CORE" in os.environ:
     os.sched_setaffinity(0, {int(os.environ["CONTROLVLA_PIN_CORE"])})
+  # JAX loads here, after the pin: every import of JAX in this module sits inside the function
+  # that a fresh process runs with its own XLA_FLAGS and affinity.
   from controlvla_jax import config as config_lib
   from controlvla_jax.data import rlds
-  from controlvla_jax.sim import study as study_lib
+  from controlvla_jax.studies import runs
 
   rlds.import_tf()
   study = config_lib.load(config)
-  cfg, run = study_lib.finetune_config(
+  cfg, run = runs.finetune_config(
     study, task, 10, "dp_scratch", 0, steps=steps, run=pathlib.Path(run)
   )
   cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, log_every=10))
-  study_lib._train_cell(cfg, "dp_scratch", None)
+  runs.train_cell(cfg, "dp_scratch", None)
 
 
 def params(run: pathlib.Path) -> dict:
@@ -58,10 +60,10 @@ def params(run: pathlib.Path) -> dict:
   import numpy as np
   from flax import nnx
 
-  from controlvla_jax.sim import priors
+  from controlvla_jax.studies import priors
   from controlvla_jax.training import checkpoints
 
-  _, module, _, _ = checkpoints.load_policy(run, priors._final_step(run))
+  _, module, _, _ = checkpoints.load_policy(run, priors.final_step(run))
   leaves = jax.tree_util.tree_leaves_with_path(nnx.state(module, nnx.Param))
   return {jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
 
   import numpy as np
 
-  from controlvla_jax.sim import priors
+  from controlvla_jax.studies import priors
 
   rows, first = [], None
   with tempfile.TemporaryDirectory() as tmp:
@@ -112,9 +114,9 @@ def main(argv=None) -> int:
           "last_loss": loss,
         }
       )
-  from controlvla_jax.bench import suite
+  from controlvla_jax import provenance
 
-  host = suite.machine()
+  host = provenance.machine()
   print(
     f"\nhost: {host['cpu']}, {host['cores']} cores, {host.get('lscpu_flags')}, jax {host['jax']}"
   )
@@ -129,7 +131,11 @@ def main(argv=None) -> int:
       f"{r['params']:,} | {r['max_abs_diff']:.3g} | {r['last_loss']:.6f} |"
     )
   if args.out:
-    info = {"machine": host, "versions": suite.versions(), "load": round(os.getloadavg()[0], 2)}
+    info = {
+      "machine": host,
+      "versions": provenance.versions(),
+      "load": round(os.getloadavg()[0], 2),
+    }
     pathlib.Path(args.out).write_text(json.dumps({**info, "rows": rows}, indent=1) + "\n")
   return 0
 

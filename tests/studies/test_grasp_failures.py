@@ -1,14 +1,8 @@
-"""The failure classes of scripts/grasp_failures.py, on hand-made traces."""
-
-import importlib.util
-import pathlib
+"""The failure classes of studies/probes/grasp_failures.py, on hand-made traces."""
 
 import pytest
 
-_PATH = pathlib.Path(__file__).parents[2] / "scripts" / "grasp_failures.py"
-_spec = importlib.util.spec_from_file_location("grasp_failures", _PATH)
-grasp_failures = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(grasp_failures)
+from controlvla_jax.studies.probes import grasp_failures
 
 
 def _trace(closures, grip_cmds, obj_z):

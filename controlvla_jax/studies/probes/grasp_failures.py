@@ -19,7 +19,7 @@ reach. Writes one JSON line per trial with `--out`; `--views PNG` also saves the
 frames (the camera it reads, 3x enlarged) at steps 0, 8, ..., 40 of the first `--view-trials`
 trials, one row per trial labelled with its class.
 
-  .venv/bin/python scripts/grasp_failures.py runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
+  python -m controlvla_jax.studies.probes.grasp_failures runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
       --task bin-picking-v3 --trials 20 --out docs/results/grasp_failures.jsonl
 """
 
@@ -69,7 +69,7 @@ def _save_views(path: str, rows: list) -> None:
   print("wrote", path)
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("run", help="a training run's directory")
   parser.add_argument("--task", default="bin-picking-v3")
@@ -84,12 +84,12 @@ def main() -> None:
   parser.add_argument("--out", default=None, help="JSON lines, one per trial")
   parser.add_argument("--views", default=None, help="a PNG of the policy's frames per trial")
   parser.add_argument("--view-trials", default="0,1,2,3", help="trials in --views, in order")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
 
   from controlvla_client import ActionChunkBroker, PolicyClient
   from controlvla_jax.sim import evaluate
-  from controlvla_jax.studies import sweep
   from controlvla_jax.sim.env import MetaWorldEnv
+  from controlvla_jax.studies import sweep
   from controlvla_jax.training import checkpoints
 
   run_cfg, _ = checkpoints.read_run_config(args.run)

@@ -9,7 +9,7 @@ actions (what a rollout executes) per demo, per chunk position and per axis, the
 error, and that of a chunk that does not move. A policy that cannot reproduce its own demos
 open loop will not succeed closed loop; one that does may still fail on new layouts.
 
-  .venv/bin/python scripts/open_loop.py runs/sim_diagnosis/runs/conv_wide_s0 \
+  python -m controlvla_jax.studies.probes.open_loop runs/sim_diagnosis/runs/conv_wide_s0 \
       runs/sim_diagnosis/data/bin_picking_gripperPOV_64.staging --demos 4
 """
 
@@ -23,14 +23,14 @@ import numpy as np
 EXECUTED = 8  # actions of a chunk a rollout executes (sim/evaluate.COUNT)
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("run", help="a training run's directory")
   parser.add_argument("staging", help="the demos' staging folder (<name>.staging)")
   parser.add_argument("--demos", type=int, default=4)
   parser.add_argument("--every", type=int, default=4, help="query every k-th step")
   parser.add_argument("--step", type=int, default=None, help="checkpoint (default: the newest)")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   from controlvla_jax.data import rlds
 
   rlds.import_tf()

@@ -1,15 +1,10 @@
-"""scripts/first_frames.py: a study's committed videos against the first frame rendered here."""
+"""studies/probes/first_frames.py: a study's committed videos against the first frame rendered here."""
 
-import importlib.util
 import json
-import pathlib
 
 import numpy as np
 
-_PATH = pathlib.Path(__file__).parents[2] / "scripts" / "first_frames.py"
-_spec = importlib.util.spec_from_file_location("first_frames", _PATH)
-first_frames = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(first_frames)
+from controlvla_jax.studies.probes import first_frames
 
 TASK = "reach-v3"
 

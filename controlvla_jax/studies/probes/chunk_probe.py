@@ -9,7 +9,7 @@ expert commanded over the same steps. The expert's states are the demos' own for
 query: the x/y of the policy's action `--position` of the chunk and the expert's target at that
 step, both relative to the object's start, in mm; `--out` writes one JSON line per query.
 
-  .venv/bin/python scripts/chunk_probe.py runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
+  python -m controlvla_jax.studies.probes.chunk_probe runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
       --task bin-picking-v3 --layouts test --trials 0,2,3,16 --demo-layouts 1,4,9
 """
 
@@ -34,7 +34,7 @@ class _Recording:
     return reply
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("run")
   parser.add_argument("--task", default="bin-picking-v3")
@@ -46,11 +46,11 @@ def main() -> None:
   parser.add_argument("--queries", type=int, default=3)
   parser.add_argument("--position", type=int, default=7, help="the chunk action compared")
   parser.add_argument("--out", default=None)
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   from controlvla_client import ActionChunkBroker, PolicyClient
   from controlvla_jax.sim import evaluate
-  from controlvla_jax.studies import sweep
   from controlvla_jax.sim.env import MetaWorldEnv
+  from controlvla_jax.studies import sweep
   from controlvla_jax.training import checkpoints
 
   run_cfg, _ = checkpoints.read_run_config(args.run)

@@ -2,7 +2,7 @@
 representation and executed back through the evaluation's path (sim/replay.py), per variant of
 that path. Prints a markdown table and writes JSON lines.
 
-  python scripts/action_round_trip.py --tasks bin-picking-v3,pick-place-v3 --demos 10 \
+  python -m controlvla_jax.studies.probes.action_round_trip --tasks bin-picking-v3,pick-place-v3 --demos 10 \
       --out docs/results/action_round_trip.jsonl
 """
 
@@ -24,12 +24,12 @@ VARIANTS = (
 )
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--tasks", default="bin-picking-v3,pick-place-v3,hand-insert-v3")
   parser.add_argument("--demos", type=int, default=10)
   parser.add_argument("--out", default=None, help="JSON lines file to append to")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   from controlvla_jax.sim import env as env_lib, expert, replay
 
   rows = []

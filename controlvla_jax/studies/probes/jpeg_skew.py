@@ -8,7 +8,7 @@ levels on average and by up to 229 at the colour edges of the bins. One JSON lin
 layout seed, mode) evaluation goes to --out (resumes: done lines are skipped); --report prints
 the paired table from it.
 
-  .venv/bin/python scripts/jpeg_skew.py runs/sim_study/runs/bin_picking_10_controlvla_s0 \\
+  python -m controlvla_jax.studies.probes.jpeg_skew runs/sim_study/runs/bin_picking_10_controlvla_s0 \\
       runs/sim_study/runs/bin_picking_10_branch_no_pretrain_s0 --seeds 0 5 --trials 30
 """
 
@@ -111,7 +111,7 @@ def report(out: pathlib.Path) -> str:
   return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("runs", nargs="*", help="study run directories")
   parser.add_argument("--task", default="bin-picking-v3")
@@ -121,7 +121,7 @@ def main() -> None:
   parser.add_argument("--max-steps", type=int, default=500, help="the study's cap on the task")
   parser.add_argument("--out", default="docs/results/jpeg_skew.jsonl")
   parser.add_argument("--report", action="store_true", help="only print the table")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   if not args.report:
     run(args)
   print(report(pathlib.Path(args.out)))

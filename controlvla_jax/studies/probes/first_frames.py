@@ -8,7 +8,7 @@ Equal frames on every video are evidence that data collected here is the data th
 collected (the study's `data.json` digests are the exact check, for data collected since they
 were recorded); the GIF palette hides differences smaller than its quantization.
 
-  .venv/bin/python scripts/first_frames.py --config sim_study
+  python -m controlvla_jax.studies.probes.first_frames --config sim_study
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ sample or v_prediction, or the flow head), the loss and the error of the sampled
 chunk (first 8 actions, position, mm), plus the one-step x_0 estimate's error at several noise
 levels. Printed as a table, one JSON line per arm appended to `--out`.
 
-  .venv/bin/python scripts/denoiser_fit.py --sweep sim_diagnosis --arm conv_wide \
+  python -m controlvla_jax.studies.probes.denoiser_fit --sweep sim_diagnosis --arm conv_wide \
       --out docs/results/denoiser_fit.jsonl
 """
 
@@ -107,7 +107,7 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
   return row
 
 
-def main() -> None:
+def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--sweep", default="sim_diagnosis")
   parser.add_argument(
@@ -118,7 +118,7 @@ def main() -> None:
   parser.add_argument("--lr", type=float, default=3e-4)
   parser.add_argument("--batch-size", type=int, default=32)
   parser.add_argument("--out", default=None, help="JSON lines appended here")
-  args = parser.parse_args()
+  args = parser.parse_args(argv)
   from controlvla_jax.data import rlds
 
   rlds.import_tf()
