@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from controlvla_jax.data import actions as actions_lib
+from controlvla_jax.sim import workers as workers_lib
 
 EVAL_SEED_OFFSET = 1_000_000  # demo seeds are small; evaluation layouts start here
 # Chunk execution in simulation: the env waits for the policy, so no action is skipped for latency
@@ -291,34 +292,11 @@ def _trial_worker(spec: dict, indices: list[int], url: str, queue) -> None:
 
 
 def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record) -> None:
-  """Trials dealt round-robin to `workers` spawned processes (MuJoCo's GL context does not
-  survive a fork); a failure in any of them stops the evaluation with its traceback."""
-  import multiprocessing as mp
-
-  from controlvla_jax.sim import workers as workers_lib
-
-  ctx = mp.get_context("spawn")
-  queue = ctx.Queue()
-  procs = [
-    ctx.Process(
-      target=_trial_worker, args=(spec, list(range(k, trials, workers)), url, queue), daemon=True
-    )
-    for k in range(workers)
-  ]
-  for p in procs:
-    p.start()
-  try:
-    for _ in range(trials):
-      kind, a, b = workers_lib.next_report(queue, procs, "an evaluation")
-      if kind == "error":
-        raise RuntimeError(f"an evaluation worker failed:\n{a}")
-      record(a, b)
-    for p in procs:
-      p.join()
-  finally:
-    for p in procs:
-      if p.is_alive():
-        p.terminate()
+  """Trials dealt round-robin to `workers` spawned processes (sim/workers.py `run_spawned`); a
+  failure in any of them stops the evaluation with its traceback."""
+  shares = [(spec, list(range(k, trials, workers)), url) for k in range(workers)]
+  on_report = lambda report: record(report[1], report[2])
+  workers_lib.run_spawned(_trial_worker, shares, trials, on_report, "an evaluation")
 
 
 class ServedRun:

@@ -58,13 +58,7 @@ class ReplayClient:
       "uses_object_branch": False,
       "action_space": action_space,
     }
-    w = windows.make_windows(
-      demo_episode(demo),
-      obs_horizon=obs_horizon,
-      action_horizon=action_horizon,
-      action_space=action_space,
-      action_target=action_target,
-    )
+    w = demo_windows(demo, action_space, action_target, obs_horizon, action_horizon)
     self._chunks = stats.unnormalize_actions(stats.normalize_actions(w["actions"]))
     self._env, self._space = env, action_space
 
@@ -121,6 +115,19 @@ def replay(
   return out
 
 
+def demo_windows(
+  demo: expert.Demo, action_space: str, action_target: str, obs_horizon: int, action_horizon: int
+) -> dict:
+  """The training windows of one demo (data/windows.py), as the replay and its statistics see it."""
+  return windows.make_windows(
+    demo_episode(demo),
+    obs_horizon=obs_horizon,
+    action_horizon=action_horizon,
+    action_space=action_space,
+    action_target=action_target,
+  )
+
+
 def demo_stats(
   demos,
   action_space: str,
@@ -132,13 +139,7 @@ def demo_stats(
   """The statistics `controlvla stats` computes, from the demos' windows."""
   acts, props = [], []
   for demo in demos:
-    w = windows.make_windows(
-      demo_episode(demo),
-      obs_horizon=obs_horizon,
-      action_horizon=action_horizon,
-      action_space=action_space,
-      action_target=action_target,
-    )
+    w = demo_windows(demo, action_space, action_target, obs_horizon, action_horizon)
     acts.append(w["actions"][~w["action_is_pad"]])
     props.append(w["proprio"].reshape(-1, w["proprio"].shape[-1]))  # all T_o frames, pooled
   return normalize.NormStats(

@@ -76,20 +76,27 @@ def run(items: Sequence[Item], settings: dict, stage: pathlib.Path, workers: int
 
 
 def _run_processes(items, settings, stage, workers: int, record) -> None:
+  shares = [(list(items[k::workers]), settings, stage) for k in range(workers)]
+  run_spawned(_worker, shares, len(items), record, "a collection")
+
+
+def run_spawned(target, shares: Sequence[tuple], reports: int, on_report, what: str) -> None:
+  """Runs `target(*share, queue)` in one spawned process per share (MuJoCo's GL context does
+  not survive a fork) and hands each of the `reports` reports it puts on the queue to
+  `on_report`; a report ("error", traceback, ...) stops every worker and raises with the
+  traceback, as does a worker that dies without reporting (`next_report`). `what` names a
+  worker in the messages ("a collection")."""
   ctx = mp.get_context("spawn")
   queue = ctx.Queue()
-  procs = [
-    ctx.Process(target=_worker, args=(list(items[k::workers]), settings, stage, queue), daemon=True)
-    for k in range(workers)
-  ]
+  procs = [ctx.Process(target=target, args=(*share, queue), daemon=True) for share in shares]
   for p in procs:
     p.start()
   try:
-    for _ in range(len(items)):
-      report = next_report(queue, procs)
+    for _ in range(reports):
+      report = next_report(queue, procs, what)
       if report[0] == "error":
-        raise RuntimeError(f"a collection worker failed:\n{report[1]}")
-      record(report)
+        raise RuntimeError(f"{what} worker failed:\n{report[1]}")
+      on_report(report)
     for p in procs:
       p.join()
   finally:
@@ -98,7 +105,7 @@ def _run_processes(items, settings, stage, workers: int, record) -> None:
         p.terminate()
 
 
-def next_report(queue, procs, what: str = "collection") -> tuple:
+def next_report(queue, procs, what: str = "a collection") -> tuple:
   """The next report on `queue`; raises when a worker died without reporting."""
   while True:
     try:

@@ -42,6 +42,14 @@ def save(fig, out: pathlib.Path) -> pathlib.Path:
   return out
 
 
+def finish(fig, ax, out: pathlib.Path, legend_size: float = 8, **axes) -> pathlib.Path:
+  """Sets the axes' labels and limits (`axes`), a legend and a light grid, then saves. -> out"""
+  ax.set(**axes)
+  ax.legend(fontsize=legend_size)
+  ax.grid(alpha=0.3)
+  return save(fig, out)
+
+
 def _run(study) -> str:
   """The budget, seeds and trials behind a study figure, for its title."""
   seeds = ", ".join(str(s) for s in study.seeds)
@@ -79,22 +87,23 @@ def bars(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
 
 
 def scaling(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
-
+  """The data-scaling curve: each scaling arm's pooled success against the demo count."""
   plt = pyplot()
   fig, ax = plt.subplots(figsize=(5, 3.5))
   for v in study.scaling_variants:
     ks = [stats.get((study.scaling_task, d, v), (0, 0)) for d in study.scaling_demos]
     success_curve(ax, study.scaling_demos, ks, LABELS.get(v, v))
-  ax.set(
+  ax.set_xticks(list(study.scaling_demos))
+  return finish(
+    fig,
+    ax,
+    out,
+    8,
     xlabel="demonstrations (an unfinished point is left out)",
     ylabel="success rate, pooled",
     ylim=(0, 1),
     title=f"{study.scaling_task} ({study.camera}), {_run(study)}",
   )
-  ax.set_xticks(list(study.scaling_demos))
-  ax.legend(fontsize=8)
-  ax.grid(alpha=0.3)
-  return save(fig, out)
 
 
 def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
@@ -124,15 +133,16 @@ def matched_curve(study, curve: dict, out: pathlib.Path) -> pathlib.Path:
           label=f"{LABELS[v]} at B, seed {seed}",
         )
   ax.axvline(study.finetune_steps, color="gray", ls="--", lw=1)
-  ax.set(
+  return finish(
+    fig,
+    ax,
+    out,
+    6,
     xlabel=f"training steps (batch {study.batch_size})",
     ylabel="test success",
     ylim=(0, 1),
     title=f"{study.eval_tasks[0]}, {study.demos[0]} demos ({study.camera}): scratch vs steps",
   )
-  ax.legend(fontsize=6)
-  ax.grid(alpha=0.3)
-  return save(fig, out)
 
 
 def pilot(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
@@ -146,15 +156,16 @@ def pilot(study, stats: dict, out: pathlib.Path) -> pathlib.Path:
   if study.eval_tasks and study.finetune_steps in steps:
     ax.axvline(study.finetune_steps, color="gray", ls="--", lw=1, label="B")
   ax.axhspan(0.15, 0.70, color="green", alpha=0.06)
-  ax.set(
+  return finish(
+    fig,
+    ax,
+    out,
+    7,
     xlabel=f"training steps (batch {study.batch_size})",
     ylabel="validation success",
     ylim=(0, 1),
     title=f"pilot: Diffusion Policy from scratch, {study.pilot_demos} demos ({study.camera})",
   )
-  ax.legend(fontsize=7)
-  ax.grid(alpha=0.3)
-  return save(fig, out)
 
 
 def loss_curves(study, task: str, demos: int, curves: dict, out: pathlib.Path) -> pathlib.Path:
@@ -169,15 +180,16 @@ def loss_curves(study, task: str, demos: int, curves: dict, out: pathlib.Path) -
     for j, curve in enumerate(by_seed.values()):
       steps, loss = zip(*curve, strict=True)
       ax.plot(steps, loss, color=f"C{i}", lw=0.8, alpha=0.8, label=None if j else label)
-  ax.set(
+  return finish(
+    fig,
+    ax,
+    out,
+    5,
     xlabel="step",
     ylabel="training loss",
     yscale="log",
     title=f"{task}, {demos} demos ({study.camera}): training loss",
   )
-  ax.legend(fontsize=5)
-  ax.grid(alpha=0.3)
-  return save(fig, out)
 
 
 def draw(study, fig: Figure, folder: pathlib.Path) -> pathlib.Path:
