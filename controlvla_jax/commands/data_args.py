@@ -1,4 +1,5 @@
-"""`--data-dir`, `--dataset` and `--split`: the datasets of a command, in place of the config's.
+"""`--data-dir`, `--dataset` and `--split`: the datasets of a command, in place of the config's;
+and `--set`, the typed overrides every config-reading command takes (`add_overrides`).
 
 --data-dir D --dataset my_demos                       one dataset
 --data-dir D --dataset droid_100=3 my_demos=1         a mixture, sampled 3:1
@@ -76,3 +77,15 @@ def apply(cfg, args: argparse.Namespace):
   if datasets is None:
     return cfg
   return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=datasets))
+
+
+def add_overrides(parser: argparse.ArgumentParser, example: str) -> None:
+  """`--set KEY=VALUE ...` (repeatable): typed overrides of the config (overrides.py)."""
+  parser.add_argument(
+    "--set",
+    nargs="*",
+    action="extend",
+    default=[],
+    metavar="KEY=VALUE",
+    help=f"typed overrides, e.g. {example}",
+  )

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from controlvla_jax.commands import data_args
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument(
@@ -12,14 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     default="paper",
     help="a model size (tiny, paper), an experiment in configs/ or a .py file",
   )
-  parser.add_argument(
-    "--set",
-    nargs="*",
-    action="extend",
-    default=[],
-    metavar="KEY=VALUE",
-    help="typed overrides, e.g. model.denoiser.depth=4",
-  )
+  data_args.add_overrides(parser, "model.denoiser.depth=4")
 
 
 def _experiment(name: str, overrides):

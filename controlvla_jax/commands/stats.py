@@ -25,14 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument(
     "--config", help="an experiment in configs/ or a .py file (default: the schema's defaults)"
   )
-  parser.add_argument(
-    "--set",
-    nargs="*",
-    action="extend",
-    default=[],
-    metavar="KEY=VALUE",
-    help="typed config overrides",
-  )
+  data_args.add_overrides(parser, "data.batch_size=8")
   parser.add_argument(
     "--action-space",
     choices=("relative_10d", "droid_7d"),

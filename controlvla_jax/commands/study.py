@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from controlvla_jax.commands import data_args
 from controlvla_jax.errors import UserError
 
 
@@ -16,13 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
     required=default is None,
     help="a study in configs/ (sim_demo, sim_study, ...)",
   )
-  parser.add_argument(
-    "--set",
-    nargs="*",
-    default=[],
-    metavar="KEY=VALUE",
-    help="overrides, e.g. trials=20 seeds=[0] out_dir=runs/x",
-  )
+  data_args.add_overrides(parser, "trials=20 seeds=[0] out_dir=runs/x")
   parser.add_argument(
     "--shard",
     default="0/1",

@@ -5,16 +5,12 @@ from __future__ import annotations
 
 import argparse
 
+from controlvla_jax.commands import data_args
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--config", required=True, help="a sweep in configs/ (e.g. sim_diagnosis)")
-  parser.add_argument(
-    "--set",
-    nargs="*",
-    default=[],
-    metavar="KEY=VALUE",
-    help="typed overrides of the sweep, e.g. task=hand-insert-v3 out_dir=runs/x",
-  )
+  data_args.add_overrides(parser, "task=hand-insert-v3 out_dir=runs/x")
   parser.add_argument(
     "--arms",
     nargs="*",

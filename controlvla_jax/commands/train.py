@@ -19,15 +19,8 @@ def add_common(parser: argparse.ArgumentParser) -> None:
     required=True,
     help="an experiment in configs/ (e.g. tiny), or the path of a .py file with a get_config()",
   )
-  parser.add_argument(
-    "--set",
-    nargs="*",
-    action="extend",
-    default=[],
-    metavar="KEY=VALUE",
-    help="typed overrides, e.g. train.steps=200 data.batch_size=8 "
-    "task='pick up the cube' object_names=\"['cube', 'bowl']\"",
-  )
+  example = "train.steps=200 data.batch_size=8 task='pick up the cube'"
+  data_args.add_overrides(parser, example + " object_names=\"['cube', 'bowl']\"")
   parser.add_argument("--workdir", help="the run directory; shorthand for --set train.workdir=DIR")
   parser.add_argument(
     "--stats",
