@@ -4,6 +4,7 @@ variant, evaluate, report); `controlvla demo` is the same on the built-in toy co
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 from controlvla_jax.commands import data_args
@@ -70,9 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser, default: str | None = None) -
 
 
 def run(args: argparse.Namespace) -> int:
-  import logging
-
   logging.basicConfig(level=logging.WARNING)
+  # Imported where the command runs (`controlvla --help` imports every command).
   from controlvla_jax import config as config_lib
   from controlvla_jax.studies import status
 
@@ -101,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
 def write_report(cfg, wall_s: float | None = None):
   """The report's steps over the results: keep the loss curves of the runs that are here, draw
   the figures, write the Markdown. -> the path of RESULTS.md"""
+  # Imported where the command runs (`controlvla --help` imports every command).
   from controlvla_jax.studies import losses, plots, report, trials
 
   losses.keep_all(cfg)

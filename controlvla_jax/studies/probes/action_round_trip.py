@@ -30,6 +30,7 @@ def main(argv=None) -> None:
   parser.add_argument("--demos", type=int, default=10)
   parser.add_argument("--out", default=None, help="JSON lines file to append to")
   args = parser.parse_args(argv)
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax.sim import env as env_lib, expert, replay
 
   rows = []

@@ -47,6 +47,7 @@ def main(argv=None) -> None:
   parser.add_argument("--position", type=int, default=7, help="the chunk action compared")
   parser.add_argument("--out", default=None)
   args = parser.parse_args(argv)
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_client import ActionChunkBroker, PolicyClient
   from controlvla_jax.sim import evaluate
   from controlvla_jax.sim.env import MetaWorldEnv

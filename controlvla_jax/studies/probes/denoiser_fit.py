@@ -26,6 +26,7 @@ LEVELS = (3, 18, 30, 45)  # DDPM steps of the one-step x_0 estimate (of 50)
 
 
 def batch_and_stats(sweep_name: str, arm_name: str, batch_size: int):
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax import config as config_lib
   from controlvla_jax.data import pipeline, stats as stats_lib
   from controlvla_jax.studies import sweep as sweep_lib
@@ -51,6 +52,7 @@ def model_for(cfg, target: str):
 
 
 def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import jax
   import jax.numpy as jnp
   import optax
@@ -119,6 +121,7 @@ def main(argv=None) -> None:
   parser.add_argument("--batch-size", type=int, default=32)
   parser.add_argument("--out", default=None, help="JSON lines appended here")
   args = parser.parse_args(argv)
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax.data import rlds
 
   rlds.import_tf()

@@ -36,6 +36,7 @@ VARIANTS = {
 
 def train(run: str, steps: int, config: str, task: str) -> None:
   """One short training of the cell `task`/10 demos/dp_scratch/seed 0, in this process."""
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import dataclasses
 
   if "CONTROLVLA_PIN_CORE" in os.environ:
@@ -56,6 +57,7 @@ def train(run: str, steps: int, config: str, task: str) -> None:
 
 
 def params(run: pathlib.Path) -> dict:
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import jax
   import numpy as np
   from flax import nnx
@@ -81,6 +83,7 @@ def main(argv=None) -> int:
     train(args._train[0], args.steps, args.config, args.task)
     return 0
 
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import numpy as np
 
   from controlvla_jax.studies import priors

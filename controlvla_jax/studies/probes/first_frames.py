@@ -24,6 +24,7 @@ import numpy as np
 
 
 def main(argv=None) -> int:
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from PIL import Image
 
   from controlvla_jax import config as config_lib

@@ -56,6 +56,7 @@ def _xy_mm(step: dict) -> float:
 
 
 def _save_views(path: str, rows: list) -> None:
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import cv2
 
   strips = []
@@ -86,6 +87,7 @@ def main(argv=None) -> None:
   parser.add_argument("--view-trials", default="0,1,2,3", help="trials in --views, in order")
   args = parser.parse_args(argv)
 
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_client import ActionChunkBroker, PolicyClient
   from controlvla_jax.sim import evaluate
   from controlvla_jax.sim.env import MetaWorldEnv

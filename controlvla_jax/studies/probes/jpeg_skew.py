@@ -32,6 +32,7 @@ def _done(out: pathlib.Path) -> set[tuple]:
 
 
 def run(args) -> None:
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax.sim import evaluate
 
   out = pathlib.Path(args.out)

@@ -31,6 +31,7 @@ def main(argv=None) -> None:
   parser.add_argument("--every", type=int, default=4, help="query every k-th step")
   parser.add_argument("--step", type=int, default=None, help="checkpoint (default: the newest)")
   args = parser.parse_args(argv)
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax.data import rlds
 
   rlds.import_tf()

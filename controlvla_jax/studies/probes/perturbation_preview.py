@@ -13,6 +13,7 @@ import pathlib
 
 def render(task: str, perturbation: str | None, seed: int, size: int):
   """(wrist, exterior) uint8 [S, S, 3] images of layout `seed` under `perturbation`."""
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   from controlvla_jax.sim import env as env_lib
 
   with env_lib.MetaWorldEnv(
@@ -33,6 +34,7 @@ def main(argv=None) -> None:
   parser.add_argument("--out", default="docs/results/perturbations_bin_picking.png")
   args = parser.parse_args(argv)
 
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
   import matplotlib
 
   matplotlib.use("Agg")
