@@ -49,8 +49,8 @@ class StudyConfig:
   workers: int = 2  # collection processes
   eval_workers: int = 2  # evaluation processes (clients of one batching server)
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
-  # Keep each finished pre-training with the results (studies/priors.py), and fine-tune from the kept
-  # one wherever it exists: a rerun on an empty runs/ does not pre-train again.
+  # Keep each finished pre-training with the results (studies/priors.py), and fine-tune from the
+  # kept one wherever it exists: a rerun on an empty runs/ does not pre-train again.
   publish_priors: bool = False
   num_videos: int = 2  # rollout videos per cell (first seed, in-domain only)
   # The compute-matched arm's own curve on the test layouts: its runs of these seeds keep their

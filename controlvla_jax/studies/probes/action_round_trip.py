@@ -2,7 +2,8 @@
 representation and executed back through the evaluation's path (sim/replay.py), per variant of
 that path. Prints a markdown table and writes JSON lines.
 
-  python -m controlvla_jax.studies.probes.action_round_trip --tasks bin-picking-v3,pick-place-v3 --demos 10 \
+  python -m controlvla_jax.studies.probes.action_round_trip \
+      --tasks bin-picking-v3,pick-place-v3 --demos 10 \
       --out docs/results/action_round_trip.jsonl
 """
 

@@ -9,7 +9,8 @@ expert commanded over the same steps. The expert's states are the demos' own for
 query: the x/y of the policy's action `--position` of the chunk and the expert's target at that
 step, both relative to the object's start, in mm; `--out` writes one JSON line per query.
 
-  python -m controlvla_jax.studies.probes.chunk_probe runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
+  python -m controlvla_jax.studies.probes.chunk_probe \
+      runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
       --task bin-picking-v3 --layouts test --trials 0,2,3,16 --demo-layouts 1,4,9
 """
 

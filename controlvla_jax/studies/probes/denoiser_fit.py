@@ -3,9 +3,9 @@
 A policy that cannot reproduce its own training chunks cannot succeed closed loop, whatever the
 data. This trains a fresh policy (a sweep arm's model, dropout off) on one fixed batch of a
 sweep's demos (no augmentation) and reports, for each target (`diffusion.prediction` epsilon,
-sample or v_prediction, or the flow head), the loss and the error of the sampled chunk against the batch's own
-chunk (first 8 actions, position, mm), plus the one-step x_0 estimate's error at several noise
-levels. Printed as a table, one JSON line per arm appended to `--out`.
+sample or v_prediction, or the flow head), the loss and the error of the sampled chunk against
+the batch's own chunk (first 8 actions, position, mm), plus the one-step x_0 estimate's error at
+several noise levels. Printed as a table, one JSON line per arm appended to `--out`.
 
   python -m controlvla_jax.studies.probes.denoiser_fit --sweep sim_diagnosis --arm conv_wide \
       --out docs/results/denoiser_fit.jsonl

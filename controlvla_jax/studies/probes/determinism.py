@@ -13,7 +13,8 @@ of cores, so the same program rounds differently on another host. The variants:
 Prints a table (steps, fingerprint, parameters that differ from the first run, the largest
 difference, the last logged loss) and writes it as JSON with --out.
 
-  python -m controlvla_jax.studies.probes.determinism --steps 60 --out docs/results/cpu_determinism.json
+  python -m controlvla_jax.studies.probes.determinism --steps 60 \
+      --out docs/results/cpu_determinism.json
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 Frame 0 of a rollout video is the layout's reset observation, before the policy has acted, so it
 depends on the renderer, MuJoCo and Meta-World alone. For each committed video of a study
-(`<results>/videos/<run>/<task>_trial<i>.gif`, trial i of the first training seed), this renders that
-layout's first frame here, writes it through the same GIF encoder, and compares the pixels.
+(`<results>/videos/<run>/<task>_trial<i>.gif`, trial i of the first training seed), this renders
+that layout's first frame here, writes it through the same GIF encoder, and compares the pixels.
 Equal frames on every video are evidence that data collected here is the data the study
 collected (the study's `data.json` digests are the exact check, for data collected since they
 were recorded); the GIF palette hides differences smaller than its quantization.

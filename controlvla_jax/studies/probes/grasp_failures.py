@@ -19,7 +19,8 @@ reach. Writes one JSON line per trial with `--out`; `--views PNG` also saves the
 frames (the camera it reads, 3x enlarged) at steps 0, 8, ..., 40 of the first `--view-trials`
 trials, one row per trial labelled with its class.
 
-  python -m controlvla_jax.studies.probes.grasp_failures runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
+  python -m controlvla_jax.studies.probes.grasp_failures \
+      runs/sim_scratch_bin_picking/runs/sim_pooled_s0 \
       --task bin-picking-v3 --trials 20 --out docs/results/grasp_failures.jsonl
 """
 

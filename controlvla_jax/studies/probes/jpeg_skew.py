@@ -8,7 +8,8 @@ levels on average and by up to 229 at the colour edges of the bins. One JSON lin
 layout seed, mode) evaluation goes to --out (resumes: done lines are skipped); --report prints
 the paired table from it.
 
-  python -m controlvla_jax.studies.probes.jpeg_skew runs/sim_study/runs/bin_picking_10_controlvla_s0 \\
+  python -m controlvla_jax.studies.probes.jpeg_skew \\
+      runs/sim_study/runs/bin_picking_10_controlvla_s0 \\
       runs/sim_study/runs/bin_picking_10_branch_no_pretrain_s0 --seeds 0 5 --trials 30
 """
 
