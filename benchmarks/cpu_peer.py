@@ -74,9 +74,10 @@ class Peer:
 
 
 def run(args) -> dict:
-  from controlvla_jax.bench import suite, timing
+  from controlvla_jax import provenance
+  from controlvla_jax.bench import timing
 
-  out = {"machine": suite.machine(), "load_start": timing.load_average(), "rounds": []}
+  out = {"machine": provenance.machine(), "load_start": timing.load_average(), "rounds": []}
   for memory in args.memory:
     peer = Peer(args.peer_python, args.peer_root, memory)
     out["peer"] = peer.info

@@ -209,11 +209,12 @@ def main() -> int:
   parser.add_argument("--demos", type=int, default=12)
   args = parser.parse_args()
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-  from controlvla_jax.bench import suite, timing
+  from controlvla_jax import provenance
+  from controlvla_jax.bench import timing
   from controlvla_jax.data import writer
 
   out = {
-    "machine": {**suite.machine(), "load_start": timing.load_average()},
+    "machine": {**provenance.machine(), "load_start": timing.load_average()},
     "demos": args.demos,
     "batch": args.batch,
     "steps": args.steps,

@@ -11,6 +11,7 @@ here imports them.
   workers.py   parallel collection processes
   collect.py   demos -> DROID-schema RLDS dataset + manifest (`controlvla collect`)
   perturb.py   appearance perturbations (object and table colours)
+  appearance.py  per-episode appearances for corpora and graded tests
   masks.py     ground-truth object masks from MuJoCo segmentation
   replay.py    a demo's actions replayed in the environment
   evaluate.py  closed-loop evaluation through the policy server (`controlvla eval`)

@@ -97,7 +97,7 @@ def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
 ):
   import shutil
 
-  from controlvla_jax.sim import study as study_lib
+  from controlvla_jax.studies import datasets, study_config
 
   out, _ = collected
   path = staging.episode_path(out / "pp.staging", TASK, 0)
@@ -110,10 +110,10 @@ def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
   assert staging.digest(plain) == staging.digest(path)
 
   # A study records its data on the first collection and compares later ones with the record.
-  cfg = study_lib.StudyConfig(out_dir=str(tmp_path / "study"), results_dir=str(tmp_path / "res"))
+  cfg = study_config.StudyConfig(out_dir=str(tmp_path / "study"), results_dir=str(tmp_path / "res"))
   shutil.copytree(out, tmp_path / "study" / "data")
-  assert study_lib.check_data(cfg) == [] and study_lib.data_path(cfg).exists()
-  assert study_lib.check_data(cfg) == []
+  assert datasets.check_data(cfg) == [] and datasets.data_path(cfg).exists()
+  assert datasets.check_data(cfg) == []
   # The same episode recorded one pixel apart (another renderer), in a manifest without digests.
   arrays["observation/wrist_image_left"][3, 5, 5, 0] ^= 1
   np.savez_compressed(staging.episode_path(tmp_path / "study/data/pp.staging", TASK, 0), **arrays)
@@ -121,7 +121,7 @@ def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
   m = json.loads(manifest.read_text())
   m["episodes"] = [{k: v for k, v in e.items() if k != "digest"} for e in m["episodes"]]
   manifest.write_text(json.dumps(m))
-  problems = study_lib.check_data(cfg)
+  problems = datasets.check_data(cfg)
   assert len(problems) == 1 and f"1 of {len(recorded)} episodes differ" in problems[0]
   assert f"({TASK} seed 0)" in problems[0] and "warning: data pp" in capsys.readouterr().out
   assert json.loads(manifest.read_text())["episodes"][0]["digest"] != recorded[0]["digest"]
