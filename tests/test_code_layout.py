@@ -56,8 +56,23 @@ def test_the_readme_layout_names_every_top_level_folder():
   entries = _readme_entries()
   folders = {p.name for p in REPO.iterdir() if p.is_dir() and not p.name.startswith(".")}
   folders -= {"controlvla_jax", "build", "dist"} | {p.name for p in REPO.glob("*.egg-info")}
+  folders -= _ignored(folders)  # what runs write (runs/, outputs/): not the tree's
   named = {e.split("/")[0] for e in entries if e.endswith("/")}
   assert folders <= named, f"README's Layout does not name {sorted(folders - named)}"
+
+
+def _ignored(folders: set[str]) -> set[str]:
+  """The folders git ignores (.gitignore's /runs/, /outputs/...), by git itself where it can."""
+  import subprocess
+
+  try:
+    out = subprocess.run(
+      ["git", "check-ignore", *sorted(folders)], cwd=REPO, capture_output=True, text=True
+    ).stdout
+  except OSError:  # no git: the .gitignore's rooted folders
+    text = (REPO / ".gitignore").read_text()
+    return {line.strip("/") for line in text.splitlines() if line.startswith("/")}
+  return {line.strip().rstrip("/") for line in out.splitlines()}
 
 
 def _layers() -> list[set[str]]:
