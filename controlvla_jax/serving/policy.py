@@ -1,10 +1,11 @@
-"""The serving policy: a raw NumPy observation in, an unnormalized action chunk out.
+"""The serving policy: a checked request in, a Chunk (actions and absolute targets) out.
 
-`prepare` (validation, the data pipeline's evaluation transform of the frames, proprio and
-action-prefix normalization) is NumPy/OpenCV and safe to call from any thread; `infer` and
-`infer_many` (text embedding with its cache, the jitted sampler) must stay on one thread.
-`infer_many` serves several prepared requests with one jitted call per prefix mode over a padded
-batch (serving/sampler.py).
+One chain of typed steps (serving/request.py's types, serving/transforms.py's steps):
+`request` checks a decoded map into a Request and `model_input` runs the input transforms into a
+ModelInput (both NumPy/OpenCV, safe from any thread); `infer_many` (text embedding with its
+cache, the jitted sampler, the output transforms) must stay on one thread. It serves several
+ModelInputs with one jitted call per prefix mode over a padded batch (serving/sampler.py).
+`prepare(observation map)` is the same input chain for callers in this process.
 """
 
 from __future__ import annotations
@@ -18,11 +19,17 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from controlvla_jax.data import frames
-from controlvla_jax.data.actions import SPACES, absolute_targets, model_proprio
+from controlvla_jax.data.actions import SPACES
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.models.config import PolicyConfig
-from controlvla_jax.serving import prefix as prefix_lib, sampler, validate
+from controlvla_jax.serving import sampler, transforms, validate
+from controlvla_jax.serving.request import (
+  Chunk,
+  ModelInput,
+  PrefixRequest,
+  Request,
+  RobotObservation,
+)
 
 EmbedFn = Callable[[list[str]], np.ndarray]  # N instructions -> float32 [N, D_t]
 
@@ -125,6 +132,10 @@ class ServingPolicy:
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
     self.jpeg_quality = int(jpeg_quality)
+    self.input_transforms = transforms.InputTransforms(
+      norm_stats, proprio, cfg.vision.image_size, crop_scale, self.jpeg_quality, cfg.action_horizon
+    )
+    self.output_transforms = transforms.OutputTransforms(norm_stats)
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
     self._sampler = sampler.BatchSampler(model, batch_sizes)
     self.batch_sizes = self._sampler.batch_sizes
@@ -158,64 +169,26 @@ class ServingPolicy:
       "jpeg_quality": self.jpeg_quality,
     }
 
-  def prepare(
-    self, observation: Any, prefix: prefix_lib.PrefixRequest | None = None
-  ) -> dict[str, Any]:
-    """Validates, resizes and normalizes one observation and its action prefix, if any
-    (thread-safe; raises ObservationError)."""
-    obs = validate.check_observation(
+  def request(self, message: Any, draw_seed: Callable[[], int]) -> Request:
+    """A decoded request map, checked (validate.request; thread-safe)."""
+    return validate.request(
+      message, self.cfg, draw_seed, self.pose_dim, needs_start=self.proprio == "relative"
+    )
+
+  def model_input(
+    self, observation: RobotObservation, prefix: PrefixRequest | None = None
+  ) -> ModelInput:
+    """The input transforms (serving/transforms.py; thread-safe). A prompted observation needs
+    its masks first (`RobotObservation.with_masks`)."""
+    return self.input_transforms(observation, prefix)
+
+  def prepare(self, observation: Any, prefix: PrefixRequest | None = None) -> ModelInput:
+    """An observation map (the wire's `observation`) checked and transformed, for callers in this
+    process (thread-safe; raises ObservationError)."""
+    obs = validate.observation(
       observation, self.cfg, self.pose_dim, needs_start=self.proprio == "relative"
     )
-    proprio = self.norm_stats.normalize_proprio(
-      model_proprio(obs["proprio"], obs.get("proprio_start"), self.proprio)
-    )
-    out = {
-      "proprio": proprio,
-      "instruction": obs["instruction"],
-      "current_pose": np.asarray(obs["proprio"][-1], np.float64),  # the query pose
-      **self._prefix(prefix),
-    }
-    if "object_prompt" in obs:  # the frames wait for their masks (`with_masks`)
-      return {
-        **out,
-        "raw_image": obs["image"],
-        "object_prompt": obs["object_prompt"],
-        "episode_start": obs["episode_start"],
-      }
-    image, masks = self._transform(obs["image"], obs.get("object_masks"))
-    return {**out, "image": image, "object_masks": masks}
-
-  def _transform(self, images: np.ndarray, masks: np.ndarray | None):
-    if self.jpeg_quality:
-      images = frames.jpeg_round_trip(images, self.jpeg_quality)
-    return frames.eval_transform(images, masks, self.cfg.vision.image_size, self.crop_scale)
-
-  def _prefix(self, spec: prefix_lib.PrefixRequest | None) -> dict[str, Any]:
-    """The sampler's prefix inputs: normalized, padded to T_a, weighted (serving/prefix.py)."""
-    if spec is None:
-      return {"prefix_mode": None}
-    horizon = self.cfg.action_horizon
-    return {
-      "prefix_mode": spec.mode,
-      "prefix": prefix_lib.padded(self.norm_stats.normalize_actions(spec.actions), horizon),
-      "prefix_weights": prefix_lib.weights(spec, horizon),
-    }
-
-  def with_masks(self, prepared: dict[str, Any], masks: np.ndarray) -> dict[str, Any]:
-    """A prompted `prepare` result completed with the tracker's uint8 [T_o, N, H, W] masks."""
-    image = prepared["raw_image"]
-    want = (len(image), self.cfg.objects.num_objects, *image.shape[1:3])
-    if np.shape(masks) != want:
-      raise RuntimeError(f"the tracker gave masks of shape {np.shape(masks)}, expected {want}")
-    image, masks = self._transform(image, masks)
-    kept = {
-      k: v for k, v in prepared.items() if k not in ("raw_image", "object_prompt", "episode_start")
-    }
-    return {**kept, "image": image, "object_masks": masks}
-
-  def targets(self, prepared: dict[str, Any], actions: np.ndarray) -> np.ndarray:
-    """`infer`'s chunk as absolute targets composed with the query pose (actions.absolute_targets)."""
-    return absolute_targets(prepared["current_pose"], actions, self.norm_stats.action_space)
+    return self.model_input(obs, prefix)
 
   def _embed(self, instruction: str) -> np.ndarray:
     if instruction in self._embeddings:
@@ -229,39 +202,34 @@ class ServingPolicy:
       self._embeddings.popitem(last=False)
     return emb
 
-  def infer(self, prepared: dict[str, Any], seed: int) -> tuple[np.ndarray, float]:
+  def infer(self, inputs: ModelInput, seed: int) -> tuple[np.ndarray, float]:
     """Samples one chunk for a `prepare`d observation (call from one thread only).
 
     Returns:
       actions float32 [T_a, D_a] (unnormalized), and the jitted call's wall time in ms.
     """
-    actions, infer_ms, _ = self.infer_many([prepared], [seed])[0]
-    return actions, infer_ms
+    chunk = self.infer_many([inputs], [seed])[0]
+    return chunk.actions, chunk.infer_ms
 
-  def infer_many(
-    self, prepared: Sequence[dict[str, Any]], seeds: Sequence[int]
-  ) -> list[tuple[np.ndarray, float, int]]:
-    """Samples a chunk for each `prepare`d observation: one jitted call per prefix mode (and per
-    largest batch size), padded to a compiled batch size (call from one thread only).
+  def infer_many(self, inputs: Sequence[ModelInput], seeds: Sequence[int]) -> list[Chunk]:
+    """A Chunk for each ModelInput: one jitted call per prefix mode (and per largest batch size),
+    padded to a compiled batch size, then the output transforms (call from one thread only).
 
     Returns:
-      per request, in order: actions float32 [T_a, D_a] (unnormalized), the wall time in ms of
-      the call that served it, and how many requests that call served.
+      per request, in order: its actions and targets, the wall time in ms of the call that served
+      it, and how many requests that call served.
     """
-    out: list[Any] = [None] * len(prepared)
+    out: list[Any] = [None] * len(inputs)
     largest = self.batch_sizes[-1]
     for mode in sampler.MODES:
-      group = [i for i, p in enumerate(prepared) if p["prefix_mode"] == mode]
+      group = [i for i, x in enumerate(inputs) if x.prefix_mode == mode]
       for part in (group[lo : lo + largest] for lo in range(0, len(group), largest)):
-        rows = [
-          {**prepared[i], "text_embedding": self._embed(prepared[i]["instruction"])[0]}
-          for i in part
-        ]
-        actions, infer_ms = self._sampler(rows, [seeds[i] for i in part], mode)
-        if not np.isfinite(actions).all():
-          raise RuntimeError("the policy produced non-finite actions")
-        for i, a in zip(part, actions, strict=True):
-          out[i] = (self.norm_stats.unnormalize_actions(a), infer_ms, len(part))
+        text = np.concatenate([self._embed(inputs[i].instruction) for i in part])
+        normalized, infer_ms = self._sampler(
+          [inputs[i] for i in part], text, [seeds[i] for i in part], mode
+        )
+        for i, a in zip(part, normalized, strict=True):
+          out[i] = Chunk(*self.output_transforms(inputs[i], a), infer_ms=infer_ms, batch=len(part))
     return out
 
   def warmup(self, instruction: str = "") -> float:
@@ -280,10 +248,10 @@ class ServingPolicy:
     horizon, dim = self.cfg.action_horizon, self.cfg.action_dim
     prefix = self.norm_stats.unnormalize_actions(np.zeros((horizon // 2, dim), np.float32))
     for mode in sampler.MODES:
-      spec = None if mode is None else prefix_lib.PrefixRequest(prefix, mode, len(prefix))
-      prepared = self.prepare(obs, spec)
+      spec = None if mode is None else PrefixRequest(prefix, mode, len(prefix))
+      inputs = self.prepare(obs, spec)
       for size in self.batch_sizes:
-        self.infer_many([prepared] * size, [0] * size)
+        self.infer_many([inputs] * size, [0] * size)
     return time.perf_counter() - start
 
 

@@ -18,23 +18,15 @@ NumPy only: the server checks a request here before anything reaches the policy 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
 
-from controlvla_jax.serving.validate import ObservationError
+from controlvla_jax.serving.request import ObservationError, PrefixRequest
 
 MODES = ("hard", "soft")
 DEFAULT_MODE = "soft"
 KEYS = ("action_prefix", "prefix_mode", "prefix_frozen")  # request fields beside `observation`
-
-
-@dataclasses.dataclass(frozen=True)
-class PrefixRequest:
-  actions: np.ndarray  # float32 [P, D_a], unnormalized, as sent
-  mode: str  # "hard" or "soft"
-  frozen: int  # soft: positions held with weight 1 (0 <= frozen <= P); hard: P
 
 
 def parse(request: dict[str, Any], action_horizon: int, action_dim: int) -> PrefixRequest | None:

@@ -22,6 +22,7 @@ from flax import nnx
 
 from controlvla_jax import nnx_utils, types
 from controlvla_jax.models import diffusion, policy as policy_lib
+from controlvla_jax.serving.request import ModelInput
 
 MODES = (None, "hard", "soft")
 
@@ -41,7 +42,7 @@ def _sample(
 
 
 class BatchSampler:
-  """Normalized action chunks for rows of model inputs, one jitted call per compiled batch size.
+  """Normalized action chunks for ModelInputs, one jitted call per compiled batch size.
 
   Args:
     model: the `ControlVLAPolicy`; its state is split off once and jitted over.
@@ -62,35 +63,46 @@ class BatchSampler:
     return next(b for b in self.batch_sizes if b >= n)
 
   def __call__(
-    self, rows: Sequence[dict], seeds: Sequence[int], mode: str | None
+    self, inputs: Sequence[ModelInput], text_NxD: np.ndarray, seeds: Sequence[int], mode: str | None
   ) -> tuple[np.ndarray, float]:
-    """Samples one chunk per row.
+    """Samples one chunk per request.
 
     Args:
-      rows: {"image" uint8 [T_o, H, W, 3] (the model's size), "proprio" float32 [T_o, D_p]
-        (normalized), "text_embedding" float32 [D_t], "object_masks" uint8 [T_o, N, H, W] or
-        None, and with a mode "prefix" float32 [T_a, D_a] (normalized) and "prefix_weights"
-        float32 [T_a]}; at most the largest batch size.
-      seeds: one int in [0, 2**32) per row.
-      mode: None, "hard" or "soft", for all rows.
+      inputs: the requests' ModelInputs (serving/request.py), all of prefix mode `mode`; at most
+        the largest batch size.
+      text_NxD: float32 [len(inputs), D_t], each instruction's embedding.
+      seeds: one int in [0, 2**32) per request.
+      mode: None, "hard" or "soft".
 
     Returns:
-      normalized actions float32 [len(rows), T_a, D_a], and the jitted call's wall time in ms.
+      normalized actions float32 [len(inputs), T_a, D_a], and the jitted call's wall time in ms.
     """
-    n = len(rows)
+    n = len(inputs)
     if not 0 < n <= self.batch_sizes[-1] or len(seeds) != n or mode not in MODES:
-      raise ValueError(f"{n} rows, {len(seeds)} seeds, mode {mode!r}")
-    order = list(range(n)) + [0] * (self.bucket(n) - n)  # pad with the first row
-    stack = lambda key: np.stack([rows[i][key] for i in order])
-    masks = None if rows[0]["object_masks"] is None else stack("object_masks")
-    obs = types.Observation(
-      image=stack("image"),
-      proprio=stack("proprio"),
-      text_embedding=stack("text_embedding"),
-      object_masks=masks,
-    )
-    prefix = None if mode is None else diffusion.Prefix(stack("prefix"), stack("prefix_weights"))
+      raise ValueError(f"{n} requests, {len(seeds)} seeds, mode {mode!r}")
+    if any(x.prefix_mode != mode for x in inputs) or len(text_NxD) != n:
+      raise ValueError(f"requests of several prefix modes, or {len(text_NxD)} embeddings for {n}")
+    order = list(range(n)) + [0] * (self.bucket(n) - n)  # pad with the first request
+    obs, prefix = batch([inputs[i] for i in order], np.asarray(text_NxD)[order], mode)
     seeds_B = np.asarray([seeds[i] for i in order], np.uint32)
     start = time.perf_counter()
     actions = np.asarray(self._jit(self.state, obs, seeds_B, prefix, hard=mode == "hard"))
     return actions[:n], (time.perf_counter() - start) * 1e3
+
+
+def batch(
+  inputs: Sequence[ModelInput], text_BxD: np.ndarray, mode: str | None
+) -> tuple[types.Observation, diffusion.Prefix | None]:
+  """B requests stacked into the model's Observation [B, ...] and, with a mode, their Prefix."""
+  stack = lambda field: np.stack([getattr(x, field) for x in inputs])
+  obs = types.Observation(
+    image=stack("image"),
+    proprio=stack("proprio"),
+    text_embedding=text_BxD,
+    object_masks=None if inputs[0].object_masks is None else stack("object_masks"),
+  )
+  if mode is None:
+    return obs, None
+  return obs, diffusion.Prefix(
+    np.stack([x.prefix.actions for x in inputs]), np.stack([x.prefix.weights for x in inputs])
+  )

@@ -28,10 +28,10 @@ from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from controlvla_client import wire
-from controlvla_jax.serving import prefix as prefix_lib
+from controlvla_jax.serving import request as request_lib
 from controlvla_jax.serving.batching import Batcher
 from controlvla_jax.serving.policy import ServingPolicy
-from controlvla_jax.serving.validate import ObservationError
+from controlvla_jax.serving.request import ModelInput, ObservationError, RequestError
 
 log = logging.getLogger(__name__)
 
@@ -43,10 +43,6 @@ class ServerConfig:
   token: str | None = None  # when set, the handshake needs "Authorization: Bearer <token>"
   max_message_bytes: int = 32 * 2**20  # larger requests get a MessageTooLarge error reply
   request_timeout_s: float = 30.0  # decode -> reply, queueing behind other requests included
-
-
-class RequestError(ValueError):
-  """A request of the wrong form (not a map, unknown keys, a bad seed)."""
 
 
 class MessageTooLarge(ValueError):
@@ -62,6 +58,16 @@ class _Connection:
   """What the server keeps per connection: its object tracker, once one is needed."""
 
   tracker: Any = None
+
+
+@dataclasses.dataclass
+class _Job:
+  """One request on its way to the policy thread: its ModelInput, or None while a prompted
+  request waits for its masks; the reply's timing fields gathered on the way."""
+
+  request: request_lib.Request
+  inputs: ModelInput | None = None
+  timing: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
 class PolicyServer:
@@ -126,69 +132,52 @@ class PolicyServer:
       log.exception("request failed")
       return _error("InternalError", f"{type(e).__name__}: {e}")
 
-  def _decode(self, message: bytes) -> tuple[dict[str, Any], int]:
-    request = wire.unpack(message)
-    if (
-      not isinstance(request, dict)
-      or "observation" not in request
-      or not set(request) <= {"observation", "seed", *prefix_lib.KEYS}
-    ):
-      keys = sorted(map(str, request)) if isinstance(request, dict) else type(request).__name__
-      raise RequestError(
-        f"a request is a map of 'observation' and the optional 'seed', "
-        f"{', '.join(map(repr, prefix_lib.KEYS))}; got {keys}"
-      )
-    seed = request.get("seed")
-    if seed is None:
-      seed = self._seeds.randrange(2**32)
-    elif not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
-      raise RequestError(f"'seed' must be an int in [0, 2**32), got {seed!r}")
-    meta = self.policy.metadata
-    prefix = prefix_lib.parse(request, meta["action_horizon"], meta["action_dim"])
-    prepared = self.policy.prepare(request["observation"], prefix)
-    if "object_prompt" in prepared and self._make_tracker is None:
-      raise ObservationError(
-        "this server has no segmenter for 'object_prompt': send "
-        "'object_masks', or start it with --segmenter-provider grounded_sam2 "
-        "--detector DIR --segmenter DIR"
-      )
-    return prepared, seed
+  def _decode(self, message: bytes) -> _Job:
+    """The thread pool's part of the chain: decode, check, and for a request with its masks the
+    input transforms (a prompted one waits for its tracker, in the policy thread)."""
+    request = self.policy.request(wire.unpack(message), lambda: self._seeds.randrange(2**32))
+    if request.observation.needs_masks:
+      if self._make_tracker is None:
+        raise ObservationError(
+          "this server has no segmenter for 'object_prompt': send "
+          "'object_masks', or start it with --segmenter-provider grounded_sam2 "
+          "--detector DIR --segmenter DIR"
+        )
+      return _Job(request)
+    return _Job(request, self.policy.model_input(request.observation, request.prefix))
 
-  def _track(self, prepared: dict[str, Any], state: _Connection, timing: dict) -> dict[str, Any]:
-    """A prompted request's masks from its connection's tracker (in the policy thread)."""
+  def _track(self, job: _Job, state: _Connection) -> ModelInput:
+    """A prompted request's masks from its connection's tracker, then its input transforms (in
+    the policy thread)."""
     start = time.perf_counter()
     if state.tracker is None:
       state.tracker = self._make_tracker()
-    masks = state.tracker.update(
-      prepared["raw_image"], prepared["object_prompt"], prepared["episode_start"]
-    )
-    timing["track_ms"] = (time.perf_counter() - start) * 1e3
-    return self.policy.with_masks(prepared, masks)
+    obs = job.request.observation
+    masks = state.tracker.update(obs.image, obs.object_prompt, obs.episode_start)
+    job.timing["track_ms"] = (time.perf_counter() - start) * 1e3
+    return self.policy.model_input(obs.with_masks(masks), job.request.prefix)
 
-  def _serve_batch(self, jobs: list[tuple[dict[str, Any], int, _Connection]]) -> list[Any]:
+  def _serve_batch(self, jobs: list[tuple[_Job, _Connection]]) -> list[Any]:
     """The policy thread's work for requests queued together: masks from each prompted
     request's tracker, then one batched policy call. -> (reply, timing) or an exception per job."""
     results: list[Any] = [None] * len(jobs)
-    ready, timings = [], [{} for _ in jobs]
-    for i, (prepared, _, state) in enumerate(jobs):
+    ready: list[tuple[int, ModelInput]] = []
+    for i, (job, state) in enumerate(jobs):
       try:
-        ready.append(
-          (i, self._track(prepared, state, timings[i]) if "object_prompt" in prepared else prepared)
-        )
+        ready.append((i, job.inputs if job.inputs is not None else self._track(job, state)))
       except Exception as e:  # this request fails; the others are served
         results[i] = e
-    served = (
-      self.policy.infer_many([p for _, p in ready], [jobs[i][1] for i, _ in ready]) if ready else []
-    )
-    for (i, prepared), (actions, infer_ms, batch) in zip(ready, served, strict=True):
-      timings[i].update(infer_ms=infer_ms, batch=batch)
-      reply = {"actions": actions, "targets": self.policy.targets(prepared, actions)}
-      results[i] = (reply, timings[i])
+    seeds = [jobs[i][0].request.seed for i, _ in ready]
+    served = self.policy.infer_many([x for _, x in ready], seeds) if ready else []
+    for (i, _), chunk in zip(ready, served, strict=True):
+      timing = jobs[i][0].timing
+      timing.update(infer_ms=chunk.infer_ms, batch=chunk.batch)
+      results[i] = ({"actions": chunk.actions, "targets": chunk.targets}, timing)
     return results
 
   async def _answer(self, message: bytes, start: float, state: _Connection) -> bytes:
-    prepared, seed = await asyncio.to_thread(self._decode, message)
-    reply, timing = await asyncio.wrap_future(self.batcher.submit((prepared, seed, state)))
+    job = await asyncio.to_thread(self._decode, message)
+    reply, timing = await asyncio.wrap_future(self.batcher.submit((job, state)))
     timing["server_ms"] = (time.perf_counter() - start) * 1e3
     return wire.pack({**reply, "timing": timing})
 

@@ -1,19 +1,54 @@
-"""Checks of a raw observation against the policy's config (NumPy only)."""
+"""The chain's first transform: a decoded request map checked against the policy, as a typed
+`request.Request` (NumPy only; raises RequestError or ObservationError with what to send
+instead)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from controlvla_jax.models.config import PolicyConfig
+from controlvla_jax.serving import prefix as prefix_lib
+from controlvla_jax.serving.request import (
+  ObservationError,
+  Request,
+  RequestError,
+  RobotObservation,
+)
 
 MAX_INSTRUCTION_CHARS = 2048
 MAX_OBJECT_NAME_CHARS = 256
+__all__ = ["ObservationError", "RequestError", "observation", "request"]
 
 
-class ObservationError(ValueError):
-  """An observation the policy cannot take: the message says what to send instead."""
+def request(
+  message: Any,
+  cfg: PolicyConfig,
+  draw_seed: Callable[[], int],
+  pose_dim: int | None = None,
+  needs_start: bool = False,
+) -> Request:
+  """`{"observation": ..., "seed": ..., prefix fields}` as a Request; `draw_seed()` gives the
+  seed of a request without one. `pose_dim` and `needs_start` as in `observation`."""
+  if (
+    not isinstance(message, dict)
+    or "observation" not in message
+    or not set(message) <= {"observation", "seed", *prefix_lib.KEYS}
+  ):
+    keys = sorted(map(str, message)) if isinstance(message, dict) else type(message).__name__
+    raise RequestError(
+      f"a request is a map of 'observation' and the optional 'seed', "
+      f"{', '.join(map(repr, prefix_lib.KEYS))}; got {keys}"
+    )
+  seed = message.get("seed")
+  if seed is None:
+    seed = draw_seed()
+  elif not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
+    raise RequestError(f"'seed' must be an int in [0, 2**32), got {seed!r}")
+  prefix = prefix_lib.parse(message, cfg.action_horizon, cfg.action_dim)
+  return Request(observation(message["observation"], cfg, pose_dim, needs_start), seed, prefix)
 
 
 def _array(obs: dict, key: str, dtype: type, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -35,10 +70,10 @@ def _array(obs: dict, key: str, dtype: type, shape: tuple[int | None, ...]) -> n
   return a.astype(dtype, copy=False)
 
 
-def check_observation(
+def observation(
   obs: Any, cfg: PolicyConfig, pose_dim: int | None = None, needs_start: bool = False
-) -> dict[str, Any]:
-  """Returns the observation's fields if they fit `cfg`; raises ObservationError otherwise.
+) -> RobotObservation:
+  """The observation map as a RobotObservation if it fits `cfg`; raises ObservationError otherwise.
 
   Expects {"image": uint8 [T_o, H, W, 3], "proprio": float32 [T_o, D_p], "instruction": str,
   "object_masks": uint8 [T_o, N, H, W] with values in {0, 1}, only with an object branch}. With
@@ -87,24 +122,21 @@ def check_observation(
     raise ObservationError(
       f"observation['instruction'] must be a str of at most {MAX_INSTRUCTION_CHARS} characters"
     )
-  out = {"image": image, "proprio": proprio, "instruction": instruction}
-  if start is not None:
-    out["proprio_start"] = start
+  masks, prompt, episode_start = None, None, False
   if cfg.object_branch and not prompted:
     h, w = image.shape[1:3]
     masks = _array(obs, "object_masks", np.uint8, (t, cfg.objects.num_objects, h, w))
     if masks.max() > 1:
       raise ObservationError("observation['object_masks'] must hold 0 and 1 only (not 0 and 255)")
-    out["object_masks"] = masks
   elif prompted:
-    out["object_prompt"] = _prompt(obs["object_prompt"], cfg.objects.num_objects)
-    out["episode_start"] = obs.get("episode_start", False)
-    if not isinstance(out["episode_start"], bool):
+    prompt = _prompt(obs["object_prompt"], cfg.objects.num_objects)
+    episode_start = obs.get("episode_start", False)
+    if not isinstance(episode_start, bool):
       raise ObservationError("observation['episode_start'] must be true or false")
-  return out
+  return RobotObservation(image, proprio, instruction, start, masks, prompt, episode_start)
 
 
-def _prompt(prompt: Any, n: int) -> list[str]:
+def _prompt(prompt: Any, n: int) -> tuple[str, ...]:
   """N object names: non-empty str without '.' (the detector's separator), in channel order."""
   if not (
     isinstance(prompt, list)
@@ -118,4 +150,4 @@ def _prompt(prompt: Any, n: int) -> list[str]:
       f"observation['object_prompt'] must be a list of {n} object names (one per mask channel, "
       f"non-empty str of at most {MAX_OBJECT_NAME_CHARS} characters without '.')"
     )
-  return list(prompt)
+  return tuple(prompt)

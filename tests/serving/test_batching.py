@@ -60,12 +60,12 @@ def test_a_batched_call_equals_the_single_calls(policy, batched_policy, make_obs
   prepared = [batched_policy.prepare(make_obs(seed=i)) for i in range(3)]
   seeds = [11, 12, 13]
   served = batched_policy.infer_many(prepared, seeds)  # padded to the batch size 4
-  assert [batch for _, _, batch in served] == [3, 3, 3]
-  for p, seed, (actions, _, _) in zip(prepared, seeds, served, strict=True):
+  assert [chunk.batch for chunk in served] == [3, 3, 3]
+  for p, seed, chunk in zip(prepared, seeds, served, strict=True):
     alone, _ = policy.infer(p, seed)  # the same weights at batch size 1
     # Same noise per seed; XLA's kernels block differently per batch size, so not bit for bit.
-    np.testing.assert_allclose(actions, alone, atol=1e-5, rtol=0)
-  assert not np.allclose(served[0][0], served[1][0])
+    np.testing.assert_allclose(chunk.actions, alone, atol=1e-5, rtol=0)
+  assert not np.allclose(served[0].actions, served[1].actions)
 
 
 def test_concurrent_clients_are_batched_and_get_their_own_answers(
@@ -101,12 +101,12 @@ class GatedPolicy:
   """A policy whose first batch waits until `release` is set (`entered` once it waits)."""
 
   def __init__(self, inner):
-    self.metadata, self.prepare, self.targets = inner.metadata, inner.prepare, inner.targets
+    self.metadata, self.request, self.model_input = inner.metadata, inner.request, inner.model_input
     self.batch_sizes, self._inner = inner.batch_sizes, inner
     self.entered, self.release = threading.Event(), threading.Event()
 
-  def infer_many(self, prepared, seeds):
+  def infer_many(self, inputs, seeds):
     if not self.entered.is_set():
       self.entered.set()
       assert self.release.wait(timeout=600), "the test never released the policy"
-    return self._inner.infer_many(prepared, seeds)
+    return self._inner.infer_many(inputs, seeds)

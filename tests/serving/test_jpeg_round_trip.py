@@ -43,9 +43,9 @@ def test_a_policy_with_a_quality_sees_round_tripped_frames_and_says_so(cfg, make
     frames.jpeg_round_trip(obs["image"], 95), obs["object_masks"], cfg.vision.image_size, 0.95
   )
   got = jpeg.prepare(obs)
-  np.testing.assert_array_equal(got["image"], want)
-  np.testing.assert_array_equal(got["object_masks"], want_masks)  # masks are not touched
-  assert not np.array_equal(raw.prepare(obs)["image"], want)
+  np.testing.assert_array_equal(got.image, want)
+  np.testing.assert_array_equal(got.object_masks, want_masks)  # masks are not touched
+  assert not np.array_equal(raw.prepare(obs).image, want)
   assert (raw.metadata["jpeg_quality"], jpeg.metadata["jpeg_quality"]) == (0, 95)
 
 

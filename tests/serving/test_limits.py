@@ -19,17 +19,17 @@ class BlockingPolicy:
   """
 
   def __init__(self, inner):
-    self.metadata, self.prepare, self.targets = inner.metadata, inner.prepare, inner.targets
+    self.metadata, self.request, self.model_input = inner.metadata, inner.request, inner.model_input
     self._inner = inner
     self.entered, self.release, self.done = threading.Event(), threading.Event(), threading.Event()
 
-  def infer_many(self, prepared, seeds):
-    if all(p["instruction"] != "slow" for p in prepared):
-      return self._inner.infer_many(prepared, seeds)
+  def infer_many(self, inputs, seeds):
+    if all(p.instruction != "slow" for p in inputs):
+      return self._inner.infer_many(inputs, seeds)
     self.entered.set()
     assert self.release.wait(timeout=600), "the test never released the policy"
     try:
-      return self._inner.infer_many(prepared, seeds)
+      return self._inner.infer_many(inputs, seeds)
     finally:
       self.done.set()
 

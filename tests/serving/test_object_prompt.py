@@ -41,13 +41,12 @@ class Recording:
   fresh policy ignores masks, so actions alone would not show which masks were used)."""
 
   def __init__(self, inner):
-    self.metadata, self.prepare, self.with_masks = inner.metadata, inner.prepare, inner.with_masks
-    self.targets = inner.targets
+    self.metadata, self.request, self.model_input = inner.metadata, inner.request, inner.model_input
     self._inner, self.seen = inner, []
 
-  def infer_many(self, prepared, seeds):
-    self.seen.extend(prepared)
-    return self._inner.infer_many(prepared, seeds)
+  def infer_many(self, inputs, seeds):
+    self.seen.extend(inputs)
+    return self._inner.infer_many(inputs, seeds)
 
 
 def served_masks(cfg, image: np.ndarray, masks: np.ndarray) -> np.ndarray:
@@ -103,7 +102,7 @@ def test_the_policy_gets_the_trackers_masks(tracking_server, recording, cfg, mak
     reply = client.infer(prompted(obs), seed=5)
     client.infer(prompted({**obs, "image": slid}), seed=5)
     with_masks = client.infer({**obs, "object_masks": np.stack([first, first])}, seed=5)
-  got = [p["object_masks"] for p in recording.seen[-3:]]
+  got = [p.object_masks for p in recording.seen[-3:]]
   np.testing.assert_array_equal(got[0], served_masks(cfg, obs["image"], np.stack([first, first])))
   np.testing.assert_array_equal(
     got[1], served_masks(cfg, slid, np.stack([first, expected_masks(later)]))
@@ -181,7 +180,7 @@ def test_grounded_sam2_behind_the_server(policy, cfg, make_obs, tmp_path):
     torch.set_num_threads(before)
   assert masks.any()
   np.testing.assert_array_equal(
-    recording.seen[0]["object_masks"], served_masks(cfg, obs["image"], masks)
+    recording.seen[0].object_masks, served_masks(cfg, obs["image"], masks)
   )
 
 

@@ -47,7 +47,7 @@ def test_served_chunks_use_each_positions_range(cfg, policy, make_obs):
   d = 3
   prefix = prefix_lib.PrefixRequest(np.asarray(expected[:d], np.float32), "hard", d)
   prepared = served.prepare(obs, prefix)
-  np.testing.assert_allclose(prepared["prefix"][:d], np.asarray(raw[:d]), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(prepared.prefix.actions[:d], np.asarray(raw[:d]), rtol=1e-5, atol=1e-5)
 
 
 def test_statistics_of_another_shape_are_refused(cfg, policy):

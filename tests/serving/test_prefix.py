@@ -55,10 +55,10 @@ def test_no_prefix_gives_bitwise_the_unconditioned_sampler(policy, cfg, make_obs
   old = jax.jit(lambda st, o, s: nnx.merge(graphdef, st).sample_actions(o, jax.random.key(s)))
   prepared = policy.prepare(make_obs())
   obs = cfg.fake_obs().replace(
-    image=prepared["image"][None],
-    proprio=prepared["proprio"][None],
-    text_embedding=policy._embed(prepared["instruction"]),
-    object_masks=prepared["object_masks"][None],
+    image=prepared.image[None],
+    proprio=prepared.proprio[None],
+    text_embedding=policy._embed(prepared.instruction),
+    object_masks=prepared.object_masks[None],
   )
   want = policy.norm_stats.unnormalize_actions(np.asarray(old(state, obs, np.uint32(9)))[0])
   np.testing.assert_array_equal(policy.infer(prepared, 9)[0], want)

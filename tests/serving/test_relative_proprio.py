@@ -55,8 +55,8 @@ def test_server_computes_the_pipelines_relative_proprio(relative_policy):
   assert relative_policy.metadata["proprio_dim"] == 10  # robots send absolute poses
   prepared = relative_policy.prepare(obs)
   want = actions.relative_proprio(frames, start)
-  np.testing.assert_allclose(prepared["proprio"], want, rtol=1e-5, atol=1e-6)
-  np.testing.assert_allclose(prepared["proprio"][-1, :9], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
+  np.testing.assert_allclose(prepared.proprio, want, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(prepared.proprio[-1, :9], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
   relative_policy.infer(prepared, seed=0)
 
 

@@ -66,8 +66,8 @@ def test_frames_get_the_pipelines_eval_transform_at_any_size(server, policy, cfg
     big["image"], big["object_masks"], cfg.vision.image_size, crop_scale=0.95
   )
   prepared = policy.prepare(big)
-  np.testing.assert_array_equal(prepared["image"], image)
-  np.testing.assert_array_equal(prepared["object_masks"], masks)
+  np.testing.assert_array_equal(prepared.image, image)
+  np.testing.assert_array_equal(prepared.object_masks, masks)
   assert image.shape == (2, 64, 64, 3) and set(np.unique(masks)) <= {0, 1}
   with PolicyClient(server.url) as client:
     assert client.infer(big, seed=3)["actions"].shape == (16, 10)
