@@ -265,7 +265,7 @@ def run_trials(
     try:
       for i in indices:
         video = (
-          pathlib.Path(spec["video_dir"]) / f"{spec['task']}_trial{i:03d}.gif"
+          pathlib.Path(spec["video_dir"]) / f"{spec['task']}_trial{i:03d}.webm"
           if spec["video_dir"] and i < spec["num_videos"]
           else None
         )

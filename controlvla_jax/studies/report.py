@@ -53,7 +53,7 @@ def videos(study) -> list[str]:
   root = study.results / "videos"
   if not root.exists():
     return []
-  return [str(p.relative_to(study.results)) for p in sorted(root.glob("*/*.gif"))]
+  return [str(p.relative_to(study.results)) for p in sorted(root.glob("*/*.webm"))]
 
 
 def _caps(study, rows: list[dict]) -> str:

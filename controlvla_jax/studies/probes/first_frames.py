@@ -2,11 +2,14 @@
 
 Frame 0 of a rollout video is the layout's reset observation, before the policy has acted, so it
 depends on the renderer, MuJoCo and Meta-World alone. For each committed video of a study
-(`<results>/videos/<run>/<task>_trial<i>.gif`, trial i of the first training seed), this renders
-that layout's first frame here, writes it through the same GIF encoder, and compares the pixels.
-Equal frames on every video are evidence that data collected here is the data the study
-collected (the study's `data.json` digests are the exact check, for data collected since they
-were recorded); the GIF palette hides differences smaller than its quantization.
+(`<results>/videos/<run>/<task>_trial<i>.webm`, trial i of the first training seed), this renders
+that layout's first frame here, writes it through the same encoder (sim/video.py: a clip's first
+frame decodes alike whatever follows it), and compares the decoded pixels. Equal frames on every
+video are evidence that data collected here is the data the study collected (the study's
+`data.json` digests are the exact check, for data collected since they were recorded); the
+codec hides differences smaller than its quantization. The sim_study clips committed before the
+switch to WebM were re-encoded from GIFs, so their first frames carry the GIF palette too and
+match only approximately: first_frames.jsonl holds the check made on those GIFs.
 
   python -m controlvla_jax.studies.probes.first_frames --config sim_study
 """
@@ -25,8 +28,6 @@ import numpy as np
 
 def main(argv=None) -> int:
   # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
-  from PIL import Image
-
   from controlvla_jax import config as config_lib
   from controlvla_jax.data import rlds
   from controlvla_jax.sim import evaluate, video
@@ -40,24 +41,28 @@ def main(argv=None) -> int:
   study = config_lib.override(config_lib.load(args.config), args.set)
   rlds.import_tf()  # before any rendering (sim/camera.py)
   keys = ("wrist_image_left", "exterior_image_1_left")
-  gifs = sorted((study.results / "videos").glob("*/*_trial*.gif"))
-  if not gifs:
+  clips = sorted((study.results / "videos").glob(f"*/*_trial*{video.SUFFIX}"))
+  if not clips:
     print(f"no videos under {study.results / 'videos'}", file=sys.stderr)
     return 2
   rows = []
-  for gif in gifs:
-    task, trial = re.fullmatch(r"(.+)_trial(\d+)", gif.stem).groups()
+  for clip in clips:
+    task, trial = re.fullmatch(r"(.+)_trial(\d+)", clip.stem).groups()
     layout = evaluate.layout_seed(study.seeds[0], int(trial))  # in-domain, the first seed
     with MetaWorldEnv(task, camera=study.camera, image_size=study.image_size, render=keys) as env:
       obs = env.reset(layout)
     frame = np.concatenate([obs[k] for k in keys if k in obs], 1)
     with tempfile.TemporaryDirectory() as d:
-      here = np.asarray(Image.open(video.write(pathlib.Path(d) / "f.gif", [frame])).convert("RGB"))
-    there = np.asarray(Image.open(gif).convert("RGB"))  # frame 0
+      here = video.read(video.write(pathlib.Path(d) / f"f{video.SUFFIX}", [frame]))[0]
+    there = video.read(clip, limit=1)[0]
     same_shape = here.shape == there.shape
     differ = int(np.count_nonzero(np.abs(here.astype(int) - there).max(-1))) if same_shape else -1
     rows.append(
-      {"video": str(gif.relative_to(study.results)), "layout_seed": layout, "pixels_differ": differ}
+      {
+        "video": str(clip.relative_to(study.results)),
+        "layout_seed": layout,
+        "pixels_differ": differ,
+      }
     )
     print(
       f"{rows[-1]['video']}: layout {layout}, "
