@@ -47,13 +47,13 @@ def measure(name: str, sizes: tuple[int, ...], repeats: int) -> list[dict]:
       if mode is None
       else prefix_lib.PrefixRequest(prefix, mode, half if mode == "hard" else half // 2)
     )
-    prepared = policy.prepare(observation(cfg), spec)
+    inputs = policy.prepare(observation(cfg), spec)
     for size in sizes:
-      policy.infer_many([prepared] * size, list(range(size)))  # compiles
+      policy.infer_many([inputs] * size, list(range(size)))  # compiles
       times = []
       for r in range(repeats):
         start = time.perf_counter()
-        policy.infer_many([prepared] * size, [r] * size)
+        policy.infer_many([inputs] * size, [r] * size)
         times.append((time.perf_counter() - start) * 1e3)
       ms = float(np.median(times))
       rows.append(
