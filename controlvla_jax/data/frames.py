@@ -93,13 +93,18 @@ def jpeg_round_trip(images: np.ndarray, quality: int) -> np.ndarray:
   images = np.asarray(images, np.uint8)
   flat = images.reshape(-1, *images.shape[-3:])
   out = np.empty_like(flat)
-  params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
   for i, frame in enumerate(flat):
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frame[..., ::-1]), params)  # BGR in
-    if not ok:
-      raise ValueError(f"cannot JPEG-encode a frame of shape {frame.shape}")
-    out[i] = decode(buf.tobytes(), min(frame.shape[:2]))
+    out[i] = decode(jpeg_encode(frame, quality), min(frame.shape[:2]))
   return out.reshape(images.shape)
+
+
+def jpeg_encode(image_HxWx3: np.ndarray, quality: int) -> bytes:
+  """uint8 [H, W, 3] RGB -> JPEG bytes at `quality` (libjpeg's, as datasets are written)."""
+  params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+  ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image_HxWx3[..., ::-1]), params)  # BGR in
+  if not ok:
+    raise ValueError(f"cannot JPEG-encode a frame of shape {image_HxWx3.shape}")
+  return buf.tobytes()
 
 
 def _jpeg_size(buf: np.ndarray) -> tuple[int, int]:

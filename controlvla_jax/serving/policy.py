@@ -91,9 +91,11 @@ class ServingPolicy:
     batch_sizes: the batch sizes compiled at warm-up; `infer_many` pads a group to the next one.
     compute_dtype: serve in this compute dtype ("float32" or "bfloat16") instead of the one the
       policy trained in (same parameters; the metadata says which is served).
-    jpeg_quality: the training data's `serve_jpeg_quality`: 1-100 JPEG-round-trips every frame at
-      that quality before the transform (`frames.jpeg_round_trip`), as the pipeline's frames
-      were; 0 serves the frames as sent.
+    jpeg_quality: the training data's `serve_jpeg_quality`: 1-100 JPEG-encodes every frame at
+      that quality and decodes it as the pipeline decodes a dataset's frames, before the
+      transform; 0 serves the frames as sent.
+    crop_left, interpolation: the training data's `image_crop_left` and `resize_interpolation`
+      (frames.geometry): the evaluation transform crops and resizes as the pipeline's did.
   """
 
   def __init__(
@@ -111,6 +113,8 @@ class ServingPolicy:
     compute_dtype: str | None = None,
     batch_sizes: Sequence[int] = (1,),
     jpeg_quality: int = 0,
+    crop_left: float = 0.0,
+    interpolation: str = "area",
   ):
     if compute_dtype and compute_dtype != cfg.compute_dtype:
       from controlvla_jax.models.policy import with_compute_dtype
@@ -133,7 +137,14 @@ class ServingPolicy:
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
     self.jpeg_quality = int(jpeg_quality)
     self.input_transforms = transforms.InputTransforms(
-      norm_stats, proprio, cfg.vision.image_size, crop_scale, self.jpeg_quality, cfg.action_horizon
+      norm_stats,
+      proprio,
+      cfg.vision.image_size,
+      crop_scale,
+      self.jpeg_quality,
+      cfg.action_horizon,
+      crop_left=crop_left,
+      interpolation=interpolation,
     )
     self.output_transforms = transforms.OutputTransforms(norm_stats)
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
@@ -287,5 +298,7 @@ def from_run(
     compute_dtype=compute_dtype,
     batch_sizes=batch_sizes,
     jpeg_quality=run.data.serve_jpeg_quality if jpeg_quality is None else jpeg_quality,
+    crop_left=run.data.image_crop_left,
+    interpolation=run.data.resize_interpolation,
   )
   return policy, run.task

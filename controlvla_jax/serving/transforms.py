@@ -5,8 +5,10 @@
   InputTransforms, step by step:
     proprio_from_poses  absolute poses (+ proprio_start) -> the model's proprio representation
     normalize_proprio   -> normalized proprio
-    model_frames        JPEG round trip at the training frames' quality, then the evaluation
-                        transform of frames and masks (resize, centred crop): the object inputs
+    model_frames        the frames JPEG-encoded at the training frames' quality and decoded as
+                        the pipeline decodes them (at a reduced scale where a frame is twice the
+                        model's side or more), then the evaluation transform of frames and masks
+                        (left crop, resize, centred crop): the object inputs
     prefix_inputs       the action prefix normalized, padded to T_a, weighted per position
   -> ModelInput --(policy thread: text embedding, sampler.BatchSampler)--> normalized chunk
   OutputTransforms:
@@ -15,8 +17,8 @@
 
 Each step calls the function the data pipeline uses for the same job, so a served observation is
 one the policy trained on: data/actions.model_proprio (windows.py), NormStats (batches.py),
-data/frames' JPEG decode and evaluation transform (stages.FrameStage). NumPy + OpenCV only and
-thread-safe.
+data/frames' JPEG decode and evaluation transform with the run's geometry (stages.FrameStage).
+NumPy + OpenCV only and thread-safe.
 """
 
 from __future__ import annotations
@@ -41,14 +43,26 @@ def normalize_proprio(proprio_TxD: np.ndarray, stats: NormStats) -> np.ndarray:
 
 
 def model_frames(
-  obs: RobotObservation, size: int, crop_scale: float, jpeg_quality: int
+  obs: RobotObservation,
+  size: int,
+  crop_scale: float,
+  jpeg_quality: int,
+  *,
+  crop_left: float = 0.0,
+  interpolation: str = "area",
 ) -> tuple[np.ndarray, np.ndarray | None]:
   """(uint8 [T_o, S, S, 3], uint8 [T_o, N, S, S] or None): the frames as the pipeline's frames
-  come out of it in evaluation, and the masks mapped to the same view."""
+  come out of it in evaluation (stages.FrameStage without augmentation), and the masks mapped to
+  the same view. `crop_left`, `interpolation`: the run's data.image_crop_left and
+  data.resize_interpolation (frames.geometry)."""
   if obs.needs_masks:
     raise RuntimeError("a prompted observation reached the input transforms before its tracker")
-  image = frames.jpeg_round_trip(obs.image, jpeg_quality) if jpeg_quality else obs.image
-  return frames.eval_transform(image, obs.object_masks, size, crop_scale)
+  image = obs.image
+  if jpeg_quality:  # as a dataset's frames: JPEG bytes, decoded by the pipeline's decoder
+    image = [frames.decode(frames.jpeg_encode(f, jpeg_quality), size) for f in image]
+  return frames.eval_transform(
+    image, obs.object_masks, size, crop_scale, crop_left=crop_left, interpolation=interpolation
+  )
 
 
 def prefix_inputs(
@@ -74,9 +88,18 @@ class InputTransforms:
   crop_scale: float  # the training data's crop_scale
   jpeg_quality: int  # the training data's serve_jpeg_quality; 0: frames as sent
   action_horizon: int  # T_a
+  crop_left: float = 0.0  # the training data's image_crop_left
+  interpolation: str = "area"  # the training data's resize_interpolation
 
   def __call__(self, obs: RobotObservation, prefix: PrefixRequest | None = None) -> ModelInput:
-    image, masks = model_frames(obs, self.image_size, self.crop_scale, self.jpeg_quality)
+    image, masks = model_frames(
+      obs,
+      self.image_size,
+      self.crop_scale,
+      self.jpeg_quality,
+      crop_left=self.crop_left,
+      interpolation=self.interpolation,
+    )
     return ModelInput(
       image=image,
       proprio=normalize_proprio(proprio_from_poses(obs, self.proprio), self.stats),
