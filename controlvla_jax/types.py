@@ -9,7 +9,8 @@ Shapes use these letters:
   D_p  proprio dimension, D_a action dimension, D_t text-embedding dimension
 
 Everything here is a pytree (flax.struct), so a Batch can be passed straight through `jax.jit`,
-sharded with `jax.device_put`, and built from NumPy arrays without copies.
+sharded with `jax.device_put`, and built from NumPy arrays without copies. The server's requests
+travel as serving/request.py's unbatched types and are stacked into an Observation by its sampler.
 """
 
 from __future__ import annotations
