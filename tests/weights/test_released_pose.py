@@ -132,22 +132,22 @@ def test_released_pose_parity(fx, served):
   released_nobs = np.concatenate([fx[f"pose/nobs/{k}"] for k in KEYS], -1)  # [B, T_o, 16]
   for b in range(len(fx["pose/in/noise"])):
     prepared = policy.prepare(observation(fx, b))
-    np.testing.assert_allclose(prepared["proprio"], released_nobs[b], atol=1e-5)
+    np.testing.assert_allclose(prepared.proprio, released_nobs[b], atol=1e-5)
     obs = types.Observation(  # the prepared request, as the sampler batches it
-      image=jnp.asarray(prepared["image"])[None],
-      proprio=jnp.asarray(prepared["proprio"], jnp.float32)[None],
+      image=jnp.asarray(prepared.image)[None],
+      proprio=jnp.asarray(prepared.proprio, jnp.float32)[None],
       text_embedding=jnp.asarray(fx["pose/in/text_feature"])[None],
-      object_masks=jnp.asarray(prepared["object_masks"])[None],
+      object_masks=jnp.asarray(prepared.object_masks)[None],
     )
     memory, control = model.encode_observation(obs)
     x0 = policy_lib.sample_chunk(
       model.denoiser, memory, control, jnp.asarray(fx["pose/in/noise"][b : b + 1])
     )
-    chunk = policy.norm_stats.unnormalize_actions(np.asarray(x0)[0])
+    # the server's output transforms: unnormalize, compose with the query pose
+    chunk, targets = policy.output_transforms(prepared, np.asarray(x0)[0])
     want = fx["pose/out/action_pred"][b]
     assert np.abs(chunk - want).max() <= 1e-4 * np.abs(want).max()
     assert np.abs(chunk - fx["pose/out/action_pred_ema"][b]).max() > 1e-2  # not the EMA's
-    targets = policy.targets(prepared, chunk)  # [T_a, 10]: xyz, rot6d, gripper, absolute
     mats, want_mats = homogeneous(targets), fx["pose/out/target_mats"][b]
     scale = np.abs(want_mats[:, :3, 3]).max()
     assert np.abs(mats[:, :3, 3] - want_mats[:, :3, 3]).max() <= 1e-4 * scale
