@@ -155,3 +155,84 @@ def stablehlo_dot_flops(text: str) -> int:
     k = math.prod(lhs_dims[int(i)] for i in contracting.replace(" ", "").split(",") if i)
     total += 2 * math.prod(int(d) for d in result.split("x")) * k
   return total
+
+
+def conv3x3(out_side: int, c_in: int, c_out: int) -> int:
+  """A 3x3 convolution with `out_side` x `out_side` outputs."""
+  return dense(out_side * out_side, 9 * c_in, c_out)
+
+
+def conv_encoder_forward(cfg: VisionConfig, frames: int) -> tuple[int, int]:
+  """The conv encoder (models/conv_vision.py) on `frames` images.
+  -> (FLOPs of the patchify, which needs no input gradient; FLOPs of the rest)."""
+  s, p, channels = cfg.image_size, cfg.patch_size, cfg.conv_channels
+  side = s // p
+  patchify = dense(frames * side * side, p * p * 3, channels[0])
+  rest = 0
+  for c_in, c_out in zip(channels[:-1], channels[1:], strict=True):
+    side //= 2
+    rest += frames * (conv3x3(side, c_in, c_out) + conv3x3(side, c_out, c_out))
+  rest += dense(frames * side * side, channels[-1], cfg.width)
+  if cfg.keypoints:
+    level_side = s // p // 2 ** (cfg.keypoint_level % len(channels))
+    level_c = channels[cfg.keypoint_level % len(channels)]
+    rest += dense(frames * level_side**2, level_c, cfg.keypoints)
+    rest += dense(frames, 2 * cfg.keypoints, cfg.width)
+  return patchify, rest
+
+
+def object_encoder_forward(cfg: PolicyConfig, batch: int) -> tuple[int, int, int]:
+  """The object encoder on one frame of masks. -> (FLOPs without any gradient: the crops'
+  resize and the mask geometry; the first conv, which needs no input gradient; the rest)."""
+  o, d = cfg.objects, cfg.denoiser.width
+  masks, c, s = batch * o.num_objects, o.crop_size, cfg.vision.image_size
+  c1, c2 = o.cnn_channels
+  fixed = masks * (2 * c * s * (s + c) + 2 * 2 * s * s)  # crop_resize's einsum, two centroid sums
+  first = masks * conv3x3(c, 1, c1)
+  rest = masks * conv3x3(c // 2, c1, c2) + dense(masks, c2, d)
+  return fixed, first, rest
+
+
+def sim_policy_train(cfg: PolicyConfig, batch: int) -> int:
+  """A training step of the simulation policy (conv encoder, object branch), every parameter
+  training: 3x the forward pass, but 2x for the layers that take the inputs (no input gradient)
+  and 1x for what no gradient reaches (the masks' crops)."""
+  t, d = cfg.obs_horizon, cfg.denoiser.width
+  patchify, conv = conv_encoder_forward(cfg.vision, batch * t)
+  vision_tokens = batch * t * cfg.vision.num_tokens
+  proprio = (
+    sum(dense(batch * t, n, d) for n in cfg.proprio_keys)
+    if cfg.proprio_keys
+    else dense(batch * t, cfg.proprio_dim, d) + dense(batch * t, d, d)
+  )
+  inputs = patchify + dense(batch, cfg.text_dim, d)
+  rest = conv + dense(vision_tokens, cfg.vision.width, d) + proprio
+  control = 0
+  if cfg.object_branch:
+    fixed, first, obj_rest = object_encoder_forward(cfg, batch)
+    inputs += first
+    rest += obj_rest
+    control = cfg.control_length - 1
+  m = cfg.memory_length - 1
+  return (
+    (fixed if cfg.object_branch else 0)
+    + 2 * inputs
+    + TRAIN_FACTOR * rest
+    + denoiser_train(cfg, batch, m, control)
+  )
+
+
+def sim_chunk(cfg: PolicyConfig, steps: int) -> int:
+  """One batch-1 chunk of the simulation policy: its encoders, the memory (and control) K/V
+  and the time token's for every step once, then `steps` denoiser calls."""
+  d = cfg.denoiser.width
+  patchify, conv = conv_encoder_forward(cfg.vision, cfg.obs_horizon)
+  enc = patchify + conv + dense(cfg.obs_horizon * cfg.vision.num_tokens, cfg.vision.width, d)
+  control = 0
+  if cfg.object_branch:
+    enc += sum(object_encoder_forward(cfg, 1))
+    control = cfg.control_length - 1
+  m = cfg.memory_length - 1
+  once = memory_kv(cfg, 1, m, control)
+  once += cfg.denoiser.depth * (2 + 2 * bool(control)) * dense(steps, d, d)
+  return enc + once + steps * denoiser_step(cfg, 1, m, control, time_kv=False)

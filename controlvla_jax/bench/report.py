@@ -153,12 +153,15 @@ def memory_rows(r: dict) -> list[Row]:
 
 
 def rows(results: dict) -> list[Row]:
+  from controlvla_jax.bench import sim  # imports the models: only where sim rows are shown
+
   return (
     train_rows(results)
     + sampling_rows(results)
     + pipeline_rows(results)
     + serving_rows(results)
     + memory_rows(results)
+    + sim.rows(results)
   )
 
 

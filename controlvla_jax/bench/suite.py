@@ -24,8 +24,8 @@ class Options:
   quick: bool = False  # tiny figures only: a smoke run of a minute or so
   repeats: int = 5  # timed repeats of each training step (the median is reported)
   reference_python: str | None = None  # a Python with torch: time the reference in this run
-  only: tuple[str, ...] = ()  # figure groups to run (train, sampling, pipeline, serving, memory;
-  # heads, the flow-vs-DDIM chunk latency, only when named)
+  only: tuple[str, ...] = ()  # figure groups to run (train, sampling, pipeline, serving, memory,
+  # sim: the simulation policy's; heads, the flow-vs-DDIM chunk latency, only when named)
   log: Callable[[str], None] = print
 
 
@@ -200,6 +200,11 @@ def run(opts: Options) -> dict:
 
     log("server round trip ...")
     results["serving"] = serving.run(["tiny", "paper"], 30)
+  if _wants(opts, "sim") and not opts.quick:
+    from controlvla_jax.bench import sim
+
+    results["sim"] = sim.run(opts.repeats, bandwidth["gbs"], log)
+    rates += [{"gflops": f["matmul_gflops"]} for f in results["sim"] if "step_ms" in f]
   if "heads" in opts.only:
     from controlvla_jax.bench import heads
 

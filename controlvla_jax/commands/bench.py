@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--only",
     nargs="*",
     default=[],
-    choices=["train", "sampling", "pipeline", "serving", "memory", "heads"],
+    choices=["train", "sampling", "pipeline", "serving", "memory", "sim", "heads"],
     help="run these figure groups only (heads: flow-10 vs DDIM-16 chunk "
     "latency, run only when named)",
   )
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
   print(report.machine_lines(results))
   print()
   print(report.table(results))
-  for f in results.get("train", []):
+  for f in results.get("train", []) + [f for f in results.get("sim", []) if "step_ms" in f]:
     print(
       f"FLOP count check, {f['name']}: analytic {f['gflop']:.3f} GFLOP, StableHLO dots "
       f"{f['hlo_dot_gflop']:.3f}, XLA cost analysis (all ops) {f['xla_gflop']:.3f}"
