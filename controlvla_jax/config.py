@@ -177,6 +177,10 @@ class TrainConfig:
   # state for resuming either way.
   policy_weights: str = "ema"
 
+  # S > 1: train seeds seed..seed+S-1 together, one vmapped step (training/ensemble.py), each
+  # an ordinary run in <workdir>_s<seed> (whose config records ensemble=1)
+  ensemble: int = 1
+
   def __post_init__(self):
     if self.policy_weights not in ("ema", "raw"):
       raise UserError(f"train.policy_weights={self.policy_weights!r}", "ema or raw")
@@ -334,6 +338,7 @@ POSITIVE = (
   "train.keep_checkpoints",
   "train.fsdp",
   "train.grad_accum",
+  "train.ensemble",
   "data.batch_size",
   "data.shuffle_buffer",
   "model.obs_horizon",

@@ -116,10 +116,25 @@ def run_phase(
   from controlvla_jax.commands import output
   from controlvla_jax.training import preflight, trainer
 
+  if cfg.train.ensemble > 1:
+    return run_ensemble(cfg, phase, pretrained, not args.no_progress, args.verbose)
   changed = preflight.check(cfg, phase, pretrained)
   output.load_tensorflow(args.verbose)
   state = trainer.train(
     cfg, phase, pretrained=pretrained, progress=not args.no_progress, checked=changed
   )
   trainer.say(f"{phase} done: step {int(state.step)}, run directory {cfg.train.workdir}")
+  return 0
+
+
+def run_ensemble(cfg, phase: str, pretrained: str | None, progress: bool, verbose) -> int:
+  """train.ensemble = S: the S member runs (seeds train.seed..+S-1) trained together."""
+  from controlvla_jax.commands import output
+  from controlvla_jax.training import ensemble, trainer
+
+  members = ensemble.members(cfg)
+  output.load_tensorflow(verbose)
+  states = ensemble.train(members, phase, pretrained=pretrained, progress=progress)
+  for c, state in zip(members, states, strict=True):
+    trainer.say(f"{phase} done: step {int(state.step)}, run directory {c.train.workdir}")
   return 0

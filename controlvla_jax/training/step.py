@@ -21,13 +21,19 @@ from controlvla_jax.training import optimizer, sharding
 from controlvla_jax.training.state import Setup, TrainState
 
 
-def train_step(cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: types.Batch):
+def train_step(
+  cfg: ExperimentConfig, setup: Setup, state: TrainState, batch: types.Batch, seed=None
+):
   """One optimizer step over the whole batch, in `cfg.train.grad_accum` micro-batches.
+
+  `seed` (an int32 [] array; None: cfg.train.seed) is the training seed, an argument so that an
+  ensemble (training/ensemble.py) vmaps one step over its members' seeds.
 
   Returns:
     (new state, metrics dict of scalars: loss, grad_norm, param_norm, lr).
   """
-  rng = jax.random.fold_in(jax.random.key(cfg.train.seed), state.step)
+  seed = cfg.train.seed if seed is None else seed
+  rng = jax.random.fold_in(jax.random.key(seed), state.step)
   loss, grads = loss_and_grads(setup, state, batch, rng, cfg.train.grad_accum)
   updates, opt_state = setup.tx.update(grads, state.opt_state, state.trainable)
   trainable = optax.apply_updates(state.trainable, updates)
@@ -90,5 +96,21 @@ def jit_train_step(cfg: ExperimentConfig, setup: Setup):
     functools.partial(train_step, cfg, setup),
     in_shardings=(setup.state_sharding, batch_sh),
     out_shardings=(setup.state_sharding, sharding.replicated(setup.mesh)),
+    donate_argnums=(0,),
+  )
+
+
+def jit_ensemble_step(cfg: ExperimentConfig, setup: Setup):
+  """train_step vmapped over S members: (states, batches, seeds [S]) -> (states, metrics [S]),
+  every leaf with a leading member axis (replicated: each device holds every member's part of
+  its shards); the old states are donated."""
+  lead = lambda s: jax.sharding.NamedSharding(s.mesh, jax.sharding.PartitionSpec(None, *s.spec))
+  state_sh = jax.tree.map(lead, setup.state_sharding)
+  replicated = sharding.replicated(setup.mesh)
+  step = jax.vmap(functools.partial(train_step, cfg, setup))
+  return jax.jit(
+    step,
+    in_shardings=(state_sh, lead(sharding.batch_sharding(setup.mesh)), replicated),
+    out_shardings=(state_sh, replicated),
     donate_argnums=(0,),
   )
