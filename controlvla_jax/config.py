@@ -176,7 +176,6 @@ class TrainConfig:
   # fine-tunes from its raw `model`, keeping the EMA beside it). The EMA is kept in the train
   # state for resuming either way.
   policy_weights: str = "ema"
-
   # S > 1: train seeds seed..seed+S-1 together, one vmapped step (training/ensemble.py), each
   # an ordinary run in <workdir>_s<seed> (whose config records ensemble=1)
   ensemble: int = 1

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from controlvla_jax import nnx_utils, types
+from controlvla_jax import cache, nnx_utils, types
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.data import budget, stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
@@ -209,6 +209,7 @@ def train(
   then the statistics, then the state; the run directory is written only once the config has
   been accepted against what it holds.
   """
+  cache.use_compilation_cache()
   if batches is None and cfg.train.epochs > 0:  # train.steps from the data's windows
     preflight.check_datasets(cfg)
     cfg, plan = budget.resolve(cfg)
