@@ -161,3 +161,99 @@ def rows(results: dict) -> list[tuple[str, str, str, str, str]]:
         )
       )
   return out
+
+
+def random_run(workdir: str) -> str:
+  """A run directory of the study's cell policy at its random init, written as the trainer
+  writes one (config, statistics, a checkpoint) without compiling a step: its trials run to
+  the step limit, the slowest trials there are."""
+  import dataclasses
+  import pathlib
+
+  from controlvla_jax import config as config_lib
+  from controlvla_jax.serving.policy import identity_norm_stats
+  from controlvla_jax.sim import tasks as task_lib
+  from controlvla_jax.training import checkpoints, sharding, state as state_lib
+
+  spec = task_lib.get(TASK)
+  cfg = config_lib.get("sim_finetune", [f"train.workdir={workdir}", "train.steps=1"])
+  objects = dataclasses.replace(cfg.model.objects, num_objects=len(spec.objects))
+  cfg = dataclasses.replace(
+    cfg,
+    model=cfg.model.replace(objects=objects),
+    finetune=dataclasses.replace(cfg.finetune, use_pretrained=False),
+    data=dataclasses.replace(cfg.data, image_key="wrist_image_left"),
+    task=spec.instruction,
+    object_names=tuple(spec.objects),
+  )
+  setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
+  state = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
+  stats = identity_norm_stats(cfg.model)
+  checkpoints.write_run_metadata(pathlib.Path(workdir), cfg, "finetune", stats, None)
+  mngr = checkpoints.manager(pathlib.Path(workdir))
+  checkpoints.save(mngr, 1, state, state_lib.policy_params(state))
+  mngr.wait_until_finished()
+  mngr.close()
+  return workdir
+
+
+def eval_rates(run_dir: str, envs: tuple[int, ...], trials: int, log=print) -> list[dict]:
+  """Trials/s on the main task, the policy loaded and compiled first: through the server and
+  one client (what `evaluate` with one worker does), then with 1..E environments of this
+  process and one batched call per query round (sim/parallel.py), on the same layouts."""
+  from controlvla_jax.serving import policy as serving_policy
+  from controlvla_jax.sim import evaluate, parallel
+  from controlvla_jax.training import checkpoints
+
+  run_cfg, _ = checkpoints.read_run_config(run_dir)
+  spec = {
+    "task": TASK,
+    "camera": "gripperPOV",
+    "size": run_cfg.model.vision.image_size,
+    "max_steps": TRIAL_STEPS,
+    "image_key": run_cfg.data.image_key,
+    "action_space": run_cfg.data.action_space,
+    "policy_render": (run_cfg.data.image_key, "object_masks"),
+    "perturbation": None,
+    "seed": 0,
+    "layout_base": evaluate.EVAL_SEED_OFFSET,
+    "offset": evaluate.OFFSET,
+    "count": evaluate.COUNT,
+    "video_dir": None,
+    "num_videos": 0,
+    "seed_noise": True,
+  }
+  policy, task = serving_policy.from_run(run_dir, batch_sizes=parallel.batch_sizes(max(envs)))
+  policy.warmup(task)
+  arms = [("server, 1 client", None)] + [(f"{e} environments, batched", e) for e in envs]
+  out, done = [], {}
+  for label, e in arms:
+    results: dict = {}
+    record = lambda i, r, results=results: results.__setitem__(i, r)
+    cpu, start = time.process_time(), time.perf_counter()
+    calls = None
+    if e is None:
+      with evaluate.ServedRun(run_dir) as url:
+        start, cpu = time.perf_counter(), time.process_time()
+        evaluate.run_trials(spec, list(range(trials)), url, record)
+    else:
+      lockstep = parallel.run(spec, trials, e, policy, record)
+      calls = lockstep.calls
+    seconds = time.perf_counter() - start
+    done[label] = [results[i] for i in range(trials)]
+    out.append(
+      {
+        "name": f"sim closed-loop evaluation, {label}",
+        "envs": e or 1,
+        "trials": trials,
+        "steps": sum(r.steps for r in done[label]),
+        "successes": sum(r.success for r in done[label]),
+        "policy_calls": calls,
+        "seconds": seconds,
+        "cpu_s": time.process_time() - cpu,
+        "trials_per_s": trials / seconds,
+        "load": timing.load_average(),
+      }
+    )
+    log(f"{label}: {trials / seconds:.3f} trials/s, load {out[-1]['load']:.1f}")
+  return out

@@ -174,6 +174,7 @@ def evaluate(
   workers: int = 1,
   seed_noise: bool = True,
   serve_jpeg_quality: int | None = None,
+  envs: int = 1,
 ) -> EvalResult:
   """`trials` rollouts of the run's newest policy (or checkpoint `step`'s) on held-out layouts
   of `task`.
@@ -188,7 +189,9 @@ def evaluate(
   way. A custom `make_broker` runs in this process only. With `seed_noise` (the default
   broker only) query k of a trial draws noise seed `noise_seed(layout) + k`, so a trial replays
   exactly; without it the server draws the noise. `serve_jpeg_quality` overrides the run's
-  `data.serve_jpeg_quality` for the server started here.
+  `data.serve_jpeg_quality` for the server started here. `envs` > 1 (default broker, no
+  `url`, one worker) runs the trials in that many environments of this process, each query
+  round answered by one batched policy call (sim/parallel.py).
   """
   from tqdm import tqdm
 
@@ -214,6 +217,8 @@ def evaluate(
     "seed_noise": seed_noise and make_broker is None,
   }
   workers = max(1, min(workers, trials)) if make_broker is None else 1
+  if envs > 1 and make_broker is None and url is None and workers == 1:
+    return _evaluate_parallel(run_dir, spec, trials, envs, step, serve_jpeg_quality, progress)
   serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step, serve_jpeg_quality)
   results: dict[int, TrialResult] = {}
   with serving as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
@@ -230,12 +235,43 @@ def evaluate(
   return EvalResult(task, camera, tuple(results[i] for i in range(trials)))
 
 
+def _evaluate_parallel(run_dir, spec, trials, envs, step, jpeg_quality, progress) -> EvalResult:
+  from tqdm import tqdm
+
+  from controlvla_jax.serving import policy as serving_policy
+  from controlvla_jax.sim import parallel
+
+  policy, task = serving_policy.from_run(
+    run_dir, step=step, batch_sizes=parallel.batch_sizes(envs), jpeg_quality=jpeg_quality
+  )
+  policy.warmup(task)
+  results: dict[int, TrialResult] = {}
+  with tqdm(total=trials, desc=f"eval {spec['task']} x{envs}", disable=not progress) as bar:
+
+    def record(i: int, result: TrialResult) -> None:
+      results[i] = result
+      bar.update(1)
+
+    parallel.run(spec, trials, envs, policy, record)
+  return EvalResult(spec["task"], spec["camera"], tuple(results[i] for i in range(trials)))
+
+
 def run_trials(
   spec: dict, indices: list[int], url: str, record: Callable, make_broker: Callable | None = None
 ) -> None:
   """Trials `indices` of one evaluation (`spec`, see `evaluate`) in this process, against the
   policy server at `url`; `record(i, TrialResult)` after each."""
-  from controlvla_client import ActionChunkBroker, PolicyClient
+  from controlvla_client import PolicyClient
+
+  run_trials_with(spec, indices, PolicyClient(url, timeout=120.0), record, make_broker)
+
+
+def run_trials_with(
+  spec: dict, indices: list[int], client, record: Callable, make_broker: Callable | None = None
+) -> None:
+  """`run_trials` through `client` (a PolicyClient, or anything with its `metadata`, `infer`
+  and `close`: sim/parallel.py's lockstep slot); the client is closed at the end."""
+  from controlvla_client import ActionChunkBroker
   from controlvla_jax.sim.env import MetaWorldEnv
 
   policy_render = tuple(spec["policy_render"])
@@ -253,7 +289,6 @@ def run_trials(
         f"the run was trained on {spec['image_key']!r} but camera {spec['camera']!r} "
         f"fills {env.mask_image_key!r}: pass the run's camera"
       )
-    client = PolicyClient(url, timeout=120.0)
     with_masks = bool(client.metadata["uses_object_branch"])
     broker = (
       make_broker(client)
