@@ -2,6 +2,13 @@
 # The accelerator table of BENCHMARKS.md on one GPU machine, in under ten minutes.
 #
 #   bash benchmarks/device.sh [OUT_DIR]        # default OUT_DIR: $OUT, else benchmarks/out
+#   bash benchmarks/device.sh [OUT_DIR] sim    # only the study's cell step, seeds as a batch
+#
+# The `sim` part (about 4-5 minutes of device time after the machine starts: four compiles of the
+# simulation policy's step, at most a minute each, then seconds of timing) writes
+# OUT_DIR/sim_ensemble.json: the study's train step (batch 32) for 1, 3 and 8 seeds in one
+# vmapped call (`train.ensemble`), beside the plain step; member-steps/s is the figure that
+# says how much of a study's seeds an accelerator trains at once.
 #
 # Needs a Python with jax[cuda], flax, optax, orbax-checkpoint, numpy, opencv-python-headless
 # and msgpack (the machine's own); websockets for the server figure (carried as a wheel in .whl/
@@ -20,6 +27,11 @@ export JAX_PLATFORMS="${JAX_PLATFORMS:-cuda}" PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # each figure's process, and the server's, share the card
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee "$out/gpu.txt"
 python3 -c "import jax; print(jax.__version__, jax.devices())" 2>&1 | tee -a "$out/gpu.txt"
+if [ "${2:-}" = "sim" ]; then
+  timeout 400 python3 benchmarks/sim_ensemble.py --members 1 3 8 --batch 32 --steps 50 \
+    --json "$out/sim_ensemble.json" 2>&1 | tee "$out/sim_ensemble.log"
+  exit 0
+fi
 # 520 s for the figures (each in its own process, the most important first), then the table.
 timeout 570 python3 -m controlvla_jax.cli bench --device --budget-s 520 \
   --json "$out/bench_gpu.json" 2>&1 | tee "$out/bench_gpu.log"
