@@ -104,6 +104,12 @@ def train(
     batches: one trainer.BatchFn per member, or None for each config's own data.
   """
   check_members(cfgs)
+  if cfgs[0].train.epochs > 0:
+    raise UserError(
+      "train.epochs sets each run's steps from its data when it starts; an ensemble needs them "
+      "fixed and equal",
+      "give train.steps (the budget trainer.train would resolve) with train.ensemble",
+    )
   cache.use_compilation_cache()
   changed = [preflight.check(c, phase, pretrained, data=batches is None) for c in cfgs]
   embed_fn = None if batches is not None and stats is not None else trainer.text_embedder(cfgs[0])
@@ -192,7 +198,8 @@ def run_loop(cfgs, setup, states, start, iters, mngrs, stats_hash):
         for i in range(n):
           state_i = member(states, i)
           data = trainer.data_item(stats_hash, iters[i])
-          checkpoints.save(mngrs[i], done, state_i, state_lib.policy_params(state_i), data)
+          policy = state_lib.policy_params(state_i, use_ema=cfg.train.policy_weights == "ema")
+          checkpoints.save(mngrs[i], done, state_i, policy, data)
   finally:
     for w in writers:
       w.close()
