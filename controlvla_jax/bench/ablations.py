@@ -17,14 +17,7 @@ import jax.numpy as jnp
 import optax
 
 from controlvla_jax.bench import tasks, timing
-from controlvla_jax.models import (
-  attention,
-  conv_vision,
-  denoiser,
-  diffusion,
-  object_encoder,
-  policy,
-)
+from controlvla_jax.models import attention, denoiser, diffusion, policy
 from controlvla_jax.training import optimizer
 
 
@@ -56,22 +49,6 @@ def concatenated_kv(kv_static, kv_time, batch: int):
   )
 
 
-def separate_projections(x, projections):
-  """The first memory K/V and self-attention Q/K/V: one matmul per projection."""
-  return [p(x) for p in projections]
-
-
-def lax_conv(conv, x):
-  """The first conv stem and object CNN: XLA's convolution."""
-  return conv(x)
-
-
-def reshape_max_pool(h):
-  """The first 2x2 pooling: a max over each block of a reshape."""
-  m, s, _, c = h.shape
-  return h.reshape(m, s // 2, 2, s // 2, 2, c).max((2, 4))
-
-
 @contextlib.contextmanager
 def _patched(module, name: str, value) -> Iterator[None]:
   old = getattr(module, name)
@@ -87,29 +64,7 @@ VARIANTS: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
   "time K/V every step": lambda: _patched(policy, "sample_chunk", stepwise_time_chunk),
   "concatenated K/V": lambda: _patched(denoiser, "_kv_parts", concatenated_kv),
   "optax clip": lambda: _patched(optimizer, "clip_by_global_norm", optax.clip_by_global_norm),
-  "separate projections": lambda: _patched(attention, "project_many", separate_projections),
-  "lax conv": lambda: _patched(conv_vision, "conv3x3", lax_conv),
-  "reshape max pool": lambda: _patched(object_encoder, "max_pool2", reshape_max_pool),
 }
-
-
-def compare_policy(arms: dict[str, tuple[str, ...]], cfg, batch: int, rounds=3, repeats=3) -> dict:
-  """`compare` on the whole policy's train step (the simulation policy's, say) for several arms,
-  each with the changes it names undone (() is today's code), timed in alternating rounds.
-  Every arm starts from the same parameters and batch; its first loss is recorded too."""
-  built = {}
-  for name, variants in arms.items():
-    with contextlib.ExitStack() as stack:
-      for v in variants:
-        stack.enter_context(VARIANTS[v]())
-      task = tasks.policy_train_task(cfg, batch)
-      task.step_fn = task.step_fn.lower(task.state, task.batch).compile()
-    built[name] = task
-  first_loss = {}
-  for name, task in built.items():
-    task.state, metrics = task.step_fn(task.state, task.batch)
-    first_loss[name] = float(metrics["loss"])
-  return {**_alternate(built, rounds, repeats, arms), "first_loss": first_loss}
 
 
 def compare(variant: str, cfg, batch: int, memory: int, rounds: int = 3, repeats: int = 3) -> dict:
@@ -119,13 +74,9 @@ def compare(variant: str, cfg, batch: int, memory: int, rounds: int = 3, repeats
     old.step_fn = old.step_fn.lower(old.state, old.batch).compile()
   new = tasks.denoiser_train_task(cfg, batch, memory)
   new.step_fn = new.step_fn.lower(new.state, new.batch).compile()
-  return _alternate({"old": old, "new": new}, rounds, repeats, variant)
-
-
-def _alternate(arms: dict, rounds: int, repeats: int, variant) -> dict:
-  wall, cpu = {k: [] for k in arms}, {k: [] for k in arms}
+  wall, cpu = {"old": [], "new": []}, {"old": [], "new": []}
   for _ in range(rounds):
-    for name, task in arms.items():
+    for name, task in (("old", old), ("new", new)):
       t, task.state = timing.time_train_steps(task.step_fn, task.state, task.batch, repeats)
       wall[name].append(t["ms"])
       cpu[name].append(t["cpu_ms"])

@@ -193,24 +193,6 @@ def _attend_one(q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, mask_TxS, rate, rng):
   return jnp.einsum("bhts,bshk->bthk", weights, v_BxSxHxK)
 
 
-def project_many(x_xD: jax.Array, projections) -> list[jax.Array]:
-  """Several HeadProjections (not merging) of one input as one matmul: [..., D] -> a list of
-  [..., H, K], each equal to `p(x)` up to float summation order.
-
-  One [rows, D] x [D, n H K] matmul instead of n of [D, H K]: on XLA:CPU a training step of the
-  simulation policy's 128-wide denoiser spent more in the per-call overhead of its 18 small
-  memory K/V matmuls (6 forward, 12 backward) than in their FLOPs (BENCHMARKS.md).
-  """
-  first = projections[0]
-  d, h, k = first.kernel.shape
-  w_DxN = jnp.concatenate([p.kernel[...].reshape(d, h * k) for p in projections], axis=1)
-  b_N = jnp.concatenate([p.bias[...].reshape(h * k) for p in projections])
-  y = jnp.einsum("...d,dn->...n", x_xD.astype(first.dtype), w_DxN.astype(first.dtype))
-  y = y + b_N.astype(first.dtype).reshape((1,) * (y.ndim - 1) + b_N.shape)
-  y = y.reshape(y.shape[:-1] + (len(projections), h, k))
-  return [y[..., i, :, :] for i in range(len(projections))]
-
-
 def _dot_product(q_BxTxHxK, memory: Memory, mask_TxS, kernel: str, fallback: bool = False):
   """jax.nn.dot_product_attention over the memory's parts (concatenated: it takes one set).
   With `fallback`, a "cudnn" call that cuDNN refuses at trace time (head width, dtype) runs on
@@ -260,11 +242,8 @@ class MultiHeadAttention(nnx.Module):
 
   def __call__(self, x_BxTxD, *, memory: Memory | None = None, mask_TxS=None, rng=None):
     """Attends x to itself (memory None) or to the precomputed keys/values of `memory`."""
-    if memory is None:  # self-attention: Q, K and V in one matmul
-      q, k, v = project_many(x_BxTxD, (self.query, self.key, self.value))
-      memory = Memory.of(KV(k, v))
-    else:
-      q = self.query(x_BxTxD)
+    memory = Memory.of(self.project_kv(x_BxTxD)) if memory is None else memory
+    q = self.query(x_BxTxD)
     return self.out(self._attend(q, memory, mask_TxS, rng))
 
 

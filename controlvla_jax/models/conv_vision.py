@@ -32,30 +32,6 @@ from controlvla_jax.models.config import VisionConfig
 normal = default_init  # normal(0.02), defined once in attention.py
 
 
-def conv3x3(conv: nnx.Conv, x_BxHxWxC: jax.Array) -> jax.Array:
-  """`conv(x)` for a 3x3 "SAME" nnx.Conv, as one matmul over the 9 shifted copies of x (im2col),
-  from the conv's own kernel and bias (the same parameters, the same function up to float
-  summation order).
-
-  XLA:CPU's convolutions of these small maps ran several times slower than the matmul of the
-  same FLOPs, the weight gradient worst of all (BENCHMARKS.md, the simulation policy's profile);
-  im2col makes the forward pass, the input gradient and the weight gradient three matmuls.
-  """
-  s = conv.strides if isinstance(conv.strides, int) else conv.strides[0]
-  b, h, w, c = x_BxHxWxC.shape
-  (ly, hy), (lx, hx) = jax.lax.padtype_to_pads((h, w), (3, 3), (s, s), "SAME")
-  x = jnp.pad(x_BxHxWxC.astype(conv.dtype or jnp.float32), ((0, 0), (ly, hy), (lx, hx), (0, 0)))
-  ho, wo = (h + ly + hy - 3) // s + 1, (w + lx + hx - 3) // s + 1
-  cols = [
-    x[:, dy : dy + s * (ho - 1) + 1 : s, dx : dx + s * (wo - 1) + 1 : s]
-    for dy in range(3)
-    for dx in range(3)
-  ]
-  kernel = conv.kernel[...].astype(x.dtype).reshape(9 * c, -1)  # [3, 3, C, O] -> [(dy dx C), O]
-  y = jnp.einsum("bhwi,io->bhwo", jnp.concatenate(cols, axis=-1), kernel)
-  return y if conv.bias is None else y + conv.bias[...].astype(y.dtype).reshape(1, 1, 1, -1)
-
-
 def _groups(channels: int) -> int:
   return next(g for g in (8, 4, 2, 1) if channels % g == 0)
 
@@ -72,8 +48,8 @@ class ConvStage(nnx.Module):
     self.norm2 = nnx.GroupNorm(c_out, num_groups=_groups(c_out), rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = jax.nn.gelu(self.norm1(conv3x3(self.down, x)))
-    return x + jax.nn.gelu(self.norm2(conv3x3(self.conv, x)))
+    x = jax.nn.gelu(self.norm1(self.down(x)))
+    return x + jax.nn.gelu(self.norm2(self.conv(x)))
 
 
 class ConvEncoder(nnx.Module):

@@ -155,19 +155,12 @@ class Denoiser(nnx.Module):
     """Per-layer keys/values of the step-independent memory tokens (positions added)."""
     m = memory_BxMxD.shape[1]
     memory = self._embed_dropout(memory_BxMxD + self.memory_pos[None, :m], _fold(rng, 0))
-    kv = self._every_layer(memory, ("key", "value"))
+    kv = tuple(layer.cross_attn.project_kv(memory) for layer in self.layers)
     if control_BxCxD is None:
       return Cache(kv, None)
     c = control_BxCxD.shape[1]
     control = self._embed_dropout(control_BxCxD + self.control_pos[None, :c], _fold(rng, 1))
-    return Cache(kv, self._every_layer(control, ("key_z", "value_z")))
-
-  def _every_layer(self, x_BxSxD, names: tuple[str, str]) -> tuple[KV, ...]:
-    """Every layer's keys/values of one memory (`names`: its projections), in one matmul
-    (attention.project_many)."""
-    projections = [getattr(layer.cross_attn, n) for layer in self.layers for n in names]
-    y = attention.project_many(x_BxSxD, projections)
-    return tuple(KV(y[2 * i], y[2 * i + 1]) for i in range(len(self.layers)))
+    return Cache(kv, tuple(layer.cross_attn.project_control_kv(control) for layer in self.layers))
 
   def time_kv(self, t_S: jax.Array) -> Cache:
     """Per-layer keys/values of the time token at the head's times t_S [S] (DDPM steps, or flow

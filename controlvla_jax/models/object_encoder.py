@@ -26,7 +26,6 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from controlvla_jax.models import conv_vision
 from controlvla_jax.models.config import ObjectEncoderConfig
 
 NORMS = ("group", "none")
@@ -104,15 +103,6 @@ def crop_resize(mask_SxS: jax.Array, box_4: jax.Array, size: int) -> jax.Array:
   return jnp.einsum("iy,yx,jx->ij", wy, m, wx)
 
 
-def max_pool2(h_MxSxSxC: jax.Array) -> jax.Array:
-  """2x2 max pooling, stride 2, as the maximum of the four strided views: the same values as a
-  reshape and a max over the 2x2 blocks, whose gradient (two sums over every block for its
-  argmax and tie count) cost more than both convolutions of the CNN on XLA:CPU. Gradients differ
-  only at exact ties, which after a ReLU are zeros, whose gradient the ReLU stops anyway."""
-  a = jnp.maximum(h_MxSxSxC[:, 0::2, 0::2], h_MxSxSxC[:, 1::2, 0::2])
-  return jnp.maximum(a, jnp.maximum(h_MxSxSxC[:, 0::2, 1::2], h_MxSxSxC[:, 1::2, 1::2]))
-
-
 class ShapeCNN(nnx.Module):
   """crop [M, C, C] -> [M, D]: (conv3x3 -> norm -> ReLU -> maxpool 2) x 2, global max, linear."""
 
@@ -133,8 +123,10 @@ class ShapeCNN(nnx.Module):
   def __call__(self, crops_MxCxC: jax.Array) -> jax.Array:
     h = crops_MxCxC[..., None]
     for conv, norm in ((self.conv1, self.norm1), (self.conv2, self.norm2)):
-      h = conv_vision.conv3x3(conv, h)
-      h = max_pool2(jax.nn.relu(h if norm is None else norm(h)))
+      h = conv(h)
+      h = jax.nn.relu(h if norm is None else norm(h))
+      m, s, _, c = h.shape
+      h = h.reshape(m, s // 2, 2, s // 2, 2, c).max((2, 4))
     return self.fc(h.max((1, 2)))
 
 
