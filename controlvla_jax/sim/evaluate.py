@@ -254,7 +254,7 @@ def _evaluate_parallel(run_dir, spec, trials, envs, step, jpeg_quality, progress
       results[i] = result
       bar.update(1)
 
-    parallel.run(spec, trials, envs, policy, record)
+    parallel.run(spec, trials, envs, policy, record, run_trials_with)
   return EvalResult(spec["task"], spec["camera"], tuple(results[i] for i in range(trials)))
 
 

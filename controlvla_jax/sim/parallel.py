@@ -79,12 +79,14 @@ def batch_sizes(envs: int) -> tuple[int, ...]:
   return tuple(sorted({1, envs} | {2**k for k in range(envs.bit_length()) if 2**k <= envs}))
 
 
-def run(spec: dict, trials: int, envs: int, policy, record: Callable) -> LockstepPolicy:
+def run(
+  spec: dict, trials: int, envs: int, policy, record: Callable, run_trials: Callable
+) -> LockstepPolicy:
   """Trials 0..trials-1 of `spec` (evaluate's), dealt round-robin to `envs` environment threads
   served by `policy` (a warmed-up ServingPolicy compiled for `batch_sizes(envs)`);
-  `record(i, TrialResult)` after each. Returns the lockstep (its call and query counts)."""
-  from controlvla_jax.sim import evaluate
-
+  `record(i, TrialResult)` after each. `run_trials(spec, indices, broker, record)` rolls a
+  thread's trials out (evaluate.run_trials_with: passed in, so this module needs no import of
+  the evaluation's). Returns the lockstep (its call and query counts)."""
   envs = max(1, min(envs, trials))
   lockstep, lock, errors = LockstepPolicy(policy, envs), threading.Lock(), []
 
@@ -95,7 +97,7 @@ def run(spec: dict, trials: int, envs: int, policy, record: Callable) -> Lockste
   def work(k: int) -> None:
     client = _Client(lockstep)
     try:
-      evaluate.run_trials_with(spec, list(range(k, trials, envs)), client, locked)
+      run_trials(spec, list(range(k, trials, envs)), client, locked)
     except BaseException as e:  # noqa: BLE001 - raised in the caller's thread
       errors.append(e)
       client.close()
