@@ -66,6 +66,10 @@ class DataConfig:
   repeat_frame_prob: float = (
     0.0  # before the first grasp, history frames -> the current one (released: 0.5)
   )
+  # A corrupt or truncated TFRecord shard (records that do not read back): "refuse" (the run stops
+  # with one line naming the file) or "skip" (its unreadable records are dropped, the file named
+  # in a warning and counted in the pass's summary line as `bad_shards`)
+  bad_shards: str = "refuse"
   success_only: bool = True  # keep episodes whose file_path says "success", where metadata has it
   filter_idle: bool = False  # trim each episode's motionless start and end (DROID/openpi recipe)
   idle_threshold: float = 1e-3  # a step moves when a pose coordinate or the gripper changes more
@@ -102,6 +106,8 @@ class DataConfig:
   )  # frames up to this size live on the accelerator, else on the host
 
   def __post_init__(self):
+    if self.bad_shards not in ("refuse", "skip"):
+      raise UserError(f"data.bad_shards={self.bad_shards!r}", "refuse or skip")
     if self.start_pose not in START_POSES:
       raise UserError(f"data.start_pose={self.start_pose!r}", f"one of {', '.join(START_POSES)}")
     if self.resize_interpolation not in INTERPOLATIONS:
@@ -179,10 +185,17 @@ class TrainConfig:
   # S > 1: train seeds seed..seed+S-1 together, one vmapped step (training/ensemble.py), each
   # an ordinary run in <workdir>_s<seed> (whose config records ensemble=1)
   ensemble: int = 1
+  # A step whose loss, gradient or new weights are not finite never updates the state (detected on
+  # device, read where the loop syncs anyway: training/divergence.py); then "stop": the run ends at
+  # the next log or save naming the step, its newest checkpoint the last finite one; "skip": it
+  # trains on and counts the step (metrics.jsonl `skipped_steps`)
+  on_non_finite: str = "stop"
 
   def __post_init__(self):
     if self.policy_weights not in ("ema", "raw"):
       raise UserError(f"train.policy_weights={self.policy_weights!r}", "ema or raw")
+    if self.on_non_finite not in ("stop", "skip"):
+      raise UserError(f"train.on_non_finite={self.on_non_finite!r}", "stop or skip")
 
 
 @dataclasses.dataclass(frozen=True)

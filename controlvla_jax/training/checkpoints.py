@@ -12,11 +12,15 @@ target and checked against it first: a missing, extra or mis-shaped tensor is a
 damaged step: the next older one is tried, and in training the damaged step is moved to
 <run>/broken_checkpoints/<step>/ (kept for inspection, with the error in <step>.error.txt) so the
 run can write that step again. A step half-written when a process was killed never counts: orbax
-writes into <step>.orbax-checkpoint-tmp-<time>/ and renames only a finished step.
+writes into <step>.orbax-checkpoint-tmp-<time>/ and renames only a finished step. A save that fails
+(a full disk: any OSError) leaves checkpoints/ as it was before it (`write_errors`: the unfinished
+folder is removed), and a directory in which no step restores is one line naming it and the first
+error (`NoCheckpointError`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import pathlib
@@ -39,6 +43,54 @@ BROKEN_DIR = "broken_checkpoints"
 
 class CheckpointMismatchError(UserError):
   """A checkpoint whose tensors are not the ones the config builds (not a damaged file)."""
+
+
+class NoCheckpointError(UserError):
+  """Every step of a checkpoint directory failed to restore (serving, a pre-trained run)."""
+
+
+TMP_GLOB = "*.orbax-checkpoint-tmp*"
+
+
+@contextlib.contextmanager
+def write_errors(mngr: ocp.CheckpointManager):
+  """Turns an OSError of a save (raised by the save or by a later wait) into one UserError, after
+  removing the unfinished step folders it left, so checkpoints/ is as it was before the save."""
+  root = pathlib.Path(mngr.directory)
+  before = set(root.glob(TMP_GLOB))
+  try:
+    yield
+  except Exception as e:
+    err = _os_error(e)
+    if err is None:
+      raise
+    if jax.process_index() == 0:
+      for p in set(root.glob(TMP_GLOB)) - before:
+        shutil.rmtree(p, ignore_errors=True)
+    newest = mngr.latest_step()
+    raise UserError(
+      f"could not write a checkpoint in {root}: {err.strerror or err} (errno {err.errno}); it is "
+      f"as it was before that save (newest step: {newest})",
+      "free disk space (or fix the file system), then rerun the same command to resume",
+    ) from None
+
+
+def _os_error(e: BaseException) -> OSError | None:
+  """The OSError that `e` is or was raised from (orbax re-raises its threads' errors)."""
+  seen = set()
+  while e is not None and id(e) not in seen:
+    if isinstance(e, OSError):
+      return e
+    seen.add(id(e))
+    e = e.__cause__ or e.__context__
+  return None
+
+
+def drop_if_empty(directory: pathlib.Path, existed: bool) -> None:
+  """Removes `directory` if this run created it and left nothing in it (a run refused early)."""
+  if not existed and jax.process_index() == 0 and directory.is_dir():
+    with contextlib.suppress(OSError):
+      directory.rmdir()  # only if empty
 
 
 def manager(workdir: pathlib.Path, cfg=None) -> ocp.CheckpointManager:
@@ -136,15 +188,20 @@ def restore(
     (step, {name: restored tree}), or (None, None) when no step restores (or none exists).
   """
   steps = sorted(mngr.all_steps(), reverse=True) if step is None else [step]
+  first = None
   for i, s in enumerate(steps):
     try:
       return s, _restore_step(mngr, s, items)
     except CheckpointMismatchError:
       raise
     except Exception as e:  # noqa: BLE001 - any damaged-file error: try the previous step
-      if set_aside is None and i + 1 == len(steps):
-        raise
       reason = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+      first = first or f"step {s}: {reason}"
+      if set_aside is None and i + 1 == len(steps):
+        raise NoCheckpointError(
+          f"no checkpoint in {mngr.directory} restores ({len(steps)} tried; newest {first})",
+          "give a run directory whose checkpoints are complete, or train it again",
+        ) from None
       moved = _set_aside(mngr, s, set_aside, reason) if set_aside is not None else None
       then = f"trying step {steps[i + 1]}" if i + 1 < len(steps) else "no older step left"
       log.warning(

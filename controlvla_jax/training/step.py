@@ -30,7 +30,8 @@ def train_step(
   ensemble (training/ensemble.py) vmaps one step over its members' seeds.
 
   Returns:
-    (new state, metrics dict of scalars: loss, grad_norm, param_norm, lr).
+    (new state, metrics dict of scalars: loss, grad_norm, param_norm, lr, and non_finite: 1.0
+    where the loss, the gradient or the new weights are not finite, for training/divergence.py).
   """
   seed = cfg.train.seed if seed is None else seed
   rng = jax.random.fold_in(jax.random.key(seed), state.step)
@@ -44,6 +45,8 @@ def train_step(
     "param_norm": optax.tree.norm(trainable),
     "lr": jnp.asarray(setup.lr(state.step), jnp.float32),
   }
+  finite = jnp.isfinite(jnp.stack([metrics["loss"], metrics["grad_norm"], metrics["param_norm"]]))
+  metrics["non_finite"] = (~finite.all()).astype(jnp.float32)
   new_state = TrainState(state.step + 1, trainable, state.frozen, opt_state, ema)
   return new_state, metrics
 

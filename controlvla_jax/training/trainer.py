@@ -25,12 +25,13 @@ from controlvla_jax.errors import UserError
 from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
 from controlvla_jax.training import (
   checkpoints,
+  divergence,
   merge,
   metrics as metrics_lib,
+  preemption,
   preflight,
   sharding,
   state as state_lib,
-  step as step_lib,
   trainable,
 )
 
@@ -225,7 +226,8 @@ def train(
   stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn, progress)
   batches = batches or pipeline_batches(cfg, stats, embed_fn)
   setup = state_lib.build(cfg, phase, sharding.make_mesh(cfg.train.fsdp))
-  mngr, batch_iter = checkpoints.manager(workdir, cfg.train), None
+  had_checkpoints = (workdir / "checkpoints").exists()
+  mngr, batch_iter, stopped = checkpoints.manager(workdir, cfg.train), None, None
   try:  # also on interruption: the checkpoints already started are completed
     start, state, data = resume(cfg, setup, mngr, workdir, changed)
     if state is None:
@@ -242,13 +244,30 @@ def train(
     log_param_counts(setup, state)
     batch_iter = batches(start)
     restore_position(batch_iter, data, start)
-    state = run_loop(
-      cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_lib.fingerprint(stats)
-    )
+    with preemption.Guard() as guard, checkpoints.write_errors(mngr):
+      state = run_loop(
+        cfg,
+        setup,
+        state,
+        start,
+        batch_iter,
+        mngr,
+        workdir,
+        progress,
+        stats_lib.fingerprint(stats),
+        guard,
+      )
+  except preemption.Preempted as e:
+    stopped = e
   finally:
-    mngr.wait_until_finished()
+    with checkpoints.write_errors(mngr):
+      mngr.wait_until_finished()
     mngr.close()
     close_batches(batch_iter)
+    checkpoints.drop_if_empty(workdir / "checkpoints", had_checkpoints)
+  if stopped is not None:  # the preemption checkpoint is complete now
+    say(stopped.message)
+    raise stopped
   metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", f"{phase}: {workdir.name}")
   return state
 
@@ -301,8 +320,13 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
   ocp.multihost.get_barrier_sync_fn()(key=name, timeout_ms=int(timeout_s * 1000))
 
 
-def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None):
-  step_fn = step_lib.jit_train_step(cfg, setup)
+def run_loop(
+  cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None, guard=None
+):
+  """Steps from `start` to cfg.train.steps; a `guard` (preemption.Guard) that fires stops it
+  after a checkpoint of the step it is at (preemption.Preempted)."""
+  step_fn = divergence.jit_guarded_step(cfg, setup)
+  health = jax.device_put(divergence.healthy(), sharding.replicated(setup.mesh))
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
   bar = tqdm(
     range(start, cfg.train.steps),
@@ -325,15 +349,16 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
         # Compiled ahead, then every process waits for the others: the first step's
         # collectives start together, however long each host's compile took (CPU collectives
         # give up on a peer after 30 s).
-        compiled = step_fn.lower(state, batch).compile()
+        compiled = step_fn.lower(state, batch, health).compile()
         barrier(f"controlvla-train-step-compiled-{start}")
-      state, m = compiled(state, batch)
+      state, m, health = compiled(state, batch, health)
       done = step + 1
+      stop = guard is not None and guard.stop_at(done)
       log_now = done % cfg.train.log_every == 0 or done == cfg.train.steps
-      save_now = done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps
-      if log_now or save_now:  # a non-finite loss is caught before it can reach a checkpoint
+      save_now = done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps or stop
+      if log_now or save_now:  # the only host syncs: a bad step is caught before any save
         scalars = {k: float(v) for k, v in jax.device_get(m).items()}
-        metrics_lib.check_finite(done, scalars)
+        scalars.update(divergence.check(cfg.train.on_non_finite, health))
       if log_now:
         rate = (done - last) / max(time.perf_counter() - t0, 1e-9)
         t0, last = time.perf_counter(), done
@@ -344,6 +369,8 @@ def run_loop(cfg, setup, state, start, batch_iter, mngr, workdir, progress, stat
       if save_now:
         policy = state_lib.policy_params(state, use_ema=cfg.train.policy_weights == "ema")
         checkpoints.save(mngr, done, state, policy, data_item(stats_hash, batch_iter))
+      if stop:
+        raise preemption.Preempted(guard.describe(done, mngr.directory))
   finally:
     writer.close()
     bar.close()
