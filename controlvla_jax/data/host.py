@@ -52,6 +52,7 @@ class Host:
           shuffle=train,
           repeat=train,
           deterministic=cfg.data.deterministic,
+          bad_shards=cfg.data.bad_shards,
         )
       )
       self.stages.append(stages.EpisodeStage(cfg, counts, key, train))

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from controlvla_jax.data import droid, randomness, summary
+from controlvla_jax.errors import UserError
 
 READ_BUFFER = 8 << 20  # bytes of read-ahead per open shard (large reads suit GCS too)
 
@@ -146,13 +147,12 @@ def episode_dataset(
   order), `readers` of them read in parallel.
   """
   tf = import_tf()
-  take = lambda f: f.take if f.take >= 0 else f.examples_in_shard - f.skip
   columns = (
     [e.epoch for e in entries],
     [e.slot for e in entries],
     [e.file.filename for e in entries],
     [e.file.skip for e in entries],
-    [take(e.file) for e in entries],
+    [_take(e.file) for e in entries],
     [e.first_record for e in entries],
   )
 
@@ -262,6 +262,9 @@ class EpisodeReader:
     key: (seed, host, source) of the seeded file order (randomness.SHARDS).
     shuffle: a seeded file order per epoch (training); else the files' own order.
     repeat: pass after pass forever (training); else one pass.
+    bad_shards: a file range that hands out fewer records than it holds (a corrupt or truncated
+      tfrecord, an undecodable record): "refuse" raises `BadShardError` naming the file, "skip"
+      warns once naming it and counts it in the summary (data.bad_shards).
   """
 
   def __init__(
@@ -275,8 +278,10 @@ class EpisodeReader:
     shuffle: bool,
     repeat: bool,
     deterministic: bool = True,
+    bad_shards: str = "refuse",
   ):
     self.builder, self.files, self.fields, self.counts = builder, files, fields, counts
+    self.bad_shards = bad_shards
     self.key, self.shuffle, self.repeat, self.deterministic = key, shuffle, repeat, deterministic
     self.epochs_per_read = max(1, -(-512 // len(files))) if repeat else 1
     self.parse = parser(builder, fields)
@@ -294,18 +299,18 @@ class EpisodeReader:
     first, open_epoch = start, start.epoch
     while True:
       epochs = range(first.epoch, first.epoch + self.epochs_per_read)
+      entries = self._entries(epochs, first)
       ds = episode_dataset(
-        self.builder,
-        self._entries(epochs, first),
-        self.fields,
-        deterministic=self.deterministic,
-        parse=self.parse,
+        self.builder, entries, self.fields, deterministic=self.deterministic, parse=self.parse
       )
+      audit = ShardAudit(entries, self._bad_shard)
       for e, k, r, ep in ds.as_numpy_iterator():
+        audit.record(int(e), int(k), ordered=self.deterministic)
         for closed in range(open_epoch, int(e)):
           self._close(closed, start)
         open_epoch = int(e)
         yield Location(int(e), int(k), int(r)), ep
+      audit.finish()
       for closed in range(open_epoch, epochs[-1] + 1):  # passes with nothing left to read, too
         self._close(closed, start)
       if not self.repeat:
@@ -323,8 +328,57 @@ class EpisodeReader:
       ]
     return out
 
+  def _bad_shard(self, entry: Entry, missing: int) -> None:
+    name, total = entry.file.filename, _take(entry.file)
+    what = f"{name}: {missing} of its {total} records do not read back (corrupt or truncated)"
+    if self.bad_shards != "skip":
+      raise BadShardError(
+        f"data shard {what}",
+        "replace the file, or set data.bad_shards=skip to train without its unreadable records",
+      )
+    self.counts.bad_shard(name, what)
+
   def _close(self, epoch: int, start: Location) -> None:
     partial = epoch == start.epoch and start[1:] != (0, 0)  # a resume entered it half way
     line = self.counts.end_pass(epoch, partial=partial)
     if not partial and not self.counts.pass_windows:  # else a training stream spins forever
       raise ValueError(f"no usable windows: {line}")
+
+
+class BadShardError(UserError):
+  """A shard that does not read back whole, under data.bad_shards="refuse"."""
+
+
+def _take(f) -> int:
+  return f.take if f.take >= 0 else f.examples_in_shard - f.skip
+
+
+class ShardAudit:
+  """Counts the records each entry hands out and reports every entry that came out short.
+
+  In a deterministic stream the entries come out in order, so an entry is checked as soon as a
+  later one appears; otherwise (records of neighbouring files may interleave) at the end.
+  """
+
+  def __init__(self, entries: list[Entry], report):
+    self.entries, self.report = entries, report
+    self.index = {(e.epoch, e.slot): i for i, e in enumerate(entries)}
+    self.got = [0] * len(entries)
+    self.checked = 0  # entries before this one are checked
+
+  def record(self, epoch: int, slot: int, ordered: bool) -> None:
+    i = self.index[(epoch, slot)]
+    self.got[i] += 1
+    if ordered:
+      self._check_until(i)
+
+  def finish(self) -> None:
+    self._check_until(len(self.entries))
+
+  def _check_until(self, stop: int) -> None:
+    for j in range(self.checked, stop):
+      e = self.entries[j]
+      missing = _take(e.file) - e.first_record - self.got[j]
+      if missing > 0:
+        self.report(e, missing)
+    self.checked = max(self.checked, stop)

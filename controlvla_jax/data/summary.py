@@ -28,6 +28,7 @@ class Summary:
     self._lock = threading.Lock()  # frames are decoded by parallel workers
     self.lines: list[str] = []  # every pass's line
     self._first: tuple = ()  # what the first pass skipped
+    self.bad_files: dict[str, str] = {}  # corrupt shards skipped (data.bad_shards="skip")
 
   @property
   def episodes_read(self) -> int:
@@ -43,6 +44,14 @@ class Summary:
       else:
         self._pass["episodes_used"] += 1
         self._pass["windows"] += windows
+
+  def bad_shard(self, name: str, what: str) -> None:
+    """A shard that came out short: warned about once, then counted in each pass's line."""
+    with self._lock:
+      first = name not in self.bad_files
+      self.bad_files[name] = what
+    if first:
+      log.warning("data %s%s: skipping the unreadable records of %s", self.name, self.process, what)
 
   def bad_frames(self) -> None:
     with self._lock:
@@ -73,6 +82,7 @@ class Summary:
         + (f" ({detail})" if skipped else "")
         + (f"; {c['idle_steps']} idle steps trimmed" if c["idle_steps"] else "")
         + f"; {c['windows_bad_frames']} windows with undecodable frames"
+        + (f"; {len(self.bad_files)} corrupt shards skipped" if self.bad_files else "")
       )
       bad = bool(skipped or c["windows_bad_frames"])
       first = len(self.lines) == 0

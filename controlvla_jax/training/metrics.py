@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-import math
+import os
 import pathlib
 
 import jax
@@ -34,8 +35,7 @@ class MetricsWriter:
   def write(self, step: int, scalars: dict[str, float]) -> None:
     if not self.enabled:
       return
-    with self.path.open("a") as f:
-      f.write(json.dumps({"step": step, **scalars}) + "\n")
+    append(self.path, json.dumps({"step": step, **scalars}) + "\n")
     if self._tb is not None:
       import tensorflow as tf
 
@@ -46,6 +46,25 @@ class MetricsWriter:
   def close(self) -> None:
     if self._tb is not None:
       self._tb.flush()
+
+
+def append(path: pathlib.Path, line: str) -> None:
+  """Appends `line`; an OSError (a full disk) cuts the file back to its size before, so no half
+  record stays, and is raised as one UserError."""
+  size = path.stat().st_size if path.exists() else None
+  try:
+    with path.open("a") as f:
+      f.write(line)
+  except OSError as e:
+    with contextlib.suppress(OSError):
+      if size is None:
+        path.unlink(missing_ok=True)
+      else:
+        os.truncate(path, size)
+    raise UserError(
+      f"could not append to {path}: {e.strerror or e} (errno {e.errno}); it is as it was before",
+      "free disk space (or fix the file system), then rerun the same command to resume",
+    ) from None
 
 
 def drop_after(path: pathlib.Path, step: int) -> None:
@@ -76,15 +95,6 @@ def loss_line(step: int, total: int, scalars: dict[str, float], steps_per_s: flo
     f"step {step}/{total}  loss {scalars['loss']:.4f}  lr {scalars.get('lr', 0.0):.2e}  "
     f"{steps_per_s:.2f} steps/s"
   )
-
-
-def check_finite(step: int, scalars: dict[str, float]) -> None:
-  if not math.isfinite(scalars["loss"]):
-    raise NonFiniteLossError(
-      f"loss is {scalars['loss']} at step {step}; the run stops here and its last checkpoint "
-      "(before this step) is kept",
-      "lower optim.lr, check the data (`controlvla stats`), or resume",
-    )
 
 
 def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pathlib.Path | None:

@@ -53,9 +53,7 @@ def _copy(fixture_dir, tmp_path):
   return shard
 
 
-@pytest.mark.parametrize("damage", ["flip", "truncate"])
-def test_corrupt_records_are_skipped_and_counted(fixture_dir, tmp_path, make_cfg, helpers, damage):
-  shard = _copy(fixture_dir, tmp_path)
+def _damage(shard, damage: str) -> None:
   records = _records(shard)
   data = bytearray(shard.read_bytes())
   if damage == "flip":  # a bad checksum in the last record (the failure episode)
@@ -65,12 +63,38 @@ def test_corrupt_records_are_skipped_and_counted(fixture_dir, tmp_path, make_cfg
     start, length = records[3]
     data = data[: start + length // 2]
   shard.write_bytes(bytes(data))
-  keys, s = _one_pass(helpers.build_cfg(tmp_path, "droid_7d"))
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_corrupt_records_are_skipped_and_counted(
+  fixture_dir, tmp_path, make_cfg, helpers, damage, caplog
+):
+  """data.bad_shards=skip: the shard's readable records are used, the rest counted, the file
+  named once."""
+  shard = _copy(fixture_dir, tmp_path)
+  _damage(shard, damage)
+  keys, s = _one_pass(helpers.build_cfg(tmp_path, "droid_7d", bad_shards="skip"))
   lost = 1 if damage == "flip" else 3
   assert s.totals["unreadable"] == lost
   assert len({k for k in keys if "moving" in k[0]}) == 7
   assert len({k for k in keys if "static" in k[0]}) == (5 if damage == "flip" else 0)
-  assert f"unreadable {lost}" in s.lines[-1]
+  assert f"unreadable {lost}" in s.lines[-1] and "1 corrupt shards skipped" in s.lines[-1]
+  named = [r.getMessage() for r in caplog.records if str(shard) in r.getMessage()]
+  assert len(named) == 1 and f"{lost} of its 6 records do not read back" in named[0]
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_corrupt_shard_named(fixture_dir, tmp_path, helpers, damage):
+  """The default (data.bad_shards=refuse): the pass stops with one error naming the file."""
+  shard = _copy(fixture_dir, tmp_path)
+  _damage(shard, damage)
+  with pytest.raises(rlds.BadShardError) as e:
+    _one_pass(helpers.build_cfg(tmp_path, "droid_7d"))
+  lost = 1 if damage == "flip" else 3
+  assert e.value.message == (
+    f"data shard {shard}: {lost} of its 6 records do not read back (corrupt or truncated)"
+  )
+  assert "data.bad_shards=skip" in e.value.hint
 
 
 def test_undecodable_frames_lose_their_windows_only(fixture_dir, tmp_path, helpers):
