@@ -32,27 +32,33 @@ def tiny_cfg(workdir, *sets):
   return config_lib.get("tiny", [*SETS, f"train.workdir={workdir}", *sets])
 
 
-def batches_of(cfg, kill_at: int | None = None):
+def batches_of(cfg, kill_at: int | None = None, nan_at: int | None = None):
   """Fake batches that depend only on the step (a resumed run sees what an uninterrupted one
-  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch."""
+  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch;
+  with `nan_at`, that step's batch has a NaN action."""
 
   def batches(start):
     step = start
     while True:
       if step == kill_at:
         os.kill(os.getpid(), signal.SIGKILL)
-      yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+      b = cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+      if step == nan_at:
+        actions = np.array(b.actions, np.float32)
+        actions.flat[0] = np.nan
+        b = b.replace(actions=actions)
+      yield b
       step += 1
 
   return batches
 
 
-def run(cfg, kill_at: int | None = None):
+def run(cfg, kill_at: int | None = None, batches=None):
   return jax.device_get(
     trainer.train(
       cfg,
       "pretrain",
-      batches=batches_of(cfg, kill_at),
+      batches=batches or batches_of(cfg, kill_at),
       stats=identity_norm_stats(cfg.model),
       progress=False,
     )
@@ -243,3 +249,105 @@ def test_keep_period_keeps_its_multiples_beside_the_newest(tmp_path):
 def test_a_keep_period_that_is_never_written_is_refused(tmp_path):
   with pytest.raises(UserError, match="keep_period 3 is not 0 or a multiple"):
     config_lib.validate(tiny_cfg(tmp_path, "train.keep_period=3"))
+
+
+# Preemption: real signals to a real training process (fault_worker.py), sent when it asks for
+# a step's batch; the worker waits there, so the signal lands inside that step.
+WORKER = pathlib.Path(__file__).with_name("fault_worker.py")
+
+
+def worker(workdir: pathlib.Path, *args: str) -> subprocess.Popen:
+  env = {
+    **os.environ,
+    "JAX_PLATFORMS": "cpu",
+    "CONTROLVLA_TEST_JAX_CACHE": str(jax.config.jax_compilation_cache_dir or ""),
+  }
+  env.pop("XLA_FLAGS", None)
+  return subprocess.Popen(
+    [sys.executable, str(WORKER), "--workdir", str(workdir), *args],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    env=env,
+  )
+
+
+def read_until(proc: subprocess.Popen, line: str) -> list[str]:
+  """The worker's output up to and including `line` (fails if the output ends first)."""
+  seen = []
+  for got in proc.stdout:
+    seen.append(got.rstrip("\n"))
+    if seen[-1] == line:
+      return seen
+  raise AssertionError(f"{line!r} never came; output:\n" + "\n".join(seen[-40:]))
+
+
+def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
+  """SIGTERM during step 3 (checkpoints every 2): the step finishes, is saved with its data
+  position, the process exits 0 with one line; the resumed run's state and losses are the
+  uninterrupted run's."""
+  workdir = tmp_path / "run"
+  p = worker(workdir, "--pause-at", "2", "--pause", "20")
+  read_until(p, "BATCH 2")
+  p.send_signal(signal.SIGTERM)
+  out, _ = p.communicate(timeout=600)
+  assert p.returncode == 0, out[-3000:]
+  said = [line for line in out.splitlines() if line.startswith("stopped by")]
+  assert len(said) == 1 and said[0].startswith("stopped by SIGTERM after step 3: checkpoint 3 "), (
+    out
+  )
+  assert "rerun the same command to resume" in said[0] and "FINISHED" not in out
+  assert steps(workdir) == [2, 3]  # step 3 is the preemption's: nothing lost beyond it
+  assert logged_steps(workdir) == [1, 2, 3]
+  resumed = run(tiny_cfg(workdir))
+  assert same(resumed, straight[1])
+  assert [r["loss"] for r in metrics_lib.read_rows(workdir / "metrics.jsonl")] == [
+    r["loss"] for r in metrics_lib.read_rows(straight[0] / "metrics.jsonl")
+  ]
+
+
+def test_a_second_signal_exits_at_once_and_corrupts_nothing(straight, tmp_path):
+  """SIGINT then SIGTERM: the second exits at once (128 + 15) inside a step that waits 60 s;
+  whatever it cut short, every rerun finishes with the uninterrupted run's state."""
+  workdir = tmp_path / "run"
+  p = worker(workdir, "--pause-at", "2", "--pause", "60")
+  read_until(p, "BATCH 2")
+  p.send_signal(signal.SIGINT)
+  p.send_signal(signal.SIGTERM)
+  out, _ = p.communicate(timeout=50)  # well inside the step's 60 s wait
+  assert p.returncode == 128 + signal.SIGTERM, out[-3000:]
+  assert "stopped by" not in out and "FINISHED" not in out
+  assert same(run(tiny_cfg(workdir)), straight[1])
+  assert logged_steps(workdir) == [1, 2, 3, 4]
+
+
+def test_nan_loss_never_saved(tmp_path):
+  """A NaN at step 3 between log lines (log_every 100): it is caught at the step-4 save, before
+  anything is written, and named; the newest checkpoint is step 2, with finite weights."""
+  from controlvla_jax.training import checkpoints
+
+  cfg = tiny_cfg(tmp_path, "train.log_every=100")
+  with pytest.raises(metrics_lib.NonFiniteLossError, match="not finite at step 3;"):
+    run(cfg, batches=batches_of(cfg, nan_at=2))
+  assert steps(tmp_path) == [2]
+  _, model, _, step = checkpoints.load_policy(tmp_path)
+  assert step == 2
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(nnx_state(model)))
+
+
+def test_a_non_finite_step_is_skipped_and_counted(straight, tmp_path):
+  """train.on_non_finite=skip: the bad step changes no weight, the run finishes, the count is
+  in metrics.jsonl, and every checkpoint is finite."""
+  cfg = tiny_cfg(tmp_path, "train.on_non_finite=skip")
+  final = run(cfg, batches=batches_of(cfg, nan_at=2))
+  rows = metrics_lib.read_rows(tmp_path / "metrics.jsonl")
+  assert [r["skipped_steps"] for r in rows] == [0, 0, 1, 1]
+  assert [r["non_finite"] for r in rows] == [0.0, 0.0, 1.0, 0.0]
+  assert int(final.step) == 4 and steps(tmp_path) == [2, 4]
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final))
+
+
+def nnx_state(model):
+  from flax import nnx
+
+  return nnx.state(model, nnx.Param)
