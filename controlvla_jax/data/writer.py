@@ -10,6 +10,7 @@ float_list) and read back as float64 at float32 precision.
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 import shutil
 import tempfile
@@ -18,6 +19,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from controlvla_jax.data import droid
+from controlvla_jax.errors import UserError
 
 
 def write_dataset(
@@ -57,10 +59,8 @@ def write_dataset(
   import tensorflow_datasets as tfds
 
   target = pathlib.Path(data_dir) / name / version
-  if target.exists():
-    if not overwrite:
-      raise FileExistsError(f"dataset already exists at {target}; pass overwrite=True to replace")
-    shutil.rmtree(target)
+  if target.exists() and not overwrite:
+    raise FileExistsError(f"dataset already exists at {target}; pass overwrite=True to replace")
   image_shape = tuple(int(s) for s in image_shape)
   mask_shape = tuple(mask_shape or image_shape[:2]) if num_objects else None
   features = droid.feature_spec(image_shape, num_objects, mask_shape)
@@ -87,12 +87,42 @@ def write_dataset(
       return examples()
 
   _Builder.name = name
-  builder = _Builder(data_dir=str(data_dir))
-  with tempfile.TemporaryDirectory() as downloads:  # keeps TFDS's download folder out of data_dir
-    builder.download_and_prepare(
-      download_dir=downloads, download_config=tfds.download.DownloadConfig(num_shards=num_shards)
-    )
+  config = tfds.download.DownloadConfig(num_shards=num_shards)
+  with _all_or_nothing(target):
+    builder = _Builder(data_dir=str(data_dir))
+    with tempfile.TemporaryDirectory() as downloads:  # keeps TFDS's download folder out of data_dir
+      builder.download_and_prepare(download_dir=downloads, download_config=config)
   return pathlib.Path(builder.data_dir)
+
+
+@contextlib.contextmanager
+def _all_or_nothing(target: pathlib.Path):
+  """The dataset at `target` is replaced only once the new one is complete: a write that fails
+  (a full disk: any OSError) removes what it wrote, puts back what was there and is one
+  UserError. (TFDS writes into `<version>.incomplete*` and renames it when done.)"""
+  parent = target.parent
+  made = [p for p in (parent.parent, parent) if not p.exists()]
+  old = target.with_name(target.name + ".replaced")
+  if target.exists():
+    target.rename(old)
+  before = set(parent.glob("*")) if parent.exists() else set()
+  try:
+    yield
+  except OSError as e:
+    for p in set(parent.glob("*")) - before - {target}:
+      shutil.rmtree(p, ignore_errors=True)
+    shutil.rmtree(target, ignore_errors=True)
+    if old.exists():
+      old.rename(target)
+    for p in reversed(made):
+      with contextlib.suppress(OSError):
+        p.rmdir()  # only if empty
+    raise UserError(
+      f"could not write the dataset {target}: {e.strerror or e} (errno {e.errno}); "
+      f"{'the dataset that was there is kept' if target.exists() else 'nothing was left there'}",
+      "free disk space (or fix the file system), then write it again",
+    ) from None
+  shutil.rmtree(old, ignore_errors=True)
 
 
 def complete_episode(ep: dict, image_shape, num_objects: int, mask_shape) -> dict:

@@ -108,3 +108,46 @@ def test_bad_episodes_and_existing_datasets_are_refused(tmp_path, helpers):
   )
   assert "downloads" not in {p.name for p in tmp_path.iterdir()}  # TFDS's scratch stays out
   assert not (tmp_path / "bad" / "1.0.1").exists()  # a refused episode leaves no half dataset
+
+
+def _tree(root):
+  return {
+    str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
+    for p in sorted(root.rglob("*"))
+  }
+
+
+def test_enospc_during_a_dataset_write(tmp_path, helpers, monkeypatch):
+  """A full disk after the first record of a shard: what the write made is removed, the dataset
+  that was there is kept byte for byte, and the error is one line."""
+  import errno
+  import os
+
+  import tensorflow_datasets as tfds
+
+  from controlvla_jax.errors import UserError
+
+  eps = lambda: [helpers.moving_episode(), helpers.moving_episode()]
+  kw = dict(image_shape=(24, 32, 3), num_objects=2)
+  writer.write_dataset(eps(), str(tmp_path), "d", **kw)
+  before = _tree(tmp_path)
+  adapter = tfds.core.file_adapters.TfRecordFileAdapter
+  real = adapter.write_examples.__func__
+
+  def full(cls, path, iterator):
+    def first_only():
+      for i, x in enumerate(iterator):
+        if i == 1:
+          raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        yield x
+
+    return real(cls, path, first_only())
+
+  monkeypatch.setattr(adapter, "write_examples", classmethod(full))
+  with pytest.raises(UserError) as e:
+    writer.write_dataset(eps(), str(tmp_path), "d", overwrite=True, **kw)
+  assert "No space left on device" in e.value.message and "is kept" in e.value.message
+  assert "\n" not in str(e.value) and _tree(tmp_path) == before
+  with pytest.raises(UserError, match="nothing was left there"):
+    writer.write_dataset(eps(), str(tmp_path), "new", **kw)
+  assert _tree(tmp_path) == before
