@@ -9,14 +9,21 @@ to the policy's largest compiled batch size.
 Requests that carry `object_prompt` instead of masks (a server given `make_tracker`) get their
 masks from a tracker of their connection's own (objects/tracker.py), created on the connection's
 first such request and run in the policy thread, as the policy is.
+
+Every refused request (a missing or wrong token, a message over the size limit, a bad message or
+observation, a timeout) is one warning line, `refused kind=<kind> peer=<host:port> reason=<...>`,
+and a count by kind that GET /metrics returns as JSON ({"refused": {kind: n}}); an answered
+/healthz writes no line.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import hmac
 import http
+import json
 import logging
 import secrets
 import threading
@@ -53,6 +60,27 @@ def _error(kind: str, message: str) -> bytes:
   return wire.pack({"error": {"type": kind, "message": message}})
 
 
+def _refused(counts: collections.Counter, kind: str, peer, reason: str) -> None:
+  """One structured log line per refused request, and its count (served at /metrics)."""
+  counts[kind] += 1
+  reason = " ".join(reason.split())[:300]
+  log.warning("refused kind=%s peer=%s reason=%r", kind, _peer(peer), reason)
+
+
+def _peer(address) -> str:
+  return f"{address[0]}:{address[1]}" if isinstance(address, tuple) and len(address) >= 2 else "-"
+
+
+# Answered /healthz and /metrics polls log through this logger (INFO lines dropped), not
+# websockets' server logger, which would write two lines per poll.
+_POLLS = logging.getLogger(__name__ + ".polls")
+_POLLS.setLevel(logging.WARNING)
+
+
+def _quiet(connection: ServerConnection) -> None:
+  connection.logger = connection.protocol.logger = _POLLS
+
+
 @dataclasses.dataclass
 class _Connection:
   """What the server keeps per connection: its object tracker, once one is needed."""
@@ -87,13 +115,21 @@ class PolicyServer:
     self.batcher: Batcher | None = None  # the policy thread, started by `serve`
     self._metadata = wire.pack(policy.metadata)
     self._seeds = secrets.SystemRandom()
+    self.refused: collections.Counter = collections.Counter()  # kind -> requests refused
 
   def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
-    if request.path.split("?")[0] == "/healthz":
+    path = request.path.split("?")[0]
+    if path in ("/healthz", "/metrics"):
+      _quiet(connection)
+    if path == "/healthz":
       return connection.respond(http.HTTPStatus.OK, "ok\n")
+    if path == "/metrics":
+      return connection.respond(http.HTTPStatus.OK, json.dumps({"refused": self.refused}) + "\n")
     if self.config.token is not None:
       given = request.headers.get("Authorization", "").encode()
       if not hmac.compare_digest(given, f"Bearer {self.config.token}".encode()):
+        why = "wrong token" if given else "no token"
+        _refused(self.refused, "Unauthorized", connection.remote_address, why)
         return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
     return None
 
@@ -102,11 +138,11 @@ class PolicyServer:
     try:
       await connection.send(self._metadata)
       async for message in connection:
-        await connection.send(await self._reply(message, state))
+        await connection.send(await self._reply(message, state, connection.remote_address))
     except ConnectionClosed:  # the client left (or sent more than the transport reads)
       pass
 
-  async def _reply(self, message: bytes | str, state: _Connection) -> bytes:
+  async def _reply(self, message: bytes | str, state: _Connection, peer=None) -> bytes:
     start = time.perf_counter()
     try:
       if isinstance(message, str):
@@ -125,8 +161,10 @@ class PolicyServer:
         ObservationError: "InvalidObservation",
         MessageTooLarge: "MessageTooLarge",
       }[type(e)]
+      _refused(self.refused, kind, peer, str(e))
       return _error(kind, str(e))
     except TimeoutError:
+      _refused(self.refused, "Timeout", peer, f"no reply within {self.config.request_timeout_s} s")
       return _error("Timeout", f"no reply within {self.config.request_timeout_s} s")
     except Exception as e:  # a bug must not take the server down; the log has the traceback
       log.exception("request failed")
