@@ -1,6 +1,7 @@
 """Faults a run survives: a damaged newest checkpoint, a step half-written when the process was
 killed, a refused resume; each leaves a run directory that every rerun finishes."""
 
+import errno
 import json
 import os
 import pathlib
@@ -272,14 +273,14 @@ def worker(workdir: pathlib.Path, *args: str) -> subprocess.Popen:
   )
 
 
-def read_until(proc: subprocess.Popen, line: str) -> list[str]:
-  """The worker's output up to and including `line` (fails if the output ends first)."""
+def read_until(proc: subprocess.Popen, start: str) -> list[str]:
+  """The worker's output up to the first line that starts with `start` (fails if it ends first)."""
   seen = []
   for got in proc.stdout:
     seen.append(got.rstrip("\n"))
-    if seen[-1] == line:
+    if seen[-1].startswith(start):
       return seen
-  raise AssertionError(f"{line!r} never came; output:\n" + "\n".join(seen[-40:]))
+  raise AssertionError(f"{start!r} never came; output:\n" + "\n".join(seen[-40:]))
 
 
 def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
@@ -287,9 +288,12 @@ def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
   position, the process exits 0 with one line; the resumed run's state and losses are the
   uninterrupted run's."""
   workdir = tmp_path / "run"
-  p = worker(workdir, "--pause-at", "2", "--pause", "20")
+  p = worker(workdir, "--pause-at", "2", "--pause", "5")
   read_until(p, "BATCH 2")
   p.send_signal(signal.SIGTERM)
+  assert (
+    read_until(p, "SIGTERM: ")[-1] == "SIGTERM: stopping after this step, with a checkpoint of it"
+  )
   out, _ = p.communicate(timeout=600)
   assert p.returncode == 0, out[-3000:]
   said = [line for line in out.splitlines() if line.startswith("stopped by")]
@@ -307,15 +311,17 @@ def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
 
 
 def test_a_second_signal_exits_at_once_and_corrupts_nothing(straight, tmp_path):
-  """SIGINT then SIGTERM: the second exits at once (128 + 15) inside a step that waits 60 s;
-  whatever it cut short, every rerun finishes with the uninterrupted run's state."""
+  """SIGINT, then SIGTERM once the first is taken: the second ends the process at once (the
+  default action), inside a step that waits 120 s; whatever it cut short, every rerun finishes
+  with the uninterrupted run's state."""
   workdir = tmp_path / "run"
-  p = worker(workdir, "--pause-at", "2", "--pause", "60")
+  p = worker(workdir, "--pause-at", "2", "--pause", "120")
   read_until(p, "BATCH 2")
   p.send_signal(signal.SIGINT)
+  read_until(p, "SIGINT: stopping after this step")
   p.send_signal(signal.SIGTERM)
-  out, _ = p.communicate(timeout=50)  # well inside the step's 60 s wait
-  assert p.returncode == 128 + signal.SIGTERM, out[-3000:]
+  out, _ = p.communicate(timeout=100)  # well inside the step's 120 s wait
+  assert p.returncode == -signal.SIGTERM, out[-3000:]
   assert "stopped by" not in out and "FINISHED" not in out
   assert same(run(tiny_cfg(workdir)), straight[1])
   assert logged_steps(workdir) == [1, 2, 3, 4]
@@ -351,3 +357,98 @@ def nnx_state(model):
   from flax import nnx
 
   return nnx.state(model, nnx.Param)
+
+
+def full_disk(path) -> OSError:
+  return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+def test_enospc_during_checkpoint(straight, tmp_path, monkeypatch):
+  """The disk fills while step 6 is saved (orbax's metadata write, in its save thread): one line,
+  checkpoints/ byte for byte as before that save; the rerun with space finishes."""
+  from etils.epath import gpath
+
+  cfg, workdir = clone(straight, tmp_path / "run"), tmp_path / "run"
+  cfg = tiny_cfg(workdir, "train.steps=6")
+  before = tree(workdir / "checkpoints")
+  real = gpath.PosixGPath.write_text
+
+  def write_text(self, *a, **k):
+    if self.name == "_METADATA" and "6.orbax-checkpoint-tmp" in str(self):
+      raise full_disk(self)
+    return real(self, *a, **k)
+
+  monkeypatch.setattr(gpath.PosixGPath, "write_text", write_text)
+  with pytest.raises(UserError) as e:
+    run(cfg)
+  assert "No space left on device" in e.value.message and "newest step: 4" in e.value.message
+  assert "\n" not in str(e.value)
+  assert tree(workdir / "checkpoints") == before
+  monkeypatch.undo()
+  assert int(run(cfg).step) == 6 and steps(workdir) == [2, 4, 6]
+  assert logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
+
+
+def test_enospc_during_a_metrics_append(tmp_path, monkeypatch):
+  """Half a record written, then a full disk: metrics.jsonl is cut back to what it was."""
+  path = tmp_path / "metrics.jsonl"
+  path.write_text('{"step": 1, "loss": 1.0}\n')
+  before, real = path.read_bytes(), pathlib.Path.open
+
+  class Full:
+    def __init__(self, f):
+      self.f = f
+
+    def __enter__(self):
+      return self
+
+    def __exit__(self, *exc):
+      self.f.close()
+
+    def write(self, s):
+      self.f.write(s[: len(s) // 2])
+      self.f.flush()
+      raise full_disk(path)
+
+  def opened(self, mode="r", *a, **k):
+    f = real(self, mode, *a, **k)
+    return Full(f) if self == path and "a" in mode else f
+
+  monkeypatch.setattr(pathlib.Path, "open", opened)
+  writer = metrics_lib.MetricsWriter(tmp_path, tensorboard=False)
+  with pytest.raises(UserError, match=r"could not append to .*No space left on device.* before"):
+    writer.write(2, {"loss": 0.5})
+  assert path.read_bytes() == before
+
+
+def test_all_checkpoints_broken_one_line(straight, tmp_path, capsys):
+  """Every step of a run damaged: `serve --checkpoint` and a fine-tune from it stop with one line
+  naming the directory and the newest step's error; nothing is written anywhere."""
+  from controlvla_jax.training import checkpoints
+
+  pre = tmp_path / "pre"
+  clone(straight, pre)
+  for step in steps(pre):
+    files = [p for p in (pre / "checkpoints" / str(step) / "policy").rglob("*") if p.is_file()]
+    victim = max(files, key=lambda p: p.stat().st_size)
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+  before = tree(pre)
+  capsys.readouterr()
+  assert cli.main(["serve", "--checkpoint", str(pre), "--port", "0"]) == 2
+  err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+  assert len(err) == 1 and f"no checkpoint in {(pre / 'checkpoints').resolve()} restores" in err[0]
+  assert "(2 tried; newest step 4: " in err[0], err
+
+  ft = tmp_path / "ft"
+  cfg = config_lib.get("tiny_finetune", [*SETS, f"train.workdir={ft}"])
+  with pytest.raises(checkpoints.NoCheckpointError) as e:
+    trainer.train(
+      cfg,
+      "finetune",
+      pretrained=str(pre),
+      batches=batches_of(cfg),
+      stats=identity_norm_stats(cfg.model),
+      progress=False,
+    )
+  assert "\n" not in str(e.value) and "newest step 4" in e.value.message
+  assert not ft.exists() and tree(pre) == before
