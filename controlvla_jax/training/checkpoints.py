@@ -13,7 +13,7 @@ damaged step: the next older one is tried, and in training the damaged step is m
 <run>/broken_checkpoints/<step>/ (kept for inspection, with the error in <step>.error.txt) so the
 run can write that step again. A step half-written when a process was killed never counts: orbax
 writes into <step>.orbax-checkpoint-tmp-<time>/ and renames only a finished step. A save that fails
-(a full disk: any OSError) leaves checkpoints/ as it was before it (`write_errors`: the unfinished
+(a full disk: any OSError) leaves checkpoints/ as it was before it (`WriteErrors`: the unfinished
 folder is removed), and a directory in which no step restores is one line naming it and the first
 error (`NoCheckpointError`).
 """
@@ -52,25 +52,28 @@ class NoCheckpointError(UserError):
 TMP_GLOB = "*.orbax-checkpoint-tmp*"
 
 
-@contextlib.contextmanager
-def write_errors(mngr: ocp.CheckpointManager):
-  """Turns an OSError of a save (raised by the save or by a later wait) into one UserError, after
-  removing the unfinished step folders it left, so checkpoints/ is as it was before the save."""
-  root = pathlib.Path(mngr.directory)
-  before = set(root.glob(TMP_GLOB))
-  try:
-    yield
-  except Exception as e:
-    err = _os_error(e)
+class WriteErrors:
+  """A context (reusable: enter it around each save and each wait) that turns an OSError of a save
+  (raised by the save or by a later wait) into one UserError, after removing the unfinished step
+  folders that appeared since this object was made, so checkpoints/ is as it was before."""
+
+  def __init__(self, mngr: ocp.CheckpointManager):
+    self.mngr, self.root = mngr, pathlib.Path(mngr.directory)
+    self.before = set(self.root.glob(TMP_GLOB))
+
+  def __enter__(self) -> WriteErrors:
+    return self
+
+  def __exit__(self, kind, e, tb) -> None:
+    err = _os_error(e) if e is not None else None
     if err is None:
-      raise
+      return
     if jax.process_index() == 0:
-      for p in set(root.glob(TMP_GLOB)) - before:
+      for p in set(self.root.glob(TMP_GLOB)) - self.before:
         shutil.rmtree(p, ignore_errors=True)
-    newest = mngr.latest_step()
     raise UserError(
-      f"could not write a checkpoint in {root}: {err.strerror or err} (errno {err.errno}); it is "
-      f"as it was before that save (newest step: {newest})",
+      f"could not write a checkpoint in {self.root}: {err.strerror or err} (errno {err.errno}); "
+      f"it is as it was before that save (newest step: {self.mngr.latest_step()})",
       "free disk space (or fix the file system), then rerun the same command to resume",
     ) from None
 

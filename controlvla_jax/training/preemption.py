@@ -1,17 +1,19 @@
 """Preemption: SIGTERM (a preempted TPU VM, Slurm's grace period) or SIGINT stops a run at a step
 boundary, with a checkpoint of that step and its data position, and exit status 0.
 
-One process: the first signal sets a flag; the loop finishes the step it is in, saves it, waits
-for the save and exits with one line naming what to rerun. A second signal exits at once
-(status 128 + signal): nothing it can interrupt is corrupted, since orbax writes a step into a
-temporary folder that it renames only when complete (a resume ignores the rest), and a metrics
-line cut short is dropped on resume (metrics.read_rows).
+One process: the first signal sets a flag and says so on stderr; the loop finishes the step it is
+in, saves it, waits for the save and exits with one line naming what to rerun. The first signal
+also puts both signals back to their default action, so a second one ends the process at once,
+by the kernel, even while the main thread is inside a compiled step: nothing it can interrupt is
+corrupted, since orbax writes a step into a temporary folder that it renames only when complete
+(a resume ignores the rest), and a metrics line cut short is dropped on resume
+(metrics.read_rows).
 
 Several processes must save the same step. `jax.distributed.initialize` installs JAX's preemption
 sync manager, which catches SIGTERM, tells the coordination service, and gives every process the
 same safe step (`multihost_utils.reached_preemption_sync_point`: a host-local check, called at
 every step, no device sync). SIGINT is handed to it as SIGTERM; once the safe step is reached a
-second signal of either kind exits at once.
+second signal of either kind ends the process at once (before it, a second SIGTERM is JAX's).
 """
 
 from __future__ import annotations
@@ -53,16 +55,17 @@ class Guard:
         signal.signal(s, old)
     self._old.clear()
 
-  def _install(self, signals) -> None:
+  def _install(self, signals, handler=None) -> None:
     for s in signals:
-      old = signal.signal(s, self._handle)
+      old = signal.signal(s, handler or self._handle)
       self._old.setdefault(s, old)
 
   def _handle(self, signum, frame) -> None:
     del frame
-    if self.signum is not None:
-      os._exit(128 + signum)  # the second signal: at once, no cleanup that could hang
     self.signum = signum
+    self._install(list(self._old), signal.SIG_DFL)  # a second signal: the default, at once
+    name = signal.Signals(signum).name
+    os.write(2, f"{name}: stopping after this step, with a checkpoint of it\n".encode())
     if jax.process_count() > 1 and signum != signal.SIGTERM:
       os.kill(os.getpid(), signal.SIGTERM)  # JAX's handler starts the agreement
 
@@ -76,7 +79,7 @@ class Guard:
       return False
     self.signum = self.signum or signal.SIGTERM
     if threading.current_thread() is threading.main_thread():
-      self._install(SIGNALS)  # from here a second signal exits at once
+      self._install(SIGNALS, signal.SIG_DFL)  # from here a second signal ends it at once
     return True
 
   def describe(self, step: int, workdir) -> str:

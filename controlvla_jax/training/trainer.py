@@ -226,8 +226,9 @@ def train(
   stats = stats or resolve_stats(cfg, phase, pretrained, embed_fn, progress)
   batches = batches or pipeline_batches(cfg, stats, embed_fn)
   setup = state_lib.build(cfg, phase, sharding.make_mesh(cfg.train.fsdp))
-  had_checkpoints = (workdir / "checkpoints").exists()
+  had = [p for p in (workdir / "checkpoints", workdir) if p.exists()]
   mngr, batch_iter, stopped = checkpoints.manager(workdir, cfg.train), None, None
+  write_errors = checkpoints.WriteErrors(mngr)
   try:  # also on interruption: the checkpoints already started are completed
     start, state, data = resume(cfg, setup, mngr, workdir, changed)
     if state is None:
@@ -244,7 +245,7 @@ def train(
     log_param_counts(setup, state)
     batch_iter = batches(start)
     restore_position(batch_iter, data, start)
-    with preemption.Guard() as guard, checkpoints.write_errors(mngr):
+    with preemption.Guard() as guard, write_errors:
       state = run_loop(
         cfg,
         setup,
@@ -260,11 +261,12 @@ def train(
   except preemption.Preempted as e:
     stopped = e
   finally:
-    with checkpoints.write_errors(mngr):
+    with write_errors:
       mngr.wait_until_finished()
     mngr.close()
     close_batches(batch_iter)
-    checkpoints.drop_if_empty(workdir / "checkpoints", had_checkpoints)
+    for p in (workdir / "checkpoints", workdir):  # a run refused before it wrote anything
+      checkpoints.drop_if_empty(p, p in had)
   if stopped is not None:  # the preemption checkpoint is complete now
     say(stopped.message)
     raise stopped

@@ -47,8 +47,10 @@ def main():
       print(f"BATCH {step}", flush=True)
       if step == args.die_at:
         os.kill(os.getpid(), signal.SIGKILL)
-      if step == args.pause_at:
-        time.sleep(args.pause)
+      if step == args.pause_at:  # short sleeps: Python runs a signal's handler within 50 ms
+        end = time.monotonic() + args.pause
+        while time.monotonic() < end:
+          time.sleep(0.05)
       full = cfg.model.fake_batch(cfg.data.batch_size, seed=step)
       lo = jax.process_index() * per_host
       yield jax.tree.map(lambda x, lo=lo: x[lo : lo + per_host], full)
