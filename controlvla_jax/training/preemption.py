@@ -57,7 +57,7 @@ class Guard:
 
   def _install(self, signals, handler=None) -> None:
     for s in signals:
-      old = signal.signal(s, handler or self._handle)
+      old = signal.signal(s, self._handle if handler is None else handler)  # SIG_DFL is 0
       self._old.setdefault(s, old)
 
   def _handle(self, signum, frame) -> None:
