@@ -7,6 +7,7 @@ import os
 import pathlib
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 
@@ -452,3 +453,56 @@ def test_all_checkpoints_broken_one_line(straight, tmp_path, capsys):
     )
   assert "\n" not in str(e.value) and "newest step 4" in e.value.message
   assert not ft.exists() and tree(pre) == before
+
+
+def free_port() -> int:
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def pair(workdir: pathlib.Path, *args: str, one: tuple[str, ...] = ()) -> list[subprocess.Popen]:
+  """Both processes of a 2-process run (`one`: process 1's extra arguments)."""
+  common = ["--steps", "6", "--processes", "2", "--port", str(free_port()), *args]
+  return [
+    worker(workdir, *common, "--process-id", "0"),
+    worker(workdir, *common, "--process-id", "1", *one),
+  ]
+
+
+@pytest.mark.slow
+def test_two_processes_agree_on_the_preemption_step(tmp_path):
+  """SIGTERM to process 1 only, inside step 3: both save step 3 (JAX's preemption sync point)
+  and exit 0; process 0 says so in one line."""
+  workdir = tmp_path / "run"
+  p0, p1 = pair(workdir, "--pause-at", "2", "--pause", "5")
+  read_until(p1, "BATCH 2")
+  p1.send_signal(signal.SIGTERM)
+  outs = [p.communicate(timeout=900)[0] for p in (p0, p1)]
+  assert [p.returncode for p in (p0, p1)] == [0, 0], outs[0][-3000:] + outs[1][-3000:]
+  assert [line for line in outs[0].splitlines() if line.startswith("stopped by")] == [
+    f"stopped by SIGTERM after step 3: checkpoint 3 saved in {(workdir / 'checkpoints').resolve()}; "
+    "rerun the same command to resume"
+  ]
+  assert steps(workdir) == [2, 3]
+
+
+@pytest.mark.slow
+def test_lost_peer_exits(tmp_path):
+  """Process 1 is killed (SIGKILL) asking for step 4's batch: process 0 exits non-zero within a
+  bounded time (a 10 s heartbeat; JAX's coordination service aborts it) naming the lost peer;
+  both restarted resume from the last common checkpoint (step 2, or none where the kill cut the
+  step-2 save short: the save's barrier needs both) and finish."""
+  workdir = tmp_path / "run"
+  p0, p1 = pair(workdir, one=("--die-at", "3"))
+  assert p1.wait(timeout=900) == -signal.SIGKILL
+  out0, _ = p0.communicate(timeout=180)
+  assert p0.returncode != 0 and "FINISHED" not in out0
+  assert "Task 1 heartbeat timeout" in out0, out0[-3000:]
+  common = steps(workdir)
+  assert common in ([], [2])
+  q = pair(workdir)
+  outs = [p.communicate(timeout=900)[0] for p in q]
+  assert [p.returncode for p in q] == [0, 0], outs[0][-3000:]
+  assert (f"resumed from step {common[-1]}" in outs[0]) if common else "resumed" not in outs[0]
+  assert "FINISHED" in outs[0] and logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
