@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import pathlib
 
@@ -95,6 +96,17 @@ def loss_line(step: int, total: int, scalars: dict[str, float], steps_per_s: flo
     f"step {step}/{total}  loss {scalars['loss']:.4f}  lr {scalars.get('lr', 0.0):.2e}  "
     f"{steps_per_s:.2f} steps/s"
   )
+
+
+def check_finite(step: int, scalars: dict[str, float]) -> None:
+  """The host-side check of a loss already read back (the seed ensemble's loop; the trainer's
+  single run checks on device instead, training/divergence.py)."""
+  if not math.isfinite(scalars["loss"]):
+    raise NonFiniteLossError(
+      f"loss is {scalars['loss']} at step {step}; the run stops here and its last checkpoint "
+      "(before this step) is kept",
+      "lower optim.lr, check the data (`controlvla stats`), or resume",
+    )
 
 
 def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pathlib.Path | None:
