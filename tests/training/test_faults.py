@@ -1,11 +1,13 @@
 """Faults a run survives: a damaged newest checkpoint, a step half-written when the process was
 killed, a refused resume; each leaves a run directory that every rerun finishes."""
 
+import errno
 import json
 import os
 import pathlib
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 
@@ -32,27 +34,33 @@ def tiny_cfg(workdir, *sets):
   return config_lib.get("tiny", [*SETS, f"train.workdir={workdir}", *sets])
 
 
-def batches_of(cfg, kill_at: int | None = None):
+def batches_of(cfg, kill_at: int | None = None, nan_at: int | None = None):
   """Fake batches that depend only on the step (a resumed run sees what an uninterrupted one
-  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch."""
+  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch;
+  with `nan_at`, that step's batch has a NaN action."""
 
   def batches(start):
     step = start
     while True:
       if step == kill_at:
         os.kill(os.getpid(), signal.SIGKILL)
-      yield cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+      b = cfg.model.fake_batch(cfg.data.batch_size, seed=step)
+      if step == nan_at:
+        actions = np.array(b.actions, np.float32)
+        actions.flat[0] = np.nan
+        b = b.replace(actions=actions)
+      yield b
       step += 1
 
   return batches
 
 
-def run(cfg, kill_at: int | None = None):
+def run(cfg, kill_at: int | None = None, batches=None):
   return jax.device_get(
     trainer.train(
       cfg,
       "pretrain",
-      batches=batches_of(cfg, kill_at),
+      batches=batches or batches_of(cfg, kill_at),
       stats=identity_norm_stats(cfg.model),
       progress=False,
     )
@@ -243,3 +251,258 @@ def test_keep_period_keeps_its_multiples_beside_the_newest(tmp_path):
 def test_a_keep_period_that_is_never_written_is_refused(tmp_path):
   with pytest.raises(UserError, match="keep_period 3 is not 0 or a multiple"):
     config_lib.validate(tiny_cfg(tmp_path, "train.keep_period=3"))
+
+
+# Preemption: real signals to a real training process (fault_worker.py), sent when it asks for
+# a step's batch; the worker waits there, so the signal lands inside that step.
+WORKER = pathlib.Path(__file__).with_name("fault_worker.py")
+
+
+def worker(workdir: pathlib.Path, *args: str) -> subprocess.Popen:
+  env = {
+    **os.environ,
+    "JAX_PLATFORMS": "cpu",
+    "CONTROLVLA_TEST_JAX_CACHE": str(jax.config.jax_compilation_cache_dir or ""),
+  }
+  env.pop("XLA_FLAGS", None)
+  return subprocess.Popen(
+    [sys.executable, str(WORKER), "--workdir", str(workdir), *args],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    env=env,
+  )
+
+
+def read_until(proc: subprocess.Popen, start: str) -> list[str]:
+  """The worker's output up to the first line that starts with `start` (fails if it ends first)."""
+  seen = []
+  for got in proc.stdout:
+    seen.append(got.rstrip("\n"))
+    if seen[-1].startswith(start):
+      return seen
+  raise AssertionError(f"{start!r} never came; output:\n" + "\n".join(seen[-40:]))
+
+
+def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
+  """SIGTERM during step 3 (checkpoints every 2): the step finishes, is saved with its data
+  position, the process exits 0 with one line; the resumed run's state and losses are the
+  uninterrupted run's."""
+  workdir = tmp_path / "run"
+  p = worker(workdir, "--pause-at", "2", "--pause", "5")
+  read_until(p, "BATCH 2")
+  p.send_signal(signal.SIGTERM)
+  assert (
+    read_until(p, "SIGTERM: ")[-1] == "SIGTERM: stopping after this step, with a checkpoint of it"
+  )
+  out, _ = p.communicate(timeout=600)
+  assert p.returncode == 0, out[-3000:]
+  said = [line for line in out.splitlines() if line.startswith("stopped by")]
+  assert len(said) == 1 and said[0].startswith("stopped by SIGTERM after step 3: checkpoint 3 "), (
+    out
+  )
+  assert "rerun the same command to resume" in said[0] and "FINISHED" not in out
+  assert steps(workdir) == [2, 3]  # step 3 is the preemption's: nothing lost beyond it
+  assert logged_steps(workdir) == [1, 2, 3]
+  resumed = run(tiny_cfg(workdir))
+  assert same(resumed, straight[1])
+  assert [r["loss"] for r in metrics_lib.read_rows(workdir / "metrics.jsonl")] == [
+    r["loss"] for r in metrics_lib.read_rows(straight[0] / "metrics.jsonl")
+  ]
+
+
+def test_a_second_signal_exits_at_once_and_corrupts_nothing(straight, tmp_path):
+  """SIGINT, then SIGTERM once the first is taken: the second ends the process at once (the
+  default action), inside a step that waits 120 s; whatever it cut short, every rerun finishes
+  with the uninterrupted run's state."""
+  workdir = tmp_path / "run"
+  p = worker(workdir, "--pause-at", "2", "--pause", "120")
+  read_until(p, "BATCH 2")
+  p.send_signal(signal.SIGINT)
+  read_until(p, "SIGINT: stopping after this step")
+  p.send_signal(signal.SIGTERM)
+  out, _ = p.communicate(timeout=100)  # well inside the step's 120 s wait
+  assert p.returncode == -signal.SIGTERM, out[-3000:]
+  assert "stopped by" not in out and "FINISHED" not in out
+  assert same(run(tiny_cfg(workdir)), straight[1])
+  assert logged_steps(workdir) == [1, 2, 3, 4]
+
+
+def test_nan_loss_never_saved(tmp_path):
+  """A NaN at step 3 between log lines (log_every 100): it is caught at the step-4 save, before
+  anything is written, and named; the newest checkpoint is step 2, with finite weights."""
+  from controlvla_jax.training import checkpoints
+
+  cfg = tiny_cfg(tmp_path, "train.log_every=100")
+  with pytest.raises(metrics_lib.NonFiniteLossError, match="not finite at step 3;"):
+    run(cfg, batches=batches_of(cfg, nan_at=2))
+  assert steps(tmp_path) == [2]
+  _, model, _, step = checkpoints.load_policy(tmp_path)
+  assert step == 2
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(nnx_state(model)))
+
+
+def test_a_non_finite_step_is_skipped_and_counted(straight, tmp_path):
+  """train.on_non_finite=skip: the bad step changes no weight, the run finishes, the count is
+  in metrics.jsonl, and every checkpoint is finite."""
+  cfg = tiny_cfg(tmp_path, "train.on_non_finite=skip")
+  final = run(cfg, batches=batches_of(cfg, nan_at=2))
+  rows = metrics_lib.read_rows(tmp_path / "metrics.jsonl")
+  assert [r["skipped_steps"] for r in rows] == [0, 0, 1, 1]
+  assert [r["non_finite"] for r in rows] == [0.0, 0.0, 1.0, 0.0]
+  assert int(final.step) == 4 and steps(tmp_path) == [2, 4]
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final))
+
+
+def nnx_state(model):
+  from flax import nnx
+
+  return nnx.state(model, nnx.Param)
+
+
+def full_disk(path) -> OSError:
+  return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+def test_enospc_during_checkpoint(straight, tmp_path, monkeypatch):
+  """The disk fills while step 6 is saved (orbax's metadata write, in its save thread): one line,
+  checkpoints/ byte for byte as before that save; the rerun with space finishes."""
+  from etils.epath import gpath
+
+  cfg, workdir = clone(straight, tmp_path / "run"), tmp_path / "run"
+  cfg = tiny_cfg(workdir, "train.steps=6")
+  before = tree(workdir / "checkpoints")
+  real = gpath.PosixGPath.write_text
+
+  def write_text(self, *a, **k):
+    if self.name == "_METADATA" and "6.orbax-checkpoint-tmp" in str(self):
+      raise full_disk(self)
+    return real(self, *a, **k)
+
+  monkeypatch.setattr(gpath.PosixGPath, "write_text", write_text)
+  with pytest.raises(UserError) as e:
+    run(cfg)
+  assert "No space left on device" in e.value.message and "newest step: 4" in e.value.message
+  assert "\n" not in str(e.value)
+  assert tree(workdir / "checkpoints") == before
+  monkeypatch.undo()
+  assert int(run(cfg).step) == 6 and steps(workdir) == [2, 4, 6]
+  assert logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
+
+
+def test_enospc_during_a_metrics_append(tmp_path, monkeypatch):
+  """Half a record written, then a full disk: metrics.jsonl is cut back to what it was."""
+  path = tmp_path / "metrics.jsonl"
+  path.write_text('{"step": 1, "loss": 1.0}\n')
+  before, real = path.read_bytes(), pathlib.Path.open
+
+  class Full:
+    def __init__(self, f):
+      self.f = f
+
+    def __enter__(self):
+      return self
+
+    def __exit__(self, *exc):
+      self.f.close()
+
+    def write(self, s):
+      self.f.write(s[: len(s) // 2])
+      self.f.flush()
+      raise full_disk(path)
+
+  def opened(self, mode="r", *a, **k):
+    f = real(self, mode, *a, **k)
+    return Full(f) if self == path and "a" in mode else f
+
+  monkeypatch.setattr(pathlib.Path, "open", opened)
+  writer = metrics_lib.MetricsWriter(tmp_path, tensorboard=False)
+  with pytest.raises(UserError, match=r"could not append to .*No space left on device.* before"):
+    writer.write(2, {"loss": 0.5})
+  assert path.read_bytes() == before
+
+
+def test_all_checkpoints_broken_one_line(straight, tmp_path, capsys):
+  """Every step of a run damaged: `serve --checkpoint` and a fine-tune from it stop with one line
+  naming the directory and the newest step's error; nothing is written anywhere."""
+  from controlvla_jax.training import checkpoints
+
+  pre = tmp_path / "pre"
+  clone(straight, pre)
+  for step in steps(pre):
+    files = [p for p in (pre / "checkpoints" / str(step) / "policy").rglob("*") if p.is_file()]
+    victim = max(files, key=lambda p: p.stat().st_size)
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+  before = tree(pre)
+  capsys.readouterr()
+  assert cli.main(["serve", "--checkpoint", str(pre), "--port", "0"]) == 2
+  err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+  assert len(err) == 1 and f"no checkpoint in {(pre / 'checkpoints').resolve()} restores" in err[0]
+  assert "(2 tried; newest step 4: " in err[0], err
+
+  ft = tmp_path / "ft"
+  cfg = config_lib.get("tiny_finetune", [*SETS, f"train.workdir={ft}"])
+  with pytest.raises(checkpoints.NoCheckpointError) as e:
+    trainer.train(
+      cfg,
+      "finetune",
+      pretrained=str(pre),
+      batches=batches_of(cfg),
+      stats=identity_norm_stats(cfg.model),
+      progress=False,
+    )
+  assert "\n" not in str(e.value) and "newest step 4" in e.value.message
+  assert not ft.exists() and tree(pre) == before
+
+
+def free_port() -> int:
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def pair(workdir: pathlib.Path, *args: str, one: tuple[str, ...] = ()) -> list[subprocess.Popen]:
+  """Both processes of a 2-process run (`one`: process 1's extra arguments)."""
+  common = ["--steps", "6", "--processes", "2", "--port", str(free_port()), *args]
+  return [
+    worker(workdir, *common, "--process-id", "0"),
+    worker(workdir, *common, "--process-id", "1", *one),
+  ]
+
+
+@pytest.mark.slow
+def test_two_processes_agree_on_the_preemption_step(tmp_path):
+  """SIGTERM to process 1 only, inside step 3: both save step 3 (JAX's preemption sync point)
+  and exit 0; process 0 says so in one line."""
+  workdir = tmp_path / "run"
+  p0, p1 = pair(workdir, "--pause-at", "2", "--pause", "5")
+  read_until(p1, "BATCH 2")
+  p1.send_signal(signal.SIGTERM)
+  outs = [p.communicate(timeout=900)[0] for p in (p0, p1)]
+  assert [p.returncode for p in (p0, p1)] == [0, 0], outs[0][-3000:] + outs[1][-3000:]
+  assert [line for line in outs[0].splitlines() if line.startswith("stopped by")] == [
+    f"stopped by SIGTERM after step 3: checkpoint 3 saved in {(workdir / 'checkpoints').resolve()}; "
+    "rerun the same command to resume"
+  ]
+  assert steps(workdir) == [2, 3]
+
+
+@pytest.mark.slow
+def test_lost_peer_exits(tmp_path):
+  """Process 1 is killed (SIGKILL) asking for step 4's batch: process 0 exits non-zero within a
+  bounded time (a 10 s heartbeat; JAX's coordination service aborts it) naming the lost peer;
+  both restarted resume from the last common checkpoint (step 2, or none where the kill cut the
+  step-2 save short: the save's barrier needs both) and finish."""
+  workdir = tmp_path / "run"
+  p0, p1 = pair(workdir, one=("--die-at", "3"))
+  assert p1.wait(timeout=900) == -signal.SIGKILL
+  out0, _ = p0.communicate(timeout=180)
+  assert p0.returncode != 0 and "FINISHED" not in out0
+  assert "Task 1 heartbeat timeout" in out0, out0[-3000:]
+  common = steps(workdir)
+  assert common in ([], [2])
+  q = pair(workdir)
+  outs = [p.communicate(timeout=900)[0] for p in q]
+  assert [p.returncode for p in q] == [0, 0], outs[0][-3000:]
+  assert (f"resumed from step {common[-1]}" in outs[0]) if common else "resumed" not in outs[0]
+  assert "FINISHED" in outs[0] and logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
