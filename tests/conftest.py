@@ -4,6 +4,7 @@ import os
 import pathlib
 import queue
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -33,6 +34,63 @@ def pytest_xdist_auto_num_workers(config):
   """`-n auto`: a worker per core, at most 4 (each holds TensorFlow, JAX and MuJoCo, about 2 GB,
   and several tests start processes of their own)."""
   return max(1, min(len(os.sched_getaffinity(0)), 4))
+
+
+def pytest_addoption(parser):
+  parser.addoption(
+    "--cpu-durations",
+    type=int,
+    default=0,
+    metavar="N",
+    help="list the N tests that used the most CPU time (this process and the processes it waited "
+    "for): unlike wall time, it does not grow with the machine's load",
+  )
+
+
+_CPU: dict[str, float] = {}  # node id -> CPU seconds, on the controller
+_CPU_START = pytest.StashKey[float]()
+
+
+def _cpu_seconds() -> float:
+  own = resource.getrusage(resource.RUSAGE_SELF)
+  children = resource.getrusage(resource.RUSAGE_CHILDREN)
+  return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+  if item.config.getoption("--cpu-durations"):
+    item.stash[_CPU_START] = _cpu_seconds()  # module fixtures count towards their first test
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+  report = yield
+  if call.when == "teardown" and _CPU_START in item.stash:
+    report.user_properties.append(("cpu_s", _cpu_seconds() - item.stash[_CPU_START]))
+  return report
+
+
+def pytest_runtest_logreport(report):
+  if report.when == "teardown":
+    for key, value in report.user_properties:
+      if key == "cpu_s":
+        _CPU[report.nodeid] = value
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+  if not (n := config.getoption("--cpu-durations")) or not _CPU:
+    return
+  files: dict[str, float] = {}
+  for nodeid, s in _CPU.items():
+    files[nodeid.split("::")[0]] = files.get(nodeid.split("::")[0], 0.0) + s
+  write = terminalreporter.write_line
+  terminalreporter.section(f"CPU seconds: {sum(_CPU.values()):.0f} in all; the {n} largest")
+  for nodeid, s in sorted(_CPU.items(), key=lambda kv: -kv[1])[:n]:
+    write(f"{s:8.1f}  {nodeid}")
+  terminalreporter.section("CPU seconds by file")
+  for path, s in sorted(files.items(), key=lambda kv: -kv[1])[:n]:
+    write(f"{s:8.1f}  {path}")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 from controlvla_jax import cli
+from controlvla_jax import config as config_lib
 from controlvla_jax.data import normalize, pipeline, writer
 
 T = 6
+# Proprio statistics pool every observation frame of every window (as the released normalizer).
+T_O = config_lib.ExperimentConfig().model.obs_horizon
 
 
 def _droid_episode(r, index):
@@ -80,9 +83,8 @@ def test_stats_command_reads_droid(droid_dir, tmp_path):
   )
   stats = normalize.NormStats.load(out)
   assert stats.action_space == "relative_10d" and stats.actions.mean.shape == (10,)
-  assert (
-    stats.proprio.count == 2 * T
-  )  # the failure episode is filtered out; commanded targets: every step
+  # The failure episode is filtered out; a window per step, T_o proprio frames each.
+  assert stats.proprio.count == 2 * T * T_O
   assert (
     cli.main(
       [
@@ -103,7 +105,7 @@ def test_stats_command_reads_droid(droid_dir, tmp_path):
     == 0
   )
   stats = normalize.NormStats.load(out)
-  assert stats.action_space == "droid_7d" and stats.proprio.count == 3 * T
+  assert stats.action_space == "droid_7d" and stats.proprio.count == 3 * T * T_O
   # A quick estimate on a slice, written where training looks by default.
   assert (
     cli.main(
@@ -122,7 +124,7 @@ def test_stats_command_reads_droid(droid_dir, tmp_path):
     )
     == 0
   )
-  assert normalize.NormStats.load(tmp_path / "run" / "norm_stats.json").proprio.count == T
+  assert normalize.NormStats.load(tmp_path / "run" / "norm_stats.json").proprio.count == T * T_O
 
 
 def test_stats_command_errors_name_the_problem(droid_dir, tmp_path, capsys):
