@@ -142,10 +142,17 @@ class OptimizerConfig:
   vision_lr: float = 3e-5  # peak learning rate of the vision encoder and the object encoder
   betas: tuple[float, float] = (0.95, 0.999)  # AdamW betas
   weight_decay: float = 1e-6  # AdamW decoupled weight decay
-  warmup_steps: int = 2000  # linear warm-up, then cosine decay to 0 at train.steps
+  warmup_steps: int = 2000  # linear warm-up, then `schedule` to train.steps
+  # after the warm-up: "cosine" (decay to 0 at train.steps, the released recipe) or "constant"
+  # (the peak to the end, so every kept checkpoint is a valid endpoint of a curve)
+  schedule: str = "cosine"
   grad_clip: float = 0.0  # global-norm clipping; 0 disables (the released recipe clips nothing)
   ema_power: float = 0.75  # EMA decay = min(max_decay, 1 - (1 + step) ** -power)
   ema_max_decay: float = 0.9999
+
+  def __post_init__(self):
+    if self.schedule not in ("cosine", "constant"):
+      raise UserError(f"optim.schedule={self.schedule!r}", "cosine or constant")
 
 
 @dataclasses.dataclass(frozen=True)

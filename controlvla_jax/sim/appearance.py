@@ -90,6 +90,21 @@ def draw(rng: np.random.Generator, num_objects: int) -> Appearance:
   return Appearance(hues, table, float(rng.uniform(g0, g1)), float(rng.uniform(a0, a1)))
 
 
+def conflicts(appearance: Appearance) -> list[str]:
+  """What of `appearance` comes within reach of a graded test condition: an object hue within
+  HUE_MARGIN of a test grade (or its mirror), a HELD_OUT_TABLES texture. [] for every `draw`
+  (so a corpus whose recorded appearances all give [] holds no test condition); never [] for a
+  `condition`."""
+  out = []
+  for k, h in enumerate(appearance.object_hues):
+    for g in (g for t in TEST_HUES for g in (t, 360 - t)):
+      if min(abs(h % 360 - g), 360 - abs(h % 360 - g)) < HUE_MARGIN:
+        out.append(f"object {k} hue {h:g} within {HUE_MARGIN} degrees of {g}")
+  if appearance.table.family in HELD_OUT_TABLES:
+    out.append(f"held-out table {appearance.table.family}")
+  return out
+
+
 APPEARANCES = ("canonical", "random")  # collection settings (sim/collect.py Settings.appearance)
 
 

@@ -74,9 +74,9 @@ class MetaWorldEnv:
     max_steps: episode length limit; None is Meta-World's (500).
     render: the observation's images and masks, a subset of RENDERED; an image left out is not
       rendered (rendering is most of a step's cost) and is absent from the observation.
-    perturbation: an appearance change of `sim/perturb.py` (e.g. "object_color"), applied once
-      to the model and kept over resets; None is the unperturbed scene. Masks and physics are
-      unaffected.
+    perturbation: an appearance change of `sim/perturb.py` (e.g. "object_color") or a graded
+      test condition of `sim/appearance.py` (e.g. "object_hue_90"), applied once to the model
+      and kept over resets; None is the unperturbed scene. Masks and physics are unaffected.
   """
 
   RENDERED = ("wrist_image_left", "exterior_image_1_left", "object_masks")
@@ -93,7 +93,8 @@ class MetaWorldEnv:
     render: typing.Sequence[str] = RENDERED,
     perturbation: str | None = None,
   ):
-    perturb_lib.check(perturbation)
+    graded = perturbation in appearance_lib.CONDITIONS
+    perturb_lib.check(None if graded else perturbation)
     unknown = set(render) - set(self.RENDERED)
     if unknown:
       raise ValueError(f"cannot render {sorted(unknown)}; choose from {self.RENDERED}")
@@ -103,8 +104,9 @@ class MetaWorldEnv:
     self._env = _make_env(task)
     self.model, self.data = self._env.model, self._env.data
     self.perturbation = perturbation
-    perturb_lib.apply(self.model, task, perturbation)
-    self.painter = appearance_lib.Painter(self.model, task) if perturbation is None else None
+    perturb_lib.apply(self.model, task, None if graded else perturbation)
+    painted = perturbation is None or graded
+    self.painter = appearance_lib.Painter(self.model, task) if painted else None
     self.appearance = appearance_lib.CANONICAL
     self.cameras = camera_lib.Cameras(self.model, image_size)
     wrist = camera == camera_lib.WRIST_CAMERA
@@ -114,6 +116,8 @@ class MetaWorldEnv:
     self.mask_image_key = "wrist_image_left" if wrist else "exterior_image_1_left"
     self.masks = sim_masks.SimMaskProvider(self.model, self.data, self.cameras, camera)
     self.masks.start(None, self.object_names)
+    if graded:
+      self.set_appearance(appearance_lib.condition(perturbation, len(self.spec.objects)))
     self.action_scale = float(self._env.action_scale)
     # Meta-World refuses to step past its own max_path_length (500): that caps every limit.
     self.max_steps = min(int(max_steps or self._env.max_path_length), self._env.max_path_length)

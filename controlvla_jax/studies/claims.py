@@ -19,11 +19,16 @@ def claim_path(study: StudyConfig, cell: tuple) -> pathlib.Path:
   return pathlib.Path(study.out_dir) / "claims" / f"{cell_run(study, *cell).name}.lock"
 
 
-@contextlib.contextmanager
 def claim(study: StudyConfig, cell: tuple, shard: int):
   """Yields True while this process holds the cell's flock (out_dir/claims/<run>.lock), False
-  when another holds it. The file records the holder (shard, host, pid) for `holder`."""
-  path = claim_path(study, cell)
+  when another holds it (`claim_at`)."""
+  return claim_at(claim_path(study, cell), shard)
+
+
+@contextlib.contextmanager
+def claim_at(path: pathlib.Path, shard: int):
+  """Yields True while this process holds the flock of `path`, False when another holds it. The
+  file records the holder (shard, host, pid) for `holder_at`."""
   path.parent.mkdir(parents=True, exist_ok=True)
   with open(path, "a+") as f:
     try:
@@ -43,10 +48,15 @@ def claim(study: StudyConfig, cell: tuple, shard: int):
 
 
 def holder(study: StudyConfig, cell: tuple) -> int | None:
-  """The shard that holds `cell` now, from its claim file (a holder on another host is taken at
-  its word; one on this host must be a live process), or None."""
+  """The shard that holds `cell` now (`holder_at` its claim file), or None."""
+  return holder_at(claim_path(study, cell))
+
+
+def holder_at(path: pathlib.Path) -> int | None:
+  """The shard that holds the claim file `path` now (a holder on another host is taken at its
+  word; one on this host must be a live process), or None."""
   try:
-    info = json.loads(claim_path(study, cell).read_text() or "null")
+    info = json.loads(path.read_text() or "null")
   except (OSError, ValueError):
     return None
   if not isinstance(info, dict):

@@ -41,7 +41,7 @@ def pretrain(study: StudyConfig, head: str = "diffusion") -> pathlib.Path:
 
 def pretrain_config(study: StudyConfig, head: str):
   run = pretrain_dir(study, head)
-  cfg = _on_data(
+  cfg = on_data(
     config_lib.get(study.pretrain_config), study, "pretrain", "train", 0, run, study.pretrain_steps
   )
   return dataclasses.replace(cfg, model=cfg.model.replace(head=head))
@@ -66,7 +66,7 @@ def pretrain_dir(study: StudyConfig, head: str) -> pathlib.Path:
   return pathlib.Path(study.out_dir) / "runs" / name
 
 
-def _on_data(
+def on_data(
   cfg, study: StudyConfig, dataset: str, split: str, seed: int, run: pathlib.Path, steps: int
 ):
   """`cfg` on one of the study's datasets, camera, image size, seed, budget and run directory."""
@@ -107,7 +107,7 @@ def finetune_config(
   if steps is None:
     steps = budget(study, variant)
   spec = task_lib.get(task)
-  cfg = _on_data(
+  cfg = on_data(
     config_lib.get(study.finetune_config),
     study,
     f"fewshot_{slug(task)}",

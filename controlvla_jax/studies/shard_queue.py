@@ -42,27 +42,50 @@ def queue(
   k, n = shard
   chosen = select(study, only)
   grid = trials(study)
-  while True:
+
+  def left():
     done = grid.done()
-    left = [c for c in chosen if not cell_done(study, c, done)]
+    return [c for c in chosen if not cell_done(study, c, done)]
+
+  def ready(cell) -> bool:
+    head = VARIANTS[cell.variant].head
+    if VARIANTS[cell.variant].pretrained and pretrain_owner(head, n) != k:
+      return prior_ready(study, head)  # another shard's pre-training may not be there yet
+    return True
+
+  def need():
+    return {c["cell"]: c["seconds_left"] for c in status(study)}
+
+  claim_fn = lambda cell: claim(study, cell, k)
+  for cell in take(left, ready, claim_fn, need, deadline, every_s, f"shard {k}"):
+    # Re-read under the lock: another shard may have finished it since.
+    yield cell, grid.done()
+
+
+def take(left, ready, claim_fn, need=None, deadline=None, every_s: float = 60.0, who: str = ""):
+  """The cells a shard takes, one at a time, each while it holds `claim_fn(cell)` (a context
+  manager that gives whether it holds it): the first of `left()` (the cells not done, in order,
+  read again before each) that is `ready(cell)` and that no other process holds; while every
+  cell left is held elsewhere or not ready, it waits `every_s`. With a `deadline`, only cells
+  whose `need()[cell]` (seconds; None: not measured yet) fits before it. Ends when no cell is
+  left (or none left fits)."""
+  while True:
+    todo = left()
     if deadline is not None:
-      need = {c["cell"]: c["seconds_left"] for c in status(study)}
-      fits = [c for c in left if need.get(c) is None or time.time() + need[c] <= deadline]
-      if left and not fits:
-        print(f"shard {k}: none of the {len(left)} cells left fits before the deadline", flush=True)
-      left = fits
-    if not left:
+      needs = need()
+      fits = [c for c in todo if needs.get(c) is None or time.time() + needs[c] <= deadline]
+      if todo and not fits:
+        print(f"{who}: none of the {len(todo)} cells left fits before the deadline", flush=True)
+      todo = fits
+    if not todo:
       return
-    for cell in left:
-      head = VARIANTS[cell.variant].head
-      if VARIANTS[cell.variant].pretrained and pretrain_owner(head, n) != k:
-        if not prior_ready(study, head):
-          continue  # another shard's pre-training is not there yet
-      with claim(study, cell, k) as mine:
+    for cell in todo:
+      if not ready(cell):
+        continue
+      with claim_fn(cell) as mine:
         if not mine:
           continue
-        # Re-read under the lock: another shard may have finished it since.
-        yield cell, grid.done()
+        yield cell
         break
     else:
-      time.sleep(every_s)  # the cells left are held elsewhere (or wait for a pre-training)
+      time.sleep(every_s)  # the cells left are held elsewhere (or wait for a prerequisite)

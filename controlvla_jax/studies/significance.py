@@ -156,6 +156,24 @@ def _paired(
   return out, len(a) - len(shared), len(b) - len(shared)
 
 
+class Discordant(NamedTuple):
+  a_only: int  # paired trials that A solved and B did not
+  b_only: int  # paired trials that B solved and A did not
+  per_seed: dict  # seed -> (a_only, b_only)
+
+
+def discordant(trials_a: Iterable[Mapping], trials_b: Iterable[Mapping]) -> Discordant:
+  """The discordant pairs of two arms over their shared (seed, trial index) cells: what a paired
+  test of the two rests on (the concordant pairs carry no evidence either way)."""
+  per_seed, _, _ = _paired(trials_a, trials_b)
+  counts = {s: (int((a & ~b).sum()), int((b & ~a).sum())) for s, (a, b) in per_seed.items()}
+  return Discordant(
+    sum(a for a, _ in counts.values()),
+    sum(b for _, b in counts.values()),
+    dict(sorted(counts.items())),
+  )
+
+
 # --------------------------------------------------------------------------- bootstrap
 
 

@@ -15,10 +15,10 @@ def _median(xs):
   return sorted(xs)[len(xs) // 2] if xs else None
 
 
-def _rates(rows: list[dict]) -> tuple[dict, list, dict, list]:
+def measured_rates(rows: list[dict], stages=("main",)) -> tuple[dict, list, dict, list]:
   """Training seconds per step by (variant, demos), and evaluation seconds per trial by task, of
-  the finished evaluations; each also pooled over all of them."""
-  main = [r for r in rows if r["stage"] == "main"]
+  the finished evaluations of `stages`; each also pooled over all of them."""
+  main = [r for r in rows if r["stage"] in stages]
   train_s = {}  # (variant, demos) -> seconds per step of each finished cell
   for r in {cell_key(r): r for r in main if r["perturbation"] is None}.values():
     if r.get("train_s"):
@@ -45,7 +45,7 @@ def status(study: StudyConfig, only: tuple[str, ...] = ()) -> list[dict]:
   steps left, plus the median evaluation time per trial on its task times the trials left."""
   rows = read_trials(study)
   done = {cell_key(r) for r in rows}
-  train_s, per_step_any, trial_s, trial_any = _rates(rows)
+  train_s, per_step_any, trial_s, trial_any = measured_rates(rows)
   out = []
   for cell in select(study, only):
     task, demos, variant, seed = cell

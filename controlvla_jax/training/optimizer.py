@@ -1,4 +1,5 @@
-"""AdamW with per-group learning rates, warm-up + cosine decay, global-norm clipping, and EMA.
+"""AdamW with per-group learning rates, warm-up + cosine decay (or a constant lr), global-norm
+clipping, and EMA.
 
 The optimizer is built over the trainable parameters only, so frozen parameters have no
 optimizer state at all (the point of the gradient-masked fine-tuning modes on one accelerator).
@@ -28,6 +29,9 @@ class Optimizer(NamedTuple):
 
 def schedule(peak: float, cfg: OptimizerConfig, total_steps: int) -> optax.Schedule:
   warmup = min(cfg.warmup_steps, max(total_steps - 1, 0))
+  if cfg.schedule == "constant":
+    ramp = optax.linear_schedule(0.0, peak, max(warmup, 1))
+    return optax.join_schedules([ramp, optax.constant_schedule(peak)], [warmup])
   return optax.warmup_cosine_decay_schedule(0.0, peak, warmup, max(total_steps, warmup + 1), 0.0)
 
 
