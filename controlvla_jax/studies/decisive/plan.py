@@ -15,6 +15,7 @@ counts it, no shard takes it.
 
 from __future__ import annotations
 
+import fnmatch
 from typing import NamedTuple
 
 from controlvla_jax.errors import UserError
@@ -45,6 +46,11 @@ def cell_name(cell: Cell) -> str:
   lr = "?" if r.lr is None else f"{r.lr:g}"
   parts = (r.task, r.demos, r.camera, r.variant, r.prior or "scratch", f"lr{lr}", r.norm or "?")
   return "/".join([cell.stage, *map(str, parts), "jitter" if r.jitter else "plain", f"s{r.seed}"])
+
+
+def selected(planned: Planned, only: tuple[str, ...]) -> bool:
+  """Whether a cell's name matches one of the glob patterns `only` (all cells without any)."""
+  return not only or any(fnmatch.fnmatchcase(cell_name(planned.cell), p) for p in only)
 
 
 def run_name(run: Run) -> str:
