@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
   from controlvla_jax.studies import status
 
   cfg = config_lib.override(config_lib.load(args.config), args.set)
+  from controlvla_jax.studies.decisive.schema import DecisiveConfig
+
+  if isinstance(cfg, DecisiveConfig):
+    return _decisive(cfg, args)
   if getattr(args, "status", False):
     shards = parse_shard(getattr(args, "shard", "0/1"))[1]
     print(status.describe_status(cfg, shards, tuple(getattr(args, "only", ()))))
@@ -107,6 +111,27 @@ def write_report(cfg, wall_s: float | None = None):
   losses.keep_all(cfg)
   plots.write(cfg, trials.read_trials(cfg))
   return report.write(cfg, wall_s)
+
+
+def _decisive(cfg, args: argparse.Namespace) -> int:
+  """The decisive study's status, run and report (studies/decisive/): the same flags."""
+  from controlvla_jax.studies.decisive import report, status
+
+  only = tuple(getattr(args, "only", ()))
+  shard = parse_shard(getattr(args, "shard", "0/1"))
+  if getattr(args, "status", False):
+    print(status.describe_status(cfg, shard[1], only))
+    return 0
+  if getattr(args, "rerun", None):
+    raise UserError("--rerun is the old study's", "the decisive study reruns a cell with --only")
+  if not getattr(args, "report", False):
+    from controlvla_jax.studies.decisive import flow  # trains and renders
+
+    hours = getattr(args, "hours", None)
+    deadline = time.time() + 3600 * hours if hours else None
+    flow.run(cfg, shard, deadline, only)
+  print(f"\nwrote {report.write_all(cfg)}")
+  return 0
 
 
 def _rerun(cfg, patterns: tuple[str, ...], retrain: bool) -> int:

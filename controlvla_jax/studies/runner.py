@@ -134,10 +134,12 @@ def evaluate_run(
   videos: pathlib.Path | None = None,
   step: int | None = None,
   progress: bool = False,
+  url: str | None = None,
 ):
   """`trials_` rollouts of `run_dir` (its EMA weights at `step`, the last by default) as the
   evaluation `key` runs them: its task, seed and perturbation, the study's camera, rollout cap and
-  workers, layouts from `layout_base` on; returns `evaluate.evaluate`'s result."""
+  workers, layouts from `layout_base` on (through the server at `url` where one already serves
+  that policy); returns `evaluate.evaluate`'s result."""
   _, task, _, _, seed, perturbation, _ = key
   return evaluate.evaluate(
     str(run_dir),
@@ -153,6 +155,7 @@ def evaluate_run(
     step=step,
     progress=progress,
     workers=study.eval_workers,
+    url=url,
   )
 
 

@@ -112,17 +112,30 @@ def run_cell(study: DecisiveConfig, planned: Planned, grid: grid_lib.Grid) -> No
     return
   curve = Index(study, grid.rows()).get(stage, r)  # validation lines only
   step = selection.selected_step(curve)
-  for c in planned.conditions:
-    _evaluate(study, grid, "main", r, step, c, path, study.trials, tested=True)
+  done = grid.done()
+  todo = [c for c in planned.conditions if _key(r, "main", step, c) not in done]
+  if todo:  # one server for the step's conditions
+    with evaluate.ServedRun(str(path), step) as url:
+      for c in todo:
+        _evaluate(study, grid, "main", r, step, c, path, study.trials, tested=True, url=url)
 
 
-def _evaluate(study, grid, stage: str, r: Run, step: int, perturbation, path, n, tested=False):
+def _row(r: Run, stage: str, step: int, perturbation) -> dict:
+  return dict(stage=stage, task=r.task, demos=r.demos, camera=r.camera, variant=r.variant,
+              prior_name=r.prior, lr=r.lr, norm=r.norm, jitter=r.jitter, seed=r.seed,
+              perturbation=perturbation, checkpoint_step=step)  # fmt: skip
+
+
+def _key(r: Run, stage: str, step: int, perturbation) -> tuple:
+  row = _row(r, stage, step, perturbation)
+  return tuple(row[k] for k in KEY)
+
+
+def _evaluate(study, grid, stage: str, r: Run, step, perturbation, path, n, tested=False, url=None):
   """`n` rollouts of `path`'s checkpoint `step` (validation layouts, or the test layouts where
-  `tested`), unless its lines are there; appends them."""
-  row = dict(stage=stage, task=r.task, demos=r.demos, camera=r.camera, variant=r.variant,
-             prior_name=r.prior, lr=r.lr, norm=r.norm, jitter=r.jitter, seed=r.seed,
-             perturbation=perturbation, checkpoint_step=step)  # fmt: skip
-  if tuple(row[k] for k in KEY) in grid.done():
+  `tested`; through the server at `url` if given), unless its lines are there; appends them."""
+  row = _row(r, stage, step, perturbation)
+  if _key(r, stage, step, perturbation) in grid.done():
     return
   view = dataclasses.replace(study, camera=r.camera)
   layouts = evaluate.EVAL_SEED_OFFSET if tested else VALIDATION_LAYOUTS
@@ -131,7 +144,7 @@ def _evaluate(study, grid, stage: str, r: Run, step: int, perturbation, path, n,
   first = tested and perturbation is None and r.seed == study.seeds[0] and not r.jitter
   videos = study.results / "videos" / path.name if first and study.num_videos else None
   start = time.time()
-  res = runner.evaluate_run(view, key, path, n, layouts, videos=videos, step=step)
+  res = runner.evaluate_run(view, key, path, n, layouts, videos=videos, step=step, url=url)
   took = time.time() - start
   extra = {
     **row,
