@@ -22,4 +22,5 @@ or in sim/ imports this package.
   losses.py        training-loss curves kept with the results
   sweep.py         one-factor sweeps of a from-scratch policy (`controlvla sweep`)
   delay_study.py   execution modes x delays (sim/delayed.py)
+  decisive/        the decisive study (configs/sim_decisive.py) on these pieces
 """

@@ -59,3 +59,15 @@ def test_preview_draws_a_column_per_appearance(tmp_path):
   columns = 1 + len(appearance.CONDITIONS) + 1
   assert grid.shape == (2 * 32 + appearance_preview.LABEL_H, columns * 32, 3)
   assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_a_graded_condition_by_name_is_an_evaluation_perturbation():
+  with env_lib.MetaWorldEnv("bin-picking-v3", image_size=32, perturbation="object_hue_90") as env:
+    named = env.reset(seed=3)
+    assert env.appearance == appearance.condition("object_hue_90", 3)
+    env.set_appearance(appearance.CANONICAL)
+    plain = env.reset(seed=3)
+  assert np.abs(named["wrist_image_left"].astype(int) - plain["wrist_image_left"]).max() > 40
+  np.testing.assert_array_equal(named["object_masks"], plain["object_masks"])
+  with pytest.raises(ValueError, match="object_color"):
+    env_lib.MetaWorldEnv("bin-picking-v3", image_size=32, perturbation="object_hue_45")

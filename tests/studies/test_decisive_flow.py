@@ -54,15 +54,28 @@ def test_a_main_cell_tests_at_the_step_its_validation_lines_select(tmp_path):
   val = [r for r in rows if r["stage"] == "validation"]
   test = [r for r in rows if r["stage"] == "main"]
   assert sorted({r["checkpoint_step"] for r in val}) == [2, 4] and len(val) == 4
-  assert {r["layout_seed"] for r in val} == {VALIDATION_LAYOUTS + 10_000, VALIDATION_LAYOUTS + 10_001}
-  assert {r["layout_seed"] for r in test} == {evaluate.EVAL_SEED_OFFSET + 10_000 + i for i in (0, 1)}
+  assert {r["layout_seed"] for r in val} == {
+    VALIDATION_LAYOUTS + 10_000,
+    VALIDATION_LAYOUTS + 10_001,
+  }
+  assert {r["layout_seed"] for r in test} == {
+    evaluate.EVAL_SEED_OFFSET + 10_000 + i for i in (0, 1)
+  }
   curve = Index(study, val).get("validation", run)
   assert {r["checkpoint_step"] for r in test} == {selection.selected_step(curve)}
   assert [r["perturbation"] for r in test] == [None, None, "object_hue_90", "object_hue_90"]
   for r in rows:
     assert all(k in r for k in FIELDS), set(FIELDS) - set(r)
-    assert (r["prior"], r["prior_episodes"], r["lr"], r["norm"], r["jitter"]) == (None, 0, 1e-3, "task", False)
-  assert {r["selected_on"] for r in test} == {"validation"} and {r["selected_on"] for r in val} == {None}
+    assert (r["prior"], r["prior_episodes"], r["lr"], r["norm"], r["jitter"]) == (
+      None,
+      0,
+      1e-3,
+      "task",
+      False,
+    )
+  assert {r["selected_on"] for r in test} == {"validation"} and {r["selected_on"] for r in val} == {
+    None
+  }
   assert plan.cell_done(study, cell, Index(study, rows))
   flow.run_cell(study, cell, grid)  # done: nothing is evaluated again
   assert len(grid.rows()) == len(rows)

@@ -29,3 +29,13 @@ def test_each_group_steps_with_the_schedule_it_returns():
       )  # f32 bias correction
   assert opt.schedules["default"](2) == optimizer.schedule(cfg.lr, cfg, 100)(2) > 0
   assert isinstance(opt.tx, optax.GradientTransformation)
+
+
+def test_a_constant_schedule_holds_the_peak_after_the_warm_up():
+  cfg = OptimizerConfig(lr=1e-3, warmup_steps=4, schedule="constant")
+  constant = optimizer.schedule(cfg.lr, cfg, 100)
+  cosine = optimizer.schedule(cfg.lr, OptimizerConfig(lr=1e-3, warmup_steps=4), 100)
+  np.testing.assert_allclose(
+    [float(constant(s)) for s in (0, 2, 4, 50, 99)], [0, 5e-4, 1e-3, 1e-3, 1e-3], rtol=1e-6
+  )
+  assert float(cosine(50)) < 1e-3 and float(cosine(2)) == float(constant(2))

@@ -18,7 +18,6 @@ from __future__ import annotations
 import fnmatch
 from typing import NamedTuple
 
-from controlvla_jax.errors import UserError
 from controlvla_jax.studies.decisive import decisions, selection
 from controlvla_jax.studies.decisive.decisions import Index, Run
 from controlvla_jax.studies.decisive.schema import DecisiveConfig
@@ -58,21 +57,6 @@ def run_name(run: Run) -> str:
   lr = f"{run.lr:g}".replace(".", "p")
   bits = (slug(run.task), run.demos, run.camera, run.variant, run.prior or "scratch", f"lr{lr}")
   return "_".join(map(str, (*bits, run.norm, "jit" if run.jitter else "plain", f"s{run.seed}")))
-
-
-def parse_arm(study: DecisiveConfig, arm: str) -> tuple[str, str | None, bool, str]:
-  """`variant[@prior][+jitter][#camera]` -> (variant, prior name or None, jitter, camera)."""
-  rest, _, camera = arm.partition("#")
-  rest, plus, jitter = rest.partition("+")
-  variant, _, prior = rest.partition("@")
-  names = {p.name for p in study.priors}
-  if (
-    variant not in study.variants or (prior and prior not in names) or jitter not in ("", "jitter")
-  ):
-    raise UserError(f"arm {arm!r}", "variant[@prior][+jitter][#camera] of the study's names")
-  if camera and camera not in study.cameras:
-    raise UserError(f"arm {arm!r}: camera {camera} is not one of {study.cameras}")
-  return variant, prior or None, bool(plus), camera or study.cameras[0]
 
 
 def curve_stage(study: DecisiveConfig, cell: Cell) -> str:

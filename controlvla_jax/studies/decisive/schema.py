@@ -40,8 +40,8 @@ class Setting:
 @dataclasses.dataclass(frozen=True)
 class Question:
   """One question and its Holm family: every pair on every setting in `scope`, under each of
-  `conditions`. An arm is `variant[@prior][+jitter][#camera]` (studies/decisive/plan.py
-  `parse_arm`); without `@prior` a pre-trained arm starts from the largest usable prior."""
+  `conditions`. An arm is `variant[@prior][+jitter][#camera]` (`parse_arm`); without `@prior`
+  a pre-trained arm starts from the largest usable prior."""
 
   name: str
   text: str  # the question as the report asks it
@@ -113,10 +113,23 @@ def check(study: DecisiveConfig) -> None:
     raise UserError("lr_grid and norm_grid must be non-empty; norms are prior or task")
   if study.camera != study.cameras[0]:
     raise UserError(f"camera {study.camera} is not cameras[0] {study.cameras[0]}")
-  from controlvla_jax.studies.decisive import plan  # the arm grammar lives with the plan
-
   for q in study.questions:
     for arm in (a for pair in q.pairs for a in pair):
-      plan.parse_arm(study, arm)
+      parse_arm(study, arm)
     if bad := sorted(set(q.conditions) - {None, *study.conditions}, key=str):
       raise UserError(f"question {q.name}: conditions {bad} are not the study's")
+
+
+def parse_arm(study: DecisiveConfig, arm: str) -> tuple[str, str | None, bool, str]:
+  """`variant[@prior][+jitter][#camera]` -> (variant, prior name or None, jitter, camera)."""
+  rest, _, camera = arm.partition("#")
+  rest, plus, jitter = rest.partition("+")
+  variant, _, prior = rest.partition("@")
+  names = {p.name for p in study.priors}
+  if (
+    variant not in study.variants or (prior and prior not in names) or jitter not in ("", "jitter")
+  ):
+    raise UserError(f"arm {arm!r}", "variant[@prior][+jitter][#camera] of the study's names")
+  if camera and camera not in study.cameras:
+    raise UserError(f"arm {arm!r}: camera {camera} is not one of {study.cameras}")
+  return variant, prior or None, bool(plus), camera or study.cameras[0]

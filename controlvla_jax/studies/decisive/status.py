@@ -11,7 +11,7 @@ import statistics
 
 from controlvla_jax.studies import claims, priors
 from controlvla_jax.studies.decisive import runs
-from controlvla_jax.studies.decisive.decisions import CURVE_STAGES, Index
+from controlvla_jax.studies.decisive.decisions import CURVE_STAGES, Index, kept_steps
 from controlvla_jax.studies.decisive.plan import cell_name, evaluations, plan, selected
 from controlvla_jax.studies.decisive.schema import DecisiveConfig, pretrain_steps_for
 from controlvla_jax.studies.status import measured_rates
@@ -67,12 +67,17 @@ def status(study: DecisiveConfig, only: tuple[str, ...] = ()) -> list[dict]:
     else:
       rate = train_s.get((cell.run.variant, cell.run.demos))
       tasks = [cell.run.task]
-      per_eval = study.trials if cell.stage == "main" else study.validation_trials
+      per_eval = study.validation_trials
+      if cell.stage == "prior_check":
+        per_eval = study.prior_check_trials
     per_step = _median(rate or per_step_any)
     per_trial = _median([x for t in tasks for x in trial_s.get(t, [])] or trial_any)
     left = None
     if state != "done" and per_step is not None and per_trial is not None:
-      left = max(steps - step, 0) * per_step + (total - done) * per_eval * per_trial
+      curve = len(kept_steps(study)) if cell.stage != "prior" else total
+      trials_left = max(curve - done, 0) * per_eval  # the curve's, then a main cell's tests
+      trials_left += (total - max(done, curve)) * study.trials
+      left = max(steps - step, 0) * per_step + trials_left * per_trial
     name = cell_name(cell).replace("/", "_")
     held = claims.holder_at(pathlib.Path(study.out_dir) / "claims" / f"{name}.lock")
     out.append(

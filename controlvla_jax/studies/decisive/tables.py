@@ -7,8 +7,9 @@ retention under the graded conditions."""
 from __future__ import annotations
 
 from controlvla_jax.studies import significance
-from controlvla_jax.studies.decisive import decisions, plan, selection
+from controlvla_jax.studies.decisive import decisions, selection
 from controlvla_jax.studies.decisive.decisions import Index, Run
+from controlvla_jax.studies.decisive.schema import parse_arm
 from controlvla_jax.studies.tables import rate_cell
 from controlvla_jax.studies.variants import VARIANTS
 
@@ -139,7 +140,7 @@ def curves_table(index: Index, rows: list[dict]) -> str:
 def arm_rows(index: Index, rows: list[dict], setting, arm: str, condition=None) -> list[dict]:
   """The test lines of an arm (`variant[@prior][+jitter][#camera]`) on a setting under a
   condition, relabelled with the arm's name (for significance.compare)."""
-  variant, prior, jitter, camera = plan.parse_arm(index.study, arm)
+  variant, prior, jitter, camera = parse_arm(index.study, arm)
   if VARIANTS[variant].pretrained and prior is None:
     largest = decisions.largest(index, camera)[0]
     prior = largest.name if largest else "-"
