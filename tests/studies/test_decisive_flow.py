@@ -43,6 +43,7 @@ def tiny(tmp_path, **kw):
   return schema.DecisiveConfig(**{**base, **kw})
 
 
+@pytest.mark.slow
 def test_a_main_cell_tests_at_the_step_its_validation_lines_select(tmp_path):
   study = tiny(tmp_path)
   corpora.collect_all(study)
