@@ -45,6 +45,12 @@ def pytest_addoption(parser):
     help="list the N tests that used the most CPU time (this process and the processes it waited "
     "for): unlike wall time, it does not grow with the machine's load",
   )
+  parser.addoption(
+    "--cpu-log",
+    default="",
+    metavar="PATH",
+    help="with --cpu-durations: also append each test's CPU seconds to PATH as it ends",
+  )
 
 
 _CPU: dict[str, float] = {}  # node id -> CPU seconds, on the controller
@@ -76,6 +82,17 @@ def pytest_runtest_logreport(report):
     for key, value in report.user_properties:
       if key == "cpu_s":
         _CPU[report.nodeid] = value
+        if _CPU_LOG:
+          with open(_CPU_LOG[0], "a") as f:
+            f.write(f"{value:.1f} {report.nodeid}\n")
+
+
+_CPU_LOG: list[str] = []
+
+
+def pytest_configure(config):
+  if config.getoption("--cpu-log", ""):
+    _CPU_LOG.append(config.getoption("--cpu-log"))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
