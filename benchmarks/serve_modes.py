@@ -17,6 +17,7 @@ import time
 import jax
 import numpy as np
 
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.models.config import VARIANTS
 from controlvla_jax.serving import policy as serving_policy, prefix as prefix_lib, sampler
 
@@ -32,7 +33,7 @@ def measure(name: str, sizes: tuple[int, ...], repeats: int) -> list[dict]:
   cfg = VARIANTS[name]()
   policy = serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    policy_lib.create(cfg, jax.random.key(0)),
     serving_policy.identity_norm_stats(cfg),
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,

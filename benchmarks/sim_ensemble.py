@@ -24,12 +24,13 @@ def build(members: int, batch: int):
   from flax import nnx
 
   from controlvla_jax.bench import sim, tasks
+  from controlvla_jax.models import policy as policy_lib
   from controlvla_jax.training import ensemble, sharding, state as state_lib, step as step_lib
 
   cfg = sim.policy_config()
   exp = tasks.experiment(cfg, batch)
   setup = state_lib.build(exp, "pretrain", sharding.make_mesh(1))
-  params = jax.jit(lambda k: nnx.state(cfg.create(k), nnx.Param))  # compiled once
+  params = jax.jit(lambda k: nnx.state(policy_lib.create(cfg, k), nnx.Param))  # compiled once
   init = lambda seed: state_lib.init_state(setup, params(jax.random.key(seed)))
   if members == 0:  # the plain step
     fn = step_lib.jit_train_step(exp, setup)

@@ -22,10 +22,6 @@ LAYERS = {
   "sim": {"studies"},
   "bench": {"studies"},
 }
-# The one module-level cycle left: PolicyConfig.create (models/config.py) builds the policy of
-# models/policy.py, which reads its config. It goes when the last callers of `cfg.create` move to
-# a factory of policy.py's own.
-KNOWN_CYCLES = {frozenset({"controlvla_jax.models.config", "controlvla_jax.models.policy"})}
 
 
 def _modules(root: pathlib.Path = ROOT) -> dict[str, pathlib.Path]:
@@ -87,9 +83,8 @@ def import_graph(root: pathlib.Path = ROOT) -> dict[str, set[str]]:
   return graph
 
 
-def find_cycle(graph: dict[str, set[str]], allowed=frozenset()) -> list[str] | None:
-  """One cycle as [a, b, ..., a], or None when the graph is acyclic (depth-first search); an
-  edge both of whose ends form one of `allowed`'s pairs is left out."""
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+  """One cycle as [a, b, ..., a], or None when the graph is acyclic (depth-first search)."""
   state: dict[str, str] = {}  # "open" while on the current path, then "done"
   path: list[str] = []
 
@@ -97,8 +92,6 @@ def find_cycle(graph: dict[str, set[str]], allowed=frozenset()) -> list[str] | N
     state[node] = "open"
     path.append(node)
     for nxt in sorted(graph.get(node, ())):
-      if frozenset({node, nxt}) in allowed:
-        continue
       if state.get(nxt) == "open":
         return path[path.index(nxt) :] + [nxt]
       if nxt not in state and (cycle := visit(nxt)):
@@ -116,7 +109,7 @@ def find_cycle(graph: dict[str, set[str]], allowed=frozenset()) -> list[str] | N
 def test_the_cycle_finder_finds_a_cycle_and_passes_a_layered_graph():
   assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
   assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
-  assert find_cycle({"a": {"b"}, "b": {"a"}}, {frozenset({"a", "b"})}) is None
+  assert find_cycle({"a": {"b"}, "b": {"a"}}) == ["a", "b", "a"]
 
 
 def test_the_graph_sees_lazy_and_module_level_imports():
@@ -132,15 +125,8 @@ def test_the_graph_sees_lazy_and_module_level_imports():
 
 
 def test_no_two_modules_import_each_other_even_through_others():
-  cycle = find_cycle(module_graph(), KNOWN_CYCLES)
+  cycle = find_cycle(module_graph())
   assert cycle is None, "import cycle between modules: " + " -> ".join(cycle)
-
-
-def test_the_known_cycle_is_still_there_or_the_exception_goes():
-  graph = module_graph()
-  for pair in KNOWN_CYCLES:
-    a, b = sorted(pair)
-    assert b in graph[a] and a in graph[b], f"{a} <-> {b} is gone: drop it from KNOWN_CYCLES"
 
 
 def test_the_package_graph_has_no_cycles():

@@ -40,7 +40,7 @@ def _prefix(cfg) -> diffusion.Prefix:
 def arms(base) -> dict[tuple[str, str], tuple]:
   """(row, head) -> (a jitted function, its arguments); both heads share one set of parameters."""
   out: dict[tuple[str, str], tuple] = {}
-  model = base.create(jax.random.key(0))
+  model = policy_lib.create(base, jax.random.key(0))
   obs = jax.tree.map(jnp.asarray, base.fake_obs(1))
   memory, control = jax.jit(lambda o: model.encode_observation(o))(obs)
   noise = jax.random.normal(jax.random.key(1), (1, base.action_horizon, base.action_dim))
@@ -48,7 +48,7 @@ def arms(base) -> dict[tuple[str, str], tuple]:
   for head in HEADS:
     cfg = base.replace(head=head)
     # nnx_utils.pure, not module_jit: the one state runs under each head's graphdef
-    graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
+    graphdef = nnx.graphdef(nnx_utils.abstract(policy_lib.factory(cfg)))
     chunk = jax.jit(
       nnx_utils.pure(
         graphdef, lambda policy, m, c, n, p: policy_lib.sample_chunk(policy.denoiser, m, c, n, p)

@@ -25,7 +25,7 @@ from flax import nnx
 
 from controlvla_jax import nnx_utils
 from controlvla_jax.bench import flops, sampling, tasks, timing, training
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, policy as policy_lib
 
 BATCHES = (32, 64)  # the study's batch, and the batch the independent CNN peer was timed at
 TASK = "bin-picking-v3"  # the study's main task
@@ -52,7 +52,7 @@ def train(batch: int, repeats: int) -> dict:
 def weight_bytes(cfg: mc.PolicyConfig, steps: int) -> int:
   """f32 bytes a chunk reads at least: every weight once, the decoder's step weights (all but
   the K/V projections of the cached memories) once more per further step."""
-  abstract = nnx.state(nnx_utils.abstract(cfg.create), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(policy_lib.factory(cfg)), nnx.Param)
   total = sum(int(np.prod(v.shape)) * 4 for _, v in nnx.to_flat_state(abstract))
   return total + (steps - 1) * sampling.step_weight_bytes(cfg)
 

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from controlvla_jax import config as config_lib
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.models.config import PolicyConfig
 
 
@@ -54,14 +55,14 @@ def _fsdp_worker(variant: str) -> dict:
   from controlvla_jax.training import sharding
 
   model = mc.VARIANTS[variant]()
-  abstract = nnx.state(nnx_utils.abstract(model.create), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(policy_lib.factory(model)), nnx.Param)
   out = {}
   for name, fsdp in (("fsdp", len(jax.devices())), ("replicated", 1)):
     mesh = sharding.make_mesh(fsdp)
     shardings = sharding.param_sharding(abstract, mesh, config_lib.TrainConfig().fsdp_min_size)
-    params = jax.jit(lambda k: nnx.state(model.create(k), nnx.Param), out_shardings=shardings)(
-      jax.random.key(0)
-    )
+    params = jax.jit(
+      lambda k: nnx.state(policy_lib.create(model, k), nnx.Param), out_shardings=shardings
+    )(jax.random.key(0))
     out[name] = {
       "devices": len(jax.devices()),
       "fsdp": fsdp,

@@ -74,7 +74,7 @@ def denoiser_train_task(cfg: PolicyConfig, batch: int, memory: int) -> TrainTask
 
 
 def policy_train_task(cfg: PolicyConfig, batch: int) -> TrainTask:
-  return train_task(experiment(cfg, batch), cfg.create, cfg.fake_batch(batch))
+  return train_task(experiment(cfg, batch), policy_lib.factory(cfg), cfg.fake_batch(batch))
 
 
 def denoiser_sampler(cfg: PolicyConfig, memory: int, batch: int = 1):
@@ -109,7 +109,7 @@ def denoiser_sampler(cfg: PolicyConfig, memory: int, batch: int = 1):
 
 def policy_sampler(cfg: PolicyConfig, batch: int = 1):
   """-> (jitted sample_actions(state, obs, rng), (state, obs, rng)) of the whole policy."""
-  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
+  graphdef, state = nnx.split(policy_lib.create(cfg, jax.random.key(0)))
   obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch))
   fn = jax.jit(nnx_utils.pure(graphdef, policy_lib.ControlVLAPolicy.sample_actions))
   return fn, (state, obs, jax.random.key(2))

@@ -158,7 +158,7 @@ def convert(ckpt: ReleasedCheckpoint, num_heads=None, vision_heads=None):
   """-> (PolicyConfig, our policy module with the released weights, the Mapping)."""
   import jax
 
-  from controlvla_jax.models import released
+  from controlvla_jax.models import policy as policy_lib, released
   from controlvla_jax.weights import released_policy
 
   heads = num_heads or (ckpt.cfg.get("policy") or {}).get("n_head") or 4
@@ -170,7 +170,7 @@ def convert(ckpt: ReleasedCheckpoint, num_heads=None, vision_heads=None):
       f"the checkpoint's {ckpt.which} is not a released ControlVLA policy: {e}",
       "every tensor must be used or deliberately ignored",
     ) from e
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   released.load_into(model, params)
   return cfg, model, mapping
 

@@ -90,6 +90,7 @@ def _load(args: argparse.Namespace):
   import jax
 
   from controlvla_jax.config import DataConfig
+  from controlvla_jax.models import policy as policy_lib
   from controlvla_jax.models.config import VARIANTS
   from controlvla_jax.serving import policy
 
@@ -100,7 +101,7 @@ def _load(args: argparse.Namespace):
     cfg = cfg.replace(head=args.head)
   if args.object_branch:
     cfg = cfg.with_object_branch()
-  model = cfg.create(jax.random.key(args.seed))
+  model = policy_lib.create(cfg, jax.random.key(args.seed))
   return policy.ServingPolicy(
     cfg,
     model,

@@ -1,7 +1,8 @@
 """Model configuration: one frozen dataclass per sub-model, each with a tiny and a paper variant.
 
-The policy config owns `create(rng)`, `inputs_spec()` and `fake_obs()`, so tests, the trainer and
-the server build the model the same way.
+The policy config owns `inputs_spec()` and `fake_obs()`; the policy's module owns its factory
+(`models.policy.create(cfg, rng)`), so tests, the trainer and the server build the model the
+same way and this module does not import the policy.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from controlvla_jax import types
+from controlvla_jax.errors import UserError
+from controlvla_jax.models.attention import Compute
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,8 +60,6 @@ class VisionConfig:
       or (self.keypoints and self.kind != "conv")
       or not -levels <= self.keypoint_level < levels
     ):
-      from controlvla_jax.errors import UserError
-
       raise UserError(
         f"bad model.vision.keypoints {self.keypoints} (level {self.keypoint_level}) for kind "
         f"{self.kind!r}",
@@ -134,8 +135,6 @@ class FlowConfig:
       or not 0.0 <= self.time_min < 1.0
       or min(self.time_beta_a, self.time_beta_b) <= 0
     ):
-      from controlvla_jax.errors import UserError
-
       raise UserError(
         f"bad model.flow {self}", "euler_steps >= 1, 0 <= time_min < 1, Beta a, b > 0"
       )
@@ -182,14 +181,10 @@ class PolicyConfig:
 
   def __post_init__(self):
     if self.head not in HEADS:
-      from controlvla_jax.errors import UserError
-
       raise UserError(f"unknown model.head {self.head!r}", f"one of {', '.join(HEADS)}")
     if self.vision_proj not in ("linear", "identity") or (
       self.vision_proj == "identity" and self.vision.width != self.denoiser.width
     ):
-      from controlvla_jax.errors import UserError
-
       raise UserError(
         f"model.vision_proj={self.vision_proj!r} with a {self.vision.width}-wide encoder and a "
         f"{self.denoiser.width}-wide model",
@@ -219,8 +214,6 @@ class PolicyConfig:
   @property
   def compute(self):
     """The matmul dtype and attention kernel every module is built with (attention.Compute)."""
-    from controlvla_jax.models.attention import Compute
-
     return Compute(self.compute_dtype, self.attention)
 
   def replace(self, **kw) -> PolicyConfig:
@@ -228,26 +221,6 @@ class PolicyConfig:
 
   def with_object_branch(self, zero_init: bool = True) -> PolicyConfig:
     return dataclasses.replace(self, object_branch=True, zero_init_control=zero_init)
-
-  def create(self, rng: jax.Array):
-    """Builds the policy module with freshly initialized parameters."""
-    from controlvla_jax.models import policy  # the module imports this one
-
-    if self.proprio_keys and sum(self.proprio_keys) != self.proprio_dim:
-      raise ValueError(
-        f"proprio_keys {self.proprio_keys} do not add up to proprio_dim {self.proprio_dim}"
-      )
-    from controlvla_jax.models import remat
-
-    _ = self.compute  # validates compute_dtype and attention
-    remat.check(self.remat)
-    if self.object_branch and self.objects.num_objects < 1:
-      raise ValueError(
-        "the object branch needs objects.num_objects >= 1: name the task's objects "
-        "(object_names) and set model.objects.num_objects to their count"
-      )
-
-    return policy.ControlVLAPolicy(self, rng)
 
   def inputs_spec(self, batch_size: int = 1) -> types.Observation:
     """ShapeDtypeStructs of one observation batch (what the server and the pipeline must send).

@@ -29,7 +29,7 @@ COMPONENTS = (
 
 def abstract_state(cfg: PolicyConfig) -> nnx.State:
   """The policy's parameters as ShapeDtypeStructs: nothing is allocated."""
-  return nnx.state(nnx_utils.abstract(cfg.create), nnx.Param)
+  return nnx.state(nnx_utils.abstract(policy_lib.factory(cfg)), nnx.Param)
 
 
 def count_by_component(cfg: PolicyConfig) -> dict[str, int]:

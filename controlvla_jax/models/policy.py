@@ -11,7 +11,9 @@ wire format keep their shape; one frame, [B, 1, N, H, W], is accepted too); only
 
 from __future__ import annotations
 
+import functools
 import re
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +22,7 @@ from flax import nnx
 from jaxtyping import Float, Float32, Key
 
 from controlvla_jax import nnx_utils, types
-from controlvla_jax.models import attention, denoiser, diffusion, object_encoder, vision
+from controlvla_jax.models import attention, denoiser, diffusion, object_encoder, remat, vision
 from controlvla_jax.models.config import PolicyConfig
 
 init = attention.default_init
@@ -110,6 +112,30 @@ class ControlVLAPolicy(nnx.Module):
     return sample_chunk(self.denoiser, memory, control, noise, prefix, hard)
 
 
+def create(cfg: PolicyConfig, rng: jax.Array) -> ControlVLAPolicy:
+  """The policy of `cfg` with freshly initialized parameters (`rng`), once the config is checked.
+
+  The policy's own factory, so the config module need not import this one.
+  """
+  if cfg.proprio_keys and sum(cfg.proprio_keys) != cfg.proprio_dim:
+    raise ValueError(
+      f"proprio_keys {cfg.proprio_keys} do not add up to proprio_dim {cfg.proprio_dim}"
+    )
+  _ = cfg.compute  # validates compute_dtype and attention
+  remat.check(cfg.remat)
+  if cfg.object_branch and cfg.objects.num_objects < 1:
+    raise ValueError(
+      "the object branch needs objects.num_objects >= 1: name the task's objects "
+      "(object_names) and set model.objects.num_objects to their count"
+    )
+  return ControlVLAPolicy(cfg, rng)
+
+
+def factory(cfg: PolicyConfig) -> Callable[[jax.Array], ControlVLAPolicy]:
+  """`rng -> create(cfg, rng)`: what `nnx_utils.abstract` and the train state's `create` take."""
+  return functools.partial(create, cfg)
+
+
 def sample_chunk(
   denoiser_: denoiser.Denoiser,
   memory_BxMxD: Float[jax.Array, "B M D"],
@@ -142,5 +168,5 @@ def with_compute_dtype(model: ControlVLAPolicy, compute_dtype: str) -> ControlVL
   """The same parameters in a policy that computes in `compute_dtype` (serving may pick another
   dtype than training: only the static graph changes, not a parameter)."""
   cfg = model.cfg.replace(compute_dtype=compute_dtype)
-  graphdef = nnx.graphdef(nnx_utils.abstract(cfg.create))
+  graphdef = nnx.graphdef(nnx_utils.abstract(factory(cfg)))
   return nnx.merge(graphdef, nnx.state(model))

@@ -34,6 +34,7 @@ from flax import nnx
 from controlvla_jax import nnx_utils
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.errors import UserError
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.training import rundir
 
 log = logging.getLogger(__name__)
@@ -268,7 +269,7 @@ def load_policy(workdir: str | pathlib.Path, step: int | None = None):
   workdir = pathlib.Path(workdir)
   cfg, _ = read_run_config(workdir)
   stats = NormStats.load(workdir / "norm_stats.json")
-  graphdef, abstract = nnx.split(nnx_utils.abstract(cfg.model.create))
+  graphdef, abstract = nnx.split(nnx_utils.abstract(policy_lib.factory(cfg.model)))
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   abstract = jax.tree.map(
     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract

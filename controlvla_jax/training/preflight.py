@@ -14,6 +14,7 @@ import pathlib
 from controlvla_jax import config as config_lib
 from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.errors import UserError
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.training import rundir
 
 # Model keys a fine-tune sets itself; every other model key comes from the pre-trained run.
@@ -171,7 +172,7 @@ def check_fits(pre_model, model, pretrained: str) -> None:
   if not changed:
     return
   shapes = lambda m: jax.tree.map(
-    lambda x: (x.shape, x.dtype), nnx.state(nnx_utils.abstract(m.create), nnx.Param)
+    lambda x: (x.shape, x.dtype), nnx.state(nnx_utils.abstract(policy_lib.factory(m)), nnx.Param)
   )
   # Another head, or another diffusion target, fits every tensor but reads the denoiser's output
   # as another quantity.

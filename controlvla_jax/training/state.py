@@ -18,6 +18,7 @@ from flax import nnx
 
 from controlvla_jax import nnx_utils
 from controlvla_jax.config import ExperimentConfig
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.training import optimizer, sharding, trainable as trainable_lib
 
 
@@ -55,11 +56,11 @@ def build(
     cfg: the optimizer, the trainable filter (`phase`, `finetune.mode`) and the FSDP threshold.
     phase: "pretrain" or "finetune".
     mesh: where the state lives.
-    create: the module to train; by default the config's policy (`cfg.model.create`). The
+    create: the module to train; by default the config's policy (`policy_lib.factory(cfg.model)`). The
       benchmarks pass the denoiser alone.
   """
   pred = trainable_lib.predicate(cfg, phase)
-  create = create or cfg.model.create
+  create = create or policy_lib.factory(cfg.model)
   abstract = nnx_utils.abstract(create)
   graphdef, tr, _ = trainable_lib.split(abstract, pred)
   _, params = nnx.split(abstract, nnx.Param)
@@ -82,7 +83,7 @@ def build(
 
 def init_params(cfg: ExperimentConfig, setup: Setup, create: Create | None = None) -> nnx.State:
   """Fresh parameters (of `create`, as in `build`), each shard created on its device."""
-  create = create or cfg.model.create
+  create = create or policy_lib.factory(cfg.model)
   params = lambda key: nnx.state(create(key), nnx.Param)
   return jax.jit(params, out_shardings=setup.params_sharding)(jax.random.key(cfg.train.seed))
 

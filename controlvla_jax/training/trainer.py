@@ -22,7 +22,7 @@ from controlvla_jax.data import budget, stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
 from controlvla_jax.errors import UserError
-from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.training import (
   checkpoints,
   divergence,
@@ -132,7 +132,7 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
   pre_model = pre_cfg.model.replace(object_branch=False)
   from flax import nnx
 
-  abstract = nnx.state(nnx_utils.abstract(pre_model.create), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(policy_lib.factory(pre_model)), nnx.Param)
   shardings = sharding.param_sharding(abstract, setup.mesh, cfg.train.fsdp_min_size)
   mngr = checkpoints.manager(pathlib.Path(pretrained))
   try:
@@ -143,7 +143,9 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
     mngr.close()
   if step is None:
     raise UserError(f"--pretrained {pretrained} holds no checkpoint")
-  merged, from_init = merge.merge_pretrained(params, pre["policy"], OBJECT_BRANCH_PATTERN)
+  merged, from_init = merge.merge_pretrained(
+    params, pre["policy"], policy_lib.OBJECT_BRANCH_PATTERN
+  )
   log.info(
     "loaded pre-trained step %d from %s; %d tensors from init (object branch)",
     step,

@@ -20,7 +20,7 @@ def checked(fn):
 
 
 def _setup(cfg: mc.PolicyConfig, b: int):
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   batch = jax.tree.map(jnp.asarray, cfg.fake_batch(b))
   return model, batch, batch.observation
 

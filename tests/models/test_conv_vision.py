@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 
 from controlvla_jax.errors import UserError
-from controlvla_jax.models import conv_vision
+from controlvla_jax.models import conv_vision, policy as policy_lib
 from controlvla_jax.models.config import SIM_VISION, VisionConfig
 
 SMALL = dataclasses.replace(SIM_VISION, image_size=32, width=32, conv_channels=(8, 16))  # 4 x 4
@@ -73,7 +73,7 @@ def test_keypoint_policy_builds_and_its_loss_is_finite():
   from controlvla_jax.models import config as mc
 
   cfg = mc.sim(vision=dataclasses.replace(SMALL, keypoints=4))
-  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
+  graphdef, state = nnx.split(policy_lib.create(cfg, jax.random.key(0)))
   # jitted: op by op, the sim model's convolutions take far longer than their compile
   loss = jax.jit(lambda s, b: nnx.merge(graphdef, s).compute_loss(b, jax.random.key(1)))(
     state, cfg.fake_batch(2)

@@ -94,8 +94,8 @@ def _sample(model, obs, rng, prefix=None, hard=False):
 
 @pytest.fixture(scope="module")
 def models():
-  pretrained = BASE.create(jax.random.key(0))
-  expert = BASE.with_object_branch().create(jax.random.key(1))
+  pretrained = policy_lib.create(BASE, jax.random.key(0))
+  expert = policy_lib.create(BASE.with_object_branch(), jax.random.key(1))
   graphdef, fresh = nnx.split(expert)
   merged, from_init = merge.merge_pretrained(
     fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN
@@ -131,7 +131,7 @@ def test_flow_loss_and_actions_equal_pretrained_bitwise(models, batch):
   np.testing.assert_array_equal(np.asarray(a_pre), np.asarray(a_exp))
   # and the flow head is not the diffusion one in disguise: another loss, other actions
   diffusion_model = nnx.merge(
-    nnx.graphdef(mc.tiny().create(jax.random.key(0))), nnx.state(pretrained)
+    nnx.graphdef(policy_lib.create(mc.tiny(), jax.random.key(0))), nnx.state(pretrained)
   )
   assert float(jnp.abs(_sample(diffusion_model, base_obs, rng) - a_pre).max()) > 1e-3
 

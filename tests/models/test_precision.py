@@ -34,8 +34,8 @@ def batch():
 
 @pytest.fixture(scope="module")
 def bf16_models():
-  pretrained = BF16.create(jax.random.key(0))
-  expert = BF16.with_object_branch().create(jax.random.key(1))
+  pretrained = policy_lib.create(BF16, jax.random.key(0))
+  expert = policy_lib.create(BF16.with_object_branch(), jax.random.key(1))
   graphdef, fresh = nnx.split(expert)
   merged, _ = merge.merge_pretrained(fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN)
   return pretrained, nnx.merge(graphdef, merged)
@@ -84,7 +84,7 @@ def test_bf16_control_stream_is_exactly_zero(bf16_models, batch):
 def test_bf16_loss_is_within_2_percent_of_f32(batch, branch):
   cfg = mc.tiny().with_object_branch() if branch else mc.tiny()
   b = batch if branch else batch.replace(observation=batch.observation.replace(object_masks=None))
-  f32 = cfg.create(jax.random.key(0))
+  f32 = policy_lib.create(cfg, jax.random.key(0))
   bf16 = policy_lib.with_compute_dtype(f32, "bfloat16")
   rng = jax.random.key(5)
   l32, l16 = float(_jit_loss(f32)(b, rng)), float(_jit_loss(bf16)(b, rng))
@@ -117,9 +117,9 @@ def test_dot_product_attention_equals_einsum_function():
 def test_dot_product_attention_policy_equals_einsum_policy(batch):
   """ViT, sampling and the loss (whose dropped-out attention stays on einsum) agree to 1e-5."""
   cfg = mc.tiny(attention="einsum").with_object_branch()
-  ein = cfg.create(jax.random.key(0))
+  ein = policy_lib.create(cfg, jax.random.key(0))
   graphdef = nnx.graphdef(
-    nnx.eval_shape(lambda: cfg.replace(attention="xla").create(jax.random.key(0)))
+    nnx.eval_shape(lambda: policy_lib.create(cfg.replace(attention="xla"), jax.random.key(0)))
   )
   dpa = nnx.merge(graphdef, nnx.state(ein))
   assert dpa.cfg.attention == "xla"
@@ -141,7 +141,7 @@ def test_bf16_served_actions_are_close_to_f32_served(batch):
   from controlvla_jax.serving.policy import ServingPolicy, hash_embedder, identity_norm_stats
 
   cfg = mc.tiny().with_object_branch()
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   serve = lambda dtype: ServingPolicy(
     cfg,
     model,

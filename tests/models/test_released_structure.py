@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, policy as policy_lib
 
 CFG = mc.tiny().with_object_branch(zero_init=False)  # a live branch, so masks matter
 
@@ -21,7 +21,7 @@ def _sample(model, obs):
 
 
 def test_only_the_current_frames_masks_reach_the_model():
-  model = CFG.create(jax.random.key(0))
+  model = policy_lib.create(CFG, jax.random.key(0))
   obs = CFG.fake_obs(batch_size=2, seed=1)
   masks = obs.object_masks
   base = _sample(model, obs)
@@ -36,7 +36,7 @@ def test_only_the_current_frames_masks_reach_the_model():
 
 
 def _first_token_grad_wrt_last_action(cfg):
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch_size=1, seed=2))
   x = jax.random.normal(jax.random.key(1), (1, cfg.action_horizon, cfg.action_dim))
 
@@ -58,7 +58,7 @@ def test_self_attention_is_not_causal_in_the_paper_and_tiny_configs():
 def test_proprio_keys_give_one_linear_token_per_key_and_frame():
   cfg = mc.tiny(proprio_dim=16, proprio_keys=(3, 6, 6, 1))
   assert cfg.memory_length == 2 * (cfg.vision.num_tokens + 4) + 2
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   obs = jax.tree.map(jnp.asarray, cfg.fake_obs(batch_size=2, seed=4))
   memory, _ = model.encode_observation(obs)
   assert memory.shape == (2, cfg.memory_length - 1, cfg.denoiser.width)
@@ -68,4 +68,4 @@ def test_proprio_keys_give_one_linear_token_per_key_and_frame():
     np.asarray(tokens[:, 2 * 2 + 1]), np.asarray(third_key_frame_1), rtol=1e-6
   )
   with pytest.raises(ValueError, match="add up"):
-    mc.tiny(proprio_dim=10, proprio_keys=(3, 6, 6, 1)).create(jax.random.key(0))
+    policy_lib.create(mc.tiny(proprio_dim=10, proprio_keys=(3, 6, 6, 1)), jax.random.key(0))

@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from controlvla_jax.models import config as mc, param_counts
+from controlvla_jax.models import config as mc, param_counts, policy as policy_lib
 
 
 def _forward(cfg: mc.PolicyConfig, b: int, key):
   """Every component's output, through the policy's own methods."""
-  model = cfg.create(key)
+  model = policy_lib.create(cfg, key)
   obs = jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), cfg.inputs_spec(b))
   memory, control = model.encode_observation(obs)
   cache = model.denoiser.encode_memory(memory, control)

@@ -15,7 +15,7 @@ BASE = mc.tiny()
 
 def _expert_from(pretrained, zero_init=True, seed=1):
   """The fine-tuning start: a branch-equipped policy holding the pre-trained weights."""
-  expert = BASE.with_object_branch(zero_init=zero_init).create(jax.random.key(seed))
+  expert = policy_lib.create(BASE.with_object_branch(zero_init=zero_init), jax.random.key(seed))
   graphdef, fresh = nnx.split(expert)
   merged, from_init = merge.merge_pretrained(
     fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN
@@ -26,7 +26,7 @@ def _expert_from(pretrained, zero_init=True, seed=1):
 
 @pytest.fixture(scope="module")
 def models():
-  pretrained = BASE.create(jax.random.key(0))
+  pretrained = policy_lib.create(BASE, jax.random.key(0))
   return pretrained, _expert_from(pretrained)
 
 

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.serving import policy as serving_policy, server as serving_server
 
 MAX_MESSAGE_BYTES = 256 * 1024  # small, so the size limits are cheap to test
@@ -19,7 +19,7 @@ def cfg():
 def policy(cfg):
   p = serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    policy_lib.create(cfg, jax.random.key(0)),
     serving_policy.identity_norm_stats(cfg),
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,
@@ -82,7 +82,7 @@ def make_policy(cfg):
   """kwargs -> a ServingPolicy of the session policy's weights (compiled when first used)."""
   return lambda **kw: serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    policy_lib.create(cfg, jax.random.key(0)),
     serving_policy.identity_norm_stats(cfg),
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,

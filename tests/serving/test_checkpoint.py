@@ -7,7 +7,7 @@ import numpy as np
 from flax import nnx
 
 from controlvla_jax import config as config_lib
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.serving import policy as serving_policy
 from controlvla_jax.training import checkpoints
 
@@ -16,7 +16,7 @@ def test_a_saved_run_is_served_with_its_weights_stats_and_text_encoder(tmp_path,
   assert cfg == mc.tiny().with_object_branch()  # the session's config: its compilation is cached
   exp = config_lib.ExperimentConfig(model=cfg, task="put the cube in the bowl")
   exp = dataclasses.replace(exp, data=dataclasses.replace(exp.data, serve_jpeg_quality=90))
-  model = exp.model.create(jax.random.key(3))
+  model = policy_lib.create(exp.model, jax.random.key(3))
   stats = serving_policy.identity_norm_stats(exp.model)
   # Positions and gripper mapped to [0, 10], so the reply shows that the run's statistics were
   # applied (rotation entries pass through the released normalizer).

@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.serving import policy as serving_policy, prefix as prefix_lib
 
 
@@ -33,7 +34,7 @@ def test_served_chunks_use_each_positions_range(cfg, policy, make_obs):
   keep = stats._rotation_dims(cfg.action_dim)
   served = serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    policy_lib.create(cfg, jax.random.key(0)),
     stats,
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,
@@ -55,7 +56,7 @@ def test_statistics_of_another_shape_are_refused(cfg, policy):
   with pytest.raises(ValueError, match="actions statistics have shape"):
     serving_policy.ServingPolicy(
       cfg,
-      cfg.create(jax.random.key(0)),
+      policy_lib.create(cfg, jax.random.key(0)),
       stats,
       serving_policy.hash_embedder(cfg.text_dim),
       crop_scale=0.95,

@@ -9,6 +9,7 @@ from flax import nnx
 from websockets.sync.client import connect
 
 from controlvla_client import PolicyClient, wire
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.serving import prefix as prefix_lib
 
 D = 6  # prefix length
@@ -51,7 +52,7 @@ def test_soft_guidance_moves_the_overlap_toward_the_prefix(policy, cfg, make_obs
 
 
 def test_no_prefix_gives_bitwise_the_unconditioned_sampler(policy, cfg, make_obs):
-  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
+  graphdef, state = nnx.split(policy_lib.create(cfg, jax.random.key(0)))
   old = jax.jit(lambda st, o, s: nnx.merge(graphdef, st).sample_actions(o, jax.random.key(s)))
   prepared = policy.prepare(make_obs())
   obs = cfg.fake_obs().replace(

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from controlvla_jax.data import actions
-from controlvla_jax.models import config as mc
+from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.serving import policy as serving_policy
 from controlvla_jax.serving.validate import ObservationError
 
@@ -29,7 +29,7 @@ def relative_policy():
   )
   return serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    policy_lib.create(cfg, jax.random.key(0)),
     stats,
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,

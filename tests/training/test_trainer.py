@@ -8,6 +8,7 @@ import pytest
 from flax import nnx
 
 from controlvla_jax import config as config_lib
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.nnx_utils import flat_state
 from controlvla_jax.serving.policy import identity_norm_stats
 from controlvla_jax.training import (
@@ -64,7 +65,7 @@ def _paths(state):
 def test_exact_trainable_paths_of_each_finetune_mode(tmp_path):
   cfg = tiny_cfg(tmp_path)
   assert cfg.finetune.mode == "branch"
-  model = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
+  model = nnx.eval_shape(lambda: policy_lib.create(cfg.model, jax.random.key(0)))
   _, tr, fr = trainable.split(model, trainable.predicate(cfg, "finetune"))
   assert _paths(tr) == expected_object_branch_paths()
   assert "denoiser/head/kernel" in _paths(fr) and "vision/pos_embedding" in _paths(fr)
@@ -90,7 +91,7 @@ def test_exact_trainable_paths_of_each_finetune_mode(tmp_path):
 
 def test_object_encoder_trains_at_the_vision_lr(tmp_path):
   cfg = tiny_cfg(tmp_path)
-  model = nnx.eval_shape(lambda: cfg.model.create(jax.random.key(0)))
+  model = nnx.eval_shape(lambda: policy_lib.create(cfg.model, jax.random.key(0)))
   _, tr, _ = trainable.split(model, trainable.predicate(cfg, "finetune"))
   groups = flat_state(optimizer_lib.labels(tr))
   assert {g for p, g in groups.items() if p.startswith("object_encoder/")} == {"vision"}

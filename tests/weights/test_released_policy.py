@@ -56,7 +56,7 @@ def _action_error(fx, state, cfg) -> float:
   """Max error of our sampled chunk against the released predict_action, relative to its max."""
   params, mapping = released_policy.policy_params(state, cfg)
   assert any(k.startswith("normalizer.") for k in mapping.ignored)
-  model = cfg.create(jax.random.key(0))
+  model = policy_lib.create(cfg, jax.random.key(0))
   released.load_into(model, params)
   norm = released_policy.normalizer(state)
   keys = released_policy.low_dim_keys(state)

@@ -229,7 +229,7 @@ def test_released_pretraining_policy_imports_and_starts_a_finetune(tmp_path, fx)
     ),
     str(tmp_path),
   )
-  branch = ft.model.with_object_branch(True).create(jax.random.key(1))
+  branch = policy_lib.create(ft.model.with_object_branch(True), jax.random.key(1))
   merged, from_init = merge.merge_pretrained(
     nnx.state(branch, nnx.Param), nnx.state(model, nnx.Param), OBJECT_BRANCH_PATTERN
   )

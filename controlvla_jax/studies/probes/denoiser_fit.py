@@ -58,9 +58,9 @@ def fit(mcfg, batch, stats, steps: int, lr: float) -> dict:
   import optax
   from flax import nnx
 
-  from controlvla_jax.models import diffusion
+  from controlvla_jax.models import diffusion, policy as policy_lib
 
-  model = mcfg.create(jax.random.key(0))
+  model = policy_lib.create(mcfg, jax.random.key(0))
   opt = nnx.Optimizer(model, optax.adamw(lr, b1=0.95, weight_decay=1e-6), wrt=nnx.Param)
 
   @nnx.jit
