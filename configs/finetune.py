@@ -25,17 +25,9 @@ Launch (OrganizeToy; every task alike, with its own objects):
 
 from controlvla_jax import experiments
 
-# The experiments of this file: get_config's arguments (the config loader reads this tuple).
-ARGS = (
-  "rearrange_cup",
-  "organize_toy",
-  "organize_scissors",
-  "open_cabinet",
-  "fold_clothes",
-  "pour_cubes",
-  "organize_multi_objs",
-  "replace_obj_in_drawer",
-)
+# The experiments of this file: get_config's arguments, the paper tasks' names (the config
+# loader reads this tuple).
+ARGS = tuple(experiments.PAPER_TASKS)
 
 
 def get_config(task: str):

@@ -239,14 +239,19 @@ def available() -> list[str]:
 
 
 def _arguments(path: pathlib.Path) -> tuple[str, ...]:
-  """The `ARGS` a config file declares (read without running it), or ()."""
+  """The `ARGS` a config file declares, or (). A literal is read without running the file (the
+  study configs import the simulator); any other value (configs/finetune.py names the keys of
+  experiments.PAPER_TASKS) runs that one file."""
   import ast
 
   for node in ast.parse(path.read_text()).body:
     if isinstance(node, ast.Assign) and any(
       isinstance(t, ast.Name) and t.id == "ARGS" for t in node.targets
     ):
-      return tuple(ast.literal_eval(node.value))
+      try:
+        return tuple(ast.literal_eval(node.value))
+      except ValueError:
+        return tuple(_module(path).ARGS)
   return ()
 
 
@@ -273,9 +278,7 @@ def load(name: str):
   """What `get_config()` (or `get_config(arg)`) of a config file returns (an ExperimentConfig, a
   study, a sweep)."""
   path, arg = _resolve(name)
-  spec = importlib.util.spec_from_file_location(f"controlvla_configs.{path.stem}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
+  module = _module(path)
   if not callable(getattr(module, "get_config", None)):
     raise UserError(
       f"{path} has no get_config()",
@@ -294,6 +297,14 @@ def load(name: str):
       f"did you mean {path.stem}_{close[0]}?" if close else f"one of {', '.join(args)}",
     )
   return module.get_config(arg) if args else module.get_config()
+
+
+def _module(path: pathlib.Path):
+  """A config file, run as a module of its own."""
+  spec = importlib.util.spec_from_file_location(f"controlvla_configs.{path.stem}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
 
 
 def config_path(name: str) -> pathlib.Path:

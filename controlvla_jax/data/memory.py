@@ -119,7 +119,7 @@ class _Accumulator:
     self.counts = collections.Counter()
 
   def add(self, ep: dict) -> None:
-    d, m = self.cfg.data, self.cfg.model
+    d = self.cfg.data
     ep = {**ep, "file_path": ep["file_path"].decode()}
     ep, reason, idle = episodes.check(
       ep, success_only=d.success_only, filter_idle=d.filter_idle, threshold=d.idle_threshold
@@ -152,15 +152,6 @@ class _Accumulator:
       **{k: v for k, v in ep.items() if k != "masks"},
       "image": self.num_frames + np.arange(T, dtype=np.int32),
     }
-    kw = dict(
-      obs_horizon=m.obs_horizon,
-      action_horizon=m.action_horizon,
-      action_space=d.action_space,
-      action_target=d.action_target,
-      proprio=d.proprio,
-      frame_stride=d.frame_stride,
-      start_pose=d.start_pose,
-    )
     if d.start_pose_noise > 0 and d.proprio == "relative":
       # The proprio of a held set is computed once; a fresh start-pose draw per sample is the
       # streaming pipeline's (data/stages.py).
@@ -168,9 +159,9 @@ class _Accumulator:
         "data.start_pose_noise > 0 needs the streaming pipeline: set data.in_memory=False "
         "(or data.start_pose_noise=0)"
       )
-    w = windows.make_windows(ids, **kw)
+    w = windows.experiment_windows(ids, self.cfg)
     n = len(w["step"])
-    rep = windows.make_windows(ids, **kw, repeat=np.ones(n, bool))
+    rep = windows.experiment_windows(ids, self.cfg, repeat=np.ones(n, bool))
     w["repeat_ids"], w["repeat_proprio"] = rep["image"], rep["proprio"]
     # windows.repeat_draws with probability 1 is its eligibility: before the first grasp.
     w["repeatable"] = windows.repeat_draws(ep, n, 1.0, np.random.default_rng(0))

@@ -39,7 +39,7 @@ class EpisodeStage:
     self.cfg, self.counts, self.key, self.train = cfg, counts, key, train
 
   def __call__(self, loc: rlds.Location, ep: dict) -> dict:
-    d, m = self.cfg.data, self.cfg.model
+    d = self.cfg.data
     ep = {**ep, "file_path": ep["file_path"].decode()}
     ep, reason, idle = episodes.check(
       ep, success_only=d.success_only, filter_idle=d.filter_idle, threshold=d.idle_threshold
@@ -58,18 +58,7 @@ class EpisodeStage:
     if "masks" in ep:
       packed = packing.pack_masks(ep["masks"])
       ep["masks"], width = packed["bits"], packed["width"]
-    w = windows.make_windows(
-      ep,
-      obs_horizon=m.obs_horizon,
-      action_horizon=m.action_horizon,
-      action_space=d.action_space,
-      action_target=d.action_target,
-      proprio=d.proprio,
-      frame_stride=d.frame_stride,
-      repeat=repeat,
-      start_pose=d.start_pose,
-      start_noise=noise,
-    )
+    w = windows.experiment_windows(ep, self.cfg, repeat=repeat, start_noise=noise)
     n = len(w["step"])
     self.counts.episode(reason, n, idle)
     w["instruction"] = language.pick_instructions(ep["instructions"], n, rng)

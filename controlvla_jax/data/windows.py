@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controlvla_jax.config import ExperimentConfig
 from controlvla_jax.data import actions
 
 TARGETS = ("commanded", "observed")
@@ -157,3 +158,28 @@ def repeat_draws(ep: dict, num_windows: int, prob: float, rng: np.random.Generat
   first_grasp = closing[0] if len(closing) else len(ep["action"])
   draws = rng.random(num_windows) < prob
   return draws & (np.arange(num_windows) < first_grasp)
+
+
+def experiment_windows(
+  ep: dict,
+  cfg: ExperimentConfig,
+  *,
+  repeat: np.ndarray | None = None,
+  start_noise: np.ndarray | None = None,
+) -> dict:
+  """`make_windows` with an experiment's settings: the model's horizons and the data's action
+  space, target, proprio, frame stride and start pose. What the streaming pipeline
+  (data/stages.py) and the held set (data/memory.py) both cut, so the two cannot drift."""
+  d, m = cfg.data, cfg.model
+  return make_windows(
+    ep,
+    obs_horizon=m.obs_horizon,
+    action_horizon=m.action_horizon,
+    action_space=d.action_space,
+    action_target=d.action_target,
+    proprio=d.proprio,
+    frame_stride=d.frame_stride,
+    repeat=repeat,
+    start_pose=d.start_pose,
+    start_noise=start_noise,
+  )

@@ -1,4 +1,4 @@
-"""Metrics to a JSONL file and to TensorBoard, and the loss-curve plot written at the end."""
+"""Metrics to a JSONL file and to TensorBoard, and the loss-curve plot refreshed at each checkpoint."""
 
 from __future__ import annotations
 
@@ -110,7 +110,8 @@ def check_finite(step: int, scalars: dict[str, float]) -> None:
 
 
 def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pathlib.Path | None:
-  """Loss (log scale) and learning rate against step, from metrics.jsonl."""
+  """Loss (log scale) and learning rate against step, from metrics.jsonl. The file is replaced
+  whole (written beside it, then renamed), so a reader never opens half a PNG."""
   if not jsonl.exists():
     return None
   import matplotlib
@@ -131,6 +132,8 @@ def plot_loss(jsonl: pathlib.Path, out_png: pathlib.Path, title: str = "") -> pa
   ax2.set(xlabel="step", ylabel="learning rate", title="schedule")
   ax2.grid(alpha=0.3)
   fig.tight_layout()
-  fig.savefig(out_png, dpi=100)
+  partial = out_png.with_name(out_png.name + ".partial")
+  fig.savefig(partial, dpi=100, format="png")
   plt.close(fig)
+  os.replace(partial, out_png)
   return out_png

@@ -259,6 +259,7 @@ def train(
         progress,
         stats_lib.fingerprint(stats),
         guard,
+        f"{phase}: {workdir.name}",
       )
   except preemption.Preempted as e:
     stopped = e
@@ -272,8 +273,7 @@ def train(
   if stopped is not None:  # the preemption checkpoint is complete now
     say(stopped.message)
     raise stopped
-  metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", f"{phase}: {workdir.name}")
-  return state
+  return state  # loss.png was refreshed with the last checkpoint (run_loop)
 
 
 def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: list[str]):
@@ -325,10 +325,21 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
 
 
 def run_loop(
-  cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None, guard=None
+  cfg,
+  setup,
+  state,
+  start,
+  batch_iter,
+  mngr,
+  workdir,
+  progress,
+  stats_hash=None,
+  guard=None,
+  plot_title="",
 ):
   """Steps from `start` to cfg.train.steps; a `guard` (preemption.Guard) that fires stops it
-  after a checkpoint of the step it is at (preemption.Preempted)."""
+  after a checkpoint of the step it is at (preemption.Preempted). loss.png (titled `plot_title`)
+  is redrawn at every checkpoint, so a long run's curve can be read while it trains."""
   step_fn = divergence.jit_guarded_step(cfg, setup)
   health = jax.device_put(divergence.healthy(), sharding.replicated(setup.mesh))
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
@@ -373,6 +384,8 @@ def run_loop(
       if save_now:
         policy = state_lib.policy_params(state, use_ema=cfg.train.policy_weights == "ema")
         checkpoints.save(mngr, done, state, policy, data_item(stats_hash, batch_iter))
+        if jax.process_index() == 0:
+          metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", plot_title)
       if stop:
         raise preemption.Preempted(guard.describe(done, mngr.directory))
   finally:

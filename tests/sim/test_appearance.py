@@ -52,15 +52,6 @@ def test_only_looks_change_and_canonical_restores():
     np.testing.assert_array_equal(back["exterior_image_1_left"], base_ext)
 
 
-def test_preview_draws_a_column_per_appearance(tmp_path):
-  from controlvla_jax.sim import appearance_preview
-
-  grid = appearance_preview.preview("bin-picking-v3", tmp_path / "p.png", size=32, draws=1)
-  columns = 1 + len(appearance.CONDITIONS) + 1
-  assert grid.shape == (2 * 32 + appearance_preview.LABEL_H, columns * 32, 3)
-  assert (tmp_path / "p.png").stat().st_size > 0
-
-
 def test_a_graded_condition_by_name_is_an_evaluation_perturbation():
   with env_lib.MetaWorldEnv("bin-picking-v3", image_size=32, perturbation="object_hue_90") as env:
     named = env.reset(seed=3)

@@ -167,6 +167,28 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
   assert (tmp_path / "loss.png").exists()
 
 
+def test_loss_png_is_refreshed_at_each_checkpoint(four_steps, tmp_path, fake_batches):
+  # Four steps, a checkpoint every two: the curve is on disk once the first checkpoint is, while
+  # the run still trains, and drawn again (with all four steps) at the second.
+  cfg4, _, _ = four_steps
+  cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
+  batches, seen = fake_batches(cfg), {}
+
+  def watched(start):
+    for i, b in enumerate(batches(start)):
+      if i == 2:  # the batch of step 3: step 2's checkpoint and plot are done
+        seen["after_first"] = (tmp_path / "loss.png").read_bytes()
+      yield b
+
+  trainer.train(
+    cfg, "finetune", batches=watched, stats=identity_norm_stats(cfg.model), progress=False
+  )
+  assert seen["after_first"][:8] == b"\x89PNG\r\n\x1a\n"
+  final = (tmp_path / "loss.png").read_bytes()
+  assert final[:8] == b"\x89PNG\r\n\x1a\n" and final != seen["after_first"]
+  assert not list(tmp_path.glob("*.partial"))
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
   four_steps, tmp_path, fake_batches
 ):

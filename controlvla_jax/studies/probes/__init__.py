@@ -3,6 +3,7 @@
 committed file).
 
   action_round_trip.py     a demo's actions replayed: how far the executed poses drift
+  appearance_preview.py    a task under every appearance a study uses, as a figure
   chunk_probe.py           a policy's chunks against the expert's own trajectory
   denoiser_fit.py          whether each head's denoiser fits one fixed batch
   determinism.py           one cell trained in fresh processes: bitwise repeatability on a CPU

@@ -1,7 +1,8 @@
 """One picture of a task under every appearance a study uses: the canonical scene, the graded test
 conditions (sim/appearance.py CONDITIONS) and a few corpus draws, from both cameras.
 
-  python -m controlvla_jax.sim.appearance_preview bin-picking-v3 docs/results/appearance_bin_picking.png
+  python -m controlvla_jax.studies.probes.appearance_preview bin-picking-v3 \
+      docs/results/appearance_bin_picking.png
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import pathlib
 import cv2
 import numpy as np
 
-from controlvla_jax.sim import appearance, env as env_lib
+from controlvla_jax.sim import appearance
 
 LABEL_H = 14
 
@@ -26,6 +27,9 @@ def _labelled(image: np.ndarray, text: str) -> np.ndarray:
 def preview(task: str, out: str | pathlib.Path, size: int = 96, draws: int = 3, seed: int = 0):
   """Writes a PNG grid: a column per appearance (canonical, each test condition, `draws` corpus
   draws), the wrist camera's row above the corner camera's. Returns the grid, uint8 [H, W, 3]."""
+  # Imported where the probe runs: TensorFlow loads before MuJoCo, and --help needs neither.
+  from controlvla_jax.sim import env as env_lib
+
   columns = []
   with env_lib.MetaWorldEnv(task, image_size=size, seed=seed) as env:
     n = len(env.object_names)
