@@ -1,6 +1,10 @@
 """What the CLI prints for a user's mistakes: one line with a hint, before anything slow."""
 
+import argparse
+import importlib
 import os
+import pathlib
+import re
 import socket
 import subprocess
 import sys
@@ -156,3 +160,18 @@ def test_a_data_error_inside_tf_data_is_one_line():
   line = cli._user_error_line(e.value)
   assert line == f"{raised} (in the input pipeline; --debug shows where)"
   assert cli._user_error_line(RuntimeError("a bug")) is None  # keeps its traceback
+
+
+def test_the_readme_names_every_command_and_flag():
+  readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+  missing = []
+  for name, (module, _) in cli.COMMANDS.items():
+    if f"controlvla {name}" not in readme:
+      missing.append(f"controlvla {name}")
+    parser = argparse.ArgumentParser()
+    importlib.import_module(module).add_arguments(parser)
+    for action in parser._actions:
+      flags = [f for f in action.option_strings if f.startswith("--") and f != "--help"]
+      if flags and not any(re.search(re.escape(f) + r"(?![\w-])", readme) for f in flags):
+        missing.append(f"{name} {flags[0]}")
+  assert not missing, f"not in the README: {missing}"

@@ -19,6 +19,7 @@ import argparse
 import pathlib
 
 from controlvla_jax.errors import UserError
+from controlvla_jax.objects import tracker
 
 EPILOG = """\
 --provider files reads one file or PNG folder per episode (episode i = the dataset's i-th
@@ -49,14 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     default="grounded_sam2",
     help="GroundingDINO + SAM2 (default), or masks given as files",
   )
-  parser.add_argument("--detector", help="grounded_sam2: local Grounding DINO model directory")
-  parser.add_argument("--segmenter", help="grounded_sam2: local SAM2 video model directory")
-  parser.add_argument(
-    "--box-threshold",
-    type=float,
-    default=0.3,
-    help="grounded_sam2: least detection score of an object's box",
-  )
+  tracker.add_model_arguments(parser, "grounded_sam2: ")  # --detector, --segmenter, --box-threshold
   parser.add_argument("--device", help="grounded_sam2: torch device (default: cuda if available)")
   parser.add_argument("--masks-dir", help="files: one mask file or PNG folder per episode")
   parser.add_argument(

@@ -2,6 +2,7 @@
 
   controlvla serve --checkpoint runs/pick_cube [--host 127.0.0.1] [--port 8000]
   controlvla serve --config tiny --random-init [--object-branch] [--head flow]   # no checkpoint
+  controlvla serve --config paper --random-init   # relative proprio (--proprio), as released
 
 The port opens only after the policy is compiled and warmed up, so a 200 from GET /healthz means
 ready. SIGTERM or Ctrl-C closes every connection and exits 0. Set CONTROLVLA_SERVE_TOKEN (or pass
@@ -41,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     choices=["diffusion", "flow"],
     default=None,
     help="with --config: the action head (model.head; default: the config's)",
+  )
+  parser.add_argument(
+    "--proprio",
+    choices=["absolute", "relative"],
+    default=None,
+    help="with --config: the proprio the model reads (data.proprio; default: the config's, "
+    "relative for paper); relative requests carry proprio_start",
   )
   parser.add_argument("--seed", type=int, default=0, help="init seed of --random-init")
   parser.add_argument(
@@ -101,6 +109,7 @@ def _load(args: argparse.Namespace):
     cfg = cfg.replace(head=args.head)
   if args.object_branch:
     cfg = cfg.with_object_branch()
+  proprio, cfg = _with_proprio(cfg, args.proprio)
   model = policy_lib.create(cfg, jax.random.key(args.seed))
   return policy.ServingPolicy(
     cfg,
@@ -108,9 +117,27 @@ def _load(args: argparse.Namespace):
     policy.identity_norm_stats(cfg),
     policy.hash_embedder(cfg.text_dim),
     crop_scale=DataConfig().crop_scale,
+    proprio=proprio,
     compute_dtype=args.compute_dtype,
     batch_sizes=args.batch_sizes,
   ), ""
+
+
+def _with_proprio(cfg, proprio: str | None):
+  """(the proprio representation, the config that reads it) of a --config policy: `proprio`, or
+  the config's own: relative where its proprio keys are the released ones (the paper's), so the
+  server turns the robot's absolute poses and `proprio_start` into what the model reads."""
+  from controlvla_jax.data import actions
+
+  space = {d: name for name, d in actions.SPACES.items()}[cfg.action_dim]
+  if proprio is None:
+    proprio = "relative" if cfg.proprio_keys == actions.PROPRIO["relative"] else "absolute"
+  try:
+    keys = actions.proprio_keys(proprio, space)
+  except ValueError as e:
+    raise UserError(f"--proprio {proprio} with --config {cfg.name}: {e}") from None
+  relative = proprio == "relative"
+  return proprio, cfg.replace(proprio_dim=sum(keys), proprio_keys=keys if relative else ())
 
 
 def _is_loopback(host: str) -> bool:
@@ -155,8 +182,11 @@ def check_port_free(host: str, port: int) -> None:
 def check_sources(args: argparse.Namespace) -> None:
   if args.config and not args.random_init:
     raise UserError("--config serves random weights: add --random-init, or pass --checkpoint")
-  if args.checkpoint and (args.random_init or args.object_branch):
-    raise UserError("--random-init and --object-branch go with --config, not --checkpoint")
+  if args.checkpoint and (args.random_init or args.object_branch or args.proprio):
+    raise UserError(
+      "--random-init, --object-branch and --proprio go with --config, not --checkpoint",
+      "a run serves the proprio it trained with",
+    )
   if args.checkpoint:
     from controlvla_jax.commands.train import check_run_json
     from controlvla_jax.training import rundir

@@ -56,6 +56,14 @@ class Episode:
   instruction: str = ""
 
 
+def check_keys(keys: Iterable[str], available: Iterable[str], where: str) -> None:
+  """Refuses, in one line naming what `where` does hold, keys a reader was asked for and lacks."""
+  available = sorted(available)
+  unknown = sorted(set(keys) - set(available))
+  if unknown:
+    raise UserError(f"{where} has no {', '.join(unknown)}", f"it has {', '.join(available)}")
+
+
 def parse_map(items: Iterable[str]) -> dict[str, str]:
   """["pose=observation.state[0:6]", ...] -> {"pose": "observation.state[0:6]"}, checked."""
   out = {}

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from controlvla_jax.data.convert import Episode
+from controlvla_jax.data.convert import Episode, check_keys
 from controlvla_jax.errors import UserError
 
 SUFFIXES = (".npz", ".h5", ".hdf5")
@@ -69,7 +69,5 @@ class EpisodeFiles:
     for path in self.files[select or slice(None)]:
       arrays = read_file(path)
       text = str(arrays.pop("instruction", ""))
-      missing = sorted(k for k in keys if k not in arrays)
-      if missing:
-        raise UserError(f"{path}: no {', '.join(missing)}; it has {', '.join(sorted(arrays))}")
+      check_keys(keys, arrays, str(path))
       yield Episode(path.name, {k: arrays[k] for k in keys}, text)

@@ -25,7 +25,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from controlvla_jax.data.convert import Episode
+from controlvla_jax.data.convert import Episode, check_keys
 from controlvla_jax.errors import UserError
 
 
@@ -72,12 +72,7 @@ class Robomimic:
     return {k: f"{np.dtype(d).name} {list(s)}" for k, (d, s) in sorted(self.shapes.items())}
 
   def episodes(self, keys: set[str], select: slice | None = None) -> Iterator[Episode]:
-    unknown = sorted(k for k in keys if k not in self.shapes)
-    if unknown:
-      raise UserError(
-        f"{self.path} has no {', '.join(unknown)} under data/{self.demos[0]}",
-        f"it has {', '.join(sorted(self.shapes))}",
-      )
+    check_keys(keys, self.shapes, f"{self.path} (under data/{self.demos[0]})")
     with _h5py().File(self.path, "r") as f:
       for demo in self.demos[select or slice(None)]:
         arrays = {k: f["data"][demo][k][()] for k in keys}

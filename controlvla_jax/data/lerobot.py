@@ -28,7 +28,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from controlvla_jax.data.convert import Episode
+from controlvla_jax.data.convert import Episode, check_keys
 from controlvla_jax.errors import UserError
 
 BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -100,12 +100,7 @@ class LeRobotV3:
 
   def episodes(self, keys: set[str], select: slice | None = None) -> Iterator[Episode]:
     """The episodes in index order (or the slice `select` of them), with `keys` decoded."""
-    unknown = sorted(k for k in keys if k not in self.features)
-    if unknown:
-      raise UserError(
-        f"{self.root} has no feature {', '.join(unknown)}",
-        f"its features: {', '.join(self.features)}",
-      )
+    check_keys(keys, self.features, f"{self.root}'s features")
     videos = {k: _VideoStream() for k in keys if self.features[k]["dtype"] == "video"}
     table_cache: dict[pathlib.Path, object] = {}
     try:

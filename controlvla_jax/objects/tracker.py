@@ -100,13 +100,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     choices=["grounded_sam2"],
     help="segment requests that send object_prompt instead of object_masks",
   )
-  parser.add_argument("--detector", help="local Grounding DINO model directory")
-  parser.add_argument("--segmenter", help="local SAM2 video model directory")
+  add_model_arguments(parser)
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, scope: str = "") -> None:
+  """--detector, --segmenter, --box-threshold: the Grounding DINO + SAM2 models of
+  `controlvla serve --segmenter-provider` and of `controlvla masks` (`scope` opens each help)."""
+  parser.add_argument("--detector", help=f"{scope}local Grounding DINO model directory")
+  parser.add_argument("--segmenter", help=f"{scope}local SAM2 video model directory")
   parser.add_argument(
     "--box-threshold",
     type=float,
     default=0.3,
-    help="least Grounding DINO score of an object's first-frame box",
+    help=f"{scope}least Grounding DINO score of an object's first-frame box",
   )
 
 

@@ -247,19 +247,10 @@ def train(
     log_param_counts(setup, state)
     batch_iter = batches(start)
     restore_position(batch_iter, data, start)
+    stats_hash, title = stats_lib.fingerprint(stats), f"{phase}: {workdir.name}"
     with preemption.Guard() as guard, write_errors:
       state = run_loop(
-        cfg,
-        setup,
-        state,
-        start,
-        batch_iter,
-        mngr,
-        workdir,
-        progress,
-        stats_lib.fingerprint(stats),
-        guard,
-        f"{phase}: {workdir.name}",
+        cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash, guard, title
       )
   except preemption.Preempted as e:
     stopped = e

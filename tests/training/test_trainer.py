@@ -1,5 +1,6 @@
 """Trainer facts: the exact trainable set, frozen bits, optimizer-state size, bitwise resume."""
 
+import pathlib
 import re
 
 import jax
@@ -100,16 +101,27 @@ def test_object_encoder_trains_at_the_vision_lr(tmp_path):
 
 @pytest.fixture(scope="module")
 def four_steps(tmp_path_factory, fake_batches):
-  """Uninterrupted 4-step object-branch fine-tune (from random init, as the ablation allows)."""
+  """Uninterrupted 4-step object-branch fine-tune (from random init, as the ablation allows), a
+  checkpoint every two steps: (cfg, initial state, final state, loss.png's bytes as the batch of
+  step 3 is drawn, i.e. after the first checkpoint and while the run still trains)."""
   cfg = tiny_cfg(tmp_path_factory.mktemp("straight"))
   cfg = config_lib.override(cfg, ["finetune.use_pretrained=False"])
   setup = state_lib.build(cfg, "finetune", trainer.sharding.make_mesh(1))
   init = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
   init = jax.device_get(init)
+  batches, plot = fake_batches(cfg), pathlib.Path(cfg.train.workdir) / "loss.png"
+  mid_run = []
+
+  def watched(start):
+    for i, b in enumerate(batches(start)):
+      if i == 2:
+        mid_run.append(plot.read_bytes() if plot.exists() else None)
+      yield b
+
   final = trainer.train(
-    cfg, "finetune", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
+    cfg, "finetune", batches=watched, stats=identity_norm_stats(cfg.model), progress=False
   )
-  return cfg, init, jax.device_get(final)
+  return cfg, init, jax.device_get(final), mid_run[0]
 
 
 def _bytes(state) -> dict[str, bytes]:
@@ -117,7 +129,7 @@ def _bytes(state) -> dict[str, bytes]:
 
 
 def test_frozen_bitwise_unchanged_and_trainables_moved(four_steps):
-  _, init, final = four_steps
+  _, init, final, _ = four_steps
   assert int(final.step) == 4
   assert _bytes(final.frozen) == _bytes(init.frozen)
   before, after = _bytes(init.trainable), _bytes(final.trainable)
@@ -128,7 +140,7 @@ def test_frozen_bitwise_unchanged_and_trainables_moved(four_steps):
 
 
 def test_optimizer_state_only_for_trainables(four_steps):
-  _, _, final = four_steps
+  _, _, final, _ = four_steps
   n_train = sum(x.size for x in jax.tree.leaves(final.trainable))
   n_opt = sum(np.size(x) for x in jax.tree.leaves(final.opt_state))
   # AdamW keeps mu and nu per trainable value, plus a few step counters.
@@ -140,7 +152,7 @@ class Interrupt(Exception):
 
 
 def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
-  cfg4, _, straight = four_steps
+  cfg4, _, straight, _ = four_steps
   cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
   batches = fake_batches(cfg)
 
@@ -167,32 +179,21 @@ def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
   assert (tmp_path / "loss.png").exists()
 
 
-def test_loss_png_is_refreshed_at_each_checkpoint(four_steps, tmp_path, fake_batches):
+def test_loss_png_is_refreshed_at_each_checkpoint(four_steps):
   # Four steps, a checkpoint every two: the curve is on disk once the first checkpoint is, while
   # the run still trains, and drawn again (with all four steps) at the second.
-  cfg4, _, _ = four_steps
-  cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
-  batches, seen = fake_batches(cfg), {}
-
-  def watched(start):
-    for i, b in enumerate(batches(start)):
-      if i == 2:  # the batch of step 3: step 2's checkpoint and plot are done
-        seen["after_first"] = (tmp_path / "loss.png").read_bytes()
-      yield b
-
-  trainer.train(
-    cfg, "finetune", batches=watched, stats=identity_norm_stats(cfg.model), progress=False
-  )
-  assert seen["after_first"][:8] == b"\x89PNG\r\n\x1a\n"
-  final = (tmp_path / "loss.png").read_bytes()
-  assert final[:8] == b"\x89PNG\r\n\x1a\n" and final != seen["after_first"]
-  assert not list(tmp_path.glob("*.partial"))
+  cfg, _, _, mid_run = four_steps
+  png = b"\x89PNG\r\n\x1a\n"
+  assert mid_run is not None and mid_run[:8] == png
+  final = (pathlib.Path(cfg.train.workdir) / "loss.png").read_bytes()
+  assert final[:8] == png and final != mid_run
+  assert not list(pathlib.Path(cfg.train.workdir).glob("*.partial"))
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
   four_steps, tmp_path, fake_batches
 ):
-  cfg4, _, _ = four_steps
+  cfg4, _, _, _ = four_steps
   cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
   good = fake_batches(cfg)
 
