@@ -76,6 +76,22 @@ def status(study: StudyConfig, only: tuple[str, ...] = ()) -> list[dict]:
   return out
 
 
+def time_left(seconds_left: list[float | None], shards: int, what: str) -> list[str]:
+  """The line of the time left to the cells not done (their estimates, None where a cell has
+  none yet), or no line before any estimate: "about 0.3 h of <what> left: about 0.2 h on 2
+  shards". The shards share one queue: the work divides, but no faster than its longest cell."""
+  known = [s for s in seconds_left if s is not None]
+  if not known:
+    return []
+  wall = max(sum(known) / shards, max(known))
+  unknown = len(seconds_left) - len(known)
+  extra = f" ({unknown} cells without an estimate yet)" if unknown else ""
+  return [
+    f"about {sum(known) / 3600:.1f} h of {what} left{extra}: about {wall / 3600:.1f} h on "
+    f"{shards} shard{'s' if shards > 1 else ''}"
+  ]
+
+
 def describe_status(study: StudyConfig, shards: int = 1, only: tuple[str, ...] = ()) -> str:
   """`status` as a table of the unfinished cells (of those `only` selects), the work left and the
   wall time it takes `shards` processes that share the queue."""
@@ -98,16 +114,7 @@ def describe_status(study: StudyConfig, shards: int = 1, only: tuple[str, ...] =
   finished_ = len(cells_) - len(mine)
   which = f" matching {' '.join(only)}" if only else ""
   lines += ["", f"{finished_} of {len(cells_)} cells{which} done, {len(mine)} left."]
-  known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
-  if known:
-    # The shards share one queue: the work divides, but no faster than its longest cell.
-    wall = max(sum(known) / shards, max(known))
-    unknown = len(mine) - len(known)
-    extra = f" ({unknown} cells without an estimate yet)" if unknown else ""
-    lines.append(
-      f"about {sum(known) / 3600:.1f} h of work left{extra}: about {wall / 3600:.1f} h on "
-      f"{shards} shard{'s' if shards > 1 else ''}"
-    )
+  lines += time_left([c["seconds_left"] for c in mine], shards, "work")
   lines.append(
     "(estimates: medians of the finished cells' training and evaluation times, at the loads "
     "they ran under)"

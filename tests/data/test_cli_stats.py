@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from controlvla_jax import cli
-from controlvla_jax import config as config_lib
+from controlvla_jax import cli, config as config_lib
 from controlvla_jax.data import normalize, pipeline, writer
 
 T = 6

@@ -14,7 +14,7 @@ from controlvla_jax.studies.decisive import runs
 from controlvla_jax.studies.decisive.decisions import CURVE_STAGES, Index, kept_steps
 from controlvla_jax.studies.decisive.plan import cell_name, evaluations, plan, selected
 from controlvla_jax.studies.decisive.schema import DecisiveConfig, pretrain_steps_for
-from controlvla_jax.studies.status import measured_rates
+from controlvla_jax.studies.status import measured_rates, time_left
 from controlvla_jax.studies.trials import read_trials
 
 
@@ -117,15 +117,7 @@ def describe_status(study: DecisiveConfig, shards: int = 1, only: tuple[str, ...
     f"({waiting} waiting on decisions not made yet: planned on assumptions, see "
     "studies/decisive/plan.py).",
   ]
-  known = [c["seconds_left"] for c in mine if c["seconds_left"] is not None]
-  if known:
-    wall = max(sum(known) / shards, max(known))  # the shards share one queue
-    unknown = len(mine) - len(known)
-    extra = f" ({unknown} cells without an estimate yet)" if unknown else ""
-    lines.append(
-      f"about {sum(known) / 3600:.1f} h of process time left{extra}: about {wall / 3600:.1f} h "
-      f"on {shards} shard{'s' if shards > 1 else ''}"
-    )
+  lines += time_left([c["seconds_left"] for c in mine], shards, "process time")
   lines.append(
     "(estimates: medians of this study's measured training seconds per step and rollout seconds "
     "per trial, at the loads they ran under)"
