@@ -22,7 +22,7 @@ from controlvla_jax.data import budget, stats as stats_lib
 from controlvla_jax.data.normalize import NormStats
 from controlvla_jax.data.sharding import global_batch
 from controlvla_jax.errors import UserError
-from controlvla_jax.models.policy import OBJECT_BRANCH_PATTERN
+from controlvla_jax.models import policy as policy_lib
 from controlvla_jax.training import (
   checkpoints,
   divergence,
@@ -132,7 +132,7 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
   pre_model = pre_cfg.model.replace(object_branch=False)
   from flax import nnx
 
-  abstract = nnx.state(nnx_utils.abstract(pre_model.create), nnx.Param)
+  abstract = nnx.state(nnx_utils.abstract(policy_lib.factory(pre_model)), nnx.Param)
   shardings = sharding.param_sharding(abstract, setup.mesh, cfg.train.fsdp_min_size)
   mngr = checkpoints.manager(pathlib.Path(pretrained))
   try:
@@ -143,7 +143,9 @@ def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | N
     mngr.close()
   if step is None:
     raise UserError(f"--pretrained {pretrained} holds no checkpoint")
-  merged, from_init = merge.merge_pretrained(params, pre["policy"], OBJECT_BRANCH_PATTERN)
+  merged, from_init = merge.merge_pretrained(
+    params, pre["policy"], policy_lib.OBJECT_BRANCH_PATTERN
+  )
   log.info(
     "loaded pre-trained step %d from %s; %d tensors from init (object branch)",
     step,
@@ -245,18 +247,10 @@ def train(
     log_param_counts(setup, state)
     batch_iter = batches(start)
     restore_position(batch_iter, data, start)
+    stats_hash, title = stats_lib.fingerprint(stats), f"{phase}: {workdir.name}"
     with preemption.Guard() as guard, write_errors:
       state = run_loop(
-        cfg,
-        setup,
-        state,
-        start,
-        batch_iter,
-        mngr,
-        workdir,
-        progress,
-        stats_lib.fingerprint(stats),
-        guard,
+        cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash, guard, title
       )
   except preemption.Preempted as e:
     stopped = e
@@ -270,8 +264,7 @@ def train(
   if stopped is not None:  # the preemption checkpoint is complete now
     say(stopped.message)
     raise stopped
-  metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", f"{phase}: {workdir.name}")
-  return state
+  return state  # loss.png was refreshed with the last checkpoint (run_loop)
 
 
 def resume(cfg: ExperimentConfig, setup, mngr, workdir: pathlib.Path, changed: list[str]):
@@ -323,10 +316,21 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
 
 
 def run_loop(
-  cfg, setup, state, start, batch_iter, mngr, workdir, progress, stats_hash=None, guard=None
+  cfg,
+  setup,
+  state,
+  start,
+  batch_iter,
+  mngr,
+  workdir,
+  progress,
+  stats_hash=None,
+  guard=None,
+  plot_title="",
 ):
   """Steps from `start` to cfg.train.steps; a `guard` (preemption.Guard) that fires stops it
-  after a checkpoint of the step it is at (preemption.Preempted)."""
+  after a checkpoint of the step it is at (preemption.Preempted). loss.png (titled `plot_title`)
+  is redrawn at every checkpoint, so a long run's curve can be read while it trains."""
   step_fn = divergence.jit_guarded_step(cfg, setup)
   health = jax.device_put(divergence.healthy(), sharding.replicated(setup.mesh))
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
@@ -371,6 +375,8 @@ def run_loop(
       if save_now:
         policy = state_lib.policy_params(state, use_ema=cfg.train.policy_weights == "ema")
         checkpoints.save(mngr, done, state, policy, data_item(stats_hash, batch_iter))
+        if jax.process_index() == 0:
+          metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", plot_title)
       if stop:
         raise preemption.Preempted(guard.describe(done, mngr.directory))
   finally:
