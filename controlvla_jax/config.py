@@ -197,6 +197,9 @@ class TrainConfig:
   # the next log or save naming the step, its newest checkpoint the last finite one; "skip": it
   # trains on and counts the step (metrics.jsonl `skipped_steps`)
   on_non_finite: str = "stop"
+  # Several processes: one silent this long (dead or hung) ends the others, each with one line
+  # naming it (training/peers.py); JAX's own heartbeat is set longer (peers.heartbeat_s)
+  peer_timeout_s: float = 60.0
 
   def __post_init__(self):
     if self.policy_weights not in ("ema", "raw"):
@@ -369,6 +372,7 @@ POSITIVE = (
   "train.fsdp",
   "train.grad_accum",
   "train.ensemble",
+  "train.peer_timeout_s",
   "data.batch_size",
   "data.shuffle_buffer",
   "model.obs_horizon",

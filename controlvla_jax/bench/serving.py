@@ -18,8 +18,11 @@ import numpy as np
 from controlvla_client import PolicyClient, wire
 
 
-def start_server(serve_args: list[str], timeout_s: float = 600) -> tuple[subprocess.Popen, str]:
-  """Runs `controlvla serve ... --port 0` and returns it with its URL once the port is open."""
+def start_server(
+  serve_args: list[str], timeout_s: float = 600, output: list[str] | None = None
+) -> tuple[subprocess.Popen, str]:
+  """Runs `controlvla serve ... --port 0` and returns it with its URL once the port is open.
+  `output`, when given, gets every line the server writes, as it comes."""
   env = {"JAX_PLATFORMS": "cpu", **os.environ}
   proc = subprocess.Popen(
     [sys.executable, "-m", "controlvla_jax.cli", "serve", *serve_args, "--port", "0"],
@@ -30,7 +33,8 @@ def start_server(serve_args: list[str], timeout_s: float = 600) -> tuple[subproc
   )
   lines: queue.Queue = queue.Queue()
   # Drain the server's output all along, so its pipe never fills up.
-  drain = lambda: [*map(lines.put, proc.stdout), lines.put(None)]
+  keep = output.append if output is not None else lambda line: None
+  drain = lambda: [*((lines.put(x), keep(x)) for x in proc.stdout), lines.put(None)]
   threading.Thread(target=drain, daemon=True).start()
   while (line := lines.get(timeout=timeout_s)) is not None:
     sys.stderr.write(f"  [server] {line}")

@@ -4,6 +4,7 @@
   controlvla bench --quick              # tiny figures only: a smoke run
   controlvla bench --reference-python ~/torch-venv/bin/python   # also time the PyTorch reference
   controlvla bench --device --json benchmarks/bench_gpu.json     # the accelerator figures
+  controlvla bench --only soak --soak-clients 8 --soak-s 600     # the server under load (soak.py)
 
 It is a script, not a test: timings depend on the machine and its load (printed with the table).
 """
@@ -20,9 +21,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--only",
     nargs="*",
     default=[],
-    choices=["train", "sampling", "pipeline", "serving", "memory", "sim", "heads"],
+    choices=["train", "sampling", "pipeline", "serving", "memory", "sim", "heads", "soak"],
     help="run these figure groups only (heads: flow-10 vs DDIM-16 chunk "
-    "latency, run only when named)",
+    "latency, run only when named; soak: the server soak of bench/soak.py, alone)",
+  )
+  parser.add_argument("--soak-clients", type=int, default=8, help="with --only soak: clients")
+  parser.add_argument("--soak-s", type=float, default=600.0, help="with --only soak: seconds")
+  parser.add_argument(
+    "--soak-window-s", type=float, default=60.0, help="with --only soak: seconds per window"
   )
   parser.add_argument(
     "--reference-python",
@@ -61,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
   import sys
 
+  if "soak" in args.only:
+    return run_soak(args)
   import jax
 
   from controlvla_jax.bench import report, suite
@@ -95,3 +103,22 @@ def run(args: argparse.Namespace) -> int:
     )
   print(f"results in {args.json}")
   return 0
+
+
+def run_soak(args: argparse.Namespace) -> int:
+  """The server soak: its table, its JSON, and exit 1 when a check failed (bench/soak.py)."""
+  import sys
+
+  from controlvla_jax.bench import report, soak
+
+  cfg = soak.SoakConfig(
+    clients=args.soak_clients, duration_s=args.soak_s, window_s=args.soak_window_s
+  )
+  result = soak.run(cfg, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+  path = args.json or "benchmarks/soak_cpu.json"
+  report.write_json(result, path)
+  print(soak.table(result))
+  for line in result["failures"]:
+    print(f"FAILED: {line}")
+  print(f"results in {path}")
+  return 1 if result["failures"] else 0

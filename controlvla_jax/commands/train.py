@@ -105,7 +105,14 @@ def run_phase(
   if args.distributed:
     if jax.default_backend() == "cpu" or jax.config.jax_platforms == "cpu":
       jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    from controlvla_jax.training import peers
+
+    jax.distributed.initialize(
+      args.coordinator,
+      args.num_processes,
+      args.process_id,
+      heartbeat_timeout_seconds=peers.heartbeat_s(cfg.train.peer_timeout_s),
+    )
   from controlvla_jax.commands import output
   from controlvla_jax.training import preflight, trainer
 

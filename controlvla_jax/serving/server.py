@@ -12,8 +12,8 @@ first such request and run in the policy thread, as the policy is.
 
 Every refused request (a missing or wrong token, a message over the size limit, a bad message or
 observation, a timeout) is one warning line, `refused kind=<kind> peer=<host:port> reason=<...>`,
-and a count by kind that GET /metrics returns as JSON ({"refused": {kind: n}}); an answered
-/healthz writes no line.
+and a count by kind that GET /metrics returns as JSON ({"served": n, "refused": {kind: n}}, served:
+the requests answered with actions); an answered /healthz writes no line.
 """
 
 from __future__ import annotations
@@ -116,6 +116,7 @@ class PolicyServer:
     self._metadata = wire.pack(policy.metadata)
     self._seeds = secrets.SystemRandom()
     self.refused: collections.Counter = collections.Counter()  # kind -> requests refused
+    self.served = 0  # requests answered with actions
 
   def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
     path = request.path.split("?")[0]
@@ -124,7 +125,8 @@ class PolicyServer:
     if path == "/healthz":
       return connection.respond(http.HTTPStatus.OK, "ok\n")
     if path == "/metrics":
-      return connection.respond(http.HTTPStatus.OK, json.dumps({"refused": self.refused}) + "\n")
+      counts = {"served": self.served, "refused": self.refused}
+      return connection.respond(http.HTTPStatus.OK, json.dumps(counts) + "\n")
     if self.config.token is not None:
       given = request.headers.get("Authorization", "").encode()
       if not hmac.compare_digest(given, f"Bearer {self.config.token}".encode()):
@@ -151,9 +153,11 @@ class PolicyServer:
         raise MessageTooLarge(
           f"the request has {len(message)} bytes; the limit is {self.config.max_message_bytes}"
         )
-      return await asyncio.wait_for(
+      reply = await asyncio.wait_for(
         self._answer(message, start, state), self.config.request_timeout_s
       )
+      self.served += 1
+      return reply
     except (wire.WireError, RequestError, ObservationError, MessageTooLarge) as e:
       kind = {
         wire.WireError: "WireError",

@@ -28,6 +28,7 @@ from controlvla_jax.training import (
   divergence,
   merge,
   metrics as metrics_lib,
+  peers,
   preemption,
   preflight,
   sharding,
@@ -342,7 +343,7 @@ def run_loop(
     dynamic_ncols=True,
   )
   t0, last = time.perf_counter(), start
-  compiled = None
+  compiled, watch = None, peers.Watch(cfg.train.peer_timeout_s)
   try:
     for step in bar:
       local = next(batch_iter, None)
@@ -357,6 +358,7 @@ def run_loop(
         # give up on a peer after 30 s).
         compiled = step_fn.lower(state, batch, health).compile()
         barrier(f"controlvla-train-step-compiled-{start}")
+        watch.start(str(start))  # several processes: a lost one ends this one in one line
       state, m, health = compiled(state, batch, health)
       done = step + 1
       stop = guard is not None and guard.stop_at(done)
@@ -379,7 +381,11 @@ def run_loop(
           metrics_lib.plot_loss(workdir / "metrics.jsonl", workdir / "loss.png", plot_title)
       if stop:
         raise preemption.Preempted(guard.describe(done, mngr.directory))
+  except Exception as e:
+    watch.settle(e)  # a collective that lost its peer: the watch's one line, not this
+    raise
   finally:
+    watch.stop()
     writer.close()
     bar.close()
   return state

@@ -45,5 +45,6 @@ def test_every_refused_request_is_one_line_and_healthz_none(start_server, make_o
   assert "reason='no token'" in refused[0] and "peer=127.0.0.1:" in refused[0]
   assert all("\n" not in m for m in refused)
   assert not [m for m in lines if "200" in m or "healthz" in m], lines
-  counts = json.loads(_get(running.port, "/metrics"))["refused"]
-  assert counts == {"Unauthorized": 1, "MessageTooLarge": 1, "InvalidObservation": 1}
+  counts = json.loads(_get(running.port, "/metrics"))
+  assert counts["refused"] == {"Unauthorized": 1, "MessageTooLarge": 1, "InvalidObservation": 1}
+  assert counts["served"] == 1
