@@ -143,21 +143,21 @@ def healthy(url: str) -> bool:
 
 
 def _monitor(url: str, pid: int, stop: threading.Event, every_s: float, t0: float, out: list):
-  """(t, rss_mb, /healthz answered) every `every_s` until `stop`."""
+  """(t, rss_mb, /healthz answered, load average) every `every_s` until `stop`."""
   while not stop.wait(every_s):
-    out.append((time.perf_counter() - t0, rss_mb(pid), healthy(url)))
+    out.append((time.perf_counter() - t0, rss_mb(pid), healthy(url), load_average()))
 
 
 def windows(sent: list[_Sent], samples: list, window_s: float, duration_s: float) -> list[dict]:
   """Per window: answered requests, refusals, errors, p50/p99 of the answered ones' round trip
-  (ms) and the server's RSS at the window's last sample (the last window also holds the requests
-  that ended after `duration_s`)."""
+  (ms), the server's RSS and the machine's load average at the window's last sample (the last
+  window also holds the requests that ended after `duration_s`)."""
   out, count = [], max(1, int(np.ceil(duration_s / window_s)))
   for w in range(count):
     lo, hi = w * window_s, ((w + 1) * window_s if w < count - 1 else np.inf)
     got = [s for s in sent if lo <= s.t < hi]
     ms = [s.ms for s in got if s.outcome == "ok"]
-    rss = [r for t, r, _ in samples if lo <= t < hi]
+    last = [s for s in samples if lo <= s[0] < hi][-1:]
     out.append(
       {
         "t_s": min(hi, duration_s),
@@ -166,7 +166,8 @@ def windows(sent: list[_Sent], samples: list, window_s: float, duration_s: float
         "errors": sum(s.outcome.startswith("error") for s in got),
         "p50_ms": float(np.percentile(ms, 50)) if ms else None,
         "p99_ms": float(np.percentile(ms, 99)) if ms else None,
-        "rss_mb": rss[-1] if rss else None,
+        "rss_mb": last[0][1] if last else None,
+        "load": last[0][3] if last else None,
       }
     )
   return out
@@ -221,7 +222,7 @@ def _soak(cfg: SoakConfig, url: str, token: str, pid: int, log) -> dict:
     "rss_start_mb": rss_start,
     "rss_end_mb": samples[-1][1] if samples else rss_mb(pid),
     "healthz_polls": len(samples),
-    "healthz_failed": sum(not ok for *_, ok in samples),
+    "healthz_failed": sum(not s[2] for s in samples),
     "windows": windows(sent, samples, cfg.window_s, cfg.duration_s),
   }
 
@@ -263,13 +264,13 @@ def table(r: dict) -> str:
     f"{len(r['errors'])} errors; p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms; "
     f"server RSS {r['rss_start_mb']:.0f} -> {r['rss_end_mb']:.0f} MiB",
     "",
-    "| window end (s) | answered | refused | errors | p50 (ms) | p99 (ms) | RSS (MiB) |",
-    "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    "| window end (s) | answered | refused | errors | p50 (ms) | p99 (ms) | RSS (MiB) | load |",
+    "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   fmt = lambda x: "-" if x is None else f"{x:.1f}"
   for w in r["windows"]:
     lines.append(
       f"| {w['t_s']:.0f} | {w['requests']} | {w['refused']} | {w['errors']} | "
-      f"{fmt(w['p50_ms'])} | {fmt(w['p99_ms'])} | {fmt(w['rss_mb'])} |"
+      f"{fmt(w['p50_ms'])} | {fmt(w['p99_ms'])} | {fmt(w['rss_mb'])} | {fmt(w['load'])} |"
     )
   return "\n".join(lines)

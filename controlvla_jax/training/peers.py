@@ -30,15 +30,21 @@ LOST_STATUS = 1
 
 
 def heartbeat_s(peer_timeout_s: float) -> int:
-  """The heartbeat timeout for jax.distributed.initialize: longer than the watch's, so a lost
-  peer is reported by the watch (one line) before JAX's abort."""
-  return int(2 * peer_timeout_s + 10)
+  """The heartbeat timeout for jax.distributed.initialize: well beyond the watch's, so a lost
+  peer is reported by the watch (one line) before JAX's abort. (On a loaded 2-core machine
+  JAX declared a peer SIGKILLed 6 s before lost at 30 s, its last heartbeat taken long before:
+  hence 5 x, and at least JAX's default 100 s.)"""
+  return int(max(100, 5 * peer_timeout_s))
 
 
 def lost_tasks(error: str) -> list[int]:
-  """The processes a barrier's timeout error names ("Some timed out task names:\\n1\\n3")."""
+  """The processes a barrier's error names: those that did not come before it timed out ("Some
+  timed out task names:\\n1\\n3"), or one the service found silent first ("Task 1 heartbeat
+  timeout")."""
   m = re.search(r"timed out task names:(.*?)(?:\n\s*\n|$)", error, re.S)
-  return [int(t) for t in re.findall(r"(?:task:)?(\d+)", m.group(1))] if m else []
+  if m:
+    return [int(t) for t in re.findall(r"(?:task:)?(\d+)", m.group(1))]
+  return [int(t) for t in re.findall(r"Task (\d+) heartbeat timeout", error)]
 
 
 def describe(error: BaseException, timeout_s: float) -> str:
@@ -47,7 +53,11 @@ def describe(error: BaseException, timeout_s: float) -> str:
   lost = lost_tasks(text)
   if lost:
     who = ", ".join(f"process {t}" for t in lost) + f" of {n}"
-    why = f"did not answer within {timeout_s:g} s (killed, crashed or hung)"
+    why = (
+      f"did not answer within {timeout_s:g} s"
+      if "timed out task names" in text
+      else "stopped sending heartbeats"
+    ) + " (killed, crashed or hung)"
   else:
     who, why = "a peer process", f"is unreachable ({text.splitlines()[0][:200]})"
   return (

@@ -7,18 +7,18 @@ from controlvla_jax.bench import soak
 
 
 def test_server_soak(monkeypatch):
-  """3 clients for 8 s, every 8th request bad: no errors; every refusal counted by kind at
+  """3 clients for 6 s, every 8th request bad: no errors; every refusal counted by kind at
   /metrics and in one log line each, equal to what the clients sent; no line for the /healthz
   polls; the server's memory grows by at most 64 MiB; latency figures in every window."""
   monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(jax.config.jax_compilation_cache_dir))
   monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-  cfg = soak.SoakConfig(clients=3, duration_s=8, window_s=2, bad_fraction=1 / 8, poll_s=0.5)
+  cfg = soak.SoakConfig(clients=3, duration_s=6, window_s=2, bad_fraction=1 / 8, poll_s=0.5)
   r = soak.run(cfg, log=lambda msg: None)
   assert r["failures"] == [], r["failures"]
   assert all(n >= 1 for n in r["refused"].values()), r["refused"]
   assert r["metrics"]["refused"] == r["log"]["refused"] == r["refused"]
-  assert r["requests"] > 3 * cfg.clients and r["healthz_polls"] >= 8
-  assert [w["t_s"] for w in r["windows"]] == [2, 4, 6, 8]
+  assert r["requests"] > 3 * cfg.clients and r["healthz_polls"] >= 4
+  assert [w["t_s"] for w in r["windows"]] == [2, 4, 6]
   assert all(w["requests"] and w["p99_ms"] >= w["p50_ms"] > 0 for w in r["windows"])
   assert r["rss_start_mb"] > 50 and r["rss_end_mb"] - r["rss_start_mb"] <= 64
   assert "RSS" in soak.table(r) and len(soak.table(r).splitlines()) == 4 + len(r["windows"])

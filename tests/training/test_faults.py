@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
@@ -18,9 +19,11 @@ import pytest
 from controlvla_jax import cli, config as config_lib
 from controlvla_jax.errors import UserError
 from controlvla_jax.serving.policy import identity_norm_stats
-from controlvla_jax.training import metrics as metrics_lib, trainer
+from controlvla_jax.training import metrics as metrics_lib, peers, trainer
 
 SETS = [
+  "model.vision.depth=1",  # the faults do not depend on depth; one layer halves the tracing
+  "model.denoiser.depth=1",
   "train.steps=4",
   "train.log_every=1",
   "train.checkpoint_every=2",
@@ -86,6 +89,64 @@ def tree(root: pathlib.Path) -> dict[str, bytes | None]:
     str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
     for p in sorted(root.rglob("*"))
   }
+
+
+# What each fault cost, for docs/reliability.md: with CONTROLVLA_FAULT_RECORDS=FILE (a JSON list,
+# docs/reliability/faults.json) each test below writes its record there, replacing the one of the
+# same fault; fault_report draws and tables that file.
+RECORDS = os.environ.get("CONTROLVLA_FAULT_RECORDS")
+
+
+def record(fault: str, test: str, reached: int, resumed: int, bound: int, workdir) -> None:
+  """steps redone = the steps the run had completed when the fault hit (`reached`) minus the
+  step its rerun resumed from; corrupt files = those in `workdir` that do not read back."""
+  if not RECORDS:
+    return
+  path = pathlib.Path(RECORDS)
+  rows = json.loads(path.read_text()) if path.exists() else []
+  row = dict(
+    fault=fault,
+    test=test,
+    steps_redone=reached - resumed,
+    bound=bound,
+    corrupt_files=unreadable(pathlib.Path(workdir)),
+  )
+  same_fault = [i for i, r in enumerate(rows) if r["fault"] == fault]
+  if same_fault:
+    rows[same_fault[0]] = row
+  else:
+    rows.append(row)
+  path.write_text("[\n" + ",\n".join("  " + json.dumps(r) for r in rows) + "\n]\n")
+
+
+def unreadable(workdir: pathlib.Path) -> int:
+  """Files of a run that a rerun reads and that do not read back: metrics lines that do not
+  parse, checkpoints whose policy does not restore or holds a non-finite value."""
+  from controlvla_jax.training import checkpoints
+
+  bad = 0
+  for line in (workdir / "metrics.jsonl").read_text().splitlines():
+    try:
+      json.loads(line)
+    except ValueError:
+      bad += 1
+  for step in steps(workdir):
+    try:
+      _, model, _, _ = checkpoints.load_policy(workdir, step)
+    except Exception:
+      bad += 1
+      continue
+    bad += not all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(nnx_state(model)))
+  return bad
+
+
+def newest(workdir: pathlib.Path) -> int:
+  return (steps(workdir) or [0])[-1] if (workdir / "checkpoints").exists() else 0
+
+
+def last_logged(workdir: pathlib.Path) -> int:
+  path = workdir / "metrics.jsonl"
+  return max([r["step"] for r in metrics_lib.read_rows(path)] or [0]) if path.exists() else 0
 
 
 @pytest.fixture(scope="module")
@@ -191,7 +252,7 @@ def test_a_resume_with_another_model_is_refused_and_touches_nothing(straight, tm
   ]
   assert cli.main(argv) == 2
   err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-  assert len(err) == 1 and "model.denoiser.depth is 2 there, 3 here" in err[0], err
+  assert len(err) == 1 and "model.denoiser.depth is 1 there, 3 here" in err[0], err
   assert "train.steps" not in err[0]  # only the keys that a resume may not change
   assert tree(workdir) == before
 
@@ -209,6 +270,7 @@ def test_a_resume_whose_state_no_longer_fits_names_the_changed_keys(tmp_path):
   """finetune.mode decides which tensors have optimizer state: a resume that changes it cannot
   restore the run's checkpoints, and says which of its changes is why (nothing is written)."""
   sets = [
+    *SETS[:2],
     "train.steps=2",
     "train.checkpoint_every=2",
     "data.batch_size=2",
@@ -304,11 +366,15 @@ def test_sigterm_checkpoints_and_resumes(straight, tmp_path):
   assert "rerun the same command to resume" in said[0] and "FINISHED" not in out
   assert steps(workdir) == [2, 3]  # step 3 is the preemption's: nothing lost beyond it
   assert logged_steps(workdir) == [1, 2, 3]
+  reached, saved = last_logged(workdir), newest(workdir)
   resumed = run(tiny_cfg(workdir))
   assert same(resumed, straight[1])
   assert [r["loss"] for r in metrics_lib.read_rows(workdir / "metrics.jsonl")] == [
     r["loss"] for r in metrics_lib.read_rows(straight[0] / "metrics.jsonl")
   ]
+  record(
+    "SIGTERM inside step 3", "test_sigterm_checkpoints_and_resumes", reached, saved, 0, workdir
+  )
 
 
 def test_a_second_signal_exits_at_once_and_corrupts_nothing(straight, tmp_path):
@@ -324,8 +390,11 @@ def test_a_second_signal_exits_at_once_and_corrupts_nothing(straight, tmp_path):
   out, _ = p.communicate(timeout=100)  # well inside the step's 120 s wait
   assert p.returncode == -signal.SIGTERM, out[-3000:]
   assert "stopped by" not in out and "FINISHED" not in out
+  reached, saved = last_logged(workdir), newest(workdir)
   assert same(run(tiny_cfg(workdir)), straight[1])
   assert logged_steps(workdir) == [1, 2, 3, 4]
+  fault, test = "SIGINT, then SIGTERM (second signal)", "test_a_second_signal_exits_at_once"
+  record(fault, test + "_and_corrupts_nothing", reached, saved, 2, workdir)
 
 
 def test_nan_loss_never_saved(tmp_path):
@@ -334,12 +403,15 @@ def test_nan_loss_never_saved(tmp_path):
   from controlvla_jax.training import checkpoints
 
   cfg = tiny_cfg(tmp_path, "train.log_every=100")
+  asked = []
+  counted = lambda start: (asked.append(b) or b for b in batches_of(cfg, nan_at=2)(start))
   with pytest.raises(metrics_lib.NonFiniteLossError, match="not finite at step 3;"):
-    run(cfg, batches=batches_of(cfg, nan_at=2))
+    run(cfg, batches=counted)
   assert steps(tmp_path) == [2]
   _, model, _, step = checkpoints.load_policy(tmp_path)
   assert step == 2
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(nnx_state(model)))
+  record("NaN loss at step 3 (stop)", "test_nan_loss_never_saved", len(asked), 2, 2, tmp_path)
 
 
 def test_a_non_finite_step_is_skipped_and_counted(straight, tmp_path):
@@ -352,6 +424,8 @@ def test_a_non_finite_step_is_skipped_and_counted(straight, tmp_path):
   assert [r["non_finite"] for r in rows] == [0.0, 0.0, 1.0, 0.0]
   assert int(final.step) == 4 and steps(tmp_path) == [2, 4]
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(final))
+  fault, test = "NaN loss at step 3 (skip)", "test_a_non_finite_step_is_skipped_and_counted"
+  record(fault, test, rows[-1]["skipped_steps"], 0, 1, tmp_path)  # the updates dropped
 
 
 def nnx_state(model):
@@ -385,9 +459,11 @@ def test_enospc_during_checkpoint(straight, tmp_path, monkeypatch):
   assert "No space left on device" in e.value.message and "newest step: 4" in e.value.message
   assert "\n" not in str(e.value)
   assert tree(workdir / "checkpoints") == before
+  reached, saved = last_logged(workdir), newest(workdir)
   monkeypatch.undo()
   assert int(run(cfg).step) == 6 and steps(workdir) == [2, 4, 6]
   assert logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
+  record("ENOSPC saving checkpoint 6", "test_enospc_during_checkpoint", reached, saved, 2, workdir)
 
 
 def test_enospc_during_a_metrics_append(tmp_path, monkeypatch):
@@ -485,24 +561,42 @@ def test_two_processes_agree_on_the_preemption_step(tmp_path):
     "rerun the same command to resume"
   ]
   assert steps(workdir) == [2, 3]
+  fault, test = "SIGTERM to 1 of 2 processes", "test_two_processes_agree_on_the_preemption_step"
+  record(fault, test, last_logged(workdir), newest(workdir), 0, workdir)
+
+
+def first_batch(out: str) -> str:
+  return next(line for line in out.splitlines() if line.startswith("BATCH "))
 
 
 @pytest.mark.slow
 def test_lost_peer_exits(tmp_path):
-  """Process 1 is killed (SIGKILL) asking for step 4's batch: process 0 exits non-zero within a
-  bounded time (a 10 s heartbeat; JAX's coordination service aborts it) naming the lost peer;
-  both restarted resume from the last common checkpoint (step 2, or none where the kill cut the
-  step-2 save short: the save's barrier needs both) and finish."""
+  """Process 1 is killed (SIGKILL) asking for step 3's batch: process 0 exits with status 1
+  within its peer watch's bound (train.peer_timeout_s, 10 s here, and a quarter of it between
+  barriers; JAX's own abort would come at 30 s), with one line naming process 1, no traceback and
+  no abort. Both restarted resume from the last common checkpoint (step 2, or none where the kill
+  cut the step-2 save short: the save's barrier needs both), each process's data stream where
+  that checkpoint left it (fault_worker.py: process k's positions start at 1000 k), and finish."""
   workdir = tmp_path / "run"
   p0, p1 = pair(workdir, one=("--die-at", "3"))
   assert p1.wait(timeout=900) == -signal.SIGKILL
+  died = time.monotonic()
   out0, _ = p0.communicate(timeout=180)
-  assert p0.returncode != 0 and "FINISHED" not in out0
-  assert "Task 1 heartbeat timeout" in out0, out0[-3000:]
-  common = steps(workdir)
+  took = time.monotonic() - died
+  assert p0.returncode == peers.LOST_STATUS, out0[-3000:]
+  lost = [line for line in out0.splitlines() if line.startswith("lost peer:")]
+  assert len(lost) == 1 and lost[0].startswith(
+    "lost peer: process 1 of 2 did not answer within 10 s (killed, crashed or hung)"
+  ), out0[-3000:]
+  assert not [w for w in ("Traceback", "Check failure", "Terminating", "FINISHED") if w in out0]
+  assert took < 12.5 + 30, took  # the bound, and a margin for a loaded machine
+  common, reached = steps(workdir), last_logged(workdir)
   assert common in ([], [2])
   q = pair(workdir)
   outs = [p.communicate(timeout=900)[0] for p in q]
   assert [p.returncode for p in q] == [0, 0], outs[0][-3000:]
-  assert (f"resumed from step {common[-1]}" in outs[0]) if common else "resumed" not in outs[0]
+  at = common[-1] if common else 0
+  assert [first_batch(out) for out in outs] == [f"BATCH {at} at {at}", f"BATCH {at} at {1000 + at}"]
+  assert (f"resumed from step {at}" in outs[0]) if common else "resumed" not in outs[0]
   assert "FINISHED" in outs[0] and logged_steps(workdir) == [1, 2, 3, 4, 5, 6]
+  record("peer SIGKILLed (2 processes)", "test_lost_peer_exits", reached, at, 4, workdir)

@@ -22,6 +22,10 @@ def test_a_timed_out_barrier_names_the_processes_that_did_not_come():
   assert peers.lost_tasks(TIMED_OUT) == [1]
   assert peers.lost_tasks(TIMED_OUT.replace(":\n1\n", ":\n/job:jax_worker/task:3\n2\n")) == [3, 2]
   assert peers.lost_tasks("UNAVAILABLE: Failed to send RPC to coordination service") == []
+  silent = "INTERNAL: Barrier failed because: task is set to ERROR: UNAVAILABLE: Task 1 heartbeat"
+  assert peers.lost_tasks(silent + " timeout. This indicates that the remote task has failed") == [
+    1
+  ]
   line = peers.describe(RuntimeError(TIMED_OUT), 10)
   assert line.startswith("lost peer: process 1 of ") and "within 10 s" in line
   assert "\n" not in line and "Restart every process" in line
@@ -91,4 +95,4 @@ def test_one_process_starts_no_thread():
   assert watch._thread is None
   watch.settle(jax.errors.JaxRuntimeError("x"))  # returns at once
   watch.stop()
-  assert peers.heartbeat_s(10) == 30 > 10
+  assert peers.heartbeat_s(10) == 100 and peers.heartbeat_s(60) == 300
