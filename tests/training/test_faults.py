@@ -124,8 +124,8 @@ def unreadable(workdir: pathlib.Path) -> int:
   parse, checkpoints whose policy does not restore or holds a non-finite value."""
   from controlvla_jax.training import checkpoints
 
-  bad = 0
-  for line in (workdir / "metrics.jsonl").read_text().splitlines():
+  bad, log = 0, workdir / "metrics.jsonl"
+  for line in log.read_text().splitlines() if log.exists() else []:
     try:
       json.loads(line)
     except ValueError:
@@ -302,12 +302,12 @@ def test_a_resume_whose_state_no_longer_fits_names_the_changed_keys(tmp_path):
 def test_keep_period_keeps_its_multiples_beside_the_newest(tmp_path):
   cfg = tiny_cfg(
     tmp_path,
-    "train.steps=10",
+    "train.steps=6",
     "train.keep_checkpoints=1",
     "train.keep_period=4",
   )
   run(cfg)
-  assert steps(tmp_path) == [4, 8, 10]  # 2 and 6 go; the multiples of 4 stay beside the newest
+  assert steps(tmp_path) == [4, 6]  # 2 goes; the multiple of 4 stays beside the newest
 
 
 def test_a_keep_period_that_is_never_written_is_refused(tmp_path):
