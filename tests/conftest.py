@@ -55,6 +55,7 @@ def pytest_addoption(parser):
 
 _CPU: dict[str, float] = {}  # node id -> CPU seconds, on the controller
 _CPU_START = pytest.StashKey[float]()
+_OUTCOME: dict[str, str] = {}
 
 
 def _cpu_seconds() -> float:
@@ -84,7 +85,9 @@ def pytest_runtest_logreport(report):
         _CPU[report.nodeid] = value
         if _CPU_LOG:
           with open(_CPU_LOG[0], "a") as f:
-            f.write(f"{value:.1f} {report.nodeid}\n")
+            f.write(f"{value:.1f} {report.nodeid} {_OUTCOME.pop(report.nodeid, 'passed')}\n")
+  elif report.failed or report.skipped:
+    _OUTCOME[report.nodeid] = report.outcome  # a failed setup or call, named on its line
 
 
 _CPU_LOG: list[str] = []
