@@ -21,6 +21,7 @@ cell's evaluation ends; a cell is done when its lines are there.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -30,7 +31,8 @@ import time
 from controlvla_jax.data import rlds
 from controlvla_jax.sim import evaluate
 from controlvla_jax.studies import datasets, losses, priors, runs
-from controlvla_jax.studies.cells import cell_done, cell_keys, select
+from controlvla_jax.studies.cells import cell_done, cell_keys, cell_run, select
+from controlvla_jax.studies.claims import claim
 from controlvla_jax.studies.shard_queue import queue
 from controlvla_jax.studies.study_config import StudyConfig, check, slug
 from controlvla_jax.studies.sweep import VALIDATION_LAYOUTS
@@ -77,21 +79,59 @@ def run(
     print("\nno eval_tasks yet: choose them and B from the pilot, then run again")
     return time.time() - t0
   for cell, done in queue(study, shard, deadline=deadline, only=only):
-    run_cell(study, done, cell)
+    run_cell(study, done, cell, k, only)
   losses.keep_all(study)
   return time.time() - t0
 
 
-def run_cell(study: StudyConfig, done: set, cell: tuple) -> None:
+def run_cell(
+  study: StudyConfig, done: set, cell: tuple, shard: int = 0, only: tuple[str, ...] = ()
+) -> None:
   """Fine-tunes one cell (pre-training its head first where it is missing) and evaluates it,
-  in-domain and under its perturbations, unless its trials are already there."""
-  task, demos, variant, seed = cell
+  in-domain and under its perturbations, unless its trials are already there. With
+  `study.seeds_together`, the cell's other seeds that nobody holds and that stand where it
+  stands (`seed_group`) are trained with it as one ensemble and evaluated after it."""
   if cell_done(study, cell, done):
     return
+  task, demos, variant, _ = cell
   v = VARIANTS[variant]
   pre = runs.pretrain(study, v.head) if v.pretrained else None
-  cfg, run_dir = runs.finetune_config(study, task, demos, variant, seed)
-  runs.train_cell(cfg, variant, pre)
+  with contextlib.ExitStack() as held:
+    group = seed_group(study, done, cell, shard, only, held)
+    cfgs = [runs.finetune_config(study, *c)[0] for c in group]
+    runs.train_cells(cfgs, variant, pre)
+    for c in group:
+      evaluate_cell(study, done, c, pre)
+
+
+def seed_group(
+  study: StudyConfig, done: set, cell: tuple, shard: int, only: tuple, held: contextlib.ExitStack
+) -> list[tuple]:
+  """`cell` and, with `study.seeds_together`, the cells of its other seeds (of those `only`
+  selects) that are not done, whose fine-tuning config differs from its own only in the seed
+  (a curve seed keeps other checkpoints), whose run stands at its run's step, and whose claim
+  this process takes (held in `held` until the group is evaluated)."""
+  if not study.seeds_together:
+    return [cell]
+  task, demos, variant, seed = cell
+  mine = runs.finetune_config(study, *cell)[0]
+  at = priors.newest_step(cell_run(study, *cell))
+  group = [cell]
+  for other in select(study, only):
+    if other[:3] != (task, demos, variant) or other.seed == seed or cell_done(study, other, done):
+      continue
+    cfg = runs.finetune_config(study, *other)[0]
+    if not runs.same_but_seeds(cfg, mine) or priors.newest_step(cell_run(study, *other)) != at:
+      continue
+    if held.enter_context(claim(study, other, shard)):
+      group.append(tuple(other))
+  return group
+
+
+def evaluate_cell(study: StudyConfig, done: set, cell: tuple, pre: pathlib.Path | None) -> None:
+  """Every evaluation of a trained cell that is not done yet (`cell_keys`)."""
+  task, demos, variant, seed = cell
+  run_dir = cell_run(study, *cell)
   prior = {"prior": priors.fingerprint(pre) if pre else None}
   for key in cell_keys(study, cell):
     base = evaluate.EVAL_SEED_OFFSET
@@ -138,8 +178,9 @@ def evaluate_run(
 ):
   """`trials_` rollouts of `run_dir` (its EMA weights at `step`, the last by default) as the
   evaluation `key` runs them: its task, seed and perturbation, the study's camera, rollout cap and
-  workers, layouts from `layout_base` on (through the server at `url` where one already serves
-  that policy); returns `evaluate.evaluate`'s result."""
+  environments (or workers), layouts from `layout_base` on (through the server at `url`, with
+  the study's workers, where one already serves that policy); returns `evaluate.evaluate`'s
+  result."""
   _, task, _, _, seed, perturbation, _ = key
   return evaluate.evaluate(
     str(run_dir),
@@ -154,7 +195,8 @@ def evaluate_run(
     perturbation=perturbation,
     step=step,
     progress=progress,
-    workers=study.eval_workers,
+    workers=study.eval_workers if url or not study.eval_envs else 1,
+    envs=1 if url else study.eval_envs or 1,
     url=url,
   )
 

@@ -8,6 +8,7 @@ Run folders: `<out_dir>/runs/pretrain` (the diffusion head's), `runs/pretrain_<h
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -162,6 +163,42 @@ def train_cell(cfg, variant: str, pretrained: pathlib.Path | None) -> None:
   train(cfg, "finetune", pretrained=start)
 
 
+def same_but_seeds(a, b) -> bool:
+  """Whether two fine-tuning configs differ at most in their seeds and run directories: what
+  one ensemble may train together (training/ensemble.py `check_members`)."""
+
+  def common(c):
+    train = dataclasses.replace(c.train, seed=0, workdir="", ensemble=1)
+    return dataclasses.replace(c, train=train, data=dataclasses.replace(c.data, seed=0))
+
+  return common(a) == common(b)
+
+
+def train_cells(cfgs: list, variant: str, pretrained: pathlib.Path | None) -> None:
+  """Fine-tunes (or resumes) several seeds of one cell together (`train.ensemble`: one process,
+  one compiled step vmapped over the seeds; training/ensemble.py), each an ordinary run
+  directory, under every run's training lock; one config trains as `train_cell` does. Each
+  member's train_seconds.json gets its share of the wall time (the wall time / S), what
+  `controlvla study --status` estimates a seed's cell from."""
+  if len(cfgs) == 1:
+    return train_cell(cfgs[0], variant, pretrained)
+  from controlvla_jax.training import ensemble
+
+  start = str(pretrained) if VARIANTS[variant].pretrained else None
+  runs_ = [pathlib.Path(c.train.workdir) for c in cfgs]
+  with contextlib.ExitStack() as locks:
+    for run in runs_:
+      locks.enter_context(exclusive(run))
+    todo = [c for c, run in zip(cfgs, runs_, strict=True) if not finished(run, c.train.steps)]
+    if not todo:
+      return
+    t0, load, first = time.time(), os.getloadavg()[0], priors.newest_step(runs_[0])
+    ensemble.train(todo, "finetune", pretrained=start)
+    share = (time.time() - t0) / len(todo)
+    for c in todo:
+      _record(pathlib.Path(c.train.workdir), c.train.steps, share, load, first, len(todo))
+
+
 def train(cfg, stage: str, **how) -> None:
   """Trains `cfg`'s run to its last step under its training lock, unless it is there already,
   and records the wall time (`timed`)."""
@@ -181,11 +218,17 @@ def timed(run: pathlib.Path, steps: int, train_fn) -> None:
   for."""
   start, load, first = time.time(), os.getloadavg()[0], priors.newest_step(run)
   train_fn()
+  _record(run, steps, time.time() - start, load, first)
+
+
+def _record(run: pathlib.Path, steps: int, took: float, load: float, first: int, seeds=1) -> None:
+  """Adds one part (`took` seconds from step `first` to `steps`, at `load`; one of `seeds`
+  trained together) to run/train_seconds.json."""
   path = run / "train_seconds.json"
   old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "parts": []}
-  took = time.time() - start
   old["seconds"] = round(old["seconds"] + took, 1)
-  old["parts"].append({"seconds": round(took, 1), "load": round(load, 2), "steps": [first, steps]})
+  part = {"seconds": round(took, 1), "load": round(load, 2), "steps": [first, steps]}
+  old["parts"].append(part | ({"ensemble": seeds} if seeds > 1 else {}))
   old["total_steps"] = steps
   path.write_text(json.dumps(old))
 

@@ -47,7 +47,13 @@ class StudyConfig:
   eval_max_steps: int = 200  # rollout length limit; 0: 2.5 x the task's longest few-shot demo
   collect_max_steps: int = 0  # the expert's episode limit; 0: max(eval_max_steps, 200)
   workers: int = 2  # collection processes
-  eval_workers: int = 2  # evaluation processes (clients of one batching server)
+  eval_workers: int = 2  # evaluation processes (clients of one batching server), if eval_envs=0
+  # Environments of the evaluating process itself, each query round answered by one batched
+  # policy call (sim/parallel.py): no server, no worker processes to start; 0: eval_workers.
+  eval_envs: int = 2
+  # Train a cell's seeds together, one process and one compiled step vmapped over them
+  # (train.ensemble, training/ensemble.py), each seed an ordinary run; False: one by one.
+  seeds_together: bool = True
   collect_seed: int = 0  # layout seeds of the demos (evaluation uses disjoint ones)
   # Keep each finished pre-training with the results (studies/priors.py), and fine-tune from the
   # kept one wherever it exists: a rerun on an empty runs/ does not pre-train again.

@@ -34,9 +34,10 @@ def healthy() -> Health:
   return Health(jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32))
 
 
-def guarded_step(cfg, setup, state: TrainState, batch, health: Health):
-  """train_step, with the update dropped where it is not finite. Returns (state, metrics, health)."""
-  new, metrics = step_lib.train_step(cfg, setup, state, batch)
+def guarded_step(cfg, setup, state: TrainState, batch, health: Health, seed=None):
+  """train_step, with the update dropped where it is not finite. Returns (state, metrics, health).
+  `seed` as train_step's: an argument, so one compiled step serves every seed of a config."""
+  new, metrics = step_lib.train_step(cfg, setup, state, batch, seed)
   bad = metrics["non_finite"] > 0
   keep = lambda n, o: jax.tree.map(lambda a, b: jnp.where(bad, b, a), n, o)
   new = new.replace(
@@ -49,11 +50,13 @@ def guarded_step(cfg, setup, state: TrainState, batch, health: Health):
 
 
 def jit_guarded_step(cfg, setup):
-  """guarded_step jitted with the state's and batch's shardings; state and health are donated."""
+  """guarded_step jitted with the state's and batch's shardings; state and health are donated.
+  Its arguments are (state, batch, health, seed): the seed (int32 []) is no constant of the
+  program, so the seeds of one cell share its compile and its persistent-cache entry."""
   rep = sharding.replicated(setup.mesh)
   return jax.jit(
     functools.partial(guarded_step, cfg, setup),
-    in_shardings=(setup.state_sharding, sharding.batch_sharding(setup.mesh), rep),
+    in_shardings=(setup.state_sharding, sharding.batch_sharding(setup.mesh), rep, rep),
     out_shardings=(setup.state_sharding, rep, rep),
     donate_argnums=(0, 2),
   )

@@ -334,6 +334,7 @@ def run_loop(
   is redrawn at every checkpoint, so a long run's curve can be read while it trains."""
   step_fn = divergence.jit_guarded_step(cfg, setup)
   health = jax.device_put(divergence.healthy(), sharding.replicated(setup.mesh))
+  seed = jax.device_put(np.int32(cfg.train.seed), sharding.replicated(setup.mesh))
   writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
   bar = tqdm(
     range(start, cfg.train.steps),
@@ -356,10 +357,10 @@ def run_loop(
         # Compiled ahead, then every process waits for the others: the first step's
         # collectives start together, however long each host's compile took (CPU collectives
         # give up on a peer after 30 s).
-        compiled = step_fn.lower(state, batch, health).compile()
+        compiled = step_fn.lower(state, batch, health, seed).compile()
         barrier(f"controlvla-train-step-compiled-{start}")
         watch.start(str(start))  # several processes: a lost one ends this one in one line
-      state, m, health = compiled(state, batch, health)
+      state, m, health = compiled(state, batch, health, seed)
       done = step + 1
       stop = guard is not None and guard.stop_at(done)
       log_now = done % cfg.train.log_every == 0 or done == cfg.train.steps

@@ -584,3 +584,37 @@ def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
   assert "### The compute-matched baseline's own curve" in text
   assert "| 8 (final) |" in text and "| Diffusion Policy, scratch at B |" in text
   assert (tmp_path / "results" / "matched_curve.png").exists()
+
+
+def test_a_cells_seeds_train_as_one_ensemble_of_the_free_seeds_that_stand_where_it_stands(
+  tmp_path,
+):
+  import contextlib
+
+  cfg = _small(
+    tmp_path,
+    variants=("controlvla", "dp_scratch_matched"),
+    seeds=(0, 1, 2, 3),
+    matched_curve_steps=(2,),
+    matched_curve_seeds=(3,),
+  )
+  first = (TASK, 2, "controlvla", 0)
+  _finish(cfg, (TASK, 2, "controlvla", 2))  # done: not trained again
+  done = trials.trials(cfg).done()
+  run3 = cells_lib.cell_run(cfg, TASK, 2, "controlvla", 3)
+  (run3 / "checkpoints" / "2").mkdir(parents=True)  # stands at another step: trained alone
+  with contextlib.ExitStack() as held:
+    assert runner.seed_group(cfg, done, first, 0, (), held) == [first, (TASK, 2, "controlvla", 1)]
+    # The others' claims stay held until the group is evaluated.
+    with claims.claim(cfg, (TASK, 2, "controlvla", 1), 1) as other:
+      assert not other
+  # A seed another shard holds is left to it; a curve seed keeps other checkpoints.
+  with contextlib.ExitStack() as held, claims.claim(cfg, (TASK, 2, "controlvla", 1), 1):
+    assert runner.seed_group(cfg, done, first, 0, (), held) == [first]
+  matched = (TASK, 2, "dp_scratch_matched", 0)
+  with contextlib.ExitStack() as held:
+    got = runner.seed_group(cfg, done, matched, 0, (), held)
+  assert got == [matched, (TASK, 2, "dp_scratch_matched", 1), (TASK, 2, "dp_scratch_matched", 2)]
+  alone = dataclasses.replace(cfg, seeds_together=False)
+  with contextlib.ExitStack() as held:
+    assert runner.seed_group(alone, done, first, 0, (), held) == [first]
