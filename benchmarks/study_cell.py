@@ -194,6 +194,9 @@ def run_arm(root: str, seeds: list[int], args, out: pathlib.Path) -> dict:
   cmd = [sys.executable, __file__, "--child", "--root", root, "--out", str(out)]
   cmd += ["--data", args.data, "--steps", str(args.steps), "--trials", str(args.trials)]
   cmd += ["--seeds", *map(str, seeds)]
+  git = ["git", "-C", root]
+  commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+  dirty = subprocess.run([*git, "status", "--porcelain"], capture_output=True, text=True).stdout
   load, t0, cpu0 = os.getloadavg()[0], time.time(), _cpu_s()
   with open(out / "log.txt", "w") as log:
     subprocess.run(cmd, env=env, cwd=root, stdout=log, stderr=subprocess.STDOUT, check=True)
@@ -201,6 +204,7 @@ def run_arm(root: str, seeds: list[int], args, out: pathlib.Path) -> dict:
   arm["wall_s"] = time.time() - t0
   arm["load_start"] = load
   arm["spawned_to_start_s"] = None
+  arm["commit"], arm["dirty_files"] = commit.strip(), len(dirty.splitlines())
   # The child's own CPU time misses its interpreter start; the parent's children total has it.
   arm["cpu_s"] = max(arm["cpu_s"], _cpu_s() - cpu0)
   return arm
@@ -259,6 +263,8 @@ def main() -> None:
       pair[1]["agreement"] = agreement(pair[0]["record"], pair[1]["record"])
       pair[1]["speedup"] = pair[0]["summary"]["wall_s"] / pair[1]["summary"]["wall_s"]
       print(f"speedup {pair[1]['speedup']:.2f}x; trials: {pair[1]['agreement']}", flush=True)
+    if args.json:  # after every pair: a long run that is stopped keeps what it measured
+      pathlib.Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
   print(table(results))
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps(results, indent=1) + "\n")

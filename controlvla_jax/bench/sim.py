@@ -237,7 +237,7 @@ def eval_rates(run_dir: str, envs: tuple[int, ...], trials: int, log=print) -> l
         start, cpu = time.perf_counter(), time.process_time()
         evaluate.run_trials(spec, list(range(trials)), url, record)
     else:
-      lockstep = parallel.run(spec, trials, e, policy, record)
+      lockstep = parallel.run(spec, trials, e, policy, record, evaluate.run_trials_with)
       calls = lockstep.calls
     seconds = time.perf_counter() - start
     done[label] = [results[i] for i in range(trials)]

@@ -224,6 +224,9 @@ def _evaluate(
     "data": datasets.task_data(study, task),
     "train_s": runs.train_seconds(run_dir),
     "eval_s_per_trial": round(took / max(trials_, 1), 2),
+    # The engine the times were measured on (studies/status.py estimates from these first).
+    "eval_envs": study.eval_envs,
+    "train_seeds": runs.trained_together(run_dir),
     "load": round(os.getloadavg()[0], 2),
   }
   trials(study).add(trial_rows(study, key, res, layout_base, extra))

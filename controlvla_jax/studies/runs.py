@@ -249,6 +249,16 @@ def train_seconds(run: pathlib.Path) -> float | None:
   return round(record["seconds"] * total / measured, 1) if measured else record["seconds"]
 
 
+def trained_together(run: pathlib.Path) -> int | None:
+  """How many seeds the run's last training part trained in one ensemble (1: alone; None: no
+  record)."""
+  path = pathlib.Path(run) / "train_seconds.json"
+  if not path.exists():
+    return None
+  parts = json.loads(path.read_text())["parts"]
+  return parts[-1].get("ensemble", 1) if parts else None
+
+
 def finished(run: pathlib.Path, steps: int) -> bool:
   """A run is done when its newest checkpoint is at its last step."""
   return priors.newest_step(run) >= steps

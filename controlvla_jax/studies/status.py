@@ -15,16 +15,26 @@ def _median(xs):
   return sorted(xs)[len(xs) // 2] if xs else None
 
 
+def _newest_engine(rows: list[dict], field: str) -> list[dict]:
+  """The rows measured on the current engine (they carry `field`: the seeds trained together,
+  the evaluation's environments), where there are any; all of them else. Cells run before the
+  engine changed ran at other rates."""
+  return [r for r in rows if r.get(field) is not None] or rows
+
+
 def measured_rates(rows: list[dict], stages=("main",)) -> tuple[dict, list, dict, list]:
   """Training seconds per step by (variant, demos), and evaluation seconds per trial by task, of
-  the finished evaluations of `stages`; each also pooled over all of them."""
+  the finished evaluations of `stages` (those measured on the current engine where there are
+  any); each also pooled over all of them. A seed trained in an ensemble counts its share of
+  the time."""
   main = [r for r in rows if r["stage"] in stages]
   train_s = {}  # (variant, demos) -> seconds per step of each finished cell
-  for r in {cell_key(r): r for r in main if r["perturbation"] is None}.values():
+  trained = _newest_engine([r for r in main if r["perturbation"] is None], "train_seeds")
+  for r in {cell_key(r): r for r in trained}.values():
     if r.get("train_s"):
       train_s.setdefault((r["variant"], r["demos"]), []).append(r["train_s"] / r["train_steps"])
   trial_s = {}
-  for r in {cell_key(r): r for r in main}.values():
+  for r in {cell_key(r): r for r in _newest_engine(main, "eval_envs")}.values():
     if r.get("eval_s_per_trial"):
       trial_s.setdefault(r["task"], []).append(r["eval_s_per_trial"])
   return (
@@ -117,6 +127,7 @@ def describe_status(study: StudyConfig, shards: int = 1, only: tuple[str, ...] =
   lines += time_left([c["seconds_left"] for c in mine], shards, "work")
   lines.append(
     "(estimates: medians of the finished cells' training and evaluation times, at the loads "
-    "they ran under)"
+    "they ran under; of the cells run by the current engine, seeds trained together and "
+    "environments batched, where there are any)"
   )
   return "\n".join(lines)

@@ -439,6 +439,20 @@ def test_status_estimates_the_time_left_from_the_finished_cells(tmp_path):
   assert "controlvla" not in text and "about 0.2 h of work left: about 0.1 h" in text
 
 
+def test_status_estimates_from_the_cells_of_the_current_engine_where_there_are_any(tmp_path):
+  cfg = _one_done_one_training(tmp_path)
+  # dp_scratch seed 0 ran on the current engine (seeds together, batched environments): 10 s
+  # per step as its share of an ensemble, 0.5 s per trial; the older cell's rates give way.
+  row = {"stage": "main", "task": TASK, "demos": 2, "variant": "dp_scratch", "seed": 0}
+  row |= {"perturbation": None, "train_steps": 4, "train_s": 40.0, "eval_s_per_trial": 0.5}
+  row |= {"train_seeds": 2, "eval_envs": 2}
+  with open(cfg.results / "trials.jsonl", "a") as f:
+    f.write(json.dumps(row) + "\n")
+  by_cell = {c["cell"]: c for c in status_lib.status(cfg)}
+  assert by_cell[(TASK, 2, "controlvla", 1)]["seconds_left"] == 3 * 10.0 + 3 * 0.5
+  assert by_cell[(TASK, 2, "dp_scratch", 1)]["seconds_left"] == 4 * 10.0 + 3 * 0.5
+
+
 def test_a_rerun_names_the_trials_that_differ():
   committed = [
     {"trial": i, "layout_seed": 10 + i, "noise_seed": 7, "success": s, "steps": n}

@@ -61,3 +61,21 @@ def test_ensemble_member_matches_the_seed_trained_alone(tmp_path, fake_batches):
     run_cfg, _ = trainer.checkpoints.read_run_config(m.train.workdir)
     assert run_cfg.train.ensemble == 1 and run_cfg.train.seed == m.train.seed
     assert int(jax.device_get(state.step)) == 3
+
+
+def test_every_seed_of_a_run_is_one_compiled_step_as_alone_or_in_an_ensemble(tmp_path):
+  """The seed is an argument of the guarded step, no constant of it: the seeds of a cell share
+  one compile and one persistent-cache entry (a constant seed compiled once per seed)."""
+  from controlvla_jax.training import divergence, sharding, state as state_lib
+
+  def program(seed):
+    cfg = _cfg(tmp_path / f"s{seed}", seed=seed)
+    setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
+    state = state_lib.abstract_state(cfg, setup)
+    batch = jax.tree.map(jax.numpy.asarray, cfg.model.fake_batch(cfg.data.batch_size))
+    lowered = divergence.jit_guarded_step(cfg, setup).lower(
+      state, batch, divergence.healthy(), np.int32(seed)
+    )
+    return lowered.as_text()
+
+  assert program(5) == program(6)
