@@ -36,7 +36,7 @@ import time
 
 CELL = ("bin-picking-v3", 10, "controlvla")
 _COMPILE = re.compile(r"Finished XLA compilation of (.+?) in ([0-9.e-]+) sec")
-_CACHE_HIT = re.compile(r"Persistent compilation cache hit for '?([^' ]+)")
+_CACHE_HIT = re.compile(r"persistent compilation cache hit for '?([^' ]+)", re.IGNORECASE)
 
 
 class _Compiles(logging.Handler):
