@@ -51,8 +51,8 @@ class LockstepPolicy:
     jobs, self._pending = self._pending, []
     try:
       served = self.policy.infer_many([p for p, _, _ in jobs], [s for _, s, _ in jobs])
-      for (prepared, _, slot), (actions, _, _) in zip(jobs, served, strict=True):
-        slot["reply"] = {"actions": actions, "targets": self.policy.targets(prepared, actions)}
+      for (_, _, slot), chunk in zip(jobs, served, strict=True):  # the server's reply fields
+        slot["reply"] = {"actions": chunk.actions, "targets": chunk.targets}
     except Exception as e:  # noqa: BLE001 - every waiting thread raises it
       for _, _, slot in jobs:
         slot["error"] = e

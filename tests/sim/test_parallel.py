@@ -4,6 +4,7 @@ import threading
 
 import numpy as np
 
+from controlvla_jax.serving.request import Chunk
 from controlvla_jax.sim import parallel
 
 
@@ -17,14 +18,13 @@ class FakePolicy:
     return {"x": observation["x"]}
 
   def infer_many(self, prepared, seeds):
+    """ServingPolicy.infer_many's replies: one Chunk per request."""
     self.batches.append(len(prepared))
-    return [
-      (np.full((4, 2), p["x"] + s, np.float32), 0.0, len(prepared))
-      for p, s in zip(prepared, seeds, strict=True)
-    ]
-
-  def targets(self, prepared, actions):
-    return actions + 1
+    out = []
+    for p, s in zip(prepared, seeds, strict=True):
+      actions = np.full((4, 2), p["x"] + s, np.float32)
+      out.append(Chunk(actions, actions + 1, infer_ms=0.0, batch=len(prepared)))
+    return out
 
 
 def test_each_round_of_queries_is_one_batched_call():
