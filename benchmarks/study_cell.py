@@ -67,8 +67,8 @@ def child(args) -> None:
 
   jax.config.update("jax_log_compiles", True)
   handler = _Compiles()
+  logging.getLogger("jax").addHandler(handler)  # its children's records reach it once each
   for name in ("jax", "jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.compiler"):
-    logging.getLogger(name).addHandler(handler)
     logging.getLogger(name).setLevel(logging.DEBUG)
   from controlvla_jax import config as config_lib
   from controlvla_jax.data import rlds
