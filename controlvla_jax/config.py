@@ -200,10 +200,24 @@ class TrainConfig:
   # Several processes: one silent this long (dead or hung) ends the others, each with one line
   # naming it (training/peers.py); JAX's own heartbeat is set longer (peers.heartbeat_s)
   peer_timeout_s: float = 60.0
+  # Training-time real-time chunking (models/prefix_training.py): > 0 draws a prefix length d in
+  # [0, rtc_max_delay] per example, keeps those d actions clean in the noised chunk and out of
+  # the loss, and the server keeps a request's `action_prefix` clean (no guidance); 0: ordinary
+  rtc_max_delay: int = 0
+  rtc_delay_distribution: str = "uniform"  # of d: "uniform", or "exponential" ~ exp(-d / scale)
+  rtc_delay_scale: float = 2.0  # the exponential distribution's scale, in actions
 
   def __post_init__(self):
     if self.policy_weights not in ("ema", "raw"):
       raise UserError(f"train.policy_weights={self.policy_weights!r}", "ema or raw")
+    if self.rtc_max_delay < 0 or self.rtc_delay_distribution not in ("uniform", "exponential"):
+      raise UserError(
+        f"train.rtc_max_delay={self.rtc_max_delay}, "
+        f"train.rtc_delay_distribution={self.rtc_delay_distribution!r}",
+        "rtc_max_delay >= 0 (0: off) and a distribution of uniform or exponential",
+      )
+    if not self.rtc_delay_scale > 0:
+      raise UserError(f"train.rtc_delay_scale must be > 0, got {self.rtc_delay_scale}")
     if self.on_non_finite not in ("stop", "skip"):
       raise UserError(f"train.on_non_finite={self.on_non_finite!r}", "stop or skip")
 
@@ -396,6 +410,12 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     raise UserError(
       f"data.batch_size {cfg.data.batch_size} is not divisible by train.grad_accum "
       f"{cfg.train.grad_accum}"
+    )
+  if cfg.train.rtc_max_delay >= cfg.model.action_horizon:
+    raise UserError(
+      f"train.rtc_max_delay {cfg.train.rtc_max_delay} leaves no action of the "
+      f"{cfg.model.action_horizon}-step chunk to train on",
+      f"use at most {cfg.model.action_horizon - 1}",
     )
   if not 0 < cfg.data.crop_scale <= 1:
     raise UserError(f"data.crop_scale must be in (0, 1], got {cfg.data.crop_scale}")

@@ -39,7 +39,7 @@ from flax import nnx
 from jaxtyping import Bool, Float, Float32, Key, Real
 
 from controlvla_jax import keys
-from controlvla_jax.models import attention, diffusion, flow, remat
+from controlvla_jax.models import attention, diffusion, flow, prefix_training, remat
 from controlvla_jax.models.attention import KV, Memory
 from controlvla_jax.models.config import PolicyConfig
 
@@ -73,7 +73,7 @@ class ActionHead(NamedTuple):
 
   # (x0 [B, A, E], r_noise, r_perturb, r_t: [B] keys) -> (x_t, t [B], the denoiser's target)
   training_example: Callable
-  # (fn(x_t, t, i) -> the denoiser's output, noise, prefix=, hard=) -> x_0: the chunk sampler
+  # (fn(x_t, t, i) -> the denoiser's output, noise, prefix=, hard=, clean=) -> x_0: the sampler
   sample: Callable
   step_times: np.ndarray  # [S]: t of each sampling step, in the order the sampler runs them
   time_scale: float | None  # the time embedding reads t * time_scale (None: t as it is)
@@ -229,6 +229,7 @@ class Denoiser(nnx.Module):
     memory_BxMxD: Float[jax.Array, "B M D"],
     control_BxCxD: Float[jax.Array, "B C D"] | None = None,
     rng: Key[jax.Array, ""] | Key[jax.Array, " B"] | None = None,
+    prefix: prefix_training.PrefixTraining | None = None,
   ) -> Float32[jax.Array, ""]:
     """The head's loss given the memory tokens (DDPM's epsilon or flow matching's velocity
     regression), averaged over non-padded actions.
@@ -239,19 +240,48 @@ class Denoiser(nnx.Module):
       memory_BxMxD, control_BxCxD: memory tokens without the time token (control may be None).
       rng: noise, timesteps and dropout: one key per sample [B] (keys.py), or one key,
         which stands for keys.per_sample(rng, B).
+      prefix: training-time real-time chunking (models/prefix_training.py): each sample's first
+        d actions stay clean in x_t and out of the mean. None: every action is noised.
     Returns:
       The scalar loss (float32).
     """
     b = x0_BxAxE.shape[0]
     keys_B = rng if keys.is_per_sample(rng) else keys.per_sample(rng, b)
-    r_noise, r_perturb, r_t, r_drop = keys.split(keys_B, 4)
-    x0_BxAxE = x0_BxAxE.astype(jnp.float32)
-    x_t, t, target = action_head(self.cfg).training_example(x0_BxAxE, r_noise, r_perturb, r_t)
+    r_drop = keys.split(keys_B, 4)[3]
+    x_t, t, target, positions = self.training_example(x0_BxAxE, is_pad_BxA, keys_B, prefix)
     cache = self.encode_memory(memory_BxMxD, control_BxCxD, rng=_fold(r_drop, 0))
     prediction = self(x_t, t, cache, rng=_fold(r_drop, 1))
-    valid = (~is_pad_BxA)[..., None].astype(jnp.float32)
-    err = jnp.square(prediction - target) * valid
-    return err.sum() / jnp.maximum(valid.sum() * x0_BxAxE.shape[-1], 1.0)
+    return masked_mse(prediction, target, positions)
+
+  def training_example(
+    self,
+    x0_BxAxE: Float[jax.Array, "B A E"],
+    is_pad_BxA: Bool[jax.Array, "B A"],
+    keys_B: Key[jax.Array, " B"],
+    prefix: prefix_training.PrefixTraining | None = None,
+  ):
+    """The loss's input and target from clean actions, with `loss`'s per-sample keys [B].
+
+    Returns:
+      (x_t [B, A, E] float32, the head's time t [B], the target [B, A, E], the positions the
+      loss averages over, bool [B, A]: not padding, not a given prefix). With `prefix`, x_t holds
+      the clean actions at each sample's prefix positions (noise level zero, as the sampler's
+      `clean` mode keeps them).
+    """
+    r_noise, r_perturb, r_t, _ = keys.split(keys_B, 4)
+    x0_BxAxE = x0_BxAxE.astype(jnp.float32)
+    x_t, t, target = action_head(self.cfg).training_example(x0_BxAxE, r_noise, r_perturb, r_t)
+    if prefix is not None:
+      given = prefix_training.given(prefix, keys_B, x0_BxAxE.shape[1])[..., None]
+      x_t = jnp.where(given, x0_BxAxE, x_t)
+    return x_t, t, target, prefix_training.loss_positions(prefix, keys_B, is_pad_BxA)
+
+
+def masked_mse(prediction_BxAxE, target_BxAxE, positions_BxA) -> Float32[jax.Array, ""]:
+  """The mean squared error over the actions at `positions` (bool [B, A]) and every dimension."""
+  valid = positions_BxA[..., None].astype(jnp.float32)
+  err = jnp.square(prediction_BxAxE - target_BxAxE) * valid
+  return err.sum() / jnp.maximum(valid.sum() * target_BxAxE.shape[-1], 1.0)
 
 
 def _kv_parts(static: KV, time: KV, batch: int) -> Memory:

@@ -144,6 +144,7 @@ def ddim_sample(
   prefix: Prefix | None = None,
   hard: bool = False,
   guidance_max: float = GUIDANCE_MAX,
+  clean: bool = False,
 ):
   """Deterministic DDIM (eta = 0) from `noise` [B, T_a, D_a] to x_0.
 
@@ -160,10 +161,12 @@ def ddim_sample(
       it, real-time chunking's guidance (pseudo-inverse guidance on the predicted x_0): the
       noise prediction is corrected by the VJP of the weighted error weights * (prefix - x0_hat)
       through x0_hat(x_t), scaled by min(guidance_max * a_t, 1) / sqrt(1 - a_t), i.e. x0_hat moves
-      toward the prefix by at most `guidance_max` times its error.
+      toward the prefix by at most `guidance_max` times its error. With `clean` (a policy trained
+      for it, models/prefix_training.py): the prefix positions of x_t hold the clean prefix
+      before every step and after the last, as in training (no guidance, `hard` ignored).
   Returns:
-    x_0 [B, T_a, D_a], clipped to [-clip_sample, clip_sample] when clip_sample > 0 (a hard prefix
-    is kept as given).
+    x_0 [B, T_a, D_a], clipped to [-clip_sample, clip_sample] when clip_sample > 0 (a hard or
+    clean prefix is kept as given).
   """
   acp = np.cumprod(1.0 - betas(cfg))
   ts = ddim_timesteps(cfg)
@@ -181,7 +184,12 @@ def ddim_sample(
     eps = eps - jnp.sqrt(at) * jnp.minimum(guidance_max, jax.lax.rsqrt(at * (1.0 - at))) * grad
     return (x - jnp.sqrt(1.0 - at) * eps) / jnp.sqrt(at), eps
 
+  clean = clean and prefix is not None
+  hard = (hard or clean) and prefix is not None
+
   def keep(x, a):  # the prefix noised to a (the same noise all along, as DDIM's trajectory)
+    if clean:  # at noise level zero, as training-time RTC trained it
+      return inpaint(prefix, x, jnp.broadcast_to(prefix.actions, x.shape))
     return inpaint(prefix, x, jnp.sqrt(a) * prefix.actions + jnp.sqrt(1.0 - a) * noise)
 
   def step(x, inputs):
@@ -194,9 +202,9 @@ def ddim_sample(
       if soft:  # but a guided eps may push x0 far out: keep the two consistent
         eps = (x - jnp.sqrt(at) * x0) / jnp.sqrt(1.0 - at)
     x = jnp.sqrt(ap) * x0 + jnp.sqrt(1.0 - ap) * eps
-    return (keep(x, ap) if hard and prefix is not None else x), None
+    return (keep(x, ap) if hard else x), None
 
-  x_T = keep(noise, a_t[0]) if hard and prefix is not None else noise
+  x_T = keep(noise, a_t[0]) if hard else noise
   index = jnp.arange(len(ts), dtype=jnp.int32)
   x0, _ = jax.lax.scan(step, x_T, (index, jnp.asarray(ts), jnp.asarray(a_t), jnp.asarray(a_prev)))
   return x0

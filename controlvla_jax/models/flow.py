@@ -73,6 +73,7 @@ def euler_sample(
   prefix: Prefix | None = None,
   hard: bool = False,
   guidance_max: float = GUIDANCE_MAX,
+  clean: bool = False,
 ):
   """`euler_steps` Euler steps of the velocity field from `noise` [B, T_a, D_a] (t = 1) to t = 0.
 
@@ -86,11 +87,15 @@ def euler_sample(
       at t = 0 they hold the prefix exactly. Without it, real-time chunking's guided inpainting:
       the velocity is corrected by the VJP of weights * (prefix - x0_hat) through
       x0_hat(x_t) = x_t - t v(x_t), times `guidance_weight(t)` (capped at `guidance_max`).
+      With `clean` (a policy trained for it, models/prefix_training.py): the prefix positions
+      hold the clean prefix (the t = 0 end) before every step and after the last, as in
+      training (no guidance, `hard` ignored).
   Returns:
     x_0 [B, T_a, D_a] (not clipped: pi0 clips nothing).
   """
   times = euler_times(cfg)
-  soft, hard = prefix is not None and not hard, prefix is not None and hard
+  clean = clean and prefix is not None
+  soft, hard = prefix is not None and not (hard or clean), prefix is not None and (hard or clean)
 
   def predict(x, t, i):
     v = v_fn(x, t, i)
@@ -101,6 +106,8 @@ def euler_sample(
     return v - guidance_weight(t, guidance_max) * grad  # v points to noise: subtract the pull
 
   def keep(x, t):
+    if clean:  # the t = 0 end at every step, as training-time RTC trained it
+      return inpaint(prefix, x, jnp.broadcast_to(prefix.actions, x.shape))
     return inpaint(prefix, x, t * noise + (1.0 - t) * prefix.actions)
 
   def step(x, inputs):

@@ -22,7 +22,15 @@ from flax import nnx
 from jaxtyping import Float, Float32, Key
 
 from controlvla_jax import nnx_utils, types
-from controlvla_jax.models import attention, denoiser, diffusion, object_encoder, remat, vision
+from controlvla_jax.models import (
+  attention,
+  denoiser,
+  diffusion,
+  object_encoder,
+  prefix_training,
+  remat,
+  vision,
+)
 from controlvla_jax.models.config import PolicyConfig
 
 init = attention.default_init
@@ -87,12 +95,15 @@ class ControlVLAPolicy(nnx.Module):
     )
 
   def compute_loss(
-    self, batch: types.Batch, rng: Key[jax.Array, ""] | Key[jax.Array, " B"]
+    self,
+    batch: types.Batch,
+    rng: Key[jax.Array, ""] | Key[jax.Array, " B"],
+    prefix: prefix_training.PrefixTraining | None = None,
   ) -> Float32[jax.Array, ""]:
-    """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions.
-    -> scalar."""
+    """The head's loss (DDPM epsilon or flow velocity), averaged over non-padded actions (and,
+    with `prefix`, over the actions after each sample's clean prefix). -> scalar."""
     memory, control = self.encode_observation(batch.observation)
-    return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng)
+    return self.denoiser.loss(batch.actions, batch.action_is_pad, memory, control, rng, prefix)
 
   def sample_actions(
     self,
@@ -100,16 +111,18 @@ class ControlVLAPolicy(nnx.Module):
     rng: Key[jax.Array, ""],
     prefix: diffusion.Prefix | None = None,
     hard: bool = False,
+    clean: bool = False,
   ) -> Float32[jax.Array, "B T_a D_a"]:
     """One action chunk by the head's sampler (DDIM or Euler): -> normalized actions [B, T_a, D_a].
 
     `prefix` (normalized) conditions the chunk on the actions it must continue, kept exactly
-    with `hard`, else by real-time chunking's guidance (diffusion.ddim_sample,
+    with `hard`, kept clean at every step with `clean` (a policy trained with
+    train.rtc_max_delay > 0), else by real-time chunking's guidance (diffusion.ddim_sample,
     flow.euler_sample)."""
     memory, control = self.encode_observation(obs)
     b = obs.image.shape[0]
     noise = jax.random.normal(rng, (b, self.cfg.action_horizon, self.cfg.action_dim), jnp.float32)
-    return sample_chunk(self.denoiser, memory, control, noise, prefix, hard)
+    return sample_chunk(self.denoiser, memory, control, noise, prefix, hard, clean)
 
 
 def create(cfg: PolicyConfig, rng: jax.Array) -> ControlVLAPolicy:
@@ -143,6 +156,7 @@ def sample_chunk(
   noise_BxAxE: Float[jax.Array, "B A E"],
   prefix: diffusion.Prefix | None = None,
   hard: bool = False,
+  clean: bool = False,
 ) -> Float32[jax.Array, "B A E"]:
   """The head's sampler (DDIM or Euler) from `noise` given the memory tokens: their
   keys/values, and the time token's for every step, are computed once for the chunk.
@@ -156,7 +170,7 @@ def sample_chunk(
     this_step = jax.tree.map(lambda kv: kv[i][None], time_kv)  # step i's: [1, 1, H, K]
     return denoiser_(x, jnp.full((b,), t), cache, time_kv=this_step)
 
-  return head.sample(predict, noise_BxAxE, prefix=prefix, hard=hard)
+  return head.sample(predict, noise_BxAxE, prefix=prefix, hard=hard, clean=clean)
 
 
 def param_paths(state: nnx.State) -> list[str]:

@@ -22,7 +22,7 @@ from flax import nnx
 from controlvla_jax.data.actions import SPACES
 from controlvla_jax.data.normalize import NormStats, Stats
 from controlvla_jax.models.config import PolicyConfig
-from controlvla_jax.serving import sampler, transforms, validate
+from controlvla_jax.serving import prefix as prefix_lib, sampler, transforms, validate
 from controlvla_jax.serving.request import (
   Chunk,
   ModelInput,
@@ -96,6 +96,9 @@ class ServingPolicy:
       transform; 0 serves the frames as sent.
     crop_left, interpolation: the training data's `image_crop_left` and `resize_interpolation`
       (frames.geometry): the evaluation transform crops and resizes as the pipeline's did.
+    rtc_max_delay: the run's `train.rtc_max_delay`: > 0 is a policy trained with training-time
+      real-time chunking, whose prefixes are kept clean, without guidance (serving/prefix.py);
+      the metadata's `prefix_conditioning` says which kind is served.
   """
 
   def __init__(
@@ -115,6 +118,7 @@ class ServingPolicy:
     jpeg_quality: int = 0,
     crop_left: float = 0.0,
     interpolation: str = "area",
+    rtc_max_delay: int = 0,
   ):
     if compute_dtype and compute_dtype != cfg.compute_dtype:
       from controlvla_jax.models.policy import with_compute_dtype
@@ -135,7 +139,7 @@ class ServingPolicy:
         )
     self.cfg, self.norm_stats, self.model_name = cfg, norm_stats, model_name or cfg.name
     self._embed_fn, self._cache_size, self.crop_scale = embed_fn, cache_size, crop_scale
-    self.jpeg_quality = int(jpeg_quality)
+    self.jpeg_quality, self.rtc_max_delay = int(jpeg_quality), int(rtc_max_delay)
     self.input_transforms = transforms.InputTransforms(
       norm_stats,
       proprio,
@@ -145,6 +149,7 @@ class ServingPolicy:
       cfg.action_horizon,
       crop_left=crop_left,
       interpolation=interpolation,
+      clean_prefix=self.rtc_max_delay > 0,
     )
     self.output_transforms = transforms.OutputTransforms(norm_stats)
     self._embeddings: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
@@ -178,6 +183,10 @@ class ServingPolicy:
         self.cfg.flow.euler_steps if self.cfg.head == "flow" else self.cfg.diffusion.inference_steps
       ),
       "jpeg_quality": self.jpeg_quality,
+      # "inference": a prefix is steered by guidance (soft) or inpainting (hard); "training":
+      # the policy was trained to continue clean prefixes of up to rtc_max_delay actions
+      "prefix_conditioning": "training" if self.rtc_max_delay else "inference",
+      "rtc_max_delay": self.rtc_max_delay,
     }
 
   def request(self, message: Any, draw_seed: Callable[[], int]) -> Request:
@@ -258,7 +267,7 @@ class ServingPolicy:
       obs["object_masks"] = fake.object_masks[0]
     horizon, dim = self.cfg.action_horizon, self.cfg.action_dim
     prefix = self.norm_stats.unnormalize_actions(np.zeros((horizon // 2, dim), np.float32))
-    for mode in sampler.MODES:
+    for mode in (None, *prefix_lib.MODES):  # the wire's modes (a clean policy serves both so)
       spec = None if mode is None else PrefixRequest(prefix, mode, len(prefix))
       inputs = self.prepare(obs, spec)
       for size in self.batch_sizes:
@@ -300,5 +309,6 @@ def from_run(
     jpeg_quality=run.data.serve_jpeg_quality if jpeg_quality is None else jpeg_quality,
     crop_left=run.data.image_crop_left,
     interpolation=run.data.resize_interpolation,
+    rtc_max_delay=run.train.rtc_max_delay,
   )
   return policy, run.task

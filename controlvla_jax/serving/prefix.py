@@ -13,6 +13,11 @@ relative to the request's query pose), 0 < P < T_a. Modes:
         decaying weights c (e^c - 1) / (e - 1) with c = (P - i) / (P - f + 1); positions from P
         on are free.
 
+A policy trained with training-time real-time chunking (train.rtc_max_delay > 0) needs neither:
+the server serves every prefix as `clean`, the actions the robot will surely execute (hard: all
+P; soft: the first `prefix_frozen`) kept clean at every denoising step (models/prefix_training.py),
+so the reply's actions there equal them; the rest of a soft prefix is not read.
+
 NumPy only: the server checks a request here before anything reaches the policy thread.
 """
 
@@ -75,6 +80,12 @@ def weights(spec: PrefixRequest, horizon: int) -> np.ndarray:
   if spec.mode == "hard":
     return (np.arange(horizon) < length).astype(np.float32)
   return soft_weights(length, spec.frozen, horizon)
+
+
+def clean_weights(spec: PrefixRequest, horizon: int) -> np.ndarray:
+  """float32 [horizon]: a training-time-RTC policy's kept positions, 1 on the actions that will
+  surely execute (hard: the prefix; soft: its first `frozen`), 0 after."""
+  return (np.arange(horizon) < spec.frozen).astype(np.float32)
 
 
 def padded(normalized_PxD: np.ndarray, horizon: int) -> np.ndarray:

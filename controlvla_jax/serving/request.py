@@ -82,7 +82,7 @@ class Request:
 class PrefixInputs:
   """The sampler's prefix inputs (models/diffusion.Prefix for one request) and its mode."""
 
-  mode: str  # "hard" or "soft"
+  mode: str  # "hard", "soft" or "clean" (a training-time-RTC policy's: serving/prefix.py)
   actions: np.ndarray  # float32 [T_a, D_a], normalized, zeros after the prefix
   weights: np.ndarray  # float32 [T_a], per position (prefix.weights)
 

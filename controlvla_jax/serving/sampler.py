@@ -4,7 +4,9 @@ Each request has its own seed: row b's noise is normal(key(seed_b), [T_a, D_a]),
 same draw a batch of one makes with that seed, so a request gets the same noise alone or batched.
 A group of n requests runs at the smallest compiled batch size >= n (more than the largest runs
 in several calls); the padding rows repeat the first request and are dropped. Prefix modes are
-static: a call serves requests of one mode (None, "hard" or "soft"), each a compiled function.
+static: a call serves requests of one mode (None, "hard", "soft" or "clean": a prefix kept clean
+at every step, for a policy trained with training-time real-time chunking), each a compiled
+function.
 
 Batched and single calls agree to float rounding (about 1e-6 in normalized units on CPU), not
 bit for bit: XLA's matmul kernels block differently per batch size.
@@ -24,7 +26,7 @@ from controlvla_jax import nnx_utils, types
 from controlvla_jax.models import diffusion, policy as policy_lib
 from controlvla_jax.serving.request import ModelInput
 
-MODES = (None, "hard", "soft")
+MODES = (None, "hard", "soft", "clean")
 
 
 def _sample(
@@ -33,12 +35,13 @@ def _sample(
   seeds_B: jax.Array,
   prefix: diffusion.Prefix | None,
   *,
-  hard: bool,
+  mode: str | None,
 ) -> jax.Array:
   memory, control = model.encode_observation(obs)
   shape = (model.cfg.action_horizon, model.cfg.action_dim)
   noise = jax.vmap(lambda s: jax.random.normal(jax.random.key(s), shape, jnp.float32))(seeds_B)
-  return policy_lib.sample_chunk(model.denoiser, memory, control, noise, prefix, hard)
+  hard, clean = mode == "hard", mode == "clean"
+  return policy_lib.sample_chunk(model.denoiser, memory, control, noise, prefix, hard, clean)
 
 
 class BatchSampler:
@@ -56,7 +59,7 @@ class BatchSampler:
     # nnx_utils.pure, not module_jit: `_sample` is no method of the policy, and the state stays
     # an argument of each call, the one the server's policy reports as its parameters.
     graphdef, self.state = nnx.split(model)
-    self._jit = jax.jit(nnx_utils.pure(graphdef, _sample), static_argnames="hard")
+    self._jit = jax.jit(nnx_utils.pure(graphdef, _sample), static_argnames="mode")
 
   def bucket(self, n: int) -> int:
     """The compiled batch size a group of n (<= the largest) runs at."""
@@ -72,7 +75,7 @@ class BatchSampler:
         the largest batch size.
       text_NxD: float32 [len(inputs), D_t], each instruction's embedding.
       seeds: one int in [0, 2**32) per request.
-      mode: None, "hard" or "soft".
+      mode: one of MODES.
 
     Returns:
       normalized actions float32 [len(inputs), T_a, D_a], and the jitted call's wall time in ms.
@@ -86,7 +89,7 @@ class BatchSampler:
     obs, prefix = batch([inputs[i] for i in order], np.asarray(text_NxD)[order], mode)
     seeds_B = np.asarray([seeds[i] for i in order], np.uint32)
     start = time.perf_counter()
-    actions = np.asarray(self._jit(self.state, obs, seeds_B, prefix, hard=mode == "hard"))
+    actions = np.asarray(self._jit(self.state, obs, seeds_B, prefix, mode=mode))
     return actions[:n], (time.perf_counter() - start) * 1e3
 
 

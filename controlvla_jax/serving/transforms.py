@@ -66,15 +66,16 @@ def model_frames(
 
 
 def prefix_inputs(
-  spec: PrefixRequest | None, stats: NormStats, horizon: int
+  spec: PrefixRequest | None, stats: NormStats, horizon: int, clean: bool = False
 ) -> PrefixInputs | None:
-  """The sampler's prefix inputs: normalized (in the reply's own units before), zeros after it."""
+  """The sampler's prefix inputs: normalized (in the reply's own units before), zeros after it;
+  with `clean` (a training-time-RTC policy) in mode "clean", whatever the request's mode."""
   if spec is None:
     return None
   return PrefixInputs(
-    spec.mode,
+    "clean" if clean else spec.mode,
     prefix_lib.padded(stats.normalize_actions(spec.actions), horizon),
-    prefix_lib.weights(spec, horizon),
+    prefix_lib.clean_weights(spec, horizon) if clean else prefix_lib.weights(spec, horizon),
   )
 
 
@@ -90,6 +91,7 @@ class InputTransforms:
   action_horizon: int  # T_a
   crop_left: float = 0.0  # the training data's image_crop_left
   interpolation: str = "area"  # the training data's resize_interpolation
+  clean_prefix: bool = False  # a training-time-RTC policy: prefixes kept clean (prefix.py)
 
   def __call__(self, obs: RobotObservation, prefix: PrefixRequest | None = None) -> ModelInput:
     image, masks = model_frames(
@@ -105,7 +107,7 @@ class InputTransforms:
       proprio=normalize_proprio(proprio_from_poses(obs, self.proprio), self.stats),
       instruction=obs.instruction,
       object_masks=masks,
-      prefix=prefix_inputs(prefix, self.stats, self.action_horizon),
+      prefix=prefix_inputs(prefix, self.stats, self.action_horizon, self.clean_prefix),
       query_pose=np.asarray(obs.pose[-1], np.float64),
     )
 

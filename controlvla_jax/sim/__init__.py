@@ -15,6 +15,7 @@ here imports them.
   masks.py     ground-truth object masks from MuJoCo segmentation
   replay.py    a demo's actions replayed in the environment
   evaluate.py  closed-loop evaluation through the policy server (`controlvla eval`)
+  smoothness.py  jerk, seam jump and time to success of an executed trajectory
   delayed.py   evaluation with inference delay: sync, async and real-time chunking
   video.py     rollout videos
 

@@ -119,6 +119,11 @@ class DelayedBroker:
     self._resets += 1
     self.broker.reset()
 
+  @property
+  def seam_jumps(self) -> list[np.ndarray]:
+    """The running trial's chunk switches (sim/smoothness.py reads when they happen)."""
+    return self.broker.seam_jumps
+
   def act(self, frame: dict) -> np.ndarray:
     action = self.broker.act(frame)
     self.executor.tick()

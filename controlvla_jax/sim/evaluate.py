@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from controlvla_jax.data import actions as actions_lib
-from controlvla_jax.sim import workers as workers_lib
+from controlvla_jax.sim import smoothness, workers as workers_lib
 
 EVAL_SEED_OFFSET = 1_000_000  # demo seeds are small; evaluation layouts start here
 # Chunk execution in simulation: the env waits for the policy, so no action is skipped for latency
@@ -32,6 +32,12 @@ class TrialResult:
   steps: int
   video: str | None = None
   noise_seed: int | None = None  # the first query's noise seed; None: the server drew it
+  # smoothness of the executed trajectory (sim/smoothness.py; None where it cannot be measured)
+  jerk: float | None = None  # commanded xyz, mm per step^3
+  jerk_achieved: float | None = None  # reached xyz, mm per step^3
+  seam_jump_mm: float | None = None  # mean over chunk switches
+  seams: int | None = None
+  time_to_success: int | None = None  # control steps; None for a failure
 
 
 def noise_seed(layout: int) -> int:
@@ -119,6 +125,7 @@ def run_trial(
   try:
     obs = env.reset(seed)
     broker.reset()
+    trace = smoothness.Trace(broker)
     while steps < env.max_steps:
       steps += 1
       if video_path is not None:
@@ -129,12 +136,14 @@ def run_trial(
         )
       frame = frame_for_policy(obs, image_key, action_space, env.instruction, with_masks)
       action = broker.act(frame)
+      trace.commanded(action)
       if on_step is not None:
         on_step(obs, action)
       if sparse:  # what the next observation renders
         env.render = full if broker.reads_frame() else ()
       result = env.step_target(to_target(action, action_space))
       obs = result.obs
+      trace.achieved(obs)
       if result.success:
         success = True
         break
@@ -146,7 +155,8 @@ def run_trial(
     from controlvla_jax.sim import video
 
     video.write(video_path, frames, fps=20)
-  return TrialResult(seed, success, steps, str(video_path) if video_path else None)
+  video = str(video_path) if video_path else None
+  return TrialResult(seed, success, steps, video, **trace.summary(success))
 
 
 def layout_seed(seed: int, trial: int, base: int = EVAL_SEED_OFFSET) -> int:

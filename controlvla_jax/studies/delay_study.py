@@ -1,24 +1,42 @@
-"""The delay study: success, episode length and seam smoothness per execution mode and delay.
+"""The delay study: success, episode length and smoothness per execution mode and delay.
 
   python -m controlvla_jax.studies.delay_study --run RUN_DIR --task button-press-topdown-v3 \\
-      --out docs/results/delay_study.jsonl --plot docs/results/delay_study.png
+      --rtc-train-run RTC_RUN_DIR --out docs/results/delay_study.jsonl \\
+      --plot docs/results/delay_study.png
 
-One server of the run's policy serves the whole grid (execution mode x delay x seed, each cell
-`trials` rollouts on held-out layouts through sim/delayed.py); every cell is one line of the
-JSONL file, written when it finishes, so a stopped study resumes at the next cell.
+Modes: sync, async, rtc (soft guidance), rtc_hard (inpainting) on the policy of `--run`, and
+rtc_train: real-time chunking against the same policy trained with training-time RTC
+(`--rtc-train-run`, a run with train.rtc_max_delay > 0, whose server keeps the frozen prefix
+clean; the client sends it as for rtc_hard). One server per run serves the whole grid (mode x
+delay x seed, each cell `trials` rollouts on held-out layouts through sim/delayed.py). Every
+trial is one line of the JSONL file (`trial_line`: study "delay", mode, delay, seed, trial,
+success, steps, seam_jump_mm, jerk, ...), a cell's lines written when it finishes, so a stopped
+study resumes at the next cell. Files of the earlier format (one line per cell, lists per trial)
+read as their trial lines (`trial_lines`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import pathlib
 
 import numpy as np
 
 from controlvla_jax.data import rlds
 from controlvla_jax.sim import delayed, evaluate
-from controlvla_jax.studies import plots, significance
+from controlvla_jax.studies import grid as grid_lib, plots, significance
 from controlvla_jax.studies.grid import Grid
+
+# mode -> (the broker's execution, its prefix_mode, the run that serves it: "run" or "rtc_train")
+MODES = {
+  "sync": ("sync", "soft", "run"),
+  "async": ("async", "soft", "run"),
+  "rtc": ("rtc", "soft", "run"),
+  "rtc_hard": ("rtc", "hard", "run"),
+  "rtc_train": ("rtc", "hard", "rtc_train"),
+}
+DELAYS = (0, 2, 4, 6, 8)
 
 
 def run(
@@ -26,170 +44,269 @@ def run(
   task: str,
   out: pathlib.Path,
   *,
-  delays=(0, 2, 4, 6),
-  executions=delayed.EXECUTIONS,
+  delays=DELAYS,
+  modes=("sync", "async", "rtc", "rtc_hard"),
   seeds=(0, 1, 2),
   trials: int = 20,
   max_steps: int = 200,
   camera: str = "gripperPOV",
-  prefix_mode: str = "soft",
+  rtc_train_run: str | None = None,
 ) -> list[dict]:
-  """Runs (or resumes) every cell; returns all rows of `out`."""
+  """Runs (or resumes) every cell; returns all trial lines of `out`."""
+  runs = {"run": run_dir, "rtc_train": rtc_train_run}
+  _check_modes(modes, runs)
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   grid = results(out)
   done = grid.done()
-  todo = [
-    (e, d, s)
-    for d in delays
-    for e in executions
-    for s in seeds
-    if (label({"execution": e, "prefix_mode": prefix_mode}), d, s) not in done
-  ]
-  if todo:
-    with evaluate.ServedRun(run_dir) as url:
-      for execution, delay, seed in todo:
-        res, stats = delayed.evaluate_delayed(
-          run_dir,
-          task,
-          trials,
-          execution=execution,
-          delay_steps=delay,
-          seed=seed,
-          prefix_mode=prefix_mode,
-          url=url,
-          camera=camera,
-          max_steps=max_steps,
-          progress=False,
-        )
-        row = {
-          "run": run_dir,
-          "task": task,
-          "execution": execution,
-          "delay_steps": delay,
-          "seed": seed,
-          "prefix_mode": prefix_mode,
-          "noise": "per_trial",  # trial j, query k: seed delayed.NOISE_BASE * seed + 1000 j + k
-          "successes": res.successes,
-          "trials": len(res.trials),
-          "success": [t.success for t in res.trials],
-          "trial_steps": [t.steps for t in res.trials],
-          **delayed.stats_record(stats),
-        }
-        grid.add([row])
-        print(
-          f"{execution} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
-          f"{delayed.describe(stats)}",
-          flush=True,
-        )
+  todo = [(m, d, s) for d in delays for m in modes for s in seeds if (m, d, s) not in done]
+  with contextlib.ExitStack() as stack:
+    urls: dict[str, str] = {}
+    for mode, delay, seed in todo:
+      execution, prefix_mode, served = MODES[mode]
+      if served not in urls:
+        urls[served] = stack.enter_context(evaluate.ServedRun(runs[served]))
+      res, stats = delayed.evaluate_delayed(
+        runs[served],
+        task,
+        trials,
+        execution=execution,
+        delay_steps=delay,
+        seed=seed,
+        prefix_mode=prefix_mode,
+        url=urls[served],
+        camera=camera,
+        max_steps=max_steps,
+        progress=False,
+      )
+      cell = {"run": runs[served], "task": task, "mode": mode, "delay": delay, "seed": seed}
+      grid.add(
+        [
+          trial_line(cell, i, t, st)
+          for i, (t, st) in enumerate(zip(res.trials, stats, strict=True))
+        ]
+      )
+      print(
+        f"{mode} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
+        f"{delayed.describe(stats)}",
+        flush=True,
+      )
   return grid.rows()
 
 
+def _check_modes(modes, runs: dict) -> None:
+  """Unknown modes, a missing training-time-RTC run, or runs of the wrong kind are refused."""
+  from controlvla_jax.training import checkpoints
+
+  unknown = [m for m in modes if m not in MODES]
+  if unknown:
+    raise ValueError(f"unknown modes {unknown}; use {list(MODES)}")
+  for name, run in runs.items():
+    kind = [m for m in modes if MODES[m][2] == name]
+    if not kind:
+      continue
+    if run is None:
+      raise ValueError(f"modes {kind} need a run trained with train.rtc_max_delay > 0")
+    trained = checkpoints.read_run_config(run)[0].train.rtc_max_delay > 0
+    prefixed = [m for m in kind if MODES[m][0] == "rtc"]
+    if prefixed and trained != (name == "rtc_train"):
+      raise ValueError(
+        f"{run}: modes {prefixed} need a policy "
+        + ("trained with" if name == "rtc_train" else "not trained with")
+        + " train.rtc_max_delay > 0"
+      )
+
+
+def trial_line(cell: dict, trial: int, result: evaluate.TrialResult, stats) -> dict:
+  """One rollout's line: the cell's run, task, mode, delay and seed, then study "delay", the
+  trial's index, layout, noise base, success, steps, time to success, smoothness (jerk of the
+  commanded and reached xyz, mm per step^3; seam jump, mm; sim/smoothness.py), motion per step
+  and held steps (sim/delayed.TrialStats)."""
+  execution, prefix_mode, _ = MODES[cell["mode"]]
+  return {
+    "study": "delay",
+    **cell,
+    "execution": execution,
+    "prefix_mode": prefix_mode,
+    "trial": trial,
+    "layout_seed": result.seed,
+    "noise": "per_trial",  # query k: seed delayed.NOISE_BASE * seed + 1000 trial + k
+    "success": result.success,
+    "steps": result.steps,
+    "time_to_success": result.time_to_success,
+    "seam_jump_mm": stats.seam_jump_mm,
+    "seams": stats.seams,
+    "jerk": result.jerk,
+    "jerk_achieved": result.jerk_achieved,
+    "step_mm": stats.step_mm,
+    "held_steps": stats.held_steps,
+  }
+
+
 def label(row: dict) -> str:
-  """The row's mode: its execution, "rtc_hard" for real-time chunking with hard prefixes."""
+  """A cell line's mode (the earlier format): its execution, "rtc_hard" for hard prefixes."""
   return (
     "rtc_hard" if row["execution"] == "rtc" and row["prefix_mode"] == "hard" else row["execution"]
   )
 
 
+def trial_lines(row: dict) -> list[dict]:
+  """A line of either format as trial lines: a trial line as it is; a cell line of the earlier
+  format (lists per trial, no jerk) as one line per trial."""
+  if "trial" in row:
+    return [row]
+  n = len(row["success"])
+  return [
+    {
+      "study": "delay",
+      "run": row["run"],
+      "task": row["task"],
+      "mode": label(row),
+      "delay": row["delay_steps"],
+      "seed": row["seed"],
+      "trial": i,
+      "success": row["success"][i],
+      "steps": row["trial_steps"][i],
+      "time_to_success": row["trial_steps"][i] if row["success"][i] else None,
+      "seam_jump_mm": row["seam_jump_mm"][i],
+      "seams": row["seams"][i],
+      "jerk": None,
+      "jerk_achieved": None,
+      "step_mm": row["step_mm"][i],
+      "held_steps": row["held_steps"][i],
+    }
+    for i in range(n)
+  ]
+
+
+class _Trials(Grid):
+  """The study's file, read as trial lines whatever format its lines have."""
+
+  def rows(self) -> list[dict]:
+    return [t for r in grid_lib.read(self.path) for t in trial_lines(r)]
+
+
 def results(path: pathlib.Path) -> Grid:
-  """The study's JSONL file: one line per (mode, delay, seed)."""
-  return Grid(path, lambda r: (label(r), r["delay_steps"], r["seed"]))
+  """The study's JSONL file: trial lines, a cell per (mode, delay, seed)."""
+  return _Trials(path, lambda r: (r["mode"], r["delay"], r["seed"]))
+
+
+def _mean(values) -> float | None:
+  values = [v for v in values if v is not None]
+  return float(np.mean(values)) if values else None
 
 
 def cells(rows: list[dict]) -> dict[tuple[str, int], dict]:
-  """(mode, delay) -> pooled figures over the seeds, modes in sync, async, rtc order."""
-  order = {m: i for i, m in enumerate((*delayed.EXECUTIONS, "rtc_hard"))}
+  """(mode, delay) -> pooled figures over the seeds' trial lines, modes in MODES order."""
+  order = {m: i for i, m in enumerate(MODES)}
   out = {}
-  for key in sorted(
-    {(label(r), r["delay_steps"]) for r in rows}, key=lambda k: (order[k[0]], k[1])
-  ):
-    rs = [r for r in rows if (label(r), r["delay_steps"]) == key]
-    success = [s for r in rs for s in r["success"]]
-    steps = [n for r in rs for n in r["trial_steps"]]
-    won = [n for r in rs for n, s in zip(r["trial_steps"], r["success"], strict=True) if s]
-    jumps = [j for r in rs for j in r["seam_jump_mm"] if j is not None]
+  for key in sorted({(r["mode"], r["delay"]) for r in rows}, key=lambda k: (order[k[0]], k[1])):
+    rs = [r for r in rows if (r["mode"], r["delay"]) == key]
     out[key] = {
-      "k": int(sum(success)),
-      "n": len(success),
-      "seeds": len(rs),
-      "steps": float(np.mean(steps)),
-      "steps_success": float(np.mean(won)) if won else None,
-      "seam_mm": float(np.mean(jumps)) if jumps else None,
-      "step_mm": float(np.mean([m for r in rs for m in r["step_mm"]])),
-      "held": float(np.mean([h for r in rs for h in r["held_steps"]])),
+      "k": int(sum(r["success"] for r in rs)),
+      "n": len(rs),
+      "seeds": len({r["seed"] for r in rs}),
+      "steps": float(np.mean([r["steps"] for r in rs])),
+      "steps_success": _mean(r["steps"] for r in rs if r["success"]),
+      "seam_mm": _mean(r["seam_jump_mm"] for r in rs),
+      "jerk": _mean(r.get("jerk") for r in rs),
+      "jerk_achieved": _mean(r.get("jerk_achieved") for r in rs),
+      "step_mm": float(np.mean([r["step_mm"] for r in rs])),
+      "held": float(np.mean([r["held_steps"] for r in rs])),
     }
   return out
 
 
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+  return "-" if x is None else format(x, spec)
+
+
 def table(rows: list[dict]) -> str:
   lines = [
-    "| execution | delay (steps) | success | 95% interval | episode length (all / successes) "
-    "| seam jump (mm) | motion per step (mm) | held steps |",
-    "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    "| mode | delay (steps) | success | 95% interval | episode length (all / successes) "
+    "| seam jump (mm) | jerk, commanded / reached (mm/step^3) | motion per step (mm) "
+    "| held steps |",
+    "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
-  for (execution, delay), c in cells(rows).items():
+  for (mode, delay), c in cells(rows).items():
     lo, hi = evaluate.wilson_interval(c["k"], c["n"])
-    won = "-" if c["steps_success"] is None else f"{c['steps_success']:.0f}"
-    seam = "-" if c["seam_mm"] is None else f"{c['seam_mm']:.2f}"
     lines.append(
-      f"| {execution} | {delay} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
-      f"| [{lo:.0%}, {hi:.0%}] | {c['steps']:.0f} / {won} | {seam} "
+      f"| {mode} | {delay} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
+      f"| [{lo:.0%}, {hi:.0%}] | {c['steps']:.0f} / {_fmt(c['steps_success'], '.0f')} "
+      f"| {_fmt(c['seam_mm'])} | {_fmt(c['jerk'])} / {_fmt(c['jerk_achieved'])} "
       f"| {c['step_mm']:.2f} | {c['held']:.1f} |"
     )
   return "\n".join(lines)
 
 
+def _paired(a: list[dict], b: list[dict], field: str) -> list[float]:
+  """Per trial index, a's field minus b's, where both have it (trial i of both modes shares its
+  layout and noise seeds)."""
+  bi = {r["trial"]: r for r in b}
+  return [
+    r[field] - bi[r["trial"]][field]
+    for r in a
+    if r["trial"] in bi and r.get(field) is not None and bi[r["trial"]].get(field) is not None
+  ]
+
+
+def _interval(diffs: list[float]) -> str:
+  if not diffs:
+    return "-"
+  mean = float(np.mean(diffs))
+  half = 1.96 * float(np.std(diffs, ddof=1)) / np.sqrt(len(diffs)) if len(diffs) > 1 else np.nan
+  return f"{mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}] (n={len(diffs)})"
+
+
 def comparisons(rows: list[dict], against: str = "rtc") -> str:
   """`against` vs each other mode over the delays > 0 that both ran: success by a CMH test
-  stratified by (delay, seed), and the paired difference of the per-trial mean seam jump (the
-  trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with trial i
-  of the other), with a normal 95% interval."""
-  by = {(label(r), r["delay_steps"], r["seed"]): r for r in rows}
-  modes = [m for m in dict.fromkeys(label(r) for r in rows) if m != against]
+  stratified by (delay, seed), and the paired differences of the per-trial seam jump and jerk
+  (the trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with trial
+  i of the other), with normal 95% intervals."""
+  by: dict[tuple, list[dict]] = {}
+  for r in rows:
+    by.setdefault((r["mode"], r["delay"], r["seed"]), []).append(r)
+  modes = [m for m in dict.fromkeys(r["mode"] for r in rows) if m != against]
   lines = [
-    f"| {against} vs | strata (delay, seed) | success | CMH p | seam jump difference (mm) |",
-    "| --- | --- | --- | --- | --- |",
+    f"| {against} vs | strata (delay, seed) | success | CMH p | seam jump difference (mm) "
+    "| jerk difference (mm/step^3) |",
+    "| --- | --- | --- | --- | --- | --- |",
   ]
   for mode in modes:
     keys = sorted((d, s) for (m, d, s) in by if m == mode and d > 0 and (against, d, s) in by)
     if not keys:
       continue
-    tables, diffs, ka, kb, n = {}, [], 0, 0, 0
+    tables, seams, jerks, ka, kb, na, nb = {}, [], [], 0, 0, 0, 0
     for d, s in keys:
       a, b = by[(against, d, s)], by[(mode, d, s)]
-      tables[(d, s)] = [
-        [a["successes"], a["trials"] - a["successes"]],
-        [b["successes"], b["trials"] - b["successes"]],
-      ]
-      ka, kb, n = ka + a["successes"], kb + b["successes"], n + a["trials"]
-      diffs += [
-        x - y
-        for x, y in zip(a["seam_jump_mm"], b["seam_jump_mm"], strict=True)
-        if x is not None and y is not None
-      ]
+      sa, sb = sum(r["success"] for r in a), sum(r["success"] for r in b)
+      tables[(d, s)] = [[sa, len(a) - sa], [sb, len(b) - sb]]
+      ka, kb, na, nb = ka + sa, kb + sb, na + len(a), nb + len(b)
+      seams += _paired(a, b, "seam_jump_mm")
+      jerks += _paired(a, b, "jerk")
     test = significance.cmh_test(tables)
-    mean = float(np.mean(diffs)) if diffs else float("nan")
-    half = 1.96 * float(np.std(diffs, ddof=1)) / np.sqrt(len(diffs)) if len(diffs) > 1 else np.nan
     lines.append(
-      f"| {mode} | {len(keys)} | {ka}/{n} vs {kb}/{n} | {test.p_value:.3g} "
-      f"| {mean:+.1f} [{mean - half:+.1f}, {mean + half:+.1f}] (n={len(diffs)}) |"
+      f"| {mode} | {len(keys)} | {ka}/{na} vs {kb}/{nb} | {test.p_value:.3g} "
+      f"| {_interval(seams)} | {_interval(jerks)} |"
     )
   return "\n".join(lines)
 
 
 def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
-  """Success rate (with 95% intervals) and seam jump against the delay, one line per mode."""
-  fig, (ax1, ax2) = plots.pyplot().subplots(1, 2, figsize=(9, 3.5))
+  """Success rate (with 95% intervals), seam jump and commanded jerk against the delay, one line
+  per mode."""
+  fig, (ax1, ax2, ax3) = plots.pyplot().subplots(1, 3, figsize=(13, 3.5))
   by = cells(rows)
-  for execution in dict.fromkeys(e for e, _ in by):
-    keys = [k for k in by if k[0] == execution]
+  nan = lambda x: np.nan if x is None else x
+  for mode in dict.fromkeys(m for m, _ in by):
+    keys = [k for k in by if k[0] == mode]
     d = np.array([k[1] for k in keys])
-    plots.success_curve(ax1, d, [(by[k]["k"], by[k]["n"]) for k in keys], execution)
-    seam = [np.nan if by[k]["seam_mm"] is None else by[k]["seam_mm"] for k in keys]
-    ax2.plot(d, seam, marker="o", label=execution)
+    plots.success_curve(ax1, d, [(by[k]["k"], by[k]["n"]) for k in keys], mode)
+    ax2.plot(d, [nan(by[k]["seam_mm"]) for k in keys], marker="o", label=mode)
+    ax3.plot(d, [nan(by[k]["jerk"]) for k in keys], marker="o", label=mode)
   ax1.set(xlabel="delay (control steps)", ylabel="success rate", ylim=(0, 1))
   ax2.set(xlabel="delay (control steps)", ylabel="seam jump (mm)")
-  for ax in (ax1, ax2):
+  ax3.set(xlabel="delay (control steps)", ylabel="jerk of the targets (mm/step^3)")
+  for ax in (ax1, ax2, ax3):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
   return plots.save(fig, path)
@@ -199,28 +316,33 @@ def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--run", required=True)
   parser.add_argument("--task", required=True)
-  parser.add_argument("--out", required=True, type=pathlib.Path, help="JSONL, one line per cell")
+  parser.add_argument("--out", required=True, type=pathlib.Path, help="JSONL, one line per trial")
   parser.add_argument("--plot", type=pathlib.Path, help="write the figure here")
-  parser.add_argument("--delays", default="0,2,4,6")
-  parser.add_argument("--executions", default=",".join(delayed.EXECUTIONS))
+  parser.add_argument("--delays", default=",".join(map(str, DELAYS)))
+  parser.add_argument(
+    "--modes", help=f"of {', '.join(MODES)} (default: all; rtc_train with --rtc-train-run)"
+  )
+  parser.add_argument(
+    "--rtc-train-run", help="the policy trained with train.rtc_max_delay > 0, for rtc_train"
+  )
   parser.add_argument("--seeds", default="0,1,2")
   parser.add_argument("--trials", type=int, default=20)
   parser.add_argument("--max-steps", type=int, default=200)
   parser.add_argument("--camera", default="gripperPOV")
-  parser.add_argument("--prefix-mode", default="soft", choices=["soft", "hard"])
   args = parser.parse_args(argv)
   ints = lambda s: tuple(int(x) for x in s.split(","))
+  modes = [m for m in MODES if m != "rtc_train" or args.rtc_train_run]
   rows = run(
     args.run,
     args.task,
     args.out,
     delays=ints(args.delays),
-    executions=tuple(args.executions.split(",")),
+    modes=tuple(args.modes.split(",")) if args.modes else tuple(modes),
     seeds=ints(args.seeds),
     trials=args.trials,
     max_steps=args.max_steps,
     camera=args.camera,
-    prefix_mode=args.prefix_mode,
+    rtc_train_run=args.rtc_train_run,
   )
   print(table(rows))
   print()

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pathlib
 
-from controlvla_jax.sim import evaluate
+from controlvla_jax.sim import evaluate, smoothness
 from controlvla_jax.studies import grid as grid_lib
 from controlvla_jax.studies.study_config import StudyConfig
 from controlvla_jax.studies.variants import VARIANTS
@@ -41,7 +41,9 @@ def read_trials(study: StudyConfig) -> list[dict]:
 def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dict) -> list[dict]:
   """One dict per rollout: study, stage, task, camera, demos, variant, mode, seed, trial,
   layout seed, the noise seed of its first query (None: drawn by the server), success, steps,
-  perturbation (None in-domain), the checkpoint's step, and the cell's timing (`extra`)."""
+  the trajectory's smoothness (sim/smoothness.py FIELDS: jerk, jerk_achieved, seam_jump_mm,
+  seams, time_to_success), perturbation (None in-domain), the checkpoint's step, and the
+  cell's timing (`extra`)."""
   stage, task, demos, variant, seed, perturbation, train_steps = key
   v = VARIANTS.get(variant)
   base = {
@@ -65,6 +67,7 @@ def trial_rows(study: StudyConfig, key: tuple, res, layout_base: int, extra: dic
       "noise_seed": t.noise_seed,
       "success": t.success,
       "steps": t.steps,
+      **{f: getattr(t, f) for f in smoothness.FIELDS},
       **extra,
     }
     for i, t in enumerate(res.trials)

@@ -2,7 +2,8 @@
 
 Randomness: the step's key is fold_in(seed, step), and each sample of the global batch draws
 from its own key (models/keys.py), so a resumed run repeats the steps an uninterrupted one takes,
-and `train.grad_accum` micro-batches give the gradient of the whole batch.
+and `train.grad_accum` micro-batches give the gradient of the whole batch. `train.rtc_max_delay`
+> 0 trains for real-time chunking (models/prefix_training.py); 0 is the ordinary step.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from flax import nnx
 
 from controlvla_jax import types
 from controlvla_jax.config import ExperimentConfig
-from controlvla_jax.models import keys
+from controlvla_jax.models import keys, prefix_training
 from controlvla_jax.training import optimizer, sharding
 from controlvla_jax.training.state import Setup, TrainState
 
@@ -35,7 +36,7 @@ def train_step(
   """
   seed = cfg.train.seed if seed is None else seed
   rng = jax.random.fold_in(jax.random.key(seed), state.step)
-  loss, grads = loss_and_grads(setup, state, batch, rng, cfg.train.grad_accum)
+  loss, grads = loss_and_grads(setup, state, batch, rng, cfg.train.grad_accum, rtc_prefix(cfg))
   updates, opt_state = setup.tx.update(grads, state.opt_state, state.trainable)
   trainable = optax.apply_updates(state.trainable, updates)
   ema = optimizer.ema_update(state.ema, trainable, optimizer.ema_decay(state.step, cfg.optim))
@@ -51,20 +52,40 @@ def train_step(
   return new_state, metrics
 
 
-def loss_and_grads(setup: Setup, state: TrainState, batch, rng: jax.Array, accum: int = 1):
+def rtc_prefix(cfg: ExperimentConfig) -> prefix_training.PrefixTraining | None:
+  """The run's training-time real-time chunking (None with train.rtc_max_delay = 0)."""
+  t = cfg.train
+  if t.rtc_max_delay == 0:
+    return None
+  return prefix_training.PrefixTraining(
+    t.rtc_max_delay, t.rtc_delay_distribution, t.rtc_delay_scale
+  )
+
+
+def loss_and_grads(
+  setup: Setup,
+  state: TrainState,
+  batch,
+  rng: jax.Array,
+  accum: int = 1,
+  prefix: prefix_training.PrefixTraining | None = None,
+):
   """The batch's loss and its gradient w.r.t. the trainable parameters, `accum` micro-batches
   at a time (a scan: one micro-batch's activations live at once).
 
   Micro-batch i holds samples i, i + accum, i + 2 accum, ... (strided, so each stays split over
   every device of the batch axis), with the same per-sample keys they have in the whole batch.
-  The loss is a mean over non-padded actions, so micro-batch i is weighted by its share of them:
-  the sum is the whole batch's loss and gradient, up to float summation order.
+  The loss is a mean over the actions it reads (non-padded, after the `prefix` drawn for
+  training-time RTC), so micro-batch i is weighted by its share of them: the sum is the whole
+  batch's loss and gradient, up to float summation order.
   """
   b = _pad_mask(batch).shape[0]
   keys_B = keys.per_sample(rng, b)
+  with_prefix = {} if prefix is None else {"prefix": prefix}  # the benchmarks' loss has none
 
   def loss_fn(trainable, batch, keys_B):
-    return nnx.merge(setup.graphdef, trainable, state.frozen).compute_loss(batch, keys_B)
+    model = nnx.merge(setup.graphdef, trainable, state.frozen)
+    return model.compute_loss(batch, keys_B, **with_prefix)
 
   grad_fn = jax.value_and_grad(loss_fn)
   if accum == 1:
@@ -74,7 +95,8 @@ def loss_and_grads(setup: Setup, state: TrainState, batch, rng: jax.Array, accum
   micro = jax.tree.map(
     lambda x: jnp.swapaxes(x.reshape(b // accum, accum, *x.shape[1:]), 0, 1), (batch, keys_B)
   )
-  valid = (~_pad_mask(micro[0])).sum(axis=(1, 2)).astype(jnp.float32)  # [accum]
+  positions = jax.vmap(lambda k, pad: prefix_training.loss_positions(prefix, k, pad))
+  valid = positions(micro[1], _pad_mask(micro[0])).sum(axis=(1, 2)).astype(jnp.float32)  # [accum]
   weights = valid / jnp.maximum(valid.sum(), 1.0)
 
   def add(total, xs):

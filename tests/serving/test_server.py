@@ -27,6 +27,8 @@ def test_metadata_matches_the_config(server, cfg):
       "action_head": "diffusion",
       "sampling_steps": cfg.diffusion.inference_steps,
       "jpeg_quality": 0,
+      "prefix_conditioning": "inference",
+      "rtc_max_delay": 0,
     }
 
 

@@ -22,14 +22,12 @@ def env():
     yield e
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory, fake_batches):
-  """A one-step tiny run (real orbax checkpoint, identity statistics) to serve and evaluate."""
+def _tiny_run(workdir, fake_batches, *overrides):
+  """A one-step tiny run (real orbax checkpoint, identity statistics) in `workdir`."""
   from controlvla_jax import config as config_lib
   from controlvla_jax.serving.policy import identity_norm_stats
   from controlvla_jax.training import trainer
 
-  workdir = tmp_path_factory.mktemp("run")
   cfg = config_lib.get(
     "tiny",
     [
@@ -38,9 +36,22 @@ def run_dir(tmp_path_factory, fake_batches):
       "data.batch_size=2",
       "train.checkpoint_every=1",
       "optim.warmup_steps=0",
+      *overrides,
     ],
   )
   trainer.train(
     cfg, "pretrain", batches=fake_batches(cfg), stats=identity_norm_stats(cfg.model), progress=False
   )
   return workdir
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory, fake_batches):
+  """A one-step tiny run to serve and evaluate."""
+  return _tiny_run(tmp_path_factory.mktemp("run"), fake_batches)
+
+
+@pytest.fixture(scope="session")
+def rtc_run_dir(tmp_path_factory, fake_batches):
+  """The same, trained with training-time real-time chunking (train.rtc_max_delay=4)."""
+  return _tiny_run(tmp_path_factory.mktemp("rtc_run"), fake_batches, "train.rtc_max_delay=4")

@@ -103,3 +103,30 @@ def test_delayed_rtc_evaluation_end_to_end(run_dir):
     assert s.held_steps >= 2  # the first chunk is 2 steps late
     assert trial.success or (s.seams >= 1 and s.seam_jump_mm is not None)
     assert np.isfinite(s.step_mm)
+
+
+def test_the_delay_study_runs_the_training_time_rtc_mode(run_dir, rtc_run_dir):
+  """A smoke test: one trial of rtc_train, served by the rtc-trained run, as trial lines."""
+  from controlvla_jax.studies import delay_study
+
+  out = rtc_run_dir / "delay.jsonl"
+  with pytest.raises(ValueError, match="rtc_max_delay"):
+    delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",))
+  with pytest.raises(ValueError, match="not trained with"):  # an ordinary run as rtc_train's
+    delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",), rtc_train_run=run_dir)
+  with pytest.raises(ValueError, match="trained with"):  # soft guidance on an rtc-trained run
+    delay_study.run(str(rtc_run_dir), "reach-v3", out, modes=("rtc",))
+  kw = dict(delays=(8,), seeds=(0,), trials=1, max_steps=24, rtc_train_run=str(rtc_run_dir))
+  rows = delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",), **kw)
+  (row,) = rows
+  assert (row["study"], row["mode"], row["delay"], row["seed"], row["trial"]) == (
+    "delay",
+    "rtc_train",
+    8,
+    0,
+    0,
+  )
+  assert row["run"] == str(rtc_run_dir) and row["held_steps"] >= 8
+  assert row["success"] or (row["seams"] >= 1 and row["seam_jump_mm"] is not None)
+  assert row["jerk"] is not None and row["jerk_achieved"] is not None
+  assert delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",), **kw) == rows

@@ -332,7 +332,12 @@ def test_trial_rows_hold_what_the_analysis_needs(tmp_path):
 
   cfg = _small(tmp_path)
   res = evaluate.EvalResult(
-    TASK, "gripperPOV", (evaluate.TrialResult(5, True, 40), evaluate.TrialResult(6, False, 6))
+    TASK,
+    "gripperPOV",
+    (
+      evaluate.TrialResult(5, True, 40, jerk=0.5, seam_jump_mm=3.0, seams=4, time_to_success=40),
+      evaluate.TrialResult(6, False, 6),
+    ),
   )
   key = ("main", TASK, 2, "branch_only", 1, "table_color", 4)
   rows = trials.trial_rows(cfg, key, res, evaluate.EVAL_SEED_OFFSET, {"train_s": 3.0})
@@ -340,6 +345,8 @@ def test_trial_rows_hold_what_the_analysis_needs(tmp_path):
   assert rows[0]["mode"] == "branch" and rows[0]["perturbation"] == "table_color"
   assert rows[1]["layout_seed"] == evaluate.layout_seed(1, 1)
   assert trials.cell_key(rows[0]) == key
+  assert (rows[0]["jerk"], rows[0]["seam_jump_mm"], rows[0]["time_to_success"]) == (0.5, 3.0, 40)
+  assert rows[1]["time_to_success"] is None and "jerk_achieved" in rows[1]
   json.dumps(rows)
 
 
