@@ -30,8 +30,10 @@ class MemoryDenoiser(nnx.Module):
   def __init__(self, cfg: PolicyConfig, rng: jax.Array):
     self.denoiser = denoiser_lib.Denoiser(cfg, rngs=nnx.Rngs(params=rng))
 
-  def compute_loss(self, batch: dict, rng: jax.Array) -> jax.Array:
-    return self.denoiser.loss(batch["actions"], batch["action_is_pad"], batch["memory"], None, rng)
+  def compute_loss(self, batch: dict, rng: jax.Array, prefix=None) -> jax.Array:
+    """`prefix`: training-time RTC's (models/prefix_training.py), as the policy's loss takes it."""
+    a, pad, memory = batch["actions"], batch["action_is_pad"], batch["memory"]
+    return self.denoiser.loss(a, pad, memory, None, rng, prefix)
 
 
 def memory_batch(cfg: PolicyConfig, batch: int, memory: int, seed: int = 0) -> dict:

@@ -81,11 +81,10 @@ def loss_and_grads(
   """
   b = _pad_mask(batch).shape[0]
   keys_B = keys.per_sample(rng, b)
-  with_prefix = {} if prefix is None else {"prefix": prefix}  # the benchmarks' loss has none
 
   def loss_fn(trainable, batch, keys_B):
     model = nnx.merge(setup.graphdef, trainable, state.frozen)
-    return model.compute_loss(batch, keys_B, **with_prefix)
+    return model.compute_loss(batch, keys_B, prefix)
 
   grad_fn = jax.value_and_grad(loss_fn)
   if accum == 1:
@@ -95,9 +94,7 @@ def loss_and_grads(
   micro = jax.tree.map(
     lambda x: jnp.swapaxes(x.reshape(b // accum, accum, *x.shape[1:]), 0, 1), (batch, keys_B)
   )
-  positions = jax.vmap(lambda k, pad: prefix_training.loss_positions(prefix, k, pad))
-  valid = positions(micro[1], _pad_mask(micro[0])).sum(axis=(1, 2)).astype(jnp.float32)  # [accum]
-  weights = valid / jnp.maximum(valid.sum(), 1.0)
+  weights = micro_weights(prefix, micro[1], _pad_mask(micro[0]))
 
   def add(total, xs):
     (mb, mk), w = xs
@@ -107,6 +104,14 @@ def loss_and_grads(
   zeros = (jnp.zeros((), jnp.float32), jax.tree.map(jnp.zeros_like, state.trainable))
   (loss, grads), _ = jax.lax.scan(add, zeros, (micro, weights))
   return loss, grads
+
+
+def micro_weights(prefix, keys_NxM: jax.Array, is_pad_NxMxA: jax.Array) -> jax.Array:
+  """float32 [N]: each of N micro-batches' share of the actions the whole batch's loss reads
+  (non-padded, after the `prefix` drawn for each sample; keys [N, M], one per sample)."""
+  positions = jax.vmap(lambda k, pad: prefix_training.loss_positions(prefix, k, pad))
+  valid = positions(keys_NxM, is_pad_NxMxA).sum(axis=(1, 2)).astype(jnp.float32)
+  return valid / jnp.maximum(valid.sum(), 1.0)
 
 
 def _pad_mask(batch) -> jax.Array:

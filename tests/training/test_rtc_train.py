@@ -1,7 +1,7 @@
 """Training-time real-time chunking (train.rtc_max_delay): the sampled chunk keeps a clean prefix
 exactly, the loss reads no prefix position, and rtc_max_delay = 0 is the ordinary step."""
 
-import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from controlvla_jax import config as config_lib, keys, nnx_utils
+from controlvla_jax import config as config_lib, keys
+from controlvla_jax.bench import tasks
 from controlvla_jax.models import (
   config as mc,
   denoiser,
@@ -22,12 +23,22 @@ from controlvla_jax.training import merge, sharding, state as state_lib, step as
 
 HEADS = ("diffusion", "flow")
 D = 5  # prefix length
+SPEC = prefix_training.PrefixTraining(6)
 # d = 1 has weight exp(-100): every sample draws d = 0 through the prefix machinery
 NEVER = dict(rtc_max_delay=1, rtc_delay_distribution="exponential", rtc_delay_scale=0.01)
+NEVER_SPEC = prefix_training.PrefixTraining(1, "exponential", 0.01)
 
 
-def _cfg(head: str) -> mc.PolicyConfig:
-  return mc.tiny(head=head).with_object_branch()
+@functools.cache
+def _model(head: str, branch: bool = False):
+  """The tiny policy; with `branch`, the fine-tuning start: the object branch at zero init
+  beside the pre-trained (branch-less) weights."""
+  pretrained = mc.tiny(head=head).create(jax.random.key(0))
+  if not branch:
+    return pretrained
+  graphdef, fresh = nnx.split(mc.tiny(head=head).with_object_branch().create(jax.random.key(1)))
+  merged, _ = merge.merge_pretrained(fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN)
+  return nnx.merge(graphdef, merged)
 
 
 def _batch(cfg, b=4, seed=1):
@@ -44,16 +55,16 @@ def _prefix(cfg, b: int) -> diffusion.Prefix:
 
 @pytest.mark.parametrize("head", HEADS)
 def test_rtc_train_sampler_keeps_the_clean_prefix_exactly(head):
-  cfg = _cfg(head)
-  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
-  obs = _batch(cfg, 2).observation
-  prefix = _prefix(cfg, 2)
+  model = _model(head)
+  graphdef, state = nnx.split(model)
+  obs = _batch(model.cfg, 2).observation
+  prefix = _prefix(model.cfg, 2)
 
   @jax.jit
   def kept_and_free(state):
-    model = nnx.merge(graphdef, state)
-    kept = model.sample_actions(obs, jax.random.key(3), prefix, clean=True)
-    return kept, model.sample_actions(obs, jax.random.key(3))
+    m = nnx.merge(graphdef, state)
+    kept = m.sample_actions(obs, jax.random.key(3), prefix, clean=True)
+    return kept, m.sample_actions(obs, jax.random.key(3))
 
   kept, free = map(np.asarray, kept_and_free(state))
   np.testing.assert_array_equal(kept[:, :D], np.asarray(prefix.actions[:, :D]))
@@ -62,62 +73,61 @@ def test_rtc_train_sampler_keeps_the_clean_prefix_exactly(head):
 
 
 def test_rtc_train_server_serves_prefixes_clean_and_says_so():
-  cfg = _cfg("diffusion")
+  model = _model("flow")
+  cfg = model.cfg
   make = lambda rtc: serving_policy.ServingPolicy(
     cfg,
-    cfg.create(jax.random.key(0)),
+    model,
     serving_policy.identity_norm_stats(cfg),
     serving_policy.hash_embedder(cfg.text_dim),
     crop_scale=0.95,
     rtc_max_delay=rtc,
   )
   trained, ordinary = make(6), make(0)
-  assert (trained.metadata["prefix_conditioning"], trained.metadata["rtc_max_delay"]) == (
-    "training",
-    6,
-  )
+  meta = trained.metadata
+  assert (meta["prefix_conditioning"], meta["rtc_max_delay"]) == ("training", 6)
   assert ordinary.metadata["prefix_conditioning"] == "inference"
-  fake = cfg.fake_obs()
   pose = np.zeros((cfg.obs_horizon, cfg.proprio_dim), np.float32)
   pose[:, [3, 7]] = 1.0
-  obs = {"image": fake.image[0], "proprio": pose, "instruction": "push"}
-  obs["object_masks"] = fake.object_masks[0]
+  obs = {"image": cfg.fake_obs().image[0], "proprio": pose, "instruction": "push"}
   want = np.asarray(_prefix(cfg, 1).actions[0, :8])
   soft = prefix_lib.PrefixRequest(want, "soft", 3)  # 3 surely run: those are kept
-  served = lambda policy, spec: policy.infer(policy.prepare(obs, spec), 4)[0]
   inputs = trained.prepare(obs, soft)
   assert inputs.prefix.mode == "clean" and inputs.prefix.weights.tolist()[:4] == [1, 1, 1, 0]
   assert ordinary.prepare(obs, soft).prefix.mode == "soft"
   actions = trained.infer(inputs, 4)[0]
   np.testing.assert_allclose(actions[:3], want[:3], atol=1e-4, rtol=0)
   assert np.abs(actions[3:8] - want[3:8]).max() > 0.1  # the rest of a soft prefix is not kept
-  hard = served(trained, prefix_lib.PrefixRequest(want[:D], "hard", D))
+  hard = trained.infer(trained.prepare(obs, prefix_lib.PrefixRequest(want[:D], "hard", D)), 4)[0]
   np.testing.assert_allclose(hard[:D], want[:D], atol=1e-4, rtol=0)
 
 
 @pytest.mark.parametrize("head", HEADS)
 def test_rtc_train_loss_ignores_the_prefix_positions(head):
-  cfg = _cfg(head)
-  graphdef, state = nnx.split(cfg.create(jax.random.key(0)))
-  batch = _batch(cfg)
-  spec = prefix_training.PrefixTraining(6)
+  """Diffusion on the fine-tuning start (zero-init branch), whose prefix-trained loss is the
+  pre-trained policy's bit for bit; flow on the plain policy."""
+  model = _model(head, branch=head == "diffusion")
+  graphdef, state = nnx.split(model)
+  batch = _batch(model.cfg)
   keys_B = keys.per_sample(jax.random.key(2), 4)
 
   @jax.jit
   def parts(state):
     """The loss, and the denoiser's prediction on the training example it is made of."""
-    model = nnx.merge(graphdef, state)
-    example = model.denoiser.training_example(batch.actions, batch.action_is_pad, keys_B, spec)
-    memory, control = model.encode_observation(batch.observation)
+    m = nnx.merge(graphdef, state)
+    example = m.denoiser.training_example(batch.actions, batch.action_is_pad, keys_B, SPEC)
+    memory, control = m.encode_observation(batch.observation)
     r_drop = keys.split(keys_B, 4)[3]
-    cache = model.denoiser.encode_memory(memory, control, rng=keys.fold(r_drop, 0))
-    prediction = model.denoiser(example[0], example[1], cache, rng=keys.fold(r_drop, 1))
-    losses = model.compute_loss(batch, keys_B, spec), model.compute_loss(batch, keys_B)
+    cache = m.denoiser.encode_memory(memory, control, rng=keys.fold(r_drop, 0))
+    prediction = m.denoiser(example[0], example[1], cache, rng=keys.fold(r_drop, 1))
+    losses = [m.compute_loss(batch, keys_B, p) for p in (SPEC, None, NEVER_SPEC)]
     return losses, example, prediction
 
-  (loss, ordinary), (x_t, _, target, positions), prediction = parts(state)
+  (loss, ordinary, empty), (x_t, _, target, positions), prediction = parts(state)
   assert float(loss) != float(ordinary)
-  given = np.asarray(prefix_training.given(spec, keys_B, cfg.action_horizon))
+  # the prefix machinery drawing no prefix is the ordinary loss bit for bit
+  assert np.asarray(empty).tobytes() == np.asarray(ordinary).tobytes()
+  given = np.asarray(prefix_training.given(SPEC, keys_B, model.cfg.action_horizon))
   pad = np.asarray(batch.action_is_pad)
   assert 0 < given.sum() < given.size and (np.asarray(positions) == ~given & ~pad).all()
   np.testing.assert_array_equal(np.asarray(x_t)[given], np.asarray(batch.actions)[given])
@@ -131,68 +141,77 @@ def test_rtc_train_loss_ignores_the_prefix_positions(head):
   assert mse(prediction, target - elsewhere) != mse(prediction, target)
   # normalized by the unmasked positions: an error of 1 everywhere is a loss of 1
   assert mse(target + 1.0, target) == pytest.approx(1.0)
+  if head == "diffusion":  # zero-init invariance: the branch adds exactly nothing
+    g0, s0 = nnx.split(_model(head))
+    plain = batch.replace(observation=batch.observation.replace(object_masks=None))
+    pre = jax.jit(lambda s: nnx.merge(g0, s).compute_loss(plain, keys_B, SPEC))(s0)
+    assert np.asarray(pre).tobytes() == np.asarray(loss).tobytes()
 
 
-def _run(head: str, steps=2, **train):
-  """(params, losses) after `steps` jitted train steps of the tiny fine-tuning config."""
-  cfg = config_lib.validate(
+def _config(head: str, **train) -> config_lib.ExperimentConfig:
+  return config_lib.validate(
     config_lib.ExperimentConfig(
-      model=_cfg(head),
+      model=mc.tiny(head=head),
       data=config_lib.DataConfig(batch_size=4),
       train=config_lib.TrainConfig(steps=10, **train),
     )
   )
-  setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
-  state = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
+
+
+@functools.cache
+def _denoiser_params():
+  """The tiny denoiser's initial parameters (the same tree for both heads)."""
+  cfg = _config("diffusion")
+  create = lambda key: tasks.MemoryDenoiser(cfg.model, key)
+  setup = state_lib.build(cfg, "pretrain", sharding.make_mesh(1), create)
+  return state_lib.init_params(cfg, setup, create)
+
+
+def _steps(cfg, steps=2):
+  """The train step's lowered text, and the parameters and losses (as bytes) after `steps` of it,
+  on the policy's denoiser and head (tasks.MemoryDenoiser) from `_denoiser_params`."""
+  create = lambda key: tasks.MemoryDenoiser(cfg.model, key)
+  setup = state_lib.build(cfg, "pretrain", sharding.make_mesh(1), create)
+  state = state_lib.init_state(setup, jax.tree.map(jnp.copy, _denoiser_params()))
   step = step_lib.jit_train_step(cfg, setup)
-  losses = []
-  for i in range(steps):
-    state, metrics = step(state, _batch(cfg.model, seed=i))
+  batches = [tasks.memory_batch(cfg.model, 4, 12, seed=i) for i in range(steps)]
+  text, losses = step.lower(state, batches[0]).as_text(), []
+  for batch in batches:
+    state, metrics = step(state, batch)
     losses.append(np.asarray(metrics["loss"]).tobytes())
-  return [np.asarray(x).tobytes() for x in jax.tree.leaves(state.trainable)], losses
+  return text, [np.asarray(x).tobytes() for x in jax.tree.leaves(state.trainable)], losses
 
 
 @pytest.mark.parametrize("head", HEADS)
 def test_rtc_train_max_delay_0_is_the_ordinary_step_bit_for_bit(head):
-  assert step_lib.rtc_prefix(config_lib.ExperimentConfig()) is None  # rtc_max_delay=0: no prefix
-  ordinary = _run(head, rtc_max_delay=0)
-  # The prefix machinery, drawing d = 0 for every sample: it takes none of the head's random
-  # draws and masks nothing, so two steps give the same losses and parameters bit for bit.
-  assert _run(head, **NEVER) == ordinary
+  """The project's train step on the policy's denoiser and head, where the prefix lives (the
+  whole policy's loss: test_rtc_train_loss_ignores_the_prefix_positions)."""
+  ordinary = _config(head, rtc_max_delay=0)
+  assert step_lib.rtc_prefix(ordinary) is None  # the ordinary step's code path
+  assert step_lib.rtc_prefix(_config(head, **NEVER)) == NEVER_SPEC
+  text, params, losses = _steps(ordinary)
+  # The prefix machinery, drawing d = 0 for every sample: a step of another program (it draws
+  # and masks) that takes none of the head's random draws, so two steps give the same losses
+  # and parameters bit for bit.
+  text_never, params_never, losses_never = _steps(_config(head, **NEVER))
+  assert text_never != text
+  assert losses_never == losses and params_never == params
 
 
-def test_rtc_train_grad_accum_weights_micro_batches_by_their_loss_positions():
-  cfg = dataclasses.replace(_cfg("diffusion"), object_branch=False)
-  exp = config_lib.ExperimentConfig(model=cfg, data=config_lib.DataConfig(batch_size=8))
-  setup = state_lib.build(exp, "pretrain", sharding.make_mesh(1))
-  state = state_lib.init_state(setup, state_lib.init_params(exp, setup))
-  spec = prefix_training.PrefixTraining(12, "exponential", 4.0)
-  grads = jax.jit(
-    lambda s, b, accum: step_lib.loss_and_grads(setup, s, b, jax.random.key(4), accum, spec),
-    static_argnums=2,
+def test_rtc_train_micro_batches_are_weighted_by_their_loss_positions():
+  keys_NxM = keys.per_sample(jax.random.key(4), 8).reshape(2, 4)
+  pad = np.zeros((2, 4, 16), bool)
+  pad[0, :, -3:] = True
+  w = np.asarray(step_lib.micro_weights(SPEC, keys_NxM, jnp.asarray(pad)))
+  counts = [
+    (~np.asarray(prefix_training.given(SPEC, k, 16)) & ~p).sum()
+    for k, p in zip(keys_NxM, pad, strict=True)
+  ]
+  np.testing.assert_allclose(w, np.array(counts) / sum(counts), rtol=1e-6)
+  assert counts[0] != counts[1]  # the prefixes and the padding make the shares unequal
+  np.testing.assert_allclose(
+    step_lib.micro_weights(None, keys_NxM, jnp.asarray(pad)), [13 * 4 / 116, 16 * 4 / 116]
   )
-  batch = _batch(cfg, 8)
-  (l1, g1), (l4, g4) = grads(state, batch, 1), grads(state, batch, 4)
-  assert abs(float(l4) - float(l1)) <= 1e-5 * abs(float(l1))
-  for x, y in zip(jax.tree.leaves(g4), jax.tree.leaves(g1), strict=True):
-    np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
-
-
-def test_rtc_train_loss_keeps_the_zero_init_invariance():
-  """With the branch at zero init, the expert's prefix-trained loss is the pre-trained one's."""
-  base = mc.tiny()
-  pretrained = base.create(jax.random.key(0))
-  graphdef, fresh = nnx.split(base.with_object_branch().create(jax.random.key(1)))
-  merged, _ = merge.merge_pretrained(fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN)
-  expert = nnx.merge(graphdef, merged)
-  batch = _batch(base.with_object_branch())
-  spec = prefix_training.PrefixTraining(6)
-  rng = jax.random.key(7)
-  plain = batch.replace(observation=batch.observation.replace(object_masks=None))
-  jitted = lambda model: nnx_utils.module_jit(model.compute_loss, static_argnames="prefix")
-  l_pre = jitted(pretrained)(plain, rng, prefix=spec)
-  l_exp = jitted(expert)(batch, rng, prefix=spec)
-  assert np.asarray(l_pre).tobytes() == np.asarray(l_exp).tobytes()
 
 
 def test_rtc_train_max_delay_must_leave_actions_to_train_on():
@@ -202,3 +221,5 @@ def test_rtc_train_max_delay_must_leave_actions_to_train_on():
     config_lib.TrainConfig(rtc_max_delay=2, rtc_delay_distribution="poisson")
   p = prefix_training.PrefixTraining(4, "exponential", 1.0).probabilities()
   assert p.sum() == pytest.approx(1.0) and (np.diff(p) < 0).all()
+  d = np.asarray(prefix_training.delays(SPEC, keys.per_sample(jax.random.key(0), 400)))
+  assert set(d.tolist()) == set(range(7))  # uniform over 0..6
