@@ -33,10 +33,11 @@ NEVER_SPEC = prefix_training.PrefixTraining(1, "exponential", 0.01)
 def _model(head: str, branch: bool = False):
   """The tiny policy; with `branch`, the fine-tuning start: the object branch at zero init
   beside the pre-trained (branch-less) weights."""
-  pretrained = mc.tiny(head=head).create(jax.random.key(0))
+  pretrained = policy_lib.create(mc.tiny(head=head), jax.random.key(0))
   if not branch:
     return pretrained
-  graphdef, fresh = nnx.split(mc.tiny(head=head).with_object_branch().create(jax.random.key(1)))
+  expert = policy_lib.create(mc.tiny(head=head).with_object_branch(), jax.random.key(1))
+  graphdef, fresh = nnx.split(expert)
   merged, _ = merge.merge_pretrained(fresh, nnx.state(pretrained), policy_lib.OBJECT_BRANCH_PATTERN)
   return nnx.merge(graphdef, merged)
 
