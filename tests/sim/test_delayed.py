@@ -112,9 +112,9 @@ def test_the_delay_study_runs_the_training_time_rtc_mode(run_dir, rtc_run_dir):
   out = rtc_run_dir / "delay.jsonl"
   with pytest.raises(ValueError, match="rtc_max_delay"):
     delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",))
-  with pytest.raises(ValueError, match="not trained with"):  # an ordinary run as rtc_train's
+  with pytest.raises(ValueError, match="need a policy trained with"):  # an ordinary run
     delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",), rtc_train_run=run_dir)
-  with pytest.raises(ValueError, match="trained with"):  # soft guidance on an rtc-trained run
+  with pytest.raises(ValueError, match="not trained with"):  # guidance on an rtc-trained run
     delay_study.run(str(rtc_run_dir), "reach-v3", out, modes=("rtc",))
   kw = dict(delays=(8,), seeds=(0,), trials=1, max_steps=24, rtc_train_run=str(rtc_run_dir))
   rows = delay_study.run(str(run_dir), "reach-v3", out, modes=("rtc_train",), **kw)
