@@ -21,7 +21,9 @@ angles are recorded as that fixed orientation and ignored by `step_target`.
 
 from __future__ import annotations
 
+import functools
 import os
+import threading
 import typing
 import warnings
 
@@ -50,9 +52,22 @@ class StepResult(typing.NamedTuple):
   truncated: bool  # the episode reached max_steps
 
 
+_MT1_LOCK = threading.Lock()
+
+
+@functools.cache
+def _benchmark(task: str):
+  """Meta-World's MT1 benchmark of `task`, built once per process. Building it seeds and draws
+  from NumPy's process-wide random state (50 goal resets), so two threads building it at once
+  (the parallel evaluation's workers) interleave their draws and Meta-World's own check that the
+  50 goals differ can fail: the lock makes the construction one thread at a time."""
+  with _MT1_LOCK:
+    return metaworld.MT1(task, seed=0)
+
+
 def _make_env(task: str):
   """One goal-observable environment (the scripted experts read the goal from the state)."""
-  benchmark = metaworld.MT1(task, seed=0)
+  benchmark = _benchmark(task)
   env = benchmark.train_classes[task]()
   env.set_task(benchmark.train_tasks[0])
   env.reset()

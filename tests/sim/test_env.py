@@ -173,3 +173,32 @@ def test_recorded_targets_replay_the_demo(env):
     result = env.step_target(demo.action[t])
     obs = result.obs
   assert result.success
+
+
+def test_environments_built_by_threads_at_once_all_start():
+  """Meta-World's MT1 draws its 50 goals from NumPy's process-wide random state and checks they
+  differ: the parallel evaluation's workers build their environments at the same moment, and
+  without one construction at a time their draws interleaved and the check failed."""
+  import threading
+
+  from controlvla_jax.sim import env as env_lib
+
+  env_lib._benchmark.cache_clear()
+  tasks = ["button-press-topdown-v3", "door-open-v3", "drawer-close-v3", "reach-v3"] * 2
+  barrier, errors = threading.Barrier(len(tasks)), []
+
+  def build(task):
+    barrier.wait()
+    try:
+      env_lib._make_env(task)
+    except Exception as e:  # noqa: BLE001 - every worker's failure is reported below
+      errors.append(f"{task}: {e!r}")
+
+  threads = [threading.Thread(target=build, args=(t,)) for t in tasks]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join()
+  assert not errors, errors
+  # Each task's benchmark is built once and the same goals are handed to every environment.
+  assert env_lib._benchmark("door-open-v3") is env_lib._benchmark("door-open-v3")
