@@ -16,6 +16,14 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # Headless MuJoCo rendering, before any test module imports mujoco or metaworld.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# XLA's backend optimizations off: most of a test's CPU time is compiling tiny programs, which at
+# level 0 takes about half as long; a test compares results, never speed (the benchmarks under
+# controlvla_jax/bench run with XLA's defaults). Test subprocesses that set XLA_FLAGS of their
+# own start from CONTROLVLA_TEST_XLA_FLAGS.
+os.environ["CONTROLVLA_TEST_XLA_FLAGS"] = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = " ".join(
+  filter(None, [os.environ.get("XLA_FLAGS", ""), os.environ["CONTROLVLA_TEST_XLA_FLAGS"]])
+)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

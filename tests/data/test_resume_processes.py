@@ -34,7 +34,7 @@ def _port() -> int:
 
 def _launch(processes: int, workdir, data_dir, stats, stop=None) -> list[dict]:
   env = {**os.environ, "CONTROLVLA_TEST_JAX_CACHE": str(jax.config.jax_compilation_cache_dir or "")}
-  env.pop("XLA_FLAGS", None)
+  env["XLA_FLAGS"] = os.environ.get("CONTROLVLA_TEST_XLA_FLAGS", "")
   port = _port()
   cmd = [
     sys.executable,

@@ -73,7 +73,10 @@ _GLOBAL = textwrap.dedent("""
 
 
 def test_global_batch_on_eight_devices():
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+  flags = (
+    os.environ.get("CONTROLVLA_TEST_XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+  )
+  env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
   out = subprocess.run(
     [sys.executable, "-c", _GLOBAL], env=env, capture_output=True, text=True, timeout=120
   )

@@ -17,7 +17,10 @@ def main():
   p.add_argument("--workdir", required=True)
   p.add_argument("--first-batch-delay", type=float, default=0.0)  # seconds, before batch 1
   args = p.parse_args()
-  os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+  os.environ["XLA_FLAGS"] = (
+    os.environ.get("CONTROLVLA_TEST_XLA_FLAGS", "")
+    + f" --xla_force_host_platform_device_count={args.devices}"
+  )
   os.environ["JAX_PLATFORMS"] = "cpu"
   import jax
 

@@ -326,7 +326,7 @@ def worker(workdir: pathlib.Path, *args: str) -> subprocess.Popen:
     "JAX_PLATFORMS": "cpu",
     "CONTROLVLA_TEST_JAX_CACHE": str(jax.config.jax_compilation_cache_dir or ""),
   }
-  env.pop("XLA_FLAGS", None)
+  env["XLA_FLAGS"] = os.environ.get("CONTROLVLA_TEST_XLA_FLAGS", "")
   return subprocess.Popen(
     [sys.executable, str(WORKER), "--workdir", str(workdir), *args],
     stdout=subprocess.PIPE,

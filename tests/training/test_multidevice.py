@@ -18,7 +18,7 @@ WORKER = pathlib.Path(__file__).with_name("mesh_worker.py")
 def _env():
   env = dict(os.environ)
   env["CONTROLVLA_TEST_JAX_CACHE"] = str(jax.config.jax_compilation_cache_dir or "")
-  env.pop("XLA_FLAGS", None)
+  env["XLA_FLAGS"] = os.environ.get("CONTROLVLA_TEST_XLA_FLAGS", "")
   return env
 
 
