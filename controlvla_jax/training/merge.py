@@ -52,7 +52,7 @@ def merge_pretrained(
 
 
 def _value(leaf):
-  return leaf[...] if isinstance(leaf, nnx.Variable) else leaf
+  return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
 
 
 def _shape_dtype(leaf):

@@ -7,6 +7,7 @@ optimizer state and the EMA exist for `trainable` only.
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -81,11 +82,43 @@ def build(
   )
 
 
-def init_params(cfg: ExperimentConfig, setup: Setup, create: Create | None = None) -> nnx.State:
-  """Fresh parameters (of `create`, as in `build`), each shard created on its device."""
+def init_params(
+  cfg: ExperimentConfig,
+  setup: Setup,
+  create: Create | None = None,
+  only: re.Pattern | None = None,
+) -> nnx.State:
+  """Fresh parameters (of `create`, as in `build`), each shard created on its device.
+
+  Args:
+    only: with a pattern (searched in 'a/b/c' paths), only the matching parameters are created
+      and every other leaf is its jax.ShapeDtypeStruct, for a caller that fills them from a
+      checkpoint (a fine-tune's pre-trained weights). XLA then compiles only the initializers of
+      those leaves (the simulation policy's object branch: 7 CPU s instead of 24); they are
+      bitwise the values the full initialization gives them, the same keys reaching them.
+  """
   create = create or policy_lib.factory(cfg.model)
   params = lambda key: nnx.state(create(key), nnx.Param)
-  return jax.jit(params, out_shardings=setup.params_sharding)(jax.random.key(cfg.train.seed))
+  key = jax.random.key(cfg.train.seed)
+  if only is None:
+    return jax.jit(params, out_shardings=setup.params_sharding)(key)
+  flat = nnx.to_flat_state(jax.eval_shape(params, key))
+  shardings = dict(nnx.to_flat_state(setup.params_sharding))
+  picked = [path for path, _ in flat if only.search(nnx_utils.path_str(path))]
+
+  def subset(key):
+    full = dict(nnx.to_flat_state(params(key)))
+    return [full[path][...] for path in picked]
+
+  out_shardings = [_unbox(shardings[path]) for path in picked]
+  values = dict(zip(picked, jax.jit(subset, out_shardings=out_shardings)(key), strict=True))
+  return nnx.from_flat_state(
+    [(path, leaf.replace(values[path]) if path in values else leaf) for path, leaf in flat]
+  )
+
+
+def _unbox(leaf):
+  return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
 
 
 def from_params(setup: Setup, params: nnx.State) -> TrainState:

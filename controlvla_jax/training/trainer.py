@@ -126,9 +126,10 @@ def data_item(stats_hash: str, batch_iter) -> dict:
 
 def initial_params(cfg: ExperimentConfig, phase: str, setup, pretrained: str | None):
   """Fresh params; in fine-tuning, the pre-trained ones merged in (object branch from init)."""
-  params = state_lib.init_params(cfg, setup)
   if phase != "finetune" or not cfg.finetune.use_pretrained:
-    return with_vision_weights(cfg, params)
+    return with_vision_weights(cfg, state_lib.init_params(cfg, setup))
+  # Only the object branch comes from init: the rest is shapes that the checkpoint fills.
+  params = state_lib.init_params(cfg, setup, only=policy_lib.OBJECT_BRANCH_PATTERN)
   pre_cfg, _ = checkpoints.read_run_config(pretrained)  # preflight checked that it fits
   pre_model = pre_cfg.model.replace(object_branch=False)
   from flax import nnx

@@ -50,3 +50,28 @@ def test_init_params_take_the_converted_vision_weights(tmp_path):
   assert not np.array_equal(
     np.asarray(fresh_flat["vision/pos_embedding"]), np.asarray(got["vision/pos_embedding"])
   )
+
+
+def test_init_params_of_only_the_object_branch_equal_the_full_init():
+  """A fine-tune from a pre-trained run creates only the object branch (the rest is shapes that
+  the checkpoint fills): those leaves are bitwise the full initialization's, every other leaf is
+  its shape and dtype, and nothing is left out."""
+  import jax
+
+  from controlvla_jax.models import policy as policy_lib
+
+  cfg = config_lib.get("tiny_finetune")
+  setup = state_lib.build(cfg, "finetune", sharding.make_mesh(1))
+  full = flat_state(state_lib.init_params(cfg, setup))
+  part = flat_state(state_lib.init_params(cfg, setup, only=policy_lib.OBJECT_BRANCH_PATTERN))
+  assert set(part) == set(full)
+  new = {k for k in full if policy_lib.OBJECT_BRANCH_PATTERN.search(k)}
+  assert any(k.startswith("object_encoder/") for k in new) and any("key_z" in k for k in new)
+  for k, leaf in part.items():
+    v, ref = leaf.get_value(), full[k].get_value()
+    if k in new:
+      assert isinstance(v, jax.Array), k
+      np.testing.assert_array_equal(np.asarray(v), np.asarray(ref), err_msg=k)
+    else:
+      assert isinstance(v, jax.ShapeDtypeStruct), k
+      assert (v.shape, v.dtype) == (ref.shape, ref.dtype), k
