@@ -4,6 +4,9 @@
       --rtc-train-run RTC_RUN_DIR --out docs/results/delay_study.jsonl \\
       --plot docs/results/delay_study.png
 
+  # one more cell per mode and seed with the server's real latency at a 10 Hz control rate:
+  python -m controlvla_jax.studies.delay_study ... --delays 0,2,4,6,8,real --rate-hz 10
+
 Modes: sync, async, rtc (soft guidance), rtc_hard (inpainting) on the policy of `--run`, and
 rtc_train: real-time chunking against the same policy trained with training-time RTC
 (`--rtc-train-run`, a run with train.rtc_max_delay > 0, whose server keeps the frozen prefix
@@ -13,6 +16,15 @@ trial is one line of the JSONL file (`trial_line`: study "delay", mode, delay, s
 success, steps, seam_jump_mm, jerk, ...), a cell's lines written when it finishes, so a stopped
 study resumes at the next cell. Files of the earlier format (one line per cell, lists per trial)
 read as their trial lines (`trial_lines`).
+
+Delays are control steps injected by the simulation (it pauses while the server computes), or
+"real": the environment steps at `--rate-hz` control steps per second of wall time while the
+server computes on its own thread, and a reply is used from the first step after it arrived
+(`delayed.RealLatencyExecutor`). Such trial lines have delay "real", `rate_hz`, the measured delay
+of each reply in control steps (`delay_steps_measured`, with `delay_mean` and `delay_max`), the
+mean wall latency, and the steps the simulation could not keep the rate (`overruns`,
+`overrun_ms`; the study prints them). The server runs in this process, as for the injected
+delays, so what it measures includes sharing the machine with the simulation.
 """
 
 from __future__ import annotations
@@ -37,6 +49,8 @@ MODES = {
   "rtc_train": ("rtc", "hard", "rtc_train"),
 }
 DELAYS = (0, 2, 4, 6, 8)
+REAL = "real"  # the delay of a cell run with the server's real latency (module docstring)
+RATE_HZ = 10.0  # its default control rate
 
 
 def run(
@@ -51,12 +65,17 @@ def run(
   max_steps: int = 200,
   camera: str = "gripperPOV",
   rtc_train_run: str | None = None,
+  rate_hz: float = RATE_HZ,
 ) -> list[dict]:
-  """Runs (or resumes) every cell; returns all trial lines of `out`."""
+  """Runs (or resumes) every cell; returns all trial lines of `out`. A delay of "real" (`REAL`)
+  runs its cells with the server's real latency at `rate_hz` control steps per second."""
   runs = {"run": run_dir, "rtc_train": rtc_train_run}
   _check_modes(modes, runs)
+  _check_delays(delays)
   rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   grid = results(out)
+  if REAL in delays:
+    _check_rate(grid.rows(), rate_hz)
   done = grid.done()
   todo = [(m, d, s) for d in delays for m in modes for s in seeds if (m, d, s) not in done]
   with contextlib.ExitStack() as stack:
@@ -65,12 +84,14 @@ def run(
       execution, prefix_mode, served = MODES[mode]
       if served not in urls:
         urls[served] = stack.enter_context(evaluate.ServedRun(runs[served]))
+      real = delay == REAL
       res, stats = delayed.evaluate_delayed(
         runs[served],
         task,
         trials,
         execution=execution,
-        delay_steps=delay,
+        delay_steps=None if real else delay,
+        rate_hz=rate_hz if real else None,
         seed=seed,
         prefix_mode=prefix_mode,
         url=urls[served],
@@ -79,6 +100,8 @@ def run(
         progress=False,
       )
       cell = {"run": runs[served], "task": task, "mode": mode, "delay": delay, "seed": seed}
+      if real:
+        cell["rate_hz"] = rate_hz
       grid.add(
         [
           trial_line(cell, i, t, st)
@@ -116,11 +139,34 @@ def _check_modes(modes, runs: dict) -> None:
       )
 
 
+def _check_delays(delays) -> None:
+  bad = [d for d in delays if d != REAL and not (isinstance(d, int) and d >= 0)]
+  if bad:
+    raise ValueError(f"delays are control steps >= 0 or {REAL!r}; got {bad}")
+
+
+def _check_rate(rows: list[dict], rate_hz: float) -> None:
+  """Real-latency cells already in the file ran at one rate: a resume at another is refused
+  (a cell's key holds no rate, so its cells would count as done)."""
+  rates = {r.get("rate_hz") for r in rows if r["delay"] == REAL}
+  if rates - {rate_hz}:
+    raise ValueError(
+      f"the file's real-latency cells ran at {sorted(rates - {rate_hz})} Hz, not {rate_hz} Hz: "
+      "use their rate or another --out"
+    )
+
+
+def parse_delays(text: str) -> tuple:
+  """--delays' text, as `run` takes it: "0,2,real" -> (0, 2, "real")."""
+  return tuple(REAL if x.strip() == REAL else int(x) for x in text.split(","))
+
+
 def trial_line(cell: dict, trial: int, result: evaluate.TrialResult, stats) -> dict:
-  """One rollout's line: the cell's run, task, mode, delay and seed, then study "delay", the
-  trial's index, layout, noise base, success, steps, time to success, smoothness (jerk of the
-  commanded and reached xyz, mm per step^3; seam jump, mm; sim/smoothness.py), motion per step
-  and held steps (sim/delayed.TrialStats)."""
+  """One rollout's line: the cell's run, task, mode, delay and seed (and a real-latency cell's
+  rate_hz), then study "delay", the trial's index, layout, noise base, success, steps, time to
+  success, smoothness (jerk of the commanded and reached xyz, mm per step^3; seam jump, mm;
+  sim/smoothness.py), motion per step and held steps (sim/delayed.TrialStats), and with real
+  latency the measured delays (`measured_fields`)."""
   execution, prefix_mode, _ = MODES[cell["mode"]]
   return {
     "study": "delay",
@@ -139,6 +185,24 @@ def trial_line(cell: dict, trial: int, result: evaluate.TrialResult, stats) -> d
     "jerk_achieved": result.jerk_achieved,
     "step_mm": stats.step_mm,
     "held_steps": stats.held_steps,
+    **measured_fields(stats),
+  }
+
+
+def measured_fields(stats) -> dict:
+  """A real-latency trial's measurements: each reply's delay in control steps (from the step of
+  its request to the first it was seen at), their mean and largest, the mean wall latency, and
+  the steps that began late with their lateness in all; {} for an injected delay."""
+  d = stats.delay_steps_measured
+  if d is None:
+    return {}
+  return {
+    "delay_steps_measured": list(d),
+    "delay_mean": float(np.mean(d)) if d else None,
+    "delay_max": max(d, default=None),
+    "latency_ms_mean": float(np.mean(stats.latency_ms)) if stats.latency_ms else None,
+    "overruns": stats.overruns,
+    "overrun_ms": stats.overrun_ms,
   }
 
 
@@ -195,11 +259,21 @@ def _mean(values) -> float | None:
   return float(np.mean(values)) if values else None
 
 
-def cells(rows: list[dict]) -> dict[tuple[str, int], dict]:
-  """(mode, delay) -> pooled figures over the seeds' trial lines, modes in MODES order."""
+def _delay_order(delay) -> tuple:
+  """Injected delays by size, then "real"."""
+  return (1, 0) if delay == REAL else (0, delay)
+
+
+def cells(rows: list[dict]) -> dict[tuple[str, int | str], dict]:
+  """(mode, delay) -> pooled figures over the seeds' trial lines, modes in MODES order, each
+  mode's delays by size and "real" last (with its rate and measured delays pooled over the
+  replies)."""
   order = {m: i for i, m in enumerate(MODES)}
   out = {}
-  for key in sorted({(r["mode"], r["delay"]) for r in rows}, key=lambda k: (order[k[0]], k[1])):
+  keys = sorted(
+    {(r["mode"], r["delay"]) for r in rows}, key=lambda k: (order[k[0]], _delay_order(k[1]))
+  )
+  for key in keys:
     rs = [r for r in rows if (r["mode"], r["delay"]) == key]
     out[key] = {
       "k": int(sum(r["success"] for r in rs)),
@@ -213,7 +287,25 @@ def cells(rows: list[dict]) -> dict[tuple[str, int], dict]:
       "step_mm": float(np.mean([r["step_mm"] for r in rs])),
       "held": float(np.mean([r["held_steps"] for r in rs])),
     }
+    if key[1] == REAL:
+      measured = [d for r in rs for d in r["delay_steps_measured"]]
+      out[key].update(
+        rate_hz=rs[0]["rate_hz"],
+        delay_measured=_mean(measured),
+        delay_measured_max=max(measured, default=None),
+        overruns=int(sum(r["overruns"] for r in rs)),
+      )
   return out
+
+
+def _delay_text(delay, c: dict) -> str:
+  """The table's delay: the injected steps, or the real latency's rate and measured delay."""
+  if delay != REAL:
+    return str(delay)
+  return (
+    f"real, {c['rate_hz']:g} Hz: {_fmt(c['delay_measured'], '.1f')} "
+    f"(max {_fmt(c['delay_measured_max'], 'd')}, {c['overruns']} steps late)"
+  )
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -230,7 +322,7 @@ def table(rows: list[dict]) -> str:
   for (mode, delay), c in cells(rows).items():
     lo, hi = evaluate.wilson_interval(c["k"], c["n"])
     lines.append(
-      f"| {mode} | {delay} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
+      f"| {mode} | {_delay_text(delay, c)} | {c['k']}/{c['n']} ({c['k'] / c['n']:.0%}) "
       f"| [{lo:.0%}, {hi:.0%}] | {c['steps']:.0f} / {_fmt(c['steps_success'], '.0f')} "
       f"| {_fmt(c['seam_mm'])} | {_fmt(c['jerk'])} / {_fmt(c['jerk_achieved'])} "
       f"| {c['step_mm']:.2f} | {c['held']:.1f} |"
@@ -258,10 +350,10 @@ def _interval(diffs: list[float]) -> str:
 
 
 def comparisons(rows: list[dict], against: str = "rtc") -> str:
-  """`against` vs each other mode over the delays > 0 that both ran: success by a CMH test
-  stratified by (delay, seed), and the paired differences of the per-trial seam jump and jerk
-  (the trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with trial
-  i of the other), with normal 95% intervals."""
+  """`against` vs each other mode over the delays > 0 (and "real") that both ran: success by a
+  CMH test stratified by (delay, seed), and the paired differences of the per-trial seam jump and
+  jerk (the trials of a stratum share layouts and noise seeds, so trial i of one mode pairs with
+  trial i of the other), with normal 95% intervals."""
   by: dict[tuple, list[dict]] = {}
   for r in rows:
     by.setdefault((r["mode"], r["delay"], r["seed"]), []).append(r)
@@ -272,7 +364,10 @@ def comparisons(rows: list[dict], against: str = "rtc") -> str:
     "| --- | --- | --- | --- | --- | --- |",
   ]
   for mode in modes:
-    keys = sorted((d, s) for (m, d, s) in by if m == mode and d > 0 and (against, d, s) in by)
+    keys = sorted(
+      ((d, s) for (m, d, s) in by if m == mode and d != 0 and (against, d, s) in by),
+      key=lambda k: (_delay_order(k[0]), k[1]),
+    )
     if not keys:
       continue
     tables, seams, jerks, ka, kb, na, nb = {}, [], [], 0, 0, 0, 0
@@ -293,16 +388,24 @@ def comparisons(rows: list[dict], against: str = "rtc") -> str:
 
 def plot(rows: list[dict], path: pathlib.Path) -> pathlib.Path:
   """Success rate (with 95% intervals), seam jump and commanded jerk against the delay, one line
-  per mode."""
+  per mode; a real-latency cell is a star at its mean measured delay, in its mode's colour."""
   fig, (ax1, ax2, ax3) = plots.pyplot().subplots(1, 3, figsize=(13, 3.5))
   by = cells(rows)
   nan = lambda x: np.nan if x is None else x
   for mode in dict.fromkeys(m for m, _ in by):
-    keys = [k for k in by if k[0] == mode]
+    keys = [k for k in by if k[0] == mode and k[1] != REAL]
     d = np.array([k[1] for k in keys])
     plots.success_curve(ax1, d, [(by[k]["k"], by[k]["n"]) for k in keys], mode)
     ax2.plot(d, [nan(by[k]["seam_mm"]) for k in keys], marker="o", label=mode)
     ax3.plot(d, [nan(by[k]["jerk"]) for k in keys], marker="o", label=mode)
+    real = by.get((mode, REAL))
+    if real is not None and real["delay_measured"] is not None:
+      x, p = [real["delay_measured"]], real["k"] / real["n"]
+      lo, hi = evaluate.wilson_interval(real["k"], real["n"])
+      style = dict(color=ax2.lines[-1].get_color(), marker="*", markersize=10, linestyle="none")
+      ax1.errorbar(x, [p], yerr=[[p - lo], [hi - p]], capsize=3, label=f"{mode}, real", **style)
+      ax2.plot(x, [nan(real["seam_mm"])], **style)
+      ax3.plot(x, [nan(real["jerk"])], **style)
   ax1.set(xlabel="delay (control steps)", ylabel="success rate", ylim=(0, 1))
   ax2.set(xlabel="delay (control steps)", ylabel="seam jump (mm)")
   ax3.set(xlabel="delay (control steps)", ylabel="jerk of the targets (mm/step^3)")
@@ -318,7 +421,18 @@ def main(argv=None) -> int:
   parser.add_argument("--task", required=True)
   parser.add_argument("--out", required=True, type=pathlib.Path, help="JSONL, one line per trial")
   parser.add_argument("--plot", type=pathlib.Path, help="write the figure here")
-  parser.add_argument("--delays", default=",".join(map(str, DELAYS)))
+  parser.add_argument(
+    "--delays",
+    default=",".join(map(str, DELAYS)),
+    help=f"control steps, and {REAL!r} for one cell per mode and seed with the server's real "
+    "latency at --rate-hz (the environment steps at that rate while the server computes)",
+  )
+  parser.add_argument(
+    "--rate-hz",
+    type=float,
+    default=RATE_HZ,
+    help=f"control steps per second of the {REAL!r} cells (default {RATE_HZ:g})",
+  )
   parser.add_argument(
     "--modes", help=f"of {', '.join(MODES)} (default: all; rtc_train with --rtc-train-run)"
   )
@@ -336,13 +450,14 @@ def main(argv=None) -> int:
     args.run,
     args.task,
     args.out,
-    delays=ints(args.delays),
+    delays=parse_delays(args.delays),
     modes=tuple(args.modes.split(",")) if args.modes else tuple(modes),
     seeds=ints(args.seeds),
     trials=args.trials,
     max_steps=args.max_steps,
     camera=args.camera,
     rtc_train_run=args.rtc_train_run,
+    rate_hz=args.rate_hz,
   )
   print(table(rows))
   print()
