@@ -81,39 +81,42 @@ def run(
   with contextlib.ExitStack() as stack:
     urls: dict[str, str] = {}
     for mode, delay, seed in todo:
-      execution, prefix_mode, served = MODES[mode]
+      served = MODES[mode][2]
       if served not in urls:
         urls[served] = stack.enter_context(evaluate.ServedRun(runs[served]))
-      real = delay == REAL
-      res, stats = delayed.evaluate_delayed(
-        runs[served],
-        task,
-        trials,
-        execution=execution,
-        delay_steps=None if real else delay,
-        rate_hz=rate_hz if real else None,
-        seed=seed,
-        prefix_mode=prefix_mode,
-        url=urls[served],
-        camera=camera,
-        max_steps=max_steps,
-        progress=False,
-      )
       cell = {"run": runs[served], "task": task, "mode": mode, "delay": delay, "seed": seed}
-      if real:
+      if delay == REAL:
         cell["rate_hz"] = rate_hz
-      grid.add(
-        [
-          trial_line(cell, i, t, st)
-          for i, (t, st) in enumerate(zip(res.trials, stats, strict=True))
-        ]
-      )
-      print(
-        f"{mode} d={delay} seed {seed}: {res.successes}/{len(res.trials)}, "
-        f"{delayed.describe(stats)}",
-        flush=True,
-      )
+      grid.add(_run_cell(cell, urls[served], trials, camera=camera, max_steps=max_steps))
   return grid.rows()
+
+
+def _run_cell(cell: dict, url: str, trials: int, **kwargs) -> list[dict]:
+  """A cell's rollouts against the server at `url` (`kwargs`: evaluate's); -> its trial lines,
+  after printing its summary."""
+  execution, prefix_mode, _ = MODES[cell["mode"]]
+  real = cell["delay"] == REAL
+  res, stats = delayed.evaluate_delayed(
+    cell["run"],
+    cell["task"],
+    trials,
+    execution=execution,
+    delay_steps=None if real else cell["delay"],
+    rate_hz=cell["rate_hz"] if real else None,
+    seed=cell["seed"],
+    prefix_mode=prefix_mode,
+    url=url,
+    progress=False,
+    **kwargs,
+  )
+  print(
+    f"{cell['mode']} d={cell['delay']} seed {cell['seed']}: {res.successes}/{len(res.trials)}, "
+    f"{delayed.describe(stats)}",
+    flush=True,
+  )
+  return [
+    trial_line(cell, i, t, st) for i, (t, st) in enumerate(zip(res.trials, stats, strict=True))
+  ]
 
 
 def _check_modes(modes, runs: dict) -> None:
@@ -424,7 +427,7 @@ def main(argv=None) -> int:
   parser.add_argument(
     "--delays",
     default=",".join(map(str, DELAYS)),
-    help=f"control steps, and {REAL!r} for one cell per mode and seed with the server's real "
+    help=f"control steps (default %(default)s), and {REAL!r} for one cell per mode and seed with the server's real "
     "latency at --rate-hz (the environment steps at that rate while the server computes)",
   )
   parser.add_argument(

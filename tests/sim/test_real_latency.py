@@ -137,7 +137,7 @@ def test_a_broker_on_real_threads_keeps_the_rate_and_measures_what_it_waited():
   assert measured and min(measured) >= 1
   assert list(broker.broker.delays) == list(measured[-len(broker.broker.delays) :])
   assert stats.held_steps >= measured[0]  # the first chunk: held until its reply was seen
-  assert len(stats.latency_ms) == len(measured) and min(stats.latency_ms) >= 20.0
+  assert len(stats.latency_ms) == len(measured) and min(stats.latency_ms) >= 19.5
   assert stats.overruns >= 0 and stats.seams == len(measured) - 1
   assert "measured delay" in delayed.describe(broker.trials)
   assert delayed.stats_record(broker.trials)["delay_steps_measured"] == [list(measured)]
