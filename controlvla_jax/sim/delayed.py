@@ -27,6 +27,7 @@ executed xyz|, in mm), the mean xyz motion per step, and the steps spent holding
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable
@@ -328,8 +329,10 @@ def evaluate_delayed(
 ) -> tuple[evaluate_lib.EvalResult, list[TrialStats]]:
   """`evaluate.evaluate` with the delay and execution mode injected (or, with `rate_hz` and
   `delay_steps` None, the server's real latency at that control rate; `DelayedBroker`); query k
-  of trial j uses noise seed NOISE_BASE * seed + 1000 j + k. -> (the result, one TrialStats per
-  trial)."""
+  of trial j uses noise seed NOISE_BASE * seed + 1000 j + k. A request still in flight when the
+  evaluation closes its client finishes on its thread (the client reconnects for it) and is
+  dropped; with real latency the server started here stays up until then.
+  -> (the result, one TrialStats per trial)."""
   made: list[DelayedBroker] = []
 
   def make(client):
@@ -346,13 +349,18 @@ def evaluate_delayed(
     )
     return made[-1]
 
-  try:
-    result = evaluate_lib.evaluate(
-      run_dir, task, trials, seed=seed, make_broker=make, url=url, **kwargs
-    )
-  finally:
-    for broker in made:
-      broker.close()
+  with contextlib.ExitStack() as stack:
+    if rate_hz is not None and url is None:
+      url = stack.enter_context(
+        evaluate_lib.ServedRun(run_dir, kwargs.get("step"), kwargs.get("serve_jpeg_quality"))
+      )
+    try:
+      result = evaluate_lib.evaluate(
+        run_dir, task, trials, seed=seed, make_broker=make, url=url, **kwargs
+      )
+    finally:
+      for broker in made:
+        broker.close()
   made[0].finish()
   return result, made[0].trials
 
