@@ -21,7 +21,8 @@ Execution modes (controlvla_client/realtime.py):
 
 All three query every COUNT actions, so at d = 0 sync and async are the same episodes. Per trial
 it records the seam jump (mean over chunk switches of |first xyz of the new chunk - the last
-executed xyz|, in mm), the mean xyz motion per step, and the steps spent holding.
+executed xyz|, in mm), the mean xyz motion per step, and the steps spent holding; with real
+latency also each reply's delay in steps and wall latency, and the steps that began late.
 """
 
 from __future__ import annotations
