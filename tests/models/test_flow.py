@@ -1,6 +1,8 @@
 """The flow-matching head (model.head = "flow"): its Euler sampler and RTC guidance on known
 fields, the zero-init invariance as for diffusion, a loss that falls, and prefix conditioning."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,8 @@ from controlvla_jax.errors import UserError
 from controlvla_jax.models import config as mc, denoiser, diffusion, flow, policy as policy_lib
 from controlvla_jax.training import merge
 
-BASE = mc.tiny(head="flow")
+# The tiny flow policy with one ViT block on 32 px frames: the same head, branch and decoder.
+BASE = mc.tiny(head="flow", vision=dataclasses.replace(mc.TINY_VISION, image_size=32, depth=1))
 FLOW = BASE.flow
 
 
@@ -79,17 +82,25 @@ def test_soft_guidance_pulls_a_field_that_ignores_the_prefix():
 # --- the policy: the zero-init branch, training, prefixes -------------------------------------
 
 
-def _jit(model, method):
+_JITS = {}
+
+
+def _jit(model, name, method):
+  """`method(model, *args)` jitted once per graph and `name` (so tests that run the same model
+  the same way share one compile)."""
   graphdef, state = nnx.split(model)
-  return lambda *a: jax.jit(lambda s, *a: method(nnx.merge(graphdef, s), *a))(state, *a)
+  if (graphdef, name) not in _JITS:
+    _JITS[graphdef, name] = jax.jit(lambda s, *a: method(nnx.merge(graphdef, s), *a))
+  return lambda *a: _JITS[graphdef, name](state, *a)
 
 
 def _loss(model, batch, rng):
-  return _jit(model, lambda m, b, r: m.compute_loss(b, r))(batch, rng)
+  return _jit(model, "loss", lambda m, b, r: m.compute_loss(b, r))(batch, rng)
 
 
 def _sample(model, obs, rng, prefix=None, hard=False):
-  return _jit(model, lambda m, o, r, p: m.sample_actions(o, r, p, hard))(obs, rng, prefix)
+  sample = lambda m, o, r, p: m.sample_actions(o, r, p, hard)
+  return _jit(model, ("sample", prefix is None, hard), sample)(obs, rng, prefix)
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +142,10 @@ def test_flow_loss_and_actions_equal_pretrained_bitwise(models, batch):
   np.testing.assert_array_equal(np.asarray(a_pre), np.asarray(a_exp))
   # and the flow head is not the diffusion one in disguise: another loss, other actions
   diffusion_model = nnx.merge(
-    nnx.graphdef(policy_lib.create(mc.tiny(), jax.random.key(0))), nnx.state(pretrained)
+    nnx.graphdef(
+      nnx.eval_shape(lambda: policy_lib.create(BASE.replace(head="diffusion"), jax.random.key(0)))
+    ),
+    nnx.state(pretrained),
   )
   assert float(jnp.abs(_sample(diffusion_model, base_obs, rng) - a_pre).max()) > 1e-3
 
@@ -144,23 +158,33 @@ def _control_kernels(state, name):
   ]
 
 
-def test_flow_gradients_and_updates_of_kz_vz(models, batch):
+@pytest.fixture(scope="module")
+def training(models, batch):
+  """The expert's parameters, its jitted (loss, grads) on the batch and a jitted AdamW update:
+  compiled once for the tests that train."""
   _, expert = models
   graphdef, params, rest = nnx.split(nnx.clone(expert), nnx.Param, ...)
-  grad_fn = jax.jit(jax.grad(lambda p, r, b, k: nnx.merge(graphdef, p, r).compute_loss(b, k)))
-  g0 = grad_fn(params, rest, batch, jax.random.key(0))
-  assert all(float(jnp.abs(g).max()) > 0 for g in _control_kernels(g0, "value_z"))
-  assert all(float(jnp.abs(g).max()) == 0 for g in _control_kernels(g0, "key_z"))
+  loss = lambda p, r, k: nnx.merge(graphdef, p, r).compute_loss(batch, k)
+  loss_and_grads = jax.jit(jax.value_and_grad(loss))
   tx = optax.adamw(1e-3, b1=0.95, b2=0.999, weight_decay=1e-6)
 
   @jax.jit
-  def update(params, opt_state, rng):
-    updates, opt_state = tx.update(grad_fn(params, rest, batch, rng), opt_state, params)
+  def update(params, opt_state, grads):
+    updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state
 
-  opt_state, history = tx.init(params), [params]
+  return params, lambda p, k: loss_and_grads(p, rest, k), tx.init, update
+
+
+def test_flow_gradients_and_updates_of_kz_vz(training):
+  params, loss_and_grads, init, update = training
+  _, g0 = loss_and_grads(params, jax.random.key(0))
+  assert all(float(jnp.abs(g).max()) > 0 for g in _control_kernels(g0, "value_z"))
+  assert all(float(jnp.abs(g).max()) == 0 for g in _control_kernels(g0, "key_z"))
+  opt_state, history = init(params), [params]
   for step in range(2):
-    params, opt_state = update(params, opt_state, jax.random.key(step))
+    grads = g0 if step == 0 else loss_and_grads(params, jax.random.key(step))[1]
+    params, opt_state = update(params, opt_state, grads)
     history.append(params)
   moved = lambda a, b, name: [
     bool(jnp.any(x != y))
@@ -171,23 +195,12 @@ def test_flow_gradients_and_updates_of_kz_vz(models, batch):
   assert all(moved(history[0], history[2], "key_z")), "K_z must move by step 2"
 
 
-def test_a_tiny_flow_policy_fits_a_fixed_batch(models, batch):
-  pretrained, _ = models
-  graphdef, params, rest = nnx.split(nnx.clone(pretrained), nnx.Param, ...)
-  b = batch.replace(observation=batch.observation.replace(object_masks=None))
-  tx = optax.adam(1e-3)
-
-  @jax.jit
-  def step(params, opt_state, rng):
-    loss, g = jax.value_and_grad(lambda p: nnx.merge(graphdef, p, rest).compute_loss(b, rng))(
-      params
-    )
-    updates, opt_state = tx.update(g, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, loss
-
-  opt_state, losses = tx.init(params), []
+def test_a_tiny_flow_policy_fits_a_fixed_batch(training):
+  params, loss_and_grads, init, update = training
+  opt_state, losses = init(params), []
   for i in range(40):  # a fresh t and noise every step: the loss falls on average, not each step
-    params, opt_state, loss = step(params, opt_state, jax.random.key(i % 4))
+    loss, grads = loss_and_grads(params, jax.random.key(i % 4))
+    params, opt_state = update(params, opt_state, grads)
     losses.append(float(loss))
   assert np.isfinite(losses).all()
   assert np.mean(losses[-8:]) < 0.5 * np.mean(losses[:4]), losses

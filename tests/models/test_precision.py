@@ -1,6 +1,8 @@
 """bfloat16 compute and the attention kernels: the zero-init invariance bitwise in bf16, the bf16
 loss and served actions against f32, and jax.nn.dot_product_attention against the einsum path."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,21 +12,38 @@ from flax import nnx
 from controlvla_jax.models import attention, config as mc, policy as policy_lib
 from controlvla_jax.training import merge
 
-BF16 = mc.tiny(compute_dtype="bfloat16")
+# The tiny policy with one ViT block on 32 px frames: every module of the full one, faster built.
+TINY = mc.tiny(vision=dataclasses.replace(mc.TINY_VISION, image_size=32, depth=1))
+BF16 = TINY.replace(compute_dtype="bfloat16")
+
+_JITS = {}
+
+
+def _jit(model, name, method):
+  """`method(model, *args)` jitted once per graph and `name`: the tests that run the same model
+  (the same parameters or others) the same way share one compile."""
+  graphdef, state = nnx.split(model)
+  if (graphdef, name) not in _JITS:
+    _JITS[graphdef, name] = jax.jit(lambda s, *a: method(nnx.merge(graphdef, s), *a))
+  return lambda *a: _JITS[graphdef, name](state, *a)
 
 
 def _jit_loss(model):
-  graphdef, state = nnx.split(model)
-  return lambda b, r: jax.jit(lambda s, b, r: nnx.merge(graphdef, s).compute_loss(b, r))(
-    state, b, r
-  )
+  return _jit(model, "loss", lambda m, b, r: m.compute_loss(b, r))
 
 
 def _jit_sample(model):
-  graphdef, state = nnx.split(model)
-  return lambda o, r: jax.jit(lambda s, o, r: nnx.merge(graphdef, s).sample_actions(o, r))(
-    state, o, r
-  )
+  return _jit(model, "sample", lambda m, o, r: m.sample_actions(o, r))
+
+
+def _jit_encode(model):
+  """-> (memory, control, the denoiser's cross-attention cache)."""
+
+  def encode(m, obs):
+    memory, control = m.encode_observation(obs)
+    return memory, control, m.denoiser.encode_memory(memory, control)
+
+  return _jit(model, "encode", encode)
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +65,8 @@ def test_bf16_params_stay_f32_and_matmuls_run_in_bf16(bf16_models, batch):
   assert {v.dtype for v in jax.tree.leaves(nnx.state(expert, nnx.Param))} == {
     jnp.dtype(jnp.float32)
   }
-  memory, control = expert.encode_observation(batch.observation)
+  memory, control, cache = _jit_encode(expert)(batch.observation)
   assert memory.dtype == jnp.bfloat16 and control.dtype == jnp.float32  # object encoder: f32
-  cache = expert.denoiser.encode_memory(memory, control)
   assert {kv.dtype for kv in jax.tree.leaves(cache)} == {jnp.dtype(jnp.bfloat16)}
 
 
@@ -66,8 +84,7 @@ def test_bf16_zero_init_invariance_is_bitwise(bf16_models, batch):
 
 def test_bf16_control_stream_is_exactly_zero(bf16_models, batch):
   _, expert = bf16_models
-  memory, control = expert.encode_observation(batch.observation)
-  cache = expert.denoiser.encode_memory(memory, control)
+  _, _, cache = _jit_encode(expert)(batch.observation)
   layer = expert.denoiser.layers[0].cross_attn
   q = layer.query(jnp.ones((2, BF16.action_horizon, BF16.denoiser.width)))
   kz, vz = cache.control[0]
@@ -82,7 +99,7 @@ def test_bf16_control_stream_is_exactly_zero(bf16_models, batch):
 
 @pytest.mark.parametrize("branch", [False, True])
 def test_bf16_loss_is_within_2_percent_of_f32(batch, branch):
-  cfg = mc.tiny().with_object_branch() if branch else mc.tiny()
+  cfg = TINY.with_object_branch() if branch else TINY
   b = batch if branch else batch.replace(observation=batch.observation.replace(object_masks=None))
   f32 = policy_lib.create(cfg, jax.random.key(0))
   bf16 = policy_lib.with_compute_dtype(f32, "bfloat16")
@@ -116,7 +133,7 @@ def test_dot_product_attention_equals_einsum_function():
 
 def test_dot_product_attention_policy_equals_einsum_policy(batch):
   """ViT, sampling and the loss (whose dropped-out attention stays on einsum) agree to 1e-5."""
-  cfg = mc.tiny(attention="einsum").with_object_branch()
+  cfg = TINY.replace(attention="einsum").with_object_branch()
   ein = policy_lib.create(cfg, jax.random.key(0))
   graphdef = nnx.graphdef(
     nnx.eval_shape(lambda: policy_lib.create(cfg.replace(attention="xla"), jax.random.key(0)))
@@ -124,7 +141,8 @@ def test_dot_product_attention_policy_equals_einsum_policy(batch):
   dpa = nnx.merge(graphdef, nnx.state(ein))
   assert dpa.cfg.attention == "xla"
   rng = jax.random.key(3)
-  for fn in (_jit_sample, lambda m: lambda o, r: m.vision(o.image)):
+  vision = lambda m: _jit(m, "vision", lambda m, o, r: m.vision(o.image))
+  for fn in (_jit_sample, vision):
     np.testing.assert_allclose(
       np.asarray(fn(dpa)(batch.observation, rng)),
       np.asarray(fn(ein)(batch.observation, rng)),
@@ -140,7 +158,7 @@ def test_bf16_served_actions_are_close_to_f32_served(batch):
   """The bound: normalized actions (in [-1, 1]) within 0.05 of f32's, mean error under 0.01."""
   from controlvla_jax.serving.policy import ServingPolicy, hash_embedder, identity_norm_stats
 
-  cfg = mc.tiny().with_object_branch()
+  cfg = TINY.with_object_branch()
   model = policy_lib.create(cfg, jax.random.key(0))
   serve = lambda dtype: ServingPolicy(
     cfg,
