@@ -19,9 +19,15 @@ def _image(seed: int = 0) -> np.ndarray:
   return np.random.default_rng(seed).integers(0, 256, (2, 3, 32, 32, 3), dtype=np.uint8)
 
 
+def _encode(enc: conv_vision.ConvEncoder, image: np.ndarray) -> jax.Array:
+  """The encoder's tokens, jitted (op by op, every convolution would compile on its own)."""
+  graphdef, state = nnx.split(enc)
+  return jax.jit(lambda s, x: nnx.merge(graphdef, s)(x))(state, jnp.asarray(image))
+
+
 def test_grid_tokens_keep_leading_dims():
   enc = conv_vision.ConvEncoder(SMALL, rngs=nnx.Rngs(0))
-  out = enc(jnp.asarray(_image()))
+  out = _encode(enc, _image())
   assert SMALL.num_tokens == 16
   assert out.shape == (2, 3, 16, 32) and bool(jnp.isfinite(out).all())
 
@@ -29,10 +35,10 @@ def test_grid_tokens_keep_leading_dims():
 def test_keypoints_add_one_token():
   cfg = dataclasses.replace(SMALL, keypoints=8)
   enc = conv_vision.ConvEncoder(cfg, rngs=nnx.Rngs(0))
-  out = enc(jnp.asarray(_image()))
+  out = _encode(enc, _image())
   assert cfg.num_tokens == 17 and out.shape == (2, 3, 17, 32)
   # the grid tokens are those of the same encoder without keypoints (same seed, same parameters)
-  plain = conv_vision.ConvEncoder(SMALL, rngs=nnx.Rngs(0))(jnp.asarray(_image()))
+  plain = _encode(conv_vision.ConvEncoder(SMALL, rngs=nnx.Rngs(0)), _image())
   np.testing.assert_array_equal(np.asarray(out[..., :16, :]), np.asarray(plain))
 
 
@@ -57,7 +63,7 @@ def test_keypoints_from_the_finer_map():
   fmap = jnp.zeros((1, 8, 8, 8)).at[0, 6, 1, 3].set(1.0)
   axis = np.linspace(-1.0, 1.0, 8)
   np.testing.assert_allclose(np.asarray(enc.keypoints(fmap))[0, 0], [axis[1], axis[6]], atol=1e-6)
-  assert enc(jnp.asarray(_image())).shape == (2, 3, 17, 32)
+  assert _encode(enc, _image()).shape == (2, 3, 17, 32)
 
 
 def test_keypoints_only_for_the_conv_encoder():
@@ -72,7 +78,9 @@ def test_keypoints_only_for_the_conv_encoder():
 def test_keypoint_policy_builds_and_its_loss_is_finite():
   from controlvla_jax.models import config as mc
 
-  cfg = mc.sim(vision=dataclasses.replace(SMALL, keypoints=4))
+  # the sim policy with a one-layer, 32-wide decoder: the keypoint token's path, faster built
+  denoiser = dataclasses.replace(mc.SIM_DENOISER, width=32, depth=1)
+  cfg = mc.sim(vision=dataclasses.replace(SMALL, keypoints=4), denoiser=denoiser)
   graphdef, state = nnx.split(policy_lib.create(cfg, jax.random.key(0)))
   # jitted: op by op, the sim model's convolutions take far longer than their compile
   loss = jax.jit(lambda s, b: nnx.merge(graphdef, s).compute_loss(b, jax.random.key(1)))(

@@ -1,5 +1,7 @@
 """The zero-init invariance of the control branch, each fact of DESIGN.md asserted on its own."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,8 @@ from flax import nnx
 from controlvla_jax.models import config as mc, policy as policy_lib
 from controlvla_jax.training import merge
 
-BASE = mc.tiny()
+# The tiny policy with one ViT block on 32 px frames: the same branch and decoder, faster built.
+BASE = mc.tiny(vision=dataclasses.replace(mc.TINY_VISION, image_size=32, depth=1))
 
 
 def _expert_from(pretrained, zero_init=True, seed=1):
@@ -38,14 +41,24 @@ def batch():
   return jax.tree.map(jnp.asarray, b)
 
 
-def _loss(model, batch, rng):
+_JITS = {}
+
+
+def _jit(model, name, method):
+  """`method(model, *args)` jitted once per graph and `name` (one compile for every test that
+  runs the same model, whatever its parameters, the same way)."""
   graphdef, state = nnx.split(model)
-  return jax.jit(lambda s, b, r: nnx.merge(graphdef, s).compute_loss(b, r))(state, batch, rng)
+  if (graphdef, name) not in _JITS:
+    _JITS[graphdef, name] = jax.jit(lambda s, *a: method(nnx.merge(graphdef, s), *a))
+  return lambda *a: _JITS[graphdef, name](state, *a)
+
+
+def _loss(model, batch, rng):
+  return _jit(model, "loss", lambda m, b, r: m.compute_loss(b, r))(batch, rng)
 
 
 def _sample(model, obs, rng):
-  graphdef, state = nnx.split(model)
-  return jax.jit(lambda s, o, r: nnx.merge(graphdef, s).sample_actions(o, r))(state, obs, rng)
+  return _jit(model, "sample", lambda m, o, r: m.sample_actions(o, r))(obs, rng)
 
 
 def test_loss_and_actions_equal_pretrained_bitwise(models, batch):
@@ -63,7 +76,9 @@ def test_loss_and_actions_equal_pretrained_bitwise(models, batch):
 
 def test_object_tokens_are_nonzero_and_reach_the_branch(models, batch):
   _, expert = models
-  tokens = expert.object_encoder(batch.observation.object_masks[:, -1])
+  tokens = _jit(expert, "objects", lambda m, masks: m.object_encoder(masks))(
+    batch.observation.object_masks[:, -1]
+  )
   cfg = BASE.with_object_branch()
   assert tokens.shape == (2, cfg.control_length - 1, BASE.denoiser.width)
   assert float(jnp.abs(tokens).min(axis=-1).max()) > 0
@@ -115,12 +130,17 @@ def test_gradients_and_updates_of_kz_vz(models, batch):
   assert all(float(jnp.abs(g).max()) == 0 for g in _control_leaves(g0, "key_z"))
 
   tx = optax.adamw(1e-3, b1=0.95, b2=0.999, weight_decay=1e-6)
+
+  @jax.jit
+  def update(params, opt_state, g):
+    updates, opt_state = tx.update(g, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
   opt_state = tx.init(params)
   history = [params]
   for step in range(2):
-    g = _grads(nnx.merge(graphdef, params, rest), batch, jax.random.key(step))
-    updates, opt_state = tx.update(g, opt_state, params)
-    params = optax.apply_updates(params, updates)
+    g = g0 if step == 0 else _grads(nnx.merge(graphdef, params, rest), batch, jax.random.key(step))
+    params, opt_state = update(params, opt_state, g)
     history.append(params)
 
   moved = lambda a, b, name: [
@@ -136,6 +156,8 @@ def test_random_init_switch_changes_outputs(models, batch):
   pretrained, expert = models
   noisy = _expert_from(pretrained, zero_init=False)
   assert all(float(jnp.abs(k).max()) > 0 for k in _control_leaves(nnx.state(noisy), "key_z"))
+  # the switch is only the branch's init: its weights in the expert's graph run the same program
+  noisy = nnx.merge(nnx.graphdef(expert), nnx.state(noisy))
   rng = jax.random.key(7)
   a_exp = _sample(expert, batch.observation, rng)
   a_rand = _sample(noisy, batch.observation, rng)
