@@ -170,8 +170,13 @@ def test_trainer_trains_from_memory(helpers, droidlike_dir, tmp_path):
   from controlvla_jax.training import trainer
 
   cfg = _cfg(helpers, droidlike_dir)
+  m = cfg.model  # one layer of each: the switch is the same at any depth, at half the compile
+  one_layer = m.replace(
+    vision=dataclasses.replace(m.vision, depth=1), denoiser=dataclasses.replace(m.denoiser, depth=1)
+  )
   cfg = dataclasses.replace(
     cfg,
+    model=one_layer,
     train=config.TrainConfig(
       steps=3, log_every=1, checkpoint_every=3, workdir=str(tmp_path / "run")
     ),

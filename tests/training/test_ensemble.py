@@ -21,6 +21,9 @@ def _cfg(workdir, **train):
     "optim.warmup_steps=1",
     "finetune.use_pretrained=False",
     "finetune.mode=full",
+    # One layer of each: a member is its seed's run at any depth, at about half the compile.
+    "model.vision.depth=1",
+    "model.denoiser.depth=1",
   ]
   return config_lib.get("tiny_finetune", overrides + [f"train.{k}={v}" for k, v in train.items()])
 

@@ -21,6 +21,9 @@ from controlvla_jax.training import (
 )
 
 DEPTH = 2  # tiny denoiser layers
+# The runs below train a one-layer encoder and denoiser: what they prove holds at any depth, and a
+# layer fewer is about half of each compile.
+ONE_LAYER = ["model.vision.depth=1", "model.denoiser.depth=1"]
 
 
 def tiny_cfg(workdir, **train):
@@ -102,10 +105,11 @@ def test_object_encoder_trains_at_the_vision_lr(tmp_path):
 @pytest.fixture(scope="module")
 def four_steps(tmp_path_factory, fake_batches):
   """Uninterrupted 4-step object-branch fine-tune (from random init, as the ablation allows), a
-  checkpoint every two steps: (cfg, initial state, final state, loss.png's bytes as the batch of
-  step 3 is drawn, i.e. after the first checkpoint and while the run still trains)."""
-  cfg = tiny_cfg(tmp_path_factory.mktemp("straight"))
-  cfg = config_lib.override(cfg, ["finetune.use_pretrained=False"])
+  checkpoint every two steps, the raw weights as its policy (train.policy_weights="raw"): (cfg,
+  initial state, final state, loss.png's bytes as the batch of step 3 is drawn, i.e. after the
+  first checkpoint and while the run still trains)."""
+  cfg = tiny_cfg(tmp_path_factory.mktemp("straight"), policy_weights="raw")
+  cfg = config_lib.override(cfg, ["finetune.use_pretrained=False", *ONE_LAYER])
   setup = state_lib.build(cfg, "finetune", trainer.sharding.make_mesh(1))
   init = state_lib.init_state(setup, state_lib.init_params(cfg, setup))
   init = jax.device_get(init)
@@ -147,36 +151,43 @@ def test_optimizer_state_only_for_trainables(four_steps):
   assert 2 * n_train <= n_opt <= 2 * n_train + 16
 
 
-class Interrupt(Exception):
-  pass
+@pytest.fixture(scope="module")
+def stopped_then_resumed(four_steps, tmp_path_factory, fake_batches):
+  """The four steps' run again in a new directory, a NaN action in the batch of its third step,
+  then resumed with the good batches: (workdir, the error it stopped with, the checkpoint steps
+  it left, the state the resume trained to). One stopped run serves both the stop's test and the
+  resume's (a stop after the step-2 checkpoint is what any interruption leaves)."""
+  cfg4, _, _, _ = four_steps
+  workdir = tmp_path_factory.mktemp("stopped")
+  cfg = config_lib.override(cfg4, [f"train.workdir={workdir}"])
+  good, stats = fake_batches(cfg), identity_norm_stats(cfg.model)
 
-
-def test_resume_is_bitwise_identical(four_steps, tmp_path, fake_batches):
-  cfg4, _, straight, _ = four_steps
-  cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
-  batches = fake_batches(cfg)
-
-  def interrupted(start):  # preempted after two steps (the step-2 checkpoint is written)
-    for i, b in enumerate(batches(start)):
-      if i == 2:
-        raise Interrupt
+  def poisoned(start):
+    for i, b in enumerate(good(start)):
+      if start + i == 2:  # the third step sees a NaN action
+        b = b.replace(
+          actions=np.where(
+            np.arange(b.actions.size).reshape(b.actions.shape) == 0, np.nan, b.actions
+          ).astype(np.float32)
+        )
       yield b
 
-  with pytest.raises(Interrupt):
-    trainer.train(
-      cfg, "finetune", batches=interrupted, stats=identity_norm_stats(cfg.model), progress=False
-    )
-  resumed = jax.device_get(
-    trainer.train(
-      cfg, "finetune", batches=batches, stats=identity_norm_stats(cfg.model), progress=False
-    )
-  )
+  with pytest.raises(metrics_lib.NonFiniteLossError) as stopped:
+    trainer.train(cfg, "finetune", batches=poisoned, stats=stats, progress=False)
+  left = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+  resumed = trainer.train(cfg, "finetune", batches=good, stats=stats, progress=False)
+  return workdir, stopped.value, left, jax.device_get(resumed)
+
+
+def test_resume_is_bitwise_identical(four_steps, stopped_then_resumed):
+  _, _, straight, _ = four_steps
+  workdir, _, _, resumed = stopped_then_resumed
   assert int(resumed.step) == 4
   for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed), strict=True):
     assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
-  rows = (tmp_path / "metrics.jsonl").read_text().splitlines()
+  rows = (workdir / "metrics.jsonl").read_text().splitlines()
   assert [int(re.search(r'"step": (\d+)', r).group(1)) for r in rows] == [1, 2, 3, 4]
-  assert (tmp_path / "loss.png").exists()
+  assert (workdir / "loss.png").exists()
 
 
 def test_loss_png_is_refreshed_at_each_checkpoint(four_steps):
@@ -190,42 +201,20 @@ def test_loss_png_is_refreshed_at_each_checkpoint(four_steps):
   assert not list(pathlib.Path(cfg.train.workdir).glob("*.partial"))
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
-  four_steps, tmp_path, fake_batches
-):
-  cfg4, _, _, _ = four_steps
-  cfg = config_lib.override(cfg4, [f"train.workdir={tmp_path}"])
-  good = fake_batches(cfg)
-
-  def poisoned(start):
-    for i, b in enumerate(good(start)):
-      if start + i == 2:  # the third step sees a NaN action
-        b = b.replace(
-          actions=np.where(
-            np.arange(b.actions.size).reshape(b.actions.shape) == 0, np.nan, b.actions
-          ).astype(np.float32)
-        )
-      yield b
-
-  with pytest.raises(metrics_lib.NonFiniteLossError, match="step 3"):
-    trainer.train(
-      cfg, "finetune", batches=poisoned, stats=identity_norm_stats(cfg.model), progress=False
-    )
-  steps = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
-  assert steps == [2]
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(stopped_then_resumed):
+  _, error, left, _ = stopped_then_resumed
+  assert isinstance(error, metrics_lib.NonFiniteLossError) and "step 3" in str(error)
+  assert left == [2]
 
 
-def test_policy_weights_raw_saves_the_optimizers_weights(tmp_path, fake_batches):
+def test_policy_weights_raw_saves_the_optimizers_weights(four_steps):
   """train.policy_weights="raw" (the released deployment) puts the raw weights, not the EMA, in
   the policy item that serving and fine-tuning read; the train state keeps both."""
   from controlvla_jax.training import checkpoints
 
-  cfg = tiny_cfg(tmp_path, steps=2, policy_weights="raw")
-  cfg = config_lib.override(cfg, ["finetune.use_pretrained=False"])
-  stats = identity_norm_stats(cfg.model)
-  final = trainer.train(cfg, "finetune", batches=fake_batches(cfg), stats=stats, progress=False)
-  _, model, _, step = checkpoints.load_policy(tmp_path)
-  final = jax.device_get(final)
+  cfg, _, final, _ = four_steps
+  assert cfg.train.policy_weights == "raw"
+  _, model, _, step = checkpoints.load_policy(cfg.train.workdir)
   policy = _bytes(nnx.state(model, nnx.Param))
-  assert step == 2 and policy == _bytes(state_lib.policy_params(final, use_ema=False))
+  assert step == 4 and policy == _bytes(state_lib.policy_params(final, use_ema=False))
   assert policy != _bytes(state_lib.policy_params(final, use_ema=True))
