@@ -83,6 +83,27 @@ def locate(kind: str, weights: str | os.PathLike | None = None) -> dict:
   return found
 
 
+_TOWERS: dict[tuple, object] = {}
+_TOWERS_LOCK = threading.Lock()
+
+
+def _shared_tower(kind: str, files: dict):
+  """The loaded encoder of `files`, one per process: every embedder of the same files (a
+  trainer's, a server's, the next run's in the same process) shares its weights and compiles.
+  Keyed by the files' paths, sizes and modification times, so a file replaced on disk loads anew."""
+  from controlvla_jax.text import towers  # imports JAX
+
+  stamp = tuple(
+    (name, str(path), path.stat().st_size, path.stat().st_mtime_ns)
+    for name, path in sorted(files.items())
+    if path.is_file()
+  )
+  with _TOWERS_LOCK:
+    if (kind, stamp) not in _TOWERS:
+      _TOWERS[(kind, stamp)] = towers.load(kind, files)
+    return _TOWERS[(kind, stamp)]
+
+
 class TextEmbedder:
   """`embedder(texts) -> float32 [N, dim]`, each distinct text encoded once."""
 
@@ -145,9 +166,7 @@ class TextEmbedder:
 
   def _load(self):
     if self._tower is None:
-      from controlvla_jax.text import towers  # imports JAX
-
-      self._tower = towers.load(self.kind, self.files)
+      self._tower = _shared_tower(self.kind, self.files)
     return self._tower
 
   def _compute(self, texts: list[str]) -> np.ndarray:

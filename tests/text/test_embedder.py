@@ -32,8 +32,12 @@ def test_cached_embeddings_are_reused_not_recomputed(tmp_path):
 def test_token_lengths_share_one_compiled_shape(tmp_path):
   embedder = TextEmbedder("minilm", cache_dir=tmp_path)
   embedder(["push"])
+  compiled = embedder._tower._apply.jitted._cache_size()
   embedder(["push the red button twice"])  # another batch, length in the same bucket of 16
-  assert embedder.num_computed == 2 and embedder._tower._apply.jitted._cache_size() == 1
+  assert embedder.num_computed == 2 and embedder._tower._apply.jitted._cache_size() == compiled
+  # Another embedder of the same files in this process shares the loaded encoder (and its
+  # compiles): a second run in one process does not load MiniLM again.
+  assert TextEmbedder("minilm", cache_dir=tmp_path / "other")._load() is embedder._tower
   assert [embedder_lib._bucket(n, 256) for n in (1, 16, 17, 200, 300)] == [16, 16, 32, 256, 256]
   assert [embedder_lib._bucket(n, 64, start=1) for n in (1, 3, 64)] == [1, 4, 64]
 
