@@ -23,7 +23,8 @@ def env():
 
 
 def _tiny_run(workdir, fake_batches, *overrides):
-  """A one-step tiny run (real orbax checkpoint, identity statistics) in `workdir`."""
+  """A one-step tiny run (real orbax checkpoint, identity statistics) in `workdir`, one layer in
+  each transformer: what is traced to train and to serve it is half the tiny policy's."""
   from controlvla_jax import config as config_lib
   from controlvla_jax.serving.policy import identity_norm_stats
   from controlvla_jax.training import trainer
@@ -36,6 +37,8 @@ def _tiny_run(workdir, fake_batches, *overrides):
       "data.batch_size=2",
       "train.checkpoint_every=1",
       "optim.warmup_steps=0",
+      "model.vision.depth=1",
+      "model.denoiser.depth=1",
       *overrides,
     ],
   )

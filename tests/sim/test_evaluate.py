@@ -7,7 +7,14 @@ import pytest
 from controlvla_jax.sim import env as env_lib, evaluate
 
 
-def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
+@pytest.fixture(scope="module")
+def served(run_dir):
+  """One server of the run's policy for the module's evaluations: each is a client of its own."""
+  with evaluate.ServedRun(str(run_dir)) as url:
+    yield url
+
+
+def test_two_trials_match_the_envs_own_success_flag(run_dir, served, monkeypatch):
   flags: list[list[bool]] = []
   make = env_lib._make_env
 
@@ -30,7 +37,9 @@ def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
     return env
 
   monkeypatch.setattr(env_lib, "_make_env", spying_make)
-  res = evaluate.evaluate(str(run_dir), "reach-v3", trials=2, max_steps=15, progress=False)
+  res = evaluate.evaluate(
+    str(run_dir), "reach-v3", trials=2, max_steps=15, progress=False, url=served
+  )
   episodes = flags[-2:]  # the constructor's own reset comes first
   assert len(res.trials) == 2
   for trial, seen in zip(res.trials, episodes, strict=True):
@@ -43,17 +52,17 @@ def test_two_trials_match_the_envs_own_success_flag(run_dir, monkeypatch):
   assert 0.0 <= lo <= res.rate <= hi <= 1.0
 
 
-def test_parallel_workers_run_every_trial_on_its_own_layout(run_dir):
+def test_parallel_workers_run_every_trial_on_its_own_layout(run_dir, served):
   res = evaluate.evaluate(
-    str(run_dir), "reach-v3", trials=3, max_steps=4, progress=False, workers=2, seed=1
+    str(run_dir), "reach-v3", trials=3, max_steps=4, progress=False, workers=2, seed=1, url=served
   )
   assert [t.seed for t in res.trials] == [evaluate.layout_seed(1, i) for i in range(3)]
   assert all(t.steps == 4 or t.success for t in res.trials)  # each ran to the cap or succeeded
 
 
-def test_a_failing_worker_stops_the_evaluation_with_its_error(run_dir):
+def test_a_failing_worker_stops_the_evaluation_with_its_error(run_dir, served):
   with pytest.raises(RuntimeError, match="evaluation worker failed"):
-    evaluate.evaluate(str(run_dir), "reach-v3", trials=2, camera="corner3", workers=2)
+    evaluate.evaluate(str(run_dir), "reach-v3", trials=2, camera="corner3", workers=2, url=served)
 
 
 def test_wilson_interval_known_values():
@@ -143,33 +152,34 @@ def targets(monkeypatch) -> list[np.ndarray]:
   return seen
 
 
-def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, targets):
+def test_seeded_noise_replays_a_trial_exactly_and_unseeded_does_not(run_dir, served, targets):
   runs = []
-  with evaluate.ServedRun(str(run_dir)) as url:  # one server for the four evaluations
-    for seed_noise in (True, True, False, False):
-      targets.clear()
-      res = evaluate.evaluate(
-        str(run_dir),
-        "reach-v3",
-        trials=2,
-        max_steps=9,
-        progress=False,
-        seed_noise=seed_noise,
-        url=url,
-      )
-      runs.append((np.stack(targets), [t.noise_seed for t in res.trials]))
+  for seed_noise in (True, True, False, False):  # one server for the four evaluations
+    targets.clear()
+    res = evaluate.evaluate(
+      str(run_dir),
+      "reach-v3",
+      trials=2,
+      max_steps=9,
+      progress=False,
+      seed_noise=seed_noise,
+      url=served,
+    )
+    runs.append((np.stack(targets), [t.noise_seed for t in res.trials]))
   assert runs[0][1] == [evaluate.noise_seed(evaluate.layout_seed(0, i)) for i in range(2)]
   np.testing.assert_array_equal(runs[0][0], runs[1][0])  # the same noise, the same rollout
   assert runs[2][1] == [None, None]
   assert not np.array_equal(runs[2][0], runs[3][0])  # the server draws fresh noise per request
 
 
-def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, targets, tmp_path):
+def test_eval_layout_replays_one_trial_of_a_larger_evaluation(run_dir, served, targets, tmp_path):
   import json
 
   from controlvla_jax import cli
 
-  res = evaluate.evaluate(str(run_dir), "reach-v3", trials=3, max_steps=9, progress=False, seed=2)
+  res = evaluate.evaluate(
+    str(run_dir), "reach-v3", trials=3, max_steps=9, progress=False, seed=2, url=served
+  )
   assert [t.steps for t in res.trials] == [9, 9, 9]
   third = np.stack(targets[18:27])
   targets.clear()

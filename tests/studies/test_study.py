@@ -5,6 +5,7 @@ rollouts: cell order, per-arm learning rates, the trial lines, the report's sect
 
 import dataclasses
 import json
+import pathlib
 import shutil
 import socket
 
@@ -53,9 +54,25 @@ def _small(tmp_path, **kw):
     eval_max_steps=6,
     image_size=32,
     num_videos=0,
+    workers=1,  # collection in this process (tests/sim/test_collect.py covers the workers)
     eval_workers=1,
   )
   return study_config.StudyConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+  """The data of the end-to-end studies below (the same corpus and few-shot set for both:
+  `_small`'s, with a pilot on the main task), collected once by the study's own collection."""
+  root = tmp_path_factory.mktemp("collected")
+  datasets.collect_data(_small(root, pilot_tasks=(TASK,), pilot_steps=(4,), pilot_demos=2))
+  return root / "study" / "data"
+
+
+def _with_data(cfg, collected):
+  """`cfg` with `collected` copied into its data folder, where its collection would write it."""
+  shutil.copytree(collected, pathlib.Path(cfg.out_dir) / "data")
+  return cfg
 
 
 def _run(cfg):
@@ -64,7 +81,7 @@ def _run(cfg):
 
 
 @pytest.mark.slow
-def test_study_runs_every_stage_and_resumes(tmp_path):
+def test_study_runs_every_stage_and_resumes(tmp_path, collected):
   md = tmp_path / "RESULTS.md"
   md.write_text("# top\n\n<!-- study:study -->\nold\n<!-- /study:study -->\n\ntail\n")
   cfg = _small(
@@ -80,6 +97,7 @@ def test_study_runs_every_stage_and_resumes(tmp_path):
     perturbations=("object_color",),
     publish_priors=True,
   )
+  _with_data(cfg, collected)  # collected as this study collects it (and does again below)
   before = status_lib.status(cfg)
   assert [(c["state"], c["held_by"], c["evaluations"]) for c in before] == [
     ("pending", None, "0/2"),
@@ -577,7 +595,7 @@ def test_the_scaling_table_tests_controlvla_against_scratch_at_each_demo_count()
 
 
 @pytest.mark.slow
-def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
+def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path, collected):
   cfg = _small(
     tmp_path,
     results_dir=str(tmp_path / "results"),
@@ -585,7 +603,9 @@ def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path):
     matched_curve_steps=(4,),
     matched_curve_seeds=(0,),
     pretrain_steps=4,  # the matched budget: 4 + B = 8
+    eval_envs=0,  # through a server (the study above evaluates in batched environments)
   )
+  _with_data(cfg, collected)
   assert cells_lib.cell_keys(cfg, (TASK, 2, "dp_scratch", 0))[-1][0] == "main"  # no curve
   path = _run(cfg)
   run = cells_lib.cell_run(cfg, TASK, 2, "dp_scratch_matched", 0)
