@@ -96,6 +96,9 @@ def test_study_runs_every_stage_and_resumes(tmp_path, collected):
     prior_trials=1,
     perturbations=("object_color",),
     publish_priors=True,
+    # Through the server; the compute-matched study below evaluates in batched environments,
+    # whose warmup also compiles the batch-2 sampler (for 3 evaluations there, not 9 here).
+    eval_envs=0,
   )
   _with_data(cfg, collected)  # collected as this study collects it (and does again below)
   before = status_lib.status(cfg)
@@ -603,7 +606,6 @@ def test_the_compute_matched_arm_keeps_and_evaluates_its_curve(tmp_path, collect
     matched_curve_steps=(4,),
     matched_curve_seeds=(0,),
     pretrain_steps=4,  # the matched budget: 4 + B = 8
-    eval_envs=0,  # through a server (the study above evaluates in batched environments)
   )
   _with_data(cfg, collected)
   assert cells_lib.cell_keys(cfg, (TASK, 2, "dp_scratch", 0))[-1][0] == "main"  # no curve
