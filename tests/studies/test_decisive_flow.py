@@ -37,7 +37,6 @@ def tiny(tmp_path, **kw):
     image_size=32,
     num_videos=0,
     eval_workers=1,
-    eval_envs=0,  # validation through a server too (tests/studies/test_study.py: environments)
     workers=1,
     conditions=("object_hue_90",),
   )
