@@ -63,7 +63,7 @@ def test_an_unknown_arm_is_refused_with_the_sweeps_arms(monkeypatch):
 
 @pytest.mark.slow
 def test_a_sweep_runs_only_the_named_arms_and_resumes(tmp_path):
-  sweep = _sweep(tmp_path, demos=1)  # one demo: the collection's one worker process
+  sweep = _sweep(tmp_path)
   sweep_lib.run(sweep, only=("fast", "count4"))
   rows = sweep_lib.results(sweep).rows()
   assert sorted((r["arm"], r["steps"]) for r in rows) == [
