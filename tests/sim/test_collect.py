@@ -88,8 +88,8 @@ def test_worker_processes_stage_episodes_and_report_failures(tmp_path):
   reports = workers.run([(TASK, 7), (TASK, 8)], settings, tmp_path, workers=2)
   assert sorted(r[2] for r in reports) == [7, 8] and all(r[4] == 6 for r in reports)
   assert staging.load(staging.episode_path(tmp_path, TASK, 8)).length == 6
-  with pytest.raises(RuntimeError, match="Unknown Meta-World task"):  # from its one process
-    workers.run([("no-such-task-v3", 0)], settings, tmp_path, workers=2)
+  with pytest.raises(RuntimeError, match="Unknown Meta-World task"):
+    workers.run([("no-such-task-v3", 0), (TASK, 9)], settings, tmp_path, workers=2)
 
 
 def test_digests_name_an_episodes_arrays_and_the_study_names_data_that_differs(
