@@ -252,9 +252,16 @@ class ServingPolicy:
           out[i] = Chunk(*self.output_transforms(inputs[i], a), infer_ms=infer_ms, batch=len(part))
     return out
 
-  def warmup(self, instruction: str = "") -> float:
+  def warmup(self, instruction: str = "", prefix_modes: Sequence[str] | None = None) -> float:
     """Compiles the sampler, for every batch size and prefix mode, on a fake observation
-    (embedding `instruction`); returns seconds."""
+    (embedding `instruction`); returns seconds.
+
+    Args:
+      prefix_modes: the prefix modes to compile for besides requests without a prefix; None is
+        every mode of the wire (a robot may send any), () none (an evaluation whose client
+        never sends a prefix: a third of the tracing). A mode left out compiles at its first
+        request.
+    """
     start = time.perf_counter()
     fake = self.cfg.fake_obs()
     pose = np.zeros((self.cfg.obs_horizon, self.pose_dim), np.float32)
@@ -267,7 +274,11 @@ class ServingPolicy:
       obs["object_masks"] = fake.object_masks[0]
     horizon, dim = self.cfg.action_horizon, self.cfg.action_dim
     prefix = self.norm_stats.unnormalize_actions(np.zeros((horizon // 2, dim), np.float32))
-    for mode in (None, *prefix_lib.MODES):  # the wire's modes (a clean policy serves both so)
+    modes = prefix_lib.MODES if prefix_modes is None else tuple(prefix_modes)
+    unknown = set(modes) - set(prefix_lib.MODES)
+    if unknown:
+      raise ValueError(f"unknown prefix modes {sorted(unknown)}; known: {prefix_lib.MODES}")
+    for mode in (None, *modes):  # the wire's modes (a clean policy serves both so)
       spec = None if mode is None else PrefixRequest(prefix, mode, len(prefix))
       inputs = self.prepare(obs, spec)
       for size in self.batch_sizes:

@@ -231,7 +231,11 @@ def evaluate(
   workers = max(1, min(workers, trials)) if make_broker is None else 1
   if envs > 1 and make_broker is None and url is None and workers == 1:
     return _evaluate_parallel(run_dir, spec, trials, envs, step, serve_jpeg_quality, progress)
-  serving = contextlib.nullcontext(url) if url else ServedRun(run_dir, step, serve_jpeg_quality)
+  # The default broker sends no prefix: its server compiles no prefix mode.
+  modes = None if make_broker else ()
+  serving = (
+    contextlib.nullcontext(url) if url else ServedRun(run_dir, step, serve_jpeg_quality, modes)
+  )
   results: dict[int, TrialResult] = {}
   with serving as url, tqdm(total=trials, desc=f"eval {task}", disable=not progress) as bar:
 
@@ -256,7 +260,7 @@ def _evaluate_parallel(run_dir, spec, trials, envs, step, jpeg_quality, progress
   policy, task = serving_policy.from_run(
     run_dir, step=step, batch_sizes=parallel.batch_sizes(envs), jpeg_quality=jpeg_quality
   )
-  policy.warmup(task)
+  policy.warmup(task, prefix_modes=())  # the default broker sends no prefix
   results: dict[int, TrialResult] = {}
   with tqdm(total=trials, desc=f"eval {spec['task']} x{envs}", disable=not progress) as bar:
 
@@ -346,10 +350,18 @@ def _run_trial_processes(spec: dict, trials: int, url: str, workers: int, record
 
 class ServedRun:
   """Context manager: the run's policy served on a free loopback port; yields its URL.
-  `jpeg_quality` overrides the run's `data.serve_jpeg_quality` (None keeps it)."""
+  `jpeg_quality` overrides the run's `data.serve_jpeg_quality` (None keeps it); `prefix_modes`
+  are the prefix modes compiled before it serves (`ServingPolicy.warmup`; None: all)."""
 
-  def __init__(self, run_dir: str, step: int | None = None, jpeg_quality: int | None = None):
+  def __init__(
+    self,
+    run_dir: str,
+    step: int | None = None,
+    jpeg_quality: int | None = None,
+    prefix_modes: Sequence[str] | None = None,
+  ):
     self.run_dir, self.step, self.jpeg_quality = run_dir, step, jpeg_quality
+    self.prefix_modes = prefix_modes
 
   def __enter__(self) -> str:
     from controlvla_jax.serving import policy as serving_policy, server as server_lib
@@ -357,7 +369,7 @@ class ServedRun:
     policy, task = serving_policy.from_run(
       self.run_dir, step=self.step, jpeg_quality=self.jpeg_quality
     )
-    policy.warmup(task)
+    policy.warmup(task, self.prefix_modes)
     config = server_lib.ServerConfig(host="127.0.0.1", port=0)
     self.thread = server_lib.ServerThread(server_lib.PolicyServer(policy, config))
     return self.thread.url

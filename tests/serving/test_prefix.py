@@ -111,3 +111,39 @@ def test_bad_prefixes_are_invalid_observations_and_the_connection_keeps_serving(
       assert reply.get("error", {}).get("type") == "InvalidObservation", (name, reply)
       conn.send(wire.pack({"observation": make_obs(), "seed": 0}))
       assert wire.unpack(conn.recv(timeout=10))["actions"].shape == (16, 10), name
+
+
+def test_warmup_compiles_the_prefix_modes_asked_for_and_a_later_one_on_its_first_request(
+  policy, cfg, make_obs, monkeypatch
+):
+  """`warmup(prefix_modes=())` (an evaluation whose broker never sends a prefix) runs the
+  sampler for no prefix only; the default runs every mode of the wire; a prefix request after a
+  warmup without its mode is still served (compiled then)."""
+  import pytest
+
+  class Spy:
+    def __init__(self, real):
+      self.real, self.modes = real, set()
+
+    def __call__(self, inputs, text, seeds, mode):
+      self.modes.add(mode)
+      return self.real(inputs, text, seeds, mode)
+
+    def __getattr__(self, name):
+      return getattr(self.real, name)
+
+  spy = Spy(policy._sampler)
+  monkeypatch.setattr(policy, "_sampler", spy)
+  policy.warmup(prefix_modes=())
+  assert spy.modes == {None}
+  spy.modes.clear()
+  policy.warmup(prefix_modes=("hard",))
+  assert spy.modes == {None, "hard"}
+  spy.modes.clear()
+  policy.warmup()
+  assert spy.modes == {None, *prefix_lib.MODES}
+  with pytest.raises(ValueError, match="unknown prefix modes"):
+    policy.warmup(prefix_modes=("medium",))
+  spy.modes.clear()
+  actions = _served(policy, make_obs(), 0, prefix_lib.PrefixRequest(_prefix(cfg), "soft", 4))
+  assert spy.modes == {"soft"} and np.isfinite(actions).all()

@@ -115,7 +115,7 @@ def run_cell(study: DecisiveConfig, planned: Planned, grid: grid_lib.Grid) -> No
   done = grid.done()
   todo = [c for c in planned.conditions if _key(r, "main", step, c) not in done]
   if todo:  # one server for the step's conditions
-    with evaluate.ServedRun(str(path), step) as url:
+    with evaluate.ServedRun(str(path), step, prefix_modes=()) as url:  # no broker sends one
       for c in todo:
         _evaluate(study, grid, "main", r, step, c, path, study.trials, tested=True, url=url)
 
