@@ -44,6 +44,60 @@ class Stop(Exception):
   pass
 
 
+def run(workdir: str, data_dir: str, stats_path: str, steps: int, stop_at=None) -> dict:
+  """Trains (or resumes) in `workdir` until `stop_at`. Returns the RESULT dict: this process's
+  index, its per-step digests, what its pipeline handed to the frame stage, and the error of a
+  refusal."""
+  import jax
+
+  from controlvla_jax.data.normalize import NormStats
+  from controlvla_jax.errors import UserError
+  from controlvla_jax.serving.policy import hash_embedder
+  from controlvla_jax.training import trainer
+
+  cfg = config(workdir, data_dir, steps)
+  stats = NormStats.load(stats_path)
+  inner = trainer.pipeline_batches(cfg, stats, hash_embedder(cfg.model.text_dim))
+  seen, opened = {}, []
+
+  class Recorder:  # the pipeline's iterator, recording each batch; preempted at stop_at
+    def __init__(self, it, start):
+      self.it, self.step = it, start
+      opened.append(it)
+
+    def position(self):
+      return self.it.position()
+
+    def restore(self, position):
+      self.it.restore(position)
+
+    def __next__(self):
+      if self.step == stop_at:
+        raise Stop
+      b = next(self.it)
+      self.step += 1
+      seen[self.step] = digest(b)
+      return b
+
+  out = {"process": jax.process_index()}
+  try:
+    trainer.train(
+      cfg,
+      "pretrain",
+      batches=lambda start: Recorder(inner(start), start),
+      stats=stats,
+      progress=False,
+    )
+  except Stop:
+    pass
+  except UserError as e:
+    out["error"] = str(e)
+  for it in opened:
+    it.close()
+  out.update(digests=seen, windows_to_frames=opened[0].host.windows_to_frames if opened else 0)
+  return out
+
+
 def main():
   p = argparse.ArgumentParser()
   p.add_argument("--workdir", required=True)
@@ -68,51 +122,7 @@ def main():
       process_id=args.process_id,
       shutdown_timeout_seconds=600,
     )
-  from controlvla_jax.data.normalize import NormStats
-  from controlvla_jax.errors import UserError
-  from controlvla_jax.serving.policy import hash_embedder
-  from controlvla_jax.training import trainer
-
-  cfg = config(args.workdir, args.data_dir, args.steps)
-  stats = NormStats.load(args.stats)
-  inner = trainer.pipeline_batches(cfg, stats, hash_embedder(cfg.model.text_dim))
-  seen, opened = {}, []
-
-  class Recorder:  # the pipeline's iterator, recording each batch; preempted at --stop-at
-    def __init__(self, it, start):
-      self.it, self.step = it, start
-      opened.append(it)
-
-    def position(self):
-      return self.it.position()
-
-    def restore(self, position):
-      self.it.restore(position)
-
-    def __next__(self):
-      if self.step == args.stop_at:
-        raise Stop
-      b = next(self.it)
-      self.step += 1
-      seen[self.step] = digest(b)
-      return b
-
-  out = {"process": jax.process_index()}
-  try:
-    trainer.train(
-      cfg,
-      "pretrain",
-      batches=lambda start: Recorder(inner(start), start),
-      stats=stats,
-      progress=False,
-    )
-  except Stop:
-    pass
-  except UserError as e:
-    out["error"] = str(e)
-  for it in opened:
-    it.close()
-  out.update(digests=seen, windows_to_frames=opened[0].host.windows_to_frames if opened else 0)
+  out = run(args.workdir, args.data_dir, args.stats, args.steps, args.stop_at)
   print("RESULT " + json.dumps(out), flush=True)
   if args.processes > 1:
     jax.distributed.shutdown()

@@ -94,6 +94,9 @@ def test_no_replay_resume_through_checkpoints(droidlike_dir, tmp_path):
     assert resumed[pi]["digests"] == {k: v for k, v in want.items() if int(k) > STOP}
     ahead = (pipeline.PREFETCH + 1) * local + max(2 * local, 4 * 2)
     assert resumed[pi]["windows_to_frames"] <= (STEPS - STOP) * local + ahead < STEPS * local
-  (other,) = _launch(1, tmp_path / "run", droidlike_dir, tmp_path / "stats.json")
+  # One process (this one) resuming the 2-process run.
+  other = resume_worker.run(
+    str(tmp_path / "run"), str(droidlike_dir), tmp_path / "stats.json", STEPS
+  )
   assert "data positions are for 2 processes, this run has 1" in other["error"]
   assert not other["digests"]

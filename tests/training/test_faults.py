@@ -30,6 +30,9 @@ SETS = [
   "train.keep_checkpoints=3",
   "data.batch_size=2",
   "optim.warmup_steps=1",
+  # A schedule that does not depend on train.steps: the 4- and 6-step runs below, in this process
+  # and in the workers, are one program, compiled once and then read from the compile cache.
+  "optim.schedule=constant",
 ]
 
 
@@ -37,16 +40,13 @@ def tiny_cfg(workdir, *sets):
   return config_lib.get("tiny", [*SETS, f"train.workdir={workdir}", *sets])
 
 
-def batches_of(cfg, kill_at: int | None = None, nan_at: int | None = None):
+def batches_of(cfg, nan_at: int | None = None):
   """Fake batches that depend only on the step (a resumed run sees what an uninterrupted one
-  does); with `kill_at`, the process kills itself (SIGKILL) when asked for that step's batch;
-  with `nan_at`, that step's batch has a NaN action."""
+  does); with `nan_at`, that step's batch has a NaN action."""
 
   def batches(start):
     step = start
     while True:
-      if step == kill_at:
-        os.kill(os.getpid(), signal.SIGKILL)
       b = cfg.model.fake_batch(cfg.data.batch_size, seed=step)
       if step == nan_at:
         actions = np.array(b.actions, np.float32)
@@ -58,12 +58,12 @@ def batches_of(cfg, kill_at: int | None = None, nan_at: int | None = None):
   return batches
 
 
-def run(cfg, kill_at: int | None = None, batches=None):
+def run(cfg, batches=None):
   return jax.device_get(
     trainer.train(
       cfg,
       "pretrain",
-      batches=batches or batches_of(cfg, kill_at),
+      batches=batches or batches_of(cfg),
       stats=identity_norm_stats(cfg.model),
       progress=False,
     )
@@ -201,28 +201,14 @@ def test_a_step_half_written_when_killed_is_ignored(straight, tmp_path):
     assert steps(workdir) == [2, 4] and not (workdir / "broken_checkpoints").exists()
 
 
-# A separate process: it trains, and kills itself right after the step-4 save has been started
-# (orbax saves asynchronously), whatever that save had written by then.
-KILLED_WORKER = """
-import sys
-sys.path.insert(0, {here!r})
-import test_faults
-test_faults.run(test_faults.tiny_cfg({workdir!r}, "train.steps=6"), kill_at=4)
-"""
-
-
 def test_a_run_killed_during_a_save_resumes_and_finishes(tmp_path):
+  """A separate process (fault_worker.py) trains and kills itself (SIGKILL) right after the
+  step-4 save has been started (orbax saves asynchronously), whatever that save had written by
+  then: every rerun finishes."""
   workdir = tmp_path / "run"
-  code = KILLED_WORKER.format(here=str(pathlib.Path(__file__).parent), workdir=str(workdir))
-  env = {
-    **os.environ,
-    "JAX_PLATFORMS": "cpu",
-    "JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-  }
-  p = subprocess.run(
-    [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
-  )
-  assert p.returncode == -9, p.stderr[-3000:]
+  p = worker(workdir, "--steps", "6", "--die-at", "4")
+  out, _ = p.communicate(timeout=600)
+  assert p.returncode == -9, out[-3000:]
   assert 2 in steps(workdir)  # step 4 is there or not, whichever the kill left
   for _ in range(2):
     final = run(tiny_cfg(workdir, "train.steps=6"))
