@@ -171,6 +171,10 @@ class FinetuneConfig:
 class TrainConfig:
   steps: int = 100_000  # optimizer steps
   log_every: int = 50  # steps between metric records
+  # Mirror the metric records to TensorBoard (tensorboard/) where TensorFlow and TensorBoard
+  # import; metrics.jsonl has every record either way. Off spares a run on fake or in-memory
+  # batches TensorFlow's import (about 8 CPU s).
+  tensorboard: bool = True
   checkpoint_every: int = 5000  # steps between (async) checkpoints
   keep_checkpoints: int = 3  # newest checkpoints kept on disk
   keep_period: int = 0  # checkpoints at multiples of this step are never deleted (0: none)

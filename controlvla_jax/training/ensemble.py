@@ -163,7 +163,11 @@ def run_loop(cfgs, setup, states, start, iters, mngrs, stats_hash):
   step_fn = step_lib.jit_ensemble_step(cfg, setup)
   seeds = jnp.asarray([c.train.seed for c in cfgs], jnp.int32)
   writers = [
-    metrics_lib.MetricsWriter(pathlib.Path(c.train.workdir), enabled=jax.process_index() == 0)
+    metrics_lib.MetricsWriter(
+      pathlib.Path(c.train.workdir),
+      enabled=jax.process_index() == 0,
+      tensorboard=c.train.tensorboard,
+    )
     for c in cfgs
   ]
   say = trainer.say if progress_lines(cfg) else (lambda _: None)

@@ -336,7 +336,9 @@ def run_loop(
   step_fn = divergence.jit_guarded_step(cfg, setup)
   health = jax.device_put(divergence.healthy(), sharding.replicated(setup.mesh))
   seed = jax.device_put(np.int32(cfg.train.seed), sharding.replicated(setup.mesh))
-  writer = metrics_lib.MetricsWriter(workdir, enabled=jax.process_index() == 0)
+  writer = metrics_lib.MetricsWriter(
+    workdir, enabled=jax.process_index() == 0, tensorboard=cfg.train.tensorboard
+  )
   bar = tqdm(
     range(start, cfg.train.steps),
     initial=start,

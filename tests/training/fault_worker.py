@@ -75,10 +75,6 @@ def main():
       heartbeat_timeout_seconds=peers.heartbeat_s(args.peer_timeout),
       shutdown_timeout_seconds=120,
     )
-  # The trainer mirrors metrics to TensorBoard only where it imports (metrics.MetricsWriter);
-  # these runs go without, as where it is not installed: importing TensorFlow for it would cost
-  # each worker more CPU than its training does. metrics.jsonl still has every record.
-  sys.modules["tensorboard"] = None
   sys.path.insert(0, os.path.dirname(__file__))
   import test_faults
 

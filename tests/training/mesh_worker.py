@@ -4,7 +4,6 @@ and prints one JSON line: losses per step and parameter bytes. Used by test_mult
 import argparse
 import json
 import os
-import sys
 import time
 
 
@@ -36,10 +35,6 @@ def main():
       process_id=args.process_id,
       shutdown_timeout_seconds=600,
     )
-  # The trainer mirrors metrics to TensorBoard only where it imports (metrics.MetricsWriter);
-  # these runs go without, as where it is not installed: importing TensorFlow for it would cost
-  # a worker about as much CPU as its training. metrics.jsonl still has every record.
-  sys.modules["tensorboard"] = None
   from controlvla_jax import config as config_lib
   from controlvla_jax.serving.policy import identity_norm_stats
   from controlvla_jax.training import sharding, trainer
@@ -57,6 +52,7 @@ def main():
       "optim.warmup_steps=1",
       "model.vision.depth=1",
       "model.denoiser.depth=1",
+      "train.tensorboard=false",  # fake batches: no TensorFlow import for the mirror
     ],
   )
   per_host = cfg.data.batch_size // jax.process_count()

@@ -33,6 +33,9 @@ SETS = [
   # A schedule that does not depend on train.steps: the 4- and 6-step runs below, in this process
   # and in the workers, are one program, compiled once and then read from the compile cache.
   "optim.schedule=constant",
+  # Fake batches, no TensorFlow: its import for the TensorBoard mirror would cost a worker about
+  # as much CPU as its training (metrics.jsonl still has every record).
+  "train.tensorboard=false",
 ]
 
 
@@ -186,6 +189,13 @@ def test_a_damaged_newest_checkpoint_is_set_aside_and_every_rerun_finishes(
   assert sorted(p.name for p in broken.iterdir()) == ["4", "4.error.txt"]
   assert same(second, straight[1])
   assert logged_steps(workdir) == [1, 2, 3, 4]  # no step twice after the resume
+
+
+def test_a_run_without_its_tensorboard_mirror_keeps_every_record(straight):
+  """train.tensorboard=false (these runs): no tensorboard/ folder, metrics.jsonl complete."""
+  workdir, _ = straight
+  assert not (workdir / "tensorboard").exists()
+  assert logged_steps(workdir) == [1, 2, 3, 4]
 
 
 def test_a_step_half_written_when_killed_is_ignored(straight, tmp_path):
@@ -524,8 +534,11 @@ def free_port() -> int:
 
 
 def pair(workdir: pathlib.Path, *args: str, one: tuple[str, ...] = ()) -> list[subprocess.Popen]:
-  """Both processes of a 2-process run (`one`: process 1's extra arguments)."""
-  common = ["--steps", "6", "--processes", "2", "--port", str(free_port()), *args]
+  """Both processes of a 2-process run (`one`: process 1's extra arguments). The peer watch
+  waits 120 s unless `args` says otherwise: on a loaded machine one process's save or compile
+  can keep it from answering for more than the 10 s that test_lost_peer_exits measures."""
+  common = ["--steps", "6", "--processes", "2", "--port", str(free_port()), "--peer-timeout", "120"]
+  common += args
   return [
     worker(workdir, *common, "--process-id", "0"),
     worker(workdir, *common, "--process-id", "1", *one),
@@ -564,7 +577,7 @@ def test_lost_peer_exits(tmp_path):
   cut the step-2 save short: the save's barrier needs both), each process's data stream where
   that checkpoint left it (fault_worker.py: process k's positions start at 1000 k), and finish."""
   workdir = tmp_path / "run"
-  p0, p1 = pair(workdir, one=("--die-at", "3"))
+  p0, p1 = pair(workdir, "--peer-timeout", "10", one=("--die-at", "3"))
   assert p1.wait(timeout=900) == -signal.SIGKILL
   died = time.monotonic()
   out0, _ = p0.communicate(timeout=180)
