@@ -25,6 +25,7 @@ import json
 import logging
 import pathlib
 import shutil
+import time
 
 import jax
 import numpy as np
@@ -70,8 +71,16 @@ class WriteErrors:
     if err is None:
       return
     if jax.process_index() == 0:
-      for p in set(self.root.glob(TMP_GLOB)) - self.before:
-        shutil.rmtree(p, ignore_errors=True)
+      # The failed write is one of the save's threads; the others (the arrays' writes) may still
+      # be filling the unfinished folder: let them end before it is removed, and remove again
+      # whatever a late one wrote after that.
+      with contextlib.suppress(Exception):
+        self.mngr.wait_until_finished()
+      deadline = time.monotonic() + 10.0
+      while (left := set(self.root.glob(TMP_GLOB)) - self.before) and time.monotonic() < deadline:
+        for p in left:
+          shutil.rmtree(p, ignore_errors=True)
+        time.sleep(0.1)
     raise UserError(
       f"could not write a checkpoint in {self.root}: {err.strerror or err} (errno {err.errno}); "
       f"it is as it was before that save (newest step: {self.mngr.latest_step()})",
