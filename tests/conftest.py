@@ -104,11 +104,6 @@ _CPU_LOG: list[str] = []
 def pytest_configure(config):
   if config.getoption("--cpu-log", ""):
     _CPU_LOG.append(config.getoption("--cpu-log"))
-  # `--dist loadfile` hands out files in collection order (below: the files with slow tests
-  # first), not xdist's default of the files with the most tests first, which sent the
-  # one-test multi-process files to the end of the run, each finishing alone on one worker.
-  if hasattr(config.option, "loadscopereorder"):
-    config.option.loadscopereorder = False
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
