@@ -29,6 +29,11 @@ def flat_state(state: nnx.State) -> dict[str, Any]:
   return {path_str(p): v for p, v in nnx.to_flat_state(state)}
 
 
+def value(leaf: Any) -> Any:
+  """A flat state's leaf without its Variable box (an array, a ShapeDtypeStruct, a sharding)."""
+  return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
+
+
 def abstract(create: Callable[[jax.Array], M]) -> M:
   """The module `create(init_key)` builds, with jax.ShapeDtypeStruct leaves: nothing allocated.
 

@@ -12,7 +12,7 @@ import re
 
 from flax import nnx
 
-from controlvla_jax.nnx_utils import flat_state, path_str
+from controlvla_jax.nnx_utils import flat_state, path_str, value
 
 
 def merge_pretrained(
@@ -47,14 +47,10 @@ def merge_pretrained(
   merged = []
   for path, leaf in nnx.to_flat_state(target):
     key = path_str(path)
-    merged.append((path, leaf.replace(_value(src[key])) if key in src else leaf))
+    merged.append((path, leaf.replace(value(src[key])) if key in src else leaf))
   return nnx.from_flat_state(merged), from_init
 
 
-def _value(leaf):
-  return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
-
-
 def _shape_dtype(leaf):
-  v = _value(leaf)
+  v = value(leaf)
   return tuple(v.shape), str(v.dtype)

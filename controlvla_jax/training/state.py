@@ -110,15 +110,11 @@ def init_params(
     full = dict(nnx.to_flat_state(params(key)))
     return [full[path][...] for path in picked]
 
-  out_shardings = [_unbox(shardings[path]) for path in picked]
+  out_shardings = [nnx_utils.value(shardings[path]) for path in picked]
   values = dict(zip(picked, jax.jit(subset, out_shardings=out_shardings)(key), strict=True))
   return nnx.from_flat_state(
     [(path, leaf.replace(values[path]) if path in values else leaf) for path, leaf in flat]
   )
-
-
-def _unbox(leaf):
-  return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
 
 
 def from_params(setup: Setup, params: nnx.State) -> TrainState:
