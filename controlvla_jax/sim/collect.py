@@ -59,19 +59,13 @@ def collect(
   overwrite: bool = True,
 ) -> dict:
   """Collects (or resumes) demos, writes the dataset and the manifest; returns the manifest."""
-  from controlvla_jax.data import rlds, writer
+  from controlvla_jax.data import writer
 
-  rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
   root = pathlib.Path(out_dir)
-  stage = root / f"{name}.staging"
-  staging.check_settings(stage, dataclasses.asdict(settings))
   items = [(t, seed + k) for t in task_names for k in range(episodes)]
   if not items:
     raise ValueError("nothing to collect: give at least one task and one episode")
-  todo = [(t, s) for t, s in items if not staging.episode_path(stage, t, s).exists()]
-  if len(todo) < len(items):
-    print(f"resuming: {len(items) - len(todo)} of {len(items)} episodes already staged in {stage}")
-  workers_lib.run(todo, dataclasses.asdict(settings), stage, workers)
+  stage = stage_episodes(items, out_dir, name, settings, workers)
   manifest = _manifest(items, stage, settings, name, version)
   specs = {t: task_lib.get(t) for t in task_names}
   demos = (staging.load(staging.episode_path(stage, t, s)) for t, s in items)
@@ -89,6 +83,23 @@ def collect(
   )
   (root / f"{name}.collection.json").write_text(json.dumps(manifest, indent=2))
   return manifest
+
+
+def stage_episodes(
+  items: Sequence[tuple[str, int]], out_dir: str, name: str, settings: Settings, workers: int = 2
+) -> pathlib.Path:
+  """Stages (or resumes) the (task, layout seed) `items` in `<name>.staging`, in their order,
+  and writes no dataset; returns the staging folder."""
+  from controlvla_jax.data import rlds
+
+  rlds.import_tf()  # before any rendering in this process (see sim/camera.py)
+  stage = pathlib.Path(out_dir) / f"{name}.staging"
+  staging.check_settings(stage, dataclasses.asdict(settings))
+  todo = [(t, s) for t, s in items if not staging.episode_path(stage, t, s).exists()]
+  if len(todo) < len(items):
+    print(f"resuming: {len(items) - len(todo)} of {len(items)} episodes already staged in {stage}")
+  workers_lib.run(todo, dataclasses.asdict(settings), stage, workers)
+  return stage
 
 
 def to_episode(demo: expert.Demo, spec: task_lib.TaskSpec, num_objects: int) -> dict:

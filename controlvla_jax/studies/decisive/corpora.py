@@ -3,10 +3,15 @@ of its priors, every episode with its own randomized appearance and corner2 (or 
 second camera) as the exterior view; one set per check task (its corpus episodes, for the
 single-task scratch runs); and the canonical few-shot sets of every setting, per camera.
 
-The largest corpus is collected; a smaller one whose tasks and episodes it holds is made of
-the same staged episodes (hard links into its own staging folder: the same layout seeds and
-appearance draws, sim/appearance.py `episode_appearance`), and so are the check tasks' sets.
-Every corpus manifest is checked for the graded test conditions (`check_corpus`)."""
+Collected in the order the cells need them, each set written (dataset, manifest, and for a
+corpus or check set its appearance check `check_corpus`) as soon as its episodes are staged: the
+few-shot sets first (small; the from-scratch selection cells need nothing else), then the
+corpora smallest first, then the check tasks' sets. A corpus or check set that the largest
+corpus holds is staged in the largest's staging folder (its episodes not staged yet, in the
+set's order) and made of those episodes (hard links into its own staging folder), so every such
+set has the same layout seeds and appearance draws (sim/appearance.py `episode_appearance`) as
+the largest. A set's manifest exists only once the set is complete: a cell's data are there once
+its set's manifest is (`has_data`)."""
 
 from __future__ import annotations
 
@@ -52,54 +57,54 @@ def _settings(study: DecisiveConfig, camera: str, appearance: str):
 
 
 def _sets(study: DecisiveConfig) -> list[tuple[str, tuple[str, ...], int, str, str]]:
-  """(name, tasks, episodes, camera, appearance) of every set, the largest corpus first."""
-  corpora = {corpus_name(p): (p.tasks, p.episodes) for p in study.priors}
-  order = sorted(corpora, key=lambda n: -len(corpora[n][0]) * corpora[n][1])
-  first = study.cameras[0]
-  out = [(n, *corpora[n], first, "random") for n in order]
-  most = max((p.episodes for p in study.priors), default=0)
-  out += [
-    (fewshot_name(study, t, first), (t,), most, first, "random") for t in study.prior_check_tasks
-  ]
+  """(name, tasks, episodes, camera, appearance) of every set, in collection order (the module
+  doc)."""
   demos: dict[str, int] = {}
   for s in (*study.settings, *study.spare_settings):
     demos[s.task] = max(demos.get(s.task, 0), s.demos)
-  for camera in study.cameras:
-    out += [
-      (fewshot_name(study, t, camera), (t,), d, camera, "canonical") for t, d in demos.items()
-    ]
-  return out
+  out = [
+    (fewshot_name(study, t, camera), (t,), d, camera, "canonical")
+    for camera in study.cameras
+    for t, d in demos.items()
+  ]
+  corpora = {corpus_name(p): (p.tasks, p.episodes) for p in study.priors}
+  first = study.cameras[0]
+  order = sorted(corpora, key=lambda n: len(corpora[n][0]) * corpora[n][1])
+  out += [(n, *corpora[n], first, "random") for n in order]
+  most = max((p.episodes for p in study.priors), default=0)
+  return out + [
+    (fewshot_name(study, t, first), (t,), most, first, "random") for t in study.prior_check_tasks
+  ]
 
 
 def collect_all(study: DecisiveConfig) -> None:
-  """Collects (or resumes) every set (see the module doc) and checks the corpora."""
+  """Collects (or resumes) every set in order, writes and checks each once staged (the module
+  doc); a corpus or check set holding a graded test condition stops it (UserError)."""
   from controlvla_jax.sim import collect, staging
 
   root = data_dir(study)
-  sets = _sets(study)
-  source = None  # the largest random-appearance set, whose staged episodes the others share
-  for name, tasks, episodes, camera, look in sets:
+  sizes = {corpus_name(p): (p.tasks, p.episodes) for p in study.priors}
+  pool = max(sizes, key=lambda n: len(sizes[n][0]) * sizes[n][1], default=None)  # the largest
+  for name, tasks, episodes, camera, look in _sets(study):
     manifest = root / f"{name}.collection.json"
-    if (
-      manifest.exists()
-      and len(json.loads(manifest.read_text())["episodes"]) >= len(tasks) * episodes
-    ):
-      source = source or (name, tasks, episodes, look)
-      continue
-    if look == "random" and source and set(tasks) <= set(source[1]) and episodes <= source[2]:
-      src, dst = root / f"{source[0]}.staging", root / f"{name}.staging"
-      for t in tasks:
-        for k in range(episodes):
-          seed = study.collect_seed + k
-          _link(staging.episode_path(src, t, seed), staging.episode_path(dst, t, seed))
-    settings = _settings(study, camera, look)
-    collect.collect(
-      tasks, episodes, study.collect_seed, str(root), name, settings, workers=study.workers
-    )
-    source = source or (name, tasks, episodes, look)
-  for name, *_, look in sets:
+    if not _complete(manifest, len(tasks) * episodes):
+      settings = _settings(study, camera, look)
+      held = pool and set(tasks) <= set(sizes[pool][0]) and episodes <= sizes[pool][1]
+      if look == "random" and held:
+        items = [(t, study.collect_seed + k) for t in tasks for k in range(episodes)]
+        src = collect.stage_episodes(items, str(root), pool, settings, study.workers)
+        for t, seed in items:
+          dst = staging.episode_path(root / f"{name}.staging", t, seed)
+          _link(staging.episode_path(src, t, seed), dst)
+      collect.collect(
+        tasks, episodes, study.collect_seed, str(root), name, settings, workers=study.workers
+      )
     if look == "random":
-      check_corpus(root / f"{name}.collection.json")
+      check_corpus(manifest)
+
+
+def _complete(manifest: pathlib.Path, episodes: int) -> bool:
+  return manifest.exists() and len(json.loads(manifest.read_text())["episodes"]) >= episodes
 
 
 def _link(src: pathlib.Path, dst: pathlib.Path) -> None:
@@ -112,9 +117,17 @@ def _link(src: pathlib.Path, dst: pathlib.Path) -> None:
     shutil.copy2(src, dst)
 
 
-def collected(study: DecisiveConfig) -> bool:
-  """Whether every set has its manifest (shard 0 is done collecting)."""
-  return all((data_dir(study) / f"{n}.collection.json").exists() for n, *_ in _sets(study))
+def cell_set(study: DecisiveConfig, cell) -> str:
+  """The set a cell (studies/decisive/plan.py `Cell`) trains on: a prior cell's corpus, else its
+  run's few-shot set (a prior check's: its task's check set)."""
+  if cell.stage == "prior":
+    return corpus_name(next(p for p in study.priors if p.name == cell.prior))
+  return fewshot_name(study, cell.run.task, cell.run.camera)
+
+
+def has_data(study: DecisiveConfig, cell) -> bool:
+  """Whether the cell's set is collected (its manifest is written once the set is complete)."""
+  return (data_dir(study) / f"{cell_set(study, cell)}.collection.json").exists()
 
 
 def check_corpus(manifest: pathlib.Path) -> None:

@@ -1,6 +1,7 @@
-"""The decisive study end to end: shard 0 collects the data (studies/decisive/corpora.py), then
-every shard takes the planned cells (studies/decisive/plan.py) from one queue
-(studies/shard_queue.py `take`), each whole, and appends every rollout to
+"""The decisive study end to end: shard 0 collects the data (studies/decisive/corpora.py), the
+sets the first cells need first; every shard (shard 0 once it has collected) takes the planned
+cells (studies/decisive/plan.py) from one queue (studies/shard_queue.py `take`) as they become
+ready, their data included, each whole, and appends every rollout to
 `<results_dir>/trials.jsonl` when its evaluation ends.
 
 A fine-tuning cell: train (or resume) the run with its checkpoints kept every `keep_every`
@@ -36,6 +37,7 @@ from controlvla_jax.studies.decisive.plan import (
   cell_name,
   curve_stage,
   plan,
+  ready,
   selected,
 )
 from controlvla_jax.studies.decisive.schema import DecisiveConfig, check
@@ -69,10 +71,7 @@ def run(
   t0 = time.time()
   if k == 0:
     (study.results / "study.json").write_text(json.dumps(dataclasses.asdict(study), indent=1))
-    corpora.collect_all(study)
-  else:
-    while not corpora.collected(study):  # shard 0 collects
-      time.sleep(every_s)
+    corpora.collect_all(study)  # the other shards meanwhile take the cells whose data are there
   grid = trials_grid(study)
 
   def left():
@@ -85,8 +84,8 @@ def run(
     return claims.claim_at(pathlib.Path(study.out_dir) / "claims" / f"{name}.lock", k)
 
   need = lambda: {c["planned"]: c["seconds_left"] for c in status.status(study)}
-  ready = lambda p: p.ready
-  for planned in shard_queue.take(left, ready, claim_fn, need, deadline, every_s, f"shard {k}"):
+  taken = lambda p: ready(study, p)  # decided, and its data collected
+  for planned in shard_queue.take(left, taken, claim_fn, need, deadline, every_s, f"shard {k}"):
     run_cell(study, planned, grid)
   return time.time() - t0
 

@@ -10,7 +10,9 @@ A cell is one unit a shard runs whole, so a stopped study loses at most one:
                at that step (in-domain, and under the graded conditions on the main setting).
 What is not decided yet is planned on assumptions (an undecided prior usable, an undecided
 setting with headroom, an unchosen point as lr and norm None) and marked not ready: `--status`
-counts it, no shard takes it.
+counts it, no shard takes it. A decided cell is `ready` once its data are collected too (its
+few-shot or check set, a prior's corpus: studies/decisive/corpora.py `has_data`), so the shards
+take cells as shard 0 collects their sets.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import fnmatch
 from typing import NamedTuple
 
-from controlvla_jax.studies.decisive import decisions, selection
+from controlvla_jax.studies.decisive import corpora, decisions, selection
 from controlvla_jax.studies.decisive.decisions import Index, Run
 from controlvla_jax.studies.decisive.schema import DecisiveConfig
 from controlvla_jax.studies.study_config import slug
@@ -33,8 +35,13 @@ class Cell(NamedTuple):
 
 class Planned(NamedTuple):
   cell: Cell
-  ready: bool  # everything it depends on is decided and there
+  ready: bool  # everything it depends on is decided and there (`ready` adds its data)
   conditions: tuple = (None,)  # a main cell's test conditions
+
+
+def ready(study: DecisiveConfig, planned: Planned) -> bool:
+  """Whether a shard may take the cell: decided (`Planned.ready`) and its data collected."""
+  return planned.ready and corpora.has_data(study, planned.cell)
 
 
 def cell_name(cell: Cell) -> str:

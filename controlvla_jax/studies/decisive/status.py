@@ -10,7 +10,7 @@ import pathlib
 import statistics
 
 from controlvla_jax.studies import claims, priors
-from controlvla_jax.studies.decisive import runs
+from controlvla_jax.studies.decisive import corpora, runs
 from controlvla_jax.studies.decisive.decisions import CURVE_STAGES, Index, kept_steps
 from controlvla_jax.studies.decisive.plan import cell_name, evaluations, plan, selected
 from controlvla_jax.studies.decisive.schema import DecisiveConfig, pretrain_steps_for
@@ -41,7 +41,8 @@ def _progress(study: DecisiveConfig, planned) -> tuple[int, int, pathlib.Path | 
 def status(study: DecisiveConfig, only: tuple[str, ...] = ()) -> list[dict]:
   """Every planned cell (matching `only`'s globs), in plan order, with its state ("done";
   "evaluating": trained; "training"; "pending"; "waiting": it depends on what is not decided
-  yet), holder, step, evaluations and estimated seconds left (None until a rate is measured)."""
+  yet; "waiting for data": its set is not collected yet), holder, step, evaluations and
+  estimated seconds left (None until a rate is measured)."""
   rows = read_trials(study)
   index = Index(study, rows)
   train_s, per_step_any, trial_s, trial_any = measured_rates(rows, ("main", *CURVE_STAGES))
@@ -55,6 +56,8 @@ def status(study: DecisiveConfig, only: tuple[str, ...] = ()) -> list[dict]:
       state = "done"
     elif not p.ready:
       state = "waiting"
+    elif not corpora.has_data(study, p.cell):
+      state = "waiting for data"
     else:
       state = "evaluating" if step >= steps else "training" if step else "pending"
     cell = p.cell
@@ -111,11 +114,12 @@ def describe_status(study: DecisiveConfig, shards: int = 1, only: tuple[str, ...
       f"| {c['evaluations']} | {left} |"
     )
   waiting = sum(c["state"] == "waiting" for c in mine)
+  data = sum(c["state"] == "waiting for data" for c in mine)
   lines += [
     "",
     f"{len(cells) - len(mine)} of {len(cells)} planned cells done, {len(mine)} left "
     f"({waiting} waiting on decisions not made yet: planned on assumptions, see "
-    "studies/decisive/plan.py).",
+    f"studies/decisive/plan.py; {data} waiting for data shard 0 has not collected yet).",
   ]
   lines += time_left([c["seconds_left"] for c in mine], shards, "process time")
   lines.append(
