@@ -2,6 +2,9 @@
 
 Rendering costs per call, not per pixel, and Meta-World's default shadows and multisampling make
 each call about 6x slower; both are switched off before the renderer (and its GL context) exists.
+Each render then leaves out the geoms that reach no pixel (`sim/culling.py`: exact view-frustum
+culling, mirror images included), which halves a wrist-camera render; `cull=False` renders the
+whole scene.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless by default; set MUJOCO_GL=
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from controlvla_jax.sim import culling  # noqa: E402
 
 WRIST_CAMERA = "gripperPOV"
 # The third-person view that keeps every task object in frame most often (98% of layouts and
@@ -59,10 +64,12 @@ class Cameras:
 
   One renderer serves every camera and both modes; segmentation is switched on only for the call
   that needs it. `option` is the scene option used by every render, so RGB frames and masks always
-  see the same geom groups.
+  see the same geom groups. `cull` (settable at any time) drops the scene's geoms outside the
+  view before each render, which changes no pixel (sim/culling.py); `dropped` is how many the
+  last render dropped.
   """
 
-  def __init__(self, model: mujoco.MjModel, size: int):
+  def __init__(self, model: mujoco.MjModel, size: int, cull: bool = True):
     model.vis.quality.shadowsize = 0
     model.vis.quality.offsamples = 0
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
@@ -71,11 +78,15 @@ class Cameras:
     self.size = size
     self.option = mujoco.MjvOption()
     self.model = model
+    self.cull, self.dropped = cull, 0
     _bind_mesa_to_its_own_llvm()
     self._start()
 
   def _start(self) -> None:
     self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+    shadow_map = self.model.vis.quality.shadowsize > 0  # what the new context was made with
+    aspect = self._renderer.width / self._renderer.height
+    self._culler = culling.SceneCuller(self.model, self._renderer.scene, aspect, shadow_map)
     # Frees the GL context when this object goes, or at exit at the latest: EGL torn down by the
     # interpreter before the renderer's own __del__ runs prints errors.
     self._finalizer = weakref.finalize(self, self._renderer.close)
@@ -92,16 +103,19 @@ class Cameras:
     if camera not in self.names:
       raise ValueError(f"Unknown camera {camera!r}; this model has {', '.join(self.names)}")
 
-  def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-    """Returns uint8 [S, S, 3], upright."""
+  def _update(self, data: mujoco.MjData, camera: str, segmentation: bool) -> None:
     self.check(camera)
     self._renderer.update_scene(data, camera=camera, scene_option=self.option)
+    self.dropped = self._culler(segmentation) if self.cull else 0
+
+  def rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+    """Returns uint8 [S, S, 3], upright."""
+    self._update(data, camera, segmentation=False)
     return upright(self._renderer.render(), camera)
 
   def segmentation(self, data: mujoco.MjData, camera: str) -> np.ndarray:
     """Returns int32 [S, S, 2], upright: (object id, mjtObj type) per pixel, -1 for background."""
-    self.check(camera)
-    self._renderer.update_scene(data, camera=camera, scene_option=self.option)
+    self._update(data, camera, segmentation=True)
     self._renderer.enable_segmentation_rendering()
     try:
       return upright(self._renderer.render(), camera)
