@@ -6,8 +6,9 @@
 One process, one environment: along the scripted expert's episode on the layout of `seed`, each
 state is rendered from each camera culled and not culled, in alternating order, and each render
 (`Cameras.rgb` / `.segmentation`: update_scene, culling, draw, read-back) is timed in process CPU
-time (Mesa's llvmpipe threads included) and wall time. Every culled frame is compared with its
-unculled twin. Prints medians per camera and mode, writes JSON with the load.
+time (Mesa's llvmpipe threads included) and wall time, and the culling step alone once more.
+Every culled frame is compared with its unculled twin. Prints medians per camera and mode,
+writes JSON with the load.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def measure(task: str, seed: int, size: int) -> dict:
 
   env = env_lib.MetaWorldEnv(task, image_size=size, seed=seed, render=())
   cams = env.cameras
-  samples = {case: {"on": [], "off": [], "dropped": []} for case in CASES}
+  samples = {case: {"on": [], "off": [], "dropped": [], "cull": []} for case in CASES}
   same = total = steps = 0
   env.reset(seed)
   done, success, left = False, False, 5  # to 5 steps past the first success, as expert.py
@@ -55,6 +56,11 @@ def measure(task: str, seed: int, size: int) -> dict:
           samples[case]["dropped"].append(cams.dropped)
       same += int((frames["on"] == frames["off"]).all())
       total += 1
+      # The culling step alone: update_scene, then the culler (no draw).
+      cams._renderer.update_scene(env.data, camera=camera, scene_option=cams.option)
+      cpu = time.process_time()
+      cams._culler(mode == "segmentation")
+      samples[case]["cull"].append(1e3 * (time.process_time() - cpu))
     result = env.step(env.expert_action())
     steps += 1
     success = success or result.success
@@ -75,6 +81,7 @@ def measure(task: str, seed: int, size: int) -> dict:
         "off_wall_ms": statistics.median(w for _, w in s["off"]),
         "on_wall_ms": statistics.median(w for _, w in s["on"]),
         "cpu_ratio": off_cpu / on_cpu,
+        "cull_cpu_ms": statistics.median(s["cull"]),
         "geoms_dropped_median": statistics.median(s["dropped"]),
       }
     )
@@ -108,13 +115,15 @@ def main() -> None:
     f"load {out['load'][0]:.1f} -> {out['load'][1]:.1f} on {out['cpus']} CPUs"
   )
   print(
-    "| camera | mode | CPU ms, all geoms | CPU ms, culled | gain | wall ms (all / culled) | geoms dropped |"
+    "| camera | mode | CPU ms, all geoms | CPU ms, culled | gain | of which culling "
+    "| wall ms (all / culled) | geoms dropped |"
   )
-  print("| --- | --- | --- | --- | --- | --- | --- |")
+  print("| --- | --- | --- | --- | --- | --- | --- | --- |")
   for r in out["rows"]:
     print(
       f"| {r['camera']} | {r['mode']} | {r['off_cpu_ms']:.1f} | {r['on_cpu_ms']:.1f} "
-      f"| {r['cpu_ratio']:.2f}x | {r['off_wall_ms']:.1f} / {r['on_wall_ms']:.1f} "
+      f"| {r['cpu_ratio']:.2f}x | {r['cull_cpu_ms']:.2f} "
+      f"| {r['off_wall_ms']:.1f} / {r['on_wall_ms']:.1f} "
       f"| {r['geoms_dropped_median']:.0f} |"
     )
   if args.json:

@@ -4,6 +4,8 @@ here imports them.
 
   tasks.py     task registry: instruction and mask objects per task (no heavy imports)
   camera.py    offscreen RGB and segmentation rendering of Meta-World cameras
+  culling.py   exact view-frustum culling of a scene before it is drawn (no pixel changes)
+  scene_geoms.py  a NumPy view of a scene's geom array (read and move entries in bulk)
   pose.py      the hand pose and gripper in DROID's conventions
   env.py       MetaWorldEnv: reproducible layouts, DROID observations, absolute-target actions
   expert.py    one scripted-expert demo, recorded step by step

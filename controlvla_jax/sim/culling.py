@@ -40,6 +40,7 @@ Why no pixel changes, from MuJoCo's `mjr_render` (3.3, render_gl3.c):
 
 from __future__ import annotations
 
+import math
 import typing
 import warnings
 
@@ -49,9 +50,17 @@ import numpy as np
 from controlvla_jax.sim import scene_geoms
 
 _G = mujoco.mjtGeom
-_UNIT_SHAPES = (_G.mjGEOM_SPHERE, _G.mjGEOM_ELLIPSOID, _G.mjGEOM_CYLINDER, _G.mjGEOM_BOX)
-_UNSAFE = (_G.mjGEOM_TRIANGLE, _G.mjGEOM_HFIELD)  # may read GL state a previous geom left
-_MIRRORS = (_G.mjGEOM_PLANE, _G.mjGEOM_BOX)
+# What each geom type is to the culling, by type id: how its bound is taken, or why it stays.
+_KEPT, _UNIT_SHAPE, _CAPSULE, _MESH, _UNSAFE = range(5)
+_KIND = np.full(int(_G.mjGEOM_NONE) + 1, _KEPT, np.int8)
+_KIND[
+  [int(t) for t in (_G.mjGEOM_SPHERE, _G.mjGEOM_ELLIPSOID, _G.mjGEOM_CYLINDER, _G.mjGEOM_BOX)]
+] = _UNIT_SHAPE
+_KIND[int(_G.mjGEOM_CAPSULE)] = _CAPSULE
+_KIND[int(_G.mjGEOM_MESH)] = _MESH
+_KIND[[int(_G.mjGEOM_TRIANGLE), int(_G.mjGEOM_HFIELD)]] = _UNSAFE  # may read GL state left before
+_MIRROR = np.zeros_like(_KIND, bool)
+_MIRROR[[int(_G.mjGEOM_PLANE), int(_G.mjGEOM_BOX)]] = True
 _FRUSTUM_MARGIN = 0.05  # of the frustum's half-extent, each side; also the occluders' shrink
 _RADIUS_MARGIN = (1.01, 1e-4)  # radius * a + b
 _SIDE_EPS = 1e-5  # metres: nearer a mirror plane than this, the eye's side is taken as unknown
@@ -99,18 +108,20 @@ class SceneCuller:
     if not self.enabled or n == 0 or (self._shadow_map and flags[mujoco.mjtRndFlag.mjRND_SHADOW]):
       return 0
     geoms = self._records[:n]
+    types = np.clip(geoms["type"], 0, _KIND.size - 1)
+    kind = _KIND[types]
     view = self._view()
-    if view is None or _is(geoms["type"], _UNSAFE).any():
+    if view is None or (kind == _UNSAFE).any():
       return 0
-    radius = self._radii(geoms)
+    radius = self._radii(geoms, kind)
     centers = geoms["pos"].astype(np.float64)
-    mirrors = _is(geoms["type"], _MIRRORS) & (geoms["reflectance"] > 0)
+    mirrors = _MIRROR[types] & (geoms["reflectance"] > 0)
     visible = ~np.isfinite(radius) | mirrors | _meets(view, centers, radius)
     if visible.all():
       return 0
     if flags[mujoco.mjtRndFlag.mjRND_REFLECTION] and not segmentation:
       occlusion = self._boxes_watertight and not flags[mujoco.mjtRndFlag.mjRND_WIREFRAME]
-      for point, normal in _reflectors(geoms, view.eye):
+      for point, normal in _reflectors(geoms[mirrors], view.eye):
         mirrored = centers - 2.0 * np.outer((centers - point) @ normal, normal)
         shown = ~visible & _meets(view, mirrored, radius)
         if occlusion and shown.any():
@@ -126,55 +137,49 @@ class SceneCuller:
     scene.ngeom = int(keep.size)
     return n - int(keep.size)
 
-  def _radii(self, geoms: np.ndarray) -> np.ndarray:
+  def _radii(self, geoms: np.ndarray, kind: np.ndarray) -> np.ndarray:
     """float64 [n]: a bounding radius about `pos` per geom, with margin; inf where it stays."""
-    types, size = geoms["type"], geoms["size"].astype(np.float64)
-    radius = np.full(types.shape, np.inf)
-    norm = np.linalg.norm(size, axis=1)
-    unit = _is(types, _UNIT_SHAPES)
-    radius[unit] = norm[unit]
-    capsule = types == _G.mjGEOM_CAPSULE
-    radius[capsule] = norm[capsule] + size[capsule].max(axis=1)
-    mesh = (types == _G.mjGEOM_MESH) & (geoms["dataid"] >= 0)
-    radius[mesh] = self._mesh_radius[geoms["dataid"][mesh] // 2]
-    plain = (geoms["rgba"][:, 3] >= 1.0) & (geoms["label"][:, 0] == 0)
-    radius[~plain] = np.inf
+    size = geoms["size"].astype(np.float64)
+    norm = np.sqrt((size * size).sum(axis=1))
+    radius = np.where(kind == _UNIT_SHAPE, norm, np.inf)
+    radius = np.where(kind == _CAPSULE, norm + size.max(axis=1), radius)
+    dataid = geoms["dataid"]
+    mesh = (kind == _MESH) & (dataid >= 0)
+    radius[mesh] = self._mesh_radius[dataid[mesh] // 2]
+    radius[(geoms["rgba"][:, 3] < 1.0) | (geoms["label"][:, 0] != 0)] = np.inf
     return radius * _RADIUS_MARGIN[0] + _RADIUS_MARGIN[1]
 
   def _view(self) -> View | None:
-    """The mono view `mjr_render` draws, or None where it is not a plain perspective one."""
+    """The mono view `mjr_render` draws, or None where it is not a plain perspective one.
+    (Plain floats: NumPy's per-call cost on 3-vectors is most of the culling's otherwise.)"""
     scene = self._scene
-    cams = scene.camera[0], scene.camera[1]
-    if scene.stereo or scene.enabletransform or any(c.orthographic for c in cams):
+    a, b = scene.camera[0], scene.camera[1]
+    if scene.stereo or scene.enabletransform or a.orthographic or b.orthographic:
       return None
-
-    def mean(name):
-      return 0.5 * (np.float64(getattr(cams[0], name)) + np.float64(getattr(cams[1], name)))
-
-    near, far = mean("frustum_near"), mean("frustum_far")
+    near = 0.5 * (a.frustum_near + b.frustum_near)
     if not near > 0:
       return None
-    forward = _unit(mean("forward"))
-    up = mean("up")
-    right = _unit(_cross(forward, _unit(up - (up @ forward) * forward)))
-    up = _unit(_cross(right, forward))
-    bottom, top, center = mean("frustum_bottom"), mean("frustum_top"), mean("frustum_center")
-    width = mean("frustum_width")
+    eye = _mix(a.pos.tolist(), 0.5, b.pos.tolist(), 0.5)
+    forward = _unit(_mix(a.forward.tolist(), 1.0, b.forward.tolist(), 1.0))
+    up = _mix(a.up.tolist(), 1.0, b.up.tolist(), 1.0)
+    up = _unit(_mix(up, 1.0, forward, -_dot(up, forward)))
+    right = _unit(_cross3(forward, up))
+    up = _unit(_cross3(right, forward))
+    bottom = 0.5 * (a.frustum_bottom + b.frustum_bottom)
+    top = 0.5 * (a.frustum_top + b.frustum_top)
+    center = 0.5 * (a.frustum_center + b.frustum_center)
+    width = 0.5 * (a.frustum_width + b.frustum_width)
     half = width if width else 0.5 * self._aspect * (top - bottom)
     grow_x, grow_y = _FRUSTUM_MARGIN * half, _FRUSTUM_MARGIN * 0.5 * (top - bottom)
     left, right_x = center - half - grow_x, center + half + grow_x
     bottom, top = bottom - grow_y, top + grow_y
     # Inward normals in eye coordinates (x right, y up, z forward): n x <= r z, n x >= l z, ...
-    local = np.array([[-near, 0, right_x], [near, 0, -left], [0, -near, top], [0, near, -bottom]])
-    axes = np.stack([right, up, forward])
-    planes = local @ axes
-    planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+    local = ((-near, 0, right_x), (near, 0, -left), (0, -near, top), (0, near, -bottom))
+    planes = [_unit(_mix(_mix(right, x, up, y), 1.0, forward, z)) for x, y, z in local]
     slack = _FRUSTUM_MARGIN * min(half, 0.5 * (top - bottom)) / near
-    return View(mean("pos"), axes, float(near), float(far), planes, float(slack))
-
-
-def _is(types: np.ndarray, group: tuple) -> np.ndarray:
-  return (types[:, None] == np.array(group, np.int32)).any(axis=1)
+    far = 0.5 * (a.frustum_far + b.frustum_far)
+    axes = np.array([right, up, forward])
+    return View(np.array(eye), axes, near, far, np.array(planes), slack)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -184,8 +189,22 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
   return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-  return v / np.linalg.norm(v)
+def _mix(a: list, x: float, b: list, y: float) -> list:
+  """x a + y b, for 3-vectors as lists."""
+  return [x * a[0] + y * b[0], x * a[1] + y * b[1], x * a[2] + y * b[2]]
+
+
+def _dot(a: list, b: list) -> float:
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross3(a: list, b: list) -> list:
+  return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _unit(v: list) -> list:
+  length = math.sqrt(_dot(v, v))
+  return [x / length for x in v]
 
 
 def _mesh_radii(model: mujoco.MjModel) -> np.ndarray:
@@ -202,26 +221,31 @@ def _meets(view: View, centers: np.ndarray, radius: np.ndarray) -> np.ndarray:
   return (distance >= -radius[:, None]).all(axis=1)
 
 
-def _reflectors(geoms: np.ndarray, eye: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _reflectors(candidates: np.ndarray, eye: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
   """(point [3], unit normal [3]) of each plane the reflection pass may mirror about: those of
-  the candidates for the first reflective geom, in scene order, whose front the eye is not
-  definitely behind."""
+  the `candidates` (planes and boxes with reflectance > 0, in scene order) for the first
+  reflective geom whose front the eye is not definitely behind."""
   planes = []
-  candidates = _is(geoms["type"], _MIRRORS) & (geoms["reflectance"] > 0)
-  for geom in geoms[candidates]:
-    if np.float64(geom["rgba"][3]) < 0.995:
+  rows = zip(
+    candidates["type"].tolist(),
+    candidates["rgba"][:, 3].tolist(),
+    candidates["pos"].tolist(),
+    candidates["mat"][:, [2, 5, 8]].tolist(),
+    candidates["size"][:, 2].tolist(),
+    strict=True,
+  )
+  eye = eye.tolist()
+  for kind, alpha, point, normal, height in rows:
+    if alpha < 0.995:
       continue  # transparent, so not reflective
-    normal = geom["mat"].astype(np.float64)[[2, 5, 8]]
-    point = geom["pos"].astype(np.float64)
-    side = (eye - point) @ normal
-    plane = geom["type"] == _G.mjGEOM_PLANE
+    plane = kind == _G.mjGEOM_PLANE
+    if not plane:
+      point = _mix(point, 1.0, normal, height)  # a box mirrors about its +Z face
+    side = _dot(_mix(eye, 1.0, point, -1.0), normal)
     if plane and side < -_SIDE_EPS:
       continue  # a plane seen from behind is transparent
-    if not plane:
-      point = point + np.float64(geom["size"][2]) * normal
-      side = (eye - point) @ normal
     if side >= -_SIDE_EPS:
-      planes.append((point, normal / np.linalg.norm(normal)))
+      planes.append((np.array(point), np.array(_unit(normal))))
     if not plane or side > _SIDE_EPS:
       break  # this one is reflective for certain: no later geom is
   return planes
@@ -246,13 +270,13 @@ def _occluders(geoms: np.ndarray, kept: np.ndarray, view: View, point, normal) -
   ]
   mat = boxes["mat"].astype(np.float64).reshape(-1, 3, 3)
   local = _SIGNS[None] * boxes["size"].astype(np.float64)[:, None]  # [b, 8, 3]
-  corners = boxes["pos"].astype(np.float64)[:, None] + np.einsum("bij,bkj->bki", mat, local)
+  corners = boxes["pos"].astype(np.float64)[:, None] + local @ mat.transpose(0, 2, 1)
   depth = (corners - view.eye) @ view.axes[2]
   ok = (depth > view.near * 1.01).all(1) & (depth < view.far * 0.99).all(1)
   ok &= ((corners - point) @ normal >= _CLEARANCE).all(1)
   rays = corners[ok][:, _FACES] - view.eye  # [b, 6, 4, 3]
   edges = _cross(rays, np.roll(rays, -1, axis=2)).reshape(-1, 4, 3)
-  inward = np.einsum("fkj,fj->fk", edges, rays.reshape(-1, 4, 3).mean(axis=1))
+  inward = (edges * rays.reshape(-1, 4, 3).mean(axis=1)[:, None]).sum(axis=2)
   length = np.linalg.norm(edges, axis=2)
   usable = (length > 1e-12).all(1)  # a face seen edge-on has no pyramid
   edges = edges[usable] * (np.sign(inward[usable]) / length[usable])[..., None]
@@ -263,6 +287,6 @@ def _within(view: View, outlines: np.ndarray, centers: np.ndarray, radius: np.nd
   """bool [n]: whether each sphere lies inside one of the pyramids `outlines` [k, 4, 3],
   `view.slack` clear of its sides."""
   offset = centers - view.eye
-  distance = np.einsum("nj,fkj->nfk", offset, outlines)
+  distance = (offset @ outlines.reshape(-1, 3).T).reshape(len(offset), -1, 4)
   clear = radius + view.slack * np.linalg.norm(offset, axis=1)
   return (distance >= clear[:, None, None]).all(axis=2).any(axis=1)
