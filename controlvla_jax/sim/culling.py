@@ -24,8 +24,7 @@ Why no pixel changes, from MuJoCo's `mjr_render` (3.3, render_gl3.c):
   eye's side of the plane (1 mm clear) and past `near` is drawn later, that box or something
   nearer wins the depth test whatever the mirror image left there. A mirrored sphere inside the
   pyramid from the eye over one face of such a box (shrunk by ~1.5 px) is hidden: every ray
-  through that face meets the box. Segmentation
-  skips the pass and ignores mirror images.
+  through that face meets the box. Segmentation skips the pass and ignores mirror images.
 - The shadow pass draws every geom from each light: with a shadow map nothing is culled
   (`Cameras` builds its renderers with `shadowsize = 0`, so there is none).
 - Everything else stays: planes, height fields, lines, arrows, flexes, skins, geoms with a label
