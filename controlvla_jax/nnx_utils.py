@@ -34,6 +34,28 @@ def value(leaf: Any) -> Any:
   return leaf.get_value() if isinstance(leaf, nnx.Variable) else leaf
 
 
+class InitRngs:
+  """What `nnx.Rngs(params=key)` hands a module's constructor: `rngs.params()` is `key` folded
+  with 0, 1, 2, ... (the same keys, bit for bit), counted in Python rather than in nnx's uint32
+  Variable. Each write to that Variable under jit or eval_shape probes the new tracer's
+  `.sharding`, whose AttributeError message walks every equation traced so far: a model built
+  with nnx.Rngs traces in time quadratic in its number of parameters (half a tiny policy's
+  creation, more for a larger one)."""
+
+  def __init__(self, params: jax.Array):
+    self.params = _Counted(params)
+
+
+class _Counted:
+  def __init__(self, key: jax.Array):
+    self.key, self.count = key, 0
+
+  def __call__(self) -> jax.Array:
+    key = jax.random.fold_in(self.key, self.count)
+    self.count += 1
+    return key
+
+
 def abstract(create: Callable[[jax.Array], M]) -> M:
   """The module `create(init_key)` builds, with jax.ShapeDtypeStruct leaves: nothing allocated.
 

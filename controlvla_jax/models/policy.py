@@ -44,7 +44,7 @@ OBJECT_BRANCH_PATTERN = re.compile(
 
 class ControlVLAPolicy(nnx.Module):
   def __init__(self, cfg: PolicyConfig, rng: jax.Array):
-    rngs = nnx.Rngs(params=rng)
+    rngs = nnx_utils.InitRngs(rng)  # nnx.Rngs' keys, without its quadratic tracing
     d, dt = cfg.denoiser.width, cfg.compute.jnp_dtype
     self.cfg = cfg
     self.vision = vision.build(cfg.vision, rngs=rngs, compute=cfg.compute, remat_policy=cfg.remat)
