@@ -34,13 +34,14 @@ from controlvla_jax.studies import (
 )
 
 TASK = "button-press-topdown-v3"
+HERE = pathlib.Path(__file__).parent
 
 
 def _small(tmp_path, **kw):
   base = dict(
     out_dir=str(tmp_path / "study"),
-    pretrain_config="tiny",
-    finetune_config="tiny_finetune",
+    pretrain_config=str(HERE / "tiny_one_layer.py"),  # tiny and tiny_finetune, one layer deep
+    finetune_config=str(HERE / "tiny_finetune_one_layer.py"),
     pretrain_tasks=("reach-v3",),
     pretrain_episodes=2,
     eval_tasks=(TASK,),
