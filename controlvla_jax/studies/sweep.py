@@ -85,6 +85,7 @@ class SweepConfig:
   data_dir: str | None = (
     None  # where the demos are (collected there if missing); None: out_dir/data
   )
+  workers: int = 2  # collection processes (1: in this process)
 
 
 def dataset_name(sweep: SweepConfig) -> str:
@@ -140,7 +141,9 @@ def collect(sweep: SweepConfig) -> None:
   data = _data_dir(sweep)
   if not (data / f"{dataset_name(sweep)}.collection.json").exists():
     settings = collect_lib.Settings(camera=sweep.camera, image_size=sweep.image_size)
-    collect_lib.collect((sweep.task,), sweep.demos, 0, str(data), dataset_name(sweep), settings)
+    collect_lib.collect(
+      (sweep.task,), sweep.demos, 0, str(data), dataset_name(sweep), settings, sweep.workers
+    )
 
 
 def run_cell(sweep: SweepConfig, arm: Arm, seed: int, done: set) -> list[dict]:

@@ -4,6 +4,7 @@ end to end at the smallest scale, a sweep trains, evaluates at its curve's steps
 
 import argparse
 import dataclasses
+import pathlib
 
 import pytest
 
@@ -24,7 +25,7 @@ def _sweep(tmp_path, **kw):
   )
   base = dict(
     out_dir=str(tmp_path / "sweep"),
-    base="tiny",
+    base=str(pathlib.Path(__file__).with_name("tiny_one_layer.py")),  # tiny, one layer deep
     task="reach-v3",
     arms=arms,
     demos=2,
@@ -34,6 +35,7 @@ def _sweep(tmp_path, **kw):
     batch_size=2,
     max_steps=4,
     image_size=32,
+    workers=1,  # collection in this process (tests/sim/test_collect.py covers the workers)
   )
   return sweep_lib.SweepConfig(**{**base, **kw})
 
