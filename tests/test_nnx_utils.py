@@ -49,3 +49,21 @@ def test_pure_takes_the_state_as_an_argument():
   np.testing.assert_array_equal(fn(state, x, shift=1.0), 2.0 * x + 1.0)
   zeros = jax.tree.map(jnp.zeros_like, state)
   np.testing.assert_array_equal(fn(zeros, x), jnp.zeros(3))
+
+
+def test_init_rngs_hands_out_the_keys_of_nnx_rngs_and_the_same_policy(monkeypatch):
+  """InitRngs (the policy constructor's key stream) gives nnx.Rngs(params=key)'s keys in order,
+  so a policy built with it has nnx.Rngs' parameters bit for bit."""
+  key = jax.random.key(7)
+  ours, theirs = nnx_utils.InitRngs(key), nnx.Rngs(params=key)
+  for _ in range(5):
+    assert np.array_equal(jax.random.key_data(ours.params()), jax.random.key_data(theirs.params()))
+
+  cfg = mc.tiny().with_object_branch()
+  built = lambda: nnx_utils.flat_state(nnx.state(policy_lib.ControlVLAPolicy(cfg, key), nnx.Param))
+  new = built()
+  monkeypatch.setattr(nnx_utils, "InitRngs", lambda k: nnx.Rngs(params=k))
+  old = built()
+  assert new.keys() == old.keys()
+  for path, leaf in new.items():
+    assert np.array_equal(nnx_utils.value(leaf), nnx_utils.value(old[path])), path
